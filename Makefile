@@ -1,0 +1,32 @@
+# Two commands for a newcomer: `make train` (set up + short circle-track run) and `make test`.
+PY ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: setup train test lint bench clean
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	# torch first, pinned, so pip takes the CPU wheel and never resolves a multi-GB CUDA build
+	$(BIN)/pip install -q "torch==2.13.0"
+	$(BIN)/pip install -q -e ".[dev]"
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+train: $(STAMP)
+	$(BIN)/quadrace train --track circle --out runs/quickstart
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -x -q tests
+
+lint: $(STAMP)
+	$(BIN)/ruff check quadrace acmpc hil cli.py tests
+
+bench: $(STAMP)
+	$(BIN)/quadrace bench env --drones 256 --seconds 10 --model realistic
+	$(BIN)/quadrace bench mpc
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache

@@ -1,0 +1,204 @@
+"""Drone parameters: one dataclass, loaded from ``assets/drones/*.yaml``, validated.
+
+This is the single source of truth for the simulator (``quadrace.sim``), the MPC models (``acmpc.dynamics``)
+and flight (``hil``). Units are SI; frames are body FLU (see docs/conventions.md).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from quadrace import ASSETS_DIR, ConfigError
+
+AERO_MODELS = ("nominal", "realistic")
+
+
+@dataclass(frozen=True)
+class AeroParams:
+    """Coefficients of the ``realistic`` aerodynamic model (see docs/aero.md for the equations)."""
+
+    drag_linear: np.ndarray = field(default_factory=lambda: np.array([0.26, 0.28, 0.42]))  # N/(m/s), body
+    drag_quadratic: np.ndarray = field(default_factory=lambda: np.array([0.005, 0.005, 0.01]))  # N/(m/s)^2
+    prop_diameter: float = 0.127  # m
+    zero_thrust_advance_ratio: float = 0.8  # J0 (-)
+    h_force_coeff: float = 2.0e-5  # N/(m/s)/(rad/s)
+    latency: float = 0.0  # s
+
+    @property
+    def inflow_coeff(self) -> float:
+        """a = 2 pi / (D J0) in 1/m, so that T = k Omega^2 - k a Omega v_axial (C_T linear in J)."""
+        return 2.0 * np.pi / (self.prop_diameter * self.zero_thrust_advance_ratio)
+
+
+@dataclass(frozen=True)
+class DroneParams:
+    """Physical parameters of one quadrotor (SI units, body FLU).
+
+    Rotor order is PX4 quad-X: 0 front-right, 1 rear-left, 2 front-left, 3 rear-right.
+    ``rotor_spin[i]`` is the sign of rotor i's yaw reaction torque per newton of thrust (z-up).
+    """
+
+    name: str = "4s"
+    mass: float = 0.752  # kg
+    inertia: np.ndarray = field(default_factory=lambda: np.array([0.0025, 0.0021, 0.0043]))  # kg m^2 diag
+    rotor_positions: np.ndarray = field(
+        default_factory=lambda: np.array(
+            [[0.075, -0.10, 0.0], [-0.075, 0.10, 0.0], [0.075, 0.10, 0.0], [-0.075, -0.10, 0.0]]
+        )
+    )  # (4, 3) m
+    rotor_spin: np.ndarray = field(default_factory=lambda: np.array([-1.0, -1.0, 1.0, 1.0]))  # (4,)
+    thrust_coeff: float = 1.562522e-6  # N/(rad/s)^2
+    thrust_min: float = 0.0  # N per rotor
+    thrust_max: float = 8.5  # N per rotor
+    yaw_torque_coeff: float = 0.022  # N m / N
+    motor_tau: float = 0.033  # s
+    rate_limits: np.ndarray = field(default_factory=lambda: np.array([10.0, 10.0, 4.0]))  # rad/s
+    gravity: float = 9.81  # m/s^2
+    rate_gain: np.ndarray = field(default_factory=lambda: np.array([20.0, 20.0, 10.0]))  # 1/s
+    collision_half_size: np.ndarray = field(default_factory=lambda: np.array([0.12, 0.14, 0.03]))  # m
+    aero: AeroParams = field(default_factory=AeroParams)
+    source: str = "<defaults>"
+
+    # ---- derived quantities (never stored twice) ----
+    @property
+    def collective_thrust_max(self) -> float:
+        """Maximum total thrust, N."""
+        return 4.0 * self.thrust_max
+
+    @property
+    def accel_max(self) -> float:
+        """Maximum mass-normalized collective thrust c, m/s^2."""
+        return self.collective_thrust_max / self.mass
+
+    @property
+    def hover_thrust_per_rotor(self) -> float:
+        return self.mass * self.gravity / 4.0
+
+    @property
+    def omega_max(self) -> float:
+        """Maximum rotor speed, rad/s."""
+        return float(np.sqrt(self.thrust_max / self.thrust_coeff))
+
+    @property
+    def allocation(self) -> np.ndarray:
+        """(4, 4) matrix A with [T_total, tau_x, tau_y, tau_z] = A @ f for rotor thrusts f (N, N m)."""
+        x, y = self.rotor_positions[:, 0], self.rotor_positions[:, 1]
+        return np.stack([np.ones(4), y, -x, self.yaw_torque_coeff * self.rotor_spin])
+
+    @property
+    def allocation_inv(self) -> np.ndarray:
+        return np.linalg.inv(self.allocation)
+
+    def replace(self, **changes: Any) -> "DroneParams":
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        def conv(v: Any) -> Any:
+            if isinstance(v, np.ndarray):
+                return v.tolist()
+            if dataclasses.is_dataclass(v):
+                return {f.name: conv(getattr(v, f.name)) for f in dataclasses.fields(v)}
+            return v
+
+        return {f.name: conv(getattr(self, f.name)) for f in dataclasses.fields(self) if f.name != "source"}
+
+
+_VECTOR_SHAPES = {
+    "inertia": (3,),
+    "rotor_positions": (4, 3),
+    "rotor_spin": (4,),
+    "rate_limits": (3,),
+    "rate_gain": (3,),
+    "collision_half_size": (3,),
+    "drag_linear": (3,),
+    "drag_quadratic": (3,),
+}
+_POSITIVE = {"mass", "inertia", "thrust_coeff", "thrust_max", "motor_tau", "rate_limits", "gravity",
+             "rate_gain", "collision_half_size", "prop_diameter", "zero_thrust_advance_ratio"}
+_NONNEGATIVE = {"thrust_min", "yaw_torque_coeff", "drag_linear", "drag_quadratic", "h_force_coeff", "latency"}
+
+
+def _check_field(src: str, name: str, value: Any, default: Any) -> Any:
+    where = f"{src}: field '{name}'"
+    if isinstance(default, np.ndarray):
+        try:
+            arr = np.asarray(value, dtype=float)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{where}: expected numbers, got {value!r}") from None
+        if arr.shape != _VECTOR_SHAPES[name]:
+            raise ConfigError(f"{where}: expected shape {_VECTOR_SHAPES[name]}, got {arr.shape} ({value!r})")
+        out: Any = arr
+    elif isinstance(default, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        out = float(value)
+        arr = np.asarray(out)
+    else:
+        return str(value)
+    if not np.all(np.isfinite(arr)):
+        raise ConfigError(f"{where}: must be finite, got {value!r}")
+    if name in _POSITIVE and np.any(arr <= 0):
+        raise ConfigError(f"{where}: must be > 0, got {value!r}")
+    if name in _NONNEGATIVE and np.any(arr < 0):
+        raise ConfigError(f"{where}: must be >= 0, got {value!r}")
+    return out
+
+
+def drone_from_dict(data: dict[str, Any], source: str = "<dict>") -> DroneParams:
+    """Build validated ``DroneParams`` from a mapping (unknown keys are errors, missing keys keep defaults)."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: expected a mapping of drone fields, got {type(data).__name__}")
+    base = DroneParams()
+    kwargs: dict[str, Any] = {}
+    known = {f.name for f in dataclasses.fields(DroneParams)} - {"aero", "source"}
+    for key, value in data.items():
+        if key == "aero":
+            continue
+        if key not in known:
+            raise ConfigError(f"{source}: unknown field '{key}' (known: {', '.join(sorted(known))})")
+        kwargs[key] = _check_field(source, key, value, getattr(base, key))
+    aero_data = data.get("aero", {}) or {}
+    if not isinstance(aero_data, dict):
+        raise ConfigError(f"{source}: field 'aero' must be a mapping, got {aero_data!r}")
+    aero_base = AeroParams()
+    aero_known = {f.name for f in dataclasses.fields(AeroParams)}
+    aero_kwargs: dict[str, Any] = {}
+    for key, value in aero_data.items():
+        if key not in aero_known:
+            raise ConfigError(f"{source}: unknown field 'aero.{key}' (known: {', '.join(sorted(aero_known))})")
+        aero_kwargs[key] = _check_field(source, key, value, getattr(aero_base, key))
+    spin = kwargs.get("rotor_spin")
+    if spin is not None and not np.all(np.isin(spin, (-1.0, 1.0))):
+        raise ConfigError(f"{source}: field 'rotor_spin' must hold only -1 or +1, got {spin.tolist()}")
+    params = DroneParams(**kwargs, aero=AeroParams(**aero_kwargs), source=source)
+    if params.thrust_min >= params.thrust_max:
+        raise ConfigError(f"{source}: thrust_min {params.thrust_min} must be < thrust_max {params.thrust_max}")
+    if params.collective_thrust_max <= params.mass * params.gravity:
+        raise ConfigError(f"{source}: 4 * thrust_max = {params.collective_thrust_max} N cannot lift "
+                          f"mass {params.mass} kg")
+    if abs(np.linalg.det(params.allocation)) < 1e-12:
+        raise ConfigError(f"{source}: rotor_positions/rotor_spin give a singular allocation matrix")
+    return params
+
+
+def load_drone(name_or_path: str | Path = "4s") -> DroneParams:
+    """Load a drone by name (``assets/drones/<name>.yaml``) or by path to a YAML file."""
+    path = Path(name_or_path)
+    if path.suffix not in (".yaml", ".yml"):
+        path = ASSETS_DIR / "drones" / f"{name_or_path}.yaml"
+        if not path.exists():
+            known = sorted(p.stem for p in (ASSETS_DIR / "drones").glob("*.yaml"))
+            raise ConfigError(f"unknown drone '{name_or_path}' (known: {', '.join(known)}; or pass a .yaml path)")
+    if not path.exists():
+        raise ConfigError(f"drone file not found: {path}")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: malformed YAML: {exc}") from None
+    return drone_from_dict(data, source=str(path))
