@@ -1,0 +1,236 @@
+"""Gymnasium environments over ``quadrace.sim`` + a task: a batched ``VectorEnv`` and a single-drone ``Env``.
+
+- ``QuadRaceVectorEnv``: B drones in one MuJoCo world (no drone-drone contacts), stepped together,
+  ``autoreset_mode = SAME_STEP``: a finished drone is reset inside ``step``; its last observation is in
+  ``info["final_obs"]`` (B, obs_dim) with mask ``info["_final_obs"]`` (B,).
+- ``QuadRaceEnv``: one drone, passes ``gymnasium.utils.env_checker.check_env``.
+
+Action (B, 4) = [c (m/s^2), wx, wy, wz (rad/s)] in physical units (docs/conventions.md). Non-finite actions are
+replaced by the hover command and out-of-range ones are clipped before they reach MuJoCo; both are counted in
+``info["action_nonfinite"]`` / ``info["action_clipped"]`` (B,) and ``env.stats``.
+
+Info per step (arrays (B,)): ``gate_index`` (absolute, laps included), ``crash_reason`` (0 none, 1 ground,
+2 gate, 3 out of world box), ``lap_time`` (s, 0 unless finished this step), ``success``, ``episode_return``,
+``episode_length``, ``gates_passed`` (valid where ``_episode`` is True).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.vector import AutoresetMode
+
+from quadrace import ConfigError
+from quadrace.drone import DroneParams, load_drone
+from quadrace.rotations import quat_from_yaw, quat_multiply, quat_to_matrix, random_small_rotations
+from quadrace.sim import RegionForce, Simulator
+from quadrace.tasks import hover, racing
+from quadrace.track import Track, load_track
+
+CRASH_OUT_OF_BOX = 3
+CRASH_NAMES = {0: "none", 1: "ground", 2: "gate", 3: "out_of_box"}
+
+
+@dataclass
+class EnvConfig:
+    """Task and reset settings (defaults: the paper's training settings)."""
+
+    start_cube: float = 1.0  # m, side of the start-position cube (studies use up to 3 m)
+    start_tilt_max: float = 0.1  # rad, random start attitude (racing)
+    hover_tilt_max: float = 0.5  # rad, random start attitude (hover: "random attitude")
+    start_speed_max: float = 0.2  # m/s per axis, uniform
+    time_limit: float | None = None  # s; None = the track's
+    mass_scale_range: tuple[float, float] | None = None  # per-drone plant randomization at reset
+    thrust_coeff_scale_range: tuple[float, float] | None = None
+    motor_tau_range: tuple[float, float] | None = None
+    latency_range: tuple[float, float] | None = None
+    disturbances: list[RegionForce] = field(default_factory=list)
+
+
+class QuadRaceVectorEnv(gym.vector.VectorEnv):
+    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
+
+    def __init__(
+        self,
+        track: str | Track = "circle",
+        num_envs: int = 16,
+        model: str = "nominal",
+        drone: str | DroneParams = "4s",
+        config: EnvConfig | None = None,
+        seed: int | None = None,
+    ):
+        self.track = track if isinstance(track, Track) else load_track(track)
+        self.drone = drone if isinstance(drone, DroneParams) else load_drone(drone)
+        self.cfg = config or EnvConfig()
+        if self.cfg.start_cube < 0:
+            raise ConfigError(f"start_cube must be >= 0, got {self.cfg.start_cube}")
+        self.num_envs = int(num_envs)
+        self.sim = Simulator(self.drone, self.track, self.num_envs, model)
+        self.sim.disturbances = list(self.cfg.disturbances)
+        self.is_hover = self.track.task == "hover"
+        self.obs_dim = hover.OBS_DIM if self.is_hover else racing.OBS_DIM
+        d = self.drone
+        self.action_low = np.array([0.0, *(-d.rate_limits)], dtype=np.float64)
+        self.action_high = np.array([d.accel_max, *d.rate_limits], dtype=np.float64)
+        self.hover_action = np.array([d.gravity, 0.0, 0.0, 0.0])
+        self.single_observation_space = gym.spaces.Box(-np.inf, np.inf, (self.obs_dim,), np.float32)
+        self.single_action_space = gym.spaces.Box(
+            self.action_low.astype(np.float32), self.action_high.astype(np.float32), dtype=np.float32
+        )
+        self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, self.num_envs)
+        self.time_limit = self.cfg.time_limit or self.track.time_limit
+        self.max_steps = int(round(self.time_limit / self.sim.control_dt))
+        self.corners = self.track.gate_corners() if not self.is_hover else None
+        B = self.num_envs
+        self.gate_idx = np.zeros(B, dtype=np.int64)
+        self.steps = np.zeros(B, dtype=np.int64)
+        self.ep_return = np.zeros(B)
+        self.stats = {"action_nonfinite": 0, "action_clipped": 0}
+        self.rng = np.random.default_rng(seed)
+        self._seeded = seed is not None
+
+    # ------------------------------------------------------------------ resets
+    def _reset_drones(self, idx: np.ndarray) -> None:
+        k = idx.shape[0]
+        if k == 0:
+            return
+        rng, cfg, tr = self.rng, self.cfg, self.track
+        centre = tr.target if self.is_hover else tr.start_pos
+        p = centre + rng.uniform(-0.5, 0.5, size=(k, 3)) * cfg.start_cube
+        tilt = cfg.hover_tilt_max if self.is_hover else cfg.start_tilt_max
+        q = quat_multiply(np.broadcast_to(quat_from_yaw(tr.start_yaw), (k, 4)), random_small_rotations(rng, k, tilt))
+        v = rng.uniform(-1.0, 1.0, size=(k, 3)) * cfg.start_speed_max
+        self.sim.set_state(idx, p, q, v, np.zeros((k, 3)))
+        self._randomize(idx)
+        self.gate_idx[idx] = 0
+        self.steps[idx] = 0
+        self.ep_return[idx] = 0.0
+
+    def _randomize(self, idx: np.ndarray) -> None:
+        from quadrace.sim import Randomization
+
+        cfg, k = self.cfg, idx.shape[0]
+
+        def draw(rng_range: tuple[float, float] | None) -> np.ndarray | None:
+            return None if rng_range is None else self.rng.uniform(rng_range[0], rng_range[1], size=k)
+
+        for name, values in (("mass_scale", draw(cfg.mass_scale_range)),
+                             ("thrust_coeff_scale", draw(cfg.thrust_coeff_scale_range)),
+                             ("motor_tau", draw(cfg.motor_tau_range)),
+                             ("latency", draw(cfg.latency_range))):
+            if values is not None:
+                for j, i in enumerate(idx):  # reset-time only, not the hot path
+                    self.sim.randomize(np.array([i]), Randomization(**{name: float(values[j])}))
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+        self._reset_drones(np.arange(self.num_envs))
+        return self._observe(), {"gate_index": self.gate_idx.copy()}
+
+    # ------------------------------------------------------------------ observation
+    def _observe(self) -> np.ndarray:
+        s = self.sim
+        p, q, v, w = s.qpos[:, :3], s.qpos[:, 3:7], s.qvel[:, :3], s.qvel[:, 3:6]
+        R = quat_to_matrix(q)
+        if self.is_hover:
+            return hover.observation(self.track.target, p, R, v, w)
+        return racing.observation(self.track, self.corners, self.gate_idx, p, R, v)
+
+    def sanitize_action(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(B, 4) any -> (clean action (B, 4) float64, non-finite mask (B,), clipped mask (B,))."""
+        a = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, 4)
+        bad = ~np.all(np.isfinite(a), axis=1)
+        a = np.where(bad[:, None], self.hover_action, a)
+        clipped = np.any((a < self.action_low) | (a > self.action_high), axis=1)
+        a = np.clip(a, self.action_low, self.action_high)
+        self.stats["action_nonfinite"] += int(bad.sum())
+        self.stats["action_clipped"] += int(clipped.sum())
+        return a, bad, clipped
+
+    # ------------------------------------------------------------------ step
+    def step(self, actions: np.ndarray):
+        a, bad, clipped = self.sanitize_action(actions)
+        s = self.sim
+        p_prev = s.qpos[:, :3].copy()
+        crash = s.step(a)
+        p, q, v, w = s.qpos[:, :3], s.qpos[:, 3:7], s.qvel[:, :3], s.qvel[:, 3:6]
+        out = np.any((p < self.track.box_min) | (p > self.track.box_max), axis=1)
+        crash = np.where((crash == 0) & out, CRASH_OUT_OF_BOX, crash)
+        self.steps += 1
+        crashed = crash > 0
+        finished = np.zeros(self.num_envs, dtype=bool)
+        if self.is_hover:
+            reward = hover.step_reward(self.track.target, p, quat_to_matrix(q), v, w)
+            gates_passed = np.zeros(self.num_envs, dtype=np.int64)
+        else:
+            reward, passed = racing.step_reward(self.track, self.gate_idx, p_prev, p, w)
+            passed &= ~crashed
+            self.gate_idx += passed
+            finished = self.gate_idx >= self.track.total_gates
+            reward = reward + racing.FINISH_REWARD * finished
+            gates_passed = self.gate_idx.copy()
+        crash_reward = hover.CRASH_REWARD if self.is_hover else racing.CRASH_REWARD
+        reward = np.where(crashed, crash_reward, reward)
+        self.ep_return += reward
+        terminated = crashed | finished
+        truncated = (self.steps >= self.max_steps) & ~terminated
+        done = terminated | truncated
+        t_now = self.steps * s.control_dt
+        if self.is_hover:
+            success = done & ~crashed & hover.is_success(self.track.target, p, v)
+        else:
+            success = finished
+        info = {
+            "gate_index": self.gate_idx.copy(),
+            "crash_reason": crash,
+            "lap_time": np.where(finished, t_now, 0.0),
+            "action_nonfinite": bad,
+            "action_clipped": clipped,
+        }
+        obs = self._observe()
+        if np.any(done):
+            idx = np.flatnonzero(done)
+            info.update({
+                "final_obs": obs.copy(), "_final_obs": done.copy(), "_episode": done.copy(),
+                "episode_return": self.ep_return.copy(), "episode_length": self.steps.copy(),
+                "gates_passed": gates_passed, "success": success, "final_pos": p.copy(), "final_vel": v.copy(),
+            })
+            self._reset_drones(idx)
+            obs[idx] = self._observe()[idx]
+        return obs, reward.astype(np.float64), terminated, truncated, info
+
+
+class QuadRaceEnv(gym.Env):
+    """A single drone (a ``QuadRaceVectorEnv`` of one), standard Gymnasium API without autoreset."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, track: str | Track = "circle", model: str = "nominal", drone: str | DroneParams = "4s",
+                 config: EnvConfig | None = None):
+        self.venv = QuadRaceVectorEnv(track, 1, model, drone, config)
+        self.observation_space = self.venv.single_observation_space
+        self.action_space = self.venv.single_action_space
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self.venv.rng = np.random.default_rng(seed)
+        elif not self.venv._seeded:
+            self.venv.rng = self.np_random
+            self.venv._seeded = True
+        obs, info = self.venv.reset()
+        return obs[0], {k: v[0] for k, v in info.items()}
+
+    def step(self, action):
+        v = self.venv
+        a, bad, clipped = v.sanitize_action(np.asarray(action)[None])
+        # Reuse the batched step but keep the final state (no autoreset): step, then undo the reset if done.
+        obs, r, term, trunc, info = v.step(a)
+        if term[0] or trunc[0]:
+            obs = info["final_obs"]
+        out = {k: (val[0] if isinstance(val, np.ndarray) and val.shape[:1] == (1,) else val) for k, val in info.items()}
+        return obs[0], float(r[0]), bool(term[0]), bool(trunc[0]), out

@@ -1,0 +1,243 @@
+"""Batched stepping of B drones in one MuJoCo world: inner loop, rotor/aero model, contacts -> crashes.
+
+One control step (50 Hz) = ``substeps`` physics steps (2.5 ms). Each physics step, for all drones at once:
+    command (through the latency delay line) -> RateController -> rotor thrust commands -> ESC speed command
+    -> motor lag -> RotorAero wrench (+ disturbances) -> MuJoCo xfrc_applied -> mj_step -> contacts.
+No Python loop over drones anywhere in the hot path.
+
+State conventions (docs/conventions.md): p (B,3) world m; q (B,4) wxyz body->world; v (B,3) world m/s;
+omega (B,3) body FLU rad/s (= MuJoCo free-joint qvel[3:6]); rotor_speed (B,4) rad/s.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from quadrace import ConfigError
+from quadrace.aero import AeroTerms, RotorAero
+from quadrace.drone import DroneParams
+from quadrace.rate_controller import RateController
+from quadrace.rotations import quat_to_matrix
+from quadrace.track import Track
+from quadrace.world import World, build_world
+
+CRASH_NONE, CRASH_GROUND, CRASH_GATE = 0, World.GROUND, World.GATE
+
+
+@dataclass(frozen=True)
+class SimState:
+    p: np.ndarray  # (B, 3) m, world
+    q: np.ndarray  # (B, 4) wxyz
+    v: np.ndarray  # (B, 3) m/s, world
+    omega: np.ndarray  # (B, 3) rad/s, body
+    rotor_speed: np.ndarray  # (B, 4) rad/s
+
+
+@dataclass(frozen=True)
+class RegionForce:
+    """A constant world-frame force (N) on every drone whose position lies inside [box_min, box_max].
+
+    The paper's gust: ``RegionForce(force=(11.5, 0, 0), box_min=(-inf, -inf, 8), box_max=(inf, inf, 10))``.
+    """
+
+    force: tuple[float, float, float]
+    box_min: tuple[float, float, float] = (-np.inf, -np.inf, -np.inf)
+    box_max: tuple[float, float, float] = (np.inf, np.inf, np.inf)
+
+
+@dataclass
+class Randomization:
+    """Per-drone parameter changes applied to the *plant* only (the inner loop keeps nominal values, as a real
+    autopilot would). Each field is a scale factor or value; None = nominal."""
+
+    mass_scale: float | None = None
+    inertia_scale: float | None = None
+    thrust_coeff_scale: float | None = None
+    drag_scale: float | None = None
+    motor_tau: float | None = None
+    latency: float | None = None  # s
+    extra: dict = field(default_factory=dict)
+
+
+class Simulator:
+    """B drones flying one track in one MuJoCo world."""
+
+    def __init__(
+        self,
+        drone: DroneParams,
+        track: Track,
+        num_drones: int = 1,
+        model: str = "nominal",
+        physics_dt: float = 0.0025,
+        control_dt: float = 0.02,
+        max_latency: float = 0.1,
+    ):
+        if num_drones < 1:
+            raise ConfigError(f"num_drones must be >= 1, got {num_drones}")
+        ratio = control_dt / physics_dt
+        if abs(ratio - round(ratio)) > 1e-9 or physics_dt > 0.0025 + 1e-12:
+            raise ConfigError(f"control_dt {control_dt} must be a multiple of physics_dt {physics_dt} <= 2.5 ms")
+        self.drone, self.track, self.model_name = drone, track, model
+        self.terms = AeroTerms.for_model(model)
+        self.B = num_drones
+        self.physics_dt, self.control_dt, self.substeps = physics_dt, control_dt, int(round(ratio))
+        self.world = build_world(drone, track, num_drones, physics_dt)
+        self.m, self.d = self.world.model, self.world.data
+        B = self.B
+        self.qpos = self.d.qpos.reshape(B, 7)  # views into MuJoCo's state
+        self.qvel = self.d.qvel.reshape(B, 6)
+        ids = self.world.body_ids
+        assert np.all(np.diff(ids) == 1), "drone bodies must be contiguous"
+        self.xfrc = self.d.xfrc_applied[ids[0] : ids[-1] + 1]  # (B, 6) view: world force, world torque
+        self.ctrl = RateController(drone, B)
+        self.aero = RotorAero(drone, B, self.terms)
+        self.rotor_speed = np.zeros((B, 4))
+        self.specific_force = np.zeros((B, 3))  # last body-frame non-gravitational acceleration, m/s^2
+        self.disturbances: list[RegionForce] = []
+        # Latency delay line (physics-rate ring buffer of commands), per-drone delay in physics steps.
+        self._delay_len = int(round(max_latency / physics_dt)) + 1
+        self._cmd_buf = np.zeros((self._delay_len, B, 4))
+        self._buf_head = 0
+        self.delay_steps = np.zeros(B, dtype=np.int64)
+        if self.terms.latency:
+            self.set_latency(np.full(B, drone.aero.latency))
+        self.time = 0.0
+        self._nominal_mass = self.m.body_mass[ids].copy()
+        self._nominal_inertia = self.m.body_inertia[ids].copy()
+        mujoco.mj_forward(self.m, self.d)
+
+    # ------------------------------------------------------------------ state
+    def state(self) -> SimState:
+        return SimState(
+            p=self.qpos[:, :3].copy(),
+            q=self.qpos[:, 3:7].copy(),
+            v=self.qvel[:, :3].copy(),
+            omega=self.qvel[:, 3:6].copy(),
+            rotor_speed=self.rotor_speed.copy(),
+        )
+
+    def set_state(
+        self,
+        idx: np.ndarray,
+        p: np.ndarray,
+        q: np.ndarray,
+        v: np.ndarray | None = None,
+        omega: np.ndarray | None = None,
+        rotor_speed: np.ndarray | None = None,
+    ) -> None:
+        """Place drones ``idx`` (k,) at p (k,3), q (k,4); v, omega default 0, rotors default to hover speed."""
+        idx = np.asarray(idx)
+        k = idx.shape[0]
+        self.qpos[idx, :3] = p
+        self.qpos[idx, 3:7] = q / np.linalg.norm(q, axis=-1, keepdims=True)
+        self.qvel[idx, :3] = 0.0 if v is None else v
+        self.qvel[idx, 3:6] = 0.0 if omega is None else omega
+        if rotor_speed is None:
+            hover = np.sqrt(self.drone.mass * self.drone.gravity / 4.0 / self.aero.k[idx])
+            rotor_speed = np.repeat(hover[:, None], 4, axis=1)
+        self.rotor_speed[idx] = rotor_speed
+        hover_cmd = np.zeros((k, 4))
+        hover_cmd[:, 0] = self.drone.gravity
+        self._cmd_buf[:, idx] = hover_cmd
+        mujoco.mj_kinematics(self.m, self.d)
+
+    # ------------------------------------------------------------------ randomization / disturbance hooks
+    def set_latency(self, latency: np.ndarray) -> None:
+        """Per-drone command latency (B,) s, rounded to physics steps."""
+        steps = np.round(np.asarray(latency, dtype=float) / self.physics_dt).astype(np.int64)
+        if np.any(steps < 0) or np.any(steps >= self._delay_len):
+            raise ConfigError(f"latency must be in [0, {(self._delay_len - 1) * self.physics_dt:.3f}] s")
+        self.delay_steps = np.broadcast_to(steps, (self.B,)).copy()
+
+    def randomize(self, idx: np.ndarray, r: Randomization) -> None:
+        """Apply plant parameter changes to drones ``idx`` (the inner loop keeps the nominal drone)."""
+        idx = np.asarray(idx)
+        body = self.world.body_ids[idx]
+        d = self.drone
+        if r.mass_scale is not None:
+            self.m.body_mass[body] = self._nominal_mass[idx] * r.mass_scale
+        if r.inertia_scale is not None:
+            self.m.body_inertia[body] = self._nominal_inertia[idx] * r.inertia_scale
+        if r.thrust_coeff_scale is not None:
+            self.aero.k[idx] = d.thrust_coeff * r.thrust_coeff_scale
+        if r.drag_scale is not None:
+            self.aero.drag_lin[idx] = d.aero.drag_linear * r.drag_scale
+            self.aero.drag_quad[idx] = d.aero.drag_quadratic * r.drag_scale
+        if r.motor_tau is not None:
+            self.aero.tau[idx] = r.motor_tau
+        if r.latency is not None:
+            lat = self.delay_steps * self.physics_dt
+            lat[idx] = r.latency
+            self.set_latency(lat)
+
+    def _disturbance_force(self, p: np.ndarray) -> np.ndarray | None:
+        if not self.disturbances:
+            return None
+        f = np.zeros_like(p)
+        for region in self.disturbances:  # a loop over regions (few), batched over drones
+            inside = np.all((p >= region.box_min) & (p <= region.box_max), axis=1)
+            f[inside] += region.force
+        return f
+
+    # ------------------------------------------------------------------ stepping
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One control step with action (B, 4) = [c m/s^2, wx, wy, wz rad/s] (already clipped by the caller).
+
+        Returns crash kind (B,) int (0 none, 1 ground, 2 gate) of any contact during the step.
+        """
+        crash = np.zeros(self.B, dtype=np.int64)
+        for _ in range(self.substeps):
+            cmd = self._delayed(action)
+            f_cmd = self.ctrl.rotor_thrusts(cmd[:, 0], cmd[:, 1:], self.qvel[:, 3:6])
+            self._physics_step(self.aero.speed_for_thrust(f_cmd), crash)
+        return crash
+
+    def step_rotor_commands(self, omega_cmd: np.ndarray, substeps: int = 1) -> np.ndarray:
+        """Drive the rotors directly with ESC speed commands (B, 4) rad/s for ``substeps`` physics steps
+        (the PX4 lockstep path: PX4 runs the rate loop). Returns crash kinds (B,)."""
+        crash = np.zeros(self.B, dtype=np.int64)
+        omega_cmd = np.clip(omega_cmd, 0.0, self.aero.omega_max[:, None])
+        for _ in range(substeps):
+            self._physics_step(omega_cmd, crash)
+        return crash
+
+    def _delayed(self, action: np.ndarray) -> np.ndarray:
+        if not self.terms.latency or not np.any(self.delay_steps):
+            return action
+        self._buf_head = (self._buf_head + 1) % self._delay_len
+        self._cmd_buf[self._buf_head] = action
+        rows = (self._buf_head - self.delay_steps) % self._delay_len
+        return self._cmd_buf[rows, np.arange(self.B)]
+
+    def _physics_step(self, omega_cmd: np.ndarray, crash: np.ndarray) -> None:
+        dt = self.physics_dt
+        self.rotor_speed = self.aero.motor_step(self.rotor_speed, omega_cmd, dt)
+        q = self.qpos[:, 3:7]
+        R = quat_to_matrix(q)  # (B, 3, 3) body -> world
+        v_world = self.qvel[:, :3]
+        v_body = np.matmul(v_world[:, None, :], R)[:, 0]  # R^T v
+        force_b, torque_b, _ = self.aero.wrench(self.rotor_speed, v_body, self.qvel[:, 3:6])
+        self.specific_force = force_b / self.m.body_mass[self.world.body_ids][:, None]
+        force_w = np.matmul(R, force_b[:, :, None])[:, :, 0]
+        extra = self._disturbance_force(self.qpos[:, :3])
+        if extra is not None:
+            force_w += extra
+        self.xfrc[:, :3] = force_w
+        self.xfrc[:, 3:] = np.matmul(R, torque_b[:, :, None])[:, :, 0]
+        mujoco.mj_step(self.m, self.d)
+        self.time += dt
+        if self.d.ncon:
+            self._record_contacts(crash)
+
+    def _record_contacts(self, crash: np.ndarray) -> None:
+        geoms = self.d.contact.geom[: self.d.ncon]  # (ncon, 2)
+        drone = self.world.geom_drone[geoms]  # (ncon, 2), -1 for static geoms
+        kind = self.world.geom_kind[geoms]
+        which = drone.max(axis=1)
+        other_kind = np.where(drone[:, 0] >= 0, kind[:, 1], kind[:, 0])
+        ok = which >= 0
+        # gate (2) wins over ground (1) when both happen in one step
+        np.maximum.at(crash, which[ok], other_kind[ok])

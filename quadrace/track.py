@@ -1,0 +1,220 @@
+"""Race tracks: YAML files in ``assets/tracks/`` (or any path), validated; gate frames, corners, pass test.
+
+A gate frame has its origin at the opening's centre and +x along the pass direction (docs/conventions.md).
+
+YAML schema (angles in degrees, lengths in m)::
+
+    name: circle
+    task: racing            # racing | hover
+    gates:                  # racing only; in flying order
+      - pos: [x, y, z]
+        yaw_deg: 90         # or quat: [w, x, y, z]; optional size: 1.5 (free opening), bar: 0.2
+    start: {pos: [x, y, z], yaw_deg: 0}
+    world_box: {min: [x, y, z], max: [x, y, z]}
+    laps: 1
+    time_limit: 20.0        # s
+    target: [0, 0, 5]       # hover only
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from quadrace import ASSETS_DIR, ConfigError
+from quadrace.rotations import quat_from_yaw, quat_to_matrix
+
+TRACKS_DIR = ASSETS_DIR / "tracks"
+DEFAULT_GATE_SIZE = 1.5  # m, free opening (square)
+DEFAULT_BAR_WIDTH = 0.2  # m
+GATE_DEPTH = 0.1  # m, thickness of the frame along the pass direction
+
+
+@dataclass(frozen=True)
+class Track:
+    """A validated track. Gate arrays are (G, ...) in flying order; ``G = 0`` for hover."""
+
+    name: str
+    task: str
+    gate_pos: np.ndarray  # (G, 3) m, world
+    gate_rot: np.ndarray  # (G, 3, 3) columns = gate x (pass direction), y, z axes in world
+    gate_size: np.ndarray  # (G,) m, free opening side
+    gate_bar: np.ndarray  # (G,) m, bar width
+    start_pos: np.ndarray  # (3,) m
+    start_yaw: float  # rad
+    box_min: np.ndarray  # (3,) m
+    box_max: np.ndarray  # (3,) m
+    laps: int = 1
+    time_limit: float = 20.0  # s
+    target: np.ndarray = field(default_factory=lambda: np.zeros(3))  # hover target, m
+    source: str = "<memory>"
+
+    @property
+    def gates(self) -> np.ndarray:
+        return self.gate_pos
+
+    @property
+    def num_gates(self) -> int:
+        return int(self.gate_pos.shape[0])
+
+    @property
+    def total_gates(self) -> int:
+        """Gates to pass to finish: gates x laps."""
+        return self.num_gates * self.laps
+
+    def gate_corners(self) -> np.ndarray:
+        """(G, 4, 3) world corners of each free opening: (+y+z, -y+z, -y-z, +y-z) in gate axes."""
+        h = 0.5 * self.gate_size[:, None]
+        local = np.array([[0, 1, 1], [0, -1, 1], [0, -1, -1], [0, 1, -1]], dtype=float)[None] * h[..., None]
+        return self.gate_pos[:, None, :] + np.einsum("gij,gkj->gki", self.gate_rot, local)
+
+    def crossed(self, gate_idx: np.ndarray, p_prev: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """Did the segment p_prev -> p (B, 3) pass gate ``gate_idx % G`` (B,) inside its opening, forward?
+
+        Batched over drones; also works on (T, B, 3) predicted trajectories with (B,) or (T, B) indices.
+        """
+        g = np.asarray(gate_idx) % max(self.num_gates, 1)
+        c, R, half = self.gate_pos[g], self.gate_rot[g], 0.5 * self.gate_size[g]
+        a = np.einsum("...ji,...j->...i", R, p_prev - c)  # previous position in gate axes
+        b = np.einsum("...ji,...j->...i", R, p - c)
+        forward = (a[..., 0] < 0.0) & (b[..., 0] >= 0.0)
+        s = np.where(forward, -a[..., 0] / np.where(forward, b[..., 0] - a[..., 0], 1.0), 0.0)
+        hit = a + s[..., None] * (b - a)
+        inside = (np.abs(hit[..., 1]) <= half) & (np.abs(hit[..., 2]) <= half)
+        return forward & inside
+
+
+def _vec(src: str, fieldname: str, value: Any, n: int) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{src}: field '{fieldname}' must be {n} numbers, got {value!r}") from None
+    if arr.shape != (n,) or not np.all(np.isfinite(arr)):
+        raise ConfigError(f"{src}: field '{fieldname}' must be {n} finite numbers, got {value!r}")
+    return arr
+
+
+def _num(src: str, fieldname: str, value: Any, positive: bool = True) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
+        raise ConfigError(f"{src}: field '{fieldname}' must be a finite number, got {value!r}")
+    if positive and value <= 0:
+        raise ConfigError(f"{src}: field '{fieldname}' must be > 0, got {value!r}")
+    return float(value)
+
+
+def _gate_rotation(src: str, where: str, gate: dict[str, Any]) -> np.ndarray:
+    if "quat" in gate and "yaw_deg" in gate:
+        raise ConfigError(f"{src}: {where}: give either 'quat' or 'yaw_deg', not both")
+    if "quat" in gate:
+        q = _vec(src, f"{where}.quat", gate["quat"], 4)
+        norm = np.linalg.norm(q)
+        if norm < 1e-9:
+            raise ConfigError(f"{src}: {where}.quat has zero norm: {gate['quat']!r}")
+        return quat_to_matrix(q / norm)
+    yaw = np.deg2rad(_num(src, f"{where}.yaw_deg", gate.get("yaw_deg", 0.0), positive=False))
+    return quat_to_matrix(quat_from_yaw(yaw))
+
+
+def track_from_dict(data: Any, source: str = "<dict>") -> Track:
+    """Validate a parsed track mapping and build a ``Track`` (errors name the file, field and value)."""
+    src = source
+    if not isinstance(data, dict):
+        raise ConfigError(f"{src}: expected a mapping at the top level, got {type(data).__name__}")
+    known = {"name", "description", "task", "gates", "start", "world_box", "laps", "time_limit", "target"}
+    for key in data:
+        if key not in known:
+            raise ConfigError(f"{src}: unknown field '{key}' (known: {', '.join(sorted(known))})")
+    task = data.get("task", "racing")
+    if task not in ("racing", "hover"):
+        raise ConfigError(f"{src}: field 'task' must be 'racing' or 'hover', got {task!r}")
+    gates = data.get("gates", []) or []
+    if not isinstance(gates, list):
+        raise ConfigError(f"{src}: field 'gates' must be a list, got {gates!r}")
+    if task == "racing" and not gates:
+        raise ConfigError(f"{src}: a racing track needs at least one gate in 'gates'")
+    pos, rot, size, bar = [], [], [], []
+    for i, gate in enumerate(gates):
+        where = f"gates[{i}]"
+        if not isinstance(gate, dict):
+            raise ConfigError(f"{src}: {where} must be a mapping, got {gate!r}")
+        for key in gate:
+            if key not in ("pos", "yaw_deg", "quat", "size", "bar"):
+                raise ConfigError(f"{src}: {where}: unknown field '{key}'")
+        if "pos" not in gate:
+            raise ConfigError(f"{src}: {where}: missing field 'pos'")
+        pos.append(_vec(src, f"{where}.pos", gate["pos"], 3))
+        rot.append(_gate_rotation(src, where, gate))
+        size.append(_num(src, f"{where}.size", gate.get("size", DEFAULT_GATE_SIZE)))
+        bar.append(_num(src, f"{where}.bar", gate.get("bar", DEFAULT_BAR_WIDTH)))
+    gate_pos = np.array(pos).reshape(-1, 3)
+    gate_size = np.array(size, dtype=float)
+    gate_bar = np.array(bar, dtype=float)
+    # Overlapping gates: two frames closer than their outer half sizes would intersect.
+    for i in range(len(pos)):
+        for j in range(i + 1, len(pos)):
+            reach = 0.5 * (gate_size[i] + gate_size[j]) + 0.5 * (gate_bar[i] + gate_bar[j])
+            dist = float(np.linalg.norm(gate_pos[i] - gate_pos[j]))
+            if dist < reach:
+                raise ConfigError(
+                    f"{src}: gates[{i}] and gates[{j}] overlap (centres {dist:.2f} m apart, need >= {reach:.2f} m)"
+                )
+    start = data.get("start", {}) or {}
+    if not isinstance(start, dict) or "pos" not in start:
+        raise ConfigError(f"{src}: field 'start' must be a mapping with 'pos' (and optional 'yaw_deg')")
+    start_pos = _vec(src, "start.pos", start["pos"], 3)
+    start_yaw = np.deg2rad(_num(src, "start.yaw_deg", start.get("yaw_deg", 0.0), positive=False))
+    box = data.get("world_box")
+    if not isinstance(box, dict) or "min" not in box or "max" not in box:
+        raise ConfigError(f"{src}: field 'world_box' must be a mapping with 'min' and 'max'")
+    box_min, box_max = _vec(src, "world_box.min", box["min"], 3), _vec(src, "world_box.max", box["max"], 3)
+    if np.any(box_min >= box_max):
+        raise ConfigError(f"{src}: world_box.min {box_min.tolist()} must be < world_box.max {box_max.tolist()}")
+    for name, p in [("start.pos", start_pos)] + [(f"gates[{i}].pos", p) for i, p in enumerate(pos)]:
+        if np.any(p < box_min) or np.any(p > box_max):
+            raise ConfigError(f"{src}: {name} {p.tolist()} lies outside world_box")
+    laps = data.get("laps", 1)
+    if isinstance(laps, bool) or not isinstance(laps, int) or laps < 1:
+        raise ConfigError(f"{src}: field 'laps' must be an integer >= 1, got {laps!r}")
+    target = _vec(src, "target", data.get("target", start_pos.tolist()), 3)
+    return Track(
+        name=str(data.get("name", Path(src).stem)),
+        task=task,
+        gate_pos=gate_pos,
+        gate_rot=np.array(rot).reshape(-1, 3, 3),
+        gate_size=gate_size,
+        gate_bar=gate_bar,
+        start_pos=start_pos,
+        start_yaw=float(start_yaw),
+        box_min=box_min,
+        box_max=box_max,
+        laps=laps,
+        time_limit=_num(src, "time_limit", data.get("time_limit", 20.0)),
+        target=target,
+        source=src,
+    )
+
+
+def builtin_tracks() -> list[str]:
+    return sorted(p.stem for p in TRACKS_DIR.glob("*.yaml"))
+
+
+def load_track(name_or_path: str | Path) -> Track:
+    """Load a built-in track by name (``hover``, ``circle``, ``splits``, ...) or a YAML file by path."""
+    path = Path(name_or_path)
+    if path.suffix not in (".yaml", ".yml"):
+        path = TRACKS_DIR / f"{name_or_path}.yaml"
+        if not path.exists():
+            raise ConfigError(
+                f"unknown track '{name_or_path}' (built-in: {', '.join(builtin_tracks())}; or pass a .yaml path)"
+            )
+    if not path.exists():
+        raise ConfigError(f"track file not found: {path}")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: malformed YAML: {exc}") from None
+    return track_from_dict(data, source=str(path))
