@@ -1,0 +1,104 @@
+"""Bad input: clear errors naming the file/field/value, and a non-zero exit from the CLI."""
+
+import json
+
+import pytest
+import yaml
+from click.testing import CliRunner
+
+from cli import main
+from quadrace import ConfigError
+from quadrace.drone import load_drone
+from quadrace.env import QuadRaceVectorEnv
+from quadrace.track import load_track
+
+GOOD_TRACK = {
+    "name": "t",
+    "gates": [{"pos": [2, 0, 2], "yaw_deg": 0}, {"pos": [6, 0, 2], "yaw_deg": 0}],
+    "start": {"pos": [0, 0, 2]},
+    "world_box": {"min": [-5, -5, 0], "max": [10, 5, 5]},
+}
+
+
+def write(tmp_path, name, data):
+    p = tmp_path / name
+    p.write_text(data if isinstance(data, str) else yaml.safe_dump(data))
+    return p
+
+
+def test_good_user_track_file_loads(tmp_path):
+    t = load_track(write(tmp_path, "t.yaml", GOOD_TRACK))
+    assert t.num_gates == 2
+
+
+@pytest.mark.parametrize(
+    "mutate,needle",
+    [
+        (lambda d: d["gates"][0].update(quat=[0, 0, 0, 0]) or d["gates"][0].pop("yaw_deg"), "zero norm"),
+        (lambda d: d["gates"][1].update(pos=[2.5, 0.3, 2]), "overlap"),
+        (lambda d: d["gates"][0].update(pos=[1, 2]), r"gates\[0\]\.pos"),
+        (lambda d: d.update(laps=0), "laps"),
+        (lambda d: d.update(world_box={"min": [0, 0, 0], "max": [-1, 5, 5]}), "world_box"),
+        (lambda d: d.update(colour="red"), "unknown field 'colour'"),
+        (lambda d: d["gates"][1].update(pos=[60, 0, 2]), "outside world_box"),
+        (lambda d: d.update(gates=[]), "at least one gate"),
+    ],
+)
+def test_bad_track_fields_name_the_problem(tmp_path, mutate, needle):
+    data = json.loads(json.dumps(GOOD_TRACK))
+    mutate(data)
+    path = write(tmp_path, "bad.yaml", data)
+    with pytest.raises(ConfigError, match=needle) as exc:
+        load_track(path)
+    assert str(path) in str(exc.value)
+
+
+def test_unknown_track_and_missing_file(tmp_path):
+    with pytest.raises(ConfigError, match="unknown track 'nowhere'"):
+        load_track("nowhere")
+    with pytest.raises(ConfigError, match="not found"):
+        load_track(tmp_path / "missing.yaml")
+
+
+def test_malformed_yaml(tmp_path):
+    with pytest.raises(ConfigError, match="malformed YAML"):
+        load_track(write(tmp_path, "m.yaml", "gates: [ {pos: [1, 2, 3]\n"))
+
+
+def test_negative_mass_and_unknown_drone_field(tmp_path):
+    with pytest.raises(ConfigError, match="'mass': must be > 0, got -0\\.5"):
+        load_drone(write(tmp_path, "d.yaml", {"mass": -0.5}))
+    with pytest.raises(ConfigError, match="unknown field 'mas'"):
+        load_drone(write(tmp_path, "d2.yaml", {"mas": 1.0}))
+    with pytest.raises(ConfigError, match="cannot lift"):
+        load_drone(write(tmp_path, "d3.yaml", {"mass": 5.0}))
+
+
+def test_unknown_aero_model():
+    with pytest.raises(ConfigError, match="unknown aero model 'wind'"):
+        QuadRaceVectorEnv("hover", 1, "wind")
+
+
+@pytest.mark.parametrize(
+    "args,needle",
+    [
+        (["track", "show", "nowhere"], "unknown track"),
+        (["bench", "env", "--model", "wind", "--drones", "2", "--seconds", "0.1"], "unknown aero model"),
+        (["bench", "env", "--track", "/nonexistent/t.yaml", "--drones", "2", "--seconds", "0.1"], "not found"),
+    ],
+)
+def test_cli_exits_nonzero_with_message(args, needle):
+    res = CliRunner().invoke(main, args)
+    assert res.exit_code == 2
+    assert needle in res.output
+
+
+def test_cli_track_show_and_bench_json(tmp_path):
+    out = tmp_path / "t.png"
+    res = CliRunner().invoke(main, ["track", "show", "splits", "--out", str(out)])
+    assert res.exit_code == 0 and out.stat().st_size > 10_000
+    res = CliRunner().invoke(main, ["bench", "env", "--drones", "4", "--seconds", "0.2", "--json"])
+    assert res.exit_code == 0
+    row = json.loads(res.output)
+    assert {"ctrl_steps_per_s", "physics_steps_per_s", "drones", "model"} <= set(row)
+    assert row["drones"] == 4 and row["ctrl_steps_per_s"] > 0

@@ -1,0 +1,131 @@
+"""Physics of the simulator: hover, free fall, rate loop, drag, motor lag (fixed seeds, tiny scenes)."""
+
+import numpy as np
+import pytest
+
+from quadrace.drone import load_drone
+from quadrace.sim import RegionForce, Simulator
+from quadrace.track import load_track
+
+DRONE = load_drone()
+HOVER_TRACK = load_track("hover")
+
+
+def make_sim(model="nominal", n=1):
+    sim = Simulator(DRONE, HOVER_TRACK, n, model)
+    sim.set_state(np.arange(n), np.tile([0.0, 0.0, 5.0], (n, 1)), np.tile([1.0, 0, 0, 0], (n, 1)))
+    return sim
+
+
+def hover_action(n=1):
+    return np.tile([DRONE.gravity, 0.0, 0.0, 0.0], (n, 1))
+
+
+def test_hover_thrust_holds_altitude_nominal():
+    sim = make_sim()
+    zs = []
+    for _ in range(100):  # 2 s at 50 Hz
+        sim.step(hover_action())
+        zs.append(sim.state().p[0, 2])
+    assert np.max(np.abs(np.array(zs) - 5.0)) < 0.01
+
+
+def test_free_fall_matches_g():
+    sim = make_sim()
+    sim.set_state(np.array([0]), np.array([[0, 0, 5.0]]), np.array([[1.0, 0, 0, 0]]), rotor_speed=np.zeros((1, 4)))
+    steps = 25  # 0.5 s
+    for _ in range(steps):
+        sim.step(np.array([[0.0, 0.0, 0.0, 0.0]]))
+    t = steps * sim.control_dt
+    st = sim.state()
+    assert st.v[0, 2] == pytest.approx(-DRONE.gravity * t, rel=1e-6)
+    # semi-implicit Euler: z error O(g t dt)
+    assert st.p[0, 2] == pytest.approx(5.0 - 0.5 * DRONE.gravity * t**2, abs=DRONE.gravity * t * sim.physics_dt)
+
+
+@pytest.mark.parametrize("axis,rate", [(0, 5.0), (1, -6.0), (2, 3.0)])
+def test_rate_step_response_settles(axis, rate):
+    sim = make_sim()
+    a = hover_action()
+    a[0, 1 + axis] = rate
+    trace = []
+    for _ in range(20):  # 0.4 s
+        sim.step(a)
+        trace.append(sim.state().omega[0, axis])
+    trace = np.array(trace)
+    assert abs(trace[-1] - rate) < 0.05 * abs(rate)  # settled within 5 %
+    assert np.all(np.abs(trace[-5:] - rate) < 0.05 * abs(rate))
+    assert np.max(np.abs(trace)) < 1.3 * abs(rate)  # bounded overshoot
+    assert abs(trace[0]) < abs(rate)  # not instantaneous: motor lag + P loop
+
+
+@pytest.mark.parametrize("model,decelerates", [("nominal", False), ("realistic", True)])
+def test_drag_decelerates_in_realistic_only(model, decelerates):
+    sim = make_sim(model)
+    sim.set_state(np.array([0]), np.array([[0, 0, 5.0]]), np.array([[1.0, 0, 0, 0]]), v=np.array([[5.0, 0, 0]]))
+    for _ in range(25):
+        sim.step(hover_action())
+    vx = sim.state().v[0, 0]
+    if decelerates:
+        assert vx < 4.0  # ~0.26/0.752 1/s linear drag alone gives ~4.2 after 0.5 s
+    else:
+        assert vx == pytest.approx(5.0, abs=1e-9)
+
+
+def test_inflow_climb_reduces_thrust():
+    sim = make_sim("realistic")
+    w = np.full((1, 4), 1000.0)
+    f_still, _, _ = sim.aero.wrench(w, np.zeros((1, 3)), np.zeros((1, 3)))
+    f_climb, _, _ = sim.aero.wrench(w, np.array([[0, 0, 3.0]]), np.zeros((1, 3)))
+    f_desc, _, _ = sim.aero.wrench(w, np.array([[0, 0, -3.0]]), np.zeros((1, 3)))
+    assert f_climb[0, 2] < f_still[0, 2] < f_desc[0, 2]
+
+
+def test_motor_lag_time_constant_from_step():
+    sim = make_sim()
+    w0 = sim.rotor_speed[0, 0]
+    w1 = w0 + 500.0
+    target = w0 + (1 - np.exp(-1)) * (w1 - w0)
+    t = 0.0
+    while sim.rotor_speed[0, 0] < target:
+        sim.step_rotor_commands(np.full((1, 4), w1), substeps=1)
+        t += sim.physics_dt
+    assert t == pytest.approx(DRONE.motor_tau, abs=sim.physics_dt)
+
+
+def test_region_force_gust_pushes_only_inside_region():
+    sim = make_sim(n=2)
+    sim.set_state(np.arange(2), np.array([[0, 0, 9.0], [0, 0, 5.0]]), np.tile([1.0, 0, 0, 0], (2, 1)))
+    sim.disturbances = [RegionForce(force=(11.5, 0.0, 0.0), box_min=(-np.inf, -np.inf, 8.0),
+                                    box_max=(np.inf, np.inf, 10.0))]
+    for _ in range(5):
+        sim.step(hover_action(2))
+    v = sim.state().v
+    assert v[0, 0] == pytest.approx(11.5 / DRONE.mass * 0.1, rel=0.02)
+    assert abs(v[1, 0]) < 1e-9
+
+
+def test_latency_delays_response():
+    sims = {}
+    for lat in (0.0, 0.04):
+        sim = make_sim("realistic")
+        sim.set_latency(np.array([lat]))
+        a = hover_action()
+        a[0, 1] = 5.0
+        sim.step(a)
+        sim.step(a)
+        sims[lat] = sim.state().omega[0, 0]
+    assert sims[0.0] > 1.0
+    assert abs(sims[0.04]) < 1e-6  # 40 ms = two control steps of pure delay
+
+
+def test_mass_randomization_changes_plant_only():
+    sim = make_sim(n=2)
+    from quadrace.sim import Randomization
+
+    sim.randomize(np.array([1]), Randomization(mass_scale=1.2))
+    for _ in range(25):
+        sim.step(hover_action(2))
+    p = sim.state().p
+    assert abs(p[0, 2] - 5.0) < 0.01
+    assert p[1, 2] < 4.9  # 20 % heavier with nominal-mass inner loop sinks
