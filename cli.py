@@ -77,6 +77,125 @@ def bench_mpc(model: str, horizons: str, batches: str, as_json: bool) -> None:
     mpc_bench(model=model, horizons=hs, batches=bs, as_json=as_json)
 
 
+# --------------------------------------------------------------------------------------------- training
+AGENT_CHOICE = click.Choice(["acmpc", "acmlp"])
+COST_CHOICE = click.Choice(["diag", "cholesky", "full"])
+MPC_CHOICE = click.Choice(["rotor", "ctbr"])
+AERO_CHOICE = click.Choice(["nominal", "realistic"])
+
+
+@main.command()
+@click.option("--track", default=None, help="track name or YAML path [circle]")
+@click.option("--agent", type=AGENT_CHOICE, default=None, help="actor [acmpc]")
+@click.option("--horizon", type=int, default=None, help="MPC horizon N >= 2 [2]")
+@click.option("--mpc-model", type=MPC_CHOICE, default=None, help="MPC dynamics [rotor]")
+@click.option("--cost", type=COST_CHOICE, default=None, help="cost-map parameterization [diag]")
+@click.option("--mpve/--no-mpve", default=None, help="model-predictive value expansion in the critic loss")
+@click.option("--mpve-weight", type=float, default=None)
+@click.option("--gae-lambda", type=float, default=None)
+@click.option("--aero-model", type=AERO_CHOICE, default=None, help="training simulator [nominal]")
+@click.option("--drones", type=int, default=None, help="parallel drones [100]")
+@click.option("--samples", type=int, default=None, help="total environment samples")
+@click.option("--iterations", type=int, default=None, help="PPO iterations (overrides --samples)")
+@click.option("--n-steps", type=int, default=None, help="steps per drone per iteration [250]")
+@click.option("--minibatch", type=int, default=None, help="minibatch size [25000]")
+@click.option("--epochs", type=int, default=None, help="epochs per iteration [10]")
+@click.option("--hidden", default=None, help="hidden sizes, e.g. 512,512")
+@click.option("--seed", type=int, default=None)
+@click.option("--out", default=None, help="run folder [runs/<track>_<agent>_s<seed>]")
+@click.option("--resume", default=None, help="continue the run in this folder from its last checkpoint")
+@click.option("--config", "config_file", default=None, help="YAML file of TrainConfig fields")
+@click.option("--eval-episodes", type=int, default=None, help="episodes of the final eval [64]; 0 = skip")
+@_friendly_errors
+def train(track, agent, horizon, mpc_model, cost, mpve, mpve_weight, gae_lambda, aero_model, drones, samples,
+          iterations, n_steps, minibatch, epochs, hidden, seed, out, resume, config_file, eval_episodes) -> None:
+    """Train an AC-MPC or AC-MLP racing policy with PPO (progress bar, TensorBoard, atomic checkpoints)."""
+    from acmpc.config import TrainConfig
+    from acmpc.evaluate import config_with_overrides, evaluate, format_summary
+    from acmpc.ppo import Trainer, TrainingDiverged
+
+    base = TrainConfig.from_yaml(config_file) if config_file else TrainConfig()
+    hidden_list = None
+    if hidden:
+        try:
+            hidden_list = [int(h) for h in hidden.split(",")]
+        except ValueError:
+            raise ConfigError(f"--hidden must be comma-separated integers, got {hidden!r}") from None
+    cfg = config_with_overrides(
+        base, track=track, agent=agent, horizon=horizon, mpc_model=mpc_model, cost=cost, mpve=mpve,
+        mpve_weight=mpve_weight, gae_lambda=gae_lambda, aero_model=aero_model, drones=drones, total_samples=samples,
+        iterations=iterations, n_steps=n_steps, minibatch_size=minibatch, epochs=epochs, hidden=hidden_list,
+        seed=seed, eval_episodes=eval_episodes)
+    if resume:
+        from pathlib import Path
+
+        if not Path(resume).is_dir():
+            raise ConfigError(f"--resume: run folder not found: {resume}")
+        run_dir = resume
+    else:
+        run_dir = out or f"runs/{Path_stem(cfg.track)}_{cfg.agent}_s{cfg.seed}"
+    trainer = Trainer(cfg, run_dir, resume=bool(resume))
+    cfg = trainer.cfg
+    click.echo(f"training {cfg.agent} on '{cfg.track}' ({cfg.aero_model}): {cfg.num_iterations} iterations x "
+               f"{cfg.samples_per_iteration} samples, {cfg.drones} drones -> {run_dir}")
+    try:
+        trainer.train()
+    except TrainingDiverged as exc:
+        click.echo(f"error: {exc}", err=True)
+        sys.exit(1)
+    last = trainer.history[-1] if trainer.history else {}
+    if last:
+        click.echo(f"done: {trainer.samples} samples, last iteration {last['samples_per_s']:.0f} samples/s, "
+                   f"success {last['success_rate']:.2f}, return {last['return']:.2f}")
+    if cfg.eval_episodes:
+        click.echo(format_summary(evaluate(run_dir, episodes=cfg.eval_episodes)))
+
+
+def Path_stem(track: str) -> str:
+    from pathlib import Path
+
+    return Path(track).stem
+
+
+@main.command("eval")
+@click.argument("run")
+@click.option("--track", default=None, help="evaluate on another track (same task type)")
+@click.option("--episodes", default=64, show_default=True)
+@click.option("--model", "aero", type=AERO_CHOICE, default=None, help="simulator [the run's]")
+@click.option("--seed", default=12345, show_default=True)
+@click.option("--json", "as_json", is_flag=True)
+@_friendly_errors
+def eval_cmd(run: str, track: str | None, episodes: int, aero: str | None, seed: int, as_json: bool) -> None:
+    """Deterministic evaluation of a run: success rate, lap time, speed, gates, crashes, plots."""
+    from acmpc.evaluate import evaluate, format_summary
+
+    s = evaluate(run, track=track, episodes=episodes, aero=aero, seed=seed)
+    click.echo(json.dumps(s) if as_json else format_summary(s))
+
+
+@bench.command("train")
+@click.option("--agent", type=click.Choice(["acmpc", "acmlp", "both"]), default="both", show_default=True)
+@click.option("--track", default="circle", show_default=True)
+@click.option("--drones", default=100, show_default=True)
+@click.option("--iterations", default=2, show_default=True)
+@click.option("--n-steps", default=50, show_default=True)
+@click.option("--json", "as_json", is_flag=True)
+@_friendly_errors
+def bench_train(agent: str, track: str, drones: int, iterations: int, n_steps: int, as_json: bool) -> None:
+    """Training samples/s (rollout + PPO update, paper hyperparameters) of AC-MPC and/or AC-MLP."""
+    from acmpc.bench_train import bench_train as run
+
+    rows = run(["acmpc", "acmlp"] if agent == "both" else [agent], track, drones, iterations, n_steps)
+    if as_json:
+        click.echo(json.dumps(rows))
+        return
+    for r in rows:
+        click.echo(f"{r['agent']:>6}: {r['samples_per_s']:8.0f} samples/s  (rollout {r['rollout_s']:.2f} s, "
+                   f"update {r['update_s']:.2f} s per {r['samples_per_iteration']} samples)")
+    if len(rows) == 2:
+        click.echo(f"AC-MPC time per sample = {rows[1]['samples_per_s'] / rows[0]['samples_per_s']:.2f} x AC-MLP's")
+
+
 # --------------------------------------------------------------------------------------------- tracks
 @main.group()
 def track() -> None:

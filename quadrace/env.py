@@ -19,6 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 from gymnasium.vector import AutoresetMode
 
@@ -130,6 +131,37 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
             self.rng = np.random.default_rng(seed)
         self._reset_drones(np.arange(self.num_envs))
         return self._observe(), {"gate_index": self.gate_idx.copy()}
+
+    # ------------------------------------------------------------------ save / restore (exact resume)
+    def get_state(self) -> dict:
+        """Everything that evolves: MuJoCo state, rotors, delay line, task counters, RNG, plant randomization."""
+        sim = self.sim
+        return {
+            "qpos": sim.d.qpos.copy(), "qvel": sim.d.qvel.copy(), "qacc_warmstart": sim.d.qacc_warmstart.copy(),
+            "time": sim.d.time, "rotor_speed": sim.rotor_speed.copy(), "cmd_buf": sim._cmd_buf.copy(),
+            "buf_head": sim._buf_head, "delay_steps": sim.delay_steps.copy(),
+            "body_mass": sim.m.body_mass.copy(), "body_inertia": sim.m.body_inertia.copy(),
+            "aero_k": sim.aero.k.copy(), "aero_tau": sim.aero.tau.copy(),
+            "gate_idx": self.gate_idx.copy(), "steps": self.steps.copy(), "ep_return": self.ep_return.copy(),
+            "rng": self.rng.bit_generator.state, "stats": dict(self.stats),
+        }
+
+    def set_state(self, st: dict) -> None:
+        sim = self.sim
+        sim.d.qpos[:], sim.d.qvel[:], sim.d.qacc_warmstart[:] = st["qpos"], st["qvel"], st["qacc_warmstart"]
+        sim.d.time = st["time"]
+        sim.rotor_speed[:], sim._cmd_buf[:] = st["rotor_speed"], st["cmd_buf"]
+        sim._buf_head, sim.delay_steps = st["buf_head"], st["delay_steps"].copy()
+        sim.m.body_mass[:], sim.m.body_inertia[:] = st["body_mass"], st["body_inertia"]
+        sim.aero.k[:], sim.aero.tau[:] = st["aero_k"], st["aero_tau"]
+        self.gate_idx[:], self.steps[:], self.ep_return[:] = st["gate_idx"], st["steps"], st["ep_return"]
+        self.rng.bit_generator.state = st["rng"]
+        self.stats = dict(st["stats"])
+        mujoco.mj_forward(sim.m, sim.d)
+
+    def mpc_state(self) -> np.ndarray:
+        """(B, 13) world state [p, q (wxyz), v, omega] for the MPC (float64)."""
+        return np.concatenate([self.sim.qpos, self.sim.qvel], axis=1)
 
     # ------------------------------------------------------------------ observation
     def _observe(self) -> np.ndarray:

@@ -1,0 +1,128 @@
+"""All training hyperparameters in one dataclass; defaults are the AC-MPC paper's (Romero et al. 2024)."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from quadrace import ConfigError
+
+AGENTS = ("acmpc", "acmlp")
+COSTS = ("diag", "cholesky", "full")
+MPC_MODELS = ("rotor", "ctbr")
+
+
+@dataclass
+class TrainConfig:
+    # --- task
+    track: str = "circle"
+    aero_model: str = "nominal"  # simulator used for training: nominal | realistic
+    drone: str = "4s"
+    start_cube: float = 1.0  # m
+    # --- agent
+    agent: str = "acmpc"  # acmpc | acmlp
+    horizon: int = 2  # MPC horizon N (mpc.pytorch's T: N cost stages, N-1 dynamics steps)
+    mpc_model: str = "rotor"  # rotor | ctbr
+    cost: str = "diag"  # diag | cholesky | full
+    q_min: float = 0.1  # bounds of the cost-map's Q diagonal (paper: 0.1 .. 1e5)
+    q_max: float = 1e5
+    p_max: float = 100.0  # linear cost term bound, p in [-p_max, p_max] (symmetric, as the public code)
+    mpc_max_iter: int = 5
+    mpc_tol: float = 1e-3
+    hidden: list[int] = field(default_factory=lambda: [512, 512])
+    init_log_std: float | None = None  # None = -1.2 (acmpc) / -0.5 (acmlp)
+    # --- PPO (paper values)
+    gamma: float = 0.98
+    gae_lambda: float = 0.95
+    n_steps: int = 250  # steps per drone per update
+    minibatch_size: int = 25_000
+    epochs: int = 10
+    clip: float = 0.2
+    lr: float = 3e-4
+    lr_final: float = 1e-5  # linear schedule
+    ent_coef: float = 0.001
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    normalize_obs: bool = True
+    # --- MPVE
+    mpve: bool = False
+    mpve_weight: float = 1.0
+    # --- run
+    drones: int = 100
+    total_samples: int = 5_000_000
+    iterations: int | None = None  # overrides total_samples when set
+    seed: int = 0
+    checkpoint_every: int = 5  # iterations
+    threads: int = 0  # torch threads; 0 = torch default
+    eval_episodes: int = 64
+
+    @property
+    def log_std_init(self) -> float:
+        if self.init_log_std is not None:
+            return self.init_log_std
+        return -1.2 if self.agent == "acmpc" else -0.5
+
+    @property
+    def samples_per_iteration(self) -> int:
+        return self.n_steps * self.drones
+
+    @property
+    def num_iterations(self) -> int:
+        if self.iterations is not None:
+            return self.iterations
+        return max(1, self.total_samples // self.samples_per_iteration)
+
+    def validate(self) -> "TrainConfig":
+        def bad(name: str, value: Any, why: str) -> ConfigError:
+            return ConfigError(f"config field '{name}': {why}, got {value!r}")
+
+        if self.agent not in AGENTS:
+            raise bad("agent", self.agent, f"must be one of {', '.join(AGENTS)}")
+        if self.cost not in COSTS:
+            raise bad("cost", self.cost, f"must be one of {', '.join(COSTS)}")
+        if self.mpc_model not in MPC_MODELS:
+            raise bad("mpc_model", self.mpc_model, f"must be one of {', '.join(MPC_MODELS)}")
+        if self.aero_model not in ("nominal", "realistic"):
+            raise bad("aero_model", self.aero_model, "must be nominal or realistic")
+        if self.horizon < 2:
+            raise bad("horizon", self.horizon, "must be >= 2 (N cost stages, N-1 dynamics steps)")
+        for name in ("drones", "n_steps", "minibatch_size", "epochs"):
+            if getattr(self, name) < 1:
+                raise bad(name, getattr(self, name), "must be >= 1")
+        if not 0 < self.q_min < self.q_max:
+            raise bad("q_min/q_max", (self.q_min, self.q_max), "need 0 < q_min < q_max")
+        if not 0.0 <= self.gae_lambda <= 1.0:
+            raise bad("gae_lambda", self.gae_lambda, "must be in [0, 1]")
+        if not 0.0 < self.gamma <= 1.0:
+            raise bad("gamma", self.gamma, "must be in (0, 1]")
+        if self.iterations is not None and self.iterations < 1:
+            raise bad("iterations", self.iterations, "must be >= 1")
+        return self
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], source: str = "<dict>") -> "TrainConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        for key in data:
+            if key not in known:
+                raise ConfigError(f"{source}: unknown config field '{key}'")
+        return cls(**data).validate()
+
+    @classmethod
+    def from_yaml(cls, path: str | Path) -> "TrainConfig":
+        path = Path(path)
+        if not path.exists():
+            raise ConfigError(f"config file not found: {path}")
+        try:
+            data = yaml.safe_load(path.read_text()) or {}
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"{path}: malformed YAML: {exc}") from None
+        if not isinstance(data, dict):
+            raise ConfigError(f"{path}: expected a mapping of config fields")
+        return cls.from_dict(data, source=str(path))

@@ -1,0 +1,145 @@
+"""Deterministic evaluation of a trained run: one episode per drone, all drones flown together.
+
+The deployed action is the policy mean (for AC-MPC: the MPC output itself, no exploration noise).
+Starts are spread over the start cube by the env's reset distribution.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from acmpc.checkpoint import load_checkpoint
+from acmpc.config import TrainConfig
+from acmpc.normalizer import RunningMeanStd
+from acmpc.policy import ActionScale, ActorCritic
+from acmpc.ppo import make_agent, make_env
+from quadrace import ConfigError
+from quadrace.env import CRASH_NAMES
+from quadrace.tasks import hover
+
+
+def load_policy(run: str | Path) -> tuple[TrainConfig, ActorCritic, RunningMeanStd]:
+    ckpt = load_checkpoint(run)
+    cfg = TrainConfig.from_dict(ckpt["config"], source=str(run))
+    env = make_env(cfg, num_envs=1)
+    agent = make_agent(cfg, env)
+    try:
+        agent.load_state_dict(ckpt["agent"])
+    except RuntimeError as exc:
+        raise ConfigError(f"{run}: checkpoint does not match its own config ({exc})") from None
+    norm = RunningMeanStd((env.obs_dim,))
+    norm.load_state_dict(ckpt["normalizer"])
+    return cfg, agent.eval(), norm
+
+
+@torch.no_grad()
+def evaluate(run: str | Path, track: str | None = None, episodes: int = 64, aero: str | None = None,
+             seed: int = 12345, plots: bool = True) -> dict[str, Any]:
+    cfg, agent, norm = load_policy(run)
+    track_name = track or cfg.track
+    env = make_env(cfg, num_envs=episodes, track=track_name, aero=aero, seed=seed)
+    if env.obs_dim != norm.mean.shape[0]:
+        raise ConfigError(f"track '{track_name}' has observation size {env.obs_dim}, the policy was trained "
+                          f"with {norm.mean.shape[0]} (task {cfg.track})")
+    obs, _ = env.reset(seed=seed)
+    scale = ActionScale(env.action_low, env.action_high)
+    is_mpc = cfg.agent == "acmpc"
+    nx = 13 if cfg.mpc_model == "rotor" else 10
+    u_prev = agent.actor.hover_u(episodes) if is_mpc else None
+    active = np.ones(episodes, dtype=bool)
+    result = {k: np.zeros(episodes) for k in ("return", "length", "success", "gates", "crash")}
+    final_p, final_v = np.zeros((episodes, 3)), np.zeros((episodes, 3))
+    traj, thrust, mpc_fail = [], [], 0
+    for _ in range(env.max_steps + 1):
+        obs_n = norm.normalize(obs) if cfg.normalize_obs else obs
+        out = agent.actor(torch.as_tensor(obs_n), torch.as_tensor(env.mpc_state()[:, :nx], dtype=torch.float32),
+                          u_prev)
+        action = scale.to_physical(out.mean.numpy())
+        if is_mpc:
+            mpc_fail += int(out.failed[torch.as_tensor(active)].sum())
+            u_prev = torch.cat([out.u[1:], out.u[-1:]], dim=0).float()
+        traj.append(np.where(active[:, None], env.sim.qpos[:, :3], np.nan))
+        thrust.append(np.where(active[:, None], action, np.nan))
+        obs, _, term, trunc, info = env.step(action)
+        done = (term | trunc) & active
+        if np.any(done):
+            for key, src in (("return", "episode_return"), ("length", "episode_length"), ("success", "success"),
+                             ("gates", "gates_passed"), ("crash", "crash_reason")):
+                result[key][done] = info[src][done]
+            final_p[done], final_v[done] = info["final_pos"][done], info["final_vel"][done]
+            active &= ~done
+        if not active.any():
+            break
+    traj_a, thrust_a = np.array(traj), np.array(thrust)
+    success = result["success"].astype(bool)
+    lap = result["length"][success] * env.sim.control_dt
+    path_len = np.nansum(np.linalg.norm(np.diff(traj_a, axis=0), axis=-1), axis=0)
+    speed = path_len / np.maximum(result["length"] * env.sim.control_dt, 1e-9)
+    crashes = {CRASH_NAMES[int(c)]: int(np.sum(result["crash"] == c)) for c in np.unique(result["crash"]) if c > 0}
+    summary: dict[str, Any] = {
+        "run": str(run), "track": track_name, "aero_model": aero or cfg.aero_model, "agent": cfg.agent,
+        "episodes": episodes, "success_rate": float(success.mean()),
+        "lap_time_mean": float(lap.mean()) if lap.size else None,
+        "lap_time_std": float(lap.std()) if lap.size else None,
+        "mean_speed": float(speed.mean()), "gates_passed_mean": float(result["gates"].mean()),
+        "return_mean": float(result["return"].mean()), "crashes": crashes, "mpc_failures": mpc_fail,
+    }
+    if env.is_hover:
+        ok = hover.is_success(env.track.target, final_p, final_v) & (result["crash"] == 0)
+        summary["hover_within_0.1m_0.1mps"] = float(ok.mean())
+        summary["final_pos_err_mean"] = float(np.linalg.norm(final_p - env.track.target, axis=1).mean())
+    if plots:
+        summary.update(_plots(Path(run), env, traj_a, thrust_a, track_name))
+    return summary
+
+
+def _plots(run: Path, env, traj: np.ndarray, actions: np.ndarray, track_name: str) -> dict[str, str]:
+    from quadrace.track_plot import plot_track
+
+    import matplotlib.pyplot as plt
+
+    top = plot_track(env.track, run / f"eval_{track_name}_trajectories.png",
+                     [traj[:, i] for i in range(min(traj.shape[1], 16))])
+    t = np.arange(actions.shape[0]) * env.sim.control_dt
+    fig, axes = plt.subplots(4, 1, figsize=(9, 8), sharex=True)
+    labels = ["c (m/s^2)", "wx (rad/s)", "wy (rad/s)", "wz (rad/s)"]
+    for k, ax in enumerate(axes):
+        ax.plot(t, actions[:, : min(actions.shape[1], 8), k], lw=0.8)
+        ax.axhline(env.action_high[k], color="k", ls="--", lw=0.5)
+        ax.axhline(env.action_low[k], color="k", ls="--", lw=0.5)
+        ax.set_ylabel(labels[k])
+    axes[-1].set_xlabel("t (s)")
+    fig.suptitle("commanded collective thrust and body rates (first 8 episodes)")
+    cmd = run / f"eval_{track_name}_commands.png"
+    fig.savefig(cmd, dpi=90)
+    plt.close(fig)
+    return {"trajectory_png": str(top), "commands_png": str(cmd)}
+
+
+def format_summary(s: dict[str, Any]) -> str:
+    lines = [f"eval of {s['run']} ({s['agent']}) on '{s['track']}' [{s['aero_model']}], {s['episodes']} episodes"]
+    lines.append(f"  success rate   {100 * s['success_rate']:.1f} %")
+    if s["lap_time_mean"] is not None:
+        lines.append(f"  lap time       {s['lap_time_mean']:.2f} +- {s['lap_time_std']:.2f} s")
+    lines.append(f"  mean speed     {s['mean_speed']:.2f} m/s")
+    lines.append(f"  gates passed   {s['gates_passed_mean']:.2f}")
+    lines.append(f"  return         {s['return_mean']:.2f}")
+    if "hover_within_0.1m_0.1mps" in s:
+        lines.append(f"  hover success  {100 * s['hover_within_0.1m_0.1mps']:.1f} % (0.1 m, 0.1 m/s), "
+                     f"mean final error {s['final_pos_err_mean']:.3f} m")
+    lines.append(f"  crashes        {s['crashes'] or 'none'}")
+    lines.append(f"  MPC failures   {s['mpc_failures']}")
+    for k in ("trajectory_png", "commands_png"):
+        if k in s:
+            lines.append(f"  {k:<14} {s[k]}")
+    return "\n".join(lines)
+
+
+def config_with_overrides(base: TrainConfig, **overrides: Any) -> TrainConfig:
+    clean = {k: v for k, v in overrides.items() if v is not None}
+    return dataclasses.replace(base, **clean).validate()

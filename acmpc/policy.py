@@ -1,0 +1,120 @@
+"""Actors and critic.
+
+- ``MLPActor`` (AC-MLP): obs -> MLP -> tanh -> mean of a Gaussian over the normalized action.
+- ``MPCActor`` (AC-MPC): obs -> CostMap (C_t, c_t) -> DiffMPC (differentiable iLQR) -> first input mapped to
+  the world's action -> mean of a Gaussian. The deployed (deterministic) action is the MPC output itself.
+- ``Critic``: obs -> MLP -> V.
+
+Actions: the env takes physical [c (m/s^2), wx, wy, wz (rad/s)]; the policy works in a normalized space
+a_n = (a - mid) / half in [-1, 1] per axis (``ActionScale``). Exploration noise is added there.
+
+The MPC runs in a drone-centred frame: positions in x0 are zero (the dynamics are translation invariant), so a
+cost map that sees only relative observations (gate corners relative to the drone) can place targets.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+from torch.distributions import Normal
+
+from acmpc.costmap import CostMap, mlp
+from quadrace.drone import DroneParams
+
+
+@dataclass(frozen=True)
+class ActionScale:
+    low: np.ndarray  # (4,) physical lower bounds
+    high: np.ndarray  # (4,)
+
+    @property
+    def mid(self) -> np.ndarray:
+        return 0.5 * (self.high + self.low)
+
+    @property
+    def half(self) -> np.ndarray:
+        return 0.5 * (self.high - self.low)
+
+    def to_physical(self, a_norm: np.ndarray) -> np.ndarray:
+        return self.mid + self.half * np.clip(a_norm, -1.0, 1.0)
+
+    def to_normalized_t(self, a: torch.Tensor) -> torch.Tensor:
+        mid = torch.as_tensor(self.mid, dtype=a.dtype)
+        half = torch.as_tensor(self.half, dtype=a.dtype)
+        return (a - mid) / half
+
+
+@dataclass
+class ActorOutput:
+    mean: torch.Tensor  # (B, 4) normalized action mean
+    u: torch.Tensor | None = None  # (N, B, nu) MPC inputs
+    x: torch.Tensor | None = None  # (N, B, nx) MPC predicted states (drone-centred frame)
+    failed: torch.Tensor | None = None  # (B,) MPC failure flags
+    iters: torch.Tensor | None = None
+
+
+class MLPActor(nn.Module):
+    def __init__(self, obs_dim: int, hidden: list[int]):
+        super().__init__()
+        self.net = mlp([obs_dim, *hidden, 4], out_gain=0.01)
+
+    def forward(self, obs: torch.Tensor, x0: torch.Tensor | None = None, u_init: torch.Tensor | None = None
+                ) -> ActorOutput:
+        return ActorOutput(mean=torch.tanh(self.net(obs)))
+
+
+class MPCActor(nn.Module):
+    """Cost map + differentiable MPC. ``x0`` is the world state [p, q, v, omega] (B, 13) (rotor) or (B, 10)."""
+
+    def __init__(self, obs_dim: int, drone: DroneParams, scale: ActionScale, horizon: int = 2,
+                 mpc_model: str = "rotor", cost: str = "diag", hidden: list[int] | None = None,
+                 q_min: float = 0.1, q_max: float = 1e5, p_max: float = 100.0, max_iter: int = 5,
+                 tol: float = 1e-3):
+        super().__init__()
+        from acmpc.dynamics import make_model
+        from acmpc.solver import DiffMPC, MPCSettings
+
+        self.model = make_model(mpc_model, drone, dt=0.02, integrator="rk4")
+        self.mpc = DiffMPC(self.model, horizon=horizon, settings=MPCSettings(max_iter=max_iter, tol=tol))
+        self.kind, self.N, self.scale, self.mass = mpc_model, horizon, scale, drone.mass
+        self.costmap = CostMap(obs_dim, self.model.nx + self.model.nu, horizon, cost, hidden, q_min, q_max, p_max)
+
+    def hover_u(self, batch: int) -> torch.Tensor:
+        """(N, B, nu) hover input sequence: the warm start after a reset."""
+        hu = torch.as_tensor(np.asarray(self.model.hover_u), dtype=torch.float32)
+        return hu.expand(self.N, batch, -1).clone()
+
+    def centred(self, x0: torch.Tensor) -> torch.Tensor:
+        x0 = x0.clone()
+        x0[:, :3] = 0.0
+        return x0
+
+    def forward(self, obs: torch.Tensor, x0: torch.Tensor, u_init: torch.Tensor | None = None) -> ActorOutput:
+        C, c = self.costmap(obs)
+        sol = self.mpc(self.centred(x0).to(C.dtype), C, c, u_init=u_init)
+        if self.kind == "rotor":  # c = sum(f)/m, rates = predicted omega one step ahead
+            thrust = sol.u[0].sum(dim=-1, keepdim=True) / self.mass
+            rates = sol.x[1, :, 10:13]
+        else:  # ctbr: u = [T, wx, wy, wz]
+            thrust = sol.u[0, :, :1] / self.mass
+            rates = sol.u[0, :, 1:4]
+        action = torch.cat([thrust, rates], dim=-1)
+        mean = self.scale.to_normalized_t(action).clamp(-1.0, 1.0)
+        return ActorOutput(mean=mean, u=sol.u, x=sol.x, failed=sol.failed, iters=sol.iters)
+
+
+class ActorCritic(nn.Module):
+    def __init__(self, actor: nn.Module, obs_dim: int, hidden: list[int], log_std_init: float):
+        super().__init__()
+        self.actor = actor
+        self.critic = mlp([obs_dim, *hidden, 1], out_gain=1.0)
+        self.log_std = nn.Parameter(torch.full((4,), float(log_std_init)))
+
+    def value(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.critic(obs).squeeze(-1)
+
+    def dist(self, mean: torch.Tensor) -> Normal:
+        return Normal(mean, self.log_std.exp().expand_as(mean))
