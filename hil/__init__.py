@@ -1,0 +1,5 @@
+"""Flight: policy export and runtime, PX4 lockstep bridge, MAVLink offboard, mocap, safety envelope.
+
+Imports flow ``cli -> hil -> quadrace``; nothing here is imported by ``quadrace`` or ``acmpc``. Frames: our world is
+ENU / body FLU, PX4 is NED / FRD; every conversion goes through ``hil.frames``.
+"""

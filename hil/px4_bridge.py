@@ -1,0 +1,249 @@
+"""Our MuJoCo world as PX4's lockstep simulator (PX4 ``simulator_mavlink``, TCP 4560, PX4 is the client).
+
+Lockstep step k (px4_notes §5a): send HIL_SENSOR(t_k) (+ HIL_GPS at 10 Hz, HIL_STATE_QUATERNION at the interval
+PX4 asked for, emulated-mocap ODOMETRY); PX4 advances its clock to t_k, runs estimator + rate loop + mixer and
+answers one HIL_ACTUATOR_CONTROLS; we apply those motor commands for [t_k, t_k + dt] through the same rotor /
+motor-lag / aero model as training (``Simulator.step_rotor_commands``) and send HIL_SENSOR(t_k + dt).
+
+Motor command -> rotor: PX4's output u in [0, 1] is *relative thrust* (with THR_MDL_FAC = 0 PX4 emits the
+thrust it wants), so rotor i gets the ESC speed command for thrust u_i * T_max. PX4 motor order = our rotor order.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from hil import px4_msgs
+from hil.frames import tilt_angle
+from hil.mavlink_io import MAV, SIM_COMPONENT_ID, SIM_SYSTEM_ID, LinkError, MavLink
+from hil.sensors import SensorConfig, SensorModel
+from hil.state import VehicleState
+
+
+class World(Protocol):
+    """What the bridge needs from a world (``SimWorld`` adapts ``quadrace.sim.Simulator``; tests use fakes)."""
+
+    physics_dt: float
+
+    def truth(self) -> VehicleState: ...
+
+    def apply_motors(self, u: np.ndarray, substeps: int) -> int:
+        """Run ``substeps`` physics steps with relative motor thrusts u (4,) in [0, 1]; return crash kind."""
+        ...
+
+
+class SimWorld:
+    """Adapter: drone 0 of a ``quadrace.sim.Simulator`` (the one place that knows the simulator's API)."""
+
+    def __init__(self, sim: Any):
+        self.sim = sim
+        self.physics_dt = float(sim.physics_dt)
+        self._t_max = float(sim.drone.thrust_max)
+
+    def truth(self) -> VehicleState:
+        return VehicleState.from_sim(self.sim.state(), t=float(self.sim.time))
+
+    def apply_motors(self, u: np.ndarray, substeps: int) -> int:
+        thrust = np.clip(u, 0.0, 1.0)[None, :] * self._t_max  # (1, 4) N
+        omega_cmd = self.sim.aero.speed_for_thrust(thrust)
+        return int(self.sim.step_rotor_commands(omega_cmd, substeps)[0])
+
+
+@dataclass
+class BridgeConfig:
+    port: int = 4560
+    host: str = "127.0.0.1"
+    physics_per_sensor: int = 2  # 2 x 2.5 ms = 5 ms lockstep step (200 Hz IMU)
+    gps_rate_hz: float = 10.0
+    mocap_rate_hz: float = 50.0  # 0 disables emulated mocap (ODOMETRY VISION to EKF2 on this socket)
+    realtime_factor: float = 1.0  # 0 = as fast as PX4 answers (offboard clients then run in scaled time!)
+    actuator_timeout: float = 2.0  # s wall; PX4 silent this long after lockstep started -> LinkError
+    first_reply_timeout: float = 0.0  # s to wait for the very first reply (0: PX4 boots meanwhile, don't block)
+    connect_timeout: float = 60.0  # s to wait for PX4 to connect
+    ground_crash_speed: float = 1.5  # m/s: ground contact faster than this (or upside down) is a crash
+    sensors: SensorConfig = field(default_factory=SensorConfig)
+    seed: int = 0
+
+
+@dataclass
+class BridgeStats:
+    steps: int = 0
+    actuator_msgs: int = 0
+    missed_replies: int = 0  # steps without an actuator reply (only before lockstep starts or on timeouts)
+    step_cost_s: list[float] = field(default_factory=list)  # python work per step (physics + encode + send)
+    reply_wait_s: list[float] = field(default_factory=list)  # wait for PX4's reply per step
+    crash: int = 0  # 0 none, 1 ground, 2 gate
+    crash_time: float | None = None
+    armed_seen: bool = False
+
+    def summary(self) -> dict[str, float]:
+        cost = np.array(self.step_cost_s or [0.0])
+        wait = np.array(self.reply_wait_s or [0.0])
+        return {"steps": self.steps, "actuator_msgs": self.actuator_msgs, "missed_replies": self.missed_replies,
+                "step_cost_ms_median": 1e3 * float(np.median(cost)),
+                "reply_wait_ms_median": 1e3 * float(np.median(wait)), "crash": self.crash}
+
+
+class Px4Bridge:
+    """Lockstep server. ``run()`` loops until ``stop()``; ``latest`` is the newest true state (thread-safe)."""
+
+    def __init__(self, world: World, config: BridgeConfig | None = None):
+        config = config or BridgeConfig()
+        self.world, self.cfg = world, config
+        self.dt = world.physics_dt * config.physics_per_sensor
+        self.sensors = SensorModel(config.sensors, seed=config.seed)
+        self.stats = BridgeStats()
+        self.link: MavLink | None = None
+        self.time_usec = 0
+        self.motors = np.zeros(4)
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._latest = world.truth()
+        self._gt_interval_us = 0  # HIL_STATE_QUATERNION interval PX4 asked for (0 = not asked)
+        self._next_gt = 0
+        self._next_gps = 0
+        self._next_mocap = 0
+        self._next_hb = 0
+        self.error: BaseException | None = None
+        self._observers: list[Any] = []
+
+    # ------------------------------------------------------------------ public
+    @property
+    def latest(self) -> VehicleState:
+        with self._lock:
+            return self._latest
+
+    def add_observer(self, fn: Any) -> None:
+        """``fn(state_prev, state, motors)`` after each step, on the bridge thread (gate counting, logging)."""
+        self._observers.append(fn)
+
+    def listen(self) -> MavLink:
+        self.link = MavLink(f"tcpin://{self.cfg.host}:{self.cfg.port}", SIM_SYSTEM_ID, SIM_COMPONENT_ID)
+        return self.link
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def run(self) -> None:
+        """Accept PX4, then step in lockstep until stopped. Errors are stored in ``self.error`` and re-raised."""
+        try:
+            link = self.link or self.listen()
+            if not link.wait_connected(self.cfg.connect_timeout):
+                raise LinkError(f"PX4 did not connect to tcp {self.cfg.host}:{self.cfg.port} within "
+                                f"{self.cfg.connect_timeout:.0f} s (is PX4 SITL running with a non-SIH airframe?)")
+            wall0 = time.monotonic()
+            v_prev = self.world.truth().v
+            while not self._stop.is_set():
+                v_prev = self.step(v_prev)
+                self._pace(wall0)
+        except BaseException as exc:  # noqa: B036 - stored for the main thread, then re-raised
+            self.error = exc
+            raise
+        finally:
+            if self.link is not None:
+                self.link.close()
+
+    def start_thread(self) -> threading.Thread:
+        self.listen()
+        th = threading.Thread(target=self._run_quiet, name="px4-bridge", daemon=True)
+        th.start()
+        return th
+
+    def _run_quiet(self) -> None:
+        try:
+            self.run()
+        except BaseException:  # noqa: B036 - kept in self.error for the caller
+            pass
+
+    # ------------------------------------------------------------------ one lockstep step
+    def step(self, v_prev: np.ndarray) -> np.ndarray:
+        """Send this step's sensors, wait for PX4's motors, advance physics one lockstep step. Returns v."""
+        t0 = time.perf_counter()
+        s = self.world.truth()
+        accel_world = (s.v - v_prev) / self.dt if self.stats.steps else np.zeros(3)
+        self._send_sensors(s, accel_world)
+        t_sent = time.perf_counter()
+        self._receive_motors()
+        t_got = time.perf_counter()
+        crash = self.world.apply_motors(self.motors, self.cfg.physics_per_sensor)
+        s_new = self.world.truth()
+        self._check_crash(crash, s, s_new)
+        with self._lock:
+            self._latest = s_new
+        for fn in self._observers:
+            fn(s, s_new, self.motors)
+        self.time_usec += int(round(self.dt * 1e6))
+        self.stats.steps += 1
+        self.stats.reply_wait_s.append(t_got - t_sent)
+        self.stats.step_cost_s.append((time.perf_counter() - t0) - (t_got - t_sent))
+        return s.v
+
+    def _send_sensors(self, s: VehicleState, accel_world: np.ndarray) -> None:
+        link, t_us = self.link, self.time_usec + 1000  # PX4 wants time_usec > 0 from the first sample
+        if t_us >= self._next_hb:
+            link.send(MAV.MAVLink_heartbeat_message(MAV.MAV_TYPE_GENERIC, MAV.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3))
+            self._next_hb = t_us + 1_000_000
+        link.send(px4_msgs.hil_sensor(t_us, self.sensors.imu(s, accel_world)))
+        if t_us >= self._next_gps:
+            link.send(px4_msgs.hil_gps(t_us, self.sensors.gps(s)))
+            self._next_gps = t_us + int(1e6 / self.cfg.gps_rate_hz)
+        if self._gt_interval_us and t_us >= self._next_gt:
+            lat, lon, alt = self.sensors.geodetic(s.p)
+            link.send(px4_msgs.hil_state_quaternion(t_us, s, accel_world, lat, lon, alt))
+            self._next_gt = t_us + self._gt_interval_us
+        if self.cfg.mocap_rate_hz > 0 and t_us >= self._next_mocap:
+            link.send(px4_msgs.odometry(t_us, s))
+            self._next_mocap = t_us + int(1e6 / self.cfg.mocap_rate_hz)
+
+    def _receive_motors(self) -> None:
+        """Block for PX4's reply once lockstep runs; before that never block (PX4 is still booting)."""
+        started = self.stats.actuator_msgs > 0
+        deadline = time.monotonic() + (self.cfg.actuator_timeout if started else self.cfg.first_reply_timeout)
+        while True:
+            got = False
+            for msg in self.link.poll(max(0.0, deadline - time.monotonic())):
+                got |= self._handle(msg)
+            if got:
+                return
+            if time.monotonic() >= deadline:
+                self.stats.missed_replies += 1
+                if started:
+                    raise LinkError(f"PX4 sent no HIL_ACTUATOR_CONTROLS for {self.cfg.actuator_timeout:.1f} s "
+                                    f"(lockstep stalled at t = {self.time_usec / 1e6:.3f} s)")
+                return
+
+    def _handle(self, msg: Any) -> bool:
+        kind = msg.get_type()
+        if kind == "HIL_ACTUATOR_CONTROLS":
+            c = px4_msgs.decode_actuator_controls(msg)
+            self.motors = c.motors if c.armed else np.zeros(4)
+            self.stats.armed_seen |= c.armed
+            self.stats.actuator_msgs += 1
+            return True
+        if kind == "COMMAND_LONG" and msg.command == MAV.MAV_CMD_SET_MESSAGE_INTERVAL:
+            if int(msg.param1) == MAV.MAVLINK_MSG_ID_HIL_STATE_QUATERNION:
+                self._gt_interval_us = max(int(msg.param2), 0)
+        return False
+
+    def _check_crash(self, crash: int, before: VehicleState, s: VehicleState) -> None:
+        if self.stats.crash or not crash:
+            return
+        fast = float(np.linalg.norm(before.v)) > self.cfg.ground_crash_speed  # speed at impact, not after
+        flipped = float(tilt_angle(s.q)) > np.radians(90.0)
+        if crash == 2 or fast or flipped:  # touching the ground gently (take-off, landing) is not a crash
+            self.stats.crash = crash
+            self.stats.crash_time = s.t
+
+    def _pace(self, wall0: float) -> None:
+        rtf = self.cfg.realtime_factor
+        if rtf <= 0 and self.stats.actuator_msgs:
+            return
+        rtf = rtf if rtf > 0 else 1.0  # unpaced runs are paced until PX4 answers (it boots in wall time)
+        ahead = wall0 + (self.time_usec / 1e6) / rtf - time.monotonic()
+        if ahead > 0:
+            time.sleep(ahead)
