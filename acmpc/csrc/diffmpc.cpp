@@ -1,0 +1,990 @@
+// Batched box-constrained iLQR and its implicit-differentiation backward for the quadrotor MPC models.
+//
+// Built automatically on first import by acmpc/_native.py (g++ -O3, loaded with ctypes); no torch headers.
+// All arithmetic is float64; tensors come in as float32 or float64 (template IO). One problem at a time
+// (small fixed-size matrices stay in cache); the batch loop is the outer loop.
+//
+// Problem (mpc.pytorch convention, time-major arrays (N, B, ...)):
+//   min_u  sum_{t=0}^{N-1} 0.5 tau_t' C_t tau_t + c_t' tau_t,   tau_t = [x_t; u_t]   (nt = nx + nu)
+//   s.t.   x_0 = x_init,  x_{t+1} = f(x_t, u_t) for t = 0..N-2,  lo <= u_t <= hi.
+//
+// Parameter block (double[32]): 0 mass, 1 g, 2..4 inertia diag, 5..20 allocation (4x4 row-major, rows
+// [T, tau_x, tau_y, tau_z]), 21 dt, 22 integrator (1 rk4, 0 euler), 23..26 u_lower, 27..30 u_upper.
+// Settings block (double[16]): see acmpc/solver.py MPCSettings.native().
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <vector>
+
+namespace {
+
+struct Params {
+  double m, g, J[3], A[4][4], dt;
+  int rk4;
+  double lo[4], hi[4];
+  explicit Params(const double* p) {
+    m = p[0]; g = p[1];
+    for (int i = 0; i < 3; ++i) J[i] = p[2 + i];
+    for (int i = 0; i < 16; ++i) A[i / 4][i % 4] = p[5 + i];
+    dt = p[21]; rk4 = p[22] > 0.5;
+    for (int i = 0; i < 4; ++i) { lo[i] = p[23 + i]; hi[i] = p[27 + i]; }
+  }
+};
+
+struct Settings {
+  int max_iter, ls_max, qp_max;
+  double tol, step_tol, ls_decay, reg_init, reg_max, reg_factor;
+  explicit Settings(const double* s) {
+    max_iter = (int)s[0]; tol = s[1]; step_tol = s[2]; ls_decay = s[3]; ls_max = (int)s[4];
+    reg_init = s[5]; reg_max = s[6]; reg_factor = s[7]; qp_max = (int)s[8];
+  }
+};
+
+// ---------------------------------------------------------------------------------------- shared pieces
+// r = R(q) e3 and its Jacobian dr/dq (3x4)
+inline void re3(const double* q, double* r) {
+  r[0] = 2 * (q[0] * q[2] + q[1] * q[3]);
+  r[1] = 2 * (q[2] * q[3] - q[0] * q[1]);
+  r[2] = q[0] * q[0] - q[1] * q[1] - q[2] * q[2] + q[3] * q[3];
+}
+inline void qdot(const double* q, const double* w, double* o) {
+  o[0] = 0.5 * (-q[1] * w[0] - q[2] * w[1] - q[3] * w[2]);
+  o[1] = 0.5 * (q[0] * w[0] + q[2] * w[2] - q[3] * w[1]);
+  o[2] = 0.5 * (q[0] * w[1] - q[1] * w[2] + q[3] * w[0]);
+  o[3] = 0.5 * (q[0] * w[2] + q[1] * w[1] - q[2] * w[0]);
+}
+// d q'/dq = 0.5 Omega(w) into M (row stride ld) at (r0, c0); d q'/dw = 0.5 Xi(q) at (r0, cw)
+inline void fill_qdot_jac(const double* q, const double* w, double* M, int ld, int r0, int c0, int cw) {
+  const double Om[4][4] = {{0, -w[0], -w[1], -w[2]}, {w[0], 0, w[2], -w[1]},
+                           {w[1], -w[2], 0, w[0]}, {w[2], w[1], -w[0], 0}};
+  const double Xi[4][3] = {{-q[1], -q[2], -q[3]}, {q[0], -q[3], q[2]}, {q[3], q[0], -q[1]}, {-q[2], q[1], q[0]}};
+  for (int i = 0; i < 4; ++i) {
+    for (int j = 0; j < 4; ++j) M[(r0 + i) * ld + c0 + j] = 0.5 * Om[i][j];
+    for (int j = 0; j < 3; ++j) M[(r0 + i) * ld + cw + j] = 0.5 * Xi[i][j];
+  }
+}
+// d(T/m R e3)/dq = (2T/m) * dR3 at (r0, c0)
+inline void fill_vdot_q(const double* q, double T, double m, double* M, int ld, int r0, int c0) {
+  const double s = 2.0 * T / m;
+  const double D[3][4] = {{q[2], q[3], q[0], q[1]}, {-q[1], -q[0], q[3], q[2]}, {q[0], -q[1], -q[2], q[3]}};
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 4; ++j) M[(r0 + i) * ld + c0 + j] = s * D[i][j];
+}
+// curvature of mu_q' q'(q, w): symmetric cross block q (rows iq..) x w (cols iw..), added to H (NT x NT)
+inline void hess_qdot(const double* mu, double* H, int ld, int iq, int iw) {
+  const double c[3][4] = {{mu[1], -mu[0], -mu[3], mu[2]}, {mu[2], mu[3], -mu[0], -mu[1]},
+                          {mu[3], -mu[2], mu[1], -mu[0]}};
+  for (int k = 0; k < 3; ++k)
+    for (int j = 0; j < 4; ++j) {
+      H[(iw + k) * ld + iq + j] += 0.5 * c[k][j];
+      H[(iq + j) * ld + iw + k] += 0.5 * c[k][j];
+    }
+}
+// curvature of mu_v' (T/m) R(q) e3: qq block (T/m) d2s, q-T block (1/m) ds for thrust inputs it[0..nt)
+inline void hess_vdot(const double* q, const double* mu, double T, double m, double* H, int ld, int iq,
+                      const int* it, int nth) {
+  const double d2[4][4] = {{mu[2], -mu[1], mu[0], 0}, {-mu[1], -mu[2], 0, mu[0]},
+                           {mu[0], 0, -mu[2], mu[1]}, {0, mu[0], mu[1], mu[2]}};
+  const double ds[4] = {mu[0] * q[2] - mu[1] * q[1] + mu[2] * q[0], mu[0] * q[3] - mu[1] * q[0] - mu[2] * q[1],
+                        mu[0] * q[0] + mu[1] * q[3] - mu[2] * q[2], mu[0] * q[1] + mu[1] * q[2] + mu[2] * q[3]};
+  for (int i = 0; i < 4; ++i)
+    for (int j = 0; j < 4; ++j) H[(iq + i) * ld + iq + j] += 2.0 * T / m * d2[i][j];
+  for (int a = 0; a < nth; ++a)
+    for (int j = 0; j < 4; ++j) {
+      H[(iq + j) * ld + it[a]] += 2.0 / m * ds[j];
+      H[it[a] * ld + iq + j] += 2.0 / m * ds[j];
+    }
+}
+
+// ---------------------------------------------------------------------------------------- models
+struct Rotor {
+  static constexpr int NX = 13, NU = 4, NT = 17, NC = 11;
+  static constexpr int CI[NC] = {3, 4, 5, 6, 10, 11, 12, 13, 14, 15, 16};  // coords with curvature
+  static void f(const Params& P, const double* x, const double* u, double* o) {
+    const double T = P.A[0][0] * u[0] + P.A[0][1] * u[1] + P.A[0][2] * u[2] + P.A[0][3] * u[3];
+    double tau[3];
+    for (int i = 0; i < 3; ++i)
+      tau[i] = P.A[i + 1][0] * u[0] + P.A[i + 1][1] * u[1] + P.A[i + 1][2] * u[2] + P.A[i + 1][3] * u[3];
+    const double* q = x + 3; const double* w = x + 10;
+    o[0] = x[7]; o[1] = x[8]; o[2] = x[9];
+    qdot(q, w, o + 3);
+    double r[3]; re3(q, r);
+    o[7] = T / P.m * r[0]; o[8] = T / P.m * r[1]; o[9] = T / P.m * r[2] - P.g;
+    const double Jw[3] = {P.J[0] * w[0], P.J[1] * w[1], P.J[2] * w[2]};
+    o[10] = (tau[0] - (w[1] * Jw[2] - w[2] * Jw[1])) / P.J[0];
+    o[11] = (tau[1] - (w[2] * Jw[0] - w[0] * Jw[2])) / P.J[1];
+    o[12] = (tau[2] - (w[0] * Jw[1] - w[1] * Jw[0])) / P.J[2];
+  }
+  // G = [df/dx df/du] (NX x NT), fully overwritten
+  static void jac(const Params& P, const double* x, const double* u, double* G) {
+    std::memset(G, 0, sizeof(double) * NX * NT);
+    const double* q = x + 3; const double* w = x + 10;
+    const double T = P.A[0][0] * u[0] + P.A[0][1] * u[1] + P.A[0][2] * u[2] + P.A[0][3] * u[3];
+    for (int i = 0; i < 3; ++i) G[i * NT + 7 + i] = 1.0;
+    fill_qdot_jac(q, w, G, NT, 3, 3, 10);
+    fill_vdot_q(q, T, P.m, G, NT, 7, 3);
+    const double jx = P.J[0], jy = P.J[1], jz = P.J[2];
+    G[10 * NT + 11] = -(jz - jy) * w[2] / jx; G[10 * NT + 12] = -(jz - jy) * w[1] / jx;
+    G[11 * NT + 10] = -(jx - jz) * w[2] / jy; G[11 * NT + 12] = -(jx - jz) * w[0] / jy;
+    G[12 * NT + 10] = -(jy - jx) * w[1] / jz; G[12 * NT + 11] = -(jy - jx) * w[0] / jz;
+    double r[3]; re3(q, r);
+    for (int j = 0; j < 4; ++j) {
+      for (int i = 0; i < 3; ++i) G[(7 + i) * NT + 13 + j] = P.A[0][j] * r[i] / P.m;
+      for (int i = 0; i < 3; ++i) G[(10 + i) * NT + 13 + j] = P.A[1 + i][j] / P.J[i];
+    }
+  }
+  // H += mu' d2f/dz2 (NT x NT)
+  static void hess(const Params& P, const double* x, const double* u, const double* mu, double* H) {
+    const double* q = x + 3; const double* w = x + 10;
+    (void)w;
+    const double T = P.A[0][0] * u[0] + P.A[0][1] * u[1] + P.A[0][2] * u[2] + P.A[0][3] * u[3];
+    hess_qdot(mu + 3, H, NT, 3, 10);
+    // thrust enters as T = A[0] . u: d2/dq du_j = A[0][j] * (1/m) ds; use per-input scaled copy
+    {
+      const double* mv = mu + 7;
+      const double d2[4][4] = {{mv[2], -mv[1], mv[0], 0}, {-mv[1], -mv[2], 0, mv[0]},
+                               {mv[0], 0, -mv[2], mv[1]}, {0, mv[0], mv[1], mv[2]}};
+      const double ds[4] = {mv[0] * q[2] - mv[1] * q[1] + mv[2] * q[0], mv[0] * q[3] - mv[1] * q[0] - mv[2] * q[1],
+                            mv[0] * q[0] + mv[1] * q[3] - mv[2] * q[2], mv[0] * q[1] + mv[1] * q[2] + mv[2] * q[3]};
+      for (int i = 0; i < 4; ++i)
+        for (int j = 0; j < 4; ++j) H[(3 + i) * NT + 3 + j] += 2.0 * T / P.m * d2[i][j];
+      for (int a = 0; a < 4; ++a)
+        for (int j = 0; j < 4; ++j) {
+          const double v = 2.0 / P.m * P.A[0][a] * ds[j];
+          H[(3 + j) * NT + 13 + a] += v;
+          H[(13 + a) * NT + 3 + j] += v;
+        }
+    }
+    const double nu0 = mu[10] / P.J[0], nu1 = mu[11] / P.J[1], nu2 = mu[12] / P.J[2];
+    const double jx = P.J[0], jy = P.J[1], jz = P.J[2];
+    const double hyz = -nu0 * (jz - jy), hxz = -nu1 * (jx - jz), hxy = -nu2 * (jy - jx);
+    H[11 * NT + 12] += hyz; H[12 * NT + 11] += hyz;
+    H[10 * NT + 12] += hxz; H[12 * NT + 10] += hxz;
+    H[10 * NT + 11] += hxy; H[11 * NT + 10] += hxy;
+  }
+};
+constexpr int Rotor::CI[];
+
+struct Ctbr {
+  static constexpr int NX = 10, NU = 4, NT = 14, NC = 8;
+  static constexpr int CI[NC] = {3, 4, 5, 6, 10, 11, 12, 13};
+  static void f(const Params& P, const double* x, const double* u, double* o) {
+    const double* q = x + 3;
+    o[0] = x[7]; o[1] = x[8]; o[2] = x[9];
+    qdot(q, u + 1, o + 3);
+    double r[3]; re3(q, r);
+    o[7] = u[0] / P.m * r[0]; o[8] = u[0] / P.m * r[1]; o[9] = u[0] / P.m * r[2] - P.g;
+  }
+  static void jac(const Params& P, const double* x, const double* u, double* G) {
+    std::memset(G, 0, sizeof(double) * NX * NT);
+    const double* q = x + 3;
+    for (int i = 0; i < 3; ++i) G[i * NT + 7 + i] = 1.0;
+    fill_qdot_jac(q, u + 1, G, NT, 3, 3, 11);
+    fill_vdot_q(q, u[0], P.m, G, NT, 7, 3);
+    double r[3]; re3(q, r);
+    for (int i = 0; i < 3; ++i) G[(7 + i) * NT + 10] = r[i] / P.m;
+  }
+  static void hess(const Params& P, const double* x, const double* u, const double* mu, double* H) {
+    const double* q = x + 3;
+    hess_qdot(mu + 3, H, NT, 3, 11);
+    const int it[1] = {10};
+    hess_vdot(q, mu + 7, u[0], P.m, H, NT, 3, it, 1);
+  }
+};
+constexpr int Ctbr::CI[];
+
+// ---------------------------------------------------------------------------------------- discrete map
+template <class M>
+inline void step(const Params& P, const double* x, const double* u, double* xn) {
+  constexpr int NX = M::NX;
+  const double h = P.dt;
+  double k[NX];
+  M::f(P, x, u, k);
+  if (!P.rk4) {
+    for (int i = 0; i < NX; ++i) xn[i] = x[i] + h * k[i];
+    return;
+  }
+  double acc[NX], xs[NX];
+  for (int i = 0; i < NX; ++i) { acc[i] = k[i]; xs[i] = x[i] + 0.5 * h * k[i]; }
+  M::f(P, xs, u, k);
+  for (int i = 0; i < NX; ++i) { acc[i] += 2 * k[i]; xs[i] = x[i] + 0.5 * h * k[i]; }
+  M::f(P, xs, u, k);
+  for (int i = 0; i < NX; ++i) { acc[i] += 2 * k[i]; xs[i] = x[i] + h * k[i]; }
+  M::f(P, xs, u, k);
+  for (int i = 0; i < NX; ++i) xn[i] = x[i] + h / 6.0 * (acc[i] + k[i]);
+}
+
+// RK4 stage data for Jacobians and second-order terms
+template <class M>
+struct Stages {
+  static constexpr int NX = M::NX, NT = M::NT;
+  double xs[4][NX];       // stage states
+  double G[4][NX * NT];   // [A_i B_i] at stage i
+  double D[4][NX * NT];   // d xs_i / dz
+};
+
+// x+ and F = dx+/dz (NX x NT); optionally keeps the stages (for the Hessian)
+template <class M>
+void step_jac(const Params& P, const double* x, const double* u, double* xn, double* F, Stages<M>* S = nullptr) {
+  constexpr int NX = M::NX, NT = M::NT;
+  const double h = P.dt;
+  double G[NX * NT], dk[NX * NT], D[NX * NT], k[NX], xs[NX];
+  if (!P.rk4) {
+    M::f(P, x, u, k);
+    M::jac(P, x, u, G);
+    for (int i = 0; i < NX; ++i) xn[i] = x[i] + h * k[i];
+    for (int i = 0; i < NX * NT; ++i) F[i] = h * G[i];
+    for (int i = 0; i < NX; ++i) F[i * NT + i] += 1.0;
+    if (S) { std::memcpy(S->G[0], G, sizeof G); std::memcpy(S->xs[0], x, sizeof(double) * NX); }
+    return;
+  }
+  static const double cs[4] = {0.0, 0.5, 0.5, 1.0};
+  static const double ws[4] = {1.0, 2.0, 2.0, 1.0};
+  double acc[NX * NT], kacc[NX];
+  std::memset(acc, 0, sizeof acc);
+  std::memset(kacc, 0, sizeof kacc);
+  for (int s = 0; s < 4; ++s) {
+    // stage input: xs = x + c h k_prev, D = [I 0] + c h dk_prev
+    std::memset(D, 0, sizeof D);
+    for (int i = 0; i < NX; ++i) D[i * NT + i] = 1.0;
+    if (s == 0) {
+      std::memcpy(xs, x, sizeof xs);
+    } else {
+      const double a = cs[s] * h;
+      for (int i = 0; i < NX; ++i) xs[i] = x[i] + a * k[i];
+      for (int i = 0; i < NX * NT; ++i) D[i] += a * dk[i];
+    }
+    M::f(P, xs, u, k);
+    M::jac(P, xs, u, G);
+    // dk = A D + [0 B]; A is sparse-ish: skip zeros
+    for (int r = 0; r < NX; ++r) {
+      double* out = dk + r * NT;
+      for (int c = 0; c < NX; ++c) out[c] = 0.0;
+      for (int c = NX; c < NT; ++c) out[c] = G[r * NT + c];
+      for (int j = 0; j < NX; ++j) {
+        const double a = G[r * NT + j];
+        if (a == 0.0) continue;
+        const double* dj = D + j * NT;
+        for (int c = 0; c < NT; ++c) out[c] += a * dj[c];
+      }
+    }
+    for (int i = 0; i < NX * NT; ++i) acc[i] += ws[s] * dk[i];
+    for (int i = 0; i < NX; ++i) kacc[i] += ws[s] * k[i];
+    if (S) {
+      std::memcpy(S->xs[s], xs, sizeof xs);
+      std::memcpy(S->G[s], G, sizeof G);
+      std::memcpy(S->D[s], D, sizeof D);
+    }
+  }
+  for (int i = 0; i < NX; ++i) xn[i] = x[i] + h / 6.0 * kacc[i];
+  for (int i = 0; i < NX * NT; ++i) F[i] = h / 6.0 * acc[i];
+  for (int i = 0; i < NX; ++i) F[i * NT + i] += 1.0;
+}
+
+// H += lam' d2 f_d / dz2 (NT x NT): second-order adjoint through the RK4 stages,
+//   sum_i Dt_i' (mu_i' d2f(xs_i, u)) Dt_i,  Dt_i = [D_i; 0 I],  mu_i = adjoint of stage slope k_i.
+template <class M>
+void step_hess(const Params& P, const double* x, const double* u, const double* lam, double* H) {
+  constexpr int NX = M::NX, NT = M::NT, NC = M::NC;
+  const double h = P.dt;
+  Stages<M> S;
+  double xn[NX], F[NX * NT];
+  step_jac<M>(P, x, u, xn, F, &S);
+  double Hc[NT * NT];
+  if (!P.rk4) {
+    std::memset(Hc, 0, sizeof Hc);
+    double mu[NX];
+    for (int i = 0; i < NX; ++i) mu[i] = h * lam[i];
+    M::hess(P, x, u, mu, Hc);
+    for (int i = 0; i < NT * NT; ++i) H[i] += Hc[i];
+    return;
+  }
+  static const double cs[4] = {0.0, 0.5, 0.5, 1.0};
+  static const double ws[4] = {1.0, 2.0, 2.0, 1.0};
+  double mu[4][NX];
+  for (int s = 3; s >= 0; --s) {
+    for (int i = 0; i < NX; ++i) mu[s][i] = h / 6.0 * ws[s] * lam[i];
+    if (s < 3) {  // + c_{s+1} h A_{s+1}' mu_{s+1}
+      const double a = cs[s + 1] * h;
+      const double* G = S.G[s + 1];
+      for (int j = 0; j < NX; ++j) {
+        const double mj = a * mu[s + 1][j];
+        if (mj == 0.0) continue;
+        for (int i = 0; i < NX; ++i) mu[s][i] += G[j * NT + i] * mj;
+      }
+    }
+  }
+  for (int s = 0; s < 4; ++s) {
+    std::memset(Hc, 0, sizeof Hc);
+    M::hess(P, S.xs[s], u, mu[s], Hc);
+    // Dr = rows CI of Dt (NC x NT)
+    double Dr[NC * NT], W[NC * NT];
+    for (int a = 0; a < NC; ++a) {
+      const int r = M::CI[a];
+      for (int c = 0; c < NT; ++c) Dr[a * NT + c] = (r < NX) ? S.D[s][r * NT + c] : (c == r ? 1.0 : 0.0);
+    }
+    for (int a = 0; a < NC; ++a) {
+      double* wa = W + a * NT;
+      for (int c = 0; c < NT; ++c) wa[c] = 0.0;
+      for (int b = 0; b < NC; ++b) {
+        const double hv = Hc[M::CI[a] * NT + M::CI[b]];
+        if (hv == 0.0) continue;
+        const double* db = Dr + b * NT;
+        for (int c = 0; c < NT; ++c) wa[c] += hv * db[c];
+      }
+    }
+    for (int a = 0; a < NC; ++a) {
+      const double* da = Dr + a * NT;
+      const double* wa = W + a * NT;
+      for (int i = 0; i < NT; ++i) {
+        const double d = da[i];
+        if (d == 0.0) continue;
+        for (int j = 0; j < NT; ++j) H[i * NT + j] += d * wa[j];
+      }
+    }
+  }
+}
+
+// ---------------------------------------------------------------------------------------- small linear algebra
+// in-place Cholesky of the n x n matrix at A (stride ld); false if not positive definite
+inline bool chol(double* A, int n, int ld) {
+  for (int j = 0; j < n; ++j) {
+    double d = A[j * ld + j];
+    for (int k = 0; k < j; ++k) d -= A[j * ld + k] * A[j * ld + k];
+    if (!(d > 0.0) || !std::isfinite(d)) return false;
+    d = std::sqrt(d);
+    A[j * ld + j] = d;
+    for (int i = j + 1; i < n; ++i) {
+      double s = A[i * ld + j];
+      for (int k = 0; k < j; ++k) s -= A[i * ld + k] * A[j * ld + k];
+      A[i * ld + j] = s / d;
+    }
+  }
+  return true;
+}
+// solve (L L') y = b in place
+inline void chol_solve(const double* L, int n, int ld, double* b) {
+  for (int i = 0; i < n; ++i) {
+    double s = b[i];
+    for (int k = 0; k < i; ++k) s -= L[i * ld + k] * b[k];
+    b[i] = s / L[i * ld + i];
+  }
+  for (int i = n - 1; i >= 0; --i) {
+    double s = b[i];
+    for (int k = i + 1; k < n; ++k) s -= L[k * ld + i] * b[k];
+    b[i] = s / L[i * ld + i];
+  }
+}
+
+// Box QP  min 0.5 x'Hx + g'x  s.t. lo <= x <= hi  (n <= 4) by projected Newton (Tassa et al. 2014).
+// x: start in, solution out. free[i]: not clamped at the solution. L, fidx, nf: Cholesky of H on the free
+// set (for the feedback gains). Returns false if H restricted to a free set is not positive definite.
+inline bool boxqp(const double* H, const double* g, const double* lo, const double* hi, int n, int maxit, double* x,
+                  bool* freev, double* L, int* fidx, int* nf) {
+  for (int i = 0; i < n; ++i) x[i] = std::min(std::max(x[i], lo[i]), hi[i]);
+  auto obj = [&](const double* y) {
+    double v = 0.0;
+    for (int i = 0; i < n; ++i) {
+      double hy = 0.0;
+      for (int j = 0; j < n; ++j) hy += H[i * n + j] * y[j];
+      v += y[i] * (0.5 * hy + g[i]);
+    }
+    return v;
+  };
+  double grad[4];
+  for (int it = 0; it <= maxit; ++it) {
+    for (int i = 0; i < n; ++i) {
+      double s = g[i];
+      for (int j = 0; j < n; ++j) s += H[i * n + j] * x[j];
+      grad[i] = s;
+    }
+    int m = 0;
+    for (int i = 0; i < n; ++i) {
+      const bool cl = (x[i] <= lo[i] && grad[i] > 0.0) || (x[i] >= hi[i] && grad[i] < 0.0);
+      freev[i] = !cl;
+      if (!cl) fidx[m++] = i;
+    }
+    *nf = m;
+    if (m == 0) return true;
+    for (int a = 0; a < m; ++a)
+      for (int b = 0; b < m; ++b) L[a * 4 + b] = H[fidx[a] * n + fidx[b]];
+    if (!chol(L, m, 4)) return false;
+    if (it == maxit) return true;
+    double d[4];
+    for (int a = 0; a < m; ++a) d[a] = -grad[fidx[a]];
+    chol_solve(L, m, 4, d);
+    double dmax = 0.0, xmax = 1.0;
+    for (int a = 0; a < m; ++a) dmax = std::max(dmax, std::fabs(d[a]));
+    for (int i = 0; i < n; ++i) xmax = std::max(xmax, std::fabs(x[i]));
+    if (dmax <= 1e-13 * xmax) return true;
+    // projected Armijo line search along the arc
+    const double f0 = obj(x);
+    double step = 1.0, xn[4];
+    bool ok = false;
+    for (int ls = 0; ls < 30; ++ls) {
+      for (int i = 0; i < n; ++i) xn[i] = x[i];
+      for (int a = 0; a < m; ++a) xn[fidx[a]] = std::min(std::max(x[fidx[a]] + step * d[a], lo[fidx[a]]), hi[fidx[a]]);
+      double dec = 0.0;
+      for (int i = 0; i < n; ++i) dec += grad[i] * (xn[i] - x[i]);
+      if (obj(xn) - f0 <= 0.1 * dec) { ok = true; break; }
+      step *= 0.5;
+    }
+    if (!ok) return true;  // no progress possible at this precision
+    for (int i = 0; i < n; ++i) x[i] = xn[i];
+  }
+  return true;
+}
+
+template <class T>
+inline bool all_finite(const T* p, long n) {
+  for (long i = 0; i < n; ++i)
+    if (!std::isfinite((double)p[i])) return false;
+  return true;
+}
+
+// ---------------------------------------------------------------------------------------- one problem
+template <class M>
+struct Problem {
+  static constexpr int NX = M::NX, NU = M::NU, NT = M::NT;
+  int N;
+  mutable double Jabs = 0.0;
+  std::vector<double> C, c, x, u, F, g, K, k, xt, ut, lam;
+  explicit Problem(int n) : N(n), C(n * NT * NT), c(n * NT), x(n * NX), u(n * NU), F(n * NX * NT), g(n * NT),
+                            K(n * NU * NX), k(n * NU), xt(n * NX), ut(n * NU), lam(n * NX) {}
+
+  template <class T>
+  bool load_cost(const T* Cin, int dense, const T* cin, int B, int b) {
+    bool ok = true;
+    for (int t = 0; t < N; ++t) {
+      double* Ct = &C[t * NT * NT];
+      const long base = (long)t * B + b;
+      if (dense) {
+        const T* src = Cin + base * NT * NT;
+        for (int i = 0; i < NT; ++i)
+          for (int j = 0; j < NT; ++j) Ct[i * NT + j] = 0.5 * ((double)src[i * NT + j] + (double)src[j * NT + i]);
+        ok = ok && all_finite(src, NT * NT);
+      } else {
+        const T* src = Cin + base * NT;
+        std::memset(Ct, 0, sizeof(double) * NT * NT);
+        for (int i = 0; i < NT; ++i) Ct[i * NT + i] = (double)src[i];
+        ok = ok && all_finite(src, NT);
+      }
+      const T* cs = cin + base * NT;
+      for (int i = 0; i < NT; ++i) c[t * NT + i] = (double)cs[i];
+      ok = ok && all_finite(cs, NT);
+    }
+    return ok;
+  }
+
+  double stage_cost(int t, const double* xx, const double* uu) const {
+    double tau[NT];
+    for (int i = 0; i < NX; ++i) tau[i] = xx[i];
+    for (int i = 0; i < NU; ++i) tau[NX + i] = uu[i];
+    const double* Ct = &C[t * NT * NT];
+    const double* ct = &c[t * NT];
+    double v = 0.0, va = 0.0;
+    for (int i = 0; i < NT; ++i) {
+      double s = 0.0;
+      for (int j = 0; j < NT; ++j) s += Ct[i * NT + j] * tau[j];
+      v += tau[i] * (0.5 * s + ct[i]);
+      va += std::fabs(tau[i] * 0.5 * s) + std::fabs(tau[i] * ct[i]);
+    }
+    Jabs += va;  // magnitude of the summed terms: the rounding level of the cost
+    return v;
+  }
+
+  // x rolled out from x0 with u; total cost
+  double rollout(const Params& P, const double* x0, const double* uu, double* xx) const {
+    std::memcpy(xx, x0, sizeof(double) * NX);
+    double J = 0.0;
+    Jabs = 0.0;
+    for (int t = 0; t < N; ++t) {
+      J += stage_cost(t, xx + t * NX, uu + t * NU);
+      if (t < N - 1) step<M>(P, xx + t * NX, uu + t * NU, xx + (t + 1) * NX);
+    }
+    return J;
+  }
+
+  // F_t (t < N-1) and g_t = C_t tau_t + c_t at (x, u)
+  void linearize(const Params& P) {
+    double xn[NX];
+    for (int t = 0; t < N; ++t) {
+      double tau[NT];
+      for (int i = 0; i < NX; ++i) tau[i] = x[t * NX + i];
+      for (int i = 0; i < NU; ++i) tau[NX + i] = u[t * NU + i];
+      const double* Ct = &C[t * NT * NT];
+      for (int i = 0; i < NT; ++i) {
+        double s = c[t * NT + i];
+        for (int j = 0; j < NT; ++j) s += Ct[i * NT + j] * tau[j];
+        g[t * NT + i] = s;
+      }
+      if (t < N - 1) step_jac<M>(P, &x[t * NX], &u[t * NU], xn, &F[t * NX * NT]);
+    }
+  }
+
+  // costates and the relative projected-gradient residual (needs linearize()); active[t*NU+i] filled
+  double residual(const Params& P, uint8_t* active) {
+    double scale = 1.0;
+    for (int t = 0; t < N; ++t)
+      for (int i = 0; i < NU; ++i) {
+        const double um = std::max(std::fabs(P.lo[i]), std::fabs(P.hi[i]));
+        scale = std::max(scale, 1.0 + std::fabs(C[t * NT * NT + (NX + i) * (NT + 1)]) * um + std::fabs(c[t * NT + NX + i]));
+      }
+    double res = 0.0;
+    double lnext[NX];
+    for (int t = N - 1; t >= 0; --t) {
+      double gu[NU];
+      for (int i = 0; i < NU; ++i) gu[i] = g[t * NT + NX + i];
+      double* lt = &lam[t * NX];
+      for (int i = 0; i < NX; ++i) lt[i] = g[t * NT + i];
+      if (t < N - 1) {
+        const double* Ft = &F[t * NX * NT];
+        for (int j = 0; j < NX; ++j) {
+          const double lj = lnext[j];
+          for (int i = 0; i < NX; ++i) lt[i] += Ft[j * NT + i] * lj;
+          for (int i = 0; i < NU; ++i) gu[i] += Ft[j * NT + NX + i] * lj;
+        }
+      }
+      for (int i = 0; i < NU; ++i) {
+        const double ui = u[t * NU + i];
+        const bool act = (ui <= P.lo[i] && gu[i] > 0.0) || (ui >= P.hi[i] && gu[i] < 0.0);
+        if (active) active[t * NU + i] = act;
+        if (!act) res = std::max(res, std::fabs(gu[i]));
+      }
+      std::memcpy(lnext, lt, sizeof lnext);
+    }
+    return res / scale;
+  }
+
+  // Riccati backward pass with box-QP per stage; false if a stage Hessian is not PD. dV: expected reduction
+  bool backward(const Params& P, const Settings& S, double mu, double* dV) {
+    double V[NX * NX], v[NX];
+    dV[0] = dV[1] = 0.0;
+    for (int t = N - 1; t >= 0; --t) {
+      double Q[NT * NT], q[NT];
+      std::memcpy(Q, &C[t * NT * NT], sizeof Q);
+      std::memcpy(q, &g[t * NT], sizeof q);
+      if (t < N - 1) {
+        const double* Ft = &F[t * NX * NT];
+        double VF[NX * NT];
+        for (int i = 0; i < NX; ++i)
+          for (int c2 = 0; c2 < NT; ++c2) {
+            double s = 0.0;
+            for (int j = 0; j < NX; ++j) s += V[i * NX + j] * Ft[j * NT + c2];
+            VF[i * NT + c2] = s;
+          }
+        for (int a = 0; a < NT; ++a) {
+          for (int b2 = a; b2 < NT; ++b2) {
+            double s = 0.0;
+            for (int j = 0; j < NX; ++j) s += Ft[j * NT + a] * VF[j * NT + b2];
+            Q[a * NT + b2] += s;
+            if (b2 != a) Q[b2 * NT + a] += s;
+          }
+          double s = 0.0;
+          for (int j = 0; j < NX; ++j) s += Ft[j * NT + a] * v[j];
+          q[a] += s;
+        }
+      }
+      double Huu[NU * NU], qu[NU], lo[NU], hi[NU], L[16];
+      for (int i = 0; i < NU; ++i) {
+        for (int j = 0; j < NU; ++j) Huu[i * NU + j] = Q[(NX + i) * NT + NX + j];
+        Huu[i * NU + i] += mu;
+        qu[i] = q[NX + i];
+        lo[i] = P.lo[i] - u[t * NU + i];
+        hi[i] = P.hi[i] - u[t * NU + i];
+      }
+      double* kt = &k[t * NU];
+      double* Kt = &K[t * NU * NX];
+      bool freev[NU];
+      int fidx[NU], nf;
+      if (!boxqp(Huu, qu, lo, hi, NU, S.qp_max, kt, freev, L, fidx, &nf)) return false;
+      // K_free = -Huu_ff^-1 Qux_f, clamped rows 0
+      std::memset(Kt, 0, sizeof(double) * NU * NX);
+      for (int j = 0; j < NX; ++j) {
+        double col[NU];
+        for (int a = 0; a < nf; ++a) col[a] = -Q[(NX + fidx[a]) * NT + j];
+        chol_solve(L, nf, 4, col);
+        for (int a = 0; a < nf; ++a) Kt[fidx[a] * NX + j] = col[a];
+      }
+      double Quuk[NU];
+      for (int i = 0; i < NU; ++i) {
+        double s = 0.0;
+        for (int j = 0; j < NU; ++j) s += Q[(NX + i) * NT + NX + j] * kt[j];
+        Quuk[i] = s;
+        dV[0] += kt[i] * qu[i];
+        dV[1] += 0.5 * kt[i] * s;
+      }
+      if (t == 0) break;
+      // V = Qxx + K'Quu K + K'Qux + Qux'K ;  v = qx + K'Quu k + K'qu + Qux'k
+      double QuuK[NU * NX];
+      for (int i = 0; i < NU; ++i)
+        for (int j = 0; j < NX; ++j) {
+          double s = 0.0;
+          for (int l = 0; l < NU; ++l) s += Q[(NX + i) * NT + NX + l] * Kt[l * NX + j];
+          QuuK[i * NX + j] = s;
+        }
+      for (int i = 0; i < NX; ++i) {
+        for (int j = i; j < NX; ++j) {
+          double s = Q[i * NT + j];
+          for (int l = 0; l < NU; ++l)
+            s += Kt[l * NX + i] * QuuK[l * NX + j] + Kt[l * NX + i] * Q[(NX + l) * NT + j] +
+                 Q[(NX + l) * NT + i] * Kt[l * NX + j];
+          V[i * NX + j] = s;
+          V[j * NX + i] = s;
+        }
+        double s = q[i];
+        for (int l = 0; l < NU; ++l) s += Kt[l * NX + i] * (Quuk[l] + qu[l]) + Q[(NX + l) * NT + i] * kt[l];
+        v[i] = s;
+      }
+    }
+    return true;
+  }
+
+  // rollout of the feedback policy with step alpha into (xt, ut); returns cost
+  double forward(const Params& P, const double* x0, double alpha) {
+    std::memcpy(&xt[0], x0, sizeof(double) * NX);
+    double J = 0.0;
+    Jabs = 0.0;
+    for (int t = 0; t < N; ++t) {
+      const double* xb = &x[t * NX];
+      double* xx = &xt[t * NX];
+      double* uu = &ut[t * NU];
+      double dx[NX];
+      for (int i = 0; i < NX; ++i) dx[i] = xx[i] - xb[i];
+      for (int i = 0; i < NU; ++i) {
+        double s = u[t * NU + i] + alpha * k[t * NU + i];
+        for (int j = 0; j < NX; ++j) s += K[(t * NU + i) * NX + j] * dx[j];
+        uu[i] = std::min(std::max(s, P.lo[i]), P.hi[i]);
+      }
+      J += stage_cost(t, xx, uu);
+      if (t < N - 1) step<M>(P, xx, uu, xx + NX);
+    }
+    return J;
+  }
+};
+
+template <class T>
+inline void store(T* dst, const double* src, int n) {
+  for (int i = 0; i < n; ++i) dst[i] = (T)src[i];
+}
+
+// ---------------------------------------------------------------------------------------- batched solve
+template <class M, class T>
+void solve(const double* pp, const double* sp, int N, int B, const T* x0in, const T* Cin, int dense, const T* cin,
+           const T* uinit, T* uout, T* xout, uint8_t* active, int32_t* iters, double* resid, uint8_t* conv,
+           uint8_t* failed, double* cost) {
+  constexpr int NX = M::NX, NU = M::NU;
+  const Params P(pp);
+  const Settings S(sp);
+  Problem<M> pr(N);
+  std::vector<uint8_t> act(N * NU);
+  double hover[NU];
+  {  // hover input: allocation^-1 [m g, 0, 0, 0] for rotor, [m g, 0, 0, 0] for ctbr; from settings block
+    for (int i = 0; i < NU; ++i) hover[i] = sp[10 + i];
+  }
+  for (int b = 0; b < B; ++b) {
+    double x0[NX];
+    bool ok_in = all_finite(x0in + (long)b * NX, NX);
+    for (int i = 0; i < NX; ++i) x0[i] = std::isfinite((double)x0in[(long)b * NX + i]) ? (double)x0in[(long)b * NX + i] : 0.0;
+    if (!ok_in) {  // sanitized start: finite entries kept, a broken attitude reset to level
+      x0[3] = 1.0; x0[4] = x0[5] = x0[6] = 0.0;
+    }
+    ok_in = pr.load_cost(Cin, dense, cin, B, b) && ok_in;
+    // initial guess: warm start if finite (clamped), else hover
+    bool warm_ok = uinit != nullptr;
+    for (int t = 0; t < N; ++t)
+      for (int i = 0; i < NU; ++i) {
+        double v = uinit ? (double)uinit[((long)t * B + b) * NU + i] : hover[i];
+        if (!std::isfinite(v)) { v = hover[i]; warm_ok = false; }
+        pr.u[t * NU + i] = std::min(std::max(v, P.lo[i]), P.hi[i]);
+      }
+    (void)warm_ok;
+    int it = 0;
+    double res = INFINITY, J = INFINITY;
+    bool fail = !ok_in, converged = false;
+    std::fill(act.begin(), act.end(), 0);
+    if (!fail) {
+      J = pr.rollout(P, x0, &pr.u[0], &pr.x[0]);
+      if (!std::isfinite(J) || !all_finite(&pr.x[0], N * NX)) {
+        for (int t = 0; t < N; ++t)  // warm start diverged: hover
+          for (int i = 0; i < NU; ++i) pr.u[t * NU + i] = std::min(std::max(hover[i], P.lo[i]), P.hi[i]);
+        J = pr.rollout(P, x0, &pr.u[0], &pr.x[0]);
+        if (!std::isfinite(J) || !all_finite(&pr.x[0], N * NX)) fail = true;
+      }
+    }
+    if (!fail) {
+      double mu = S.reg_init;
+      std::fill(pr.k.begin(), pr.k.end(), 0.0);
+      bool small_step = false;
+      for (;;) {
+        pr.linearize(P);
+        res = pr.residual(P, &act[0]);
+        if (!std::isfinite(res)) { fail = it == 0; break; }
+        if (res <= S.tol) { converged = true; break; }
+        if (it >= S.max_iter || small_step) break;
+        // backward pass, increasing the regularization until every stage QP is convex
+        double dV[2];
+        bool bw = false;
+        while (mu <= S.reg_max) {
+          if (pr.backward(P, S, mu, dV)) { bw = true; break; }
+          mu = std::max(mu * S.reg_factor, 1e-8);
+        }
+        if (!bw) break;
+        // line search: alpha = 1, decay, ... until the cost decreases
+        double alpha = 1.0, Jn = INFINITY;
+        bool acc = false;
+        for (int ls = 0; ls < S.ls_max; ++ls) {
+          Jn = pr.forward(P, x0, alpha);
+          // a decrease, or (full step only) a change within the cost's rounding level: near the optimum the
+          // decrease ~ residual^2 drops below it and would otherwise stall the Newton-like steps
+          const bool dec = Jn < J || (ls == 0 && Jn - J <= 1e-13 * pr.Jabs);
+          if (dec && all_finite(&pr.xt[0], N * NX)) { acc = true; break; }
+          alpha *= S.ls_decay;
+        }
+        ++it;
+        if (!acc) {  // no decrease: more regularization (shorter, more gradient-like steps) next time
+          mu = std::max(mu * S.reg_factor, 1e-6);
+          if (mu > S.reg_max) break;
+          continue;
+        }
+        double du2 = 0.0;
+        for (int i = 0; i < N * NU; ++i) du2 += (pr.ut[i] - pr.u[i]) * (pr.ut[i] - pr.u[i]);
+        pr.x.swap(pr.xt);
+        pr.u.swap(pr.ut);
+        J = Jn;
+        mu = mu / S.reg_factor < 1e-8 ? S.reg_init : std::max(S.reg_init, mu / S.reg_factor);
+        if (std::sqrt(du2) < S.step_tol) small_step = true;
+      }
+    }
+    if (fail) {
+      // fallback: the (finite, clamped) initial guess rolled out from the sanitized start; zero gradients
+      for (int t = 0; t < N; ++t)
+        for (int i = 0; i < NU; ++i) {
+          double v = uinit ? (double)uinit[((long)t * B + b) * NU + i] : hover[i];
+          if (!std::isfinite(v)) v = hover[i];
+          pr.u[t * NU + i] = std::min(std::max(v, P.lo[i]), P.hi[i]);
+        }
+      pr.rollout(P, x0, &pr.u[0], &pr.x[0]);
+      if (!all_finite(&pr.x[0], N * NX))
+        for (int t = 0; t < N; ++t) std::memcpy(&pr.x[t * NX], x0, sizeof x0);
+      converged = false;
+      std::fill(act.begin(), act.end(), 0);
+      J = NAN;
+    }
+    for (int t = 0; t < N; ++t) {
+      store(uout + ((long)t * B + b) * NU, &pr.u[t * NU], NU);
+      store(xout + ((long)t * B + b) * NX, &pr.x[t * NX], NX);
+      for (int i = 0; i < NU; ++i) active[((long)t * B + b) * NU + i] = act[t * NU + i];
+    }
+    iters[b] = it;
+    resid[b] = fail ? INFINITY : res;
+    conv[b] = converged;
+    failed[b] = fail;
+    cost[b] = J;
+  }
+}
+
+// ---------------------------------------------------------------------------------------- implicit backward
+// Solves the LQR of the KKT system linearized at the solution (active inputs fixed) with linear term
+// (gx, gu) = dL/d(x, u), and returns its trajectory dtau (N,B,NT) and the value gradient at t=0 (dx0 = dL/dx_init).
+// flags[b]: 0 ok, 1 exact Hessian not positive definite on the free set -> Gauss-Newton used, 2 skipped/failed.
+template <class M, class T>
+void backward(const double* pp, int N, int B, const T* xin, const T* uin, const T* Cin, int dense, const T* cin,
+              const uint8_t* active, const uint8_t* skip, const T* gx, const T* gu, int exact, T* dtau, T* dx0,
+              uint8_t* flags) {
+  constexpr int NX = M::NX, NU = M::NU, NT = M::NT;
+  const Params P(pp);
+  Problem<M> pr(N);
+  std::vector<double> H(N * NT * NT), lin(N * NT), Ks(N * NU * NX), ks(N * NU);
+  for (int b = 0; b < B; ++b) {
+    if (skip[b]) {
+      for (int t = 0; t < N; ++t)
+        for (int i = 0; i < NT; ++i) dtau[((long)t * B + b) * NT + i] = 0;
+      for (int i = 0; i < NX; ++i) dx0[(long)b * NX + i] = 0;
+      flags[b] = 2;
+      continue;
+    }
+    pr.load_cost(Cin, dense, cin, B, b);
+    for (int t = 0; t < N; ++t) {
+      for (int i = 0; i < NX; ++i) pr.x[t * NX + i] = (double)xin[((long)t * B + b) * NX + i];
+      for (int i = 0; i < NU; ++i) pr.u[t * NU + i] = (double)uin[((long)t * B + b) * NU + i];
+      for (int i = 0; i < NX; ++i) lin[t * NT + i] = gx ? (double)gx[((long)t * B + b) * NX + i] : 0.0;
+      for (int i = 0; i < NU; ++i) lin[t * NT + NX + i] = gu ? (double)gu[((long)t * B + b) * NU + i] : 0.0;
+    }
+    pr.linearize(P);
+    pr.residual(P, nullptr);  // costates lam_t
+    int flag = 0;
+    for (int attempt = 0; attempt < 2; ++attempt) {
+      const bool use_exact = exact && attempt == 0;
+      for (int t = 0; t < N; ++t) {
+        std::memcpy(&H[t * NT * NT], &pr.C[t * NT * NT], sizeof(double) * NT * NT);
+        if (use_exact && t < N - 1) step_hess<M>(P, &pr.x[t * NX], &pr.u[t * NU], &pr.lam[(t + 1) * NX], &H[t * NT * NT]);
+      }
+      double V[NX * NX], v[NX];
+      bool ok = true;
+      for (int t = N - 1; t >= 0 && ok; --t) {
+        double Q[NT * NT], q[NT];
+        std::memcpy(Q, &H[t * NT * NT], sizeof Q);
+        std::memcpy(q, &lin[t * NT], sizeof q);
+        if (t < N - 1) {
+          const double* Ft = &pr.F[t * NX * NT];
+          double VF[NX * NT];
+          for (int i = 0; i < NX; ++i)
+            for (int c2 = 0; c2 < NT; ++c2) {
+              double s = 0.0;
+              for (int j = 0; j < NX; ++j) s += V[i * NX + j] * Ft[j * NT + c2];
+              VF[i * NT + c2] = s;
+            }
+          for (int a = 0; a < NT; ++a) {
+            for (int b2 = a; b2 < NT; ++b2) {
+              double s = 0.0;
+              for (int j = 0; j < NX; ++j) s += Ft[j * NT + a] * VF[j * NT + b2];
+              Q[a * NT + b2] += s;
+              if (b2 != a) Q[b2 * NT + a] += s;
+            }
+            double s = 0.0;
+            for (int j = 0; j < NX; ++j) s += Ft[j * NT + a] * v[j];
+            q[a] += s;
+          }
+        }
+        int fidx[NU], nf = 0;
+        for (int i = 0; i < NU; ++i)
+          if (!active[((long)t * B + b) * NU + i]) fidx[nf++] = i;
+        double L[16];
+        for (int a = 0; a < nf; ++a)
+          for (int c2 = 0; c2 < nf; ++c2) L[a * 4 + c2] = Q[(NX + fidx[a]) * NT + NX + fidx[c2]];
+        if (!chol(L, nf, 4)) { ok = false; break; }
+        double* kt = &ks[t * NU];
+        double* Kt = &Ks[t * NU * NX];
+        std::memset(kt, 0, sizeof(double) * NU);
+        std::memset(Kt, 0, sizeof(double) * NU * NX);
+        {
+          double col[NU];
+          for (int a = 0; a < nf; ++a) col[a] = -q[NX + fidx[a]];
+          chol_solve(L, nf, 4, col);
+          for (int a = 0; a < nf; ++a) kt[fidx[a]] = col[a];
+        }
+        for (int j = 0; j < NX; ++j) {
+          double col[NU];
+          for (int a = 0; a < nf; ++a) col[a] = -Q[(NX + fidx[a]) * NT + j];
+          chol_solve(L, nf, 4, col);
+          for (int a = 0; a < nf; ++a) Kt[fidx[a] * NX + j] = col[a];
+        }
+        // V, v (also at t = 0: v_0 is dL/dx_init)
+        double QuuK[NU * NX], Quuk[NU];
+        for (int i = 0; i < NU; ++i) {
+          double s = 0.0;
+          for (int l = 0; l < NU; ++l) s += Q[(NX + i) * NT + NX + l] * kt[l];
+          Quuk[i] = s;
+          for (int j = 0; j < NX; ++j) {
+            double s2 = 0.0;
+            for (int l = 0; l < NU; ++l) s2 += Q[(NX + i) * NT + NX + l] * Kt[l * NX + j];
+            QuuK[i * NX + j] = s2;
+          }
+        }
+        for (int i = 0; i < NX; ++i) {
+          if (t > 0)
+            for (int j = i; j < NX; ++j) {
+              double s = Q[i * NT + j];
+              for (int l = 0; l < NU; ++l)
+                s += Kt[l * NX + i] * QuuK[l * NX + j] + Kt[l * NX + i] * Q[(NX + l) * NT + j] +
+                     Q[(NX + l) * NT + i] * Kt[l * NX + j];
+              V[i * NX + j] = s;
+              V[j * NX + i] = s;
+            }
+          double s = q[i];
+          for (int l = 0; l < NU; ++l) s += Kt[l * NX + i] * (Quuk[l] + q[NX + l]) + Q[(NX + l) * NT + i] * kt[l];
+          v[i] = s;
+        }
+      }
+      if (!ok) {
+        if (use_exact) { flag = 1; continue; }
+        flag = 2;
+        break;
+      }
+      // forward: dx_0 = 0, du = k + K dx, dx+ = F [dx; du]
+      double dx[NX] = {0};
+      for (int t = 0; t < N; ++t) {
+        double du[NU];
+        for (int i = 0; i < NU; ++i) {
+          double s = ks[t * NU + i];
+          for (int j = 0; j < NX; ++j) s += Ks[(t * NU + i) * NX + j] * dx[j];
+          du[i] = s;
+        }
+        T* out = dtau + ((long)t * B + b) * NT;
+        for (int i = 0; i < NX; ++i) out[i] = (T)dx[i];
+        for (int i = 0; i < NU; ++i) out[NX + i] = (T)du[i];
+        if (t < N - 1) {
+          const double* Ft = &pr.F[t * NX * NT];
+          double nx_[NX];
+          for (int i = 0; i < NX; ++i) {
+            double s = 0.0;
+            for (int j = 0; j < NX; ++j) s += Ft[i * NT + j] * dx[j];
+            for (int j = 0; j < NU; ++j) s += Ft[i * NT + NX + j] * du[j];
+            nx_[i] = s;
+          }
+          std::memcpy(dx, nx_, sizeof dx);
+        }
+      }
+      store(dx0 + (long)b * NX, v, NX);
+      break;
+    }
+    if (flag == 2) {
+      for (int t = 0; t < N; ++t)
+        for (int i = 0; i < NT; ++i) dtau[((long)t * B + b) * NT + i] = 0;
+      for (int i = 0; i < NX; ++i) dx0[(long)b * NX + i] = 0;
+    }
+    flags[b] = (uint8_t)flag;
+  }
+}
+
+template <class M>
+void dyn(const double* pp, int B, const double* x, const double* u, const double* lam, double* xn, double* F,
+         double* H) {
+  constexpr int NX = M::NX, NU = M::NU, NT = M::NT;
+  const Params P(pp);
+  for (int b = 0; b < B; ++b) {
+    step_jac<M>(P, x + (long)b * NX, u + (long)b * NU, xn + (long)b * NX, F + (long)b * NX * NT);
+    if (lam && H) {
+      double* Hb = H + (long)b * NT * NT;
+      std::memset(Hb, 0, sizeof(double) * NT * NT);
+      step_hess<M>(P, x + (long)b * NX, u + (long)b * NU, lam + (long)b * NX, Hb);
+    }
+  }
+}
+
+}  // namespace
+
+// ---------------------------------------------------------------------------------------- C ABI
+#define SOLVE_ARGS(T)                                                                                          \
+  int model, const double *pp, const double *sp, int N, int B, const T *x0, const T *C, int dense, const T *c, \
+      const T *uinit, T *uout, T *xout, uint8_t *active, int32_t *iters, double *resid, uint8_t *conv,         \
+      uint8_t *failed, double *cost
+#define SOLVE_CALL pp, sp, N, B, x0, C, dense, c, uinit, uout, xout, active, iters, resid, conv, failed, cost
+#define BACK_ARGS(T)                                                                                            \
+  int model, const double *pp, int N, int B, const T *x, const T *u, const T *C, int dense, const T *c,          \
+      const uint8_t *active, const uint8_t *skip, const T *gx, const T *gu, int exact, T *dtau, T *dx0,         \
+      uint8_t *flags
+#define BACK_CALL pp, N, B, x, u, C, dense, c, active, skip, gx, gu, exact, dtau, dx0, flags
+
+extern "C" {
+int acmpc_abi_version() { return 3; }
+void acmpc_solve_f64(SOLVE_ARGS(double)) {
+  if (model == 0) solve<Rotor, double>(SOLVE_CALL); else solve<Ctbr, double>(SOLVE_CALL);
+}
+void acmpc_solve_f32(SOLVE_ARGS(float)) {
+  if (model == 0) solve<Rotor, float>(SOLVE_CALL); else solve<Ctbr, float>(SOLVE_CALL);
+}
+void acmpc_backward_f64(BACK_ARGS(double)) {
+  if (model == 0) backward<Rotor, double>(BACK_CALL); else backward<Ctbr, double>(BACK_CALL);
+}
+void acmpc_backward_f32(BACK_ARGS(float)) {
+  if (model == 0) backward<Rotor, float>(BACK_CALL); else backward<Ctbr, float>(BACK_CALL);
+}
+void acmpc_dynamics(int model, const double* pp, int B, const double* x, const double* u, const double* lam,
+                    double* xn, double* F, double* H) {
+  if (model == 0) dyn<Rotor>(pp, B, x, u, lam, xn, F, H); else dyn<Ctbr>(pp, B, x, u, lam, xn, F, H);
+}
+}

@@ -1,0 +1,219 @@
+"""Batched box-constrained iLQR (the forward of the differentiable MPC layer).
+
+Problem, per batch element (mpc.pytorch's convention and shapes, time-major)::
+
+    min_u  sum_{t=0}^{N-1} 0.5 tau_t' C_t tau_t + c_t' tau_t,      tau_t = [x_t; u_t]  (nt = nx + nu)
+    s.t.   x_0 = x_init,   x_{t+1} = f(x_t, u_t)  for t = 0 .. N-2,   u_lower <= u_t <= u_upper
+
+The horizon ``N`` is mpc.pytorch's ``T``: N cost stages and N-1 dynamics steps (N = 2 is one step;
+u_{N-1} only appears in the cost). ``f`` is an :class:`acmpc.dynamics.QuadModel`.
+
+Algorithm (Tassa et al. 2014, control-limited DDP with Gauss-Newton stage Hessians): linearize along the
+current trajectory, Riccati backward pass with a projected-Newton box QP per stage (clamped inputs get zero
+feedback), forward rollout of the clamped feedback policy with a backtracking line search on the true cost,
+Levenberg-Marquardt regularization of Q_uu when a stage QP is not convex or no step decreases the cost.
+Converged means the solver-independent first-order check holds at the returned iterate:
+``residual = max |projected dJ/du| / scale <= tol`` with ``scale = 1 + max(|C_uu,ii| max|u_bound| + |c_u|)``
+(the reference harness's ``proj_grad_rel``).
+
+The hot loop is C++ (``acmpc/csrc/diffmpc.cpp``, float64 inside whatever the tensor dtype); gradients come
+from :mod:`acmpc.implicit` (implicit differentiation, never unrolled).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from acmpc import _native
+from acmpc.dynamics import QuadModel
+
+GRADIENTS = ("exact", "gn")
+
+
+@dataclass(frozen=True)
+class MPCSettings:
+    """Solver settings.
+
+    max_iter: iLQR iterations (each: one backward pass + line search). tol: convergence threshold on the
+    relative projected gradient (see module doc). step_tol: also stop when the accepted step's 2-norm over the
+    whole trajectory is below this (N; mpc.pytorch's ``eps``; 0 disables). ls_decay / ls_max_iter: step
+    sizes 1, decay, decay^2, ... (mpc.pytorch's linesearch_decay / max_linesearch_iter). reg_*: LM
+    regularization of Q_uu. qp_max_iter: projected-Newton iterations of each stage box QP.
+    detach_unconverged: zero the gradients of problems that did not converge (failed ones always are).
+    """
+
+    max_iter: int = 50
+    tol: float = 1e-9
+    step_tol: float = 0.0
+    ls_decay: float = 0.2
+    ls_max_iter: int = 10
+    reg_init: float = 0.0
+    reg_max: float = 1e10
+    reg_factor: float = 10.0
+    qp_max_iter: int = 20
+    detach_unconverged: bool = False
+
+    @classmethod
+    def acmpc(cls) -> MPCSettings:
+        """The AC-MPC paper's mpc.pytorch settings: lqr_iter 5, eps 0.1, line search 5 x 0.2."""
+        return cls(max_iter=5, step_tol=0.1, ls_decay=0.2, ls_max_iter=5, tol=1e-6)
+
+    @classmethod
+    def tight(cls) -> MPCSettings:
+        """Reference accuracy (tests): iterate to the float64 floor."""
+        return cls(max_iter=200, tol=1e-14, ls_max_iter=20)
+
+    def native(self, hover_u: np.ndarray) -> np.ndarray:
+        s = np.zeros(16)
+        s[:9] = [self.max_iter, self.tol, self.step_tol, self.ls_decay, self.ls_max_iter, self.reg_init,
+                 self.reg_max, self.reg_factor, self.qp_max_iter]
+        s[10:14] = hover_u
+        return s
+
+
+@dataclass
+class MPCSolution:
+    """Output of :class:`DiffMPC` (time-major like the inputs).
+
+    u (N, B, nu) optimal inputs and x (N, B, nx) predicted states (x[0] = x0), both differentiable w.r.t.
+    x0, C, c; converged (B,) bool; failed (B,) bool (bad inputs or numerical breakdown: u is then the clamped
+    warm start or hover, x its rollout, gradients zero); iters (B,) int32 iLQR iterations; residual (B,)
+    relative projected gradient (inf for failed); cost (B,) objective (nan for failed); active (N, B, nu) bool
+    inputs held at a bound (the active set the gradient keeps fixed).
+    """
+
+    u: torch.Tensor
+    x: torch.Tensor
+    converged: torch.Tensor
+    failed: torch.Tensor
+    iters: torch.Tensor
+    residual: torch.Tensor
+    cost: torch.Tensor
+    active: torch.Tensor
+
+
+def _ptr(t: torch.Tensor | None) -> int | None:
+    return None if t is None else t.data_ptr()
+
+
+@dataclass
+class _Core:
+    """What the C++ core needs about one (model, horizon, settings): cached parameter blocks."""
+
+    model: QuadModel
+    horizon: int
+    settings: MPCSettings
+    exact: bool
+    params: np.ndarray = field(init=False)
+    sblock: np.ndarray = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.params = np.ascontiguousarray(self.model.native_params())
+        self.sblock = np.ascontiguousarray(self.settings.native(self.model.hover_u.numpy()))
+
+    def solve(self, x0, C, c, u_init):
+        """Tensors already contiguous, same float dtype, CPU. Returns (u, x, conv, failed, iters, res, cost, act)."""
+        N, B = c.shape[0], c.shape[1]
+        nx, nu = self.model.nx, self.model.nu
+        dt = c.dtype
+        u = torch.empty(N, B, nu, dtype=dt)
+        x = torch.empty(N, B, nx, dtype=dt)
+        act = torch.empty(N, B, nu, dtype=torch.bool)
+        iters = torch.empty(B, dtype=torch.int32)
+        res = torch.empty(B, dtype=torch.float64)
+        conv = torch.empty(B, dtype=torch.bool)
+        failed = torch.empty(B, dtype=torch.bool)
+        cost = torch.empty(B, dtype=torch.float64)
+        fn = _native.lib().acmpc_solve_f64 if dt == torch.float64 else _native.lib().acmpc_solve_f32
+        fn(self.model.kind_id, self.params.ctypes.data, self.sblock.ctypes.data, N, B, x0.data_ptr(),
+           C.data_ptr(), int(C.dim() == 4), c.data_ptr(), _ptr(u_init), u.data_ptr(), x.data_ptr(),
+           act.data_ptr(), iters.data_ptr(), res.data_ptr(), conv.data_ptr(), failed.data_ptr(), cost.data_ptr())
+        return u, x, conv, failed, iters, res, cost, act
+
+    def backward(self, x, u, C, c, act, skip, gx, gu):
+        """Adjoint LQR at the solution: (dtau (N,B,nt), dx0 (B,nx), flags (B,) uint8 0 ok/1 GN fallback/2 zero)."""
+        N, B = c.shape[0], c.shape[1]
+        dt = c.dtype
+        dtau = torch.empty(N, B, self.model.nx + self.model.nu, dtype=dt)
+        dx0 = torch.empty(B, self.model.nx, dtype=dt)
+        flags = torch.empty(B, dtype=torch.uint8)
+        fn = _native.lib().acmpc_backward_f64 if dt == torch.float64 else _native.lib().acmpc_backward_f32
+        fn(self.model.kind_id, self.params.ctypes.data, N, B, x.data_ptr(), u.data_ptr(), C.data_ptr(),
+           int(C.dim() == 4), c.data_ptr(), act.data_ptr(), skip.data_ptr(), _ptr(gx), _ptr(gu), int(self.exact),
+           dtau.data_ptr(), dx0.data_ptr(), flags.data_ptr())
+        return dtau, dx0, flags
+
+
+class DiffMPC:
+    """Differentiable box-constrained MPC layer.
+
+    ``mpc = DiffMPC(model, horizon=N, settings=MPCSettings(), gradient="exact"|"gn")``;
+    ``sol = mpc(x0, C, c, u_init=None)`` with x0 (B, nx), C (N, B, nt) diagonal or (N, B, nt, nt) dense,
+    c (N, B, nt), u_init (N, B, nu) warm start (default: hover thrust); float32 or float64. Returns an
+    :class:`MPCSolution`; ``sol.u`` and ``sol.x`` are differentiable w.r.t. x0, C and c by implicit
+    differentiation of the KKT conditions at the solution with the active set fixed: ``gradient="exact"``
+    uses the full Hessian of the Lagrangian (with the dynamics' second-order terms), ``"gn"`` the
+    Gauss-Newton one (what mpc.pytorch computes). ``mpc.stats`` counts calls, problems, failed, unconverged
+    and gradient fallbacks since construction.
+    """
+
+    def __init__(self, model: QuadModel, horizon: int, settings: MPCSettings | None = None,
+                 gradient: str = "exact"):
+        if gradient not in GRADIENTS:
+            raise ValueError(f"gradient must be one of {GRADIENTS}, got {gradient!r}")
+        if horizon < 1:
+            raise ValueError(f"horizon must be >= 1, got {horizon}")
+        self.model, self.horizon, self.gradient = model, int(horizon), gradient
+        self.settings = settings or MPCSettings()
+        self._core = _Core(model, self.horizon, self.settings, gradient == "exact")
+        self.stats = {"calls": 0, "problems": 0, "failed": 0, "unconverged": 0, "grad_gn_fallback": 0,
+                      "grad_zeroed": 0}
+
+    def _check(self, x0, C, c, u_init):
+        N, nx, nu = self.horizon, self.model.nx, self.model.nu
+        nt = nx + nu
+        if x0.dim() != 2 or x0.shape[1] != nx:
+            raise ValueError(f"x0 must be (B, {nx}), got {tuple(x0.shape)}")
+        B = x0.shape[0]
+        if c.shape != (N, B, nt):
+            raise ValueError(f"c must be ({N}, {B}, {nt}), got {tuple(c.shape)}")
+        if C.shape not in ((N, B, nt), (N, B, nt, nt)):
+            raise ValueError(f"C must be ({N}, {B}, {nt}) or ({N}, {B}, {nt}, {nt}), got {tuple(C.shape)}")
+        if u_init is not None and u_init.shape != (N, B, nu):
+            raise ValueError(f"u_init must be ({N}, {B}, {nu}), got {tuple(u_init.shape)}")
+
+    def __call__(self, x0: torch.Tensor, C: torch.Tensor, c: torch.Tensor,
+                 u_init: torch.Tensor | None = None) -> MPCSolution:
+        from acmpc.implicit import MPCFunction
+
+        self._check(x0, C, c, u_init)
+        device = c.device
+        dt = c.dtype if c.dtype in (torch.float32, torch.float64) else torch.float32
+
+        def prep(t):
+            return t.detach().to(device="cpu", dtype=dt).contiguous()
+
+        needs_grad = torch.is_grad_enabled() and (x0.requires_grad or C.requires_grad or c.requires_grad)
+        if needs_grad:
+            u, x, conv, failed, iters, res, cost, act = MPCFunction.apply(
+                x0.to(device="cpu", dtype=dt), C.to(device="cpu", dtype=dt), c.to(device="cpu", dtype=dt),
+                None if u_init is None else prep(u_init), self)
+        else:
+            u, x, conv, failed, iters, res, cost, act = self._core.solve(
+                prep(x0), prep(C), prep(c), None if u_init is None else prep(u_init))
+        st = self.stats
+        st["calls"] += 1
+        st["problems"] += int(x0.shape[0])
+        nf = int(failed.sum())
+        st["failed"] += nf
+        st["unconverged"] += int((~conv).sum()) - nf
+        if device.type != "cpu":
+            u, x = u.to(device), x.to(device)
+        return MPCSolution(u=u, x=x, converged=conv, failed=failed, iters=iters, residual=res, cost=cost,
+                           active=act)
+
+
+__all__ = ["DiffMPC", "MPCSettings", "MPCSolution", "GRADIENTS"]
