@@ -1,0 +1,112 @@
+"""MPC dynamics: analytic Jacobians (torch and C++) vs autograd and finite differences, second-order terms,
+parameters from the drone config."""
+
+
+import numpy as np
+import pytest
+import torch
+
+from acmpc import _native
+from acmpc.dynamics import QuadParams, make_model
+from quadrace import ConfigError
+from quadrace.drone import DroneParams
+
+f64 = torch.float64
+
+
+def _state(model, B, seed):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(B, model.nx, generator=g, dtype=f64)
+    x[:, 3:7] = x[:, 3:7] / x[:, 3:7].norm(dim=-1, keepdim=True)
+    u = model.hover_u + 0.5 * torch.randn(B, model.nu, generator=g, dtype=f64)
+    return x, u
+
+
+MODELS = [("rotor", "rk4"), ("rotor", "euler"), ("ctbr", "rk4"), ("ctbr", "euler")]
+
+
+@pytest.mark.parametrize("kind,integ", MODELS)
+def test_jacobians_match_autograd_and_fd(kind, integ):
+    m = make_model(kind, DroneParams(), integrator=integ)
+    x, u = _state(m, 5, 0)
+    A, Bm = m.jacobians(x, u)
+    f1 = lambda xx, uu: m.step(xx, uu)  # noqa: E731
+    Aj = torch.func.vmap(torch.func.jacrev(f1, argnums=0))(x, u)
+    Bj = torch.func.vmap(torch.func.jacrev(f1, argnums=1))(x, u)
+    assert torch.allclose(A, Aj, atol=1e-12) and torch.allclose(Bm, Bj, atol=1e-12)
+    # central finite differences, independent of autograd
+    h = 1e-6
+    for j in range(m.nx):
+        e = torch.zeros(m.nx, dtype=f64)
+        e[j] = h
+        fd = (m.step(x + e, u) - m.step(x - e, u)) / (2 * h)
+        assert torch.allclose(A[..., j], fd, atol=1e-7), j
+    for j in range(m.nu):
+        e = torch.zeros(m.nu, dtype=f64)
+        e[j] = h
+        fd = (m.step(x, u + e) - m.step(x, u - e)) / (2 * h)
+        assert torch.allclose(Bm[..., j], fd, atol=1e-7), j
+
+
+@pytest.mark.parametrize("kind,integ", MODELS)
+def test_native_step_jacobian_and_hessian(kind, integ):
+    """The C++ core agrees with the torch model (step, [A B]) and with autograd's Hessian of lam' f."""
+    m = make_model(kind, QuadParams.reference() if kind == "rotor" else DroneParams(), integrator=integ)
+    B, nt = 4, m.nx + m.nu
+    x, u = _state(m, B, 1)
+    lam = torch.randn(B, m.nx, dtype=f64, generator=torch.Generator().manual_seed(2))
+    xn = torch.empty(B, m.nx, dtype=f64)
+    F = torch.empty(B, m.nx, nt, dtype=f64)
+    H = torch.empty(B, nt, nt, dtype=f64)
+    p = np.ascontiguousarray(m.native_params())
+    _native.lib().acmpc_dynamics(m.kind_id, p.ctypes.data, B, x.data_ptr(), u.data_ptr(), lam.data_ptr(),
+                                 xn.data_ptr(), F.data_ptr(), H.data_ptr())
+    A, Bm = m.jacobians(x, u)
+    assert torch.allclose(xn, m.step(x, u), atol=1e-13)
+    assert torch.allclose(F, torch.cat([A, Bm], -1), atol=1e-11)
+
+    def phi(z, lam1):
+        return (lam1 * m.step(z[: m.nx], z[m.nx:])).sum()
+
+    Hj = torch.func.vmap(torch.func.hessian(phi))(torch.cat([x, u], -1), lam)
+    assert torch.allclose(H, Hj, atol=1e-10), (H - Hj).abs().max()
+    assert H.abs().max() > 1e-3  # the dynamics do have curvature
+
+
+def test_hover_is_an_equilibrium_and_params_flow_from_drone():
+    d = DroneParams()
+    for kind in ("rotor", "ctbr"):
+        m = make_model(kind, d)
+        x = m.hover_state(2)
+        u = m.hover_u.expand(2, -1)
+        assert torch.allclose(m.step(x, u), x, atol=1e-12)
+        assert bool((m.u_lower <= m.hover_u).all() and (m.hover_u <= m.u_upper).all())
+    # changing the world's mass changes the MPC model
+    heavy = make_model("rotor", d.replace(mass=1.2))
+    assert torch.allclose(heavy.hover_u.sum(), torch.tensor(1.2 * d.gravity, dtype=f64))
+    ctbr = make_model("ctbr", d)
+    assert ctbr.u_upper.tolist() == [34.0, 10.0, 10.0, 4.0] and ctbr.u_lower.tolist() == [0.0, -10.0, -10.0, -4.0]
+    rotor = make_model("rotor", d)
+    assert rotor.u_upper.tolist() == [8.5] * 4 and rotor.nx == 13 and ctbr.nx == 10
+    # the 4s drone's allocation is the world's
+    assert np.allclose(QuadParams.from_drone(d).allocation, d.allocation)
+
+
+def test_reference_params_rotor_order():
+    """Reference problem: rotor 0 front-right (+d,-d) spin -1, 2 rear-right spin +1, yaw 0.01."""
+    A = QuadParams.reference().allocation
+    d = 0.15 / np.sqrt(2)
+    assert np.allclose(A[1], [-d, d, -d, d]) and np.allclose(A[2], [-d, d, d, -d])
+    assert np.allclose(A[3], 0.01 * np.array([-1, -1, 1, 1]))
+    # pure roll torque from differential thrust: left rotors (1, 3) up -> positive roll acceleration
+    m = make_model("rotor", QuadParams.reference())
+    u = m.hover_u.clone()
+    u[[1, 3]] += 0.1
+    assert m.f_cont(m.hover_state(1), u[None])[0, 10] > 0
+
+
+def test_unknown_model_and_integrator():
+    with pytest.raises(ConfigError, match="unknown MPC model"):
+        make_model("bicycle")
+    with pytest.raises(ConfigError, match="unknown integrator"):
+        make_model("rotor", integrator="rk45")
