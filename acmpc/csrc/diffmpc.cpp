@@ -18,6 +18,12 @@
 #include <cstring>
 #include <vector>
 
+#ifdef ACMPC_PROFILE
+#define HOT __attribute__((noinline))
+#else
+#define HOT
+#endif
+
 namespace {
 
 struct Params {
@@ -99,6 +105,21 @@ inline void hess_vdot(const double* q, const double* mu, double T, double m, dou
 }
 
 // ---------------------------------------------------------------------------------------- models
+
+// structured products with the continuous Jacobian (no dense fill): rows of A_c are short combinations
+inline void qdot_mats(const double* q, const double* w, double Om[4][4], double Xi[4][3]) {
+  const double o[4][4] = {{0, -w[0], -w[1], -w[2]}, {w[0], 0, w[2], -w[1]}, {w[1], -w[2], 0, w[0]}, {w[2], w[1], -w[0], 0}};
+  const double x[4][3] = {{-q[1], -q[2], -q[3]}, {q[0], -q[3], q[2]}, {q[3], q[0], -q[1]}, {-q[2], q[1], q[0]}};
+  for (int i = 0; i < 4; ++i) {
+    for (int j = 0; j < 4; ++j) Om[i][j] = 0.5 * o[i][j];
+    for (int j = 0; j < 3; ++j) Xi[i][j] = 0.5 * x[i][j];
+  }
+}
+inline void dre3(const double* q, double sc, double dR[3][4]) {
+  const double D[3][4] = {{q[2], q[3], q[0], q[1]}, {-q[1], -q[0], q[3], q[2]}, {q[0], -q[1], -q[2], q[3]}};
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 4; ++j) dR[i][j] = sc * D[i][j];
+}
 struct Rotor {
   static constexpr int NX = 13, NU = 4, NT = 17, NC = 11;
   static constexpr int CI[NC] = {3, 4, 5, 6, 10, 11, 12, 13, 14, 15, 16};  // coords with curvature
@@ -133,6 +154,63 @@ struct Rotor {
     for (int j = 0; j < 4; ++j) {
       for (int i = 0; i < 3; ++i) G[(7 + i) * NT + 13 + j] = P.A[0][j] * r[i] / P.m;
       for (int i = 0; i < 3; ++i) G[(10 + i) * NT + 13 + j] = P.A[1 + i][j] / P.J[i];
+    }
+  }
+  // out (NX x NC) = A_c D + [0 B_c] on the CI columns, D (NX x NC)
+  static void apply(const Params& P, const double* x, const double* u, const double* D, double* out) {
+    constexpr int C = NC;
+    const double* q = x + 3; const double* w = x + 10;
+    const double T = P.A[0][0] * u[0] + P.A[0][1] * u[1] + P.A[0][2] * u[2] + P.A[0][3] * u[3];
+    double Om[4][4], Xi[4][3], dR[3][4], r[3];
+    qdot_mats(q, w, Om, Xi);
+    dre3(q, 2.0 * T / P.m, dR);
+    re3(q, r);
+    const double jx = P.J[0], jy = P.J[1], jz = P.J[2];
+    const double W[3][3] = {{0, -(jz - jy) * w[2] / jx, -(jz - jy) * w[1] / jx},
+                            {-(jx - jz) * w[2] / jy, 0, -(jx - jz) * w[0] / jy},
+                            {-(jy - jx) * w[1] / jz, -(jy - jx) * w[0] / jz, 0}};
+    const double *Dq = D + 3 * C, *Dv = D + 7 * C, *Dw = D + 10 * C;
+    for (int i = 0; i < 3; ++i)
+      for (int b = 0; b < C; ++b) out[i * C + b] = Dv[i * C + b];
+    for (int i = 0; i < 4; ++i)
+      for (int b = 0; b < C; ++b)
+        out[(3 + i) * C + b] = Om[i][0] * Dq[b] + Om[i][1] * Dq[C + b] + Om[i][2] * Dq[2 * C + b] +
+                               Om[i][3] * Dq[3 * C + b] + Xi[i][0] * Dw[b] + Xi[i][1] * Dw[C + b] + Xi[i][2] * Dw[2 * C + b];
+    for (int i = 0; i < 3; ++i)
+      for (int b = 0; b < C; ++b)
+        out[(7 + i) * C + b] = dR[i][0] * Dq[b] + dR[i][1] * Dq[C + b] + dR[i][2] * Dq[2 * C + b] + dR[i][3] * Dq[3 * C + b];
+    for (int i = 0; i < 3; ++i)
+      for (int b = 0; b < C; ++b)
+        out[(10 + i) * C + b] = W[i][0] * Dw[b] + W[i][1] * Dw[C + b] + W[i][2] * Dw[2 * C + b];
+    for (int a = 0; a < 4; ++a)
+      for (int i = 0; i < 3; ++i) {
+        out[(7 + i) * C + 7 + a] += P.A[0][a] * r[i] / P.m;
+        out[(10 + i) * C + 7 + a] += P.A[1 + i][a] / P.J[i];
+      }
+  }
+  // out (NX) = A_c' mu
+  static void applyT(const Params& P, const double* x, const double* u, const double* mu, double* out) {
+    const double* q = x + 3; const double* w = x + 10;
+    const double T = P.A[0][0] * u[0] + P.A[0][1] * u[1] + P.A[0][2] * u[2] + P.A[0][3] * u[3];
+    double Om[4][4], Xi[4][3], dR[3][4];
+    qdot_mats(q, w, Om, Xi);
+    dre3(q, 2.0 * T / P.m, dR);
+    const double jx = P.J[0], jy = P.J[1], jz = P.J[2];
+    const double W[3][3] = {{0, -(jz - jy) * w[2] / jx, -(jz - jy) * w[1] / jx},
+                            {-(jx - jz) * w[2] / jy, 0, -(jx - jz) * w[0] / jy},
+                            {-(jy - jx) * w[1] / jz, -(jy - jx) * w[0] / jz, 0}};
+    for (int i = 0; i < 3; ++i) { out[i] = 0.0; out[7 + i] = mu[i]; }
+    for (int j = 0; j < 4; ++j) {
+      double s = 0.0;
+      for (int i = 0; i < 4; ++i) s += Om[i][j] * mu[3 + i];
+      for (int i = 0; i < 3; ++i) s += dR[i][j] * mu[7 + i];
+      out[3 + j] = s;
+    }
+    for (int k = 0; k < 3; ++k) {
+      double s = 0.0;
+      for (int i = 0; i < 4; ++i) s += Xi[i][k] * mu[3 + i];
+      for (int i = 0; i < 3; ++i) s += W[i][k] * mu[10 + i];
+      out[10 + k] = s;
     }
   }
   // H += mu' d2f/dz2 (NT x NT)
@@ -186,6 +264,39 @@ struct Ctbr {
     double r[3]; re3(q, r);
     for (int i = 0; i < 3; ++i) G[(7 + i) * NT + 10] = r[i] / P.m;
   }
+  static void apply(const Params& P, const double* x, const double* u, const double* D, double* out) {
+    constexpr int C = NC;
+    const double* q = x + 3;
+    double Om[4][4], Xi[4][3], dR[3][4], r[3];
+    qdot_mats(q, u + 1, Om, Xi);
+    dre3(q, 2.0 * u[0] / P.m, dR);
+    re3(q, r);
+    const double *Dq = D + 3 * C, *Dv = D + 7 * C;
+    for (int i = 0; i < 3; ++i)
+      for (int b = 0; b < C; ++b) out[i * C + b] = Dv[i * C + b];
+    for (int i = 0; i < 4; ++i)
+      for (int b = 0; b < C; ++b)
+        out[(3 + i) * C + b] = Om[i][0] * Dq[b] + Om[i][1] * Dq[C + b] + Om[i][2] * Dq[2 * C + b] + Om[i][3] * Dq[3 * C + b];
+    for (int i = 0; i < 3; ++i)
+      for (int b = 0; b < C; ++b)
+        out[(7 + i) * C + b] = dR[i][0] * Dq[b] + dR[i][1] * Dq[C + b] + dR[i][2] * Dq[2 * C + b] + dR[i][3] * Dq[3 * C + b];
+    for (int i = 0; i < 4; ++i)
+      for (int k = 0; k < 3; ++k) out[(3 + i) * C + 5 + k] += Xi[i][k];
+    for (int i = 0; i < 3; ++i) out[(7 + i) * C + 4] += r[i] / P.m;
+  }
+  static void applyT(const Params& P, const double* x, const double* u, const double* mu, double* out) {
+    const double* q = x + 3;
+    double Om[4][4], Xi[4][3], dR[3][4];
+    qdot_mats(q, u + 1, Om, Xi);
+    dre3(q, 2.0 * u[0] / P.m, dR);
+    for (int i = 0; i < 3; ++i) { out[i] = 0.0; out[7 + i] = mu[i]; }
+    for (int j = 0; j < 4; ++j) {
+      double s = 0.0;
+      for (int i = 0; i < 4; ++i) s += Om[i][j] * mu[3 + i];
+      for (int i = 0; i < 3; ++i) s += dR[i][j] * mu[7 + i];
+      out[3 + j] = s;
+    }
+  }
   static void hess(const Params& P, const double* x, const double* u, const double* mu, double* H) {
     const double* q = x + 3;
     hess_qdot(mu + 3, H, NT, 3, 11);
@@ -197,7 +308,7 @@ constexpr int Ctbr::CI[];
 
 // ---------------------------------------------------------------------------------------- discrete map
 template <class M>
-inline void step(const Params& P, const double* x, const double* u, double* xn) {
+HOT inline void step(const Params& P, const double* x, const double* u, double* xn) {
   constexpr int NX = M::NX;
   const double h = P.dt;
   double k[NX];
@@ -216,134 +327,184 @@ inline void step(const Params& P, const double* x, const double* u, double* xn) 
   for (int i = 0; i < NX; ++i) xn[i] = x[i] + h / 6.0 * (acc[i] + k[i]);
 }
 
-// RK4 stage data for Jacobians and second-order terms
+// Structure used throughout: p (0..2) and v (7..9) enter f only through p' = v, so the columns of every
+// Jacobian w.r.t. p and v are known in closed form: dx+/dp = e_p, dx+/dv = e_v + h e_p, and the second
+// derivatives vanish there. Only the NC "curvature" columns CI (q, omega, u) are computed densely.
+constexpr int PV_OFF = 7;  // v_i = 7 + i, p_i = i in both models
+
 template <class M>
 struct Stages {
-  static constexpr int NX = M::NX, NT = M::NT;
+  static constexpr int NX = M::NX, NT = M::NT, NC = M::NC;
   double xs[4][NX];       // stage states
-  double G[4][NX * NT];   // [A_i B_i] at stage i
-  double D[4][NX * NT];   // d xs_i / dz
+  double D[4][NX * NC];   // d xs_i / d z, columns CI only
 };
 
-// x+ and F = dx+/dz (NX x NT); optionally keeps the stages (for the Hessian)
+// column type of tau: 0 position, 1 velocity, 2 dense (in CI)
 template <class M>
-void step_jac(const Params& P, const double* x, const double* u, double* xn, double* F, Stages<M>* S = nullptr) {
-  constexpr int NX = M::NX, NT = M::NT;
+constexpr int coltype(int c) {
+  return c < 3 ? 0 : (c >= PV_OFF && c < PV_OFF + 3) ? 1 : 2;
+}
+
+// x+ and F = dx+/dz (NX x NT); optionally keeps the stages (for the second-order terms)
+template <class M>
+HOT void step_jac(const Params& P, const double* x, const double* u, double* xn, double* F, Stages<M>* S = nullptr) {
+  constexpr int NX = M::NX, NT = M::NT, NC = M::NC;
   const double h = P.dt;
-  double G[NX * NT], dk[NX * NT], D[NX * NT], k[NX], xs[NX];
+  double k[NX], xsl[NX];
   if (!P.rk4) {
+    double G[NX * NT];
     M::f(P, x, u, k);
     M::jac(P, x, u, G);
     for (int i = 0; i < NX; ++i) xn[i] = x[i] + h * k[i];
     for (int i = 0; i < NX * NT; ++i) F[i] = h * G[i];
     for (int i = 0; i < NX; ++i) F[i * NT + i] += 1.0;
-    if (S) { std::memcpy(S->G[0], G, sizeof G); std::memcpy(S->xs[0], x, sizeof(double) * NX); }
+    if (S) {
+      std::memcpy(S->xs[0], x, sizeof(double) * NX);
+      for (int r = 0; r < NX; ++r)
+        for (int b = 0; b < NC; ++b) S->D[0][r * NC + b] = (M::CI[b] == r) ? 1.0 : 0.0;
+    }
     return;
   }
   static const double cs[4] = {0.0, 0.5, 0.5, 1.0};
   static const double ws[4] = {1.0, 2.0, 2.0, 1.0};
-  double acc[NX * NT], kacc[NX];
+  double acc[NX * NC], kacc[NX], dk[NX * NC], Dl[NX * NC];
   std::memset(acc, 0, sizeof acc);
   std::memset(kacc, 0, sizeof kacc);
   for (int s = 0; s < 4; ++s) {
-    // stage input: xs = x + c h k_prev, D = [I 0] + c h dk_prev
-    std::memset(D, 0, sizeof D);
-    for (int i = 0; i < NX; ++i) D[i * NT + i] = 1.0;
+    double* D = S ? S->D[s] : Dl;
+    double* xs = S ? S->xs[s] : xsl;
+    // stage input: xs = x + c h k_prev, D = [I 0] + c h dk_prev (CI columns)
+    for (int r = 0; r < NX; ++r)
+      for (int b = 0; b < NC; ++b) D[r * NC + b] = (M::CI[b] == r) ? 1.0 : 0.0;
     if (s == 0) {
-      std::memcpy(xs, x, sizeof xs);
+      std::memcpy(xs, x, sizeof(double) * NX);
     } else {
       const double a = cs[s] * h;
       for (int i = 0; i < NX; ++i) xs[i] = x[i] + a * k[i];
-      for (int i = 0; i < NX * NT; ++i) D[i] += a * dk[i];
+      for (int i = 0; i < NX * NC; ++i) D[i] += a * dk[i];
     }
     M::f(P, xs, u, k);
-    M::jac(P, xs, u, G);
-    // dk = A D + [0 B]; A is sparse-ish: skip zeros
-    for (int r = 0; r < NX; ++r) {
-      double* out = dk + r * NT;
-      for (int c = 0; c < NX; ++c) out[c] = 0.0;
-      for (int c = NX; c < NT; ++c) out[c] = G[r * NT + c];
-      for (int j = 0; j < NX; ++j) {
-        const double a = G[r * NT + j];
-        if (a == 0.0) continue;
-        const double* dj = D + j * NT;
-        for (int c = 0; c < NT; ++c) out[c] += a * dj[c];
-      }
-    }
-    for (int i = 0; i < NX * NT; ++i) acc[i] += ws[s] * dk[i];
+    M::apply(P, xs, u, D, dk);  // dk = A D + [0 B] on the CI columns
+    for (int i = 0; i < NX * NC; ++i) acc[i] += ws[s] * dk[i];
     for (int i = 0; i < NX; ++i) kacc[i] += ws[s] * k[i];
-    if (S) {
-      std::memcpy(S->xs[s], xs, sizeof xs);
-      std::memcpy(S->G[s], G, sizeof G);
-      std::memcpy(S->D[s], D, sizeof D);
-    }
   }
   for (int i = 0; i < NX; ++i) xn[i] = x[i] + h / 6.0 * kacc[i];
-  for (int i = 0; i < NX * NT; ++i) F[i] = h / 6.0 * acc[i];
-  for (int i = 0; i < NX; ++i) F[i * NT + i] += 1.0;
+  std::memset(F, 0, sizeof(double) * NX * NT);
+  for (int i = 0; i < 3; ++i) {
+    F[i * NT + i] = 1.0;                          // d p+ / d p
+    F[(PV_OFF + i) * NT + PV_OFF + i] = 1.0;      // d v+ / d v
+    F[i * NT + PV_OFF + i] = h;                   // d p+ / d v
+  }
+  for (int r = 0; r < NX; ++r)
+    for (int b = 0; b < NC; ++b) F[r * NT + M::CI[b]] = (M::CI[b] == r ? 1.0 : 0.0) + h / 6.0 * acc[r * NC + b];
 }
 
-// H += lam' d2 f_d / dz2 (NT x NT): second-order adjoint through the RK4 stages,
-//   sum_i Dt_i' (mu_i' d2f(xs_i, u)) Dt_i,  Dt_i = [D_i; 0 I],  mu_i = adjoint of stage slope k_i.
+// H += lam' d2 f_d / dz2 (NT x NT, only the CI x CI block is nonzero): second-order adjoint through the RK4
+// stages, sum_i Dt_i' (mu_i' d2f(xs_i, u)) Dt_i with Dt_i = [D_i; 0 I] and mu_i the adjoint of slope k_i.
 template <class M>
-void step_hess(const Params& P, const double* x, const double* u, const double* lam, double* H) {
+HOT void hess_from_stages(const Params& P, const Stages<M>& S, const double* u, const double* lam, double* H) {
   constexpr int NX = M::NX, NT = M::NT, NC = M::NC;
   const double h = P.dt;
-  Stages<M> S;
-  double xn[NX], F[NX * NT];
-  step_jac<M>(P, x, u, xn, F, &S);
   double Hc[NT * NT];
-  if (!P.rk4) {
-    std::memset(Hc, 0, sizeof Hc);
-    double mu[NX];
-    for (int i = 0; i < NX; ++i) mu[i] = h * lam[i];
-    M::hess(P, x, u, mu, Hc);
-    for (int i = 0; i < NT * NT; ++i) H[i] += Hc[i];
-    return;
-  }
   static const double cs[4] = {0.0, 0.5, 0.5, 1.0};
   static const double ws[4] = {1.0, 2.0, 2.0, 1.0};
+  const int ns = P.rk4 ? 4 : 1;
   double mu[4][NX];
-  for (int s = 3; s >= 0; --s) {
-    for (int i = 0; i < NX; ++i) mu[s][i] = h / 6.0 * ws[s] * lam[i];
-    if (s < 3) {  // + c_{s+1} h A_{s+1}' mu_{s+1}
-      const double a = cs[s + 1] * h;
-      const double* G = S.G[s + 1];
-      for (int j = 0; j < NX; ++j) {
-        const double mj = a * mu[s + 1][j];
-        if (mj == 0.0) continue;
-        for (int i = 0; i < NX; ++i) mu[s][i] += G[j * NT + i] * mj;
+  if (!P.rk4) {
+    for (int i = 0; i < NX; ++i) mu[0][i] = h * lam[i];
+  } else {
+    for (int s = 3; s >= 0; --s) {
+      for (int i = 0; i < NX; ++i) mu[s][i] = h / 6.0 * ws[s] * lam[i];
+      if (s < 3) {  // + c_{s+1} h A_{s+1}' mu_{s+1}
+        const double a = cs[s + 1] * h;
+        double at[NX];
+        M::applyT(P, S.xs[s + 1], u, mu[s + 1], at);
+        for (int i = 0; i < NX; ++i) mu[s][i] += a * at[i];
       }
     }
   }
-  for (int s = 0; s < 4; ++s) {
+  for (int s = 0; s < ns; ++s) {
     std::memset(Hc, 0, sizeof Hc);
     M::hess(P, S.xs[s], u, mu[s], Hc);
-    // Dr = rows CI of Dt (NC x NT)
-    double Dr[NC * NT], W[NC * NT];
+    double Dr[NC * NC], W[NC * NC];  // Dr = Dt[CI, CI]
     for (int a = 0; a < NC; ++a) {
       const int r = M::CI[a];
-      for (int c = 0; c < NT; ++c) Dr[a * NT + c] = (r < NX) ? S.D[s][r * NT + c] : (c == r ? 1.0 : 0.0);
+      for (int b = 0; b < NC; ++b) Dr[a * NC + b] = (r < NX) ? S.D[s][r * NC + b] : (a == b ? 1.0 : 0.0);
     }
     for (int a = 0; a < NC; ++a) {
-      double* wa = W + a * NT;
-      for (int c = 0; c < NT; ++c) wa[c] = 0.0;
+      double* wa = W + a * NC;
+      for (int b = 0; b < NC; ++b) wa[b] = 0.0;
       for (int b = 0; b < NC; ++b) {
         const double hv = Hc[M::CI[a] * NT + M::CI[b]];
         if (hv == 0.0) continue;
-        const double* db = Dr + b * NT;
-        for (int c = 0; c < NT; ++c) wa[c] += hv * db[c];
+        const double* db = Dr + b * NC;
+        for (int c = 0; c < NC; ++c) wa[c] += hv * db[c];
       }
     }
     for (int a = 0; a < NC; ++a) {
-      const double* da = Dr + a * NT;
-      const double* wa = W + a * NT;
-      for (int i = 0; i < NT; ++i) {
+      const double* da = Dr + a * NC;
+      const double* wa = W + a * NC;
+      for (int i = 0; i < NC; ++i) {
         const double d = da[i];
         if (d == 0.0) continue;
-        for (int j = 0; j < NT; ++j) H[i * NT + j] += d * wa[j];
+        double* Hi = H + M::CI[i] * NT;
+        for (int j = 0; j < NC; ++j) Hi[M::CI[j]] += d * wa[j];
       }
     }
+  }
+}
+
+template <class M>
+void step_hess(const Params& P, const double* x, const double* u, const double* lam, double* H) {
+  Stages<M> S;
+  double xn[M::NX], F[M::NX * M::NT];
+  step_jac<M>(P, x, u, xn, F, &S);
+  hess_from_stages<M>(P, S, u, lam, H);
+}
+
+// Q += F'VF, q += F'v over tau columns >= c0, using the structure of F's p/v columns (see above)
+template <class M>
+HOT inline void add_FtVF(const double* F, const double* V, const double* v, double h, int c0, double* Q, double* q) {
+  constexpr int NX = M::NX, NT = M::NT;
+  double VF[NX * NT];
+  for (int c = c0; c < NT; ++c) {
+    const int ty = coltype<M>(c);
+    if (ty == 0) {
+      for (int i = 0; i < NX; ++i) VF[i * NT + c] = V[i * NX + c];
+    } else if (ty == 1) {
+      for (int i = 0; i < NX; ++i) VF[i * NT + c] = V[i * NX + c] + h * V[i * NX + c - PV_OFF];
+    } else {
+      for (int i = 0; i < NX; ++i) {
+        double s = 0.0;
+        for (int j = 0; j < NX; ++j) s += V[i * NX + j] * F[j * NT + c];
+        VF[i * NT + c] = s;
+      }
+    }
+  }
+  for (int a = c0; a < NT; ++a) {
+    const int ta = coltype<M>(a);
+    for (int b = a; b < NT; ++b) {
+      const int tb = coltype<M>(b);
+      double s;
+      if (ta == 0) s = VF[a * NT + b];
+      else if (ta == 1) s = VF[a * NT + b] + h * VF[(a - PV_OFF) * NT + b];
+      else if (tb == 0) s = VF[b * NT + a];
+      else if (tb == 1) s = VF[b * NT + a] + h * VF[(b - PV_OFF) * NT + a];
+      else {
+        s = 0.0;
+        for (int j = 0; j < NX; ++j) s += F[j * NT + a] * VF[j * NT + b];
+      }
+      Q[a * NT + b] += s;
+      if (b != a) Q[b * NT + a] += s;
+    }
+    double s;
+    if (ta == 0) s = v[a];
+    else if (ta == 1) s = v[a] + h * v[a - PV_OFF];
+    else {
+      s = 0.0;
+      for (int j = 0; j < NX; ++j) s += F[j * NT + a] * v[j];
+    }
+    q[a] += s;
   }
 }
 
@@ -381,7 +542,7 @@ inline void chol_solve(const double* L, int n, int ld, double* b) {
 // Box QP  min 0.5 x'Hx + g'x  s.t. lo <= x <= hi  (n <= 4) by projected Newton (Tassa et al. 2014).
 // x: start in, solution out. free[i]: not clamped at the solution. L, fidx, nf: Cholesky of H on the free
 // set (for the feedback gains). Returns false if H restricted to a free set is not positive definite.
-inline bool boxqp(const double* H, const double* g, const double* lo, const double* hi, int n, int maxit, double* x,
+HOT inline bool boxqp(const double* H, const double* g, const double* lo, const double* hi, int n, int maxit, double* x,
                   bool* freev, double* L, int* fidx, int* nf) {
   for (int i = 0; i < n; ++i) x[i] = std::min(std::max(x[i], lo[i]), hi[i]);
   auto obj = [&](const double* y) {
@@ -450,6 +611,7 @@ struct Problem {
   static constexpr int NX = M::NX, NU = M::NU, NT = M::NT;
   int N;
   mutable double Jabs = 0.0;
+  bool diag = false;
   std::vector<double> C, c, x, u, F, g, K, k, xt, ut, lam;
   explicit Problem(int n) : N(n), C(n * NT * NT), c(n * NT), x(n * NX), u(n * NU), F(n * NX * NT), g(n * NT),
                             K(n * NU * NX), k(n * NU), xt(n * NX), ut(n * NU), lam(n * NX) {}
@@ -457,6 +619,7 @@ struct Problem {
   template <class T>
   bool load_cost(const T* Cin, int dense, const T* cin, int B, int b) {
     bool ok = true;
+    diag = !dense;
     for (int t = 0; t < N; ++t) {
       double* Ct = &C[t * NT * NT];
       const long base = (long)t * B + b;
@@ -487,7 +650,9 @@ struct Problem {
     double v = 0.0, va = 0.0;
     for (int i = 0; i < NT; ++i) {
       double s = 0.0;
-      for (int j = 0; j < NT; ++j) s += Ct[i * NT + j] * tau[j];
+      if (diag) s = Ct[i * NT + i] * tau[i];
+      else
+        for (int j = 0; j < NT; ++j) s += Ct[i * NT + j] * tau[j];
       v += tau[i] * (0.5 * s + ct[i]);
       va += std::fabs(tau[i] * 0.5 * s) + std::fabs(tau[i] * ct[i]);
     }
@@ -507,8 +672,8 @@ struct Problem {
     return J;
   }
 
-  // F_t (t < N-1) and g_t = C_t tau_t + c_t at (x, u)
-  void linearize(const Params& P) {
+  // F_t (t < N-1) and g_t = C_t tau_t + c_t at (x, u); optionally the RK4 stages (for the Hessian)
+  void linearize(const Params& P, Stages<M>* st = nullptr) {
     double xn[NX];
     for (int t = 0; t < N; ++t) {
       double tau[NT];
@@ -517,10 +682,12 @@ struct Problem {
       const double* Ct = &C[t * NT * NT];
       for (int i = 0; i < NT; ++i) {
         double s = c[t * NT + i];
-        for (int j = 0; j < NT; ++j) s += Ct[i * NT + j] * tau[j];
+        if (diag) s += Ct[i * NT + i] * tau[i];
+        else
+          for (int j = 0; j < NT; ++j) s += Ct[i * NT + j] * tau[j];
         g[t * NT + i] = s;
       }
-      if (t < N - 1) step_jac<M>(P, &x[t * NX], &u[t * NU], xn, &F[t * NX * NT]);
+      if (t < N - 1) step_jac<M>(P, &x[t * NX], &u[t * NU], xn, &F[t * NX * NT], st ? st + t : nullptr);
     }
   }
 
@@ -566,27 +733,8 @@ struct Problem {
       double Q[NT * NT], q[NT];
       std::memcpy(Q, &C[t * NT * NT], sizeof Q);
       std::memcpy(q, &g[t * NT], sizeof q);
-      if (t < N - 1) {
-        const double* Ft = &F[t * NX * NT];
-        double VF[NX * NT];
-        for (int i = 0; i < NX; ++i)
-          for (int c2 = 0; c2 < NT; ++c2) {
-            double s = 0.0;
-            for (int j = 0; j < NX; ++j) s += V[i * NX + j] * Ft[j * NT + c2];
-            VF[i * NT + c2] = s;
-          }
-        for (int a = 0; a < NT; ++a) {
-          for (int b2 = a; b2 < NT; ++b2) {
-            double s = 0.0;
-            for (int j = 0; j < NX; ++j) s += Ft[j * NT + a] * VF[j * NT + b2];
-            Q[a * NT + b2] += s;
-            if (b2 != a) Q[b2 * NT + a] += s;
-          }
-          double s = 0.0;
-          for (int j = 0; j < NX; ++j) s += Ft[j * NT + a] * v[j];
-          q[a] += s;
-        }
-      }
+      // at t = 0 dx_0 = 0: only the u-block (the step k_0) is needed, no feedback gain / value function
+      if (t < N - 1) add_FtVF<M>(&F[t * NX * NT], V, v, P.dt, t == 0 ? NX : 0, Q, q);
       double Huu[NU * NU], qu[NU], lo[NU], hi[NU], L[16];
       for (int i = 0; i < NU; ++i) {
         for (int j = 0; j < NU; ++j) Huu[i * NU + j] = Q[(NX + i) * NT + NX + j];
@@ -602,7 +750,7 @@ struct Problem {
       if (!boxqp(Huu, qu, lo, hi, NU, S.qp_max, kt, freev, L, fidx, &nf)) return false;
       // K_free = -Huu_ff^-1 Qux_f, clamped rows 0
       std::memset(Kt, 0, sizeof(double) * NU * NX);
-      for (int j = 0; j < NX; ++j) {
+      for (int j = 0; j < NX && t > 0; ++j) {
         double col[NU];
         for (int a = 0; a < nf; ++a) col[a] = -Q[(NX + fidx[a]) * NT + j];
         chol_solve(L, nf, 4, col);
@@ -617,7 +765,23 @@ struct Problem {
         dV[1] += 0.5 * kt[i] * s;
       }
       if (t == 0) break;
-      // V = Qxx + K'Quu K + K'Qux + Qux'K ;  v = qx + K'Quu k + K'qu + Qux'k
+      // V = Qxx + K'Quu K + K'Qux + Qux'K ;  v = qx + K'Quu k + K'qu + Qux'k. Without regularization the
+      // free rows satisfy Quu_ff K_f = -Qux_f and Quu_f. k + qu_f = 0 (clamped rows of K are 0), so this is
+      // V = Qxx + Qux'K, v = qx + Qux'k (a third of the flops)
+      if (mu == 0.0) {
+        for (int i = 0; i < NX; ++i) {
+          for (int j = i; j < NX; ++j) {
+            double s = Q[i * NT + j];
+            for (int l = 0; l < NU; ++l) s += 0.5 * (Q[(NX + l) * NT + i] * Kt[l * NX + j] + Kt[l * NX + i] * Q[(NX + l) * NT + j]);
+            V[i * NX + j] = s;
+            V[j * NX + i] = s;
+          }
+          double s = q[i];
+          for (int l = 0; l < NU; ++l) s += Q[(NX + l) * NT + i] * kt[l];
+          v[i] = s;
+        }
+        continue;
+      }
       double QuuK[NU * NX];
       for (int i = 0; i < NU; ++i)
         for (int j = 0; j < NX; ++j) {
@@ -798,6 +962,7 @@ void backward(const double* pp, int N, int B, const T* xin, const T* uin, const 
   const Params P(pp);
   Problem<M> pr(N);
   std::vector<double> H(N * NT * NT), lin(N * NT), Ks(N * NU * NX), ks(N * NU);
+  std::vector<Stages<M>> stages(exact ? N : 0);
   for (int b = 0; b < B; ++b) {
     if (skip[b]) {
       for (int t = 0; t < N; ++t)
@@ -813,14 +978,14 @@ void backward(const double* pp, int N, int B, const T* xin, const T* uin, const 
       for (int i = 0; i < NX; ++i) lin[t * NT + i] = gx ? (double)gx[((long)t * B + b) * NX + i] : 0.0;
       for (int i = 0; i < NU; ++i) lin[t * NT + NX + i] = gu ? (double)gu[((long)t * B + b) * NU + i] : 0.0;
     }
-    pr.linearize(P);
+    pr.linearize(P, exact ? &stages[0] : nullptr);
     pr.residual(P, nullptr);  // costates lam_t
     int flag = 0;
     for (int attempt = 0; attempt < 2; ++attempt) {
       const bool use_exact = exact && attempt == 0;
       for (int t = 0; t < N; ++t) {
         std::memcpy(&H[t * NT * NT], &pr.C[t * NT * NT], sizeof(double) * NT * NT);
-        if (use_exact && t < N - 1) step_hess<M>(P, &pr.x[t * NX], &pr.u[t * NU], &pr.lam[(t + 1) * NX], &H[t * NT * NT]);
+        if (use_exact && t < N - 1) hess_from_stages<M>(P, stages[t], &pr.u[t * NU], &pr.lam[(t + 1) * NX], &H[t * NT * NT]);
       }
       double V[NX * NX], v[NX];
       bool ok = true;
@@ -828,27 +993,7 @@ void backward(const double* pp, int N, int B, const T* xin, const T* uin, const 
         double Q[NT * NT], q[NT];
         std::memcpy(Q, &H[t * NT * NT], sizeof Q);
         std::memcpy(q, &lin[t * NT], sizeof q);
-        if (t < N - 1) {
-          const double* Ft = &pr.F[t * NX * NT];
-          double VF[NX * NT];
-          for (int i = 0; i < NX; ++i)
-            for (int c2 = 0; c2 < NT; ++c2) {
-              double s = 0.0;
-              for (int j = 0; j < NX; ++j) s += V[i * NX + j] * Ft[j * NT + c2];
-              VF[i * NT + c2] = s;
-            }
-          for (int a = 0; a < NT; ++a) {
-            for (int b2 = a; b2 < NT; ++b2) {
-              double s = 0.0;
-              for (int j = 0; j < NX; ++j) s += Ft[j * NT + a] * VF[j * NT + b2];
-              Q[a * NT + b2] += s;
-              if (b2 != a) Q[b2 * NT + a] += s;
-            }
-            double s = 0.0;
-            for (int j = 0; j < NX; ++j) s += Ft[j * NT + a] * v[j];
-            q[a] += s;
-          }
-        }
+        if (t < N - 1) add_FtVF<M>(&pr.F[t * NX * NT], V, v, P.dt, 0, Q, q);
         int fidx[NU], nf = 0;
         for (int i = 0; i < NU; ++i)
           if (!active[((long)t * B + b) * NU + i]) fidx[nf++] = i;
@@ -872,30 +1017,17 @@ void backward(const double* pp, int N, int B, const T* xin, const T* uin, const 
           chol_solve(L, nf, 4, col);
           for (int a = 0; a < nf; ++a) Kt[fidx[a] * NX + j] = col[a];
         }
-        // V, v (also at t = 0: v_0 is dL/dx_init)
-        double QuuK[NU * NX], Quuk[NU];
-        for (int i = 0; i < NU; ++i) {
-          double s = 0.0;
-          for (int l = 0; l < NU; ++l) s += Q[(NX + i) * NT + NX + l] * kt[l];
-          Quuk[i] = s;
-          for (int j = 0; j < NX; ++j) {
-            double s2 = 0.0;
-            for (int l = 0; l < NU; ++l) s2 += Q[(NX + i) * NT + NX + l] * Kt[l * NX + j];
-            QuuK[i * NX + j] = s2;
-          }
-        }
+        // V = Qxx + Qux'K, v = qx + Qux'k (exact: Quu_ff K_f = -Qux_f, Quu_f. k = -q_u,f); v_0 = dL/dx_init
         for (int i = 0; i < NX; ++i) {
           if (t > 0)
             for (int j = i; j < NX; ++j) {
               double s = Q[i * NT + j];
-              for (int l = 0; l < NU; ++l)
-                s += Kt[l * NX + i] * QuuK[l * NX + j] + Kt[l * NX + i] * Q[(NX + l) * NT + j] +
-                     Q[(NX + l) * NT + i] * Kt[l * NX + j];
+              for (int l = 0; l < NU; ++l) s += 0.5 * (Q[(NX + l) * NT + i] * Kt[l * NX + j] + Kt[l * NX + i] * Q[(NX + l) * NT + j]);
               V[i * NX + j] = s;
               V[j * NX + i] = s;
             }
           double s = q[i];
-          for (int l = 0; l < NU; ++l) s += Kt[l * NX + i] * (Quuk[l] + q[NX + l]) + Q[(NX + l) * NT + i] * kt[l];
+          for (int l = 0; l < NU; ++l) s += Q[(NX + l) * NT + i] * kt[l];
           v[i] = s;
         }
       }
