@@ -423,35 +423,45 @@ HOT void hess_from_stages(const Params& P, const Stages<M>& S, const double* u, 
       }
     }
   }
+  // CI lists the state coordinates first (NCX of them), then the inputs, whose rows of Dt are identity rows:
+  // W = Hs Dr = Hs[:, x] D[x, :] + Hs[:, u];  Dr' W = D[x, :]' W[x, :] + W[u, :]  (upper triangle only)
+  constexpr int NCX = NC - M::NU;
+  double Hacc[NC * NC];
+  std::memset(Hacc, 0, sizeof Hacc);
   for (int s = 0; s < ns; ++s) {
     std::memset(Hc, 0, sizeof Hc);
     M::hess(P, S.xs[s], u, mu[s], Hc);
-    double Dr[NC * NC], W[NC * NC];  // Dr = Dt[CI, CI]
+    double Dx[NCX * NC], W[NC * NC];
+    for (int a = 0; a < NCX; ++a)
+      for (int c = 0; c < NC; ++c) Dx[a * NC + c] = S.D[s][M::CI[a] * NC + c];
     for (int a = 0; a < NC; ++a) {
-      const int r = M::CI[a];
-      for (int b = 0; b < NC; ++b) Dr[a * NC + b] = (r < NX) ? S.D[s][r * NC + b] : (a == b ? 1.0 : 0.0);
-    }
-    for (int a = 0; a < NC; ++a) {
+      const double* Ha = Hc + M::CI[a] * NT;
       double* wa = W + a * NC;
-      for (int b = 0; b < NC; ++b) wa[b] = 0.0;
-      for (int b = 0; b < NC; ++b) {
-        const double hv = Hc[M::CI[a] * NT + M::CI[b]];
+      for (int c = 0; c < NC; ++c) wa[c] = c >= NCX ? Ha[M::CI[c]] : 0.0;
+      for (int b = 0; b < NCX; ++b) {
+        const double hv = Ha[M::CI[b]];
         if (hv == 0.0) continue;
-        const double* db = Dr + b * NC;
+        const double* db = Dx + b * NC;
         for (int c = 0; c < NC; ++c) wa[c] += hv * db[c];
       }
     }
-    for (int a = 0; a < NC; ++a) {
-      const double* da = Dr + a * NC;
+    for (int a = 0; a < NCX; ++a) {
+      const double* da = Dx + a * NC;
       const double* wa = W + a * NC;
       for (int i = 0; i < NC; ++i) {
         const double d = da[i];
         if (d == 0.0) continue;
-        double* Hi = H + M::CI[i] * NT;
-        for (int j = 0; j < NC; ++j) Hi[M::CI[j]] += d * wa[j];
+        for (int j = i; j < NC; ++j) Hacc[i * NC + j] += d * wa[j];
       }
     }
+    for (int i = NCX; i < NC; ++i)
+      for (int j = i; j < NC; ++j) Hacc[i * NC + j] += W[i * NC + j];
   }
+  for (int i = 0; i < NC; ++i)
+    for (int j = i; j < NC; ++j) {
+      H[M::CI[i] * NT + M::CI[j]] += Hacc[i * NC + j];
+      if (j != i) H[M::CI[j] * NT + M::CI[i]] += Hacc[i * NC + j];
+    }
 }
 
 template <class M>
