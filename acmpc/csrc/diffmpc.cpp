@@ -18,7 +18,7 @@
 #include <cstring>
 #include <vector>
 
-#ifdef ACMPC_PROFILE
+#ifdef ACMPC_PROFILE  // profiling builds: keep the hot functions visible to perf
 #define HOT __attribute__((noinline))
 #else
 #define HOT
