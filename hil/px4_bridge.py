@@ -104,6 +104,8 @@ class Px4Bridge:
         self._stop = threading.Event()
         self._lock = threading.Lock()
         self._latest = world.truth()
+        self.latest_wall = time.monotonic()
+        self.wall_start: float | None = None
         self._gt_interval_us = 0  # HIL_STATE_QUATERNION interval PX4 asked for (0 = not asked)
         self._next_gt = 0
         self._next_gps = 0
@@ -136,7 +138,7 @@ class Px4Bridge:
             if not link.wait_connected(self.cfg.connect_timeout):
                 raise LinkError(f"PX4 did not connect to tcp {self.cfg.host}:{self.cfg.port} within "
                                 f"{self.cfg.connect_timeout:.0f} s (is PX4 SITL running with a non-SIH airframe?)")
-            wall0 = time.monotonic()
+            wall0 = self.wall_start = time.monotonic()
             v_prev = self.world.truth().v
             while not self._stop.is_set():
                 v_prev = self.step(v_prev)
@@ -175,6 +177,7 @@ class Px4Bridge:
         self._check_crash(crash, s, s_new)
         with self._lock:
             self._latest = s_new
+            self.latest_wall = time.monotonic()  # receive time for staleness checks of emulated mocap
         for fn in self._observers:
             fn(s, s_new, self.motors)
         self.time_usec += int(round(self.dt * 1e6))

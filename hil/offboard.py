@@ -1,0 +1,271 @@
+"""PX4 offboard over raw MAVLink (pymavlink): connect, parameters, arm, OFFBOARD, body-rate setpoints, land.
+
+Why raw MAVLink rather than MAVSDK for this loop: SET_ATTITUDE_TARGET with type_mask 128 is exactly the body-rate
++ collective-thrust setpoint PX4 takes; every call is a plain socket write (MAVSDK 4.x goes through ctypes in an
+executor, measured 22-35 ms worst periods at 50 Hz); and the same code is tested against a scripted peer.
+
+Thrust model (px4_notes §5d): PX4 passes the normalized thrust t in [0, 1] through the rate controller and the
+allocator; with THR_MDL_FAC matched to the motors the total thrust is t * N * T_max, so
+    t = c * m / (N * T_max),  hover t = m g / (N T_max)     (c = mass-normalized collective thrust, m/s^2).
+On our PX4 SITL bridge the motors are linear in thrust (THR_MDL_FAC = 0). On a real vehicle identify THR_MDL_FAC
+(thrust stand or PX4's thrust-curve guide) or the hover thrust will be off.
+"""
+
+from __future__ import annotations
+
+import struct
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from hil import px4_msgs
+from hil.mavlink_io import MAV, MavLink
+from hil.px4_msgs import Px4Mode
+from hil.state import VehicleState
+from quadrace.drone import DroneParams
+
+FORCE_DISARM_MAGIC = 21196.0  # MAV_CMD_COMPONENT_ARM_DISARM param2: disarm even in flight
+
+
+class OffboardError(RuntimeError):
+    """PX4 refused or did not answer (the message says which command and PX4's reason)."""
+
+
+class NoAutopilot(OffboardError):
+    pass
+
+
+class ArmRefused(OffboardError):
+    pass
+
+
+def normalized_thrust(c: float | np.ndarray, drone: DroneParams) -> np.ndarray:
+    """Collective c (m/s^2) -> PX4 normalized thrust in [0, 1] (linear thrust path, see module doc)."""
+    return np.clip(np.asarray(c) * drone.mass / drone.collective_thrust_max, 0.0, 1.0)
+
+
+def hover_thrust(drone: DroneParams) -> float:
+    return float(drone.mass * drone.gravity / drone.collective_thrust_max)
+
+
+def px4_params_for(drone: DroneParams, sitl: bool) -> dict[str, float | int]:
+    """PX4 parameters for flying ``drone`` in body-rate offboard (names/values explained in docs/hil.md).
+
+    Safety ones always; the airframe geometry, thrust and rate-loop gains only for our SITL world (on a real
+    vehicle they come from its own tuning). Rate gains are scaled from PX4's defaults by inertia so that the
+    rate-loop bandwidth matches our training inner loop (``rate_gain``) on this much lighter airframe.
+    """
+    params: dict[str, float | int] = {
+        "COM_OBL_RC_ACT": 4,  # offboard loss -> Land (PX4's default with no RC falls back to Return = climb)
+        "COM_OF_LOSS_T": 0.5,
+        "MPC_THR_HOVER": round(hover_thrust(drone), 4),  # land detector + hover-thrust estimator init
+        "COM_RC_IN_MODE": 4,  # no RC required (SITL / mocap lab)
+        "NAV_DLL_ACT": 0,
+    }
+    if not sitl:
+        return params
+    I, k = drone.inertia, drone.rate_gain
+    params |= {
+        "THR_MDL_FAC": 0.0,
+        "CA_ROTOR_COUNT": 4,
+        "MC_ROLLRATE_P": round(float(I[0] * k[0]), 5), "MC_ROLLRATE_I": round(float(I[0] * k[0]), 5),
+        "MC_ROLLRATE_D": 0.0, "MC_ROLLRATE_FF": 0.0,
+        "MC_PITCHRATE_P": round(float(I[1] * k[1]), 5), "MC_PITCHRATE_I": round(float(I[1] * k[1]), 5),
+        "MC_PITCHRATE_D": 0.0, "MC_PITCHRATE_FF": 0.0,
+        "MC_YAWRATE_P": round(float(I[2] * k[2]), 5), "MC_YAWRATE_I": round(float(0.5 * I[2] * k[2]), 5),
+    }
+    for i, (pos, spin) in enumerate(zip(drone.rotor_positions, drone.rotor_spin, strict=True)):
+        params[f"CA_ROTOR{i}_PX"] = round(float(pos[0]), 4)  # FRD x = FLU x
+        params[f"CA_ROTOR{i}_PY"] = round(float(-pos[1]), 4)  # FRD y = -FLU y
+        params[f"CA_ROTOR{i}_CT"] = round(float(drone.thrust_max), 4)
+        # PX4 yaw moment = -CT KM axis_z with axis (0,0,-1) FRD, i.e. +KM in FRD z = -KM in FLU z;
+        # our reaction torque per newton is spin * kappa in FLU z, so KM = -spin * kappa.
+        params[f"CA_ROTOR{i}_KM"] = round(float(-spin * drone.yaw_torque_coeff), 4)
+    return params
+
+
+@dataclass
+class Telemetry:
+    """What the offboard link has heard from PX4 (updated by ``Offboard.pump``)."""
+
+    mode: Px4Mode | None = None
+    mode_time: float = 0.0
+    estimate: VehicleState | None = None  # from ODOMETRY, our frames, t = receive time (monotonic)
+    landed_state: int = 0  # MAV_LANDED_STATE_*
+    statustext: list[str] = field(default_factory=list)
+    acks: dict[int, int] = field(default_factory=dict)  # command -> last result
+    params: dict[str, float] = field(default_factory=dict)
+    last_rx: float = 0.0
+    rates_setpoint_echo: list[tuple[float, np.ndarray]] = field(default_factory=list)  # (t, rates FLU)
+
+
+class Offboard:
+    """Client side of PX4 offboard. Call ``pump()`` often (the flight loop does, every tick)."""
+
+    def __init__(self, link: MavLink, clock: Callable[[], float] = time.monotonic):
+        self.link, self.clock = link, clock
+        self.tel = Telemetry()
+        self.target_system, self.target_component = 1, 1
+        self._t0 = clock()
+        self._next_hb = 0.0
+        self.setpoints_sent = 0
+
+    # ------------------------------------------------------------------ receive
+    def pump(self, timeout: float = 0.0) -> None:
+        now = self.clock()
+        if now >= self._next_hb:  # GCS heartbeat 1 Hz (PX4's data-link-loss check listens for it)
+            self.link.send(px4_msgs.gcs_heartbeat())
+            self._next_hb = now + 1.0
+        for msg in self.link.poll(timeout):
+            self._handle(msg)
+
+    def _handle(self, msg: Any) -> None:
+        kind, now = msg.get_type(), self.clock()
+        if msg.get_srcSystem() != self.target_system and kind != "HEARTBEAT":
+            return
+        self.tel.last_rx = now
+        if kind == "HEARTBEAT":
+            if msg.autopilot == MAV.MAV_AUTOPILOT_INVALID or msg.type == MAV.MAV_TYPE_GCS:
+                return
+            self.tel.mode, self.tel.mode_time = px4_msgs.decode_heartbeat(msg), now
+        elif kind == "ODOMETRY":
+            s = px4_msgs.decode_odometry(msg, now)
+            if s is not None and s.finite():
+                self.tel.estimate = s
+        elif kind == "EXTENDED_SYS_STATE":
+            self.tel.landed_state = int(msg.landed_state)
+        elif kind == "STATUSTEXT" and msg.severity <= MAV.MAV_SEVERITY_WARNING:  # reasons, not chatter
+            self.tel.statustext.append(str(msg.text).rstrip("\x00"))
+        elif kind == "COMMAND_ACK":
+            self.tel.acks[int(msg.command)] = int(msg.result)
+        elif kind == "PARAM_VALUE":
+            self.tel.params[str(msg.param_id).rstrip("\x00")] = (msg.param_value, int(msg.param_type))
+        elif kind == "ATTITUDE_TARGET":
+            from hil import frames
+
+            rates = frames.frd_to_flu(np.array([msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate]))
+            self.tel.rates_setpoint_echo.append((now, rates))
+
+    def _wait(self, done: Callable[[], bool], timeout: float) -> bool:
+        deadline = self.clock() + timeout
+        while not done():
+            if self.clock() >= deadline:
+                return False
+            self.pump(min(0.02, max(0.0, deadline - self.clock())))
+        return True
+
+    # ------------------------------------------------------------------ connection
+    def connect(self, timeout: float = 10.0) -> Px4Mode:
+        """Wait for an autopilot HEARTBEAT; adopt its system id."""
+        deadline = self.clock() + timeout
+        while self.clock() < deadline:
+            for msg in self.link.poll(0.05):
+                if (msg.get_type() == "HEARTBEAT" and msg.autopilot != MAV.MAV_AUTOPILOT_INVALID
+                        and msg.type != MAV.MAV_TYPE_GCS):
+                    self.target_system, self.target_component = msg.get_srcSystem(), msg.get_srcComponent()
+                    self._handle(msg)
+                    return self.tel.mode
+        raise NoAutopilot(f"no autopilot heartbeat on {self.link.url} within {timeout:.0f} s "
+                          "(is PX4 running, and is this the port it sends to?)")
+
+    def request_interval(self, msg_id: int, rate_hz: float) -> None:
+        self.command(MAV.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, 1e6 / rate_hz), wait_ack=False)
+
+    # ------------------------------------------------------------------ commands
+    def command(self, cmd: int, params: tuple[float, ...] = (), timeout: float = 3.0, wait_ack: bool = True,
+                retries: int = 2) -> int:
+        """COMMAND_LONG; returns MAV_RESULT. Retries (confirmation + 1) on a missing ACK."""
+        for attempt in range(retries + 1):
+            self.tel.acks.pop(cmd, None)
+            self.link.send(px4_msgs.command_long(cmd, params, self.target_system, self.target_component, attempt))
+            if not wait_ack:
+                return MAV.MAV_RESULT_ACCEPTED
+            if self._wait(lambda: self.tel.acks.get(cmd, MAV.MAV_RESULT_IN_PROGRESS) != MAV.MAV_RESULT_IN_PROGRESS,
+                          timeout / (retries + 1)):
+                return self.tel.acks[cmd]
+        raise OffboardError(f"PX4 did not acknowledge command {cmd} within {timeout:.1f} s")
+
+    def _reason(self, since: int) -> str:
+        texts = self.tel.statustext[since:]
+        return "; ".join(texts[-3:]) if texts else "no reason given"
+
+    def arm(self, timeout: float = 3.0, retry_for: float = 0.0) -> None:
+        """Arm; while PX4's preflight checks still settle (EKF/heading after boot), retry for ``retry_for`` s,
+        streaming idle setpoints in between. Raises ArmRefused with PX4's own reason."""
+        deadline = self.clock() + retry_for
+        while True:
+            n = len(self.tel.statustext)
+            result = self.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), timeout)
+            if result == MAV.MAV_RESULT_ACCEPTED:
+                return
+            self._wait(lambda n=n: len(self.tel.statustext) > n, 0.5)  # PX4 sends the reason after the ACK
+            if self.clock() >= deadline:
+                raise ArmRefused(f"PX4 refused to arm (result {result}): {self._reason(n)}")
+            self.stream_idle(1.0)
+
+    def disarm(self, force: bool = False) -> int:
+        return self.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, (0.0, FORCE_DISARM_MAGIC if force else 0.0))
+
+    def set_mode(self, main_mode: int, sub_mode: int = 0, timeout: float = 3.0) -> None:
+        n = len(self.tel.statustext)
+        result = self.command(MAV.MAV_CMD_DO_SET_MODE, (MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main_mode, sub_mode),
+                              timeout)
+        if result != MAV.MAV_RESULT_ACCEPTED:
+            raise OffboardError(f"PX4 refused mode {main_mode}/{sub_mode} (result {result}): {self._reason(n)}")
+
+    def start_offboard(self) -> None:
+        self.set_mode(px4_msgs.PX4_MAIN_MODE_OFFBOARD)
+
+    def hold(self) -> None:
+        self.set_mode(px4_msgs.PX4_MAIN_MODE_AUTO, px4_msgs.PX4_SUB_MODE_AUTO_LOITER)
+
+    def land(self) -> int:
+        nan = float("nan")
+        return self.command(MAV.MAV_CMD_NAV_LAND, (0.0, 0.0, 0.0, nan, nan, nan, nan))
+
+    # ------------------------------------------------------------------ parameters
+    def set_param(self, name: str, value: float, timeout: float = 2.0) -> None:
+        """PARAM_SET with PX4's byte-wise int encoding; confirmed by the PARAM_VALUE echo."""
+        self.tel.params.pop(name, None)
+        self.link.send(MAV.MAVLink_param_request_read_message(self.target_system, self.target_component,
+                                                              name.encode(), -1))
+        if not self._wait(lambda: name in self.tel.params, timeout):
+            raise OffboardError(f"PX4 has no parameter {name} (no PARAM_VALUE within {timeout:.1f} s)")
+        ptype = self.tel.params[name][1]
+        if ptype == MAV.MAV_PARAM_TYPE_REAL32:
+            wire = float(value)
+        else:
+            wire = struct.unpack("<f", struct.pack("<i", int(value)))[0]
+        self.tel.params.pop(name, None)
+        self.link.send(MAV.MAVLink_param_set_message(self.target_system, self.target_component, name.encode(),
+                                                     wire, ptype))
+        if not self._wait(lambda: name in self.tel.params, timeout):
+            raise OffboardError(f"PX4 did not confirm {name} = {value}")
+
+    # ------------------------------------------------------------------ setpoints
+    def send_rates(self, rates_flu: np.ndarray, thrust: float) -> None:
+        t_ms = int((self.clock() - self._t0) * 1000)
+        self.link.send(px4_msgs.set_attitude_target_rates(t_ms, rates_flu, thrust, self.target_system,
+                                                          self.target_component))
+        self.setpoints_sent += 1
+
+    def stream_idle(self, seconds: float, rate_hz: float = 50.0, thrust: float = 0.0) -> None:
+        """Proof of life before arming/switching (PX4 wants >= ~1 s of setpoints first, px4_notes §5c)."""
+        end = self.clock() + seconds
+        while self.clock() < end:
+            self.send_rates(np.zeros(3), thrust)
+            self.pump(1.0 / rate_hz)
+
+    def wait_mode(self, pred: Callable[[Px4Mode], bool], timeout: float, keep_streaming: float | None = None) -> bool:
+        """Wait until a HEARTBEAT satisfies ``pred``; optionally keep streaming idle setpoints meanwhile."""
+        deadline = self.clock() + timeout
+        while self.clock() < deadline:
+            if keep_streaming is not None:
+                self.send_rates(np.zeros(3), keep_streaming)
+            self.pump(0.02)
+            if self.tel.mode is not None and pred(self.tel.mode):
+                return True
+        return False

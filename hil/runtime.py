@@ -1,0 +1,383 @@
+"""The flight loop: state source -> observation -> policy -> (c, body rates) -> normalized thrust -> PX4 offboard.
+
+Phases (50 Hz, deadline-monitored, safety-checked every tick):
+    connect -> parameters -> wait for a state -> stream idle >= 1 s -> arm -> OFFBOARD -> take off to the track
+    start (hand-written position controller) -> race (the policy) -> descend -> PX4 Land -> disarmed.
+Any envelope trigger sends PX4 Land or Hold and ends the flight with that cause. Ctrl-C once: land; twice: disarm.
+``--hil px4-sitl`` runs our MuJoCo world as PX4's lockstep simulator in a thread (``hil.px4_bridge``).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hil import px4_msgs
+from hil.controllers import GateFollower, PositionController
+from hil.mavlink_io import MAV, LinkError, MavLink
+from hil.offboard import Offboard, OffboardError, hover_thrust, normalized_thrust, px4_params_for
+from hil.safety import DISARM, HOLD, Envelope, SafetyMonitor, Trigger
+from hil.state import VehicleState
+from quadrace import ConfigError
+from quadrace.drone import DroneParams
+from quadrace.rotations import quat_to_matrix
+from quadrace.track import Track
+
+HIL_TARGETS = ("px4-sitl", "px4-sih", "real")
+
+
+@dataclass
+class FlightConfig:
+    hil: str = "px4-sitl"
+    connect: str = "udpin://0.0.0.0:14540"
+    rate_hz: float = 50.0
+    connect_timeout: float = 30.0
+    state_timeout: float = 30.0  # s to wait for the first state estimate
+    takeoff_timeout: float = 25.0
+    arm_retry: float = 30.0  # s of re-trying while PX4's preflight checks settle after boot
+    laps: int | None = None  # default: the track's
+    state_source: str = "px4"  # px4 (ODOMETRY telemetry) | mocap (emulated in SITL: world truth; real: mocap)
+    dry_run: bool = False
+    set_params: bool = True
+    out: str = "flight"
+    envelope: Envelope | None = None
+
+
+@dataclass
+class FlightResult:
+    target: str
+    gates_passed: int = 0
+    gates_total: int = 0
+    lap_times: list[float] = field(default_factory=list)
+    crashed: bool = False
+    trigger: str | None = None
+    landed: bool = False
+    hover_thrust: float | None = None  # measured mean normalized thrust while holding the start point
+    hover_thrust_theory: float | None = None
+    loop_period_ms: dict[str, float] = field(default_factory=dict)
+    setpoints_sent: int = 0
+    files: dict[str, str] = field(default_factory=dict)
+    bridge: dict[str, Any] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return not self.crashed and self.trigger is None and self.gates_passed >= self.gates_total
+
+
+class PolicyRunner:
+    """Uniform ``act(state) -> [c, wx, wy, wz]`` over built-in controllers and exported policies.
+
+    Keeps the racing target-gate counter the observation needs (advanced with ``Track.crossed``)."""
+
+    def __init__(self, spec: str, drone: DroneParams, track: Track):
+        self.spec, self.track, self.drone = spec, track, drone
+        self.gate_idx = 0
+        self._p_prev: np.ndarray | None = None
+        self.exported = None
+        if spec == "builtin:gates":
+            self._gates = GateFollower(drone, track)
+        elif spec == "builtin:hover":
+            self._pos = PositionController(drone)
+        else:
+            from hil.export import load_policy
+
+            self.exported = load_policy(spec, expect_drone=drone)
+            if self.exported.manifest["task"] != track.task:
+                raise ConfigError(f"{spec}: policy task {self.exported.manifest['task']!r} does not match track "
+                                  f"{track.name!r} ({track.task})")
+            self._corners = track.gate_corners() if track.task == "racing" else None
+
+    def act(self, s: VehicleState) -> np.ndarray:
+        if self._p_prev is not None and self.track.task == "racing":
+            if bool(self.track.crossed(np.array([self.gate_idx]), self._p_prev[None], s.p[None])[0]):
+                self.gate_idx += 1
+        self._p_prev = s.p.copy()
+        if self.spec == "builtin:gates":
+            return self._gates.act(s)
+        if self.spec == "builtin:hover":
+            target = self.track.target if self.track.task == "hover" else self.track.start_pos
+            return self._pos.act(s, target)
+        return self.exported.act(self._observation(s), self._x0(s))
+
+    def _observation(self, s: VehicleState) -> np.ndarray:
+        from quadrace.tasks import hover, racing
+
+        R = quat_to_matrix(s.q)[None]
+        if self.track.task == "hover":
+            return hover.observation(self.track.target, s.p[None], R, s.v[None], s.omega[None])[0]
+        return racing.observation(self.track, self._corners, np.array([self.gate_idx]), s.p[None], R, s.v[None])[0]
+
+    def _x0(self, s: VehicleState) -> np.ndarray:
+        x = np.concatenate([s.p, s.q, s.v, s.omega])
+        return x[: self.exported.nx]
+
+
+class FlightLog:
+    """Per-tick arrays; saved as npz + CSV + PNG plots."""
+
+    COLS = ("t", "phase", "px", "py", "pz", "vx", "vy", "vz", "qw", "qx", "qy", "qz", "wx", "wy", "wz",
+            "c", "cmd_wx", "cmd_wy", "cmd_wz", "thrust", "gate")
+
+    def __init__(self) -> None:
+        self.rows: list[list[float]] = []
+
+    def add(self, t: float, phase: int, s: VehicleState, action: np.ndarray, thrust: float, gate: int) -> None:
+        self.rows.append([t, phase, *s.p, *s.v, *s.q, *s.omega, *action, thrust, gate])
+
+    def save(self, out: Path, track: Track, truth: list[np.ndarray] | None = None) -> dict[str, str]:
+        out.mkdir(parents=True, exist_ok=True)
+        a = np.array(self.rows) if self.rows else np.zeros((0, len(self.COLS)))
+        files = {"npz": str(out / "flight.npz"), "csv": str(out / "flight.csv")}
+        extra = {"truth_p": np.array(truth)} if truth else {}
+        np.savez(files["npz"], **{c: a[:, i] for i, c in enumerate(self.COLS)}, **extra)
+        np.savetxt(files["csv"], a, delimiter=",", header=",".join(self.COLS), comments="")
+        if len(a):
+            files["png"] = str(self._plot(a, out / "flight.png", track, np.array(truth) if truth else None))
+        return files
+
+    def _plot(self, a: np.ndarray, path: Path, track: Track, truth: np.ndarray | None) -> Path:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        col = {c: a[:, i] for i, c in enumerate(self.COLS)}
+        fig, ax = plt.subplots(2, 2, figsize=(12, 9))
+        ax[0, 0].plot(col["px"], col["py"], label="state used by the policy")
+        if truth is not None and len(truth):
+            ax[0, 0].plot(truth[:, 0], truth[:, 1], "--", lw=0.8, label="world truth")
+        for c in track.gate_corners() if track.task == "racing" else []:
+            ax[0, 0].plot(c[[0, 1], 0], c[[0, 1], 1], "r-", lw=3)
+        ax[0, 0].set(xlabel="x (m)", ylabel="y (m)", title="trajectory (top) and gates", aspect="equal")
+        ax[0, 0].legend()
+        ax[0, 1].plot(col["t"], col["pz"], label="z (m)")
+        ax[0, 1].plot(col["t"], col["thrust"], label="normalized thrust")
+        ax[0, 1].plot(col["t"], col["phase"], ":", label="phase")
+        ax[0, 1].set(xlabel="t (s)", title="altitude, thrust, phase")
+        ax[0, 1].legend()
+        for axis in "xyz":
+            ax[1, 0].plot(col["t"], col[f"cmd_w{axis}"], label=f"setpoint w{axis}")
+            ax[1, 0].plot(col["t"], col[f"w{axis}"], "--", label=f"measured w{axis}")
+        ax[1, 0].set(xlabel="t (s)", ylabel="rad/s", title="body rates: setpoint vs PX4 response")
+        ax[1, 0].legend(ncol=2, fontsize=7)
+        ax[1, 1].plot(col["t"], col["c"], label="c (m/s^2)")
+        ax[1, 1].plot(col["t"], col["gate"], label="gate index")
+        ax[1, 1].set(xlabel="t (s)", title="collective thrust, gates")
+        ax[1, 1].legend()
+        fig.tight_layout()
+        fig.savefig(path, dpi=90)
+        plt.close(fig)
+        return path
+
+
+PHASE_IDLE, PHASE_TAKEOFF, PHASE_RACE, PHASE_LAND = 0, 1, 2, 3
+
+
+class Flight:
+    """One flight. ``state_fn`` (optional) supplies the state (emulated/real mocap); default: PX4's ODOMETRY."""
+
+    def __init__(self, cfg: FlightConfig, drone: DroneParams, track: Track, policy: PolicyRunner,
+                 state_fn: Callable[[], VehicleState | None] | None = None,
+                 thrust_drone: DroneParams | None = None, on_tick: Callable[[], Trigger | None] | None = None,
+                 confirm: Callable[[str], bool] | None = None, echo: Callable[[str], None] = print):
+        if cfg.hil not in HIL_TARGETS:
+            raise ConfigError(f"unknown --hil target {cfg.hil!r} (choose {', '.join(HIL_TARGETS)})")
+        self.cfg, self.drone, self.track, self.policy = cfg, drone, track, policy
+        self.thrust_drone = thrust_drone or drone  # px4-sih flies PX4's own 1 kg airframe: map c with its m, T_max
+        self.state_fn, self.on_tick, self.echo = state_fn, on_tick, echo
+        self.confirm = confirm
+        self.period = 1.0 / cfg.rate_hz
+        self.env = cfg.envelope or Envelope.for_track(track.box_min, track.box_max)
+        self.safety = SafetyMonitor(self.env)
+        self.log = FlightLog()
+        self.result = FlightResult(target=cfg.hil, gates_total=track.num_gates * (cfg.laps or track.laps),
+                                   hover_thrust_theory=hover_thrust(self.thrust_drone))
+        self.off: Offboard | None = None
+        self._interrupts = 0
+        self._periods: list[float] = []
+
+    # ------------------------------------------------------------------ helpers
+    def _state(self) -> VehicleState | None:
+        if self.state_fn is not None:
+            return self.state_fn()
+        return self.off.tel.estimate
+
+    def _send(self, action: np.ndarray) -> float:
+        thrust = float(normalized_thrust(action[0], self.thrust_drone))
+        rates = np.clip(action[1:], -self.drone.rate_limits, self.drone.rate_limits)
+        self.off.send_rates(rates, thrust)
+        return thrust
+
+    def _end(self, trigger: Trigger) -> None:
+        """Hand the vehicle to PX4 (Land/Hold) or disarm; record the cause."""
+        self.result.trigger = self.result.trigger or str(trigger)
+        self.echo(f"SAFETY: {trigger}")
+        try:
+            if trigger.action == DISARM:
+                self.off.disarm(force=True)
+            elif trigger.action == HOLD:
+                self.off.hold()
+            else:
+                self.off.land()
+        except (OffboardError, LinkError) as exc:
+            self.result.notes.append(f"failsafe command failed: {exc}")
+
+    # ------------------------------------------------------------------ main
+    def run(self, link: MavLink) -> FlightResult:
+        cfg = self.cfg
+        self.off = off = Offboard(link)
+        mode = off.connect(cfg.connect_timeout)
+        self.echo(f"autopilot found: system {off.target_system}, mode {mode.name}, armed {mode.armed}")
+        off.request_interval(MAV.MAVLINK_MSG_ID_ODOMETRY, 100.0)
+        off.request_interval(MAV.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 5.0)
+        if cfg.set_params:
+            for name, value in px4_params_for(self.drone, sitl=cfg.hil == "px4-sitl").items():
+                off.set_param(name, value)
+        t_wait = time.monotonic()
+        while self._state() is None:
+            off.pump(0.05)
+            if time.monotonic() - t_wait > cfg.state_timeout:
+                raise OffboardError(f"no state estimate within {cfg.state_timeout:.0f} s "
+                                    f"({'ODOMETRY from PX4' if self.state_fn is None else 'mocap'})")
+        if mode.offboard or mode.name == "AUTO_LAND":  # PX4 refuses to arm there without a stream (px4_notes §2)
+            off.stream_idle(1.0)
+            off.hold()
+        if self.confirm is not None and not self.confirm(self._checklist()):
+            raise ConfigError("pre-flight checklist not confirmed; nothing armed")
+        off.stream_idle(1.2)  # proof of life >= 1 s before arming in / switching to OFFBOARD
+        if cfg.dry_run:
+            return self._dry_run()
+        off.arm(retry_for=cfg.arm_retry)
+        off.start_offboard()
+        if not off.wait_mode(lambda m: m.offboard and m.armed, 3.0, keep_streaming=0.0):
+            raise OffboardError(f"PX4 did not enter armed OFFBOARD (mode {off.tel.mode.name if off.tel.mode else '?'})")
+        self.echo("armed, OFFBOARD")
+        try:
+            self._fly_phases()
+        except KeyboardInterrupt:
+            self._end(Trigger("operator", "Ctrl-C", "land"))
+            try:
+                self._wait_disarmed(20.0)
+            except KeyboardInterrupt:
+                self._end(Trigger("operator", "second Ctrl-C", DISARM))
+        p = np.array(self._periods[1:]) * 1e3 if len(self._periods) > 1 else np.zeros(1)
+        self.result.loop_period_ms = {"mean": float(p.mean()), "p99": float(np.percentile(p, 99)),
+                                      "max": float(p.max())}
+        self.result.setpoints_sent = off.setpoints_sent
+        return self.result
+
+    def _checklist(self) -> str:
+        lines = ["Pre-flight checklist:",
+                 f"  target {self.cfg.hil}, link {self.cfg.connect}, state {self.cfg.state_source}",
+                 f"  geofence {self.env.box_min} .. {self.env.box_max} m, max tilt {self.env.max_tilt_deg} deg",
+                 "  COM_OBL_RC_ACT = 4 (Land) on offboard loss; kill switch in reach; area clear",
+                 f"  hover thrust assumed {hover_thrust(self.thrust_drone):.3f} (THR_MDL_FAC matched?)"]
+        return "\n".join(lines)
+
+    def _dry_run(self) -> FlightResult:
+        """Everything but arming: run the policy on the live state for 2 s and stream idle setpoints."""
+        for _ in range(int(2.0 * self.cfg.rate_hz)):
+            s = self._state()
+            action = self.policy.act(s)
+            self.log.add(s.t, PHASE_IDLE, s, action, 0.0, self.policy.gate_idx)
+            self.off.send_rates(np.zeros(3), 0.0)
+            self.off.pump(self.period)
+        self.result.notes.append("dry run: not armed")
+        self.result.gates_total = 0
+        return self.result
+
+    def _tick_wait(self, t_next: float) -> None:
+        while True:
+            remaining = t_next - time.monotonic()
+            if remaining <= 0:
+                return
+            self.off.pump(min(remaining, 0.005))
+
+    def _fly_phases(self) -> None:
+        cfg, trk = self.cfg, self.track
+        hold = PositionController(self.drone)
+        start = trk.start_pos if trk.task == "racing" else trk.target
+        phase, t_phase, near_since, hover_thr = PHASE_TAKEOFF, time.monotonic(), None, []
+        t_next = time.monotonic()
+        last_tick = t_next
+        race_t0 = None
+        race_limit = trk.time_limit * (cfg.laps or trk.laps) * 2.0
+        while True:
+            self._tick_wait(t_next)
+            now = time.monotonic()
+            lateness = now - t_next
+            t_next += self.period
+            self._periods.append(now - last_tick)
+            last_tick = now
+            s = self._state()
+            trig = self.on_tick() if self.on_tick else None
+            trig = trig or self.safety.check(now, s, phase == PHASE_RACE, lateness, self.period,
+                                             self.off.tel.last_rx)
+            if trig is not None:
+                self._end(trig)
+                self._wait_disarmed(20.0)
+                return
+            if phase == PHASE_TAKEOFF:
+                action = hold.act(s, start, yaw_ref=trk.start_yaw)
+                near = np.linalg.norm(s.p - start) < 0.3 and np.linalg.norm(s.v) < 0.3
+                near_since = (near_since or now) if near else None
+                if near:
+                    hover_thr.append(float(normalized_thrust(action[0], self.thrust_drone)))
+                if near_since is not None and now - near_since > 2.0:
+                    self.result.hover_thrust = float(np.mean(hover_thr[-50:]))
+                    phase, race_t0 = PHASE_RACE, now
+                    self.echo(f"at start: hover thrust {self.result.hover_thrust:.3f} "
+                              f"(theory {self.result.hover_thrust_theory:.3f}); racing")
+                elif now - t_phase > cfg.takeoff_timeout:
+                    self._end(Trigger("takeoff", f"did not reach the start point in {cfg.takeoff_timeout:.0f} s"))
+                    self._wait_disarmed(20.0)
+                    return
+            elif phase == PHASE_RACE:
+                before = self.policy.gate_idx
+                action = self.policy.act(s)
+                if self.policy.gate_idx > before and self.policy.gate_idx % max(trk.num_gates, 1) == 0:
+                    self.result.lap_times.append(now - race_t0 - sum(self.result.lap_times))
+                done = self.policy.gate_idx >= self.result.gates_total if trk.task == "racing" else \
+                    now - race_t0 > trk.time_limit
+                if done or now - race_t0 > race_limit:
+                    phase, t_phase = PHASE_LAND, now
+                    self.echo(f"race phase over after {now - race_t0:.1f} s; landing")
+            else:  # descend over the current x/y, then PX4 Land finishes (its land detector disarms)
+                target = np.array([s.p[0], s.p[1], 0.4])
+                action = hold.act(s, target, v_ref=np.array([0, 0, -0.5]))
+                if s.p[2] < 0.6 or now - t_phase > 15.0:
+                    self.off.land()
+                    self.result.landed = self._wait_disarmed(30.0)
+                    return
+            thrust = self._send(action)
+            self.log.add(now, phase, s, action, thrust, self.policy.gate_idx)
+
+    def _wait_disarmed(self, timeout: float) -> bool:
+        ok = self.off.wait_mode(lambda m: not m.armed, timeout)
+        if not ok:
+            self.result.notes.append(f"still armed {timeout:.0f} s after landing; forcing disarm")
+            try:
+                self.off.disarm(force=True)
+            except (OffboardError, LinkError):
+                pass
+        return ok
+
+
+def save_result(result: FlightResult, log: FlightLog, out: str | Path, track: Track,
+                truth: list[np.ndarray] | None = None) -> FlightResult:
+    out = Path(out)
+    result.files |= log.save(out, track, truth)
+    (out / "result.json").write_text(json.dumps(asdict(result), indent=1, default=float))
+    result.files["json"] = str(out / "result.json")
+    return result
+
+
+def mode_name(msg: Any) -> str:
+    return px4_msgs.decode_heartbeat(msg).name
