@@ -95,6 +95,11 @@ def fly(args: FlyArgs, echo: Callable[[str], None] = print,
     try:
         flight = Flight(cfg, drone, track, policy, state_fn=state_fn, on_tick=on_tick,
                         thrust_drone=None, echo=echo)
+        if bridge is not None:  # PX4's local origin is its first GPS fix; place it in our world through home
+            flight.origin_from_lla = lambda lat, lon, alt: bridge.sensors.local(lat, lon, alt)
+        else:  # SIH: the virtual track is laid out so that PX4's boot point is the track's start (x, y)
+            start = track.start_pos if track.task == "racing" else track.target
+            flight.origin_offset = np.array([start[0], start[1], 0.0])
         if args.hil == "px4-sih":
             flight.thrust_drone = _sih_airframe(flight, link, drone, echo)
         result = flight.run(link)
@@ -151,7 +156,6 @@ def _fly_real(args: FlyArgs, cfg: FlightConfig, drone, track, policy, echo, conf
     from hil import px4_msgs
     from hil.mocap import MocapClient, MocapConfig
 
-    state_fn = None
     mocap = None
     if args.mocap:
         mocap = MocapClient(MocapConfig(url=args.mocap))

@@ -100,6 +100,7 @@ class Telemetry:
     params: dict[str, float] = field(default_factory=dict)
     last_rx: float = 0.0
     rates_setpoint_echo: list[tuple[float, np.ndarray]] = field(default_factory=list)  # (t, rates FLU)
+    origin_lla: tuple[float, float, float] | None = None  # EKF local origin (GPS_GLOBAL_ORIGIN): deg, deg, m
 
 
 class Offboard:
@@ -135,6 +136,8 @@ class Offboard:
             s = px4_msgs.decode_odometry(msg, now)
             if s is not None and s.finite():
                 self.tel.estimate = s
+        elif kind == "GPS_GLOBAL_ORIGIN":
+            self.tel.origin_lla = (msg.latitude / 1e7, msg.longitude / 1e7, msg.altitude / 1000.0)
         elif kind == "EXTENDED_SYS_STATE":
             self.tel.landed_state = int(msg.landed_state)
         elif kind == "STATUSTEXT" and msg.severity <= MAV.MAV_SEVERITY_WARNING:  # reasons, not chatter

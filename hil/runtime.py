@@ -200,6 +200,9 @@ class Flight:
         self.result = FlightResult(target=cfg.hil, gates_total=track.num_gates * (cfg.laps or track.laps),
                                    hover_thrust_theory=hover_thrust(self.thrust_drone))
         self.off: Offboard | None = None
+        # PX4's estimate lives in its local frame (origin = first GPS fix / vision origin): world = local + offset
+        self.origin_offset = np.zeros(3)
+        self.origin_from_lla: Callable[[float, float, float], np.ndarray] | None = None
         self._interrupts = 0
         self._periods: list[float] = []
 
@@ -207,7 +210,12 @@ class Flight:
     def _state(self) -> VehicleState | None:
         if self.state_fn is not None:
             return self.state_fn()
-        return self.off.tel.estimate
+        est = self.off.tel.estimate
+        if est is None or (self.origin_from_lla is not None and self.off.tel.origin_lla is None):
+            return None  # no estimate yet, or not yet placed in our world
+        if self.origin_from_lla is not None:
+            self.origin_offset = self.origin_from_lla(*self.off.tel.origin_lla)
+        return VehicleState(t=est.t, p=est.p + self.origin_offset, q=est.q, v=est.v, omega=est.omega)
 
     def _send(self, action: np.ndarray) -> float:
         thrust = float(normalized_thrust(action[0], self.thrust_drone))
@@ -242,7 +250,9 @@ class Flight:
                 off.set_param(name, value)
         t_wait = time.monotonic()
         while self._state() is None:
-            off.pump(0.05)
+            if self.origin_from_lla is not None and off.tel.origin_lla is None:
+                off.command(MAV.MAV_CMD_REQUEST_MESSAGE, (MAV.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,), wait_ack=False)
+            off.pump(0.2)
             if time.monotonic() - t_wait > cfg.state_timeout:
                 raise OffboardError(f"no state estimate within {cfg.state_timeout:.0f} s "
                                     f"({'ODOMETRY from PX4' if self.state_fn is None else 'mocap'})")
