@@ -47,7 +47,7 @@ def evaluate(run: str | Path, track: str | None = None, episodes: int = 64, aero
         raise ConfigError(f"track '{track_name}' has observation size {env.obs_dim}, the policy was trained "
                           f"with {norm.mean.shape[0]} (task {cfg.track})")
     obs, _ = env.reset(seed=seed)
-    scale = ActionScale(env.action_low, env.action_high)
+    scale = ActionScale.for_env(env)
     is_mpc = cfg.agent == "acmpc"
     nx = 13 if cfg.mpc_model == "rotor" else 10
     u_prev = agent.actor.hover_u(episodes) if is_mpc else None

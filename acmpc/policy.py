@@ -6,7 +6,7 @@
 - ``Critic``: obs -> MLP -> V.
 
 Actions: the env takes physical [c (m/s^2), wx, wy, wz (rad/s)]; the policy works in a normalized space
-a_n = (a - mid) / half in [-1, 1] per axis (``ActionScale``). Exploration noise is added there.
+a_n in [-1, 1] per axis, 0 = hover (``ActionScale``). Exploration noise is added there.
 
 The MPC runs in a drone-centred frame: positions in x0 are zero (the dynamics are translation invariant), so a
 cost map that sees only relative observations (gate corners relative to the drone) can place targets.
@@ -27,24 +27,29 @@ from quadrace.drone import DroneParams
 
 @dataclass(frozen=True)
 class ActionScale:
+    """Piecewise-linear map between the normalized action a_n in [-1, 1]^4 and physical [c, wx, wy, wz].
+
+    a_n = 0 is the hover command ``centre`` (c = g, zero rates), a_n = +-1 the bounds, so an untrained policy
+    starts near hover instead of at mid-range thrust (2.3 g for the 4s drone).
+    """
+
     low: np.ndarray  # (4,) physical lower bounds
     high: np.ndarray  # (4,)
-
-    @property
-    def mid(self) -> np.ndarray:
-        return 0.5 * (self.high + self.low)
-
-    @property
-    def half(self) -> np.ndarray:
-        return 0.5 * (self.high - self.low)
+    centre: np.ndarray  # (4,) physical action at a_n = 0
 
     def to_physical(self, a_norm: np.ndarray) -> np.ndarray:
-        return self.mid + self.half * np.clip(a_norm, -1.0, 1.0)
+        a = np.clip(a_norm, -1.0, 1.0)
+        return self.centre + np.where(a >= 0, a * (self.high - self.centre), a * (self.centre - self.low))
 
     def to_normalized_t(self, a: torch.Tensor) -> torch.Tensor:
-        mid = torch.as_tensor(self.mid, dtype=a.dtype)
-        half = torch.as_tensor(self.half, dtype=a.dtype)
-        return (a - mid) / half
+        c = torch.as_tensor(self.centre, dtype=a.dtype)
+        up = torch.as_tensor(self.high - self.centre, dtype=a.dtype)
+        down = torch.as_tensor(self.centre - self.low, dtype=a.dtype)
+        return torch.where(a >= c, (a - c) / up, (a - c) / down)
+
+    @classmethod
+    def for_env(cls, env) -> "ActionScale":
+        return cls(env.action_low.copy(), env.action_high.copy(), env.hover_action.copy())
 
 
 @dataclass
@@ -80,7 +85,9 @@ class MPCActor(nn.Module):
         self.model = make_model(mpc_model, drone, dt=0.02, integrator="rk4")
         self.mpc = DiffMPC(self.model, horizon=horizon, settings=MPCSettings(max_iter=max_iter, tol=tol))
         self.kind, self.N, self.scale, self.mass = mpc_model, horizon, scale, drone.mass
-        self.costmap = CostMap(obs_dim, self.model.nx + self.model.nu, horizon, cost, hidden, q_min, q_max, p_max)
+        tau_ref = torch.cat([self.model.hover_state(1)[0], self.model.hover_u]).float()
+        self.costmap = CostMap(obs_dim, self.model.nx + self.model.nu, horizon, cost, hidden, q_min, q_max, p_max,
+                               tau_ref=tau_ref)
 
     def hover_u(self, batch: int) -> torch.Tensor:
         """(N, B, nu) hover input sequence: the warm start after a reset."""
@@ -117,4 +124,4 @@ class ActorCritic(nn.Module):
         return self.critic(obs).squeeze(-1)
 
     def dist(self, mean: torch.Tensor) -> Normal:
-        return Normal(mean, self.log_std.exp().expand_as(mean))
+        return Normal(mean, self.log_std.exp().expand_as(mean), validate_args=False)

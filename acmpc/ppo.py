@@ -83,7 +83,7 @@ def make_env(cfg: TrainConfig, num_envs: int | None = None, track: str | None = 
 
 
 def make_agent(cfg: TrainConfig, env: QuadRaceVectorEnv) -> ActorCritic:
-    scale = ActionScale(env.action_low, env.action_high)
+    scale = ActionScale.for_env(env)
     if cfg.agent == "acmlp":
         actor: nn.Module = MLPActor(env.obs_dim, cfg.hidden)
     else:
@@ -140,6 +140,9 @@ class Trainer:
         self.out = Path(out)
         self.quiet = quiet
         ckpt = None
+        if not resume and (self.out / CHECKPOINT_NAME).exists():
+            raise ConfigError(f"run folder {self.out} already holds a checkpoint: continue it with "
+                              f"`--resume {self.out}` or pick another --out")
         if resume:
             ckpt = load_checkpoint(self.out)
             saved = TrainConfig.from_dict(ckpt["config"], source=str(self.out / CHECKPOINT_NAME))
@@ -152,7 +155,7 @@ class Trainer:
         self.agent = make_agent(cfg, self.env)
         self.opt = torch.optim.Adam(self.agent.parameters(), lr=cfg.lr, eps=1e-5)
         self.norm = RunningMeanStd((self.env.obs_dim,))
-        self.scale = ActionScale(self.env.action_low, self.env.action_high)
+        self.scale = ActionScale.for_env(self.env)
         self.is_mpc = cfg.agent == "acmpc"
         self.iteration, self.samples = 0, 0
         self.obs, _ = self.env.reset(seed=cfg.seed)
@@ -230,6 +233,9 @@ class Trainer:
             t0 = time.perf_counter()
             out, value = self._policy_step(obs_n, x0)
             mpc_time += time.perf_counter() - t0
+            if not (torch.isfinite(out.mean).all() and torch.isfinite(self.agent.log_std).all()):
+                raise TrainingDiverged(f"policy output became non-finite at iteration {self.iteration}; stopping. "
+                                       f"The last good checkpoint is {self.out / CHECKPOINT_NAME}")
             dist = self.agent.dist(out.mean)
             a = dist.sample()
             buf.obs[t], buf.x0[t], buf.actions[t] = obs_n, x0, a.numpy()
@@ -349,11 +355,14 @@ class Trainer:
             self._tb = SummaryWriter(str(self.out / "tb"))
         return self._tb
 
-    def train(self, progress: bool = True) -> list[dict[str, float]]:
+    def train(self, progress: bool = True, stop_after: int | None = None) -> list[dict[str, float]]:
+        """Run until ``cfg.num_iterations`` (or ``stop_after`` more iterations, to simulate an interruption)."""
         from tqdm import tqdm
 
         cfg = self.cfg
         total = cfg.num_iterations
+        if stop_after is not None:
+            total = min(total, self.iteration + stop_after)
         bar = tqdm(total=total, initial=self.iteration, disable=not progress or self.quiet, unit="it",
                    dynamic_ncols=True)
         while self.iteration < total:
@@ -374,7 +383,7 @@ class Trainer:
             for k, v in row.items():
                 if isinstance(v, float) and math.isfinite(v):
                     self.tb().add_scalar(k, v, self.samples)
-            if self.iteration % cfg.checkpoint_every == 0 or self.iteration == total:
+            if self.iteration % cfg.checkpoint_every == 0 or self.iteration == cfg.num_iterations:
                 self.save()
             bar.set_postfix({"sps": f"{row['samples_per_s']:.0f}", "ret": f"{row['return']:.1f}",
                              "succ": f"{row['success_rate']:.2f}"})

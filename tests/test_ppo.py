@@ -1,0 +1,175 @@
+"""PPO pieces against hand computations; cost maps; MPVE targets; checkpoints; resume; a tiny learning run."""
+
+import math
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+import torch
+
+from acmpc.checkpoint import load_checkpoint, save_checkpoint
+from acmpc.config import TrainConfig
+from acmpc.costmap import CostMap
+from acmpc.mpve import mpve_targets
+from acmpc.ppo import Trainer, compute_gae, ppo_policy_loss, value_loss
+from quadrace import ConfigError
+
+
+def test_gae_hand_computed():
+    # T = 3, B = 1, gamma = 0.5, lambda = 0.5, episode ends after step 1
+    r = np.array([[1.0], [2.0], [3.0]])
+    v = np.array([[0.5], [1.0], [2.0]])
+    d = np.array([[0.0], [1.0], [0.0]])
+    last = np.array([4.0])
+    adv, ret = compute_gae(r, v, d, last, gamma=0.5, lam=0.5)
+    d2 = 3.0 + 0.5 * 4.0 - 2.0  # 3.0
+    d1 = 2.0 - 1.0  # terminal: no bootstrap -> 1.0
+    d0 = 1.0 + 0.5 * 1.0 - 0.5  # 1.0
+    a1 = d1
+    a0 = d0 + 0.25 * a1
+    np.testing.assert_allclose(adv[:, 0], [a0, a1, d2])
+    np.testing.assert_allclose(ret, adv + v)
+
+
+def test_gae_lambda_one_is_discounted_return():
+    r = np.array([[1.0], [1.0], [1.0]])
+    v = np.zeros((3, 1))
+    adv, _ = compute_gae(r, v, np.zeros((3, 1)), np.array([0.0]), gamma=0.9, lam=1.0)
+    np.testing.assert_allclose(adv[0, 0], 1 + 0.9 + 0.81)
+
+
+def test_ppo_clip_objective_known_numbers():
+    logp_old = torch.zeros(4)
+    ratios = torch.tensor([0.5, 1.0, 1.1, 1.5])
+    adv = torch.tensor([1.0, -1.0, 2.0, 1.0])
+    loss, kl, clipfrac = ppo_policy_loss(ratios.log(), logp_old, adv, clip=0.2)
+    # per sample: max(-A r, -A clip(r)) = [-0.5, 1.0, -2.2, -1.2] -> mean -0.725
+    assert float(loss) == pytest.approx(-0.725)
+    assert float(clipfrac) == pytest.approx(0.5)
+    expected_kl = np.mean([(r - 1) - math.log(r) for r in [0.5, 1.0, 1.1, 1.5]])
+    assert float(kl) == pytest.approx(expected_kl, rel=1e-5)
+
+
+def test_value_loss_known_numbers():
+    assert float(value_loss(torch.tensor([1.0, 2.0]), torch.tensor([0.0, 4.0]))) == pytest.approx(0.5 * 2.5)
+
+
+@pytest.mark.parametrize("kind", ["diag", "cholesky", "full"])
+def test_cost_maps_shapes_bounds_and_definiteness(kind):
+    torch.manual_seed(0)
+    n, N, B = 17, 3, 5
+    cm = CostMap(obs_dim=6, n_tau=n, horizon=N, kind=kind, hidden=[16], q_min=0.1, q_max=1e5, p_max=50.0)
+    with torch.no_grad():  # push the outputs to extremes too
+        cm.net[-1].weight.mul_(1e3)
+    C, c = cm(torch.randn(B, 6) * 10)
+    assert c.shape == (N, B, n) and torch.all(c.abs() <= 50.0)  # tau_ref = 0: c = p is bounded
+    ref = torch.linspace(-1, 1, n)
+    cm_ref = CostMap(obs_dim=6, n_tau=n, horizon=N, kind=kind, hidden=[16], tau_ref=ref)
+    cm_ref.load_state_dict(cm.state_dict())
+    C2, c2 = cm_ref(torch.zeros(B, 6))
+    Cd = torch.diag_embed(C2) if kind == "diag" else C2
+    p = c2 + (Cd @ ref)  # the bounded part: c = p - C tau_ref
+    assert torch.all(p.abs() <= cm.p_max)
+    if kind == "diag":
+        assert C.shape == (N, B, n)
+        assert torch.all(C >= 0.1 * (1 - 1e-5)) and torch.all(C <= 1e5 * (1 + 1e-5))
+    else:
+        assert C.shape == (N, B, n, n)
+        torch.testing.assert_close(C, C.transpose(-1, -2))
+        eig = torch.linalg.eigvalsh(C.double())
+        assert torch.all(eig > 0)  # positive definite
+        diag = torch.diagonal(C, dim1=-2, dim2=-1)
+        assert torch.all(diag >= 0.1 * (1 - 1e-4))
+
+
+def test_mpve_targets_hand_computed():
+    r = torch.tensor([[1.0], [2.0], [3.0]])  # H = 3
+    y = mpve_targets(r, torch.tensor([10.0]), gamma=0.5)
+    np.testing.assert_allclose(y[:, 0].numpy(), [1 + 0.5 * 2 + 0.25 * 3 + 0.125 * 10, 2 + 0.5 * 3 + 0.25 * 10,
+                                                 3 + 0.5 * 10])
+
+
+def tiny_cfg(**kw):
+    base = dict(track="hover", agent="acmlp", drones=8, n_steps=20, minibatch_size=80, epochs=2, iterations=3,
+                hidden=[16, 16], checkpoint_every=1, seed=3)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_save_resume_equals_uninterrupted(tmp_path):
+    full = Trainer(tiny_cfg(iterations=4), tmp_path / "full", quiet=True)
+    full.train(progress=False)
+    part = Trainer(tiny_cfg(iterations=4), tmp_path / "part", quiet=True)
+    part.train(progress=False, stop_after=2)  # "killed" after iteration 2 (checkpoint_every=1)
+    del part
+    resumed = Trainer(tiny_cfg(iterations=4), tmp_path / "part", resume=True, quiet=True)
+    assert resumed.iteration == 2
+    resumed.train(progress=False)
+    for (k, a), b in zip(full.agent.state_dict().items(), resumed.agent.state_dict().values()):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6, msg=k)
+    assert full.history[-1]["reward_mean"] == pytest.approx(resumed.history[-1]["reward_mean"], rel=1e-5)
+
+
+def test_resume_rejects_missing_and_mismatched(tmp_path):
+    with pytest.raises(ConfigError, match="no checkpoint"):
+        Trainer(tiny_cfg(), tmp_path / "nothing", resume=True, quiet=True)
+    tr = Trainer(tiny_cfg(iterations=1), tmp_path / "r", quiet=True)
+    tr.train(progress=False)
+    ck = load_checkpoint(tmp_path / "r")
+    ck["track"] = "circle"
+    save_checkpoint(tmp_path / "r" / "checkpoint.pt", {k: v for k, v in ck.items() if k != "schema"})
+    with pytest.raises(ConfigError, match="checkpoint is for track 'circle'"):
+        Trainer(tiny_cfg(), tmp_path / "r", resume=True, quiet=True)
+    (tmp_path / "r" / "checkpoint.pt").write_bytes(b"garbage")
+    with pytest.raises(ConfigError, match="corrupt"):
+        Trainer(tiny_cfg(), tmp_path / "r", resume=True, quiet=True)
+
+
+def test_kill_during_checkpoint_write_leaves_loadable_checkpoint(tmp_path):
+    save_checkpoint(tmp_path / "checkpoint.pt", {"config": {"a": 1}, "weights": torch.zeros(3)})
+    script = textwrap.dedent(f"""
+        import os, torch
+        import acmpc.checkpoint as c
+        real = c.os.replace
+        def die(*a, **k):
+            os._exit(9)  # killed after the temp file is written, before the rename
+        c.os.replace = die
+        c.save_checkpoint({str(tmp_path / 'checkpoint.pt')!r}, {{"config": {{"a": 2}}, "weights": torch.ones(10**6)}})
+    """)
+    env = dict(os.environ, PYTHONPATH=os.getcwd())
+    proc = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True)
+    assert proc.returncode == 9
+    ck = load_checkpoint(tmp_path / "checkpoint.pt")
+    assert ck["config"] == {"a": 1}
+
+
+def test_nan_loss_stops_with_clear_message(tmp_path):
+    from acmpc.ppo import TrainingDiverged
+
+    tr = Trainer(tiny_cfg(iterations=2), tmp_path / "nan", quiet=True)
+    tr.train(progress=False)  # leaves a good checkpoint
+    with torch.no_grad():
+        tr.agent.log_std.fill_(float("nan"))
+    tr.cfg.iterations = 3
+    with pytest.raises(TrainingDiverged, match="last good checkpoint"):
+        tr.train(progress=False)
+    assert load_checkpoint(tmp_path / "nan")["iteration"] == 2
+
+
+def test_bad_config_values():
+    for kw, needle in [({"agent": "dqn"}, "agent"), ({"cost": "tri"}, "cost"), ({"mpc_model": "x"}, "mpc_model"),
+                       ({"horizon": 1}, "horizon")]:
+        with pytest.raises(ConfigError, match=needle):
+            TrainConfig(**kw).validate()
+
+
+def test_tiny_hover_training_improves_return(tmp_path):
+    cfg = tiny_cfg(drones=32, n_steps=50, minibatch_size=400, epochs=4, iterations=12, hidden=[64, 64], seed=0,
+                   checkpoint_every=100)
+    hist = Trainer(cfg, tmp_path / "learn", quiet=True).train(progress=False)
+    first = np.mean([h["reward_mean"] for h in hist[:2]])
+    last = np.mean([h["reward_mean"] for h in hist[-2:]])
+    assert last > first + 0.1, (first, last)
