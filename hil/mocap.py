@@ -28,7 +28,7 @@ class MocapConfig:
     body: str = "quad"  # rigid-body name in the mocap software
     latency: float = 0.010  # s, mocap exposure -> this process (compensated by prediction)
     pos_noise: float = 0.002  # m, measurement sd
-    accel_noise: float = 20.0  # m/s^2, white-acceleration process noise sd (agile flight)
+    accel_noise: float = 5.0  # m/s^2, white-acceleration process noise sd (lag vs noise trade-off)
 
 
 def parse_mocap_url(url: str) -> tuple[str, str]:
