@@ -1,0 +1,33 @@
+"""Real PX4 SITL against our MuJoCo world (skipped unless QUADRACE_PX4_BUILD names a PX4 build folder).
+
+    QUADRACE_PX4_BUILD=~/PX4-Autopilot/build/px4_sitl_default pytest tests/integration/test_px4_sitl.py -s
+
+PX4 (airframe none_iris, parameters set by the flight for our 4s drone) connects to the world on TCP 4560 in
+lockstep; the flight streams body rates over UDP 14540, arms, takes off to the track start, hovers, flies one lap
+of the circle track with the built-in gate follower, lands. Takes ~60 s of wall time (real-time lockstep).
+"""
+
+import os
+from pathlib import Path
+
+import pytest
+
+BUILD = os.environ.get("QUADRACE_PX4_BUILD")
+pytestmark = pytest.mark.skipif(not BUILD, reason="set QUADRACE_PX4_BUILD to a PX4 SITL build folder")
+
+
+@pytest.mark.parametrize("state_source", ["px4", "mocap"])
+def test_hover_and_one_lap_through_px4(tmp_path: Path, state_source: str):
+    from hil.fly import FlyArgs, fly
+
+    r = fly(FlyArgs(hil="px4-sitl", px4_build=BUILD, track="circle", out=str(tmp_path), yes=True,
+                    state_source=state_source), echo=print)
+    print(r)
+    assert not r.crashed and r.trigger is None
+    assert r.gates_passed == 8 == r.gates_total
+    assert len(r.lap_times) == 1 and r.lap_times[0] < 30.0
+    assert r.hover_thrust == pytest.approx(r.hover_thrust_theory, rel=0.05)
+    assert r.landed
+    assert r.bridge["actuator_msgs"] >= 0.99 * r.bridge["steps"]  # lockstep 1:1 after start-up
+    assert 0.9 < r.bridge["rtf"] < 1.1
+    assert (tmp_path / "flight.png").exists() and "ulog" in r.files
