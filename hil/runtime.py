@@ -241,12 +241,15 @@ class Flight:
     def run(self, link: MavLink) -> FlightResult:
         cfg = self.cfg
         self.off = off = Offboard(link)
+        self.result.hover_thrust_theory = hover_thrust(self.thrust_drone)  # thrust_drone may be set after init
         mode = off.connect(cfg.connect_timeout)
         self.echo(f"autopilot found: system {off.target_system}, mode {mode.name}, armed {mode.armed}")
         off.request_interval(MAV.MAVLINK_MSG_ID_ODOMETRY, 100.0)
         off.request_interval(MAV.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 5.0)
         if cfg.set_params:
-            for name, value in px4_params_for(self.drone, sitl=cfg.hil == "px4-sitl").items():
+            params = px4_params_for(self.drone, sitl=cfg.hil == "px4-sitl")
+            params["MPC_THR_HOVER"] = round(hover_thrust(self.thrust_drone), 4)  # SIH: its own airframe
+            for name, value in params.items():
                 off.set_param(name, value)
         t_wait = time.monotonic()
         while self._state() is None:
