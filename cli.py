@@ -106,9 +106,11 @@ AERO_CHOICE = click.Choice(["nominal", "realistic"])
 @click.option("--resume", default=None, help="continue the run in this folder from its last checkpoint")
 @click.option("--config", "config_file", default=None, help="YAML file of TrainConfig fields")
 @click.option("--eval-episodes", type=int, default=None, help="episodes of the final eval [64]; 0 = skip")
+@click.option("--threads", type=int, default=None, help="torch threads (0 = torch default)")
 @_friendly_errors
 def train(track, agent, horizon, mpc_model, cost, mpve, mpve_weight, gae_lambda, aero_model, drones, samples,
-          iterations, n_steps, minibatch, epochs, hidden, seed, out, resume, config_file, eval_episodes) -> None:
+          iterations, n_steps, minibatch, epochs, hidden, seed, out, resume, config_file, eval_episodes,
+          threads) -> None:
     """Train an AC-MPC or AC-MLP racing policy with PPO (progress bar, TensorBoard, atomic checkpoints)."""
     from acmpc.config import TrainConfig
     from acmpc.evaluate import config_with_overrides, evaluate, format_summary
@@ -125,7 +127,7 @@ def train(track, agent, horizon, mpc_model, cost, mpve, mpve_weight, gae_lambda,
         base, track=track, agent=agent, horizon=horizon, mpc_model=mpc_model, cost=cost, mpve=mpve,
         mpve_weight=mpve_weight, gae_lambda=gae_lambda, aero_model=aero_model, drones=drones, total_samples=samples,
         iterations=iterations, n_steps=n_steps, minibatch_size=minibatch, epochs=epochs, hidden=hidden_list,
-        seed=seed, eval_episodes=eval_episodes)
+        seed=seed, eval_episodes=eval_episodes, threads=threads)
     if resume:
         from pathlib import Path
 

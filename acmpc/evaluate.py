@@ -37,10 +37,21 @@ def load_policy(run: str | Path) -> tuple[TrainConfig, ActorCritic, RunningMeanS
     return cfg, agent.eval(), norm
 
 
-@torch.no_grad()
 def evaluate(run: str | Path, track: str | None = None, episodes: int = 64, aero: str | None = None,
              seed: int = 12345, plots: bool = True) -> dict[str, Any]:
+    """Load a run's checkpoint and evaluate it; plots go into the run folder."""
     cfg, agent, norm = load_policy(run)
+    summary, traj, actions, env = evaluate_agent(cfg, agent, norm, track, episodes, aero, seed)
+    summary["run"] = str(run)
+    if plots:
+        summary.update(_plots(Path(run), env, traj, actions, summary["track"]))
+    return summary
+
+
+@torch.no_grad()
+def evaluate_agent(cfg: TrainConfig, agent: ActorCritic, norm: RunningMeanStd, track: str | None = None,
+                   episodes: int = 64, aero: str | None = None, seed: int = 12345):
+    """Fly one deterministic episode per drone. Returns (summary, trajectories (T, E, 3), actions (T, E, 4), env)."""
     track_name = track or cfg.track
     env = make_env(cfg, num_envs=episodes, track=track_name, aero=aero, seed=seed)
     if env.obs_dim != norm.mean.shape[0]:
@@ -82,7 +93,7 @@ def evaluate(run: str | Path, track: str | None = None, episodes: int = 64, aero
     speed = path_len / np.maximum(result["length"] * env.sim.control_dt, 1e-9)
     crashes = {CRASH_NAMES[int(c)]: int(np.sum(result["crash"] == c)) for c in np.unique(result["crash"]) if c > 0}
     summary: dict[str, Any] = {
-        "run": str(run), "track": track_name, "aero_model": aero or cfg.aero_model, "agent": cfg.agent,
+        "run": None, "track": track_name, "aero_model": aero or cfg.aero_model, "agent": cfg.agent,
         "episodes": episodes, "success_rate": float(success.mean()),
         "lap_time_mean": float(lap.mean()) if lap.size else None,
         "lap_time_std": float(lap.std()) if lap.size else None,
@@ -93,9 +104,7 @@ def evaluate(run: str | Path, track: str | None = None, episodes: int = 64, aero
         ok = hover.is_success(env.track.target, final_p, final_v) & (result["crash"] == 0)
         summary["hover_within_0.1m_0.1mps"] = float(ok.mean())
         summary["final_pos_err_mean"] = float(np.linalg.norm(final_p - env.track.target, axis=1).mean())
-    if plots:
-        summary.update(_plots(Path(run), env, traj_a, thrust_a, track_name))
-    return summary
+    return summary, traj_a, thrust_a, env
 
 
 def _plots(run: Path, env, traj: np.ndarray, actions: np.ndarray, track_name: str) -> dict[str, str]:

@@ -167,9 +167,13 @@ def test_bad_config_values():
 
 
 def test_tiny_hover_training_improves_return(tmp_path):
-    cfg = tiny_cfg(drones=32, n_steps=50, minibatch_size=400, epochs=4, iterations=12, hidden=[64, 64], seed=0,
-                   checkpoint_every=100)
-    hist = Trainer(cfg, tmp_path / "learn", quiet=True).train(progress=False)
-    first = np.mean([h["reward_mean"] for h in hist[:2]])
-    last = np.mean([h["reward_mean"] for h in hist[-2:]])
-    assert last > first + 0.1, (first, last)
+    """AC-MPC on hover: the deterministic policy's return on fixed starts improves after a short training."""
+    from acmpc.evaluate import evaluate_agent
+
+    cfg = tiny_cfg(agent="acmpc", drones=64, n_steps=50, minibatch_size=800, epochs=4, iterations=24,
+                   hidden=[64, 64], seed=0, checkpoint_every=100)
+    tr = Trainer(cfg, tmp_path / "learn", quiet=True)
+    before, *_ = evaluate_agent(tr.cfg, tr.agent, tr.norm, episodes=32, seed=7)
+    tr.train(progress=False)
+    after, *_ = evaluate_agent(tr.cfg, tr.agent, tr.norm, episodes=32, seed=7)
+    assert after["return_mean"] > before["return_mean"] + 5.0, (before["return_mean"], after["return_mean"])
