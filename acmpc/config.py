@@ -7,8 +7,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from quadrace import ConfigError
 
 AGENTS = ("acmpc", "acmlp")
@@ -76,7 +74,7 @@ class TrainConfig:
             return self.iterations
         return max(1, self.total_samples // self.samples_per_iteration)
 
-    def validate(self) -> "TrainConfig":
+    def validate(self) -> TrainConfig:
         def bad(name: str, value: Any, why: str) -> ConfigError:
             return ConfigError(f"config field '{name}': {why}, got {value!r}")
 
@@ -107,7 +105,7 @@ class TrainConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any], source: str = "<dict>") -> "TrainConfig":
+    def from_dict(cls, data: dict[str, Any], source: str = "<dict>") -> TrainConfig:
         known = {f.name for f in dataclasses.fields(cls)}
         for key in data:
             if key not in known:
@@ -115,14 +113,10 @@ class TrainConfig:
         return cls(**data).validate()
 
     @classmethod
-    def from_yaml(cls, path: str | Path) -> "TrainConfig":
-        path = Path(path)
-        if not path.exists():
-            raise ConfigError(f"config file not found: {path}")
-        try:
-            data = yaml.safe_load(path.read_text()) or {}
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"{path}: malformed YAML: {exc}") from None
+    def from_yaml(cls, path: str | Path) -> TrainConfig:
+        from quadrace.yaml_files import read_yaml
+
+        data = read_yaml(path, "config") or {}
         if not isinstance(data, dict):
             raise ConfigError(f"{path}: expected a mapping of config fields")
         return cls.from_dict(data, source=str(path))

@@ -108,9 +108,9 @@ def evaluate_agent(cfg: TrainConfig, agent: ActorCritic, norm: RunningMeanStd, t
 
 
 def _plots(run: Path, env, traj: np.ndarray, actions: np.ndarray, track_name: str) -> dict[str, str]:
-    from quadrace.track_plot import plot_track
-
     import matplotlib.pyplot as plt
+
+    from quadrace.track_plot import plot_track
 
     top = plot_track(env.track, run / f"eval_{track_name}_trajectories.png",
                      [traj[:, i] for i in range(min(traj.shape[1], 16))])

@@ -30,7 +30,6 @@ from acmpc.mpve import mpve_targets, predicted_obs_and_rewards
 from acmpc.normalizer import RunningMeanStd
 from acmpc.policy import ActionScale, ActorCritic, MLPActor, MPCActor
 from quadrace import ConfigError
-from quadrace.drone import load_drone
 from quadrace.env import EnvConfig, QuadRaceVectorEnv
 
 
@@ -374,7 +373,8 @@ class Trainer:
             dt = time.perf_counter() - t0
             self.iteration += 1
             self.samples += cfg.samples_per_iteration
-            row = {"iteration": self.iteration, "samples": self.samples, "samples_per_s": cfg.samples_per_iteration / dt,
+            row = {"iteration": self.iteration, "samples": self.samples,
+                   "samples_per_s": cfg.samples_per_iteration / dt,
                    "rollout_s": t_roll, "update_s": dt - t_roll, "mpc_solve_ms": 1e3 * mpc_time / cfg.n_steps,
                    "mpc_nonconvergence_rate": (self.mpc_failures - failures_before) / cfg.samples_per_iteration,
                    "reward_mean": float(buf.rewards.mean()), **stats.summary(), **losses}

@@ -33,7 +33,7 @@ class AeroTerms:
     latency: bool = False
 
     @staticmethod
-    def for_model(model: str) -> "AeroTerms":
+    def for_model(model: str) -> AeroTerms:
         if model == "nominal":
             return AeroTerms()
         if model == "realistic":
@@ -73,7 +73,8 @@ class RotorAero:
         k = self.k[:, None]
         thrust = k * omega_rotor**2
         if self.terms.inflow:
-            v_hub_z = v_body[:, 2:3] + (w_body[:, None, 0] * self.r[None, :, 1] - w_body[:, None, 1] * self.r[None, :, 0])
+            # axial speed of each hub: z of v_b + omega x r_i = v_z + w_x r_y - w_y r_x
+            v_hub_z = v_body[:, 2:3] + (w_body[:, 0:1] * self.r[None, :, 1] - w_body[:, 1:2] * self.r[None, :, 0])
             thrust = np.maximum(thrust - k * self.inflow[:, None] * omega_rotor * v_hub_z, 0.0)
         total = thrust.sum(axis=1)
         force = np.zeros_like(v_body)

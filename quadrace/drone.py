@@ -12,9 +12,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
 from quadrace import ASSETS_DIR, ConfigError
+from quadrace.yaml_files import read_yaml, resolve
 
 AERO_MODELS = ("nominal", "realistic")
 
@@ -95,7 +95,7 @@ class DroneParams:
     def allocation_inv(self) -> np.ndarray:
         return np.linalg.inv(self.allocation)
 
-    def replace(self, **changes: Any) -> "DroneParams":
+    def replace(self, **changes: Any) -> DroneParams:
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict[str, Any]:
@@ -189,16 +189,5 @@ def drone_from_dict(data: dict[str, Any], source: str = "<dict>") -> DroneParams
 
 def load_drone(name_or_path: str | Path = "4s") -> DroneParams:
     """Load a drone by name (``assets/drones/<name>.yaml``) or by path to a YAML file."""
-    path = Path(name_or_path)
-    if path.suffix not in (".yaml", ".yml"):
-        path = ASSETS_DIR / "drones" / f"{name_or_path}.yaml"
-        if not path.exists():
-            known = sorted(p.stem for p in (ASSETS_DIR / "drones").glob("*.yaml"))
-            raise ConfigError(f"unknown drone '{name_or_path}' (known: {', '.join(known)}; or pass a .yaml path)")
-    if not path.exists():
-        raise ConfigError(f"drone file not found: {path}")
-    try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: malformed YAML: {exc}") from None
-    return drone_from_dict(data, source=str(path))
+    path = resolve(name_or_path, ASSETS_DIR / "drones", "drone")
+    return drone_from_dict(read_yaml(path, "drone"), source=str(path))

@@ -23,10 +23,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
 from quadrace import ASSETS_DIR, ConfigError
 from quadrace.rotations import quat_from_yaw, quat_to_matrix
+from quadrace.yaml_files import read_yaml, resolve
 
 TRACKS_DIR = ASSETS_DIR / "tracks"
 DEFAULT_GATE_SIZE = 1.5  # m, free opening (square)
@@ -204,17 +204,5 @@ def builtin_tracks() -> list[str]:
 
 def load_track(name_or_path: str | Path) -> Track:
     """Load a built-in track by name (``hover``, ``circle``, ``splits``, ...) or a YAML file by path."""
-    path = Path(name_or_path)
-    if path.suffix not in (".yaml", ".yml"):
-        path = TRACKS_DIR / f"{name_or_path}.yaml"
-        if not path.exists():
-            raise ConfigError(
-                f"unknown track '{name_or_path}' (built-in: {', '.join(builtin_tracks())}; or pass a .yaml path)"
-            )
-    if not path.exists():
-        raise ConfigError(f"track file not found: {path}")
-    try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: malformed YAML: {exc}") from None
-    return track_from_dict(data, source=str(path))
+    path = resolve(name_or_path, TRACKS_DIR, "track")
+    return track_from_dict(read_yaml(path, "track"), source=str(path))

@@ -177,7 +177,7 @@ def test_nan_and_out_of_range_actions_never_reach_mujoco():
 def test_autoreset_same_step_returns_final_obs():
     env = QuadRaceVectorEnv("hover", 2, "nominal", config=EnvConfig(time_limit=0.1), seed=0)
     env.reset(seed=0)
-    for k in range(5):
+    for _ in range(5):
         obs, r, term, trunc, info = env.step(hover(2))
     assert np.all(trunc) and "final_obs" in info and info["_final_obs"].all()
     assert not np.allclose(obs, info["final_obs"])  # obs already belongs to the new episode

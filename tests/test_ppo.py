@@ -108,7 +108,7 @@ def test_save_resume_equals_uninterrupted(tmp_path):
     resumed = Trainer(tiny_cfg(iterations=4), tmp_path / "part", resume=True, quiet=True)
     assert resumed.iteration == 2
     resumed.train(progress=False)
-    for (k, a), b in zip(full.agent.state_dict().items(), resumed.agent.state_dict().values()):
+    for (k, a), b in zip(full.agent.state_dict().items(), resumed.agent.state_dict().values(), strict=True):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6, msg=k)
     assert full.history[-1]["reward_mean"] == pytest.approx(resumed.history[-1]["reward_mean"], rel=1e-5)
 
