@@ -133,7 +133,7 @@ def _plots(run: Path, env, traj: np.ndarray, actions: np.ndarray, track_name: st
 def format_summary(s: dict[str, Any]) -> str:
     lines = [f"eval of {s['run']} ({s['agent']}) on '{s['track']}' [{s['aero_model']}], {s['episodes']} episodes"]
     lines.append(f"  success rate   {100 * s['success_rate']:.1f} %")
-    if s["lap_time_mean"] is not None:
+    if s["lap_time_mean"] is not None and "hover_within_0.1m_0.1mps" not in s:
         lines.append(f"  lap time       {s['lap_time_mean']:.2f} +- {s['lap_time_std']:.2f} s")
     lines.append(f"  mean speed     {s['mean_speed']:.2f} m/s")
     lines.append(f"  gates passed   {s['gates_passed_mean']:.2f}")

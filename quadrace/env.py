@@ -47,6 +47,7 @@ class EnvConfig:
     thrust_coeff_scale_range: tuple[float, float] | None = None
     motor_tau_range: tuple[float, float] | None = None
     latency_range: tuple[float, float] | None = None
+    rate_limits: tuple[float, float, float] | None = None  # rad/s; None = the drone's (rate-limit studies)
     disturbances: list[RegionForce] = field(default_factory=list)
 
 
@@ -73,8 +74,11 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         self.is_hover = self.track.task == "hover"
         self.obs_dim = hover.OBS_DIM if self.is_hover else racing.OBS_DIM
         d = self.drone
-        self.action_low = np.array([0.0, *(-d.rate_limits)], dtype=np.float64)
-        self.action_high = np.array([d.accel_max, *d.rate_limits], dtype=np.float64)
+        rates = np.asarray(self.cfg.rate_limits if self.cfg.rate_limits is not None else d.rate_limits, dtype=float)
+        if rates.shape != (3,) or np.any(rates <= 0):
+            raise ConfigError(f"rate_limits must be 3 positive numbers (rad/s), got {self.cfg.rate_limits!r}")
+        self.action_low = np.array([0.0, *(-rates)], dtype=np.float64)
+        self.action_high = np.array([d.accel_max, *rates], dtype=np.float64)
         self.hover_action = np.array([d.gravity, 0.0, 0.0, 0.0])
         self.single_observation_space = gym.spaces.Box(-np.inf, np.inf, (self.obs_dim,), np.float32)
         self.single_action_space = gym.spaces.Box(

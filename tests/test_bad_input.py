@@ -85,6 +85,14 @@ def test_unknown_aero_model():
         (["track", "show", "nowhere"], "unknown track"),
         (["bench", "env", "--model", "wind", "--drones", "2", "--seconds", "0.1"], "unknown aero model"),
         (["bench", "env", "--track", "/nonexistent/t.yaml", "--drones", "2", "--seconds", "0.1"], "not found"),
+        (["train", "--agent", "dqn"], "Invalid value for '--agent'"),
+        (["train", "--cost", "tri"], "Invalid value for '--cost'"),
+        (["train", "--mpc-model", "bicycle"], "Invalid value for '--mpc-model'"),
+        (["train", "--horizon", "1"], "horizon"),
+        (["train", "--track", "nowhere", "--iterations", "1"], "unknown track"),
+        (["train", "--resume", "/nonexistent/run"], "run folder not found"),
+        (["eval", "/nonexistent/run"], "no checkpoint"),
+        (["train", "--config", "/nonexistent/c.yaml"], "config file not found"),
     ],
 )
 def test_cli_exits_nonzero_with_message(args, needle):

@@ -203,3 +203,11 @@ def test_racing_observation_layout():
     corners = env.track.gate_corners()
     np.testing.assert_allclose(obs[12:24], (corners[0] - p).reshape(12), atol=1e-5)
     np.testing.assert_allclose(obs[24:36], (corners[1] - corners[0]).reshape(12), atol=1e-5)
+
+
+def test_rate_limit_override_clips_commands():
+    env = QuadRaceVectorEnv("hover", 1, "nominal", config=EnvConfig(rate_limits=(2.0, 2.0, 1.0)), seed=0)
+    env.reset(seed=0)
+    clean, _, clipped = env.sanitize_action(np.array([[G, 5.0, -5.0, 3.0]]))
+    np.testing.assert_allclose(clean, [[G, 2.0, -2.0, 1.0]])
+    assert clipped[0]
