@@ -73,7 +73,8 @@ def bench_mpc(model: str, horizons: str, batches: str, as_json: bool) -> None:
         hs = [int(h) for h in horizons.split(",")]
         bs = [int(b) for b in batches.split(",")]
     except ValueError:
-        raise ConfigError(f"--horizons/--batches must be comma-separated integers, got {horizons!r}, {batches!r}")
+        raise ConfigError(
+            f"--horizons/--batches must be comma-separated integers, got {horizons!r}, {batches!r}") from None
     mpc_bench(model=model, horizons=hs, batches=bs, as_json=as_json)
 
 
@@ -268,7 +269,8 @@ def export_cmd(run: str, out: str) -> None:
               help="policy state: PX4's estimate (ODOMETRY) or mocap (emulated in px4-sitl: the world's pose)")
 @click.option("--px4-build", default=None, help="start PX4 SITL from this build folder (holds bin/px4, etc/)")
 @click.option("--model", default="realistic", show_default=True, help="px4-sitl aero model: nominal|realistic")
-@click.option("--laps", default=None, type=int, help="laps to fly (default: the track's)")
+@click.option("--laps", default=None, type=int,
+              help="laps to fly (default: the track's); hover: hold for N x the track's time_limit")
 @click.option("--dry-run", is_flag=True, help="everything but arming")
 @click.option("--yes", is_flag=True, help="skip the interactive pre-flight confirmation")
 @click.option("--out", default="flight", show_default=True, help="folder for flight.npz/.csv/.png, result.json")
@@ -301,6 +303,16 @@ def fly(hil_target: str, policy: str, track_name: str, drone: str, connect: str,
     click.echo(f"gates passed {r.gates_passed}/{r.gates_total}, laps {laps_txt}, crash {'YES' if r.crashed else 'no'}"
                f", trigger {r.trigger or '-'}, landed {r.landed}")
     click.echo(f"hover thrust {r.hover_thrust} (theory {r.hover_thrust_theory:.4f}); files: {r.files}")
+    if r.loop_period_ms:
+        click.echo("control loop period mean {mean:.2f} ms, p99 {p99:.2f} ms, max {max:.2f} ms".format(
+            **r.loop_period_ms))
+    if r.policy_ms:
+        iters = f", mean iterations {r.mpc_iters_mean:.2f}" if r.mpc_iters_mean is not None else ""
+        click.echo("policy step mean {mean:.3f} ms, p99 {p99:.3f} ms, max {max:.3f} ms; ".format(**r.policy_ms)
+                   + f"MPC failures {r.mpc_failures}, unconverged {r.mpc_unconverged}{iters}")
+    if r.hold_error_m:
+        click.echo("hover hold error |p - target|: mean {mean:.3f} m, max {max:.3f} m, final {final:.3f} m, "
+                   "second half mean {second_half_mean:.3f} m / max {second_half_max:.3f} m".format(**r.hold_error_m))
     sys.exit(0 if r.ok or dry_run else 1)
 
 

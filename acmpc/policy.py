@@ -61,6 +61,36 @@ class ActorOutput:
     iters: torch.Tensor | None = None
 
 
+def centre_state(x0: torch.Tensor) -> torch.Tensor:
+    """Drone-centred MPC state: a copy of x0 (B, nx) with the positions x0[:, :3] set to zero."""
+    x0 = x0.clone()
+    x0[:, :3] = 0.0
+    return x0
+
+
+def mpc_action(kind: str, u: torch.Tensor, x: torch.Tensor, mass: float) -> torch.Tensor:
+    """Physical action [c (m/s^2), wx, wy, wz (rad/s)] (B, 4) from an MPC solution u (N, B, nu), x (N, B, nx).
+
+    rotor: c = sum(u_0) / m, rates = the predicted body rates one step ahead x[1, :, 10:13];
+    ctbr: u = [T, wx, wy, wz]: c = u_0[0] / m, rates = u_0[1:4]."""
+    if kind == "rotor":
+        thrust = u[0].sum(dim=-1, keepdim=True) / mass
+        rates = x[1, :, 10:13]
+    else:
+        thrust = u[0, :, :1] / mass
+        rates = u[0, :, 1:4]
+    return torch.cat([thrust, rates], dim=-1)
+
+
+def mpc_mean(mpc, kind: str, mass: float, scale: ActionScale, C: torch.Tensor, c: torch.Tensor,
+             x0_centred: torch.Tensor, u_init: torch.Tensor | None = None):
+    """The AC-MPC actor's deterministic step after the cost map, shared by ``MPCActor`` and the flight runtime
+    (``hil.export``): solve, map the solution to the action, normalize. Returns (mean (B, 4) in [-1, 1], sol)."""
+    sol = mpc(x0_centred.to(C.dtype), C, c, u_init=u_init)
+    mean = scale.to_normalized_t(mpc_action(kind, sol.u, sol.x, mass)).clamp(-1.0, 1.0)
+    return mean, sol
+
+
 class MLPActor(nn.Module):
     def __init__(self, obs_dim: int, hidden: list[int]):
         super().__init__()
@@ -95,21 +125,11 @@ class MPCActor(nn.Module):
         return hu.expand(self.N, batch, -1).clone()
 
     def centred(self, x0: torch.Tensor) -> torch.Tensor:
-        x0 = x0.clone()
-        x0[:, :3] = 0.0
-        return x0
+        return centre_state(x0)
 
     def forward(self, obs: torch.Tensor, x0: torch.Tensor, u_init: torch.Tensor | None = None) -> ActorOutput:
         C, c = self.costmap(obs)
-        sol = self.mpc(self.centred(x0).to(C.dtype), C, c, u_init=u_init)
-        if self.kind == "rotor":  # c = sum(f)/m, rates = predicted omega one step ahead
-            thrust = sol.u[0].sum(dim=-1, keepdim=True) / self.mass
-            rates = sol.x[1, :, 10:13]
-        else:  # ctbr: u = [T, wx, wy, wz]
-            thrust = sol.u[0, :, :1] / self.mass
-            rates = sol.u[0, :, 1:4]
-        action = torch.cat([thrust, rates], dim=-1)
-        mean = self.scale.to_normalized_t(action).clamp(-1.0, 1.0)
+        mean, sol = mpc_mean(self.mpc, self.kind, self.mass, self.scale, C, c, self.centred(x0), u_init)
         return ActorOutput(mean=mean, u=sol.u, x=sol.x, failed=sol.failed, iters=sol.iters)
 
 

@@ -47,6 +47,10 @@ def fly(args: FlyArgs, echo: Callable[[str], None] = print,
         raise ConfigError(f"--state must be px4 or mocap, got {args.state_source!r}")
     drone, track = load_drone(args.drone), load_track(args.track)
     policy = PolicyRunner(args.policy, drone, track)
+    if policy.exported is not None:  # one core for the policy (as `bench policy` measures): no thread-pool jitter
+        import torch
+
+        torch.set_num_threads(1)
     cfg = FlightConfig(hil=args.hil, connect=args.connect, dry_run=args.dry_run, laps=args.laps, out=args.out,
                        state_source=args.state_source)
     if args.hil == "real":

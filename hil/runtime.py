@@ -61,6 +61,11 @@ class FlightResult:
     hover_thrust: float | None = None  # measured mean normalized thrust while holding the start point
     hover_thrust_theory: float | None = None
     loop_period_ms: dict[str, float] = field(default_factory=dict)
+    policy_ms: dict[str, float] = field(default_factory=dict)  # wall time of one policy step (obs -> action)
+    mpc_failures: int = 0  # AC-MPC solves flagged failed (each one also ends the flight: trigger "solver")
+    mpc_unconverged: int = 0  # solves that stopped at max_iter above tol (normal with the trained settings)
+    mpc_iters_mean: float | None = None
+    hold_error_m: dict[str, float] = field(default_factory=dict)  # hover: |p - target| in the policy phase
     setpoints_sent: int = 0
     files: dict[str, str] = field(default_factory=dict)
     bridge: dict[str, Any] = field(default_factory=dict)
@@ -74,13 +79,15 @@ class FlightResult:
 class PolicyRunner:
     """Uniform ``act(state) -> [c, wx, wy, wz]`` over built-in controllers and exported policies.
 
-    Keeps the racing target-gate counter the observation needs (advanced with ``Track.crossed``)."""
+    Keeps the racing target-gate counter the observation needs (advanced with ``Track.crossed``). ``last`` is the
+    exported policy's last ``PolicyOutput`` (its MPC failure flag feeds the safety monitor: ``solver_ok``)."""
 
     def __init__(self, spec: str, drone: DroneParams, track: Track):
         self.spec, self.track, self.drone = spec, track, drone
         self.gate_idx = 0
         self._p_prev: np.ndarray | None = None
         self.exported = None
+        self.last = None
         if spec == "builtin:gates":
             self._gates = GateFollower(drone, track)
         elif spec == "builtin:hover":
@@ -104,7 +111,23 @@ class PolicyRunner:
         if self.spec == "builtin:hover":
             target = self.track.target if self.track.task == "hover" else self.track.start_pos
             return self._pos.act(s, target)
-        return self.exported.act(self._observation(s), self._x0(s))
+        self.last = self.exported.step(self._observation(s), self._x0(s))
+        return self.last.action
+
+    @property
+    def solver_ok(self) -> bool:
+        return self.last is None or not self.last.failed
+
+    def reset(self) -> None:
+        """Start of the policy phase: MPC warm start back to hover (as after an env reset), counters cleared."""
+        self.last = None
+        if self.exported is not None:
+            self.exported.reset()
+            self.exported.reset_stats()
+
+    @property
+    def stats(self) -> dict[str, int]:
+        return dict(self.exported.stats) if self.exported is not None else {}
 
     def _observation(self, s: VehicleState) -> np.ndarray:
         from quadrace.tasks import hover, racing
@@ -205,6 +228,7 @@ class Flight:
         self.origin_from_lla: Callable[[float, float, float], np.ndarray] | None = None
         self._interrupts = 0
         self._periods: list[float] = []
+        self._policy_s: list[float] = []
 
     # ------------------------------------------------------------------ helpers
     def _state(self) -> VehicleState | None:
@@ -281,10 +305,36 @@ class Flight:
             except KeyboardInterrupt:
                 self._end(Trigger("operator", "second Ctrl-C", DISARM))
         p = np.array(self._periods[1:]) * 1e3 if len(self._periods) > 1 else np.zeros(1)
-        self.result.loop_period_ms = {"mean": float(p.mean()), "p99": float(np.percentile(p, 99)),
-                                      "max": float(p.max())}
+        self.result.loop_period_ms = _stats_ms(p)
+        self._policy_summary()
         self.result.setpoints_sent = off.setpoints_sent
         return self.result
+
+    def _policy_summary(self) -> None:
+        r = self.result
+        if self._policy_s:
+            r.policy_ms = _stats_ms(np.array(self._policy_s) * 1e3)
+        st = self.policy.stats
+        if st.get("steps"):
+            r.mpc_failures, r.mpc_unconverged = st["mpc_failures"], st["mpc_unconverged"]
+            if self.policy.exported.kind == "acmpc":
+                r.mpc_iters_mean = st["mpc_iters"] / st["steps"]
+        if self.track.task == "hover":
+            rows = [row for row in self.log.rows if row[1] == PHASE_RACE]
+            if rows:
+                e = np.linalg.norm(np.array(rows)[:, 2:5] - self.track.target, axis=1)
+                tail = e[len(e) // 2:]  # after the first half: the steady hold
+                r.hold_error_m = {"mean": float(e.mean()), "max": float(e.max()), "final": float(e[-1]),
+                                  "second_half_mean": float(tail.mean()), "second_half_max": float(tail.max())}
+
+    def race_tick(self, s: VehicleState) -> tuple[np.ndarray, Trigger | None]:
+        """One policy step (timed) and its health check: non-finite action or MPC failure -> a trigger."""
+        t0 = time.perf_counter()
+        action = self.policy.act(s)
+        self._policy_s.append(time.perf_counter() - t0)
+        last = self.policy.last
+        detail = f" (iters {last.iters}, {self.policy.stats['mpc_failures']} so far)" if last is not None else ""
+        return action, self.safety.check_output(action, self.policy.solver_ok, detail)
 
     def _checklist(self) -> str:
         lines = ["Pre-flight checklist:",
@@ -346,6 +396,7 @@ class Flight:
                 if near_since is not None and now - near_since > 2.0:
                     self.result.hover_thrust = float(np.mean(hover_thr[-50:]))
                     phase, race_t0 = PHASE_RACE, now
+                    self.policy.reset()
                     self.echo(f"at start: hover thrust {self.result.hover_thrust:.3f} "
                               f"(theory {self.result.hover_thrust_theory:.3f}); racing")
                 elif now - t_phase > cfg.takeoff_timeout:
@@ -354,11 +405,16 @@ class Flight:
                     return
             elif phase == PHASE_RACE:
                 before = self.policy.gate_idx
-                action = self.policy.act(s)
+                action, trig = self.race_tick(s)
+                if trig is not None:
+                    self.log.add(now, phase, s, action, float("nan"), self.policy.gate_idx)
+                    self._end(trig)
+                    self._wait_disarmed(20.0)
+                    return
                 if self.policy.gate_idx > before and self.policy.gate_idx % max(trk.num_gates, 1) == 0:
                     self.result.lap_times.append(now - race_t0 - sum(self.result.lap_times))
                 done = self.policy.gate_idx >= self.result.gates_total if trk.task == "racing" else \
-                    now - race_t0 > trk.time_limit
+                    now - race_t0 > trk.time_limit * (cfg.laps or trk.laps)  # hover: --laps N holds N x
                 if done or now - race_t0 > race_limit:
                     phase, t_phase = PHASE_LAND, now
                     self.echo(f"race phase over after {now - race_t0:.1f} s; landing")
@@ -381,6 +437,10 @@ class Flight:
             except (OffboardError, LinkError):
                 pass
         return ok
+
+
+def _stats_ms(ms: np.ndarray) -> dict[str, float]:
+    return {"mean": float(ms.mean()), "p99": float(np.percentile(ms, 99)), "max": float(ms.max())}
 
 
 def save_result(result: FlightResult, log: FlightLog, out: str | Path, track: Track,

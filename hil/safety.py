@@ -79,10 +79,9 @@ class SafetyMonitor:
             return Trigger("tilt", f"tilt {tilt:.0f} deg > {e.max_tilt_deg:.0f} deg", LAND)
         if airborne and p[2] < e.min_altitude:
             return Trigger("min_altitude", f"altitude {p[2]:.2f} m < {e.min_altitude:.2f} m", HOLD)
-        if action is not None and not np.all(np.isfinite(action)):
-            return Trigger("nan", f"policy output {action} is not finite", LAND)
-        if not solver_ok:
-            return Trigger("solver", "MPC solver reported a failure", LAND)
+        out = self.check_output(action, solver_ok)
+        if out is not None:
+            return out
         if lateness > e.max_overrun_factor * period:
             return Trigger("overrun", f"control tick {1e3 * lateness:.1f} ms late (period {1e3 * period:.0f} ms)",
                            LAND)
@@ -91,3 +90,15 @@ class SafetyMonitor:
             return Trigger("overrun", f"{self.overruns} consecutive ticks over the {1e3 * period:.0f} ms deadline",
                            LAND)
         return None
+
+    @staticmethod
+    def check_output(action: np.ndarray | None, solver_ok: bool = True, detail: str = "") -> Trigger | None:
+        """The policy's own health, checked right after it ran (the runtime calls this every race tick):
+        a non-finite action, or an MPC solve the solver flagged as failed (its fallback action is finite but the
+        cost map gave it garbage or the solve broke down)."""
+        if action is not None and not np.all(np.isfinite(action)):
+            return Trigger("nan", f"policy output {action} is not finite", LAND)
+        if not solver_ok:
+            return Trigger("solver", f"MPC solver reported a failure{detail}", LAND)
+        return None
+

@@ -5,6 +5,9 @@
 PX4 (airframe none_iris, parameters set by the flight for our 4s drone) connects to the world on TCP 4560 in
 lockstep; the flight streams body rates over UDP 14540, arms, takes off to the track start, hovers, flies one lap
 of the circle track with the built-in gate follower, lands. Takes ~60 s of wall time (real-time lockstep).
+
+With ``QUADRACE_HOVER_RUN=runs/NAME`` (a trained AC-MPC or AC-MLP hover run) the run is exported and flown on the
+hover track too: take off, 10 s of the policy holding (0, 0, 5), land (~45 s).
 """
 
 import os
@@ -13,6 +16,7 @@ from pathlib import Path
 import pytest
 
 BUILD = os.environ.get("QUADRACE_PX4_BUILD")
+HOVER_RUN = os.environ.get("QUADRACE_HOVER_RUN")
 pytestmark = pytest.mark.skipif(not BUILD, reason="set QUADRACE_PX4_BUILD to a PX4 SITL build folder")
 
 
@@ -31,3 +35,18 @@ def test_hover_and_one_lap_through_px4(tmp_path: Path, state_source: str):
     assert r.bridge["actuator_msgs"] >= 0.99 * r.bridge["steps"]  # lockstep 1:1 after start-up
     assert 0.9 < r.bridge["rtf"] < 1.1
     assert (tmp_path / "flight.png").exists() and "ulog" in r.files
+
+
+@pytest.mark.skipif(not HOVER_RUN, reason="set QUADRACE_HOVER_RUN to a trained hover run folder")
+def test_exported_hover_policy_through_px4(tmp_path: Path):
+    from hil.export import export_run
+    from hil.fly import FlyArgs, fly
+
+    policy = export_run(HOVER_RUN, tmp_path / "policy.pt")
+    r = fly(FlyArgs(hil="px4-sitl", px4_build=BUILD, track="hover", policy=str(policy), laps=2, out=str(tmp_path),
+                    yes=True), echo=print)
+    print(r)
+    assert not r.crashed and r.trigger is None and r.landed
+    assert r.mpc_failures == 0
+    assert r.hold_error_m["second_half_max"] < 0.3
+    assert r.policy_ms["p99"] < 20.0 and r.loop_period_ms["p99"] < 30.0

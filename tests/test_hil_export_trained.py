@@ -1,0 +1,168 @@
+"""Export of real trainer checkpoints (AC-MPC: cost map + rebuilt MPC; AC-MLP: traced actor) and the flight loader.
+
+The exported policy must give the training stack's deterministic action (``evaluate.load_policy`` + actor mean
+through ``ActionScale``, with the rollout's warm start) on the same obs/state; MPC failures must reach the flight
+runtime's safety trigger; the loader refuses tampered MPC blocks.
+"""
+
+import json
+import zipfile
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from hil.export import export_run, load_policy, read_manifest
+from hil.runtime import Flight, FlightConfig, PolicyRunner
+from hil.state import VehicleState
+from quadrace import ConfigError
+from quadrace.drone import load_drone
+from quadrace.track import load_track
+
+VARIANTS = {
+    "acmpc": dict(agent="acmpc"),
+    "acmpc_ctbr_chol": dict(agent="acmpc", mpc_model="ctbr", cost="cholesky"),
+    "acmlp": dict(agent="acmlp"),
+}
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    from acmpc.config import TrainConfig
+    from acmpc.ppo import Trainer
+
+    out = {}
+    for name, kw in VARIANTS.items():
+        cfg = TrainConfig(track="hover", drones=4, n_steps=10, iterations=1, hidden=[16, 16], minibatch_size=40,
+                          epochs=1, **kw)
+        run = tmp_path_factory.mktemp(name)
+        Trainer(cfg, run, quiet=True).train(progress=False)
+        out[name] = (run, export_run(run, run / "policy.pt"))
+    return out
+
+
+def _states(nx, steps, seed=0):
+    rng = np.random.default_rng(seed)
+    for _ in range(steps):
+        q = np.array([1.0, 0, 0, 0]) + 0.15 * rng.normal(size=4)
+        x = np.r_[np.array([0.0, 0, 5]) + rng.normal(size=3), q / np.linalg.norm(q), 0.5 * rng.normal(size=6)]
+        yield x[:nx]
+
+
+@pytest.mark.parametrize("name", list(VARIANTS))
+def test_exported_action_equals_training_stack(runs, name):
+    from acmpc.evaluate import load_policy as load_run
+    from acmpc.policy import ActionScale
+    from acmpc.ppo import make_env
+    from quadrace.rotations import quat_to_matrix
+    from quadrace.tasks import hover
+
+    run, path = runs[name]
+    pol = load_policy(path, expect_drone=load_drone("4s"))
+    cfg, agent, norm = load_run(run)
+    env = make_env(cfg, num_envs=1)
+    scale = ActionScale.for_env(env)
+    is_mpc = cfg.agent == "acmpc"
+    assert pol.kind == ("acmpc" if is_mpc else "mlp") and pol.obs_dim == env.obs_dim
+    u_prev = agent.actor.hover_u(1) if is_mpc else None
+    for x0 in _states(pol.nx, 6):
+        omega = x0[10:13] if pol.nx == 13 else np.zeros(3)
+        obs = hover.observation(env.track.target, x0[None, :3], quat_to_matrix(x0[3:7])[None], x0[None, 7:10],
+                                omega[None])[0]
+        with torch.no_grad():
+            x0_t = torch.as_tensor(x0[None], dtype=torch.float32)
+            out = agent.actor(torch.as_tensor(norm.normalize(obs[None])), x0_t, u_prev)
+        ref = scale.to_physical(out.mean.numpy())[0]
+        if is_mpc:  # the rollout's warm start: previous solution shifted by one stage
+            u_prev = torch.cat([out.u[1:], out.u[-1:]], dim=0).float()
+        got = pol.step(obs, x0)
+        np.testing.assert_allclose(got.action, ref, atol=1e-5, rtol=0)
+        assert not got.failed
+        if is_mpc:
+            assert got.failed == bool(out.failed[0]) and got.iters == int(out.iters[0])
+    assert pol.stats["steps"] == 6 and pol.stats["mpc_failures"] == 0
+    pol.reset()  # after a reset the warm start is hover again: same as a fresh load
+    fresh = load_policy(path)
+    x0 = next(_states(pol.nx, 1, seed=3))
+    obs = np.random.default_rng(1).normal(size=pol.obs_dim)
+    np.testing.assert_allclose(pol.act(obs, x0), fresh.act(obs, x0), atol=1e-7)
+
+
+def test_manifest_records_the_mpc(runs):
+    m = read_manifest(runs["acmpc"][1])
+    assert m["schema"] == 2 and m["kind"] == "acmpc" and m["nx"] == 13
+    mpc = m["mpc"]
+    assert (mpc["horizon"], mpc["model"], mpc["integrator"], mpc["dt"]) == (2, "rotor", "rk4", 0.02)
+    assert mpc["settings"]["max_iter"] == 5 and mpc["settings"]["tol"] == 1e-3
+    assert mpc["centred"] == "positions" and mpc["warm_start"] == "shift" and mpc["action_map"] == "rotor"
+    assert mpc["mass"] == 0.752 and len(mpc["tau_ref"]) == 17 and mpc["tau_ref"][3] == 1.0
+    assert read_manifest(runs["acmpc_ctbr_chol"][1])["nx"] == 10
+    assert read_manifest(runs["acmlp"][1])["mpc"] is None
+
+
+def test_mpc_failure_reaches_the_safety_trigger(runs):
+    pol = load_policy(runs["acmpc"][1])
+    x0 = next(_states(13, 1))
+    out = pol.step(np.full(pol.obs_dim, np.nan), x0)  # NaN observation -> NaN cost -> solver fails, falls back
+    assert out.failed and np.all(np.isfinite(out.action)) and pol.stats["mpc_failures"] == 1
+    # the flight runtime: a corrupted cost map (NaN weights) fails the solve -> trigger "solver" -> Land
+    track = load_track("hover")
+    runner = PolicyRunner(str(runs["acmpc"][1]), load_drone("4s"), track)
+    flight = Flight(FlightConfig(hil="px4-sitl"), load_drone("4s"), track, runner, echo=lambda _: None)
+    s = VehicleState(t=0.0, p=track.target.copy(), q=np.array([1.0, 0, 0, 0]), v=np.zeros(3))
+    action, trig = flight.race_tick(s)
+    assert trig is None and runner.solver_ok and np.all(np.isfinite(action))
+    with torch.no_grad():
+        next(runner.exported.module.parameters()).fill_(float("nan"))
+    action, trig = flight.race_tick(s)
+    assert np.all(np.isfinite(action)) and not runner.solver_ok
+    assert trig is not None and trig.cause == "solver" and trig.action == "land"
+    flight._policy_summary()
+    assert flight.result.mpc_failures == 1 and flight.result.policy_ms["mean"] > 0
+
+
+def _rewrite(src, dst, change):
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(dst, "w") as zout:
+        for item in zin.infolist():
+            data = zin.read(item)
+            if item.filename.endswith("quadrace_policy.json"):
+                m = json.loads(data)
+                change(m)
+                data = json.dumps(m).encode()
+            zout.writestr(item, data)
+    return dst
+
+
+@pytest.mark.parametrize("change, match", [
+    (lambda m: m.update(schema=1), "schema 1 is not supported"),
+    (lambda m: m.update(kind="transformer"), "unknown policy kind"),
+    (lambda m: m.update(mpc=None), "without its mpc block"),
+    (lambda m: m["mpc"].pop("horizon"), "lacks mpc.horizon"),
+    (lambda m: m["mpc"].update(model="quadratic", action_map="quadratic"), "unsupported MPC model"),
+    (lambda m: m["mpc"]["settings"].update(warp_drive=True), "unknown MPC solver settings"),
+    (lambda m: m["mpc"].update(centred="none"), "unsupported MPC convention"),
+    (lambda m: m["mpc"].update(mass=1.0), "mass"),
+    (lambda m: m.update(nx=10), "nx 10 does not match"),
+    (lambda m: m["mpc"].update(horizon=3), "does not run"),  # cost map emits 2 stages
+    (lambda m: m["mpc"]["tau_ref"].__setitem__(13, 0.0), "tau_ref"),
+])
+def test_loader_refuses_tampered_acmpc_exports(runs, tmp_path, change, match):
+    bad = _rewrite(runs["acmpc"][1], tmp_path / "bad.pt", change)
+    with pytest.raises(ConfigError, match=match):
+        load_policy(bad)
+
+
+def test_cli_export_and_bench_policy(runs, tmp_path):
+    from cli import main
+
+    run = runs["acmpc"][0]
+    cli = CliRunner()
+    r = cli.invoke(main, ["export", str(run), "--out", str(tmp_path / "p.pt")])
+    assert r.exit_code == 0, r.output
+    r = cli.invoke(main, ["bench", "policy", str(tmp_path / "p.pt"), "--steps", "50", "--json"])
+    assert r.exit_code == 0, r.output
+    res = json.loads(r.output.strip().splitlines()[-1])
+    assert res["kind"] == "acmpc" and 0 < res["mean_ms"] <= res["p99_ms"] < 20.0 and res["mpc_failures"] == 0
+    r = cli.invoke(main, ["export", str(tmp_path / "no_run"), "--out", str(tmp_path / "x.pt")])
+    assert r.exit_code != 0 and "checkpoint" in r.output
