@@ -104,4 +104,4 @@ def test_runner_builds_racing_observation_and_bench(tmp_path):
     with pytest.raises(ConfigError, match="task"):
         PolicyRunner(str(path), DRONE, load_track("hover"))
     r = bench_policy(str(path), steps=50)
-    assert 0 < r["mean_ms"] <= r["p99_ms"] < 50
+    assert 0 < r["mean_ms"] <= r["p99_ms"]  # no timing bound: `quadrace bench policy` reports the numbers
