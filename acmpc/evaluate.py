@@ -44,7 +44,7 @@ def evaluate(run: str | Path, track: str | None = None, episodes: int = 64, aero
     summary, traj, actions, env = evaluate_agent(cfg, agent, norm, track, episodes, aero, seed)
     summary["run"] = str(run)
     if plots:
-        summary.update(_plots(Path(run), env, traj, actions, summary["track"]))
+        summary.update(_plots(Path(run), env, traj, actions, f"{Path(summary['track']).stem}_{summary['aero_model']}"))
     return summary
 
 
@@ -107,12 +107,12 @@ def evaluate_agent(cfg: TrainConfig, agent: ActorCritic, norm: RunningMeanStd, t
     return summary, traj_a, thrust_a, env
 
 
-def _plots(run: Path, env, traj: np.ndarray, actions: np.ndarray, track_name: str) -> dict[str, str]:
+def _plots(run: Path, env, traj: np.ndarray, actions: np.ndarray, tag: str) -> dict[str, str]:
     import matplotlib.pyplot as plt
 
     from quadrace.track_plot import plot_track
 
-    top = plot_track(env.track, run / f"eval_{track_name}_trajectories.png",
+    top = plot_track(env.track, run / f"eval_{tag}_trajectories.png",
                      [traj[:, i] for i in range(min(traj.shape[1], 16))])
     t = np.arange(actions.shape[0]) * env.sim.control_dt
     fig, axes = plt.subplots(4, 1, figsize=(9, 8), sharex=True)
@@ -124,7 +124,7 @@ def _plots(run: Path, env, traj: np.ndarray, actions: np.ndarray, track_name: st
         ax.set_ylabel(labels[k])
     axes[-1].set_xlabel("t (s)")
     fig.suptitle("commanded collective thrust and body rates (first 8 episodes)")
-    cmd = run / f"eval_{track_name}_commands.png"
+    cmd = run / f"eval_{tag}_commands.png"
     fig.savefig(cmd, dpi=90)
     plt.close(fig)
     return {"trajectory_png": str(top), "commands_png": str(cmd)}
