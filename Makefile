@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 train: $(STAMP)
-	$(BIN)/quadrace train --track circle --out runs/quickstart
+	$(BIN)/quadrace train --config configs/circle_quick.yaml --out runs/quickstart_$$(date +%Y%m%d_%H%M%S)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -x -q tests

@@ -1,0 +1,18 @@
+# The README's main job: a short AC-MPC training on the circle track that fits a 2-core laptop (<= 15 min).
+# Differences from the paper's defaults (acmpc/config.py), and why:
+#  - hidden [256, 256] instead of [512, 512]: 4x cheaper PPO updates on a CPU;
+#  - minibatch 2500 instead of 25,000: with 100 drones x 250 steps = 25,000 samples per iteration the paper's
+#    minibatch gives one gradient step per epoch; ten per epoch learn ~10x faster per sample here.
+track: circle
+agent: acmpc
+horizon: 2
+mpc_model: rotor
+cost: diag
+drones: 100
+n_steps: 250
+minibatch_size: 2500
+epochs: 10
+hidden: [256, 256]
+iterations: 110
+seed: 0
+eval_episodes: 64
