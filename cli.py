@@ -108,10 +108,12 @@ AERO_CHOICE = click.Choice(["nominal", "realistic"])
 @click.option("--config", "config_file", default=None, help="YAML file of TrainConfig fields")
 @click.option("--eval-episodes", type=int, default=None, help="episodes of the final eval [64]; 0 = skip")
 @click.option("--threads", type=int, default=None, help="torch threads (0 = torch default)")
+@click.option("--gate-start-prob", type=float, default=None,
+              help="curriculum: fraction of resets started before a random gate [0]")
 @_friendly_errors
 def train(track, agent, horizon, mpc_model, cost, mpve, mpve_weight, gae_lambda, aero_model, drones, samples,
           iterations, n_steps, minibatch, epochs, hidden, seed, out, resume, config_file, eval_episodes,
-          threads) -> None:
+          threads, gate_start_prob) -> None:
     """Train an AC-MPC or AC-MLP racing policy with PPO (progress bar, TensorBoard, atomic checkpoints)."""
     from acmpc.config import TrainConfig
     from acmpc.evaluate import config_with_overrides, evaluate, format_summary
@@ -128,7 +130,7 @@ def train(track, agent, horizon, mpc_model, cost, mpve, mpve_weight, gae_lambda,
         base, track=track, agent=agent, horizon=horizon, mpc_model=mpc_model, cost=cost, mpve=mpve,
         mpve_weight=mpve_weight, gae_lambda=gae_lambda, aero_model=aero_model, drones=drones, total_samples=samples,
         iterations=iterations, n_steps=n_steps, minibatch_size=minibatch, epochs=epochs, hidden=hidden_list,
-        seed=seed, eval_episodes=eval_episodes, threads=threads)
+        seed=seed, eval_episodes=eval_episodes, threads=threads, gate_start_prob=gate_start_prob)
     if resume:
         from pathlib import Path
 

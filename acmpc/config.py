@@ -21,6 +21,7 @@ class TrainConfig:
     aero_model: str = "nominal"  # simulator used for training: nominal | realistic
     drone: str = "4s"
     start_cube: float = 1.0  # m
+    gate_start_prob: float = 0.0  # curriculum: fraction of resets before a random gate (quadrace.env.EnvConfig)
     # --- agent
     agent: str = "acmpc"  # acmpc | acmlp
     horizon: int = 2  # MPC horizon N (mpc.pytorch's T: N cost stages, N-1 dynamics steps)
@@ -97,6 +98,8 @@ class TrainConfig:
             raise bad("gae_lambda", self.gae_lambda, "must be in [0, 1]")
         if not 0.0 < self.gamma <= 1.0:
             raise bad("gamma", self.gamma, "must be in (0, 1]")
+        if not 0.0 <= self.gate_start_prob <= 1.0:
+            raise bad("gate_start_prob", self.gate_start_prob, "must be in [0, 1]")
         if self.iterations is not None and self.iterations < 1:
             raise bad("iterations", self.iterations, "must be >= 1")
         return self

@@ -53,7 +53,7 @@ def evaluate_agent(cfg: TrainConfig, agent: ActorCritic, norm: RunningMeanStd, t
                    episodes: int = 64, aero: str | None = None, seed: int = 12345):
     """Fly one deterministic episode per drone. Returns (summary, trajectories (T, E, 3), actions (T, E, 4), env)."""
     track_name = track or cfg.track
-    env = make_env(cfg, num_envs=episodes, track=track_name, aero=aero, seed=seed)
+    env = make_env(cfg, num_envs=episodes, track=track_name, aero=aero, seed=seed, for_eval=True)
     if env.obs_dim != norm.mean.shape[0]:
         raise ConfigError(f"track '{track_name}' has observation size {env.obs_dim}, the policy was trained "
                           f"with {norm.mean.shape[0]} (task {cfg.track})")

@@ -76,9 +76,10 @@ def value_loss(v_new: torch.Tensor, returns: torch.Tensor) -> torch.Tensor:
 
 # --------------------------------------------------------------------------------------------- building
 def make_env(cfg: TrainConfig, num_envs: int | None = None, track: str | None = None, aero: str | None = None,
-             seed: int | None = None) -> QuadRaceVectorEnv:
+             seed: int | None = None, for_eval: bool = False) -> QuadRaceVectorEnv:
     return QuadRaceVectorEnv(track or cfg.track, num_envs or cfg.drones, aero or cfg.aero_model, cfg.drone,
-                             EnvConfig(start_cube=cfg.start_cube), seed=cfg.seed if seed is None else seed)
+                             EnvConfig(start_cube=cfg.start_cube, gate_start_prob=0.0 if for_eval else cfg.gate_start_prob),
+                             seed=cfg.seed if seed is None else seed)
 
 
 def make_agent(cfg: TrainConfig, env: QuadRaceVectorEnv) -> ActorCritic:
@@ -117,8 +118,9 @@ class EpisodeStats:
     lengths: list[float] = field(default_factory=list)
 
     def add(self, info: dict[str, Any]) -> None:
-        mask = info["_episode"]
-        self.returns += info["episode_return"][mask].tolist()
+        """Returns over all episodes; success, gates and lengths over real starts (not curriculum starts)."""
+        self.returns += info["episode_return"][info["_episode"]].tolist()
+        mask = info["_episode"] & (info["start_gate"] == 0)
         self.success += info["success"][mask].astype(float).tolist()
         self.gates += info["gates_passed"][mask].astype(float).tolist()
         self.lengths += info["episode_length"][mask].astype(float).tolist()

@@ -48,6 +48,10 @@ class EnvConfig:
     motor_tau_range: tuple[float, float] | None = None
     latency_range: tuple[float, float] | None = None
     rate_limits: tuple[float, float, float] | None = None  # rad/s; None = the drone's (rate-limit studies)
+    # Training curriculum (racing): this fraction of resets starts 1-3 m before a random gate, flying at 0-5 m/s
+    # through it, with that gate as the target (as Song et al. 2023 start drones along the track). Those
+    # episodes never count as successes or lap times.
+    gate_start_prob: float = 0.0
     disturbances: list[RegionForce] = field(default_factory=list)
 
 
@@ -91,6 +95,7 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         self.corners = self.track.gate_corners() if not self.is_hover else None
         B = self.num_envs
         self.gate_idx = np.zeros(B, dtype=np.int64)
+        self.start_gate = np.zeros(B, dtype=np.int64)  # > 0: a curriculum start, not a real lap
         self.steps = np.zeros(B, dtype=np.int64)
         self.ep_return = np.zeros(B)
         self.stats = {"action_nonfinite": 0, "action_clipped": 0}
@@ -108,9 +113,22 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         tilt = cfg.hover_tilt_max if self.is_hover else cfg.start_tilt_max
         q = quat_multiply(np.broadcast_to(quat_from_yaw(tr.start_yaw), (k, 4)), random_small_rotations(rng, k, tilt))
         v = rng.uniform(-1.0, 1.0, size=(k, 3)) * cfg.start_speed_max
+        gate = np.zeros(k, dtype=np.int64)
+        if not self.is_hover and cfg.gate_start_prob > 0 and tr.num_gates > 1:
+            on = rng.uniform(size=k) < cfg.gate_start_prob
+            gate = np.where(on, rng.integers(1, tr.num_gates, size=k), 0)
+            g = gate[on]
+            if g.size:
+                R = tr.gate_rot[g]  # columns: pass direction, gate y, gate z
+                local = np.stack([-rng.uniform(1.0, 3.0, g.size), rng.uniform(-0.3, 0.3, g.size),
+                                  rng.uniform(-0.3, 0.3, g.size)], axis=1)
+                p[on] = np.clip(tr.gate_pos[g] + np.einsum("kij,kj->ki", R, local),
+                                tr.box_min + 0.3, tr.box_max - 0.3)
+                v[on] = R[:, :, 0] * rng.uniform(0.0, 5.0, size=(g.size, 1))
         self.sim.set_state(idx, p, q, v, np.zeros((k, 3)))
         self._randomize(idx)
-        self.gate_idx[idx] = 0
+        self.gate_idx[idx] = gate
+        self.start_gate[idx] = gate
         self.steps[idx] = 0
         self.ep_return[idx] = 0.0
 
@@ -147,6 +165,7 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
             "body_mass": sim.m.body_mass.copy(), "body_inertia": sim.m.body_inertia.copy(),
             "aero_k": sim.aero.k.copy(), "aero_tau": sim.aero.tau.copy(),
             "gate_idx": self.gate_idx.copy(), "steps": self.steps.copy(), "ep_return": self.ep_return.copy(),
+            "start_gate": self.start_gate.copy(),
             "rng": self.rng.bit_generator.state, "stats": dict(self.stats),
         }
 
@@ -159,6 +178,7 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         sim.m.body_mass[:], sim.m.body_inertia[:] = st["body_mass"], st["body_inertia"]
         sim.aero.k[:], sim.aero.tau[:] = st["aero_k"], st["aero_tau"]
         self.gate_idx[:], self.steps[:], self.ep_return[:] = st["gate_idx"], st["steps"], st["ep_return"]
+        self.start_gate[:] = st["start_gate"]
         self.rng.bit_generator.state = st["rng"]
         self.stats = dict(st["stats"])
         mujoco.mj_forward(sim.m, sim.d)
@@ -208,7 +228,7 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
             self.gate_idx += passed
             finished = self.gate_idx >= self.track.total_gates
             reward = reward + racing.FINISH_REWARD * finished
-            gates_passed = self.gate_idx.copy()
+            gates_passed = self.gate_idx - self.start_gate
         crash_reward = hover.CRASH_REWARD if self.is_hover else racing.CRASH_REWARD
         reward = np.where(crashed, crash_reward, reward)
         self.ep_return += reward
@@ -219,11 +239,11 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         if self.is_hover:
             success = done & ~crashed & hover.is_success(self.track.target, p, v)
         else:
-            success = finished
+            success = finished & (self.start_gate == 0)
         info = {
             "gate_index": self.gate_idx.copy(),
             "crash_reason": crash,
-            "lap_time": np.where(finished, t_now, 0.0),
+            "lap_time": np.where(success, t_now, 0.0),
             "action_nonfinite": bad,
             "action_clipped": clipped,
         }
@@ -234,6 +254,7 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
                 "final_obs": obs.copy(), "_final_obs": done.copy(), "_episode": done.copy(),
                 "episode_return": self.ep_return.copy(), "episode_length": self.steps.copy(),
                 "gates_passed": gates_passed, "success": success, "final_pos": p.copy(), "final_vel": v.copy(),
+                "start_gate": self.start_gate.copy(),
             })
             self._reset_drones(idx)
             obs[idx] = self._observe()[idx]

@@ -211,3 +211,18 @@ def test_rate_limit_override_clips_commands():
     clean, _, clipped = env.sanitize_action(np.array([[G, 5.0, -5.0, 3.0]]))
     np.testing.assert_allclose(clean, [[G, 2.0, -2.0, 1.0]])
     assert clipped[0]
+
+
+def test_gate_starts_place_drones_before_a_gate_and_never_count_as_laps():
+    env = QuadRaceVectorEnv("circle", 64, "nominal", config=EnvConfig(gate_start_prob=1.0), seed=0)
+    env.reset(seed=0)
+    assert np.all(env.start_gate >= 1) and np.array_equal(env.gate_idx, env.start_gate)
+    tr = env.track
+    g = env.start_gate
+    local = np.einsum("kji,kj->ki", tr.gate_rot[g], env.sim.state().p - tr.gate_pos[g])
+    assert np.all((local[:, 0] <= -1.0 + 1e-6) & (local[:, 0] >= -3.0 - 1e-6))  # 1-3 m before its gate
+    for _ in range(60):
+        _, _, term, trunc, info = env.step(hover(64))
+        if "_episode" in info:
+            assert not np.any(info["success"] & (info["start_gate"] > 0))
+    assert np.any(env.gate_idx > env.start_gate)  # some fly through the gate they were aimed at
