@@ -198,6 +198,26 @@ class Trainer:
         torch.set_rng_state(ckpt["torch_rng"])
         self.iteration, self.samples = ckpt["iteration"], ckpt["samples"]
         self.mpc_failures = ckpt.get("mpc_failures", 0)
+        self._truncate_metrics()
+
+    def _truncate_metrics(self) -> None:
+        """Drop metrics rows written after the checkpoint (a killed run logs up to checkpoint_every - 1 more),
+        so the resumed run's log has each iteration once. Unparseable (cut) lines are dropped too."""
+        import json
+
+        from acmpc.checkpoint import atomic_write_text
+
+        path = self.out / "metrics.jsonl"
+        if not path.exists():
+            return
+        keep = []
+        for line in path.read_text().splitlines():
+            try:
+                if json.loads(line)["iteration"] <= self.iteration:
+                    keep.append(line)
+            except (ValueError, KeyError):
+                continue
+        atomic_write_text(path, "".join(k + "\n" for k in keep))
 
     # ---------------- rollout
     def _policy_step(self, obs_n: np.ndarray, x0: np.ndarray):

@@ -104,6 +104,8 @@ def test_save_resume_equals_uninterrupted(tmp_path):
     full.train(progress=False)
     part = Trainer(tiny_cfg(iterations=4), tmp_path / "part", quiet=True)
     part.train(progress=False, stop_after=2)  # "killed" after iteration 2 (checkpoint_every=1)
+    with open(tmp_path / "part" / "metrics.jsonl", "a") as f:  # rows logged after the last checkpoint + a cut line
+        f.write('{"iteration": 3, "samples": 0}\n{"iteration": 4, "sam')
     del part
     resumed = Trainer(tiny_cfg(iterations=4), tmp_path / "part", resume=True, quiet=True)
     assert resumed.iteration == 2
@@ -111,6 +113,10 @@ def test_save_resume_equals_uninterrupted(tmp_path):
     for (k, a), b in zip(full.agent.state_dict().items(), resumed.agent.state_dict().values(), strict=True):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6, msg=k)
     assert full.history[-1]["reward_mean"] == pytest.approx(resumed.history[-1]["reward_mean"], rel=1e-5)
+    import json
+
+    logged = [json.loads(line)["iteration"] for line in (tmp_path / "part" / "metrics.jsonl").read_text().splitlines()]
+    assert logged == [1, 2, 3, 4]
 
 
 def test_resume_rejects_missing_and_mismatched(tmp_path):
