@@ -273,13 +273,15 @@ def export_cmd(run: str, out: str) -> None:
 @click.option("--model", default="realistic", show_default=True, help="px4-sitl aero model: nominal|realistic")
 @click.option("--laps", default=None, type=int,
               help="laps to fly (default: the track's); hover: hold for N x the track's time_limit")
+@click.option("--max-tilt", "max_tilt", type=float, default=80.0, show_default=True,
+              help="safety envelope: tilt (deg) above which the flight lands; racing policies launch at ~88")
 @click.option("--dry-run", is_flag=True, help="everything but arming")
 @click.option("--yes", is_flag=True, help="skip the interactive pre-flight confirmation")
 @click.option("--out", default="flight", show_default=True, help="folder for flight.npz/.csv/.png, result.json")
 @_friendly_errors
 def fly(hil_target: str, policy: str, track_name: str, drone: str, connect: str, mocap: str | None,
-        state_source: str, px4_build: str | None, model: str, laps: int | None, dry_run: bool, yes: bool,
-        out: str) -> None:
+        state_source: str, px4_build: str | None, model: str, laps: int | None, max_tilt: float, dry_run: bool,
+        yes: bool, out: str) -> None:
     """Fly a policy through PX4 offboard (body rates + collective thrust). See docs/hil.md.
 
     \b
@@ -295,7 +297,7 @@ def fly(hil_target: str, policy: str, track_name: str, drone: str, connect: str,
 
     args = FlyArgs(hil=hil_target, policy=policy, track=track_name, drone=drone, connect=connect, mocap=mocap,
                    state_source=state_source, px4_build=px4_build, model=model, laps=laps, dry_run=dry_run,
-                   yes=yes or hil_target != "real", out=out)
+                   yes=yes or hil_target != "real", out=out, max_tilt_deg=max_tilt)
     try:
         r = run_flight(args, echo=click.echo)
     except (OffboardError, LinkError) as exc:

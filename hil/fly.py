@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -12,7 +12,7 @@ from hil.mavlink_io import MAV, LinkError, MavLink
 from hil.px4_bridge import BridgeConfig, Px4Bridge, SimWorld
 from hil.px4_process import Px4Process
 from hil.runtime import HIL_TARGETS, Flight, FlightConfig, FlightResult, PolicyRunner, save_result
-from hil.safety import DISARM, Trigger
+from hil.safety import DISARM, Envelope, Trigger
 from hil.state import VehicleState
 from quadrace import ConfigError
 from quadrace.drone import load_drone
@@ -37,6 +37,7 @@ class FlyArgs:
     yes: bool = False  # skip the interactive checklist confirmation (SITL default)
     realtime_factor: float = 1.0
     seed: int = 0
+    max_tilt_deg: float = 80.0  # safety envelope tilt limit (racing policies launch at ~88 deg: docs/hil.md)
 
 
 def fly(args: FlyArgs, echo: Callable[[str], None] = print,
@@ -51,8 +52,9 @@ def fly(args: FlyArgs, echo: Callable[[str], None] = print,
         import torch
 
         torch.set_num_threads(1)
+    envelope = replace(Envelope.for_track(track.box_min, track.box_max), max_tilt_deg=args.max_tilt_deg)
     cfg = FlightConfig(hil=args.hil, connect=args.connect, dry_run=args.dry_run, laps=args.laps, out=args.out,
-                       state_source=args.state_source)
+                       state_source=args.state_source, envelope=envelope)
     if args.hil == "real":
         return _fly_real(args, cfg, drone, track, policy, echo, confirm)
     px4 = Px4Process(args.px4_build, args.hil, speed_factor=args.realtime_factor) if args.px4_build else None

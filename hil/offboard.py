@@ -51,12 +51,31 @@ def hover_thrust(drone: DroneParams) -> float:
     return float(drone.mass * drone.gravity / drone.collective_thrust_max)
 
 
+def px4_torque_units(drone: DroneParams) -> np.ndarray:
+    """N m per unit of PX4's normalized torque setpoint (roll, pitch, yaw) on our airframe.
+
+    PX4's multirotor allocator (``ControlAllocationPseudoInverse``, ``normalize_rpy``) scales the pseudo-inverse
+    of the rotor effectiveness: roll and pitch columns by one common factor sqrt(|col|^2 / (n_nonzero / 2)) (the
+    larger of the two), yaw by its largest entry; so PX4's rate-loop gains are in normalized torque, not N m.
+    For the 4s frame (CT 8.5 N, arms 0.075 / 0.10 m, KM 0.022): 1.803, 1.803, 0.748 N m (the flight ULog's
+    actuator_motors vs vehicle_torque_setpoint gives the same)."""
+    E = np.zeros((3, len(drone.rotor_spin)))  # FRD moments per unit actuator output (thrust u * CT along -z)
+    for i, (pos, spin) in enumerate(zip(drone.rotor_positions, drone.rotor_spin, strict=True)):
+        px, py, km = pos[0], -pos[1], -spin * drone.yaw_torque_coeff
+        E[:, i] = drone.thrust_max * np.array([-py, px, km])
+    mix = np.linalg.pinv(E)  # (n, 3) actuator per N m
+    nz = np.maximum((np.abs(mix) > 1e-3).sum(axis=0), 1)
+    rp = max(float(np.sqrt(np.sum(mix[:, j] ** 2) / (nz[j] / 2.0))) for j in (0, 1))
+    return np.array([1.0 / rp, 1.0 / rp, 1.0 / float(mix[:, 2].max())])
+
+
 def px4_params_for(drone: DroneParams, sitl: bool) -> dict[str, float | int]:
     """PX4 parameters for flying ``drone`` in body-rate offboard (names/values explained in docs/hil.md).
 
     Safety ones always; the airframe geometry, thrust and rate-loop gains only for our SITL world (on a real
-    vehicle they come from its own tuning). Rate gains are scaled from PX4's defaults by inertia so that the
-    rate-loop bandwidth matches our training inner loop (``rate_gain``) on this much lighter airframe.
+    vehicle they come from its own tuning). The rate loop is set to the training inner loop
+    (``quadrace.rate_controller``: torque = J rate_gain (omega_cmd - omega), no integrator, no filtering):
+    P = J rate_gain / px4_torque_units, I = D = FF = 0 and PX4's 2 Hz yaw-torque low-pass off.
     """
     params: dict[str, float | int] = {
         "COM_OBL_RC_ACT": 4,  # offboard loss -> Land (PX4's default with no RC falls back to Return = climb)
@@ -67,16 +86,11 @@ def px4_params_for(drone: DroneParams, sitl: bool) -> dict[str, float | int]:
     }
     if not sitl:
         return params
-    I, k = drone.inertia, drone.rate_gain
-    params |= {
-        "THR_MDL_FAC": 0.0,
-        "CA_ROTOR_COUNT": 4,
-        "MC_ROLLRATE_P": round(float(I[0] * k[0]), 5), "MC_ROLLRATE_I": round(float(I[0] * k[0]), 5),
-        "MC_ROLLRATE_D": 0.0, "MC_ROLLRATE_FF": 0.0,
-        "MC_PITCHRATE_P": round(float(I[1] * k[1]), 5), "MC_PITCHRATE_I": round(float(I[1] * k[1]), 5),
-        "MC_PITCHRATE_D": 0.0, "MC_PITCHRATE_FF": 0.0,
-        "MC_YAWRATE_P": round(float(I[2] * k[2]), 5), "MC_YAWRATE_I": round(float(0.5 * I[2] * k[2]), 5),
-    }
+    P = drone.inertia * drone.rate_gain / px4_torque_units(drone)
+    params |= {"THR_MDL_FAC": 0.0, "CA_ROTOR_COUNT": 4, "MC_YAW_TQ_CUTOFF": 0.0}
+    for ax, name in enumerate(("ROLL", "PITCH", "YAW")):
+        params |= {f"MC_{name}RATE_P": round(float(P[ax]), 5), f"MC_{name}RATE_I": 0.0,
+                   f"MC_{name}RATE_D": 0.0, f"MC_{name}RATE_FF": 0.0, f"MC_{name}RATE_K": 1.0}
     for i, (pos, spin) in enumerate(zip(drone.rotor_positions, drone.rotor_spin, strict=True)):
         params[f"CA_ROTOR{i}_PX"] = round(float(pos[0]), 4)  # FRD x = FLU x
         params[f"CA_ROTOR{i}_PY"] = round(float(-pos[1]), 4)  # FRD y = -FLU y

@@ -14,6 +14,7 @@ from hil.offboard import (
     hover_thrust,
     normalized_thrust,
     px4_params_for,
+    px4_torque_units,
 )
 from hil.testing import ScriptedPx4Offboard
 from quadrace.drone import load_drone
@@ -51,6 +52,18 @@ def test_px4_params_geometry_and_safety():
     assert p["CA_ROTOR0_PX"] == 0.075 and p["CA_ROTOR0_PY"] == 0.1  # front-right: FRD y = +0.10
     assert p["CA_ROTOR0_KM"] == pytest.approx(0.022) and p["CA_ROTOR2_KM"] == pytest.approx(-0.022)  # CCW +, CW -
     assert "CA_ROTOR0_PX" not in px4_params_for(DRONE, sitl=False)
+
+
+def test_px4_rate_gains_match_training_loop():
+    # PX4's normalized torque unit on our frame (allocator normalization; the flight ULog measured 1.80 / 0.748)
+    unit = px4_torque_units(DRONE)
+    assert unit == pytest.approx([2 * np.sqrt(2) * 8.5 * 0.075, 2 * np.sqrt(2) * 8.5 * 0.075, 4 * 8.5 * 0.022])
+    p = px4_params_for(DRONE, sitl=True)
+    for ax, name in enumerate(("ROLL", "PITCH", "YAW")):  # N m per rad/s = J rate_gain, as in training
+        assert p[f"MC_{name}RATE_P"] * unit[ax] == pytest.approx(DRONE.inertia[ax] * DRONE.rate_gain[ax], rel=1e-3)
+        assert p[f"MC_{name}RATE_I"] == p[f"MC_{name}RATE_D"] == p[f"MC_{name}RATE_FF"] == 0.0
+        assert p[f"MC_{name}RATE_K"] == 1.0
+    assert p["MC_YAW_TQ_CUTOFF"] == 0.0
 
 
 def test_full_sequence_stream_arm_offboard_land(pair):
