@@ -399,7 +399,8 @@ class Trainer:
                    "samples_per_s": cfg.samples_per_iteration / dt,
                    "rollout_s": t_roll, "update_s": dt - t_roll, "mpc_solve_ms": 1e3 * mpc_time / cfg.n_steps,
                    "mpc_nonconvergence_rate": (self.mpc_failures - failures_before) / cfg.samples_per_iteration,
-                   "reward_mean": float(buf.rewards.mean()), **stats.summary(), **losses}
+                   "reward_mean": float(buf.rewards.mean()), **stats.summary(), **losses,
+                   "sim_warnings": float(sum(self.env.sim.warnings.values()))}
             self.history.append(row)
             append_jsonl(self.out / "metrics.jsonl", row)
             for k, v in row.items():

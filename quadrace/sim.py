@@ -105,6 +105,7 @@ class Simulator:
         if self.terms.latency:
             self.set_latency(np.full(B, drone.aero.latency))
         self.time = 0.0
+        self.warnings: dict[str, int] = {}  # MuJoCo instability warnings seen (see _check_warnings)
         self._nominal_mass = self.m.body_mass[ids].copy()
         self._nominal_inertia = self.m.body_inertia[ids].copy()
         mujoco.mj_forward(self.m, self.d)
@@ -193,7 +194,18 @@ class Simulator:
             cmd = self._delayed(action)
             f_cmd = self.ctrl.rotor_thrusts(cmd[:, 0], cmd[:, 1:], self.qvel[:, 3:6])
             self._physics_step(self.aero.speed_for_thrust(f_cmd), crash)
+        self._check_warnings()
         return crash
+
+    def _check_warnings(self) -> None:
+        """MuJoCo resets the *whole* world when accelerations blow up (BADQACC) or contacts overflow; that
+        would silently teleport every drone, so count it where callers can see it (``warnings``)."""
+        for w in (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQPOS,
+                  mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_CONTACTFULL):
+            n = int(self.d.warning[w].number)
+            if n:
+                self.warnings[w.name] = self.warnings.get(w.name, 0) + n
+                self.d.warning[w].number = 0
 
     def step_rotor_commands(self, omega_cmd: np.ndarray, substeps: int = 1) -> np.ndarray:
         """Drive the rotors directly with ESC speed commands (B, 4) rad/s for ``substeps`` physics steps
