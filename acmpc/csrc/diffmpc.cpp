@@ -431,31 +431,37 @@ HOT void hess_from_stages(const Params& P, const Stages<M>& S, const double* u, 
   for (int s = 0; s < ns; ++s) {
     std::memset(Hc, 0, sizeof Hc);
     M::hess(P, S.xs[s], u, mu[s], Hc);
+    if (s == 0) {  // D_0 = [I 0] on the CI columns (the stage input is x itself): Dt_0' Hs Dt_0 = Hs
+      for (int a = 0; a < NC; ++a)
+        for (int c = a; c < NC; ++c) Hacc[a * NC + c] += Hc[M::CI[a] * NT + M::CI[c]];
+      continue;
+    }
+    // dense fixed-size loops (no zero tests): the same sums in the same order, vectorized over c / j
     double Dx[NCX * NC], W[NC * NC];
     for (int a = 0; a < NCX; ++a)
       for (int c = 0; c < NC; ++c) Dx[a * NC + c] = S.D[s][M::CI[a] * NC + c];
     for (int a = 0; a < NC; ++a) {
       const double* Ha = Hc + M::CI[a] * NT;
-      double* wa = W + a * NC;
+      double wa[NC];
       for (int c = 0; c < NC; ++c) wa[c] = c >= NCX ? Ha[M::CI[c]] : 0.0;
       for (int b = 0; b < NCX; ++b) {
         const double hv = Ha[M::CI[b]];
-        if (hv == 0.0) continue;
         const double* db = Dx + b * NC;
         for (int c = 0; c < NC; ++c) wa[c] += hv * db[c];
       }
+      for (int c = 0; c < NC; ++c) W[a * NC + c] = wa[c];
     }
-    for (int a = 0; a < NCX; ++a) {
-      const double* da = Dx + a * NC;
-      const double* wa = W + a * NC;
-      for (int i = 0; i < NC; ++i) {
-        const double d = da[i];
-        if (d == 0.0) continue;
-        for (int j = i; j < NC; ++j) Hacc[i * NC + j] += d * wa[j];
+    for (int i = 0; i < NC; ++i) {  // row i of Hacc (lower triangle unused) in registers
+      double r[NC];
+      for (int j = 0; j < NC; ++j) r[j] = Hacc[i * NC + j];
+      for (int a = 0; a < NCX; ++a) {
+        const double d = Dx[a * NC + i];
+        for (int j = 0; j < NC; ++j) r[j] += d * W[a * NC + j];
       }
+      if (i >= NCX)
+        for (int j = 0; j < NC; ++j) r[j] += W[i * NC + j];
+      for (int j = 0; j < NC; ++j) Hacc[i * NC + j] = r[j];
     }
-    for (int i = NCX; i < NC; ++i)
-      for (int j = i; j < NC; ++j) Hacc[i * NC + j] += W[i * NC + j];
   }
   for (int i = 0; i < NC; ++i)
     for (int j = i; j < NC; ++j) {
@@ -472,50 +478,84 @@ void step_hess(const Params& P, const double* x, const double* u, const double* 
   hess_from_stages<M>(P, S, u, lam, H);
 }
 
-// Q += F'VF, q += F'v over tau columns >= c0, using the structure of F's p/v columns (see above)
+// Q += F'VF, q += F'v over tau columns >= c0, using the structure of F's p/v columns (see above). The dense
+// (CI x CI) part is computed with row-wise axpys over contiguous CI-column arrays (vectorizes), in the same
+// summation order as the dot products it replaced.
+template <class M, int B0>
+HOT inline void add_FtVF_impl(const double* F, const double* V, const double* v, double h, int c0, double* Q,
+                              double* q) {
+  constexpr int NX = M::NX, NT = M::NT, NC = M::NC;
+  double Fc[NX][NC], VFc[NX][NC], Qc[NC][NC], qc[NC];
+  for (int j = 0; j < NX; ++j)
+    for (int b = B0; b < NC; ++b) Fc[j][b] = F[j * NT + M::CI[b]];
+  for (int i = 0; i < NX; ++i) {
+    double r[NC] = {0};
+    for (int j = 0; j < NX; ++j) {
+      const double vij = V[i * NX + j];
+      for (int b = B0; b < NC; ++b) r[b] += vij * Fc[j][b];
+    }
+    for (int b = B0; b < NC; ++b) VFc[i][b] = r[b];
+  }
+  for (int a = B0; a < NC; ++a) {
+    double r[NC] = {0};
+    for (int j = 0; j < NX; ++j) {
+      const double fja = Fc[j][a];
+      for (int b = B0; b < NC; ++b) r[b] += fja * VFc[j][b];
+    }
+    for (int b = B0; b < NC; ++b) Qc[a][b] = r[b];
+  }
+  {
+    double r[NC] = {0};
+    for (int j = 0; j < NX; ++j) {
+      const double vj = v[j];
+      for (int b = B0; b < NC; ++b) r[b] += Fc[j][b] * vj;
+    }
+    for (int b = B0; b < NC; ++b) qc[b] = r[b];
+  }
+  if (B0 == 0) {  // rows of the p/v columns of F (e_p, e_v + h e_p): rows of VF, against every column
+    double VF[NX][NT];
+    for (int i = 0; i < NX; ++i) {
+      for (int c = 0; c < 3; ++c) VF[i][c] = V[i * NX + c];
+      for (int c = PV_OFF; c < PV_OFF + 3; ++c) VF[i][c] = V[i * NX + c] + h * V[i * NX + c - PV_OFF];
+      for (int b = 0; b < NC; ++b) VF[i][M::CI[b]] = VFc[i][b];
+    }
+    for (int ri = 0; ri < 6; ++ri) {
+      const int r = ri < 3 ? ri : PV_OFF + ri - 3;
+      double g[NT];
+      if (ri < 3)
+        for (int c = 0; c < NT; ++c) g[c] = VF[r][c];
+      else
+        for (int c = 0; c < NT; ++c) g[c] = VF[r][c] + h * VF[r - PV_OFF][c];
+      for (int b = 0; b < NC; ++b) {
+        const int c = M::CI[b];
+        Q[r * NT + c] += g[c];
+        Q[c * NT + r] += g[c];
+      }
+      for (int rj = ri; rj < 6; ++rj) {
+        const int c = rj < 3 ? rj : PV_OFF + rj - 3;
+        Q[r * NT + c] += g[c];
+        if (c != r) Q[c * NT + r] += g[c];
+      }
+      q[r] += ri < 3 ? v[r] : v[r] + h * v[r - PV_OFF];
+    }
+  }
+  for (int a = B0; a < NC; ++a) {
+    const int ca = M::CI[a];
+    Q[ca * NT + ca] += Qc[a][a];
+    for (int b = a + 1; b < NC; ++b) {
+      const int cb = M::CI[b];
+      Q[ca * NT + cb] += Qc[a][b];
+      Q[cb * NT + ca] += Qc[a][b];
+    }
+    q[ca] += qc[a];
+  }
+  (void)c0;
+}
+// c0 is 0 (all columns) or NX (input columns only: at t = 0, where dx_0 = 0)
 template <class M>
 HOT inline void add_FtVF(const double* F, const double* V, const double* v, double h, int c0, double* Q, double* q) {
-  constexpr int NX = M::NX, NT = M::NT;
-  double VF[NX * NT];
-  for (int c = c0; c < NT; ++c) {
-    const int ty = coltype<M>(c);
-    if (ty == 0) {
-      for (int i = 0; i < NX; ++i) VF[i * NT + c] = V[i * NX + c];
-    } else if (ty == 1) {
-      for (int i = 0; i < NX; ++i) VF[i * NT + c] = V[i * NX + c] + h * V[i * NX + c - PV_OFF];
-    } else {
-      for (int i = 0; i < NX; ++i) {
-        double s = 0.0;
-        for (int j = 0; j < NX; ++j) s += V[i * NX + j] * F[j * NT + c];
-        VF[i * NT + c] = s;
-      }
-    }
-  }
-  for (int a = c0; a < NT; ++a) {
-    const int ta = coltype<M>(a);
-    for (int b = a; b < NT; ++b) {
-      const int tb = coltype<M>(b);
-      double s;
-      if (ta == 0) s = VF[a * NT + b];
-      else if (ta == 1) s = VF[a * NT + b] + h * VF[(a - PV_OFF) * NT + b];
-      else if (tb == 0) s = VF[b * NT + a];
-      else if (tb == 1) s = VF[b * NT + a] + h * VF[(b - PV_OFF) * NT + a];
-      else {
-        s = 0.0;
-        for (int j = 0; j < NX; ++j) s += F[j * NT + a] * VF[j * NT + b];
-      }
-      Q[a * NT + b] += s;
-      if (b != a) Q[b * NT + a] += s;
-    }
-    double s;
-    if (ta == 0) s = v[a];
-    else if (ta == 1) s = v[a] + h * v[a - PV_OFF];
-    else {
-      s = 0.0;
-      for (int j = 0; j < NX; ++j) s += F[j * NT + a] * v[j];
-    }
-    q[a] += s;
-  }
+  if (c0 == 0) add_FtVF_impl<M, 0>(F, V, v, h, c0, Q, q);
+  else add_FtVF_impl<M, M::NC - M::NU>(F, V, v, h, c0, Q, q);
 }
 
 // ---------------------------------------------------------------------------------------- small linear algebra
