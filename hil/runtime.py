@@ -200,7 +200,7 @@ class FlightLog:
         return path
 
 
-PHASE_IDLE, PHASE_TAKEOFF, PHASE_RACE, PHASE_LAND = 0, 1, 2, 3
+PHASE_IDLE, PHASE_TAKEOFF, PHASE_RACE, PHASE_LAND, PHASE_BRAKE = 0, 1, 2, 3, 4
 
 
 class Flight:
@@ -366,6 +366,10 @@ class Flight:
     def _fly_phases(self) -> None:
         cfg, trk = self.cfg, self.track
         hold = PositionController(self.drone)
+        # after a race at 10-20 m/s: damp the velocity at constant height with a steeper tilt cap (60 deg
+        # decelerates at 1.7 g) before descending; braking and descending at once overturned the vehicle
+        brake = PositionController(self.drone, kp=0.0, kd=2.0, max_tilt_deg=60.0)
+        z_brake = 1.0
         start = trk.start_pos if trk.task == "racing" else trk.target
         phase, t_phase, near_since, hover_thr = PHASE_TAKEOFF, time.monotonic(), None, []
         t_next = time.monotonic()
@@ -416,8 +420,15 @@ class Flight:
                 done = self.policy.gate_idx >= self.result.gates_total if trk.task == "racing" else \
                     now - race_t0 > trk.time_limit * (cfg.laps or trk.laps)  # hover: --laps N holds N x
                 if done or now - race_t0 > race_limit:
+                    phase, t_phase, z_brake = PHASE_BRAKE, now, max(float(s.p[2]), 1.0)
+                    self.echo(f"race phase over after {now - race_t0:.1f} s at {np.linalg.norm(s.v):.1f} m/s; "
+                              "braking, then landing")
+            elif phase == PHASE_BRAKE:
+                z_err = np.array([0.0, 0.0, 4.0 * (z_brake - s.p[2])])
+                R = quat_to_matrix(s.q)
+                action = brake.accel_to_action(s, z_err - brake.kd * s.v, yaw_ref=float(np.arctan2(R[1, 0], R[0, 0])))
+                if np.linalg.norm(s.v) < 0.5 or now - t_phase > 5.0:
                     phase, t_phase = PHASE_LAND, now
-                    self.echo(f"race phase over after {now - race_t0:.1f} s; landing")
             else:  # descend over the current x/y, then PX4 Land finishes (its land detector disarms)
                 target = np.array([s.p[0], s.p[1], 0.4])
                 action = hold.act(s, target, v_ref=np.array([0, 0, -0.5]))
