@@ -33,7 +33,7 @@ class MPCFunction(torch.autograd.Function):
         core = mpc._core
         x0d, Cd, cd = x0.detach().contiguous(), C.detach().contiguous(), c.detach().contiguous()
         u, x, conv, failed, iters, res, cost, act = core.solve(x0d, Cd, cd, u_init)
-        skip = failed | (~conv if mpc.settings.detach_unconverged else torch.zeros_like(conv))
+        skip = failed | ~conv if mpc.settings.detach_unconverged else failed
         ctx.save_for_backward(Cd, cd, u, x, act, skip)
         ctx.mpc = mpc
         ctx.mark_non_differentiable(conv, failed, iters, res, cost, act)
@@ -45,9 +45,10 @@ class MPCFunction(torch.autograd.Function):
         mpc = ctx.mpc
         gu = None if gu is None else gu.to(cd.dtype).contiguous()
         gx = None if gx is None else gx.to(cd.dtype).contiguous()
-        dtau, dx0, flags = mpc._core.backward(x, u, Cd, cd, act, skip.to(torch.uint8).contiguous(), gx, gu)
-        mpc.stats["grad_gn_fallback"] += int((flags == 1).sum())
-        mpc.stats["grad_zeroed"] += int((flags == 2).sum())
+        dtau, dx0, flags = mpc._core.backward(x, u, Cd, cd, act, skip.view(torch.uint8), gx, gu)
+        counts = flags.bincount(minlength=3).tolist()  # one pass: 0 ok, 1 GN fallback, 2 zeroed
+        mpc.stats["grad_gn_fallback"] += counts[1]
+        mpc.stats["grad_zeroed"] += counts[2]
         dC = dc = dx0_out = None
         if ctx.needs_input_grad[1]:
             tau = torch.cat([x, u], -1)

@@ -589,6 +589,35 @@ inline void chol_solve(const double* L, int n, int ld, double* b) {
   }
 }
 
+// K_f = -(L L')^-1 Q[ux rows fidx, x cols] for all NX columns at once: the same operations per column as
+// chol_solve, as row operations (vectorized over the columns); clamped rows of K zero
+template <int NX, int NT>
+inline void gain_rows(const double* L, int nf, const int* fidx, const double* Q, double* K) {
+  constexpr int NU = NT - NX;
+  double R[NU][NX];
+  for (int a = 0; a < nf; ++a)
+    for (int j = 0; j < NX; ++j) R[a][j] = -Q[(NX + fidx[a]) * NT + j];
+  for (int i = 0; i < nf; ++i) {
+    for (int k = 0; k < i; ++k) {
+      const double l = L[i * 4 + k];
+      for (int j = 0; j < NX; ++j) R[i][j] -= l * R[k][j];
+    }
+    const double d = L[i * 4 + i];
+    for (int j = 0; j < NX; ++j) R[i][j] /= d;
+  }
+  for (int i = nf - 1; i >= 0; --i) {
+    for (int k = i + 1; k < nf; ++k) {
+      const double l = L[k * 4 + i];
+      for (int j = 0; j < NX; ++j) R[i][j] -= l * R[k][j];
+    }
+    const double d = L[i * 4 + i];
+    for (int j = 0; j < NX; ++j) R[i][j] /= d;
+  }
+  std::memset(K, 0, sizeof(double) * NU * NX);
+  for (int a = 0; a < nf; ++a)
+    for (int j = 0; j < NX; ++j) K[fidx[a] * NX + j] = R[a][j];
+}
+
 // Box QP  min 0.5 x'Hx + g'x  s.t. lo <= x <= hi  (n <= 4) by projected Newton (Tassa et al. 2014).
 // x: start in, solution out. free[i]: not clamped at the solution. L, fidx, nf: Cholesky of H on the free
 // set (for the feedback gains). Returns false if H restricted to a free set is not positive definite.
@@ -799,13 +828,8 @@ struct Problem {
       int fidx[NU], nf;
       if (!boxqp(Huu, qu, lo, hi, NU, S.qp_max, kt, freev, L, fidx, &nf)) return false;
       // K_free = -Huu_ff^-1 Qux_f, clamped rows 0
-      std::memset(Kt, 0, sizeof(double) * NU * NX);
-      for (int j = 0; j < NX && t > 0; ++j) {
-        double col[NU];
-        for (int a = 0; a < nf; ++a) col[a] = -Q[(NX + fidx[a]) * NT + j];
-        chol_solve(L, nf, 4, col);
-        for (int a = 0; a < nf; ++a) Kt[fidx[a] * NX + j] = col[a];
-      }
+      if (t > 0) gain_rows<NX, NT>(L, nf, fidx, Q, Kt);
+      else std::memset(Kt, 0, sizeof(double) * NU * NX);
       double Quuk[NU];
       for (int i = 0; i < NU; ++i) {
         double s = 0.0;
@@ -820,11 +844,15 @@ struct Problem {
       // V = Qxx + Qux'K, v = qx + Qux'k (a third of the flops)
       if (mu == 0.0) {
         for (int i = 0; i < NX; ++i) {
-          for (int j = i; j < NX; ++j) {
+          double r[NX];  // row i, all columns (vectorized; the lower triangle is mirrored from the upper)
+          for (int j = 0; j < NX; ++j) {
             double s = Q[i * NT + j];
             for (int l = 0; l < NU; ++l) s += 0.5 * (Q[(NX + l) * NT + i] * Kt[l * NX + j] + Kt[l * NX + i] * Q[(NX + l) * NT + j]);
-            V[i * NX + j] = s;
-            V[j * NX + i] = s;
+            r[j] = s;
+          }
+          for (int j = i; j < NX; ++j) {
+            V[i * NX + j] = r[j];
+            V[j * NX + i] = r[j];
           }
           double s = q[i];
           for (int l = 0; l < NU; ++l) s += Q[(NX + l) * NT + i] * kt[l];
@@ -1054,28 +1082,28 @@ void backward(const double* pp, int N, int B, const T* xin, const T* uin, const 
         double* kt = &ks[t * NU];
         double* Kt = &Ks[t * NU * NX];
         std::memset(kt, 0, sizeof(double) * NU);
-        std::memset(Kt, 0, sizeof(double) * NU * NX);
         {
           double col[NU];
           for (int a = 0; a < nf; ++a) col[a] = -q[NX + fidx[a]];
           chol_solve(L, nf, 4, col);
           for (int a = 0; a < nf; ++a) kt[fidx[a]] = col[a];
         }
-        for (int j = 0; j < NX; ++j) {
-          double col[NU];
-          for (int a = 0; a < nf; ++a) col[a] = -Q[(NX + fidx[a]) * NT + j];
-          chol_solve(L, nf, 4, col);
-          for (int a = 0; a < nf; ++a) Kt[fidx[a] * NX + j] = col[a];
-        }
+        if (t > 0) gain_rows<NX, NT>(L, nf, fidx, Q, Kt);
+        else std::memset(Kt, 0, sizeof(double) * NU * NX);  // K_0 multiplies dx_0 = 0: not needed
         // V = Qxx + Qux'K, v = qx + Qux'k (exact: Quu_ff K_f = -Qux_f, Quu_f. k = -q_u,f); v_0 = dL/dx_init
         for (int i = 0; i < NX; ++i) {
-          if (t > 0)
-            for (int j = i; j < NX; ++j) {
+          if (t > 0) {
+            double r[NX];  // row i, all columns (vectorized; the lower triangle is mirrored from the upper)
+            for (int j = 0; j < NX; ++j) {
               double s = Q[i * NT + j];
               for (int l = 0; l < NU; ++l) s += 0.5 * (Q[(NX + l) * NT + i] * Kt[l * NX + j] + Kt[l * NX + i] * Q[(NX + l) * NT + j]);
-              V[i * NX + j] = s;
-              V[j * NX + i] = s;
+              r[j] = s;
             }
+            for (int j = i; j < NX; ++j) {
+              V[i * NX + j] = r[j];
+              V[j * NX + i] = r[j];
+            }
+          }
           double s = q[i];
           for (int l = 0; l < NU; ++l) s += Q[(NX + l) * NT + i] * kt[l];
           v[i] = s;
