@@ -184,13 +184,19 @@ def eval_cmd(run: str, track: str | None, episodes: int, aero: str | None, seed:
 @click.option("--drones", default=100, show_default=True)
 @click.option("--iterations", default=2, show_default=True)
 @click.option("--n-steps", default=50, show_default=True)
+@click.option("--hidden", default="512,512", show_default=True, help="network sizes (the paper's by default)")
 @click.option("--json", "as_json", is_flag=True)
 @_friendly_errors
-def bench_train(agent: str, track: str, drones: int, iterations: int, n_steps: int, as_json: bool) -> None:
+def bench_train(agent: str, track: str, drones: int, iterations: int, n_steps: int, hidden: str,
+                as_json: bool) -> None:
     """Training samples/s (rollout + PPO update, paper hyperparameters) of AC-MPC and/or AC-MLP."""
     from acmpc.bench_train import bench_train as run
 
-    rows = run(["acmpc", "acmlp"] if agent == "both" else [agent], track, drones, iterations, n_steps)
+    try:
+        sizes = [int(h) for h in hidden.split(",")]
+    except ValueError:
+        raise ConfigError(f"--hidden must be comma-separated integers, got {hidden!r}") from None
+    rows = run(["acmpc", "acmlp"] if agent == "both" else [agent], track, drones, iterations, n_steps, hidden=sizes)
     if as_json:
         click.echo(json.dumps(rows))
         return
