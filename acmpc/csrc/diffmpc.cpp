@@ -618,6 +618,32 @@ inline void gain_rows(const double* L, int nf, const int* fidx, const double* Q,
     for (int j = 0; j < NX; ++j) K[fidx[a] * NX + j] = R[a][j];
 }
 
+// Value update after the feedback gains (exact when unregularized: Quu_ff K_f = -Qux_f, Quu_f. k = -q_u,f):
+// V = Qxx + Qux'K (symmetrized, row-wise so it vectorizes; upper triangle mirrored), v = qx + Qux'k.
+// with_V = false computes v only (t = 0, where V is not needed).
+template <int NX, int NT>
+inline void value_rows(const double* Q, const double* q, const double* Kt, const double* kt, bool with_V,
+                       double* V, double* v) {
+  constexpr int NU = NT - NX;
+  for (int i = 0; i < NX; ++i) {
+    if (with_V) {
+      double r[NX];
+      for (int j = 0; j < NX; ++j) {
+        double s = Q[i * NT + j];
+        for (int l = 0; l < NU; ++l) s += 0.5 * (Q[(NX + l) * NT + i] * Kt[l * NX + j] + Kt[l * NX + i] * Q[(NX + l) * NT + j]);
+        r[j] = s;
+      }
+      for (int j = i; j < NX; ++j) {
+        V[i * NX + j] = r[j];
+        V[j * NX + i] = r[j];
+      }
+    }
+    double s = q[i];
+    for (int l = 0; l < NU; ++l) s += Q[(NX + l) * NT + i] * kt[l];
+    v[i] = s;
+  }
+}
+
 // Box QP  min 0.5 x'Hx + g'x  s.t. lo <= x <= hi  (n <= 4) by projected Newton (Tassa et al. 2014).
 // x: start in, solution out. free[i]: not clamped at the solution. L, fidx, nf: Cholesky of H on the free
 // set (for the feedback gains). Returns false if H restricted to a free set is not positive definite.
@@ -843,21 +869,7 @@ struct Problem {
       // free rows satisfy Quu_ff K_f = -Qux_f and Quu_f. k + qu_f = 0 (clamped rows of K are 0), so this is
       // V = Qxx + Qux'K, v = qx + Qux'k (a third of the flops)
       if (mu == 0.0) {
-        for (int i = 0; i < NX; ++i) {
-          double r[NX];  // row i, all columns (vectorized; the lower triangle is mirrored from the upper)
-          for (int j = 0; j < NX; ++j) {
-            double s = Q[i * NT + j];
-            for (int l = 0; l < NU; ++l) s += 0.5 * (Q[(NX + l) * NT + i] * Kt[l * NX + j] + Kt[l * NX + i] * Q[(NX + l) * NT + j]);
-            r[j] = s;
-          }
-          for (int j = i; j < NX; ++j) {
-            V[i * NX + j] = r[j];
-            V[j * NX + i] = r[j];
-          }
-          double s = q[i];
-          for (int l = 0; l < NU; ++l) s += Q[(NX + l) * NT + i] * kt[l];
-          v[i] = s;
-        }
+        value_rows<NX, NT>(Q, q, Kt, kt, true, V, v);
         continue;
       }
       double QuuK[NU * NX];
@@ -1091,23 +1103,7 @@ void backward(const double* pp, int N, int B, const T* xin, const T* uin, const 
         if (t > 0) gain_rows<NX, NT>(L, nf, fidx, Q, Kt);
         else std::memset(Kt, 0, sizeof(double) * NU * NX);  // K_0 multiplies dx_0 = 0: not needed
         // V = Qxx + Qux'K, v = qx + Qux'k (exact: Quu_ff K_f = -Qux_f, Quu_f. k = -q_u,f); v_0 = dL/dx_init
-        for (int i = 0; i < NX; ++i) {
-          if (t > 0) {
-            double r[NX];  // row i, all columns (vectorized; the lower triangle is mirrored from the upper)
-            for (int j = 0; j < NX; ++j) {
-              double s = Q[i * NT + j];
-              for (int l = 0; l < NU; ++l) s += 0.5 * (Q[(NX + l) * NT + i] * Kt[l * NX + j] + Kt[l * NX + i] * Q[(NX + l) * NT + j]);
-              r[j] = s;
-            }
-            for (int j = i; j < NX; ++j) {
-              V[i * NX + j] = r[j];
-              V[j * NX + i] = r[j];
-            }
-          }
-          double s = q[i];
-          for (int l = 0; l < NU; ++l) s += Q[(NX + l) * NT + i] * kt[l];
-          v[i] = s;
-        }
+        value_rows<NX, NT>(Q, q, Kt, kt, t > 0, V, v);
       }
       if (!ok) {
         if (use_exact) { flag = 1; continue; }
