@@ -19,7 +19,7 @@ train: $(STAMP)
 	$(BIN)/quadrace train --config configs/circle_quick.yaml --out runs/quickstart_$$(date +%Y%m%d_%H%M%S)
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -x -q tests
+	$(BIN)/python -m pytest -x tests
 
 lint: $(STAMP)
 	$(BIN)/ruff check quadrace acmpc hil cli.py tests
