@@ -29,4 +29,4 @@ bench: $(STAMP)
 	$(BIN)/quadrace bench mpc
 
 clean:
-	rm -rf $(VENV) runs .pytest_cache
+	rm -rf $(VENV) .pytest_cache  # never runs/: trained policies are not build products
