@@ -1,4 +1,5 @@
-# The README's main job: a short AC-MPC training on the circle track that fits a 2-core laptop (<= 15 min).
+# The README's main job: a short AC-MPC training on the circle track that fits a 2-core laptop (<= 15 min:
+# 160 iterations x 25,000 samples at ~6,000 samples/s = ~11 min, then a 64-episode eval).
 # Differences from the paper's defaults (acmpc/config.py), and why:
 #  - hidden [256, 256] instead of [512, 512]: 4x cheaper PPO updates on a CPU;
 #  - minibatch 2500 instead of 25,000: with 100 drones x 250 steps = 25,000 samples per iteration the paper's
@@ -13,6 +14,6 @@ n_steps: 250
 minibatch_size: 2500
 epochs: 10
 hidden: [256, 256]
-iterations: 110
+iterations: 160
 seed: 0
 eval_episodes: 64
