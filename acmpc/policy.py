@@ -48,7 +48,7 @@ class ActionScale:
         return torch.where(a >= c, (a - c) / up, (a - c) / down)
 
     @classmethod
-    def for_env(cls, env) -> "ActionScale":
+    def for_env(cls, env) -> ActionScale:
         return cls(env.action_low.copy(), env.action_high.copy(), env.hover_action.copy())
 
 

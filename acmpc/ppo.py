@@ -77,9 +77,9 @@ def value_loss(v_new: torch.Tensor, returns: torch.Tensor) -> torch.Tensor:
 # --------------------------------------------------------------------------------------------- building
 def make_env(cfg: TrainConfig, num_envs: int | None = None, track: str | None = None, aero: str | None = None,
              seed: int | None = None, for_eval: bool = False) -> QuadRaceVectorEnv:
+    env_cfg = EnvConfig(start_cube=cfg.start_cube, gate_start_prob=0.0 if for_eval else cfg.gate_start_prob)
     return QuadRaceVectorEnv(track or cfg.track, num_envs or cfg.drones, aero or cfg.aero_model, cfg.drone,
-                             EnvConfig(start_cube=cfg.start_cube, gate_start_prob=0.0 if for_eval else cfg.gate_start_prob),
-                             seed=cfg.seed if seed is None else seed)
+                             env_cfg, seed=cfg.seed if seed is None else seed)
 
 
 def make_agent(cfg: TrainConfig, env: QuadRaceVectorEnv) -> ActorCritic:
