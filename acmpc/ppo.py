@@ -124,8 +124,7 @@ class EpisodeStats:
         self.success += info["success"][mask].astype(float).tolist()
         self.gates += info["gates_passed"][mask].astype(float).tolist()
         self.lengths += info["episode_length"][mask].astype(float).tolist()
-        done_ok = mask & info["success"]
-        self.lap_times += (info["episode_length"][done_ok] * 0.02).tolist()
+        self.lap_times += info["lap_time"][mask & info["success"]].tolist()
 
     def summary(self) -> dict[str, float]:
         def mean(x: list[float]) -> float:

@@ -26,7 +26,7 @@ from gymnasium.vector import AutoresetMode
 from quadrace import ConfigError
 from quadrace.drone import DroneParams, load_drone
 from quadrace.rotations import quat_from_yaw, quat_multiply, quat_to_matrix, random_small_rotations
-from quadrace.sim import RegionForce, Simulator
+from quadrace.sim import Randomization, RegionForce, Simulator
 from quadrace.tasks import hover, racing
 from quadrace.track import Track, load_track
 
@@ -133,20 +133,16 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         self.ep_return[idx] = 0.0
 
     def _randomize(self, idx: np.ndarray) -> None:
-        from quadrace.sim import Randomization
-
+        """Draw per-drone plant parameters for the drones being reset (one batched call)."""
         cfg, k = self.cfg, idx.shape[0]
 
         def draw(rng_range: tuple[float, float] | None) -> np.ndarray | None:
             return None if rng_range is None else self.rng.uniform(rng_range[0], rng_range[1], size=k)
 
-        for name, values in (("mass_scale", draw(cfg.mass_scale_range)),
-                             ("thrust_coeff_scale", draw(cfg.thrust_coeff_scale_range)),
-                             ("motor_tau", draw(cfg.motor_tau_range)),
-                             ("latency", draw(cfg.latency_range))):
-            if values is not None:
-                for j, i in enumerate(idx):  # reset-time only, not the hot path
-                    self.sim.randomize(np.array([i]), Randomization(**{name: float(values[j])}))
+        r = Randomization(mass_scale=draw(cfg.mass_scale_range),
+                          thrust_coeff_scale=draw(cfg.thrust_coeff_scale_range),
+                          motor_tau=draw(cfg.motor_tau_range), latency=draw(cfg.latency_range))
+        self.sim.randomize(idx, r)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         if seed is not None:

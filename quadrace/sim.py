@@ -154,19 +154,25 @@ class Simulator:
         self.delay_steps = np.broadcast_to(steps, (self.B,)).copy()
 
     def randomize(self, idx: np.ndarray, r: Randomization) -> None:
-        """Apply plant parameter changes to drones ``idx`` (the inner loop keeps the nominal drone)."""
+        """Apply plant parameter changes to drones ``idx`` (k,) (the inner loop keeps the nominal drone).
+
+        Each field of ``r`` is a scalar for all k drones or a (k,) array, one value per drone."""
         idx = np.asarray(idx)
         body = self.world.body_ids[idx]
         d = self.drone
+
+        def col(v: float | np.ndarray) -> np.ndarray:  # (k, 1) so it scales (k, 3) rows
+            return np.broadcast_to(np.asarray(v, dtype=float), idx.shape)[:, None]
+
         if r.mass_scale is not None:
-            self.m.body_mass[body] = self._nominal_mass[idx] * r.mass_scale
+            self.m.body_mass[body] = self._nominal_mass[idx] * col(r.mass_scale)[:, 0]
         if r.inertia_scale is not None:
-            self.m.body_inertia[body] = self._nominal_inertia[idx] * r.inertia_scale
+            self.m.body_inertia[body] = self._nominal_inertia[idx] * col(r.inertia_scale)
         if r.thrust_coeff_scale is not None:
-            self.aero.k[idx] = d.thrust_coeff * r.thrust_coeff_scale
+            self.aero.k[idx] = d.thrust_coeff * col(r.thrust_coeff_scale)[:, 0]
         if r.drag_scale is not None:
-            self.aero.drag_lin[idx] = d.aero.drag_linear * r.drag_scale
-            self.aero.drag_quad[idx] = d.aero.drag_quadratic * r.drag_scale
+            self.aero.drag_lin[idx] = d.aero.drag_linear * col(r.drag_scale)
+            self.aero.drag_quad[idx] = d.aero.drag_quadratic * col(r.drag_scale)
         if r.motor_tau is not None:
             self.aero.tau[idx] = r.motor_tau
         if r.latency is not None:

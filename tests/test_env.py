@@ -226,3 +226,13 @@ def test_gate_starts_place_drones_before_a_gate_and_never_count_as_laps():
         if "_episode" in info:
             assert not np.any(info["success"] & (info["start_gate"] > 0))
     assert np.any(env.gate_idx > env.start_gate)  # some fly through the gate they were aimed at
+
+
+def test_reset_randomization_ranges_apply_per_drone():
+    cfg = EnvConfig(mass_scale_range=(0.8, 1.2), motor_tau_range=(0.02, 0.04), latency_range=(0.0, 0.04))
+    env = QuadRaceVectorEnv("hover", 16, "realistic", config=cfg, seed=0)
+    env.reset(seed=0)
+    m = env.sim.m.body_mass[env.sim.world.body_ids] / env.drone.mass
+    assert np.all((m >= 0.8) & (m <= 1.2)) and np.unique(m).size == 16
+    assert np.all((env.sim.aero.tau >= 0.02) & (env.sim.aero.tau <= 0.04))
+    assert np.all(env.sim.delay_steps <= 16) and np.unique(env.sim.delay_steps).size > 1

@@ -129,3 +129,23 @@ def test_mass_randomization_changes_plant_only():
     p = sim.state().p
     assert abs(p[0, 2] - 5.0) < 0.01
     assert p[1, 2] < 4.9  # 20 % heavier with nominal-mass inner loop sinks
+
+
+def test_per_drone_randomization_arrays_equal_one_at_a_time():
+    from quadrace.sim import Randomization
+
+    scales = np.array([0.8, 1.0, 1.3])
+    batched, single = make_sim(n=3), make_sim(n=3)
+    batched.randomize(np.arange(3), Randomization(mass_scale=scales, inertia_scale=scales, drag_scale=scales,
+                                                  thrust_coeff_scale=scales, motor_tau=scales * 0.03))
+    for i in range(3):
+        single.randomize(np.array([i]), Randomization(mass_scale=scales[i], inertia_scale=scales[i],
+                                                      drag_scale=scales[i], thrust_coeff_scale=scales[i],
+                                                      motor_tau=scales[i] * 0.03))
+    ids = batched.world.body_ids
+    np.testing.assert_allclose(batched.m.body_mass[ids], single.m.body_mass[ids])
+    np.testing.assert_allclose(batched.m.body_inertia[ids], single.m.body_inertia[ids])
+    np.testing.assert_allclose(batched.aero.drag_lin, single.aero.drag_lin)
+    np.testing.assert_allclose(batched.aero.k, single.aero.k)
+    np.testing.assert_allclose(batched.aero.tau, single.aero.tau)
+    np.testing.assert_allclose(batched.m.body_mass[ids], DRONE.mass * scales)
