@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from acmpc.distributions import SQUASHES
 from quadrace import ConfigError
 
 AGENTS = ("acmpc", "acmlp")
@@ -34,6 +35,7 @@ class TrainConfig:
     mpc_tol: float = 1e-3
     hidden: list[int] = field(default_factory=lambda: [512, 512])
     init_log_std: float | None = None  # None = -1.2 (acmpc) / -0.5 (acmlp)
+    squash: str = "tanh"  # action distribution: tanh (squashed Gaussian) | clip | tanh_mean (acmpc.distributions)
     # --- PPO (paper values)
     gamma: float = 0.98
     gae_lambda: float = 0.95
@@ -83,6 +85,8 @@ class TrainConfig:
             raise bad("agent", self.agent, f"must be one of {', '.join(AGENTS)}")
         if self.cost not in COSTS:
             raise bad("cost", self.cost, f"must be one of {', '.join(COSTS)}")
+        if self.squash not in SQUASHES:
+            raise bad("squash", self.squash, f"must be one of {', '.join(SQUASHES)}")
         if self.mpc_model not in MPC_MODELS:
             raise bad("mpc_model", self.mpc_model, f"must be one of {', '.join(MPC_MODELS)}")
         if self.aero_model not in ("nominal", "realistic"):
@@ -114,6 +118,12 @@ class TrainConfig:
             if key not in known:
                 raise ConfigError(f"{source}: unknown config field '{key}'")
         return cls(**data).validate()
+
+    @classmethod
+    def from_checkpoint(cls, data: dict[str, Any], source: str) -> TrainConfig:
+        """A checkpoint's stored config; fields added since it was written get the value that run used."""
+        data = {"squash": "tanh_mean", **data}  # runs before the squashed Gaussian used a tanh mean
+        return cls.from_dict(data, source=source)
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> TrainConfig:

@@ -25,7 +25,7 @@ from quadrace.tasks import hover
 
 def load_policy(run: str | Path) -> tuple[TrainConfig, ActorCritic, RunningMeanStd]:
     ckpt = load_checkpoint(run)
-    cfg = TrainConfig.from_dict(ckpt["config"], source=str(run))
+    cfg = TrainConfig.from_checkpoint(ckpt["config"], source=str(run))
     env = make_env(cfg, num_envs=1)
     agent = make_agent(cfg, env)
     try:

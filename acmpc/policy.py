@@ -1,8 +1,10 @@
 """Actors and critic.
 
-- ``MLPActor`` (AC-MLP): obs -> MLP -> tanh -> mean of a Gaussian over the normalized action.
+- ``MLPActor`` (AC-MLP): obs -> MLP -> location of the action distribution over the normalized action.
 - ``MPCActor`` (AC-MPC): obs -> CostMap (C_t, c_t) -> DiffMPC (differentiable iLQR) -> first input mapped to
-  the world's action -> mean of a Gaussian. The deployed (deterministic) action is the MPC output itself.
+  the world's action -> location of the action distribution. The deployed (deterministic) action is the MPC
+  output itself.
+- The distribution (squashed Gaussian by default) is in ``acmpc.distributions``.
 - ``Critic``: obs -> MLP -> V.
 
 Actions: the env takes physical [c (m/s^2), wx, wy, wz (rad/s)]; the policy works in a normalized space
@@ -19,9 +21,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from torch import nn
-from torch.distributions import Normal
 
 from acmpc.costmap import CostMap, mlp
+from acmpc.distributions import ActionDistribution, loc_from_action, squash_action
 from quadrace.drone import DroneParams
 
 
@@ -54,7 +56,8 @@ class ActionScale:
 
 @dataclass
 class ActorOutput:
-    mean: torch.Tensor  # (B, 4) normalized action mean
+    mean: torch.Tensor  # (B, 4) deterministic normalized action in [-1, 1] (what eval and flight use)
+    loc: torch.Tensor | None = None  # (B, 4) pre-squash location of the action distribution (None = mean)
     u: torch.Tensor | None = None  # (N, B, nu) MPC inputs
     x: torch.Tensor | None = None  # (N, B, nx) MPC predicted states (drone-centred frame)
     failed: torch.Tensor | None = None  # (B,) MPC failure flags
@@ -92,13 +95,21 @@ def mpc_mean(mpc, kind: str, mass: float, scale: ActionScale, C: torch.Tensor, c
 
 
 class MLPActor(nn.Module):
-    def __init__(self, obs_dim: int, hidden: list[int]):
+    """``squash`` (see ``acmpc.distributions``): tanh -> loc = MLP output, mean = tanh(loc); clip -> mean =
+    clip(loc); tanh_mean -> loc = mean = tanh(MLP output)."""
+
+    def __init__(self, obs_dim: int, hidden: list[int], squash: str = "tanh"):
         super().__init__()
         self.net = mlp([obs_dim, *hidden, 4], out_gain=0.01)
+        self.squash = squash
 
     def forward(self, obs: torch.Tensor, x0: torch.Tensor | None = None, u_init: torch.Tensor | None = None
                 ) -> ActorOutput:
-        return ActorOutput(mean=torch.tanh(self.net(obs)))
+        y = self.net(obs)
+        if self.squash == "tanh_mean":
+            y = torch.tanh(y)
+            return ActorOutput(mean=y, loc=y)
+        return ActorOutput(mean=squash_action(self.squash, y), loc=y)
 
 
 class MPCActor(nn.Module):
@@ -107,8 +118,9 @@ class MPCActor(nn.Module):
     def __init__(self, obs_dim: int, drone: DroneParams, scale: ActionScale, horizon: int = 2,
                  mpc_model: str = "rotor", cost: str = "diag", hidden: list[int] | None = None,
                  q_min: float = 0.1, q_max: float = 1e5, p_max: float = 100.0, max_iter: int = 5,
-                 tol: float = 1e-3):
+                 tol: float = 1e-3, squash: str = "tanh"):
         super().__init__()
+        self.squash = squash
         from acmpc.dynamics import make_model
         from acmpc.solver import DiffMPC, MPCSettings
 
@@ -130,18 +142,22 @@ class MPCActor(nn.Module):
     def forward(self, obs: torch.Tensor, x0: torch.Tensor, u_init: torch.Tensor | None = None) -> ActorOutput:
         C, c = self.costmap(obs)
         mean, sol = mpc_mean(self.mpc, self.kind, self.mass, self.scale, C, c, self.centred(x0), u_init)
-        return ActorOutput(mean=mean, u=sol.u, x=sol.x, failed=sol.failed, iters=sol.iters)
+        return ActorOutput(mean=mean, loc=loc_from_action(self.squash, mean), u=sol.u, x=sol.x, failed=sol.failed,
+                           iters=sol.iters)
 
 
 class ActorCritic(nn.Module):
-    def __init__(self, actor: nn.Module, obs_dim: int, hidden: list[int], log_std_init: float):
+    def __init__(self, actor: nn.Module, obs_dim: int, hidden: list[int], log_std_init: float,
+                 squash: str = "tanh"):
         super().__init__()
         self.actor = actor
+        self.squash = squash
         self.critic = mlp([obs_dim, *hidden, 1], out_gain=1.0)
         self.log_std = nn.Parameter(torch.full((4,), float(log_std_init)))
 
     def value(self, obs: torch.Tensor) -> torch.Tensor:
         return self.critic(obs).squeeze(-1)
 
-    def dist(self, mean: torch.Tensor) -> Normal:
-        return Normal(mean, self.log_std.exp().expand_as(mean), validate_args=False)
+    def dist(self, out: ActorOutput) -> ActionDistribution:
+        loc = out.mean if out.loc is None else out.loc
+        return ActionDistribution(self.squash, loc, self.log_std)

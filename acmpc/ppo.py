@@ -33,6 +33,9 @@ from quadrace import ConfigError
 from quadrace.env import EnvConfig, QuadRaceVectorEnv
 
 
+ACTION_AXES = ("c", "wx", "wy", "wz")  # names of the 4 normalized action axes in logs
+
+
 class TrainingDiverged(RuntimeError):
     """A loss or gradient became NaN/inf; the last good checkpoint is kept."""
 
@@ -85,11 +88,11 @@ def make_env(cfg: TrainConfig, num_envs: int | None = None, track: str | None = 
 def make_agent(cfg: TrainConfig, env: QuadRaceVectorEnv) -> ActorCritic:
     scale = ActionScale.for_env(env)
     if cfg.agent == "acmlp":
-        actor: nn.Module = MLPActor(env.obs_dim, cfg.hidden)
+        actor: nn.Module = MLPActor(env.obs_dim, cfg.hidden, cfg.squash)
     else:
         actor = MPCActor(env.obs_dim, env.drone, scale, cfg.horizon, cfg.mpc_model, cfg.cost, cfg.hidden,
-                         cfg.q_min, cfg.q_max, cfg.p_max, cfg.mpc_max_iter, cfg.mpc_tol)
-    return ActorCritic(actor, env.obs_dim, cfg.hidden, cfg.log_std_init)
+                         cfg.q_min, cfg.q_max, cfg.p_max, cfg.mpc_max_iter, cfg.mpc_tol, cfg.squash)
+    return ActorCritic(actor, env.obs_dim, cfg.hidden, cfg.log_std_init, cfg.squash)
 
 
 @dataclass
@@ -145,7 +148,7 @@ class Trainer:
                               f"`--resume {self.out}` or pick another --out")
         if resume:
             ckpt = load_checkpoint(self.out)
-            saved = TrainConfig.from_dict(ckpt["config"], source=str(self.out / CHECKPOINT_NAME))
+            saved = TrainConfig.from_checkpoint(ckpt["config"], source=str(self.out / CHECKPOINT_NAME))
             cfg = dataclasses.replace(saved, iterations=cfg.iterations if cfg.iterations else saved.iterations)
         self.cfg = cfg.validate()
         if cfg.threads:
@@ -256,10 +259,10 @@ class Trainer:
             if not (torch.isfinite(out.mean).all() and torch.isfinite(self.agent.log_std).all()):
                 raise TrainingDiverged(f"policy output became non-finite at iteration {self.iteration}; stopping. "
                                        f"The last good checkpoint is {self.out / CHECKPOINT_NAME}")
-            dist = self.agent.dist(out.mean)
-            a = dist.sample()
+            dist = self.agent.dist(out)
+            a = dist.sample()  # pre-squash sample z; the world receives dist.to_world(z)
             buf.obs[t], buf.x0[t], buf.actions[t] = obs_n, x0, a.numpy()
-            buf.logp[t], buf.values[t] = dist.log_prob(a).sum(-1).numpy(), value.numpy()
+            buf.logp[t], buf.values[t] = dist.log_prob(a).numpy(), value.numpy()
             if self.is_mpc:
                 buf.u_init[t] = self.u_prev.numpy()
                 self.mpc_failures += int(out.failed.sum())
@@ -267,7 +270,7 @@ class Trainer:
                     buf.x_pred[t] = out.x.numpy()
                     buf.gate_idx[t] = env.gate_idx
                     buf.omega0[t] = env.sim.qvel[:, 3:6]
-            obs, reward, term, trunc, info = env.step(self.agent_action_to_env(a.numpy()))
+            obs, reward, term, trunc, info = env.step(self.agent_action_to_env(dist.to_world(a).numpy()))
             done = term | trunc
             if np.any(trunc):  # bootstrap truncated episodes with V(final obs)
                 fin = self.norm.normalize(info["final_obs"]) if cfg.normalize_obs else info["final_obs"]
@@ -333,13 +336,13 @@ class Trainer:
             for start in range(0, n - mb + 1, mb):
                 idx = perm[start : start + mb]
                 out = self.agent.actor(flat["obs"][idx], flat["x0"][idx], None if u_init is None else u_init[:, idx])
-                dist = self.agent.dist(out.mean)
-                logp = dist.log_prob(flat["actions"][idx]).sum(-1)
+                dist = self.agent.dist(out)
+                logp = dist.log_prob(flat["actions"][idx])
                 a = flat["adv"][idx]
                 a = (a - a.mean()) / (a.std() + 1e-8)
                 pg, kl, cf = ppo_policy_loss(logp, flat["logp"][idx], a, cfg.clip)
                 v_loss = value_loss(self.agent.value(flat["obs"][idx]), flat["ret"][idx])
-                ent = dist.entropy().sum(-1).mean()
+                ent = dist.entropy().mean()
                 loss = pg + cfg.vf_coef * v_loss - cfg.ent_coef * ent
                 if mpve is not None:
                     m_obs, m_rew = mpve[0][:, idx], mpve[1][:, idx]
@@ -399,7 +402,8 @@ class Trainer:
                    "rollout_s": t_roll, "update_s": dt - t_roll, "mpc_solve_ms": 1e3 * mpc_time / cfg.n_steps,
                    "mpc_nonconvergence_rate": (self.mpc_failures - failures_before) / cfg.samples_per_iteration,
                    "reward_mean": float(buf.rewards.mean()), **stats.summary(), **losses,
-                   "sim_warnings": float(sum(self.env.sim.warnings.values()))}
+                   "sim_warnings": float(sum(self.env.sim.warnings.values())),
+                   **{f"std_{k}": float(v) for k, v in zip(ACTION_AXES, self.agent.log_std.detach().exp())}}
             self.history.append(row)
             append_jsonl(self.out / "metrics.jsonl", row)
             for k, v in row.items():
