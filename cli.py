@@ -110,10 +110,16 @@ AERO_CHOICE = click.Choice(["nominal", "realistic"])
 @click.option("--threads", type=int, default=None, help="torch threads (0 = torch default)")
 @click.option("--gate-start-prob", type=float, default=None,
               help="curriculum: fraction of resets started before a random gate [0]")
+@click.option("--squash", type=click.Choice(["tanh", "clip", "tanh_mean"]), default=None,
+              help="action distribution (acmpc/distributions.py) [tanh]")
+@click.option("--seeds", default=None, help="train one run per seed, e.g. 0,1,2, into OUT/s<seed> and report "
+              "the spread (OUT/seeds.md); re-run to resume")
+@click.option("--jobs", type=int, default=1, show_default=True, help="with --seeds: seeds trained in parallel "
+              "processes (one torch thread each)")
 @_friendly_errors
 def train(track, agent, horizon, mpc_model, cost, mpve, mpve_weight, gae_lambda, aero_model, drones, samples,
           iterations, n_steps, minibatch, epochs, hidden, seed, out, resume, config_file, eval_episodes,
-          threads, gate_start_prob) -> None:
+          threads, gate_start_prob, squash, seeds, jobs) -> None:
     """Train an AC-MPC or AC-MLP racing policy with PPO (progress bar, TensorBoard, atomic checkpoints)."""
     from acmpc.config import TrainConfig
     from acmpc.evaluate import config_with_overrides, evaluate, format_summary
@@ -130,7 +136,10 @@ def train(track, agent, horizon, mpc_model, cost, mpve, mpve_weight, gae_lambda,
         base, track=track, agent=agent, horizon=horizon, mpc_model=mpc_model, cost=cost, mpve=mpve,
         mpve_weight=mpve_weight, gae_lambda=gae_lambda, aero_model=aero_model, drones=drones, total_samples=samples,
         iterations=iterations, n_steps=n_steps, minibatch_size=minibatch, epochs=epochs, hidden=hidden_list,
-        seed=seed, eval_episodes=eval_episodes, threads=threads, gate_start_prob=gate_start_prob)
+        seed=seed, eval_episodes=eval_episodes, threads=threads, gate_start_prob=gate_start_prob, squash=squash)
+    if seeds is not None:
+        _train_seeds(cfg, seeds, out, resume, jobs)
+        return
     if resume:
         from pathlib import Path
 
@@ -153,7 +162,31 @@ def train(track, agent, horizon, mpc_model, cost, mpve, mpve_weight, gae_lambda,
         click.echo(f"done: {trainer.samples} samples, last iteration {last['samples_per_s']:.0f} samples/s, "
                    f"success {last['success_rate']:.2f}, return {last['return']:.2f}")
     if cfg.eval_episodes:
-        click.echo(format_summary(evaluate(run_dir, episodes=cfg.eval_episodes)))
+        from acmpc.checkpoint import atomic_write_text
+
+        summary = evaluate(run_dir, episodes=cfg.eval_episodes)
+        atomic_write_text(f"{run_dir}/eval.json", json.dumps(summary, indent=1))
+        click.echo(format_summary(summary))
+
+
+def _train_seeds(cfg, seeds: str, out: str | None, resume: str | None, jobs: int) -> None:
+    from acmpc.seeds import format_table, train_seeds
+
+    try:
+        seed_list = [int(s) for s in seeds.split(",")]
+    except ValueError:
+        raise ConfigError(f"--seeds must be comma-separated integers, got {seeds!r}") from None
+    if len(set(seed_list)) != len(seed_list) or min(seed_list) < 0:
+        raise ConfigError(f"--seeds must be distinct non-negative integers, got {seeds!r}")
+    if jobs < 1:
+        raise ConfigError(f"--jobs must be >= 1, got {jobs}")
+    if resume:
+        raise ConfigError("--seeds resumes by itself: run the same command with the same --out again")
+    folder = out or f"runs/{Path_stem(cfg.track)}_{cfg.agent}_seeds"
+    click.echo(f"training {cfg.agent} on '{cfg.track}' for seeds {seed_list} ({jobs} at a time) -> {folder}")
+    result = train_seeds(cfg, seed_list, folder, jobs=jobs)
+    click.echo(format_table(result))
+    click.echo(f"written: {folder}/seeds.md, {folder}/seeds.json")
 
 
 def Path_stem(track: str) -> str:

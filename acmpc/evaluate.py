@@ -16,11 +16,11 @@ import torch
 from acmpc.checkpoint import load_checkpoint
 from acmpc.config import TrainConfig
 from acmpc.normalizer import RunningMeanStd
-from acmpc.policy import ActionScale, ActorCritic
+from acmpc.policy import ActionScale, ActorCritic, shift_warm_start
 from acmpc.ppo import make_agent, make_env
 from quadrace import ConfigError
 from quadrace.env import CRASH_NAMES
-from quadrace.tasks import hover
+from quadrace.tasks import TASKS
 
 
 def load_policy(run: str | Path) -> tuple[TrainConfig, ActorCritic, RunningMeanStd]:
@@ -73,7 +73,7 @@ def evaluate_agent(cfg: TrainConfig, agent: ActorCritic, norm: RunningMeanStd, t
         action = scale.to_physical(out.mean.numpy())
         if is_mpc:
             mpc_fail += int(out.failed[torch.as_tensor(active)].sum())
-            u_prev = torch.cat([out.u[1:], out.u[-1:]], dim=0).float()
+            u_prev = shift_warm_start(out.u)
         traj.append(np.where(active[:, None], env.sim.qpos[:, :3], np.nan))
         thrust.append(np.where(active[:, None], action, np.nan))
         obs, _, term, trunc, info = env.step(action)
@@ -93,17 +93,15 @@ def evaluate_agent(cfg: TrainConfig, agent: ActorCritic, norm: RunningMeanStd, t
     speed = path_len / np.maximum(result["length"] * env.sim.control_dt, 1e-9)
     crashes = {CRASH_NAMES[int(c)]: int(np.sum(result["crash"] == c)) for c in np.unique(result["crash"]) if c > 0}
     summary: dict[str, Any] = {
-        "run": None, "track": track_name, "aero_model": aero or cfg.aero_model, "agent": cfg.agent,
+        "run": None, "track": track_name, "task": env.task.name, "aero_model": aero or cfg.aero_model,
+        "agent": cfg.agent,
         "episodes": episodes, "success_rate": float(success.mean()),
         "lap_time_mean": float(lap.mean()) if lap.size else None,
         "lap_time_std": float(lap.std()) if lap.size else None,
         "mean_speed": float(speed.mean()), "gates_passed_mean": float(result["gates"].mean()),
         "return_mean": float(result["return"].mean()), "crashes": crashes, "mpc_failures": mpc_fail,
     }
-    if env.is_hover:
-        ok = hover.is_success(env.track.target, final_p, final_v) & (result["crash"] == 0)
-        summary["hover_within_0.1m_0.1mps"] = float(ok.mean())
-        summary["final_pos_err_mean"] = float(np.linalg.norm(final_p - env.track.target, axis=1).mean())
+    summary.update(env.task.eval_metrics(final_p, final_v, result["crash"]))
     return summary, traj_a, thrust_a, env
 
 
@@ -133,14 +131,13 @@ def _plots(run: Path, env, traj: np.ndarray, actions: np.ndarray, tag: str) -> d
 def format_summary(s: dict[str, Any]) -> str:
     lines = [f"eval of {s['run']} ({s['agent']}) on '{s['track']}' [{s['aero_model']}], {s['episodes']} episodes"]
     lines.append(f"  success rate   {100 * s['success_rate']:.1f} %")
-    if s["lap_time_mean"] is not None and "hover_within_0.1m_0.1mps" not in s:
+    task = TASKS[s.get("task", "racing")]
+    if s["lap_time_mean"] is not None and task.shows_lap_time:
         lines.append(f"  lap time       {s['lap_time_mean']:.2f} +- {s['lap_time_std']:.2f} s")
     lines.append(f"  mean speed     {s['mean_speed']:.2f} m/s")
     lines.append(f"  gates passed   {s['gates_passed_mean']:.2f}")
     lines.append(f"  return         {s['return_mean']:.2f}")
-    if "hover_within_0.1m_0.1mps" in s:
-        lines.append(f"  hover success  {100 * s['hover_within_0.1m_0.1mps']:.1f} % (0.1 m, 0.1 m/s), "
-                     f"mean final error {s['final_pos_err_mean']:.3f} m")
+    lines += task.format_metrics(s)
     lines.append(f"  crashes        {s['crashes'] or 'none'}")
     lines.append(f"  MPC failures   {s['mpc_failures']}")
     for k in ("trajectory_png", "commands_png"):

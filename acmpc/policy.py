@@ -71,6 +71,12 @@ def centre_state(x0: torch.Tensor) -> torch.Tensor:
     return x0
 
 
+def shift_warm_start(u: torch.Tensor) -> torch.Tensor:
+    """Next step's MPC warm start from this step's solution u (N, B, nu): drop stage 0, repeat the last stage
+    (the one shift used by the trainer, the evaluation and the flight runtime)."""
+    return torch.cat([u[1:], u[-1:]], dim=0).float()
+
+
 def mpc_action(kind: str, u: torch.Tensor, x: torch.Tensor, mass: float) -> torch.Tensor:
     """Physical action [c (m/s^2), wx, wy, wz (rad/s)] (B, 4) from an MPC solution u (N, B, nu), x (N, B, nx).
 

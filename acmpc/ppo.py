@@ -28,10 +28,9 @@ from acmpc.checkpoint import CHECKPOINT_NAME, append_jsonl, load_checkpoint, sav
 from acmpc.config import TrainConfig
 from acmpc.mpve import mpve_targets, predicted_obs_and_rewards
 from acmpc.normalizer import RunningMeanStd
-from acmpc.policy import ActionScale, ActorCritic, MLPActor, MPCActor
+from acmpc.policy import ActionScale, ActorCritic, MLPActor, MPCActor, shift_warm_start
 from quadrace import ConfigError
 from quadrace.env import EnvConfig, QuadRaceVectorEnv
-
 
 ACTION_AXES = ("c", "wx", "wy", "wz")  # names of the 4 normalized action axes in logs
 
@@ -165,6 +164,8 @@ class Trainer:
         self.u_prev = self.agent.actor.hover_u(cfg.drones) if self.is_mpc else None
         self.history: list[dict[str, float]] = []
         self.mpc_failures = 0
+        self.best_lap = float("nan")  # s, fastest successful training lap so far (real starts only)
+        self._collapse_warned = False
         if ckpt is not None:
             self._restore(ckpt)
         self.out.mkdir(parents=True, exist_ok=True)
@@ -177,7 +178,7 @@ class Trainer:
             "config": self.cfg.to_dict(), "iteration": self.iteration, "samples": self.samples,
             "agent": self.agent.state_dict(), "optimizer": self.opt.state_dict(), "normalizer": self.norm.state_dict(),
             "env_state": self.env.get_state(), "obs": self.obs, "u_prev": self.u_prev,
-            "torch_rng": torch.get_rng_state(), "mpc_failures": self.mpc_failures,
+            "torch_rng": torch.get_rng_state(), "mpc_failures": self.mpc_failures, "best_lap": self.best_lap,
             "obs_dim": self.env.obs_dim, "track": self.cfg.track, "agent_kind": self.cfg.agent,
         }
 
@@ -200,6 +201,7 @@ class Trainer:
         torch.set_rng_state(ckpt["torch_rng"])
         self.iteration, self.samples = ckpt["iteration"], ckpt["samples"]
         self.mpc_failures = ckpt.get("mpc_failures", 0)
+        self.best_lap = ckpt.get("best_lap", float("nan"))
         self._truncate_metrics()
 
     def _truncate_metrics(self) -> None:
@@ -281,7 +283,7 @@ class Trainer:
                 stats.add(info)
             if self.is_mpc:  # warm start: previous solution shifted by one stage; hover after a reset
                 u = out.u
-                shifted = torch.cat([u[1:], u[-1:]], dim=0).float()
+                shifted = shift_warm_start(u)
                 if np.any(done):
                     shifted[:, torch.as_tensor(done)] = self.agent.actor.hover_u(int(done.sum()))
                 self.u_prev = shifted
@@ -307,7 +309,7 @@ class Trainer:
         else:
             u = buf.u_init.transpose(1, 0, 2, 3).reshape(N, T * B, -1)
             omega = np.concatenate([buf.omega0.reshape(1, T * B, 3), u[: N - 1, :, 1:4]], axis=0)
-        obs, rew = predicted_obs_and_rewards(self.env.track, xp, p0, buf.gate_idx.reshape(T * B), omega)
+        obs, rew = predicted_obs_and_rewards(self.env.task, xp, p0, buf.gate_idx.reshape(T * B), omega)
         obs_n = self.norm.normalize(obs) if self.cfg.normalize_obs else obs.astype(np.float32)
         obs_n[0] = buf.obs.reshape(T * B, -1)  # the real observation at t = 0
         return torch.as_tensor(obs_n), torch.as_tensor(rew, dtype=torch.float32)
@@ -370,6 +372,14 @@ class Trainer:
         res["explained_variance"] = float(1 - np.var(ret - buf.values) / var) if var > 0 else float("nan")
         return res
 
+    # ---------------- diagnostics
+    def _std_geomean(self) -> float:
+        return float(self.agent.log_std.detach().mean().exp())
+
+    def _entropy_collapsed(self, row: dict[str, float]) -> bool:
+        """Policy std (geometric mean over the axes) below half its initial value while nothing succeeds."""
+        return self._std_geomean() < 0.5 * math.exp(self.cfg.log_std_init) and not row["success_rate"] > 0
+
     # ---------------- main loop
     def tb(self):
         if self._tb is None:
@@ -403,7 +413,12 @@ class Trainer:
                    "mpc_nonconvergence_rate": (self.mpc_failures - failures_before) / cfg.samples_per_iteration,
                    "reward_mean": float(buf.rewards.mean()), **stats.summary(), **losses,
                    "sim_warnings": float(sum(self.env.sim.warnings.values())),
-                   **{f"std_{k}": float(v) for k, v in zip(ACTION_AXES, self.agent.log_std.detach().exp())}}
+                   **{f"std_{k}": float(v)
+                      for k, v in zip(ACTION_AXES, self.agent.log_std.detach().exp(), strict=True)}}
+            if stats.lap_times:
+                self.best_lap = float(np.nanmin([self.best_lap, *stats.lap_times]))
+            row["best_lap_time"] = self.best_lap
+            row["entropy_collapse"] = float(self._entropy_collapsed(row))
             self.history.append(row)
             append_jsonl(self.out / "metrics.jsonl", row)
             for k, v in row.items():
@@ -412,7 +427,20 @@ class Trainer:
             if self.iteration % cfg.checkpoint_every == 0 or self.iteration == cfg.num_iterations:
                 self.save()
             bar.set_postfix({"sps": f"{row['samples_per_s']:.0f}", "ret": f"{row['return']:.1f}",
-                             "succ": f"{row['success_rate']:.2f}"})
+                             "succ": f"{row['success_rate']:.2f}", "gates": f"{row['gates_passed']:.1f}",
+                             "lap": f"{self.best_lap:.2f}", "ent": f"{row['entropy']:.2f}",
+                             "kl": f"{row['kl']:.3f}", "ev": f"{row['explained_variance']:.2f}"})
+            if row["entropy_collapse"] and not self._collapse_warned:
+                self._collapse_warned = True
+                msg = (f"warning: exploration collapsed at iteration {self.iteration}: policy std "
+                       f"{self._std_geomean():.3f} < half its initial {math.exp(cfg.log_std_init):.3f} while the "
+                       f"success rate is 0 (see docs/training.md, 'Diagnostics')")
+                if self.quiet:
+                    import warnings
+
+                    warnings.warn(msg, RuntimeWarning, stacklevel=2)
+                else:
+                    bar.write(msg)
             bar.update(1)
         bar.close()
         if self._tb is not None:

@@ -38,7 +38,7 @@ import numpy as np
 
 from quadrace import ConfigError
 from quadrace.drone import DroneParams, drone_from_dict
-from quadrace.track import Track, track_from_dict
+from quadrace.track import Track, track_from_dict, track_to_dict  # noqa: F401  (track_to_dict: part of the format)
 
 SCHEMA_VERSION = 2
 KINDS = ("mlp", "acmpc")
@@ -48,39 +48,6 @@ MANIFEST = "quadrace_policy.json"
 
 
 # ---------------------------------------------------------------------------------------------- manifest pieces
-def _matrix_to_quat(R: np.ndarray) -> list[float]:
-    """(3, 3) rotation -> wxyz (Shepperd's method, stable for all rotations)."""
-    t = np.trace(R)
-    if t > 0:
-        s = 2.0 * np.sqrt(t + 1.0)
-        q = [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
-    else:
-        i = int(np.argmax(np.diag(R)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * np.sqrt(1.0 + R[i, i] - R[j, j] - R[k, k])
-        q = [0.0] * 4
-        q[0] = (R[k, j] - R[j, k]) / s
-        q[1 + i] = 0.25 * s
-        q[1 + j] = (R[j, i] + R[i, j]) / s
-        q[1 + k] = (R[k, i] + R[i, k]) / s
-    return [float(x) for x in q]
-
-
-def track_to_dict(t: Track) -> dict[str, Any]:
-    """A ``Track`` back to the YAML mapping ``track_from_dict`` reads (gate orientation as a quaternion)."""
-    d: dict[str, Any] = {
-        "name": t.name, "task": t.task, "laps": int(t.laps), "time_limit": float(t.time_limit),
-        "start": {"pos": t.start_pos.tolist(), "yaw_deg": float(np.degrees(t.start_yaw))},
-        "world_box": {"min": t.box_min.tolist(), "max": t.box_max.tolist()},
-    }
-    if t.task == "hover":
-        d["target"] = t.target.tolist()
-    else:
-        d["gates"] = [{"pos": t.gate_pos[i].tolist(), "quat": _matrix_to_quat(t.gate_rot[i]),
-                       "size": float(t.gate_size[i]), "bar": float(t.gate_bar[i])} for i in range(t.num_gates)]
-    return d
-
-
 @dataclass(frozen=True)
 class ActionMap:
     low: np.ndarray
@@ -153,13 +120,12 @@ class MPCRuntime:
     def step(self, C: Any, c: Any, x0: Any) -> tuple[Any, Any]:
         """C, c from the cost map, x0 (1, nx) float32 world state -> (a_n (1, 4), MPCSolution); shifts the warm
         start."""
-        import torch
 
-        from acmpc.policy import centre_state, mpc_mean
+        from acmpc.policy import centre_state, mpc_mean, shift_warm_start
 
         u_init = self._hover.clone() if self.u_prev is None else self.u_prev
         mean, sol = mpc_mean(self.mpc, self.kind, self.mass, self.scale, C, c, centre_state(x0), u_init)
-        self.u_prev = torch.cat([sol.u[1:], sol.u[-1:]], dim=0).float()  # the trainer's rollout warm start
+        self.u_prev = shift_warm_start(sol.u)  # the trainer's rollout warm start
         return mean, sol
 
 

@@ -48,6 +48,7 @@ def fly(args: FlyArgs, echo: Callable[[str], None] = print,
         raise ConfigError(f"--state must be px4 or mocap, got {args.state_source!r}")
     drone, track = load_drone(args.drone), load_track(args.track)
     policy = PolicyRunner(args.policy, drone, track)
+    task = policy.task
     if policy.exported is not None:  # one core for the policy (as `bench policy` measures): no thread-pool jitter
         import torch
 
@@ -65,7 +66,7 @@ def fly(args: FlyArgs, echo: Callable[[str], None] = print,
 
         sim = Simulator(drone, track, 1, args.model, seed=args.seed) if _takes_seed() else \
             Simulator(drone, track, 1, args.model)
-        start = track.start_pos if track.task == "racing" else track.target
+        start = task.start_centre()
         sim.set_state(np.array([0]), np.array([[start[0], start[1], float(drone.collision_half_size[2])]]),
                       quat_from_yaw(track.start_yaw)[None], rotor_speed=np.zeros((1, 4)))
         bridge = Px4Bridge(SimWorld(sim), BridgeConfig(realtime_factor=args.realtime_factor, seed=args.seed))
@@ -74,7 +75,7 @@ def fly(args: FlyArgs, echo: Callable[[str], None] = print,
         def observe(prev: VehicleState, s: VehicleState, motors: np.ndarray) -> None:
             if len(truth) == 0 or s.t - truth[-1][3] >= 0.02:
                 truth.append(np.array([*s.p, s.t]))
-            if track.task == "racing" and bool(track.crossed(np.array([gate["idx"]]), prev.p[None], s.p[None])[0]):
+            if bool(task.advance(np.array([gate["idx"]]), prev.p[None], s.p[None])[0]):
                 gate["idx"] += 1
 
         bridge.add_observer(observe)
@@ -104,7 +105,7 @@ def fly(args: FlyArgs, echo: Callable[[str], None] = print,
         if bridge is not None:  # PX4's local origin is its first GPS fix; place it in our world through home
             flight.origin_from_lla = lambda lat, lon, alt: bridge.sensors.local(lat, lon, alt)
         else:  # SIH: the virtual track is laid out so that PX4's boot point is the track's start (x, y)
-            start = track.start_pos if track.task == "racing" else track.target
+            start = task.start_centre()
             flight.origin_offset = np.array([start[0], start[1], 0.0])
         if args.hil == "px4-sih":
             flight.thrust_drone = _sih_airframe(flight, link, drone, echo)

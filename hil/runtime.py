@@ -27,6 +27,7 @@ from hil.state import VehicleState
 from quadrace import ConfigError
 from quadrace.drone import DroneParams
 from quadrace.rotations import quat_to_matrix
+from quadrace.tasks import make_task
 from quadrace.track import Track
 
 HIL_TARGETS = ("px4-sitl", "px4-sih", "real")
@@ -84,6 +85,7 @@ class PolicyRunner:
 
     def __init__(self, spec: str, drone: DroneParams, track: Track):
         self.spec, self.track, self.drone = spec, track, drone
+        self.task = make_task(track)
         self.gate_idx = 0
         self._p_prev: np.ndarray | None = None
         self.exported = None
@@ -99,18 +101,16 @@ class PolicyRunner:
             if self.exported.manifest["task"] != track.task:
                 raise ConfigError(f"{spec}: policy task {self.exported.manifest['task']!r} does not match track "
                                   f"{track.name!r} ({track.task})")
-            self._corners = track.gate_corners() if track.task == "racing" else None
 
     def act(self, s: VehicleState) -> np.ndarray:
-        if self._p_prev is not None and self.track.task == "racing":
-            if bool(self.track.crossed(np.array([self.gate_idx]), self._p_prev[None], s.p[None])[0]):
-                self.gate_idx += 1
+        if self._p_prev is not None and bool(self.task.advance(np.array([self.gate_idx]), self._p_prev[None],
+                                                               s.p[None])[0]):
+            self.gate_idx += 1
         self._p_prev = s.p.copy()
         if self.spec == "builtin:gates":
             return self._gates.act(s)
         if self.spec == "builtin:hover":
-            target = self.track.target if self.track.task == "hover" else self.track.start_pos
-            return self._pos.act(s, target)
+            return self._pos.act(s, self.task.start_centre())
         self.last = self.exported.step(self._observation(s), self._x0(s))
         return self.last.action
 
@@ -130,12 +130,8 @@ class PolicyRunner:
         return dict(self.exported.stats) if self.exported is not None else {}
 
     def _observation(self, s: VehicleState) -> np.ndarray:
-        from quadrace.tasks import hover, racing
-
         R = quat_to_matrix(s.q)[None]
-        if self.track.task == "hover":
-            return hover.observation(self.track.target, s.p[None], R, s.v[None], s.omega[None])[0]
-        return racing.observation(self.track, self._corners, np.array([self.gate_idx]), s.p[None], R, s.v[None])[0]
+        return self.task.observation(np.array([self.gate_idx]), s.p[None], R, s.v[None], s.omega[None])[0]
 
     def _x0(self, s: VehicleState) -> np.ndarray:
         x = np.concatenate([s.p, s.q, s.v, s.omega])
@@ -176,7 +172,7 @@ class FlightLog:
         ax[0, 0].plot(col["px"], col["py"], label="state used by the policy")
         if truth is not None and len(truth):
             ax[0, 0].plot(truth[:, 0], truth[:, 1], "--", lw=0.8, label="world truth")
-        for c in track.gate_corners() if track.task == "racing" else []:
+        for c in track.gate_corners() if track.num_gates else []:
             ax[0, 0].plot(c[[0, 1], 0], c[[0, 1], 1], "r-", lw=3)
         ax[0, 0].set(xlabel="x (m)", ylabel="y (m)", title="trajectory (top) and gates", aspect="equal")
         ax[0, 0].legend()
@@ -319,13 +315,9 @@ class Flight:
             r.mpc_failures, r.mpc_unconverged = st["mpc_failures"], st["mpc_unconverged"]
             if self.policy.exported.kind == "acmpc":
                 r.mpc_iters_mean = st["mpc_iters"] / st["steps"]
-        if self.track.task == "hover":
-            rows = [row for row in self.log.rows if row[1] == PHASE_RACE]
-            if rows:
-                e = np.linalg.norm(np.array(rows)[:, 2:5] - self.track.target, axis=1)
-                tail = e[len(e) // 2:]  # after the first half: the steady hold
-                r.hold_error_m = {"mean": float(e.mean()), "max": float(e.max()), "final": float(e[-1]),
-                                  "second_half_mean": float(tail.mean()), "second_half_max": float(tail.max())}
+        rows = [row for row in self.log.rows if row[1] == PHASE_RACE]
+        for key, value in self.policy.task.flight_metrics(np.array(rows)[:, 2:5] if rows else []).items():
+            setattr(r, key, value)  # hover: hold_error_m
 
     def race_tick(self, s: VehicleState) -> tuple[np.ndarray, Trigger | None]:
         """One policy step (timed) and its health check: non-finite action or MPC failure -> a trigger."""
@@ -370,7 +362,7 @@ class Flight:
         # decelerates at 1.7 g) before descending; braking and descending at once overturned the vehicle
         brake = PositionController(self.drone, kp=0.0, kd=2.0, max_tilt_deg=60.0)
         z_brake = 1.0
-        start = trk.start_pos if trk.task == "racing" else trk.target
+        start = self.policy.task.start_centre()
         phase, t_phase, near_since, hover_thr = PHASE_TAKEOFF, time.monotonic(), None, []
         t_next = time.monotonic()
         last_tick = t_next
@@ -417,8 +409,10 @@ class Flight:
                     return
                 if self.policy.gate_idx > before and self.policy.gate_idx % max(trk.num_gates, 1) == 0:
                     self.result.lap_times.append(now - race_t0 - sum(self.result.lap_times))
-                done = self.policy.gate_idx >= self.result.gates_total if trk.task == "racing" else \
-                    now - race_t0 > trk.time_limit * (cfg.laps or trk.laps)  # hover: --laps N holds N x
+                if self.policy.task.ends_by_time:  # hover: --laps N holds N x the time limit
+                    done = now - race_t0 > trk.time_limit * (cfg.laps or trk.laps)
+                else:
+                    done = self.policy.gate_idx >= self.result.gates_total
                 if done or now - race_t0 > race_limit:
                     phase, t_phase, z_brake = PHASE_BRAKE, now, max(float(s.p[2]), 1.0)
                     self.echo(f"race phase over after {now - race_t0:.1f} s at {np.linalg.norm(s.v):.1f} m/s; "

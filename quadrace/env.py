@@ -19,7 +19,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import gymnasium as gym
-import mujoco
 import numpy as np
 from gymnasium.vector import AutoresetMode
 
@@ -27,7 +26,7 @@ from quadrace import ConfigError
 from quadrace.drone import DroneParams, load_drone
 from quadrace.rotations import quat_from_yaw, quat_multiply, quat_to_matrix, random_small_rotations
 from quadrace.sim import Randomization, RegionForce, Simulator
-from quadrace.tasks import hover, racing
+from quadrace.tasks import make_task
 from quadrace.track import Track, load_track
 
 CRASH_OUT_OF_BOX = 3
@@ -75,8 +74,8 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         self.num_envs = int(num_envs)
         self.sim = Simulator(self.drone, self.track, self.num_envs, model)
         self.sim.disturbances = list(self.cfg.disturbances)
-        self.is_hover = self.track.task == "hover"
-        self.obs_dim = hover.OBS_DIM if self.is_hover else racing.OBS_DIM
+        self.task = make_task(self.track)
+        self.obs_dim = self.task.obs_dim
         d = self.drone
         rates = np.asarray(self.cfg.rate_limits if self.cfg.rate_limits is not None else d.rate_limits, dtype=float)
         if rates.shape != (3,) or np.any(rates <= 0):
@@ -92,7 +91,6 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         self.action_space = gym.vector.utils.batch_space(self.single_action_space, self.num_envs)
         self.time_limit = self.cfg.time_limit or self.track.time_limit
         self.max_steps = int(round(self.time_limit / self.sim.control_dt))
-        self.corners = self.track.gate_corners() if not self.is_hover else None
         B = self.num_envs
         self.gate_idx = np.zeros(B, dtype=np.int64)
         self.start_gate = np.zeros(B, dtype=np.int64)  # > 0: a curriculum start, not a real lap
@@ -107,24 +105,12 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         k = idx.shape[0]
         if k == 0:
             return
-        rng, cfg, tr = self.rng, self.cfg, self.track
-        centre = tr.target if self.is_hover else tr.start_pos
-        p = centre + rng.uniform(-0.5, 0.5, size=(k, 3)) * cfg.start_cube
-        tilt = cfg.hover_tilt_max if self.is_hover else cfg.start_tilt_max
-        q = quat_multiply(np.broadcast_to(quat_from_yaw(tr.start_yaw), (k, 4)), random_small_rotations(rng, k, tilt))
+        rng, cfg, task = self.rng, self.cfg, self.task
+        p = task.start_centre() + rng.uniform(-0.5, 0.5, size=(k, 3)) * cfg.start_cube
+        q = quat_multiply(np.broadcast_to(quat_from_yaw(self.track.start_yaw), (k, 4)),
+                          random_small_rotations(rng, k, task.start_tilt(cfg)))
         v = rng.uniform(-1.0, 1.0, size=(k, 3)) * cfg.start_speed_max
-        gate = np.zeros(k, dtype=np.int64)
-        if not self.is_hover and cfg.gate_start_prob > 0 and tr.num_gates > 1:
-            on = rng.uniform(size=k) < cfg.gate_start_prob
-            gate = np.where(on, rng.integers(1, tr.num_gates, size=k), 0)
-            g = gate[on]
-            if g.size:
-                R = tr.gate_rot[g]  # columns: pass direction, gate y, gate z
-                local = np.stack([-rng.uniform(1.0, 3.0, g.size), rng.uniform(-0.3, 0.3, g.size),
-                                  rng.uniform(-0.3, 0.3, g.size)], axis=1)
-                p[on] = np.clip(tr.gate_pos[g] + np.einsum("kij,kj->ki", R, local),
-                                tr.box_min + 0.3, tr.box_max - 0.3)
-                v[on] = R[:, :, 0] * rng.uniform(0.0, 5.0, size=(g.size, 1))
+        gate = task.curriculum_starts(rng, p, v, cfg.gate_start_prob)  # may move p, v (curriculum starts)
         self.sim.set_state(idx, p, q, v, np.zeros((k, 3)))
         self._randomize(idx)
         self.gate_idx[idx] = gate
@@ -152,32 +138,21 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
 
     # ------------------------------------------------------------------ save / restore (exact resume)
     def get_state(self) -> dict:
-        """Everything that evolves: MuJoCo state, rotors, delay line, task counters, RNG, plant randomization."""
-        sim = self.sim
+        """Everything that evolves: the simulator's snapshot (MuJoCo state, rotors, delay line, plant
+        randomization), task counters, RNG."""
         return {
-            "qpos": sim.d.qpos.copy(), "qvel": sim.d.qvel.copy(), "qacc_warmstart": sim.d.qacc_warmstart.copy(),
-            "time": sim.d.time, "rotor_speed": sim.rotor_speed.copy(), "cmd_buf": sim._cmd_buf.copy(),
-            "buf_head": sim._buf_head, "delay_steps": sim.delay_steps.copy(),
-            "body_mass": sim.m.body_mass.copy(), "body_inertia": sim.m.body_inertia.copy(),
-            "aero_k": sim.aero.k.copy(), "aero_tau": sim.aero.tau.copy(),
+            **self.sim.snapshot(),
             "gate_idx": self.gate_idx.copy(), "steps": self.steps.copy(), "ep_return": self.ep_return.copy(),
             "start_gate": self.start_gate.copy(),
             "rng": self.rng.bit_generator.state, "stats": dict(self.stats),
         }
 
     def set_state(self, st: dict) -> None:
-        sim = self.sim
-        sim.d.qpos[:], sim.d.qvel[:], sim.d.qacc_warmstart[:] = st["qpos"], st["qvel"], st["qacc_warmstart"]
-        sim.d.time = st["time"]
-        sim.rotor_speed[:], sim._cmd_buf[:] = st["rotor_speed"], st["cmd_buf"]
-        sim._buf_head, sim.delay_steps = st["buf_head"], st["delay_steps"].copy()
-        sim.m.body_mass[:], sim.m.body_inertia[:] = st["body_mass"], st["body_inertia"]
-        sim.aero.k[:], sim.aero.tau[:] = st["aero_k"], st["aero_tau"]
+        self.sim.restore(st)
         self.gate_idx[:], self.steps[:], self.ep_return[:] = st["gate_idx"], st["steps"], st["ep_return"]
         self.start_gate[:] = st["start_gate"]
         self.rng.bit_generator.state = st["rng"]
         self.stats = dict(st["stats"])
-        mujoco.mj_forward(sim.m, sim.d)
 
     def mpc_state(self) -> np.ndarray:
         """(B, 13) world state [p, q (wxyz), v, omega] for the MPC (float64)."""
@@ -187,10 +162,7 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
     def _observe(self) -> np.ndarray:
         s = self.sim
         p, q, v, w = s.qpos[:, :3], s.qpos[:, 3:7], s.qvel[:, :3], s.qvel[:, 3:6]
-        R = quat_to_matrix(q)
-        if self.is_hover:
-            return hover.observation(self.track.target, p, R, v, w)
-        return racing.observation(self.track, self.corners, self.gate_idx, p, R, v)
+        return self.task.observation(self.gate_idx, p, quat_to_matrix(q), v, w)
 
     def sanitize_action(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(B, 4) any -> (clean action (B, 4) float64, non-finite mask (B,), clipped mask (B,))."""
@@ -214,28 +186,16 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         crash = np.where((crash == 0) & out, CRASH_OUT_OF_BOX, crash)
         self.steps += 1
         crashed = crash > 0
-        finished = np.zeros(self.num_envs, dtype=bool)
-        if self.is_hover:
-            reward = hover.step_reward(self.track.target, p, quat_to_matrix(q), v, w)
-            gates_passed = np.zeros(self.num_envs, dtype=np.int64)
-        else:
-            reward, passed = racing.step_reward(self.track, self.gate_idx, p_prev, p, w)
-            passed &= ~crashed
-            self.gate_idx += passed
-            finished = self.gate_idx >= self.track.total_gates
-            reward = reward + racing.FINISH_REWARD * finished
-            gates_passed = self.gate_idx - self.start_gate
-        crash_reward = hover.CRASH_REWARD if self.is_hover else racing.CRASH_REWARD
-        reward = np.where(crashed, crash_reward, reward)
+        res = self.task.step(self.gate_idx, self.start_gate, p_prev, p, quat_to_matrix(q), v, w, crashed)
+        reward, finished = res.reward, res.finished
+        self.gate_idx[:] = res.stage
+        gates_passed = self.task.progress(self.gate_idx, self.start_gate)
         self.ep_return += reward
         terminated = crashed | finished
         truncated = (self.steps >= self.max_steps) & ~terminated
         done = terminated | truncated
         t_now = self.steps * s.control_dt
-        if self.is_hover:
-            success = done & ~crashed & hover.is_success(self.track.target, p, v)
-        else:
-            success = finished & (self.start_gate == 0)
+        success = self.task.success(done, crashed, finished, self.start_gate, p, v)
         info = {
             "gate_index": self.gate_idx.copy(),
             "crash_reason": crash,

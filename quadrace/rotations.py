@@ -54,3 +54,12 @@ def random_small_rotations(rng: np.random.Generator, n: int, max_angle: float) -
     axis = rng.normal(size=(n, 3))
     axis /= np.linalg.norm(axis, axis=-1, keepdims=True)
     return quat_from_axis_angle(axis, rng.uniform(0.0, max_angle, size=n))
+
+
+def matrix_to_quat(R: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation matrix -> unit quaternion wxyz (4,), through MuJoCo's ``mju_mat2Quat``."""
+    import mujoco
+
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R, dtype=np.float64).reshape(-1))
+    return q

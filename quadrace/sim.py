@@ -120,6 +120,32 @@ class Simulator:
             rotor_speed=self.rotor_speed.copy(),
         )
 
+    def snapshot(self) -> dict:
+        """Everything that evolves or is randomized, as plain arrays (for exact save/restore of a run)."""
+        d, m, a = self.d, self.m, self.aero
+        return {
+            "qpos": d.qpos.copy(), "qvel": d.qvel.copy(), "qacc_warmstart": d.qacc_warmstart.copy(),
+            "time": d.time, "sim_time": self.time, "rotor_speed": self.rotor_speed.copy(),
+            "cmd_buf": self._cmd_buf.copy(), "buf_head": self._buf_head, "delay_steps": self.delay_steps.copy(),
+            "body_mass": m.body_mass.copy(), "body_inertia": m.body_inertia.copy(),
+            "aero_k": a.k.copy(), "aero_tau": a.tau.copy(), "aero_drag_lin": a.drag_lin.copy(),
+            "aero_drag_quad": a.drag_quad.copy(),
+        }
+
+    def restore(self, st: dict) -> None:
+        """Inverse of ``snapshot`` (snapshots written before the drag fields existed restore without them)."""
+        d, m, a = self.d, self.m, self.aero
+        d.qpos[:], d.qvel[:], d.qacc_warmstart[:] = st["qpos"], st["qvel"], st["qacc_warmstart"]
+        d.time = st["time"]
+        self.time = st.get("sim_time", self.time)
+        self.rotor_speed[:], self._cmd_buf[:] = st["rotor_speed"], st["cmd_buf"]
+        self._buf_head, self.delay_steps = st["buf_head"], np.array(st["delay_steps"])
+        m.body_mass[:], m.body_inertia[:] = st["body_mass"], st["body_inertia"]
+        a.k[:], a.tau[:] = st["aero_k"], st["aero_tau"]
+        if "aero_drag_lin" in st:
+            a.drag_lin[:], a.drag_quad[:] = st["aero_drag_lin"], st["aero_drag_quad"]
+        mujoco.mj_forward(m, d)
+
     def set_state(
         self,
         idx: np.ndarray,

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from quadrace import ASSETS_DIR, ConfigError
-from quadrace.rotations import quat_from_yaw, quat_to_matrix
+from quadrace.rotations import matrix_to_quat, quat_from_yaw, quat_to_matrix
 from quadrace.yaml_files import read_yaml, resolve
 
 TRACKS_DIR = ASSETS_DIR / "tracks"
@@ -129,8 +129,10 @@ def track_from_dict(data: Any, source: str = "<dict>") -> Track:
         if key not in known:
             raise ConfigError(f"{src}: unknown field '{key}' (known: {', '.join(sorted(known))})")
     task = data.get("task", "racing")
-    if task not in ("racing", "hover"):
-        raise ConfigError(f"{src}: field 'task' must be 'racing' or 'hover', got {task!r}")
+    from quadrace.tasks import TASKS  # the registry imports Track: import here, not at module level
+
+    if task not in TASKS:
+        raise ConfigError(f"{src}: field 'task' must be one of {', '.join(repr(t) for t in TASKS)}, got {task!r}")
     gates = data.get("gates", []) or []
     if not isinstance(gates, list):
         raise ConfigError(f"{src}: field 'gates' must be a list, got {gates!r}")
@@ -206,3 +208,18 @@ def load_track(name_or_path: str | Path) -> Track:
     """Load a built-in track by name (``hover``, ``circle``, ``splits``, ...) or a YAML file by path."""
     path = resolve(name_or_path, TRACKS_DIR, "track")
     return track_from_dict(read_yaml(path, "track"), source=str(path))
+
+
+def track_to_dict(t: Track) -> dict[str, Any]:
+    """A ``Track`` back to the YAML mapping ``track_from_dict`` reads (gate orientation as a quaternion)."""
+    d: dict[str, Any] = {
+        "name": t.name, "task": t.task, "laps": int(t.laps), "time_limit": float(t.time_limit),
+        "start": {"pos": t.start_pos.tolist(), "yaw_deg": float(np.degrees(t.start_yaw))},
+        "world_box": {"min": t.box_min.tolist(), "max": t.box_max.tolist()},
+    }
+    if t.num_gates:
+        d["gates"] = [{"pos": t.gate_pos[i].tolist(), "quat": matrix_to_quat(t.gate_rot[i]).tolist(),
+                       "size": float(t.gate_size[i]), "bar": float(t.gate_bar[i])} for i in range(t.num_gates)]
+    else:
+        d["target"] = t.target.tolist()
+    return d

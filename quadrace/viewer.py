@@ -10,6 +10,7 @@ from quadrace import ConfigError
 from quadrace.drone import load_drone
 from quadrace.rotations import quat_from_yaw
 from quadrace.sim import Simulator
+from quadrace.tasks import make_task
 from quadrace.track import load_track
 
 
@@ -21,7 +22,7 @@ def view_track(track_name: str) -> None:
     import mujoco.viewer
 
     sim = Simulator(load_drone(), track, 1, "nominal")
-    start = track.target if track.task == "hover" else track.start_pos
+    start = make_task(track).start_centre()
     sim.set_state(np.array([0]), start[None], quat_from_yaw(track.start_yaw)[None])
     hover = np.array([[sim.drone.gravity, 0.0, 0.0, 0.0]])
     with mujoco.viewer.launch_passive(sim.m, sim.d) as v:

@@ -18,6 +18,7 @@ import numpy as np
 
 from quadrace import ASSETS_DIR
 from quadrace.drone import DroneParams
+from quadrace.rotations import matrix_to_quat
 from quadrace.track import GATE_DEPTH, Track
 
 DRONE_XML = ASSETS_DIR / "drones" / "4s.xml"
@@ -67,8 +68,7 @@ def build_world(drone: DroneParams, track: Track, num_drones: int, physics_dt: f
     ground.rgba = [0.35, 0.4, 0.35, 1.0]
     for gi in range(track.num_gates):
         R = track.gate_rot[gi]
-        quat = np.zeros(4)
-        mujoco.mju_mat2Quat(quat, R.reshape(-1))
+        quat = matrix_to_quat(R)
         for k, (centre, half) in enumerate(_gate_bars(track, gi)):
             g = spec.worldbody.add_geom()
             g.name = f"gate{gi}_bar{k}"

@@ -6,12 +6,16 @@ with g the centre of the current target gate; the target switches to the next ga
 
 Observation (36, float32): v (3, world), R (9, row-major body->world), corners of the next gate relative to the
 drone (12, world), corner differences between the next two gates (12, world). Gate indices wrap around laps.
+
+``RacingTask`` is the ``quadrace.tasks.base.Task`` over these functions: stage = absolute target gate index,
+finished after ``track.total_gates`` gates, success = finished from a real start (not a curriculum start).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from quadrace.tasks.base import StepResult
 from quadrace.track import Track
 
 OBS_DIM = 36
@@ -28,11 +32,12 @@ def observation(track: Track, corners: np.ndarray, gate_idx: np.ndarray, p: np.n
     G = track.num_gates
     g0 = gate_idx % G
     g1 = (gate_idx + 1) % G
-    c0 = corners[g0]  # (B, 4, 3)
-    rel = c0 - p[:, None, :]
+    c0 = corners[g0]  # (..., 4, 3)
+    rel = c0 - p[..., None, :]
     diff = corners[g1] - c0
-    B = p.shape[0]
-    return np.concatenate([v, R.reshape(B, 9), rel.reshape(B, 12), diff.reshape(B, 12)], axis=1).astype(np.float32)
+    lead = p.shape[:-1]  # (B,) or (H+1, B) for predicted trajectories
+    return np.concatenate([v, R.reshape(*lead, 9), rel.reshape(*lead, 12), diff.reshape(*lead, 12)],
+                          axis=-1).astype(np.float32)
 
 
 def step_reward(track: Track, gate_idx: np.ndarray, p_prev: np.ndarray, p: np.ndarray,
@@ -63,3 +68,78 @@ def trajectory_rewards(track: Track, gate_idx: np.ndarray, p_seq: np.ndarray, om
     r1, _ = step_reward(track, idx0 + 1, p_seq[:-1], p_seq[1:], omega_seq)
     passed_before = (np.cumsum(passed0, axis=0) - passed0) > 0  # target already switched at this step
     return np.where(passed_before, r1, r0)
+
+
+class RacingTask:
+    """Gate racing on a track with gates (``quadrace.tasks.base.Task``)."""
+
+    name = "racing"
+    obs_dim = OBS_DIM
+    crash_reward = CRASH_REWARD
+    shows_lap_time = True
+    ends_by_time = False  # an episode/flight ends when the last gate is passed
+    default_track = "circle"  # the shipped track this task is tested and demonstrated on
+
+    def __init__(self, track: Track):
+        self.track = track
+        self.corners = track.gate_corners()  # (G, 4, 3)
+
+    def start_centre(self) -> np.ndarray:
+        return self.track.start_pos
+
+    def start_tilt(self, cfg) -> float:
+        return cfg.start_tilt_max
+
+    def curriculum_starts(self, rng: np.random.Generator, p: np.ndarray, v: np.ndarray, prob: float) -> np.ndarray:
+        """With probability ``prob`` a drone starts 1-3 m before a random gate (not the first), flying at 0-5 m/s
+        through it, with that gate as its target (as Song et al. 2023 start drones along the track)."""
+        tr, k = self.track, p.shape[0]
+        gate = np.zeros(k, dtype=np.int64)
+        if prob <= 0 or tr.num_gates <= 1:
+            return gate
+        on = rng.uniform(size=k) < prob
+        gate = np.where(on, rng.integers(1, tr.num_gates, size=k), 0)
+        g = gate[on]
+        if g.size:
+            R = tr.gate_rot[g]  # columns: pass direction, gate y, gate z
+            local = np.stack([-rng.uniform(1.0, 3.0, g.size), rng.uniform(-0.3, 0.3, g.size),
+                              rng.uniform(-0.3, 0.3, g.size)], axis=1)
+            p[on] = np.clip(tr.gate_pos[g] + np.einsum("kij,kj->ki", R, local), tr.box_min + 0.3, tr.box_max - 0.3)
+            v[on] = R[:, :, 0] * rng.uniform(0.0, 5.0, size=(g.size, 1))
+        return gate
+
+    def observation(self, stage, p, R, v, omega) -> np.ndarray:
+        return observation(self.track, self.corners, stage, p, R, v)
+
+    def advance(self, stage, p_prev, p) -> np.ndarray:
+        return self.track.crossed(stage, p_prev, p)
+
+    def step(self, stage, start_stage, p_prev, p, R, v, omega, crashed) -> StepResult:
+        reward, passed = step_reward(self.track, stage, p_prev, p, omega)
+        stage = stage + (passed & ~crashed)
+        finished = stage >= self.track.total_gates
+        reward = reward + FINISH_REWARD * finished
+        return StepResult(np.where(crashed, CRASH_REWARD, reward), stage, finished)
+
+    def success(self, done, crashed, finished, start_stage, p, v) -> np.ndarray:
+        return finished & (start_stage == 0)
+
+    def progress(self, stage, start_stage) -> np.ndarray:
+        return stage - start_stage
+
+    def predicted(self, stage, p, R, v, omega) -> tuple[np.ndarray, np.ndarray]:
+        H, B = p.shape[0] - 1, p.shape[1]
+        rewards = trajectory_rewards(self.track, stage, p, omega[1:])
+        passed = self.track.crossed(np.broadcast_to(stage, (H, B)), p[:-1], p[1:])
+        idx = stage[None] + np.concatenate([np.zeros((1, B), dtype=np.int64), np.cumsum(passed, axis=0)], axis=0)
+        return observation(self.track, self.corners, idx, p, R, v), rewards
+
+    def eval_metrics(self, final_p, final_v, crash) -> dict[str, float]:
+        return {}
+
+    @staticmethod
+    def format_metrics(summary) -> list[str]:
+        return []
+
+    def flight_metrics(self, positions) -> dict:
+        return {}

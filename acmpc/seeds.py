@@ -1,0 +1,151 @@
+"""Several seeds of one configuration, and the spread of their results (``quadrace train --seeds 0,1,2``).
+
+Layout: ``OUT/s<seed>/`` is an ordinary run folder per seed (resumable on its own), ``OUT/seeds.json`` and
+``OUT/seeds.md`` the per-seed rows and the spread. Re-running the same command resumes unfinished seeds and
+reuses finished ones (their ``eval.json``), so a killed multi-seed job loses at most one checkpoint interval.
+``jobs > 1`` trains seeds in separate processes, one torch thread each (two multi-threaded trainings on a
+shared machine slow each other down many times over).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from acmpc.checkpoint import CHECKPOINT_NAME, atomic_write_text, load_checkpoint
+from acmpc.config import TrainConfig
+
+EVAL_NAME = "eval.json"
+
+
+def first_samples_at(metrics: list[dict[str, Any]], key: str, level: float) -> int | None:
+    """Samples at the first iteration whose training ``key`` reached ``level`` (None if never)."""
+    for row in metrics:
+        v = row.get(key)
+        if v is not None and math.isfinite(v) and v >= level:
+            return int(row["samples"])
+    return None
+
+
+def read_metrics(run: Path) -> list[dict[str, Any]]:
+    path = run / "metrics.jsonl"
+    rows = []
+    if path.exists():
+        for line in path.read_text().splitlines():
+            try:
+                rows.append(json.loads(line))
+            except ValueError:
+                continue  # a line cut by a kill
+    return rows
+
+
+def train_one(cfg: TrainConfig, run: str, progress: bool = False) -> dict[str, Any]:
+    """Train (or resume, or reuse) one seed's run folder and evaluate it; returns its row."""
+    import time
+
+    import torch
+
+    from acmpc.evaluate import evaluate
+    from acmpc.ppo import Trainer
+
+    run_dir = Path(run)
+    done = run_dir / EVAL_NAME
+    if done.exists():
+        return json.loads(done.read_text())
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    resume = (run_dir / CHECKPOINT_NAME).exists()
+    t0 = time.perf_counter()
+    trainer = Trainer(cfg, run_dir, resume=resume, quiet=not progress)
+    trainer.train(progress=progress)
+    wall = time.perf_counter() - t0
+    summary = evaluate(run_dir, episodes=cfg.eval_episodes or 64)
+    metrics = read_metrics(run_dir)
+    row = {
+        "seed": cfg.seed, "run": str(run_dir), "samples": trainer.samples,
+        "wall_s_this_process": wall, "resumed": resume,
+        "eval_success_rate": summary["success_rate"], "eval_lap_time": summary["lap_time_mean"],
+        "eval_gates_passed": summary["gates_passed_mean"], "eval_mean_speed": summary["mean_speed"],
+        "samples_to_train_success_0.9": first_samples_at(metrics, "success_rate", 0.9),
+        "final_entropy": metrics[-1].get("entropy") if metrics else None,
+        "eval": summary,
+    }
+    atomic_write_text(done, json.dumps(row, indent=1, default=float))
+    return row
+
+
+def _spread(values: list[float | None]) -> dict[str, float | None]:
+    v = np.array([x for x in values if x is not None], dtype=float)
+    if v.size == 0:
+        return {"mean": None, "std": None, "min": None, "max": None, "n": 0}
+    return {"mean": float(v.mean()), "std": float(v.std()), "min": float(v.min()), "max": float(v.max()),
+            "n": int(v.size)}
+
+
+def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    keys = ("eval_success_rate", "eval_lap_time", "eval_gates_passed", "samples_to_train_success_0.9")
+    return {"seeds": [r["seed"] for r in rows], "rows": rows, "spread": {k: _spread([r.get(k) for r in rows])
+                                                                         for k in keys}}
+
+
+def format_table(result: dict[str, Any]) -> str:
+    lines = ["| seed | samples | eval success | lap time (s) | gates | samples to 90 % training success |",
+             "|---|---|---|---|---|---|"]
+
+    def f(x: Any, fmt: str) -> str:
+        return "-" if x is None else format(x, fmt)
+
+    for r in result["rows"]:
+        lines.append(f"| {r['seed']} | {r['samples']:,} | {100 * r['eval_success_rate']:.1f} % | "
+                     f"{f(r['eval_lap_time'], '.2f')} | {r['eval_gates_passed']:.2f} | "
+                     f"{f(r['samples_to_train_success_0.9'], ',')} |")
+    s = result["spread"]["eval_success_rate"]
+    lap = result["spread"]["eval_lap_time"]
+    lines.append("")
+    lines.append(f"{len(result['rows'])} seeds: eval success mean {100 * s['mean']:.1f} % (min {100 * s['min']:.1f}, "
+                 f"max {100 * s['max']:.1f}); lap time "
+                 + ("-" if lap["n"] == 0 else f"{lap['mean']:.2f} s (min {lap['min']:.2f}, max {lap['max']:.2f}, "
+                                              f"{lap['n']} seeds with laps)"))
+    return "\n".join(lines)
+
+
+def train_seeds(cfg: TrainConfig, seeds: list[int], out: str | Path, jobs: int = 1,
+                progress: bool = True) -> dict[str, Any]:
+    """Train ``cfg`` once per seed into ``out/s<seed>`` and write ``seeds.json`` / ``seeds.md`` (the spread)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    for seed in seeds:  # a finished seed folder must belong to this config (except seed/threads/iterations)
+        ck = out / f"s{seed}" / CHECKPOINT_NAME
+        if ck.exists():
+            saved = TrainConfig.from_checkpoint(load_checkpoint(ck)["config"], source=str(ck))
+            _check_same(saved, cfg, ck)
+    cfgs = [dataclasses.replace(cfg, seed=s, threads=1 if jobs > 1 else cfg.threads) for s in seeds]
+    runs = [str(out / f"s{s}") for s in seeds]
+    if jobs <= 1:
+        rows = [train_one(c, r, progress=progress) for c, r in zip(cfgs, runs, strict=True)]
+    else:
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn")) as pool:
+            rows = list(pool.map(train_one, cfgs, runs))
+    result = summarize(rows)
+    atomic_write_text(out / "seeds.json", json.dumps(result, indent=1, default=float))
+    atomic_write_text(out / "seeds.md", format_table(result) + "\n")
+    return result
+
+
+def _check_same(saved: TrainConfig, cfg: TrainConfig, where: Path) -> None:
+    from quadrace import ConfigError
+
+    ignore = {"seed", "threads", "iterations", "total_samples", "eval_episodes"}
+    a, b = saved.to_dict(), cfg.to_dict()
+    diff = [k for k in a if k not in ignore and a[k] != b.get(k)]
+    if diff:
+        k = diff[0]
+        raise ConfigError(f"{where}: this seed folder was trained with {k}={a[k]!r}, not {b.get(k)!r}; "
+                          f"use another --out")
