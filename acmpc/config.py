@@ -44,7 +44,8 @@ class TrainConfig:
     epochs: int = 10
     clip: float = 0.2
     lr: float = 3e-4
-    lr_final: float = 1e-5  # linear schedule
+    lr_final: float = 1e-5  # linear schedule lr -> lr_final ...
+    lr_anneal_samples: int | None = 20_000_000  # ... over this many samples (None: over the configured run)
     ent_coef: float = 0.001
     vf_coef: float = 0.5
     max_grad_norm: float = 0.5
@@ -70,6 +71,17 @@ class TrainConfig:
     @property
     def samples_per_iteration(self) -> int:
         return self.n_steps * self.drones
+
+    def learning_rate(self, samples: int, iteration: int) -> float:
+        """LR of the update after ``samples`` environment samples (``iteration`` completed iterations): linear
+        from ``lr`` to ``lr_final`` over ``lr_anneal_samples`` (then constant), so a run's LR at a given sample
+        count does not depend on how long it was configured to run, and a resumed, extended run continues it.
+        ``lr_anneal_samples: null`` anneals over the configured iterations instead (the schedule before)."""
+        if self.lr_anneal_samples is None:
+            frac = iteration / max(1, self.num_iterations)
+        else:
+            frac = min(1.0, samples / self.lr_anneal_samples)
+        return self.lr + frac * (self.lr_final - self.lr)
 
     @property
     def num_iterations(self) -> int:
@@ -104,6 +116,8 @@ class TrainConfig:
             raise bad("gamma", self.gamma, "must be in (0, 1]")
         if not 0.0 <= self.gate_start_prob <= 1.0:
             raise bad("gate_start_prob", self.gate_start_prob, "must be in [0, 1]")
+        if self.lr_anneal_samples is not None and self.lr_anneal_samples < 1:
+            raise bad("lr_anneal_samples", self.lr_anneal_samples, "must be >= 1 or null")
         if self.iterations is not None and self.iterations < 1:
             raise bad("iterations", self.iterations, "must be >= 1")
         return self
@@ -122,7 +136,8 @@ class TrainConfig:
     @classmethod
     def from_checkpoint(cls, data: dict[str, Any], source: str) -> TrainConfig:
         """A checkpoint's stored config; fields added since it was written get the value that run used."""
-        data = {"squash": "tanh_mean", **data}  # runs before the squashed Gaussian used a tanh mean
+        # runs before these fields existed used a tanh mean and annealed the LR over the configured iterations
+        data = {"squash": "tanh_mean", "lr_anneal_samples": None, **data}
         return cls.from_dict(data, source=source)
 
     @classmethod

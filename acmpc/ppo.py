@@ -327,8 +327,7 @@ class Trainer:
         u_init = torch.as_tensor(buf.u_init.transpose(1, 0, 2, 3).reshape(cfg.horizon, n, -1)) \
             if self.is_mpc else None
         mpve = self._mpve_data(buf)
-        frac = self.iteration / max(1, cfg.num_iterations)
-        lr = cfg.lr + frac * (cfg.lr_final - cfg.lr)
+        lr = cfg.learning_rate(self.samples, self.iteration)
         for g in self.opt.param_groups:
             g["lr"] = lr
         mb = min(cfg.minibatch_size, n)

@@ -12,3 +12,4 @@ gate_start_prob: 0.0
 eval_episodes: 64
 # A: the previous defaults (tanh on the mean, log-std -0.5, LR annealed to 1e-5)
 squash: tanh_mean
+lr_anneal_samples: null  # the previous schedule: anneal over the configured iterations

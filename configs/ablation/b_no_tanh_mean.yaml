@@ -12,3 +12,4 @@ gate_start_prob: 0.0
 eval_episodes: 64
 # B: A without tanh on the mean (Gaussian clipped by the world, as Stable-Baselines3)
 squash: clip
+lr_anneal_samples: null  # the previous schedule: anneal over the configured iterations

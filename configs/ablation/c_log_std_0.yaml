@@ -13,3 +13,4 @@ eval_episodes: 64
 # C: A with initial log-std 0 (Stable-Baselines3 default)
 squash: tanh_mean
 init_log_std: 0.0
+lr_anneal_samples: null  # the previous schedule: anneal over the configured iterations

@@ -13,3 +13,4 @@ eval_episodes: 64
 # D: A with a constant learning rate
 squash: tanh_mean
 lr_final: 3.0e-4
+lr_anneal_samples: null  # the previous schedule: anneal over the configured iterations

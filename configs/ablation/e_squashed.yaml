@@ -12,3 +12,4 @@ gate_start_prob: 0.0
 eval_episodes: 64
 # E: A with the squashed Gaussian (tanh on the sample, not the mean)
 squash: tanh
+lr_anneal_samples: null  # the previous schedule: anneal over the configured iterations
