@@ -1,0 +1,15 @@
+# Issue-15 ablation: AC-MLP on circle, laptop settings, no curriculum, 140 iterations x 25,000 = 3.5 M samples.
+# Run with: quadrace train --config THIS --seed S --threads 1 (docs/training.md, "Why the trainer stalled").
+track: circle
+agent: acmlp
+drones: 100
+n_steps: 250
+minibatch_size: 2500
+epochs: 10
+hidden: [256, 256]
+iterations: 140
+gate_start_prob: 0.0
+eval_episodes: 64
+# G: squashed Gaussian, initial log-std -2.3 (std 0.1 of the normalized range: ~1 rad/s on the rates), LR by samples
+squash: tanh
+init_log_std: -2.3
