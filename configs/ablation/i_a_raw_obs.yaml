@@ -1,0 +1,16 @@
+# Issue-15 ablation: AC-MLP on circle, laptop settings, no curriculum, 140 iterations x 25,000 = 3.5 M samples.
+# Run with: quadrace train --config THIS --seed S --threads 1 (docs/training.md, "Why the trainer stalled").
+track: circle
+agent: acmlp
+drones: 100
+n_steps: 250
+minibatch_size: 2500
+epochs: 10
+hidden: [256, 256]
+iterations: 140
+gate_start_prob: 0.0
+eval_episodes: 64
+# I: A without observation normalization
+squash: tanh_mean
+lr_anneal_samples: null  # the previous schedule: anneal over the configured iterations
+normalize_obs: false
