@@ -34,7 +34,7 @@ class TrainConfig:
     mpc_max_iter: int = 5
     mpc_tol: float = 1e-3
     hidden: list[int] = field(default_factory=lambda: [512, 512])
-    init_log_std: float | None = None  # None = -1.2 (acmpc) / -0.5 (acmlp)
+    init_log_std: float | None = None  # None = -1.2 (acmpc) / 0.0 (acmlp), per axis, of the pre-squash Gaussian
     squash: str = "tanh"  # action distribution: tanh (squashed Gaussian) | clip | tanh_mean (acmpc.distributions)
     # --- PPO (paper values)
     gamma: float = 0.98
@@ -49,7 +49,7 @@ class TrainConfig:
     ent_coef: float = 0.001
     vf_coef: float = 0.5
     max_grad_norm: float = 0.5
-    normalize_obs: bool = True
+    normalize_obs: bool = False  # running mean/std normalization; off: it stalled racing (docs/training.md)
     # --- MPVE
     mpve: bool = False
     mpve_weight: float = 1.0
@@ -66,7 +66,7 @@ class TrainConfig:
     def log_std_init(self) -> float:
         if self.init_log_std is not None:
             return self.init_log_std
-        return -1.2 if self.agent == "acmpc" else -0.5
+        return -1.2 if self.agent == "acmpc" else 0.0
 
     @property
     def samples_per_iteration(self) -> int:
@@ -136,8 +136,11 @@ class TrainConfig:
     @classmethod
     def from_checkpoint(cls, data: dict[str, Any], source: str) -> TrainConfig:
         """A checkpoint's stored config; fields added since it was written get the value that run used."""
-        # runs before these fields existed used a tanh mean and annealed the LR over the configured iterations
+        # runs before these fields existed used a tanh mean and annealed the LR over the configured iterations;
+        # their init_log_std None meant -0.5 for acmlp, and normalize_obs was always stored
         data = {"squash": "tanh_mean", "lr_anneal_samples": None, **data}
+        if data.get("init_log_std") is None and data.get("agent") == "acmlp":  # the Trainer stores it resolved
+            data["init_log_std"] = -0.5
         return cls.from_dict(data, source=source)
 
     @classmethod

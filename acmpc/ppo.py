@@ -149,6 +149,8 @@ class Trainer:
             ckpt = load_checkpoint(self.out)
             saved = TrainConfig.from_checkpoint(ckpt["config"], source=str(self.out / CHECKPOINT_NAME))
             cfg = dataclasses.replace(saved, iterations=cfg.iterations if cfg.iterations else saved.iterations)
+        if cfg.init_log_std is None:  # store the agent's default explicitly, so the checkpoint says what was used
+            cfg = dataclasses.replace(cfg, init_log_std=cfg.log_std_init)
         self.cfg = cfg.validate()
         if cfg.threads:
             torch.set_num_threads(cfg.threads)

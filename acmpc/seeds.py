@@ -144,6 +144,7 @@ def _check_same(saved: TrainConfig, cfg: TrainConfig, where: Path) -> None:
 
     ignore = {"seed", "threads", "iterations", "total_samples", "eval_episodes"}
     a, b = saved.to_dict(), cfg.to_dict()
+    b["init_log_std"] = cfg.log_std_init  # the Trainer stores the resolved default
     diff = [k for k in a if k not in ignore and a[k] != b.get(k)]
     if diff:
         k = diff[0]
