@@ -13,3 +13,5 @@ eval_episodes: 64
 # A: the previous defaults (tanh on the mean, log-std -0.5, LR annealed to 1e-5)
 squash: tanh_mean
 lr_anneal_samples: null  # the previous schedule: anneal over the configured iterations
+normalize_obs: true  # the default when this arm ran
+init_log_std: -0.5  # the AC-MLP default when this arm ran

@@ -13,3 +13,5 @@ eval_episodes: 64
 # B: A without tanh on the mean (Gaussian clipped by the world, as Stable-Baselines3)
 squash: clip
 lr_anneal_samples: null  # the previous schedule: anneal over the configured iterations
+normalize_obs: true  # the default when this arm ran
+init_log_std: -0.5  # the AC-MLP default when this arm ran

@@ -14,3 +14,4 @@ eval_episodes: 64
 squash: tanh_mean
 init_log_std: 0.0
 lr_anneal_samples: null  # the previous schedule: anneal over the configured iterations
+normalize_obs: true  # the default when this arm ran

@@ -14,3 +14,5 @@ eval_episodes: 64
 squash: tanh_mean
 lr_final: 3.0e-4
 lr_anneal_samples: null  # the previous schedule: anneal over the configured iterations
+normalize_obs: true  # the default when this arm ran
+init_log_std: -0.5  # the AC-MLP default when this arm ran

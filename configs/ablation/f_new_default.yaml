@@ -10,6 +10,7 @@ hidden: [256, 256]
 iterations: 140
 gate_start_prob: 0.0
 eval_episodes: 64
-# F: the new defaults for AC-MLP: squashed Gaussian, initial log-std 0, LR annealed by samples (over 20 M)
+# F: E + initial log-std 0 + LR annealed by samples (over 20 M)
 squash: tanh
 init_log_std: 0.0
+normalize_obs: true  # the default when this arm ran

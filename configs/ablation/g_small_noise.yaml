@@ -13,3 +13,4 @@ eval_episodes: 64
 # G: squashed Gaussian, initial log-std -2.3 (std 0.1 of the normalized range: ~1 rad/s on the rates), LR by samples
 squash: tanh
 init_log_std: -2.3
+normalize_obs: true  # the default when this arm ran

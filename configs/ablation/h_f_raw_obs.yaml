@@ -10,7 +10,7 @@ hidden: [256, 256]
 iterations: 140
 gate_start_prob: 0.0
 eval_episodes: 64
-# H: F without observation normalization (raw observations, as a plain Stable-Baselines3 PPO without VecNormalize)
+# H: F with raw observations (no normalization) = the new AC-MLP defaults
 squash: tanh
 init_log_std: 0.0
 normalize_obs: false

@@ -9,3 +9,4 @@ epochs: 10
 hidden: [256, 256]
 iterations: 36
 eval_episodes: 64
+normalize_obs: false

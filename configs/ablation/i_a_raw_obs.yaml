@@ -14,3 +14,4 @@ eval_episodes: 64
 squash: tanh_mean
 lr_anneal_samples: null  # the previous schedule: anneal over the configured iterations
 normalize_obs: false
+init_log_std: -0.5  # the AC-MLP default when this arm ran

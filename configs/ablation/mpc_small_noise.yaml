@@ -14,3 +14,4 @@ gate_start_prob: 0.0
 squash: tanh
 init_log_std: -2.3
 eval_episodes: 64
+normalize_obs: true  # the default when this arm ran

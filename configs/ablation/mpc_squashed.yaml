@@ -13,3 +13,4 @@ iterations: 160
 gate_start_prob: 0.0
 squash: tanh
 eval_episodes: 64
+normalize_obs: true  # the default when this arm ran
