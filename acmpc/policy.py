@@ -153,11 +153,9 @@ class MPCActor(nn.Module):
 
 
 class ActorCritic(nn.Module):
-    def __init__(self, actor: nn.Module, obs_dim: int, hidden: list[int], log_std_init: float,
-                 squash: str = "tanh"):
+    def __init__(self, actor: nn.Module, obs_dim: int, hidden: list[int], log_std_init: float):
         super().__init__()
-        self.actor = actor
-        self.squash = squash
+        self.actor = actor  # its ``squash`` decides the action distribution
         self.critic = mlp([obs_dim, *hidden, 1], out_gain=1.0)
         self.log_std = nn.Parameter(torch.full((4,), float(log_std_init)))
 
@@ -166,4 +164,4 @@ class ActorCritic(nn.Module):
 
     def dist(self, out: ActorOutput) -> ActionDistribution:
         loc = out.mean if out.loc is None else out.loc
-        return ActionDistribution(self.squash, loc, self.log_std)
+        return ActionDistribution(self.actor.squash, loc, self.log_std)

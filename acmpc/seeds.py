@@ -50,8 +50,6 @@ def train_one(cfg: TrainConfig, run: str, progress: bool = False) -> dict[str, A
     """Train (or resume, or reuse) one seed's run folder and evaluate it; returns its row."""
     import time
 
-    import torch
-
     from acmpc.evaluate import evaluate
     from acmpc.ppo import Trainer
 
@@ -59,8 +57,6 @@ def train_one(cfg: TrainConfig, run: str, progress: bool = False) -> dict[str, A
     done = run_dir / EVAL_NAME
     if done.exists():
         return json.loads(done.read_text())
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
     resume = (run_dir / CHECKPOINT_NAME).exists()
     t0 = time.perf_counter()
     trainer = Trainer(cfg, run_dir, resume=resume, quiet=not progress)
