@@ -303,8 +303,9 @@ def export_cmd(run: str, out: str) -> None:
               help="export file from `quadrace export`, or builtin:gates / builtin:hover")
 @click.option("--track", "track_name", default="circle", show_default=True)
 @click.option("--drone", default="4s", show_default=True)
-@click.option("--connect", default="udpin://0.0.0.0:14540", show_default=True,
-              help="offboard MAVLink link: udpin://host:port, serial:///dev/ttyACM0:921600, tcp://host:port")
+@click.option("--connect", default="udpin://127.0.0.1:14540", show_default=True,
+              help="offboard MAVLink link: udpin://host:port, serial:///dev/ttyACM0:921600, tcp://host:port "
+                   "(loopback by default; a vehicle on the network needs udpin://0.0.0.0:14540 explicitly)")
 @click.option("--mocap", default=None, help="real only: BACKEND://HOST (vicon, optitrack, qualisys, vrpn, ...)")
 @click.option("--state", "state_source", default="px4", type=click.Choice(["px4", "mocap"]), show_default=True,
               help="policy state: PX4's estimate (ODOMETRY) or mocap (emulated in px4-sitl: the world's pose)")
@@ -315,12 +316,13 @@ def export_cmd(run: str, out: str) -> None:
 @click.option("--max-tilt", "max_tilt", type=float, default=80.0, show_default=True,
               help="safety envelope: tilt (deg) above which the flight lands; racing policies launch at ~88")
 @click.option("--dry-run", is_flag=True, help="everything but arming")
+@click.option("--keep-logs", is_flag=True, help="keep PX4's work folder (default: its log and ULog go to --out)")
 @click.option("--yes", is_flag=True, help="skip the interactive pre-flight confirmation")
 @click.option("--out", default="flight", show_default=True, help="folder for flight.npz/.csv/.png, result.json")
 @_friendly_errors
 def fly(hil_target: str, policy: str, track_name: str, drone: str, connect: str, mocap: str | None,
         state_source: str, px4_build: str | None, model: str, laps: int | None, max_tilt: float, dry_run: bool,
-        yes: bool, out: str) -> None:
+        keep_logs: bool, yes: bool, out: str) -> None:
     """Fly a policy through PX4 offboard (body rates + collective thrust). See docs/hil.md.
 
     \b
@@ -336,7 +338,7 @@ def fly(hil_target: str, policy: str, track_name: str, drone: str, connect: str,
 
     args = FlyArgs(hil=hil_target, policy=policy, track=track_name, drone=drone, connect=connect, mocap=mocap,
                    state_source=state_source, px4_build=px4_build, model=model, laps=laps, dry_run=dry_run,
-                   yes=yes or hil_target != "real", out=out, max_tilt_deg=max_tilt)
+                   yes=yes or hil_target != "real", out=out, max_tilt_deg=max_tilt, keep_logs=keep_logs)
     try:
         r = run_flight(args, echo=click.echo)
     except (OffboardError, LinkError) as exc:

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
 
-from hil.mavlink_io import MAV, LinkError, MavLink
+from hil.mavlink_io import LinkError, MavLink
+from hil.offboard import OffboardError
 from hil.px4_bridge import BridgeConfig, Px4Bridge, SimWorld
 from hil.px4_process import Px4Process
 from hil.runtime import HIL_TARGETS, Flight, FlightConfig, FlightResult, PolicyRunner, save_result
@@ -26,7 +28,7 @@ class FlyArgs:
     policy: str = "builtin:gates"
     track: str = "circle"
     drone: str = "4s"
-    connect: str = "udpin://0.0.0.0:14540"
+    connect: str = "udpin://127.0.0.1:14540"  # loopback: SITL, or mavlink-router on the companion
     mocap: str | None = None
     px4_build: str | None = None  # start PX4 SITL from this build folder (else: user starts it)
     state_source: str = "px4"
@@ -38,14 +40,25 @@ class FlyArgs:
     realtime_factor: float = 1.0
     seed: int = 0
     max_tilt_deg: float = 80.0  # safety envelope tilt limit (racing policies launch at ~88 deg: docs/hil.md)
+    keep_logs: bool = False  # keep PX4's temp work folder (else its console log and ULog are copied to out/)
+
+    def validate(self) -> None:
+        """Refuse flight arguments that would silently disable a check or never end (ConfigError -> exit 2)."""
+        if not (math.isfinite(self.max_tilt_deg) and 0.0 < self.max_tilt_deg <= 180.0):
+            raise ConfigError(f"--max-tilt must be a number in (0, 180] degrees, got {self.max_tilt_deg}")
+        if self.laps is not None and not (1 <= self.laps <= 1000):
+            raise ConfigError(f"--laps must be an integer in [1, 1000], got {self.laps}")
+        if not (math.isfinite(self.realtime_factor) and self.realtime_factor > 0):
+            raise ConfigError(f"realtime factor must be a positive number, got {self.realtime_factor}")
+        if self.hil not in HIL_TARGETS:
+            raise ConfigError(f"unknown --hil target {self.hil!r} (choose {', '.join(HIL_TARGETS)})")
+        if self.state_source not in ("px4", "mocap"):
+            raise ConfigError(f"--state must be px4 or mocap, got {self.state_source!r}")
 
 
 def fly(args: FlyArgs, echo: Callable[[str], None] = print,
         confirm: Callable[[str], bool] | None = None) -> FlightResult:
-    if args.hil not in HIL_TARGETS:
-        raise ConfigError(f"unknown --hil target {args.hil!r} (choose {', '.join(HIL_TARGETS)})")
-    if args.state_source not in ("px4", "mocap"):
-        raise ConfigError(f"--state must be px4 or mocap, got {args.state_source!r}")
+    args.validate()
     drone, track = load_drone(args.drone), load_track(args.track)
     policy = PolicyRunner(args.policy, drone, track)
     task = policy.task
@@ -58,7 +71,8 @@ def fly(args: FlyArgs, echo: Callable[[str], None] = print,
                        state_source=args.state_source, envelope=envelope)
     if args.hil == "real":
         return _fly_real(args, cfg, drone, track, policy, echo, confirm)
-    px4 = Px4Process(args.px4_build, args.hil, speed_factor=args.realtime_factor) if args.px4_build else None
+    px4 = Px4Process(args.px4_build, args.hil, speed_factor=args.realtime_factor, keep=args.keep_logs) \
+        if args.px4_build else None
     bridge = truth = None
     state_fn = on_tick = None
     if args.hil == "px4-sitl":
@@ -116,8 +130,10 @@ def fly(args: FlyArgs, echo: Callable[[str], None] = print,
             result.bridge = bridge.stats.summary() | {"rtf": _rtf(bridge)}
         else:
             result.gates_passed = policy.gate_idx
-        if px4 is not None and px4.ulog() is not None:
-            result.files["ulog"] = str(px4.ulog())
+        if px4 is not None:  # the flight is over: stop PX4 so that its ULog is complete, then keep or copy it
+            px4.stop(remove=False)
+            result.files |= {"ulog": str(px4.ulog()), "px4_log": str(px4.log_path)} if args.keep_logs else \
+                px4.save_logs(args.out)
         return save_result(result, flight.log, args.out, track, truth)
     finally:
         link.close()
@@ -149,12 +165,12 @@ def _sih_airframe(flight: Flight, link: MavLink, drone, echo):
     off.connect(flight.cfg.connect_timeout)
     vals = {}
     for name in ("SIH_MASS", "SIH_T_MAX"):
-        off.tel.params.pop(name, None)
-        off.link.send(MAV.MAVLink_param_request_read_message(
-            off.target_system, off.target_component, name.encode(), -1))
-        if not off._wait(lambda n=name: n in off.tel.params, 3.0):
-            raise LinkError(f"PX4 SIH did not report {name}")
-        vals[name] = float(off.tel.params[name][0])
+        try:
+            vals[name] = float(off.read_param(name, 3.0)[0])
+        except OffboardError:
+            raise LinkError(f"PX4 SIH did not report {name}") from None
+        if not (math.isfinite(vals[name]) and vals[name] > 0):
+            raise LinkError(f"PX4 SIH reported {name} = {vals[name]}: not a positive number")
     echo(f"SIH airframe: mass {vals['SIH_MASS']:.3f} kg, T_max {vals['SIH_T_MAX']:.2f} N per rotor")
     return drone.replace(mass=vals["SIH_MASS"], thrust_max=vals["SIH_T_MAX"])
 

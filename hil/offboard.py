@@ -13,8 +13,10 @@ On our PX4 SITL bridge the motors are linear in thrust (THR_MDL_FAC = 0). On a r
 
 from __future__ import annotations
 
+import math
 import struct
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -109,12 +111,24 @@ class Telemetry:
     mode_time: float = 0.0
     estimate: VehicleState | None = None  # from ODOMETRY, our frames, t = receive time (monotonic)
     landed_state: int = 0  # MAV_LANDED_STATE_*
-    statustext: list[str] = field(default_factory=list)
-    acks: dict[int, int] = field(default_factory=dict)  # command -> last result
-    params: dict[str, float] = field(default_factory=dict)
+    # Every buffer is bounded: a flood of STATUSTEXT / PARAM_VALUE / ACKs from a faulty peer cannot grow memory.
+    statustext: deque[str] = field(default_factory=lambda: deque(maxlen=MAX_STATUSTEXT))  # newest last
+    statustext_total: int = 0  # how many were ever received (indices for "since" queries)
+    acks: dict[int, int] = field(default_factory=dict)  # command -> last result (only commands we sent)
+    params: dict[str, tuple[float, int]] = field(default_factory=dict)  # only names we asked for
     last_rx: float = 0.0
-    rates_setpoint_echo: list[tuple[float, np.ndarray]] = field(default_factory=list)  # (t, rates FLU)
+    rates_setpoint_echo: deque[tuple[float, np.ndarray]] = field(
+        default_factory=lambda: deque(maxlen=MAX_ECHO))  # (t, rates FLU)
     origin_lla: tuple[float, float, float] | None = None  # EKF local origin (GPS_GLOBAL_ORIGIN): deg, deg, m
+    bad_fields: int = 0  # messages from PX4 dropped for NaN / out-of-range fields
+
+    def texts_since(self, since: int) -> list[str]:
+        """STATUSTEXTs received after the first ``since`` (those still in the bounded buffer)."""
+        new = min(self.statustext_total - since, len(self.statustext))
+        return list(self.statustext)[len(self.statustext) - new:] if new > 0 else []
+
+
+MAX_STATUSTEXT, MAX_ECHO = 64, 100_000  # the echo holds ~30 min of 50 Hz setpoints
 
 
 class Offboard:
@@ -127,6 +141,9 @@ class Offboard:
         self._t0 = clock()
         self._next_hb = 0.0
         self.setpoints_sent = 0
+        self._connected = False
+        self._sent_commands: set[int] = set()
+        self._wanted_params: set[str] = set()
 
     # ------------------------------------------------------------------ receive
     def pump(self, timeout: float = 0.0) -> None:
@@ -138,9 +155,19 @@ class Offboard:
             self._handle(msg)
 
     def _handle(self, msg: Any) -> None:
-        kind, now = msg.get_type(), self.clock()
-        if msg.get_srcSystem() != self.target_system and kind != "HEARTBEAT":
+        """One message from the link. Only the autopilot we connected to is heard (system id; component id for
+        heartbeats, which carry the mode); a malformed field drops that message, never the flight loop."""
+        if msg.get_srcSystem() != self.target_system:
             return
+        if msg.get_type() == "HEARTBEAT" and self._connected and msg.get_srcComponent() != self.target_component:
+            return
+        try:
+            self._apply(msg)
+        except (ValueError, OverflowError, TypeError):  # int(nan), huge values, wrong field types
+            self.tel.bad_fields += 1
+
+    def _apply(self, msg: Any) -> None:
+        kind, now = msg.get_type(), self.clock()
         self.tel.last_rx = now
         if kind == "HEARTBEAT":
             if msg.autopilot == MAV.MAV_AUTOPILOT_INVALID or msg.type == MAV.MAV_TYPE_GCS:
@@ -155,16 +182,20 @@ class Offboard:
         elif kind == "EXTENDED_SYS_STATE":
             self.tel.landed_state = int(msg.landed_state)
         elif kind == "STATUSTEXT" and msg.severity <= MAV.MAV_SEVERITY_WARNING:  # reasons, not chatter
-            self.tel.statustext.append(str(msg.text).rstrip("\x00"))
-        elif kind == "COMMAND_ACK":
+            self.tel.statustext.append(str(msg.text).rstrip("\x00")[:200])
+            self.tel.statustext_total += 1
+        elif kind == "COMMAND_ACK" and int(msg.command) in self._sent_commands:
             self.tel.acks[int(msg.command)] = int(msg.result)
         elif kind == "PARAM_VALUE":
-            self.tel.params[str(msg.param_id).rstrip("\x00")] = (msg.param_value, int(msg.param_type))
+            name = str(msg.param_id).rstrip("\x00")
+            if name in self._wanted_params:
+                self.tel.params[name] = (float(msg.param_value), int(msg.param_type))
         elif kind == "ATTITUDE_TARGET":
             from hil import frames
 
             rates = frames.frd_to_flu(np.array([msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate]))
-            self.tel.rates_setpoint_echo.append((now, rates))
+            if np.all(np.isfinite(rates)):
+                self.tel.rates_setpoint_echo.append((now, rates))
 
     def _wait(self, done: Callable[[], bool], timeout: float) -> bool:
         deadline = self.clock() + timeout
@@ -176,13 +207,17 @@ class Offboard:
 
     # ------------------------------------------------------------------ connection
     def connect(self, timeout: float = 10.0) -> Px4Mode:
-        """Wait for an autopilot HEARTBEAT; adopt its system id."""
+        """Wait for an autopilot HEARTBEAT; adopt its system/component id and (UDP) lock the link onto the
+        address it came from, so no other sender can take the setpoint stream or the command channel."""
         deadline = self.clock() + timeout
         while self.clock() < deadline:
             for msg in self.link.poll(0.05):
                 if (msg.get_type() == "HEARTBEAT" and msg.autopilot != MAV.MAV_AUTOPILOT_INVALID
                         and msg.type != MAV.MAV_TYPE_GCS):
                     self.target_system, self.target_component = msg.get_srcSystem(), msg.get_srcComponent()
+                    if getattr(msg, "src_addr", None) is not None:
+                        self.link.lock_peer(msg.src_addr)
+                    self._connected = True
                     self._handle(msg)
                     return self.tel.mode
         raise NoAutopilot(f"no autopilot heartbeat on {self.link.url} within {timeout:.0f} s "
@@ -195,6 +230,7 @@ class Offboard:
     def command(self, cmd: int, params: tuple[float, ...] = (), timeout: float = 3.0, wait_ack: bool = True,
                 retries: int = 2) -> int:
         """COMMAND_LONG; returns MAV_RESULT. Retries (confirmation + 1) on a missing ACK."""
+        self._sent_commands.add(int(cmd))
         for attempt in range(retries + 1):
             self.tel.acks.pop(cmd, None)
             self.link.send(px4_msgs.command_long(cmd, params, self.target_system, self.target_component, attempt))
@@ -206,7 +242,7 @@ class Offboard:
         raise OffboardError(f"PX4 did not acknowledge command {cmd} within {timeout:.1f} s")
 
     def _reason(self, since: int) -> str:
-        texts = self.tel.statustext[since:]
+        texts = self.tel.texts_since(since)
         return "; ".join(texts[-3:]) if texts else "no reason given"
 
     def arm(self, timeout: float = 3.0, retry_for: float = 0.0) -> None:
@@ -214,11 +250,11 @@ class Offboard:
         streaming idle setpoints in between. Raises ArmRefused with PX4's own reason."""
         deadline = self.clock() + retry_for
         while True:
-            n = len(self.tel.statustext)
+            n = self.tel.statustext_total
             result = self.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), timeout)
             if result == MAV.MAV_RESULT_ACCEPTED:
                 return
-            self._wait(lambda n=n: len(self.tel.statustext) > n, 0.5)  # PX4 sends the reason after the ACK
+            self._wait(lambda n=n: self.tel.statustext_total > n, 0.5)  # PX4 sends the reason after the ACK
             if self.clock() >= deadline:
                 raise ArmRefused(f"PX4 refused to arm (result {result}): {self._reason(n)}")
             self.stream_idle(1.0)
@@ -227,7 +263,7 @@ class Offboard:
         return self.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, (0.0, FORCE_DISARM_MAGIC if force else 0.0))
 
     def set_mode(self, main_mode: int, sub_mode: int = 0, timeout: float = 3.0) -> None:
-        n = len(self.tel.statustext)
+        n = self.tel.statustext_total
         result = self.command(MAV.MAV_CMD_DO_SET_MODE, (MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main_mode, sub_mode),
                               timeout)
         if result != MAV.MAV_RESULT_ACCEPTED:
@@ -244,14 +280,21 @@ class Offboard:
         return self.command(MAV.MAV_CMD_NAV_LAND, (0.0, 0.0, 0.0, nan, nan, nan, nan))
 
     # ------------------------------------------------------------------ parameters
-    def set_param(self, name: str, value: float, timeout: float = 2.0) -> None:
-        """PARAM_SET with PX4's byte-wise int encoding; confirmed by the PARAM_VALUE echo."""
+    def read_param(self, name: str, timeout: float = 2.0) -> tuple[float, int]:
+        """PARAM_REQUEST_READ -> (value as PX4 sent it, MAV_PARAM_TYPE)."""
+        self._wanted_params.add(name)
         self.tel.params.pop(name, None)
         self.link.send(MAV.MAVLink_param_request_read_message(self.target_system, self.target_component,
                                                               name.encode(), -1))
         if not self._wait(lambda: name in self.tel.params, timeout):
             raise OffboardError(f"PX4 has no parameter {name} (no PARAM_VALUE within {timeout:.1f} s)")
-        ptype = self.tel.params[name][1]
+        return self.tel.params[name]
+
+    def set_param(self, name: str, value: float, timeout: float = 2.0) -> None:
+        """PARAM_SET with PX4's byte-wise int encoding; confirmed by the PARAM_VALUE echo."""
+        if not math.isfinite(float(value)):
+            raise OffboardError(f"refusing to set PX4 parameter {name} to {value}")
+        ptype = self.read_param(name, timeout)[1]
         if ptype == MAV.MAV_PARAM_TYPE_REAL32:
             wire = float(value)
         else:

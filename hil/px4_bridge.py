@@ -80,13 +80,15 @@ class BridgeStats:
     crash: int = 0  # 0 none, 1 ground, 2 gate
     crash_time: float | None = None
     armed_seen: bool = False
+    bad_fields: int = 0  # PX4 messages dropped for NaN / out-of-range fields
 
     def summary(self) -> dict[str, float]:
         cost = np.array(self.step_cost_s or [0.0])
         wait = np.array(self.reply_wait_s or [0.0])
         return {"steps": self.steps, "actuator_msgs": self.actuator_msgs, "missed_replies": self.missed_replies,
                 "step_cost_ms_median": 1e3 * float(np.median(cost)),
-                "reply_wait_ms_median": 1e3 * float(np.median(wait)), "crash": self.crash}
+                "reply_wait_ms_median": 1e3 * float(np.median(wait)), "crash": self.crash,
+                "bad_fields": self.bad_fields}
 
 
 class Px4Bridge:
@@ -221,6 +223,15 @@ class Px4Bridge:
                 return
 
     def _handle(self, msg: Any) -> bool:
+        """One message from PX4; True for this step's motor reply. A malformed field (NaN where an int belongs,
+        out-of-range values) drops that message and is counted; it never stops the lockstep loop."""
+        try:
+            return self._apply(msg)
+        except (ValueError, OverflowError, TypeError):
+            self.stats.bad_fields += 1
+            return False
+
+    def _apply(self, msg: Any) -> bool:
         kind = msg.get_type()
         if kind == "HIL_ACTUATOR_CONTROLS":
             c = px4_msgs.decode_actuator_controls(msg)
@@ -230,7 +241,7 @@ class Px4Bridge:
             return True
         if kind == "COMMAND_LONG" and msg.command == MAV.MAV_CMD_SET_MESSAGE_INTERVAL:
             if int(msg.param1) == MAV.MAVLINK_MSG_ID_HIL_STATE_QUATERNION:
-                self._gt_interval_us = max(int(msg.param2), 0)
+                self._gt_interval_us = min(max(int(msg.param2), 0), 10_000_000)
         return False
 
     def _check_crash(self, crash: int, before: VehicleState, s: VehicleState) -> None:

@@ -36,7 +36,7 @@ HIL_TARGETS = ("px4-sitl", "px4-sih", "real")
 @dataclass
 class FlightConfig:
     hil: str = "px4-sitl"
-    connect: str = "udpin://0.0.0.0:14540"
+    connect: str = "udpin://127.0.0.1:14540"
     rate_hz: float = 50.0
     connect_timeout: float = 30.0
     state_timeout: float = 30.0  # s to wait for the first state estimate
@@ -70,6 +70,7 @@ class FlightResult:
     setpoints_sent: int = 0
     files: dict[str, str] = field(default_factory=dict)
     bridge: dict[str, Any] = field(default_factory=dict)
+    link: dict[str, Any] = field(default_factory=dict)  # offboard link counters (Flight._link_summary)
     notes: list[str] = field(default_factory=list)
 
     @property
@@ -304,7 +305,19 @@ class Flight:
         self.result.loop_period_ms = _stats_ms(p)
         self._policy_summary()
         self.result.setpoints_sent = off.setpoints_sent
+        self._link_summary(link)
         return self.result
+
+    def _link_summary(self, link: MavLink) -> None:
+        """What the offboard link dropped: garbage, foreign senders (the link is locked to PX4), bad fields."""
+        st, r = link.stats, self.result
+        r.link = {"rx_msgs": st.rx_msgs, "bad_msgs": st.bad_msgs, "bad_bytes": st.bad_bytes,
+                  "foreign_datagrams": st.foreign_datagrams, "foreign_senders": list(st.foreign_senders),
+                  "bad_fields": self.off.tel.bad_fields if self.off else 0}
+        if st.foreign_datagrams:
+            r.notes.append(f"offboard link dropped {st.foreign_datagrams} datagrams from senders other than PX4: "
+                           f"{', '.join(st.foreign_senders)}")
+            self.echo(f"WARNING: {r.notes[-1]}")
 
     def _policy_summary(self) -> None:
         r = self.result

@@ -14,9 +14,11 @@ class ScriptedPx4Simulator(threading.Thread):
     """Plays PX4's simulator_mavlink side: connects to the bridge, answers every HIL_SENSOR with one
     HIL_ACTUATOR_CONTROLS produced by ``motors(msg) -> (u (4,), armed)``; stops answering after ``answer_steps``."""
 
-    def __init__(self, port: int, motors, answer_steps: int | None = None, ask_ground_truth_us: int = 0):
+    def __init__(self, port: int, motors, answer_steps: int | None = None, ask_ground_truth_us: int = 0,
+                 junk_before_reply: bytes = b""):
         super().__init__(daemon=True)
         self.port, self.motors, self.answer_steps = port, motors, answer_steps
+        self.junk = junk_before_reply  # e.g. a truncated frame header: the bridge must still find the reply
         self.ask_gt = ask_ground_truth_us
         self.received: list = []
         self.stop_flag = threading.Event()
@@ -48,6 +50,8 @@ class ScriptedPx4Simulator(threading.Thread):
                         continue
                     u, armed = self.motors(m)
                     controls = list(np.asarray(u, dtype=float)) + [0.0] * 12
+                    if self.junk:
+                        link.send_bytes(self.junk)
                     link.send(MAV.MAVLink_hil_actuator_controls_message(m.time_usec, controls,
                                                                         (128 if armed else 0) | 1, 1))
                     answered += 1
