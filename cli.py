@@ -107,7 +107,9 @@ AERO_CHOICE = click.Choice(["nominal", "realistic"])
 @click.option("--resume", default=None, help="continue the run in this folder from its last checkpoint")
 @click.option("--config", "config_file", default=None, help="YAML file of TrainConfig fields")
 @click.option("--eval-episodes", type=int, default=None, help="episodes of the final eval [64]; 0 = skip")
-@click.option("--threads", type=int, default=None, help="torch threads (0 = torch default)")
+@click.option("--threads", type=int, default=None,
+              help="torch intra-op threads [1]; 0 = torch default (all cores: faster on an idle machine, "
+                   "collapses on a shared one)")
 @click.option("--gate-start-prob", type=float, default=None,
               help="curriculum: fraction of resets started before a random gate [0]")
 @click.option("--squash", type=click.Choice(["tanh", "clip", "tanh_mean"]), default=None,
@@ -132,11 +134,15 @@ def train(track, agent, horizon, mpc_model, cost, mpve, mpve_weight, gae_lambda,
             hidden_list = [int(h) for h in hidden.split(",")]
         except ValueError:
             raise ConfigError(f"--hidden must be comma-separated integers, got {hidden!r}") from None
-    cfg = config_with_overrides(
-        base, track=track, agent=agent, horizon=horizon, mpc_model=mpc_model, cost=cost, mpve=mpve,
+    flags = dict(
+        track=track, agent=agent, horizon=horizon, mpc_model=mpc_model, cost=cost, mpve=mpve,
         mpve_weight=mpve_weight, gae_lambda=gae_lambda, aero_model=aero_model, drones=drones, total_samples=samples,
         iterations=iterations, n_steps=n_steps, minibatch_size=minibatch, epochs=epochs, hidden=hidden_list,
         seed=seed, eval_episodes=eval_episodes, threads=threads, gate_start_prob=gate_start_prob, squash=squash)
+    cfg = config_with_overrides(base, **flags)
+    asked = {k: v for k, v in flags.items() if v is not None}  # what a resume must honour or refuse
+    if resume and config_file:
+        raise ConfigError("--resume takes its settings from the checkpoint; --config cannot be combined with it")
     if seeds is not None:
         _train_seeds(cfg, seeds, out, resume, jobs)
         return
@@ -148,7 +154,7 @@ def train(track, agent, horizon, mpc_model, cost, mpve, mpve_weight, gae_lambda,
         run_dir = resume
     else:
         run_dir = out or f"runs/{Path_stem(cfg.track)}_{cfg.agent}_s{cfg.seed}"
-    trainer = Trainer(cfg, run_dir, resume=bool(resume))
+    trainer = Trainer(cfg, run_dir, resume=bool(resume), changes=asked if resume else None)
     cfg = trainer.cfg
     click.echo(f"training {cfg.agent} on '{cfg.track}' ({cfg.aero_model}): {cfg.num_iterations} iterations x "
                f"{cfg.samples_per_iteration} samples, {cfg.drones} drones -> {run_dir}")
@@ -293,6 +299,23 @@ def export_cmd(run: str, out: str) -> None:
     from hil.export import export_run
 
     click.echo(f"wrote {export_run(run, out)}")
+
+
+@main.group()
+def checkpoint() -> None:
+    """Checkpoint files (data only since 2026-12-16: see acmpc/checkpoint.py)."""
+
+
+@checkpoint.command("upgrade")
+@click.argument("run")
+@click.option("--trust", is_flag=True, help="I trust this file: unpickling an old checkpoint can run code from it")
+@_friendly_errors
+def checkpoint_upgrade(run: str, trust: bool) -> None:
+    """Convert a schema-1 checkpoint (written before 2026-12-16) to the data-only schema 2 (old file kept .v1)."""
+    from acmpc.checkpoint import upgrade_checkpoint
+
+    backup = upgrade_checkpoint(run, trust)
+    click.echo(f"upgraded {run} (old file kept as {backup})")
 
 
 @main.command()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -13,6 +14,40 @@ from quadrace import ConfigError
 AGENTS = ("acmpc", "acmlp")
 COSTS = ("diag", "cholesky", "full")
 MPC_MODELS = ("rotor", "ctbr")
+
+
+def _typed(name: str, value: Any, annotation: str, source: str) -> Any:
+    """``value`` checked against a field annotation ("int", "float | None", "list[int]", ...); ints pass as floats."""
+    optional = annotation.endswith("| None")
+    kind = annotation.replace("| None", "").strip()
+
+    def bad(expected: str) -> ConfigError:
+        return ConfigError(f"{source}: config field '{name}' must be {expected}, got {value!r} "
+                           f"({type(value).__name__})")
+
+    if value is None:
+        if optional:
+            return None
+        raise bad(kind)
+    if kind == "bool":
+        if not isinstance(value, bool):
+            raise bad("true or false")
+    elif kind == "int":
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise bad("an integer")
+    elif kind == "float":
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise bad("a number")
+        value = float(value)
+        if not math.isfinite(value):
+            raise bad("a finite number")
+    elif kind == "str":
+        if not isinstance(value, str):
+            raise bad("a string")
+    elif kind == "list[int]":
+        if not isinstance(value, list) or any(isinstance(v, bool) or not isinstance(v, int) for v in value):
+            raise bad("a list of integers, e.g. [256, 256]")
+    return value
 
 
 @dataclass
@@ -59,7 +94,9 @@ class TrainConfig:
     iterations: int | None = None  # overrides total_samples when set
     seed: int = 0
     checkpoint_every: int = 5  # iterations
-    threads: int = 0  # torch threads; 0 = torch default
+    # torch intra-op threads. 1 by default: small MLP updates barely gain from a second thread, and two
+    # multi-threaded processes on a shared 2-core machine ran 25x slower (docs/training.md); 0 = torch default
+    threads: int = 1
     eval_episodes: int = 64
 
     @property
@@ -120,6 +157,24 @@ class TrainConfig:
             raise bad("lr_anneal_samples", self.lr_anneal_samples, "must be >= 1 or null")
         if self.iterations is not None and self.iterations < 1:
             raise bad("iterations", self.iterations, "must be >= 1")
+        for name in ("total_samples", "checkpoint_every", "mpc_max_iter"):
+            if getattr(self, name) < 1:
+                raise bad(name, getattr(self, name), "must be >= 1")
+        for name in ("seed", "threads", "eval_episodes"):
+            if getattr(self, name) < 0:
+                raise bad(name, getattr(self, name), "must be >= 0")
+        for name in ("lr", "clip", "mpc_tol", "q_max", "p_max"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise bad(name, v, "must be a finite number > 0")
+        for name in ("lr_final", "ent_coef", "vf_coef", "max_grad_norm", "mpve_weight", "start_cube"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise bad(name, v, "must be a finite number >= 0")
+        if self.init_log_std is not None and not (math.isfinite(self.init_log_std) and -10 <= self.init_log_std <= 3):
+            raise bad("init_log_std", self.init_log_std, "must be in [-10, 3] or null")
+        if not self.hidden or any(h < 1 or h > 65536 for h in self.hidden):
+            raise bad("hidden", self.hidden, "must be a non-empty list of layer sizes in [1, 65536]")
         return self
 
     def to_dict(self) -> dict[str, Any]:
@@ -127,11 +182,17 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], source: str = "<dict>") -> TrainConfig:
-        known = {f.name for f in dataclasses.fields(cls)}
-        for key in data:
-            if key not in known:
+        """Fields checked by type (``epochs: true``, ``hidden: "512"``, ``lr: "3e-4"`` are errors), then by range."""
+        fields = {f.name: f.type for f in dataclasses.fields(cls)}
+        clean = {}
+        for key, value in data.items():
+            if key not in fields:
                 raise ConfigError(f"{source}: unknown config field '{key}'")
-        return cls(**data).validate()
+            clean[key] = _typed(key, value, str(fields[key]), source)
+        try:
+            return cls(**clean).validate()
+        except ConfigError as exc:
+            raise ConfigError(f"{source}: {exc}") from None
 
     @classmethod
     def from_checkpoint(cls, data: dict[str, Any], source: str) -> TrainConfig:

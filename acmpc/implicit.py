@@ -23,6 +23,7 @@ failed problems (and unconverged ones with ``detach_unconverged``) get zero grad
 from __future__ import annotations
 
 import torch
+from torch.autograd.function import once_differentiable
 
 
 class MPCFunction(torch.autograd.Function):
@@ -40,6 +41,7 @@ class MPCFunction(torch.autograd.Function):
         return u, x, conv, failed, iters, res, cost, act
 
     @staticmethod
+    @once_differentiable  # the adjoint solve is not itself differentiated: create_graph=True raises, not lies
     def backward(ctx, gu, gx, *_):
         Cd, cd, u, x, act, skip = ctx.saved_tensors
         mpc = ctx.mpc

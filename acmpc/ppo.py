@@ -137,18 +137,49 @@ class EpisodeStats:
 
 
 # --------------------------------------------------------------------------------------------- the trainer
+RESUMABLE = ("iterations", "total_samples", "threads", "eval_episodes", "checkpoint_every")  # may change on resume
+
+
+def resumed_config(saved: TrainConfig, changes: dict[str, Any], completed: int, source: str) -> TrainConfig:
+    """The checkpoint's config with the allowed ``changes``; a change to anything that shaped the run so far
+    (track, agent, network, drones, ...) is refused rather than silently ignored."""
+    changes = dict(changes)
+    if "total_samples" in changes and "iterations" not in changes:
+        changes["iterations"] = None  # a sample budget replaces a stored iteration count
+    fixed = {k: v for k, v in changes.items() if k not in RESUMABLE and getattr(saved, k) != v}
+    if fixed:
+        what = ", ".join(f"{k} ({getattr(saved, k)!r} -> {v!r})" for k, v in fixed.items())
+        raise ConfigError(f"{source}: a resumed run cannot change {what}; only {', '.join(RESUMABLE)} may "
+                          "change (start a new run for the others)")
+    cfg = dataclasses.replace(saved, **{k: v for k, v in changes.items() if k in RESUMABLE}).validate()
+    if cfg.num_iterations < completed:
+        raise ConfigError(f"{source}: the run has completed {completed} iterations; asking for "
+                          f"{cfg.num_iterations} would not continue it (give more, or evaluate it as it is)")
+    return cfg
+
+
 class Trainer:
-    def __init__(self, cfg: TrainConfig, out: str | Path, resume: bool = False, quiet: bool = False):
+    def __init__(self, cfg: TrainConfig, out: str | Path, resume: bool = False, quiet: bool = False,
+                 changes: dict[str, Any] | None = None):
+        """``resume``: continue the checkpoint in ``out``; ``changes`` = the settings asked for explicitly (the
+        CLI's flags), checked by ``resumed_config`` (default: only ``cfg.iterations`` if set)."""
         self.out = Path(out)
         self.quiet = quiet
         ckpt = None
         if not resume and (self.out / CHECKPOINT_NAME).exists():
             raise ConfigError(f"run folder {self.out} already holds a checkpoint: continue it with "
                               f"`--resume {self.out}` or pick another --out")
+        if not resume and any((self.out / name).exists() for name in ("metrics.jsonl", "tb")):
+            raise ConfigError(f"run folder {self.out} holds logs of another run but no checkpoint (killed before "
+                              "its first checkpoint?): remove it or pick another --out")
+        self._remove_orphan_temps()
         if resume:
             ckpt = load_checkpoint(self.out)
-            saved = TrainConfig.from_checkpoint(ckpt["config"], source=str(self.out / CHECKPOINT_NAME))
-            cfg = dataclasses.replace(saved, iterations=cfg.iterations if cfg.iterations else saved.iterations)
+            source = str(self.out / CHECKPOINT_NAME)
+            saved = TrainConfig.from_checkpoint(ckpt["config"], source=source)
+            if changes is None:
+                changes = {"iterations": cfg.iterations} if cfg.iterations else {}
+            cfg = resumed_config(saved, changes, int(ckpt["iteration"]), source)
         if cfg.init_log_std is None:  # store the agent's default explicitly, so the checkpoint says what was used
             cfg = dataclasses.replace(cfg, init_log_std=cfg.log_std_init)
         self.cfg = cfg.validate()
@@ -175,6 +206,12 @@ class Trainer:
         self._tb = None
 
     # ---------------- checkpointing
+    def _remove_orphan_temps(self) -> None:
+        """Temp files of writes cut by a kill (``atomic_write_bytes`` renames only complete ones)."""
+        if self.out.is_dir():
+            for tmp in self.out.glob(".*.tmp"):
+                tmp.unlink(missing_ok=True)
+
     def _payload(self) -> dict[str, Any]:
         return {
             "config": self.cfg.to_dict(), "iteration": self.iteration, "samples": self.samples,

@@ -49,6 +49,53 @@ class PositionController:
         return self.accel_to_action(s, self.kp * (p_ref - s.p) + self.kd * (v_ref - s.v), yaw_ref)
 
 
+class BrakeController:
+    """Stop from racing speed at constant height (the end of a race, or a geofence breach at speed).
+
+    Desired acceleration ``-kd v`` horizontally (capped by ``max_tilt_deg``: g tan 60 deg = 17 m/s^2) and a height
+    hold vertically, through the geometric controller. The thrust never drops below what holds altitude at the
+    current tilt, ``a_z / cos(tilt)`` with ``a_z`` the height hold's vertical demand (~g; capped at the drone's
+    maximum; no floor beyond 75 deg, where no thrust can hold altitude): the plain geometric law commands
+    ``c = a . z_body = 0`` while a vehicle pitched forward at racing attitude turns round to brake, and it fell
+    0.9 m in 3 ticks on PX4 SITL (in the world at 20 m/s, realistic model, 60 deg nose-down: 1.5 m lost without
+    the floor, 0.2 m with it; tests/test_hil_brake.py).
+    """
+
+    def __init__(self, drone: DroneParams, kd: float = 2.0, kz: float = 4.0, max_tilt_deg: float = 60.0,
+                 reaction_s: float = 0.3, decel_efficiency: float = 0.8, margin: float = 1.15):
+        self.drone, self.kd, self.kz = drone, kd, kz
+        self.reaction_s, self.margin = reaction_s, margin
+        self.ctrl = PositionController(drone, kp=0.0, kd=kd, max_tilt_deg=max_tilt_deg)
+        # m/s^2: the tilt cap's g tan(60 deg) = 17, less what the height hold and the turn-round take
+        self.decel = decel_efficiency * drone.gravity * np.tan(np.radians(max_tilt_deg))
+
+    def stopping_distance(self, speed: float | np.ndarray) -> np.ndarray:
+        """Upper bound of the horizontal distance (m) to stop from ``speed`` (m/s): ``reaction_s`` at speed (the
+        turn-round from racing attitude, which still accelerates), constant ``decel`` down to
+        ``v1 = decel / kd``, then the exponential tail ``v1 / kd``; times ``margin``. The constants are fitted
+        to the world without drag (the worst case) with margin: tests/test_hil_brake.py measures 5-25 m/s on
+        nominal and realistic (e.g. 20 m/s from 60 deg nose-down: 20.7 m nominal, 11.4 m realistic; bound 25.8)."""
+        v = np.abs(np.asarray(speed, dtype=float))
+        v1 = np.minimum(v, self.decel / self.kd)
+        return self.margin * (v * self.reaction_s + (v ** 2 - v1 ** 2) / (2.0 * self.decel) + v1 / self.kd)
+
+    def thrust_floor(self, s: VehicleState, a_z: float) -> float:
+        """Collective (m/s^2) whose vertical part is the height hold's ``a_z`` (gravity included) at this tilt."""
+        cos_tilt = float(quat_to_matrix(s.q)[2, 2])
+        if cos_tilt <= 0.25:
+            return 0.0
+        return min(a_z / cos_tilt, self.drone.accel_max)
+
+    def act(self, s: VehicleState, z_hold: float) -> np.ndarray:
+        R = quat_to_matrix(s.q)
+        a_des = -self.kd * s.v
+        a_des[2] += self.kz * (z_hold - s.p[2])
+        action = self.ctrl.accel_to_action(s, a_des, yaw_ref=float(np.arctan2(R[1, 0], R[0, 0])))
+        a_z = max(a_des[2] + self.drone.gravity, 0.3 * self.drone.gravity)  # as accel_to_action limits it
+        action[0] = max(action[0], self.thrust_floor(s, a_z))
+        return action
+
+
 class GateFollower:
     """Fly through the track's gates in order at ``speed``: aim at a point ``lead`` m behind the next gate's
     centre, hold the gate's height, face the direction of travel. Counts passes with ``Track.crossed``."""

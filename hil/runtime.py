@@ -12,14 +12,14 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from hil import px4_msgs
-from hil.controllers import GateFollower, PositionController
+from hil.controllers import BrakeController, GateFollower, PositionController
 from hil.mavlink_io import MAV, LinkError, MavLink
 from hil.offboard import Offboard, OffboardError, hover_thrust, normalized_thrust, px4_params_for
 from hil.safety import DISARM, HOLD, Envelope, SafetyMonitor, Trigger
@@ -48,6 +48,7 @@ class FlightConfig:
     set_params: bool = True
     out: str = "flight"
     envelope: Envelope | None = None
+    hold_speed: float = 3.0  # m/s: a geofence breach faster than this brakes first (PX4's Hold only below it)
 
 
 @dataclass
@@ -216,6 +217,7 @@ class Flight:
         self.period = 1.0 / cfg.rate_hz
         self.env = cfg.envelope or Envelope.for_track(track.box_min, track.box_max)
         self.safety = SafetyMonitor(self.env)
+        self.brake = BrakeController(drone)
         self.log = FlightLog()
         self.result = FlightResult(target=cfg.hil, gates_total=track.num_gates * (cfg.laps or track.laps),
                                    hover_thrust_theory=hover_thrust(self.thrust_drone))
@@ -371,9 +373,8 @@ class Flight:
     def _fly_phases(self) -> None:
         cfg, trk = self.cfg, self.track
         hold = PositionController(self.drone)
-        # after a race at 10-20 m/s: damp the velocity at constant height with a steeper tilt cap (60 deg
-        # decelerates at 1.7 g) before descending; braking and descending at once overturned the vehicle
-        brake = PositionController(self.drone, kp=0.0, kd=2.0, max_tilt_deg=60.0)
+        # after a race at 10-20 m/s: damp the velocity at constant height (BrakeController: 60 deg tilt cap,
+        # thrust never below altitude hold) before descending; braking and descending at once overturned it
         z_brake = 1.0
         start = self.policy.task.start_centre()
         phase, t_phase, near_since, hover_thr = PHASE_TAKEOFF, time.monotonic(), None, []
@@ -392,6 +393,9 @@ class Flight:
             trig = self.on_tick() if self.on_tick else None
             trig = trig or self.safety.check(now, s, phase == PHASE_RACE, lateness, self.period,
                                              self.off.tel.last_rx)
+            if trig is not None and phase == PHASE_RACE and self.brake_instead(trig, s):
+                phase, t_phase, z_brake = PHASE_BRAKE, now, max(float(s.p[2]), 1.0)
+                trig = None
             if trig is not None:
                 self._end(trig)
                 self._wait_disarmed(20.0)
@@ -428,12 +432,11 @@ class Flight:
                     done = self.policy.gate_idx >= self.result.gates_total
                 if done or now - race_t0 > race_limit:
                     phase, t_phase, z_brake = PHASE_BRAKE, now, max(float(s.p[2]), 1.0)
+                    self.widen_fence_for_braking(s)
                     self.echo(f"race phase over after {now - race_t0:.1f} s at {np.linalg.norm(s.v):.1f} m/s; "
                               "braking, then landing")
             elif phase == PHASE_BRAKE:
-                z_err = np.array([0.0, 0.0, 4.0 * (z_brake - s.p[2])])
-                R = quat_to_matrix(s.q)
-                action = brake.accel_to_action(s, z_err - brake.kd * s.v, yaw_ref=float(np.arctan2(R[1, 0], R[0, 0])))
+                action = self.brake.act(s, z_brake)
                 if np.linalg.norm(s.v) < 0.5 or now - t_phase > 5.0:
                     phase, t_phase = PHASE_LAND, now
             else:  # descend over the current x/y, then PX4 Land finishes (its land detector disarms)
@@ -445,6 +448,31 @@ class Flight:
                     return
             thrust = self._send(action)
             self.log.add(now, phase, s, action, thrust, self.policy.gate_idx)
+
+    def widen_fence_for_braking(self, s: VehicleState) -> float:
+        """Let the geofence leave room to stop: the box grows (x, y) by the stopping distance at the current
+        speed (BrakeController.stopping_distance, 16.9 m at 20 m/s). Returns that distance."""
+        speed = float(np.linalg.norm(s.v[:2]))
+        margin = float(self.brake.stopping_distance(speed))
+        e = self.safety.env
+        lo, hi = np.array(e.box_min), np.array(e.box_max)
+        lo[:2] -= margin
+        hi[:2] += margin
+        self.safety = SafetyMonitor(replace(e, box_min=tuple(lo), box_max=tuple(hi)))
+        self.result.notes.append(f"braking from {speed:.1f} m/s: stopping distance <= {margin:.1f} m, geofence "
+                                 f"widened to {np.round(lo, 1).tolist()} .. {np.round(hi, 1).tolist()}")
+        return margin
+
+    def brake_instead(self, trig: Trigger, s: VehicleState | None) -> bool:
+        """A geofence breach at speed in the race phase: brake ourselves (still in OFFBOARD) instead of handing a
+        fast vehicle to PX4's Hold, which flew ~75 m on from 20 m/s on SITL. The trigger is recorded (the flight
+        is not clean), the fence widened by the stopping distance; a breach of the widened fence is final."""
+        if trig.cause != "geofence" or s is None or float(np.linalg.norm(s.v)) < self.cfg.hold_speed:
+            return False
+        self.result.trigger = self.result.trigger or f"{trig.cause}: {trig.detail} -> brake"
+        self.echo(f"SAFETY: {trig.cause}: {trig.detail} at {np.linalg.norm(s.v):.1f} m/s -> brake, then land")
+        self.widen_fence_for_braking(s)
+        return True
 
     def _wait_disarmed(self, timeout: float) -> bool:
         ok = self.off.wait_mode(lambda m: not m.armed, timeout)

@@ -18,6 +18,7 @@ YAML schema (angles in degrees, lengths in m)::
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -95,6 +96,8 @@ def _vec(src: str, fieldname: str, value: Any, n: int) -> np.ndarray:
         raise ConfigError(f"{src}: field '{fieldname}' must be {n} numbers, got {value!r}") from None
     if arr.shape != (n,) or not np.all(np.isfinite(arr)):
         raise ConfigError(f"{src}: field '{fieldname}' must be {n} finite numbers, got {value!r}")
+    if np.any(np.abs(arr) > MAX_COORD):
+        raise ConfigError(f"{src}: field '{fieldname}' has a value beyond +-{MAX_COORD:g}, got {value!r}")
     return arr
 
 
@@ -119,6 +122,34 @@ def _gate_rotation(src: str, where: str, gate: dict[str, Any]) -> np.ndarray:
     return quat_to_matrix(quat_from_yaw(yaw))
 
 
+MAX_GATES, MAX_LAPS, MAX_TIME_LIMIT = 1000, 1000, 3600.0
+MAX_COORD = 10_000.0  # m: any coordinate beyond this is a typo (and breaks float32 physics)
+MIN_CLEARANCE = 0.1  # m between the start / hover target and the world box faces
+_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+
+
+def _name(src: str, value: Any) -> str:
+    """Track names become file names (plots, run folders): no path separators, no leading dot, <= 64 chars."""
+    name = str(value)
+    if not _NAME.match(name) or ".." in name:
+        raise ConfigError(f"{src}: field 'name' must be 1-64 letters, digits, '_', '-' or '.' (not starting with "
+                          f"'.' and without '..'), got {value!r}")
+    return name
+
+
+def _check_overlaps(src: str, pos: np.ndarray, size: np.ndarray, bar: np.ndarray) -> None:
+    """Two frames closer than their outer half sizes would intersect. Vectorized per gate: O(n^2) arithmetic
+    in numpy (1,000 gates in ~10 ms), not in Python."""
+    half = 0.5 * (size + bar)
+    for i in range(len(pos) - 1):
+        dist = np.linalg.norm(pos[i + 1:] - pos[i], axis=1)
+        hit = np.nonzero(dist < half[i] + half[i + 1:])[0]
+        if hit.size:
+            j = i + 1 + int(hit[0])
+            raise ConfigError(f"{src}: gates[{i}] and gates[{j}] overlap (centres {dist[hit[0]]:.2f} m apart, "
+                              f"need >= {half[i] + half[j]:.2f} m)")
+
+
 def track_from_dict(data: Any, source: str = "<dict>") -> Track:
     """Validate a parsed track mapping and build a ``Track`` (errors name the file, field and value)."""
     src = source
@@ -131,13 +162,15 @@ def track_from_dict(data: Any, source: str = "<dict>") -> Track:
     task = data.get("task", "racing")
     from quadrace.tasks import TASKS  # the registry imports Track: import here, not at module level
 
-    if task not in TASKS:
+    if not isinstance(task, str) or task not in TASKS:
         raise ConfigError(f"{src}: field 'task' must be one of {', '.join(repr(t) for t in TASKS)}, got {task!r}")
     gates = data.get("gates", []) or []
     if not isinstance(gates, list):
         raise ConfigError(f"{src}: field 'gates' must be a list, got {gates!r}")
     if task == "racing" and not gates:
         raise ConfigError(f"{src}: a racing track needs at least one gate in 'gates'")
+    if len(gates) > MAX_GATES:
+        raise ConfigError(f"{src}: {len(gates)} gates; a track may have at most {MAX_GATES}")
     pos, rot, size, bar = [], [], [], []
     for i, gate in enumerate(gates):
         where = f"gates[{i}]"
@@ -155,15 +188,7 @@ def track_from_dict(data: Any, source: str = "<dict>") -> Track:
     gate_pos = np.array(pos).reshape(-1, 3)
     gate_size = np.array(size, dtype=float)
     gate_bar = np.array(bar, dtype=float)
-    # Overlapping gates: two frames closer than their outer half sizes would intersect.
-    for i in range(len(pos)):
-        for j in range(i + 1, len(pos)):
-            reach = 0.5 * (gate_size[i] + gate_size[j]) + 0.5 * (gate_bar[i] + gate_bar[j])
-            dist = float(np.linalg.norm(gate_pos[i] - gate_pos[j]))
-            if dist < reach:
-                raise ConfigError(
-                    f"{src}: gates[{i}] and gates[{j}] overlap (centres {dist:.2f} m apart, need >= {reach:.2f} m)"
-                )
+    _check_overlaps(src, gate_pos, gate_size, gate_bar)
     start = data.get("start", {}) or {}
     if not isinstance(start, dict) or "pos" not in start:
         raise ConfigError(f"{src}: field 'start' must be a mapping with 'pos' (and optional 'yaw_deg')")
@@ -179,11 +204,20 @@ def track_from_dict(data: Any, source: str = "<dict>") -> Track:
         if np.any(p < box_min) or np.any(p > box_max):
             raise ConfigError(f"{src}: {name} {p.tolist()} lies outside world_box")
     laps = data.get("laps", 1)
-    if isinstance(laps, bool) or not isinstance(laps, int) or laps < 1:
-        raise ConfigError(f"{src}: field 'laps' must be an integer >= 1, got {laps!r}")
+    if isinstance(laps, bool) or not isinstance(laps, int) or not 1 <= laps <= MAX_LAPS:
+        raise ConfigError(f"{src}: field 'laps' must be an integer in [1, {MAX_LAPS}], got {laps!r}")
     target = _vec(src, "target", data.get("target", start_pos.tolist()), 3)
+    # Start and hover target away from the box faces: a start on the ground (or a target outside the box)
+    # would end every episode at step 0.
+    for name, p in (("start.pos", start_pos), ("target", target)):
+        if np.any(p < box_min + MIN_CLEARANCE) or np.any(p > box_max - MIN_CLEARANCE):
+            raise ConfigError(f"{src}: {name} {p.tolist()} must lie inside world_box with {MIN_CLEARANCE} m to "
+                              f"spare (box {box_min.tolist()} .. {box_max.tolist()}; z = box min is the ground)")
+    time_limit = _num(src, "time_limit", data.get("time_limit", 20.0))
+    if time_limit > MAX_TIME_LIMIT:
+        raise ConfigError(f"{src}: field 'time_limit' must be <= {MAX_TIME_LIMIT} s, got {time_limit!r}")
     return Track(
-        name=str(data.get("name", Path(src).stem)),
+        name=_name(src, data.get("name", Path(src).stem)),
         task=task,
         gate_pos=gate_pos,
         gate_rot=np.array(rot).reshape(-1, 3, 3),
@@ -194,7 +228,7 @@ def track_from_dict(data: Any, source: str = "<dict>") -> Track:
         box_min=box_min,
         box_max=box_max,
         laps=laps,
-        time_limit=_num(src, "time_limit", data.get("time_limit", 20.0)),
+        time_limit=time_limit,
         target=target,
         source=src,
     )

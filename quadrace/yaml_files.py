@@ -1,13 +1,42 @@
-"""Named-or-path YAML lookup shared by drones, tracks and configs: one place for the error messages."""
+"""Named-or-path YAML lookup shared by drones, tracks and configs: one place for the error messages.
+
+Files are read by ``SafeLoader`` with three changes: anchors/aliases are refused (a ~400-byte "billion laughs"
+alias bomb otherwise expands for minutes), numbers like ``3e-4`` / ``1e0`` are floats as in YAML 1.2 (PyYAML's
+YAML 1.1 reads them as strings), and a file over ``MAX_BYTES`` is refused before parsing.
+"""
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Any
 
 import yaml
 
 from quadrace import ConfigError
+
+MAX_BYTES = 1_000_000  # the largest shipped file is ~3 KB; a 10,000-gate track is ~0.6 MB
+
+
+class _Loader(yaml.SafeLoader):
+    def compose_node(self, parent: Any, index: Any) -> Any:
+        if self.check_event(yaml.AliasEvent):
+            event = self.peek_event()
+            raise yaml.constructor.ConstructorError(None, None, "aliases (*name) are not allowed in quadrace files",
+                                                    event.start_mark)
+        return super().compose_node(parent, index)
+
+
+_Loader.add_implicit_resolver(  # YAML 1.2 floats: 1e0, 3e-4, -2.5E+3 (the 1.1 resolver wants a dot)
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"), list("-+0123456789"))
+
+
+def loads(text: str, source: str = "<string>") -> Any:
+    try:
+        return yaml.load(text, Loader=_Loader)  # noqa: S506 - _Loader is SafeLoader without aliases
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{source}: malformed YAML: {exc}") from None
 
 
 def resolve(name_or_path: str | Path, folder: Path, what: str) -> Path:
@@ -28,7 +57,13 @@ def read_yaml(path: str | Path, what: str = "config") -> Any:
     path = Path(path)
     if not path.exists():
         raise ConfigError(f"{what} file not found: {path}")
+    if not path.is_file():
+        raise ConfigError(f"{what} file {path} is not a regular file")
+    size = path.stat().st_size
+    if size > MAX_BYTES:
+        raise ConfigError(f"{path}: {size} bytes is more than the {MAX_BYTES} a {what} file may have")
     try:
-        return yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: malformed YAML: {exc}") from None
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not UTF-8 text (byte {exc.start}: {exc.reason})") from None
+    return loads(text, str(path))

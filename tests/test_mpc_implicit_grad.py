@@ -128,3 +128,14 @@ def test_no_grad_path_and_grad_path_agree():
         a = mpc(pr["x0"], pr["q"], pr["p"])
     b = mpc(pr["x0"], pr["q"].requires_grad_(True), pr["p"])
     assert torch.equal(a.u, b.u.detach()) and b.u.requires_grad and not a.u.requires_grad
+
+
+def test_second_derivatives_are_refused_not_wrong():
+    """The adjoint solve is not differentiated itself: create_graph=True must raise (it gave 28 % off FD)."""
+    model = make_model("rotor", QuadParams.reference())
+    pr = make_problem(3, 2, seed=15, dtype=f64)
+    p = pr["p"].clone().requires_grad_(True)
+    sol = DiffMPC(model, 3, MPCSettings.tight())(pr["x0"], pr["q"], p)
+    (g,) = torch.autograd.grad(sol.u[0].sum(), p, create_graph=True)
+    with pytest.raises(RuntimeError, match="once_differentiable|does not require grad|twice"):
+        torch.autograd.grad(g.sum(), p)

@@ -1,0 +1,83 @@
+"""The end of a race at speed: the brake manoeuvre in the world, its stopping distance, the geofence decision."""
+
+import numpy as np
+import pytest
+
+from hil.controllers import BrakeController
+from hil.runtime import Flight, FlightConfig, PolicyRunner
+from hil.safety import Trigger
+from hil.state import VehicleState
+from quadrace.drone import load_drone
+from quadrace.rotations import quat_from_axis_angle, quat_to_matrix
+from quadrace.sim import Simulator
+from quadrace.track import load_track
+
+DRONE = load_drone("4s")
+TRACK = load_track("circle")
+
+
+def _brake_in_world(v0: float, model: str, tilt_deg: float = 60.0, z0: float = 1.6):
+    """Start at racing attitude (pitched forward ``tilt_deg``, flying +x at ``v0``), brake until < 0.5 m/s."""
+    sim = Simulator(DRONE, load_track("hover"), 1, model)  # no gate frames to run into
+    q = quat_from_axis_angle(np.array([0.0, 1.0, 0.0]), np.radians(tilt_deg))
+    sim.set_state(np.array([0]), np.array([[-30.0, 0.0, z0]]), q[None], v=np.array([[v0, 0.0, 0.0]]))
+    brake = BrakeController(DRONE)
+    z_min, floor_ok = z0, True
+    for _ in range(int(8.0 / sim.control_dt)):
+        s = VehicleState(t=0.0, p=sim.qpos[0, :3].copy(), q=sim.qpos[0, 3:7].copy(), v=sim.qvel[0, :3].copy(),
+                         omega=sim.qvel[0, 3:6].copy())
+        if np.linalg.norm(s.v) < 0.5:
+            break
+        action = brake.act(s, z0)
+        cos_tilt = quat_to_matrix(s.q)[2, 2]
+        if cos_tilt > 0.25 and s.p[2] <= z0:  # at or below the hold height: thrust holds altitude at this tilt
+            floor_ok &= action[0] * cos_tilt >= min(DRONE.gravity - brake.kd * s.v[2],
+                                                     DRONE.accel_max * cos_tilt) - 1e-9
+        sim.step(action[None])
+        z_min = min(z_min, float(sim.qpos[0, 2]))
+    return float(s.p[0] + 30.0), float(np.linalg.norm(s.v)), z_min, floor_ok, brake
+
+
+@pytest.mark.parametrize("model", ["nominal", "realistic"])
+@pytest.mark.parametrize("v0", [5.0, 12.0, 20.0, 25.0])  # up to above the fastest circle lap's top speed
+def test_brake_stops_within_the_computed_distance_without_losing_height(v0, model):
+    dist, v_end, z_min, floor_ok, brake = _brake_in_world(v0, model)
+    assert v_end < 0.5
+    assert dist <= float(brake.stopping_distance(v0))
+    assert z_min > 1.6 - 0.6  # before the thrust floor: 1.5 m lost from 20 m/s (ground contact at 25 m/s)
+    assert floor_ok
+
+
+def test_stopping_distance_is_monotone_and_known_values():
+    b = BrakeController(DRONE)
+    d = b.stopping_distance(np.array([0.0, 5.0, 10.0, 20.0]))
+    assert d[0] == 0.0 and np.all(np.diff(d) > 0)
+    assert b.decel == pytest.approx(0.8 * 9.81 * np.sqrt(3.0), rel=1e-3)
+    v1 = b.decel / 2
+    assert d[3] == pytest.approx(1.15 * (20 * 0.3 + (400 - v1 ** 2) / (2 * b.decel) + v1 / 2), rel=1e-9)
+
+
+def _flight():
+    return Flight(FlightConfig(hil="px4-sitl"), DRONE, TRACK, PolicyRunner("builtin:gates", DRONE, TRACK),
+                  echo=lambda _: None)
+
+
+def test_geofence_breach_at_speed_brakes_and_widens_the_fence_instead_of_hold():
+    f = _flight()
+    hi_x = f.safety.env.box_max[0]
+    s = VehicleState(t=0.0, p=np.array([hi_x + 0.1, 0.0, 2.0]), q=np.array([1.0, 0, 0, 0]),
+                     v=np.array([20.0, 0.0, 0.0]))
+    trig = f.safety.check(0.0, s, True, 0.0, 0.02, 0.0)
+    assert trig is not None and trig.cause == "geofence"
+    assert f.brake_instead(trig, s)
+    assert f.safety.env.box_max[0] == pytest.approx(hi_x + float(f.brake.stopping_distance(20.0)))
+    assert f.safety.check(0.0, s, True, 0.0, 0.02, 0.0) is None  # braking room: no second trigger
+    assert "brake" in f.result.trigger
+
+
+def test_slow_geofence_breach_and_other_triggers_still_go_to_px4():
+    f = _flight()
+    slow = VehicleState(t=0.0, p=np.zeros(3), q=np.array([1.0, 0, 0, 0]), v=np.array([1.0, 0.0, 0.0]))
+    assert not f.brake_instead(Trigger("geofence", "out", "hold"), slow)
+    fast = VehicleState(t=0.0, p=np.zeros(3), q=np.array([1.0, 0, 0, 0]), v=np.array([20.0, 0.0, 0.0]))
+    assert not f.brake_instead(Trigger("tilt", "too far", "land"), fast)
