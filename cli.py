@@ -9,6 +9,7 @@ import functools
 import json
 import sys
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import click
@@ -147,8 +148,6 @@ def train(track, agent, horizon, mpc_model, cost, mpve, mpve_weight, gae_lambda,
         _train_seeds(cfg, seeds, out, resume, jobs)
         return
     if resume:
-        from pathlib import Path
-
         if not Path(resume).is_dir():
             raise ConfigError(f"--resume: run folder not found: {resume}")
         run_dir = resume
@@ -158,6 +157,7 @@ def train(track, agent, horizon, mpc_model, cost, mpve, mpve_weight, gae_lambda,
     cfg = trainer.cfg
     click.echo(f"training {cfg.agent} on '{cfg.track}' ({cfg.aero_model}): {cfg.num_iterations} iterations x "
                f"{cfg.samples_per_iteration} samples, {cfg.drones} drones -> {run_dir}")
+    finished_before = bool(resume) and trainer.iteration >= cfg.num_iterations
     try:
         trainer.train()
     except TrainingDiverged as exc:
@@ -167,7 +167,9 @@ def train(track, agent, horizon, mpc_model, cost, mpve, mpve_weight, gae_lambda,
     if last:
         click.echo(f"done: {trainer.samples} samples, last iteration {last['samples_per_s']:.0f} samples/s, "
                    f"success {last['success_rate']:.2f}, return {last['return']:.2f}")
-    if cfg.eval_episodes:
+    if cfg.eval_episodes and finished_before and Path(run_dir, "eval.json").exists():
+        click.echo(f"the run was already complete; its eval is {run_dir}/eval.json (re-run it with `quadrace eval`)")
+    elif cfg.eval_episodes:
         from acmpc.checkpoint import atomic_write_text
 
         summary = evaluate(run_dir, episodes=cfg.eval_episodes)

@@ -206,6 +206,12 @@ class Trainer:
         self._tb = None
 
     # ---------------- checkpointing
+    def _last_good(self) -> str:
+        ck = self.out / CHECKPOINT_NAME
+        if ck.exists():
+            return f"The last good checkpoint is {ck} (resume with --resume {self.out})"
+        return "No checkpoint was written yet (it diverged before the first one); nothing to resume"
+
     def _remove_orphan_temps(self) -> None:
         """Temp files of writes cut by a kill (``atomic_write_bytes`` renames only complete ones)."""
         if self.out.is_dir():
@@ -299,7 +305,7 @@ class Trainer:
             mpc_time += time.perf_counter() - t0
             if not (torch.isfinite(out.mean).all() and torch.isfinite(self.agent.log_std).all()):
                 raise TrainingDiverged(f"policy output became non-finite at iteration {self.iteration}; stopping. "
-                                       f"The last good checkpoint is {self.out / CHECKPOINT_NAME}")
+                                       + self._last_good())
             dist = self.agent.dist(out)
             a = dist.sample()  # pre-squash sample z; the world receives dist.to_world(z)
             buf.obs[t], buf.x0[t], buf.actions[t] = obs_n, x0, a.numpy()
@@ -394,13 +400,13 @@ class Trainer:
                     logs["mpve_loss"].append(float(m_loss))
                 if not torch.isfinite(loss):
                     raise TrainingDiverged(f"loss became {float(loss)} at iteration {self.iteration}; stopping. "
-                                           f"The last good checkpoint is {self.out / CHECKPOINT_NAME}")
+                                           + self._last_good())
                 self.opt.zero_grad(set_to_none=True)
                 loss.backward()
                 gnorm = nn.utils.clip_grad_norm_(self.agent.parameters(), cfg.max_grad_norm)
                 if not torch.isfinite(gnorm):
                     raise TrainingDiverged(f"gradient norm became {float(gnorm)} at iteration {self.iteration}; "
-                                           f"the last good checkpoint is {self.out / CHECKPOINT_NAME}")
+                                           + self._last_good())
                 self.opt.step()
                 for k, v in (("pg_loss", pg), ("v_loss", v_loss), ("entropy", ent), ("kl", kl), ("clipfrac", cf)):
                     logs[k].append(float(v.detach()))
@@ -423,7 +429,8 @@ class Trainer:
         if self._tb is None:
             from torch.utils.tensorboard import SummaryWriter
 
-            self._tb = SummaryWriter(str(self.out / "tb"))
+            # purge_step (TB steps are samples): a resumed run first drops the events logged after its checkpoint
+            self._tb = SummaryWriter(str(self.out / "tb"), purge_step=self.samples + 1 if self.samples else None)
         return self._tb
 
     def train(self, progress: bool = True, stop_after: int | None = None) -> list[dict[str, float]]:

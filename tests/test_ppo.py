@@ -183,3 +183,34 @@ def test_tiny_hover_training_improves_return(tmp_path):
     tr.train(progress=False)
     after, *_ = evaluate_agent(tr.cfg, tr.agent, tr.norm, episodes=32, seed=7)
     assert after["return_mean"] > before["return_mean"] + 5.0, (before["return_mean"], after["return_mean"])
+
+
+def test_diverging_before_the_first_checkpoint_says_there_is_none(tmp_path):
+    from acmpc.ppo import TrainingDiverged
+
+    tr = Trainer(tiny_cfg(iterations=2), tmp_path / "early", quiet=True)
+    with torch.no_grad():
+        tr.agent.log_std.fill_(float("nan"))
+    with pytest.raises(TrainingDiverged, match="No checkpoint was written yet"):
+        tr.train(progress=False)
+
+
+def test_resume_honours_allowed_changes_and_refuses_the_rest(tmp_path):
+    import dataclasses
+
+    run = tmp_path / "r"
+    Trainer(tiny_cfg(iterations=2), run, quiet=True).train(progress=False)
+    (run / ".checkpoint.pt.abc.tmp").write_bytes(b"x" * 10)  # an interrupted write's leftover
+    tr = Trainer(tiny_cfg(), run, resume=True, quiet=True, changes={"iterations": 3, "threads": 1,
+                                                                     "eval_episodes": 0})
+    assert tr.cfg.iterations == 3 and tr.cfg.eval_episodes == 0 and tr.iteration == 2
+    assert not (run / ".checkpoint.pt.abc.tmp").exists()
+    with pytest.raises(ConfigError, match=r"cannot change drones \(8 -> 16\)"):
+        Trainer(tiny_cfg(), run, resume=True, quiet=True, changes={"drones": 16})
+    with pytest.raises(ConfigError, match="completed 2 iterations"):
+        Trainer(tiny_cfg(), run, resume=True, quiet=True, changes={"iterations": 1})
+    # a folder with logs but no checkpoint is not silently appended to
+    (tmp_path / "half").mkdir()
+    (tmp_path / "half" / "metrics.jsonl").write_text("{}\n")
+    with pytest.raises(ConfigError, match="logs of another run but no checkpoint"):
+        Trainer(dataclasses.replace(tiny_cfg()), tmp_path / "half", quiet=True)
