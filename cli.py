@@ -294,7 +294,7 @@ def bench_policy_cmd(policy_file: str, steps: int, as_json: bool) -> None:
 
 @main.command("export")
 @click.argument("run")
-@click.option("--out", required=True, help="output file, e.g. policy.pt (TorchScript + manifest)")
+@click.option("--out", required=True, help="output file, e.g. policy.qpol (data only: manifest + weights, docs/hil.md)")
 @_friendly_errors
 def export_cmd(run: str, out: str) -> None:
     """Export a trained run (runs/NAME) to one file for flight (weights, normalization, drone, track, scaling)."""
@@ -352,7 +352,7 @@ def fly(hil_target: str, policy: str, track_name: str, drone: str, connect: str,
 
     \b
     quadrace fly --hil px4-sitl --px4-build ~/PX4-Autopilot/build/px4_sitl_default
-    quadrace fly --hil px4-sih --policy policy.pt
+    quadrace fly --hil px4-sih --policy policy.qpol
     quadrace fly --hil real --connect serial:///dev/ttyACM0:921600 --mocap vicon://192.168.1.10 --state mocap
     Exit code 0: all gates, no crash, no safety trigger; 1: flown but not clean; 2: bad input or refused.
     """

@@ -16,7 +16,7 @@ import tempfile
 from pathlib import Path
 
 SRC = Path(__file__).resolve().parent / "csrc" / "diffmpc.cpp"
-ABI_VERSION = 3
+ABI_VERSION = 4
 # -march=native: the library is built on the machine that runs it (cache key includes the CPU)
 FLAGS = ["-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno"]
 
@@ -78,11 +78,25 @@ def lib() -> ctypes.CDLL:
     vp, i32 = ctypes.c_void_p, ctypes.c_int
     for fn in (L.acmpc_solve_f64, L.acmpc_solve_f32):
         fn.argtypes = [i32, vp, vp, i32, i32, vp, vp, i32, vp, vp, vp, vp, vp, vp, vp, vp, vp, vp]
-        fn.restype = None
+        fn.restype = i32  # 0 ok, -1 unknown model id
     for fn in (L.acmpc_backward_f64, L.acmpc_backward_f32):
         fn.argtypes = [i32, vp, i32, i32, vp, vp, vp, i32, vp, vp, vp, vp, vp, i32, vp, vp, vp]
-        fn.restype = None
+        fn.restype = i32
     L.acmpc_dynamics.argtypes = [i32, vp, i32, vp, vp, vp, vp, vp, vp]
-    L.acmpc_dynamics.restype = None
+    L.acmpc_dynamics.restype = i32
+    L.acmpc_model_nx.argtypes = L.acmpc_model_nu.argtypes = [i32]
+    L.acmpc_model_nx.restype = L.acmpc_model_nu.restype = i32
     _lib = L
     return L
+
+
+def check(rc: int, what: str, model: int) -> None:
+    """Raise on a native entry point's error code (today only: unknown model id)."""
+    if rc != 0:
+        raise ValueError(f"{what}: the native core has no model with id {model} (rc {rc})")
+
+
+def model_sizes(model: int) -> tuple[int, int]:
+    """(nx, nu) of a model id in the C++ table; (-1, -1) if unknown."""
+    L = lib()
+    return L.acmpc_model_nx(model), L.acmpc_model_nu(model)

@@ -16,7 +16,7 @@ import torch
 from acmpc.checkpoint import load_checkpoint
 from acmpc.config import TrainConfig
 from acmpc.normalizer import RunningMeanStd
-from acmpc.policy import ActionScale, ActorCritic, shift_warm_start
+from acmpc.policy import ActionScale, ActorCritic, shift_warm_start, state_size
 from acmpc.ppo import make_agent, make_env
 from quadrace import ConfigError
 from quadrace.env import CRASH_NAMES
@@ -60,7 +60,7 @@ def evaluate_agent(cfg: TrainConfig, agent: ActorCritic, norm: RunningMeanStd, t
     obs, _ = env.reset(seed=seed)
     scale = ActionScale.for_env(env)
     is_mpc = cfg.agent == "acmpc"
-    nx = 13 if cfg.mpc_model == "rotor" else 10
+    nx = state_size(agent.actor)
     u_prev = agent.actor.hover_u(episodes) if is_mpc else None
     active = np.ones(episodes, dtype=bool)
     result = {k: np.zeros(episodes) for k in ("return", "length", "success", "gates", "crash")}

@@ -124,13 +124,14 @@ class MPCActor(nn.Module):
     def __init__(self, obs_dim: int, drone: DroneParams, scale: ActionScale, horizon: int = 2,
                  mpc_model: str = "rotor", cost: str = "diag", hidden: list[int] | None = None,
                  q_min: float = 0.1, q_max: float = 1e5, p_max: float = 100.0, max_iter: int = 5,
-                 tol: float = 1e-3, squash: str = "tanh"):
+                 tol: float = 1e-3, squash: str = "tanh", dt: float = 0.02):
+        """``dt``: the MPC model's step (s) = the env's control period (``make_agent`` passes it)."""
         super().__init__()
         self.squash = squash
         from acmpc.dynamics import make_model
         from acmpc.solver import DiffMPC, MPCSettings
 
-        self.model = make_model(mpc_model, drone, dt=0.02, integrator="rk4")
+        self.model = make_model(mpc_model, drone, dt=dt, integrator="rk4")
         self.mpc = DiffMPC(self.model, horizon=horizon, settings=MPCSettings(max_iter=max_iter, tol=tol))
         self.kind, self.N, self.scale, self.mass = mpc_model, horizon, scale, drone.mass
         tau_ref = torch.cat([self.model.hover_state(1)[0], self.model.hover_u]).float()
@@ -150,6 +151,12 @@ class MPCActor(nn.Module):
         mean, sol = mpc_mean(self.mpc, self.kind, self.mass, self.scale, C, c, self.centred(x0), u_init)
         return ActorOutput(mean=mean, loc=loc_from_action(self.squash, mean), u=sol.u, x=sol.x, failed=sol.failed,
                            iters=sol.iters)
+
+
+def state_size(actor: nn.Module) -> int:
+    """Width of the world state x0 the actor takes: its MPC model's nx, or 13 ([p, q, v, omega]) for AC-MLP."""
+    model = getattr(actor, "model", None)
+    return int(model.nx) if model is not None else 13
 
 
 class ActorCritic(nn.Module):

@@ -28,7 +28,7 @@ from acmpc.checkpoint import CHECKPOINT_NAME, append_jsonl, load_checkpoint, sav
 from acmpc.config import TrainConfig
 from acmpc.mpve import mpve_targets, predicted_obs_and_rewards
 from acmpc.normalizer import RunningMeanStd
-from acmpc.policy import ActionScale, ActorCritic, MLPActor, MPCActor, shift_warm_start
+from acmpc.policy import ActionScale, ActorCritic, MLPActor, MPCActor, shift_warm_start, state_size
 from quadrace import ConfigError
 from quadrace.env import EnvConfig, QuadRaceVectorEnv
 
@@ -90,7 +90,8 @@ def make_agent(cfg: TrainConfig, env: QuadRaceVectorEnv) -> ActorCritic:
         actor: nn.Module = MLPActor(env.obs_dim, cfg.hidden, cfg.squash)
     else:
         actor = MPCActor(env.obs_dim, env.drone, scale, cfg.horizon, cfg.mpc_model, cfg.cost, cfg.hidden,
-                         cfg.q_min, cfg.q_max, cfg.p_max, cfg.mpc_max_iter, cfg.mpc_tol, cfg.squash)
+                         cfg.q_min, cfg.q_max, cfg.p_max, cfg.mpc_max_iter, cfg.mpc_tol, cfg.squash,
+                         dt=env.sim.control_dt)
     return ActorCritic(actor, env.obs_dim, cfg.hidden, cfg.log_std_init)
 
 
@@ -279,7 +280,7 @@ class Trainer:
     def rollout(self) -> tuple[Rollout, EpisodeStats, float]:
         cfg, env = self.cfg, self.env
         T, B = cfg.n_steps, cfg.drones
-        nx = env.mpc_state().shape[1] if cfg.mpc_model == "rotor" else 10
+        nx = state_size(self.agent.actor)
         buf = Rollout(
             obs=np.zeros((T, B, env.obs_dim), np.float32), x0=np.zeros((T, B, nx), np.float32),
             actions=np.zeros((T, B, 4), np.float32), logp=np.zeros((T, B), np.float32),

@@ -111,6 +111,10 @@ class _Core:
     sblock: np.ndarray = field(init=False)
 
     def __post_init__(self) -> None:
+        native = _native.model_sizes(self.model.kind_id)
+        if native != (self.model.nx, self.model.nu):  # the Python model table and the C++ one must agree
+            raise ValueError(f"model {self.model.kind!r} (id {self.model.kind_id}): Python (nx, nu) = "
+                             f"({self.model.nx}, {self.model.nu}), native core {native}")
         self.params = np.ascontiguousarray(self.model.native_params())
         self.sblock = np.ascontiguousarray(self.settings.native(self.model.hover_u.numpy()))
 
@@ -128,9 +132,11 @@ class _Core:
         failed = torch.empty(B, dtype=torch.bool)
         cost = torch.empty(B, dtype=torch.float64)
         fn = _native.lib().acmpc_solve_f64 if dt == torch.float64 else _native.lib().acmpc_solve_f32
-        fn(self.model.kind_id, self.params.ctypes.data, self.sblock.ctypes.data, N, B, x0.data_ptr(),
-           C.data_ptr(), int(C.dim() == 4), c.data_ptr(), _ptr(u_init), u.data_ptr(), x.data_ptr(),
-           act.data_ptr(), iters.data_ptr(), res.data_ptr(), conv.data_ptr(), failed.data_ptr(), cost.data_ptr())
+        rc = fn(self.model.kind_id, self.params.ctypes.data, self.sblock.ctypes.data, N, B, x0.data_ptr(),
+                C.data_ptr(), int(C.dim() == 4), c.data_ptr(), _ptr(u_init), u.data_ptr(), x.data_ptr(),
+                act.data_ptr(), iters.data_ptr(), res.data_ptr(), conv.data_ptr(), failed.data_ptr(),
+                cost.data_ptr())
+        _native.check(rc, "MPC solve", self.model.kind_id)
         return u, x, conv, failed, iters, res, cost, act
 
     def backward(self, x, u, C, c, act, skip, gx, gu):
@@ -141,9 +147,10 @@ class _Core:
         dx0 = torch.empty(B, self.model.nx, dtype=dt)
         flags = torch.empty(B, dtype=torch.uint8)
         fn = _native.lib().acmpc_backward_f64 if dt == torch.float64 else _native.lib().acmpc_backward_f32
-        fn(self.model.kind_id, self.params.ctypes.data, N, B, x.data_ptr(), u.data_ptr(), C.data_ptr(),
-           int(C.dim() == 4), c.data_ptr(), act.data_ptr(), skip.data_ptr(), _ptr(gx), _ptr(gu), int(self.exact),
-           dtau.data_ptr(), dx0.data_ptr(), flags.data_ptr())
+        rc = fn(self.model.kind_id, self.params.ctypes.data, N, B, x.data_ptr(), u.data_ptr(), C.data_ptr(),
+                int(C.dim() == 4), c.data_ptr(), act.data_ptr(), skip.data_ptr(), _ptr(gx), _ptr(gu),
+                int(self.exact), dtau.data_ptr(), dx0.data_ptr(), flags.data_ptr())
+        _native.check(rc, "MPC backward", self.model.kind_id)
         return dtau, dx0, flags
 
 

@@ -1,62 +1,56 @@
-"""One-file policy export for flight, and its loader (needs torch + quadrace, and for AC-MPC the MPC layer
-``acmpc.dynamics`` / ``acmpc.solver`` / ``acmpc.policy``; not the PPO training stack).
+"""Policy export for flight, and its loader (needs torch + quadrace and the actor classes of ``acmpc.policy`` /
+``acmpc.costmap``, and for AC-MPC the MPC layer ``acmpc.dynamics`` / ``acmpc.solver``; not the PPO training stack).
 
-File = a TorchScript archive (``torch.jit.save``) plus an embedded manifest ``quadrace_policy.json``
-(``_extra_files``). The module depends on ``kind``:
-    "mlp"    forward(obs_n (1, obs_dim), x0 (1, nx)) -> a_n (1, 4) in [-1, 1] (the traced deterministic actor)
-    "acmpc"  forward(obs_n (1, obs_dim)) -> (C, c): the traced cost map only (C (N, 1, nt) diagonal or
-             (N, 1, nt, nt), c (N, 1, nt)); the iLQR (C++ through ctypes, not traceable) is rebuilt at load time
-             from the manifest's ``mpc`` block and the drone, and run with a warm start (the previous solution
-             shifted by one stage, hover after ``reset``), exactly as the trainer's rollout does.
+File: data only, ``hil/policy_file.py`` (a zip of ``manifest.json`` + ``.npy`` weights, sealed by a sha256). The
+network is rebuilt from the manifest's ``network`` block by quadrace's own classes, never unpickled or traced:
+    "mlp"    network {"type": "mlp_actor", "obs_dim", "hidden", "squash"} = ``acmpc.policy.MLPActor``:
+             obs_n (1, obs_dim) -> mean a_n (1, 4) in [-1, 1] (the deterministic action)
+    "acmpc"  network {"type": "costmap", "obs_dim", "n_tau", "horizon", "cost", "hidden", "q_min", "q_max",
+             "p_max"} = ``acmpc.costmap.CostMap``: obs_n -> (C, c) (C (N, 1, nt) diagonal or (N, 1, nt, nt),
+             c (N, 1, nt)); the iLQR is rebuilt from the ``mpc`` block and the drone, and run with a warm start
+             (the previous solution shifted by one stage, hover after ``reset``), exactly as the trainer's rollout.
 Manifest:
-    schema           SCHEMA_VERSION (int); a loader refuses other versions
-    kind, task       "mlp" | "acmpc";  "racing" | "hover" (which ``quadrace.tasks`` observation to build)
-    obs_dim, nx      input sizes; nx = 13 (p, q, v, omega) or 10 (ctbr)
-    obs_norm         {"mean": [..], "var": [..], "clip": c, "eps": e} or null
-    action           {"low": [4], "high": [4], "centre": [4]} piecewise-linear a_n -> [c, wx, wy, wz]
-    mpc              null (mlp) or {"horizon", "model" (rotor|ctbr), "integrator", "dt", "settings" (all
-                     ``MPCSettings`` fields), "cost", "centred": "positions" (x0[:3] zeroed: drone-centred),
-                     "warm_start": "shift", "action_map" (= model: rotor c = sum(u0)/m, rates = x[1, 10:13];
-                     ctbr c = u0[0]/m, rates = u0[1:4]; ``acmpc.policy.mpc_action``), "mass", "nu",
-                     "tau_ref" (the cost map's reference, also baked into the module as a buffer)}
+    schema, sha256   3; the seal (policy_file.seal) over everything else and the weights
+    kind, task       "mlp" | "acmpc";  a ``quadrace.tasks`` name (which observation to build)
+    obs_dim, nx      input sizes; obs_dim = the task's; nx = 13 (p, q, v, omega) or 10 (ctbr)
+    obs_norm         {"mean": [obs_dim], "var": [obs_dim], "clip": c, "eps": e} or null
+    action           {"low": [4], "high": [4], "centre": [4]} piecewise-linear a_n -> [c, wx, wy, wz]; within the
+                     drone's limits (0 <= c <= accel_max, |rates| <= rate_limits)
+    network          see above; its arrays' names and shapes must be exactly the rebuilt module's
+    mpc              null (mlp) or {"horizon", "model" (rotor|ctbr), "integrator" (rk4|euler), "dt" (s, = the
+                     flight's control period), "settings" (``MPCSettings`` fields, ranges checked), "cost",
+                     "centred": "positions" (x0[:3] zeroed), "warm_start": "shift", "action_map" (= model), "mass",
+                     "nu", "tau_ref" (the cost map's reference)}
     drone            DroneParams.to_dict(); track: the track as a ``track_from_dict`` mapping
     source           {"run": ..., "created": ...}
-Schema history: 1 = one traced graph for both kinds (AC-MPC could not be exported); 2 = cost map + MPC block.
+Schema history: 1 = one traced graph; 2 = TorchScript cost map + MPC block; 3 = data only (no TorchScript).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as _dt
-import hashlib
-import json
-import zipfile
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from hil.policy_file import SCHEMA_VERSION, read_manifest, read_policy_file, write_policy_file
 from quadrace import ConfigError
 from quadrace.drone import DroneParams, drone_from_dict
-from quadrace.track import Track, track_from_dict, track_to_dict  # noqa: F401  (track_to_dict: part of the format)
+from quadrace.track import Track, track_from_dict, track_to_dict
 
-SCHEMA_VERSION = 2
+__all__ = ["SCHEMA_VERSION", "ExportedPolicy", "MPCRuntime", "PolicyOutput", "export_run", "load_policy",
+           "read_manifest", "track_to_dict", "write_policy"]
+
 KINDS = ("mlp", "acmpc")
 MPC_KEYS = ("horizon", "model", "integrator", "dt", "settings", "centred", "warm_start", "action_map", "mass",
             "nu", "tau_ref")
-MANIFEST = "quadrace_policy.json"
-
-
-# ---------------------------------------------------------------------------------------------- manifest pieces
-@dataclass(frozen=True)
-class ActionMap:
-    low: np.ndarray
-    high: np.ndarray
-    centre: np.ndarray
-
-    def to_physical(self, a_n: np.ndarray) -> np.ndarray:
-        a = np.clip(a_n, -1.0, 1.0)
-        return self.centre + np.where(a >= 0, a * (self.high - self.centre), a * (self.centre - self.low))
+SETTING_RANGES = {"max_iter": (1, 1000), "tol": (0.0, 1e6), "step_tol": (0.0, 1e6), "ls_decay": (0.0, 1.0),
+                  "ls_max_iter": (1, 100), "reg_init": (0.0, 1e12), "reg_max": (0.0, 1e12),
+                  "reg_factor": (1.0, 1e6), "qp_max_iter": (1, 1000)}
 
 
 @dataclass
@@ -74,13 +68,10 @@ class MPCRuntime:
     the trained settings, a drone-centred x0 and the warm start of the trainer's rollout (previous u shifted by one
     stage; hover after ``reset``). Action mapping and normalization: ``acmpc.policy.mpc_mean`` (the actor's code)."""
 
-    def __init__(self, mpc: dict[str, Any], drone: DroneParams, action: ActionMap, source: str = "<policy>"):
-        import dataclasses
-
+    def __init__(self, mpc: dict[str, Any], drone: DroneParams, action: Any, source: str = "<policy>"):
         import torch
 
         from acmpc.dynamics import make_model
-        from acmpc.policy import ActionScale
         from acmpc.solver import DiffMPC, MPCSettings
 
         missing = [k for k in MPC_KEYS if k not in mpc]
@@ -100,16 +91,31 @@ class MPCRuntime:
         if not isinstance(mpc["settings"], dict) or set(mpc["settings"]) - known:
             extra = sorted(set(mpc["settings"]) - known) if isinstance(mpc["settings"], dict) else mpc["settings"]
             raise ConfigError(f"{source}: unknown MPC solver settings {extra} (exported by a newer quadrace?)")
-        if not np.isclose(float(mpc["mass"]), drone.mass, rtol=1e-9):
+        for key, value in mpc["settings"].items():
+            lo, hi = SETTING_RANGES.get(key, (None, None))
+            if lo is None:
+                continue
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not lo <= value <= hi \
+                    or (isinstance(lo, int) and not isinstance(value, int)):
+                raise ConfigError(f"{source}: mpc.settings.{key} = {value!r} is outside [{lo}, {hi}]")
+        dt = mpc["dt"]
+        if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not 0.0 < dt <= 0.1:
+            raise ConfigError(f"{source}: mpc.dt = {dt!r} s must be in (0, 0.1]")
+        if not isinstance(mpc["mass"], (int, float)) or not np.isclose(float(mpc["mass"]), drone.mass, rtol=1e-9):
             raise ConfigError(f"{source}: mpc.mass {mpc['mass']} differs from the manifest drone's {drone.mass}")
-        self.model = make_model(mpc["model"], drone, dt=float(mpc["dt"]), integrator=mpc["integrator"])
+        self.dt = float(dt)
+        self.model = make_model(mpc["model"], drone, dt=self.dt, integrator=mpc["integrator"])
         if int(mpc["nu"]) != self.model.nu:
             raise ConfigError(f"{source}: mpc.nu {mpc['nu']} does not match the {mpc['model']} model ({self.model.nu})")
         self.settings = MPCSettings(**mpc["settings"])
         self.mpc = DiffMPC(self.model, horizon=h, settings=self.settings)
         self.kind, self.N, self.mass = mpc["model"], h, float(mpc["mass"])
-        self.scale = ActionScale(action.low, action.high, action.centre)
+        self.scale = action
         self.tau_ref = np.asarray(mpc["tau_ref"], dtype=float)
+        hover_ref = torch.cat([self.model.hover_state(1)[0], self.model.hover_u]).double().numpy()
+        if self.tau_ref.shape != hover_ref.shape or not np.allclose(self.tau_ref, hover_ref, rtol=1e-5, atol=1e-6):
+            raise ConfigError(f"{source}: mpc.tau_ref must be the {mpc['model']} model's hover reference "
+                              f"(state, input) for this drone, {np.round(hover_ref, 4).tolist()}")
         self._hover = torch.as_tensor(np.asarray(self.model.hover_u), dtype=torch.float32).expand(h, 1, -1).clone()
         self.u_prev: Any = None
 
@@ -134,13 +140,14 @@ class ExportedPolicy:
     """A loaded export: ``step(obs (obs_dim,), x0 (nx,)) -> PolicyOutput`` (action [c, wx, wy, wz] in physical units
     plus the MPC flags); ``act`` returns the action only. ``stats`` counts steps, MPC failures and unconverged."""
 
-    module: Any
+    module: Any  # the rebuilt network (MLPActor or CostMap), eval mode
     manifest: dict[str, Any]
     drone: DroneParams
     track: Track
-    action: ActionMap
-    sha256: str
+    action: Any  # acmpc.policy.ActionScale
+    sha256: str  # the file's seal (manifest["sha256"])
     mpc: MPCRuntime | None = None
+    norm: Any = None  # acmpc.normalizer.RunningMeanStd or None
 
     def __post_init__(self) -> None:
         self.reset_stats()
@@ -161,11 +168,7 @@ class ExportedPolicy:
         return int(self.manifest["nx"])
 
     def normalize(self, obs: np.ndarray) -> np.ndarray:
-        n = self.manifest.get("obs_norm")
-        if not n:
-            return obs.astype(np.float32)
-        x = (obs - np.asarray(n["mean"])) / np.sqrt(np.asarray(n["var"]) + n.get("eps", 1e-8))
-        return np.clip(x, -n["clip"], n["clip"]).astype(np.float32)
+        return obs.astype(np.float32) if self.norm is None else self.norm.normalize(obs)
 
     def reset(self) -> None:
         if self.mpc is not None:
@@ -178,7 +181,7 @@ class ExportedPolicy:
         x0_t = torch.as_tensor(np.asarray(x0, dtype=np.float32)[None])
         with torch.no_grad():
             if self.mpc is None:
-                out = PolicyOutput(self.action.to_physical(self.module(obs_t, x0_t).numpy()[0].astype(float)))
+                out = PolicyOutput(self.action.to_physical(self.module(obs_t).mean.numpy()[0].astype(float)))
             else:
                 C, c = self.module(obs_t)
                 a_n, sol = self.mpc.step(C, c, x0_t)
@@ -195,78 +198,97 @@ class ExportedPolicy:
         return self.step(obs, x0).action
 
 
+# ---------------------------------------------------------------------------------------------- networks
+NETWORK_KEYS = {"mlp_actor": ("obs_dim", "hidden", "squash"),
+                "costmap": ("obs_dim", "n_tau", "horizon", "cost", "hidden", "q_min", "q_max", "p_max")}
+
+
+def network_spec(actor: Any) -> dict[str, Any]:
+    """The manifest's ``network`` block of a trained actor (MLPActor, or MPCActor's cost map)."""
+    if hasattr(actor, "costmap"):
+        cm = actor.costmap
+        hidden = [m.out_features for m in cm.net if hasattr(m, "out_features")][:-1]
+        return {"type": "costmap", "obs_dim": int(cm.net[0].in_features), "n_tau": int(cm.n), "horizon": int(cm.N),
+                "cost": cm.kind, "hidden": hidden, "q_min": float(math.exp(cm.log_q_min)),
+                "q_max": float(math.exp(cm.log_q_max)), "p_max": float(cm.p_max)}
+    hidden = [m.out_features for m in actor.net if hasattr(m, "out_features")][:-1]
+    return {"type": "mlp_actor", "obs_dim": int(actor.net[0].in_features), "hidden": hidden, "squash": actor.squash}
+
+
+def build_network(spec: Any, manifest: dict[str, Any], source: str) -> Any:
+    """Rebuild the network from its ``network`` block with quadrace's own classes (nothing from the file runs)."""
+    from acmpc.costmap import CostMap
+    from acmpc.distributions import SQUASHES
+    from acmpc.policy import MLPActor
+
+    kind = {"mlp": "mlp_actor", "acmpc": "costmap"}[manifest["kind"]]
+    if not isinstance(spec, dict) or spec.get("type") != kind or set(spec) != {"type", *NETWORK_KEYS[kind]}:
+        raise ConfigError(f"{source}: network block must be {{type: {kind}, {', '.join(NETWORK_KEYS[kind])}}}, "
+                          f"got {spec!r}")
+    hidden = spec["hidden"]
+    if not isinstance(hidden, list) or not hidden or any(isinstance(h, bool) or not isinstance(h, int)
+                                                         or not 1 <= h <= 4096 for h in hidden):
+        raise ConfigError(f"{source}: network.hidden must be 1-4096 units per layer, got {hidden!r}")
+    if spec["obs_dim"] != manifest["obs_dim"]:
+        raise ConfigError(f"{source}: network.obs_dim {spec['obs_dim']} != obs_dim {manifest['obs_dim']}")
+    if kind == "mlp_actor":
+        if spec["squash"] not in SQUASHES:
+            raise ConfigError(f"{source}: network.squash must be one of {SQUASHES}, got {spec['squash']!r}")
+        return MLPActor(spec["obs_dim"], hidden, spec["squash"]).eval()
+    mpc = manifest["mpc"]
+    if spec["horizon"] != mpc.get("horizon") or spec["cost"] not in ("diag", "cholesky", "full"):
+        raise ConfigError(f"{source}: network horizon/cost {spec['horizon']!r}/{spec['cost']!r} do not match the "
+                          f"MPC block (horizon {mpc.get('horizon')!r}; cost diag|cholesky|full)")
+    for key in ("q_min", "q_max", "p_max"):
+        if not isinstance(spec[key], (int, float)) or not (math.isfinite(spec[key]) and spec[key] > 0):
+            raise ConfigError(f"{source}: network.{key} must be a positive number, got {spec[key]!r}")
+    if not spec["q_min"] < spec["q_max"]:
+        raise ConfigError(f"{source}: network.q_min must be < q_max")
+    return CostMap(spec["obs_dim"], spec["n_tau"], spec["horizon"], spec["cost"], hidden, spec["q_min"],
+                   spec["q_max"], spec["p_max"], tau_ref=np.asarray(mpc["tau_ref"], dtype=np.float32)).eval()
+
+
+def _load_weights(module: Any, weights: dict[str, np.ndarray], source: str) -> None:
+    import torch
+
+    want = {k: tuple(v.shape) for k, v in module.state_dict().items()}
+    got = {k: tuple(v.shape) for k, v in weights.items()}
+    if want != got:
+        missing, extra = sorted(set(want) - set(got)), sorted(set(got) - set(want))
+        wrong = sorted(k for k in set(want) & set(got) if want[k] != got[k])
+        raise ConfigError(f"{source}: weights do not fit the network (missing {missing}, unexpected {extra}, "
+                          f"wrong shape {wrong})")
+    if not all(np.all(np.isfinite(a)) for a in weights.values()):
+        raise ConfigError(f"{source}: weights contain NaN/inf")
+    module.load_state_dict({k: torch.as_tensor(np.asarray(v, dtype=np.float32)) for k, v in weights.items()})
+
+
 # ---------------------------------------------------------------------------------------------- write
-def costmap_module(costmap: Any) -> Any:
-    """Wrap a trained ``CostMap`` for export: forward(obs_n) -> (C, c), ``tau_ref`` kept as a persistent buffer (the
-    cost map's own is non-persistent: rebuilt by the actor, so a state dict alone would lose it)."""
-    import torch
-
-    class CostMapExport(torch.nn.Module):
-        def __init__(self, cm: Any):
-            super().__init__()
-            self.costmap = cm
-            self.register_buffer("tau_ref", cm.tau_ref.detach().clone())
-
-        def forward(self, obs_n: Any) -> Any:
-            return self.costmap(obs_n)
-
-    return CostMapExport(costmap)
-
-
-def _trace(module: Any, kind: str, obs_dim: int, nx: int, check_inputs: int, seed: int) -> Any:
-    """TorchScript trace of ``module`` checked against the eager module on random inputs (a data-dependent branch
-    frozen by tracing shows up as a mismatch)."""
-    import torch
-
-    gen = torch.Generator().manual_seed(seed)
-    ex_obs, ex_x0 = torch.randn(1, obs_dim, generator=gen), torch.zeros(1, nx)
-    if nx >= 7:
-        ex_x0[0, 3] = 1.0  # unit quaternion
-    args = (ex_obs,) if kind == "acmpc" else (ex_obs, ex_x0)
-    module = module.eval()
-    with torch.no_grad():
-        scripted = torch.jit.trace(module, args, check_trace=False)
-        for _ in range(check_inputs):
-            o, x = torch.randn(1, obs_dim, generator=gen), ex_x0 + 0.1 * torch.randn(1, nx, generator=gen)
-            a = (o,) if kind == "acmpc" else (o, x)
-            ref, got = module(*a), scripted(*a)
-            ref, got = (ref, got) if kind == "acmpc" else ((ref,), (got,))
-            if kind == "mlp" and ref[0].shape != (1, 4):
-                raise ConfigError(f"the policy returns shape {tuple(ref[0].shape)}, expected (1, 4)")
-            if not all(torch.allclose(r, g, atol=1e-4, rtol=1e-4) for r, g in zip(ref, got, strict=True)):
-                raise ConfigError("the traced policy does not reproduce the eager policy (data-dependent control "
-                                  "flow in forward?); make forward traceable or torch.jit.script-able")
-    return scripted
-
-
-def write_policy(path: str | Path, module: Any, *, task: str, obs_dim: int, nx: int, drone: DroneParams,
-                 track: Track, action_low: np.ndarray, action_high: np.ndarray, action_centre: np.ndarray,
-                 obs_norm: dict[str, Any] | None = None, kind: str = "mlp", mpc: dict[str, Any] | None = None,
-                 source: dict[str, Any] | None = None, check_inputs: int = 16, seed: int = 0) -> Path:
-    """Trace ``module`` to TorchScript, verify the trace, write the one-file export. ``kind="mlp"``: module maps
-    (obs_n, x0) -> a_n; ``kind="acmpc"``: module is the cost map obs_n -> (C, c) and ``mpc`` the MPC block (see the
-    module doc; it is validated by building the MPC and running the export once before the file is written)."""
-    import torch
-
+def write_policy(path: str | Path, network: dict[str, Any], state: dict[str, Any], *, task: str, obs_dim: int,
+                 nx: int, drone: DroneParams, track: Track, action_low: np.ndarray, action_high: np.ndarray,
+                 action_centre: np.ndarray, obs_norm: dict[str, Any] | None = None, kind: str = "mlp",
+                 mpc: dict[str, Any] | None = None, source: dict[str, Any] | None = None) -> Path:
+    """Write the export: ``network`` block + ``state`` (the module's state dict, tensors or arrays) + manifest.
+    Checked by loading it back (network rebuilt, MPC built, one finite step) before the real name exists."""
     if kind not in KINDS:
         raise ConfigError(f"unknown policy kind {kind!r} ({'|'.join(KINDS)})")
     if (kind == "acmpc") != (mpc is not None):
         raise ConfigError("an acmpc export needs an mpc block, an mlp export none")
-    scripted = _trace(module, kind, obs_dim, nx, check_inputs, seed)
     manifest = {
-        "schema": SCHEMA_VERSION, "kind": kind, "task": task, "obs_dim": int(obs_dim), "nx": int(nx),
-        "obs_norm": obs_norm,
+        "kind": kind, "task": task, "obs_dim": int(obs_dim), "nx": int(nx), "obs_norm": obs_norm,
         "action": {"low": list(map(float, action_low)), "high": list(map(float, action_high)),
                    "centre": list(map(float, action_centre))},
-        "mpc": mpc, "drone": drone.to_dict(), "drone_name": drone.name, "track": track_to_dict(track),
+        "network": network, "mpc": mpc, "drone": drone.to_dict(), "drone_name": drone.name,
+        "track": track_to_dict(track),
         "source": {**(source or {}), "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")},
     }
+    weights = {k: np.asarray(v.detach().cpu().numpy() if hasattr(v, "detach") else v, dtype=np.float32)
+               for k, v in state.items()}
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.jit.save(scripted, str(tmp), _extra_files={MANIFEST: json.dumps(manifest, indent=1)})
+    tmp = path.with_name(f"{path.stem}.check{path.suffix}")
+    write_policy_file(tmp, manifest, weights)
     try:
-        load_policy(tmp)  # the loader's checks (MPC rebuilt, shapes, finite output) before the real name exists
+        load_policy(tmp)
     except ConfigError:
         tmp.unlink(missing_ok=True)
         raise
@@ -275,66 +297,89 @@ def write_policy(path: str | Path, module: Any, *, task: str, obs_dim: int, nx: 
 
 
 # ---------------------------------------------------------------------------------------------- read
-def read_manifest(path: str | Path) -> dict[str, Any]:
-    """The manifest alone (no torch needed): validates the container and the schema."""
-    path = Path(path)
-    if not path.exists():
-        raise ConfigError(f"policy file not found: {path}")
-    try:
-        with zipfile.ZipFile(path) as zf:
-            names = [n for n in zf.namelist() if n.endswith("/extra/" + MANIFEST)]
-            if not names:
-                raise ConfigError(f"{path}: not a quadrace policy export (no {MANIFEST} inside)")
-            manifest = json.loads(zf.read(names[0]))
-    except (zipfile.BadZipFile, OSError) as exc:
-        raise ConfigError(f"{path}: corrupt or not a policy export ({exc})") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{path}: corrupt manifest ({exc})") from None
-    if not isinstance(manifest, dict) or manifest.get("schema") != SCHEMA_VERSION:
-        got = manifest.get("schema") if isinstance(manifest, dict) else manifest
-        raise ConfigError(f"{path}: export schema {got!r} is not supported (this quadrace reads schema "
-                          f"{SCHEMA_VERSION}); re-export with `quadrace export`")
-    missing = [k for k in ("kind", "task", "obs_dim", "nx", "action", "drone", "track") if k not in manifest]
+def _validate(manifest: dict[str, Any], drone: DroneParams, track: Track, source: str) -> None:
+    """Every field the runtime uses, checked against what it will do with it."""
+    from quadrace.tasks import TASKS
+
+    missing = [k for k in ("kind", "task", "obs_dim", "nx", "action", "drone", "track", "network")
+               if k not in manifest]
     if missing:
-        raise ConfigError(f"{path}: manifest lacks {', '.join(missing)}")
+        raise ConfigError(f"{source}: manifest lacks {', '.join(missing)}")
     if manifest["kind"] not in KINDS:
-        raise ConfigError(f"{path}: unknown policy kind {manifest['kind']!r} ({'|'.join(KINDS)})")
+        raise ConfigError(f"{source}: unknown policy kind {manifest['kind']!r} ({'|'.join(KINDS)})")
     if manifest["kind"] == "acmpc" and not isinstance(manifest.get("mpc"), dict):
-        raise ConfigError(f"{path}: AC-MPC export without its mpc block")
-    return manifest
+        raise ConfigError(f"{source}: AC-MPC export without its mpc block")
+    task = manifest["task"]
+    if not isinstance(task, str) or task not in TASKS:
+        raise ConfigError(f"{source}: task {task!r} is not one of {', '.join(TASKS)}")
+    if task != track.task:
+        raise ConfigError(f"{source}: task {task!r} does not match the manifest track's task {track.task!r}")
+    if manifest["obs_dim"] != TASKS[task].obs_dim:
+        raise ConfigError(f"{source}: obs_dim {manifest['obs_dim']!r} is not the {task} observation's "
+                          f"{TASKS[task].obs_dim}")
+    if manifest["nx"] not in (10, 13):
+        raise ConfigError(f"{source}: nx {manifest['nx']!r} must be 13 (rotor) or 10 (ctbr)")
+    a = manifest["action"]
+    try:
+        low, high, centre = (np.asarray(a[k], dtype=float) for k in ("low", "high", "centre"))
+    except (KeyError, TypeError, ValueError):
+        raise ConfigError(f"{source}: action must have low/high/centre of 4 numbers, got {a!r}") from None
+    limit_hi = np.array([drone.accel_max, *drone.rate_limits]) * (1 + 1e-6)
+    if any(v.shape != (4,) or not np.all(np.isfinite(v)) for v in (low, high, centre)) \
+            or not (np.all(low <= centre) and np.all(centre < high)) or low[0] < 0 \
+            or np.any(high > limit_hi) or np.any(low[1:] < -limit_hi[1:]):
+        raise ConfigError(f"{source}: action bounds must be 4 finite values with low <= centre < high within the "
+                          f"drone's limits (0 <= c <= {drone.accel_max:.2f} m/s^2, |rates| <= "
+                          f"{drone.rate_limits.tolist()} rad/s), got {a}")
+    n = manifest.get("obs_norm")
+    if n is not None:
+        try:
+            mean, var = np.asarray(n["mean"], dtype=float), np.asarray(n["var"], dtype=float)
+            clip, eps = float(n["clip"]), float(n.get("eps", 1e-8))
+        except (KeyError, TypeError, ValueError):
+            raise ConfigError(f"{source}: obs_norm must be {{mean, var, clip, eps}}") from None
+        if mean.shape != (manifest["obs_dim"],) or var.shape != mean.shape or not np.all(np.isfinite(mean)) \
+                or not np.all(np.isfinite(var)) or np.any(var < 0) or not (0 < clip < 1e6) or not (0 < eps < 1):
+            raise ConfigError(f"{source}: obs_norm needs mean/var of {manifest['obs_dim']} finite values, "
+                              "var >= 0, 0 < clip, 0 < eps < 1")
 
 
-def load_policy(path: str | Path, expect_drone: DroneParams | None = None) -> ExportedPolicy:
-    """Load and check an export. ``expect_drone``: refuse a policy trained for other drone parameters."""
-    import torch
+def load_policy(path: str | Path, expect_drone: DroneParams | None = None,
+                control_dt: float | None = None) -> ExportedPolicy:
+    """Load and check an export. ``expect_drone``: refuse a policy trained for other drone parameters;
+    ``control_dt``: refuse an AC-MPC whose model step differs from the flight's control period."""
+    from acmpc.normalizer import RunningMeanStd
+    from acmpc.policy import ActionScale
 
     path = Path(path)
-    manifest = read_manifest(path)
-    drone = drone_from_dict(manifest["drone"], source=f"{path}:drone")
-    track = track_from_dict(manifest["track"], source=f"{path}:track")
+    manifest, weights = read_policy_file(path)  # the seal is verified here
+    src = str(path)
+    drone = drone_from_dict(manifest.get("drone"), source=f"{path}:drone")
+    track = track_from_dict(manifest.get("track"), source=f"{path}:track")
+    _validate(manifest, drone, track, src)
     if expect_drone is not None:
         diff = _param_diff(expect_drone.to_dict(), drone.to_dict())
         if diff:
             raise ConfigError(f"{path}: policy was trained for drone '{drone.name}' whose {', '.join(diff)} differ "
                               f"from the drone flown ('{expect_drone.name}')")
-    try:
-        module = torch.jit.load(str(path), map_location="cpu")
-    except RuntimeError as exc:
-        raise ConfigError(f"{path}: corrupt TorchScript archive ({str(exc).splitlines()[0]})") from None
     a = manifest["action"]
-    action = ActionMap(np.asarray(a["low"], float), np.asarray(a["high"], float), np.asarray(a["centre"], float))
-    if action.low.shape != (4,) or not np.all(action.low <= action.centre) or not np.all(action.centre <= action.high):
-        raise ConfigError(f"{path}: action bounds must be 4 values with low <= centre <= high, got {a}")
+    action = ActionScale(np.asarray(a["low"], float), np.asarray(a["high"], float), np.asarray(a["centre"], float))
     mpc = None
     if manifest["kind"] == "acmpc":
-        mpc = MPCRuntime(manifest["mpc"], drone, action, source=str(path))
+        mpc = MPCRuntime(manifest["mpc"], drone, action, source=src)
         if int(manifest["nx"]) != mpc.model.nx:
             raise ConfigError(f"{path}: nx {manifest['nx']} does not match the {mpc.kind} MPC model ({mpc.model.nx})")
-        ref = getattr(module, "tau_ref", None)
-        if ref is None or ref.shape != mpc.tau_ref.shape or not np.allclose(ref.numpy(), mpc.tau_ref, atol=1e-6):
-            raise ConfigError(f"{path}: the cost map's tau_ref buffer is missing or differs from the manifest's")
-    sha = hashlib.sha256(path.read_bytes()).hexdigest()
-    pol = ExportedPolicy(module, manifest, drone, track, action, sha, mpc)
+        if control_dt is not None and abs(mpc.dt - control_dt) > 1e-9:
+            raise ConfigError(f"{path}: the MPC was trained with a {mpc.dt} s step; this flight runs at "
+                              f"{control_dt} s")
+    module = build_network(manifest["network"], manifest, src)
+    _load_weights(module, weights, src)
+    norm = None
+    if manifest.get("obs_norm"):
+        n = manifest["obs_norm"]
+        norm = RunningMeanStd((manifest["obs_dim"],), clip=float(n["clip"]), eps=float(n.get("eps", 1e-8)))
+        norm.mean, norm.var = np.asarray(n["mean"], dtype=float), np.asarray(n["var"], dtype=float)
+    pol = ExportedPolicy(module, manifest, drone, track, action, str(manifest["sha256"]), mpc, norm)
     _smoke(pol, path)
     return pol
 
@@ -364,7 +409,7 @@ def _smoke(pol: ExportedPolicy, path: Path) -> None:
         x0[3] = 1.0
     try:
         out = pol.step(np.zeros(pol.obs_dim), x0)
-    except Exception as exc:  # a TorchScript / MPC shape error is a RuntimeError or ValueError with a long trace
+    except Exception as exc:  # a shape error in the network or the MPC is a RuntimeError / ValueError
         raise ConfigError(f"{path}: the policy does not run on obs ({pol.obs_dim},), x0 ({pol.nx},): "
                           f"{str(exc).splitlines()[0]}") from None
     a = out.action
@@ -387,34 +432,25 @@ def mpc_block(actor: Any) -> dict[str, Any]:
 
 
 def export_run(run: str | Path, out: str | Path) -> Path:
-    """``quadrace export runs/NAME``: the trained actor's deterministic action (AC-MLP: traced actor; AC-MPC: traced
-    cost map + MPC block) and everything flight needs, in one file."""
-    import torch
-
+    """``quadrace export runs/NAME``: the trained actor (AC-MLP: the actor network; AC-MPC: the cost map + the MPC
+    block) and everything flight needs, in one data-only file."""
     from acmpc.evaluate import load_policy as load_run  # training stack: needed to export, not to fly
+    from acmpc.policy import state_size
     from acmpc.ppo import make_env
 
     cfg, agent, norm = load_run(run)
     env = make_env(cfg, num_envs=1)
     is_mpc = cfg.agent == "acmpc"
-    nx = 13 if (not is_mpc or cfg.mpc_model == "rotor") else 10
-
-    class DeployedMLP(torch.nn.Module):
-        def __init__(self, actor: Any):
-            super().__init__()
-            self.actor = actor
-
-        def forward(self, obs_n: Any, x0: Any) -> Any:
-            return self.actor(obs_n, x0, None).mean
-
+    nx = state_size(agent.actor)
     obs_norm = None
     if getattr(cfg, "normalize_obs", False):
         sd = norm.state_dict()
         obs_norm = {"mean": np.asarray(sd["mean"]).tolist(), "var": np.asarray(sd["var"]).tolist(),
                     "clip": float(sd["clip"]), "eps": float(getattr(norm, "eps", 1e-8))}
     actor = agent.actor
-    module = costmap_module(actor.costmap) if is_mpc else DeployedMLP(actor)
-    return write_policy(out, module, task=env.track.task, obs_dim=env.obs_dim, nx=nx,
+    module = actor.costmap if is_mpc else actor
+    state = {k: v for k, v in module.state_dict().items()}
+    return write_policy(out, network_spec(actor), state, task=env.track.task, obs_dim=env.obs_dim, nx=nx,
                         drone=env.drone, track=env.track, action_low=env.action_low, action_high=env.action_high,
                         action_centre=env.hover_action, obs_norm=obs_norm, kind="acmpc" if is_mpc else "mlp",
                         mpc=mpc_block(actor) if is_mpc else None, source={"run": str(run), "agent": cfg.agent})

@@ -156,3 +156,32 @@ class ScriptedPx4Offboard(threading.Thread):
 
     def _ack(self, command: int, result: int) -> None:
         self._send(MAV.MAVLink_command_ack_message(command, result, 0, 0, 255, 190))
+
+
+def rewrite_policy_file(src, dst, change=None, weights=None, reseal: bool = False):
+    """Copy a policy file editing its manifest (``change(manifest)``) and/or arrays (``weights(arrays)``), as a
+    careless user or an attacker would. ``reseal``: recompute the seal, so only the loader's field checks can
+    catch the edit; otherwise the checksum must."""
+    import io
+    import json
+    import zipfile
+
+    from hil.policy_file import seal
+
+    with zipfile.ZipFile(src) as zin:
+        m = json.loads(zin.read("manifest.json"))
+        arrays = {i.filename[len("weights/"):-4]: np.load(io.BytesIO(zin.read(i)))
+                  for i in zin.infolist() if i.filename.startswith("weights/")}
+    if change:
+        change(m)
+    if weights:
+        weights(arrays)
+    if reseal:
+        m["sha256"] = seal(m, arrays)
+    with zipfile.ZipFile(dst, "w") as zout:
+        zout.writestr("manifest.json", json.dumps(m))
+        for k, a in arrays.items():
+            buf = io.BytesIO()
+            np.save(buf, a)
+            zout.writestr(f"weights/{k}.npy", buf.getvalue())
+    return dst

@@ -1,16 +1,18 @@
 """Policy export format (hil.export): write, load, refuse bad files; runner observation; bench."""
 
-import json
+import io
 import zipfile
 
 import numpy as np
 import pytest
 import torch
 
+from acmpc.policy import MLPActor
 from hil.bench import bench_policy
-from hil.export import SCHEMA_VERSION, load_policy, read_manifest, track_to_dict, write_policy
+from hil.export import SCHEMA_VERSION, load_policy, network_spec, read_manifest, track_to_dict, write_policy
 from hil.runtime import PolicyRunner
 from hil.state import VehicleState
+from hil.testing import rewrite_policy_file as rewrite
 from quadrace import ConfigError
 from quadrace.drone import load_drone
 from quadrace.track import load_track, track_from_dict
@@ -19,34 +21,34 @@ DRONE = load_drone("4s")
 TRACK = load_track("circle")
 
 
-class Tiny(torch.nn.Module):
-    def __init__(self, obs_dim=36):
-        super().__init__()
-        torch.manual_seed(0)
-        self.net = torch.nn.Linear(obs_dim + 13, 4)
-
-    def forward(self, obs, x0):
-        return torch.tanh(self.net(torch.cat([obs, x0], dim=-1)))
+def tiny(obs_dim=36):
+    torch.manual_seed(0)
+    actor = MLPActor(obs_dim, [8], "tanh")
+    with torch.no_grad():
+        actor.net[-1].weight.normal_()  # visible outputs (the init's 0.01 gain gives ~hover)
+    return actor
 
 
 def _export(path, module=None, **kw):
+    module = module or tiny()
     args = dict(task="racing", obs_dim=36, nx=13, drone=DRONE, track=TRACK,
-                action_low=np.array([0.0, -10, -10, -4]), action_high=np.array([45.2, 10, 10, 4]),
+                action_low=np.array([0.0, -10, -10, -4]), action_high=np.array([DRONE.accel_max, 10, 10, 4]),
                 action_centre=np.array([9.81, 0, 0, 0]),
                 obs_norm={"mean": [0.0] * 36, "var": [4.0] * 36, "clip": 10.0, "eps": 1e-8})
     args.update(kw)
-    return write_policy(path, module or Tiny(), **args)
+    return write_policy(path, network_spec(module), module.state_dict(), **args)
 
 
 def test_roundtrip_matches_eager_module(tmp_path):
-    mod = Tiny()
+    mod = tiny()
     path = _export(tmp_path / "p.pt", mod)
     pol = load_policy(path, expect_drone=DRONE)
     assert pol.manifest["schema"] == SCHEMA_VERSION and pol.track.num_gates == 8
     obs, x0 = np.random.default_rng(0).normal(size=36), np.r_[np.zeros(3), 1, 0, 0, 0, np.zeros(6)]
     with torch.no_grad():
-        a_n = mod(torch.tensor(obs / 2.0, dtype=torch.float32)[None], torch.tensor(x0, dtype=torch.float32)[None])
+        a_n = mod(torch.tensor(obs / 2.0, dtype=torch.float32)[None]).mean
     np.testing.assert_allclose(pol.act(obs, x0), pol.action.to_physical(a_n.numpy()[0]), atol=1e-5)
+    assert np.abs(a_n.numpy()).max() > 0.05  # the check compares something
 
 
 def test_track_survives_the_manifest():
@@ -70,29 +72,59 @@ def test_refuses_missing_corrupt_wrong_schema_other_drone(tmp_path):
     with pytest.raises(ConfigError, match="differ"):
         load_policy(good, expect_drone=DRONE.replace(mass=1.0))
     # rewrite the manifest with another schema
-    old = tmp_path / "old.pt"
-    with zipfile.ZipFile(good) as zin, zipfile.ZipFile(old, "w") as zout:
-        for item in zin.infolist():
-            data = zin.read(item)
-            if item.filename.endswith("quadrace_policy.json"):
-                data = json.dumps({**json.loads(data), "schema": 99}).encode()
-            zout.writestr(item, data)
+    old = rewrite(good, tmp_path / "old.pt", lambda m: m.update(schema=99))
     with pytest.raises(ConfigError, match="schema 99 is not supported"):
         read_manifest(old)
-    plain = tmp_path / "plain.pt"
-    torch.jit.save(torch.jit.script(Tiny()), str(plain))
+    plain = tmp_path / "plain.zip"
+    with zipfile.ZipFile(plain, "w") as zf:
+        zf.writestr("hello.txt", "hi")
     with pytest.raises(ConfigError, match="not a quadrace policy export"):
         load_policy(plain)
 
 
-def test_untraceable_policy_is_refused(tmp_path):
-    class Branchy(Tiny):
-        def forward(self, obs, x0):
-            out = super().forward(obs, x0)
-            return out if float(obs.sum()) > 0 else -out  # data-dependent: tracing freezes one branch
+def test_a_policy_file_is_data_and_sealed(tmp_path):
+    good = _export(tmp_path / "p.pt")
+    with zipfile.ZipFile(good) as zf:
+        assert sorted(zf.namelist())[0] == "manifest.json"
+        assert all(n == "manifest.json" or (n.startswith("weights/") and n.endswith(".npy")) for n in zf.namelist())
 
-    with pytest.raises(ConfigError, match="does not reproduce"):
-        _export(tmp_path / "b.pt", Branchy())
+    def flip(arrays):
+        w = arrays["net.0.weight"]
+        w.reshape(-1)[:16] = -w.reshape(-1)[:16]
+
+    for kw in (dict(change=lambda m: m.update(task="hover")), dict(weights=flip),
+               dict(change=lambda m: m["action"]["high"].__setitem__(0, 30.0)),
+               dict(change=lambda m: m["obs_norm"].update(clip=1.0))):
+        with pytest.raises(ConfigError, match="checksum mismatch"):
+            load_policy(rewrite(good, tmp_path / "t.pt", **kw))
+    with pytest.raises(ConfigError, match="NaN or Infinity"):
+        load_policy(rewrite(good, tmp_path / "n.pt", lambda m: m["obs_norm"].update(clip=float("nan"))))
+    # an object array (pickle) inside is refused by the reader, not run
+    with zipfile.ZipFile(good) as zin, zipfile.ZipFile(tmp_path / "obj.pt", "w") as zout:
+        for item in zin.infolist():
+            zout.writestr(item, zin.read(item))
+        buf = io.BytesIO()
+        np.save(buf, np.array([object()], dtype=object), allow_pickle=True)
+        zout.writestr("weights/evil.npy", buf.getvalue())
+    with pytest.raises(ConfigError, match="corrupt weight array evil"):
+        load_policy(tmp_path / "obj.pt")
+
+
+@pytest.mark.parametrize("change, match", [
+    (lambda m: m.update(task="parkour"), "task 'parkour' is not one of"),
+    (lambda m: m.update(task="hover"), "does not match the manifest track"),
+    (lambda m: m.update(obs_dim=35), "obs_dim 35"),
+    (lambda m: m["action"]["high"].__setitem__(0, 500.0), "action bounds"),
+    (lambda m: m["action"]["low"].__setitem__(1, -99.0), "action bounds"),
+    (lambda m: m["obs_norm"].update(var=[-1.0] * 36), "obs_norm"),
+    (lambda m: m["network"].update(hidden=[10**6]), "network.hidden"),
+    (lambda m: m["network"].update(type="transformer"), "network block"),
+    (lambda m: m["network"].update(hidden=[9]), "weights do not fit"),
+])
+def test_resealed_but_invalid_manifests_are_refused(tmp_path, change, match):
+    bad = rewrite(_export(tmp_path / "p.pt"), tmp_path / "bad.pt", change, reseal=True)
+    with pytest.raises(ConfigError, match=match):
+        load_policy(bad)
 
 
 def test_runner_builds_racing_observation_and_bench(tmp_path):

@@ -6,7 +6,6 @@ runtime's safety trigger; the loader refuses tampered MPC blocks.
 """
 
 import json
-import zipfile
 
 import numpy as np
 import pytest
@@ -16,6 +15,7 @@ from click.testing import CliRunner
 from hil.export import export_run, load_policy, read_manifest
 from hil.runtime import Flight, FlightConfig, PolicyRunner
 from hil.state import VehicleState
+from hil.testing import rewrite_policy_file
 from quadrace import ConfigError
 from quadrace.drone import load_drone
 from quadrace.track import load_track
@@ -91,7 +91,7 @@ def test_exported_action_equals_training_stack(runs, name):
 
 def test_manifest_records_the_mpc(runs):
     m = read_manifest(runs["acmpc"][1])
-    assert m["schema"] == 2 and m["kind"] == "acmpc" and m["nx"] == 13
+    assert m["schema"] == 3 and m["kind"] == "acmpc" and m["nx"] == 13
     mpc = m["mpc"]
     assert (mpc["horizon"], mpc["model"], mpc["integrator"], mpc["dt"]) == (2, "rotor", "rk4", 0.02)
     assert mpc["settings"]["max_iter"] == 5 and mpc["settings"]["tol"] == 1e-3
@@ -122,21 +122,13 @@ def test_mpc_failure_reaches_the_safety_trigger(runs):
     assert flight.result.mpc_failures == 1 and flight.result.policy_ms["mean"] > 0
 
 
-def _rewrite(src, dst, change):
-    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(dst, "w") as zout:
-        for item in zin.infolist():
-            data = zin.read(item)
-            if item.filename.endswith("quadrace_policy.json"):
-                m = json.loads(data)
-                change(m)
-                data = json.dumps(m).encode()
-            zout.writestr(item, data)
-    return dst
-
-
 @pytest.mark.parametrize("change, match", [
     (lambda m: m.update(schema=1), "schema 1 is not supported"),
     (lambda m: m.update(kind="transformer"), "unknown policy kind"),
+    (lambda m: m["mpc"].update(dt=0.05), "this flight's control loop"),
+    (lambda m: m["mpc"].update(integrator="euler"), "checksum mismatch"),  # not resealed: any edit is caught
+    (lambda m: m["mpc"]["settings"].update(max_iter=10**6), "max_iter"),
+    (lambda m: m["mpc"]["settings"].update(tol=1e300), "tol"),
     (lambda m: m.update(mpc=None), "without its mpc block"),
     (lambda m: m["mpc"].pop("horizon"), "lacks mpc.horizon"),
     (lambda m: m["mpc"].update(model="quadratic", action_map="quadratic"), "unsupported MPC model"),
@@ -144,13 +136,18 @@ def _rewrite(src, dst, change):
     (lambda m: m["mpc"].update(centred="none"), "unsupported MPC convention"),
     (lambda m: m["mpc"].update(mass=1.0), "mass"),
     (lambda m: m.update(nx=10), "nx 10 does not match"),
-    (lambda m: m["mpc"].update(horizon=3), "does not run"),  # cost map emits 2 stages
+    (lambda m: m["mpc"].update(horizon=3), "do not match the MPC block"),  # the cost map emits 2 stages
     (lambda m: m["mpc"]["tau_ref"].__setitem__(13, 0.0), "tau_ref"),
 ])
 def test_loader_refuses_tampered_acmpc_exports(runs, tmp_path, change, match):
-    bad = _rewrite(runs["acmpc"][1], tmp_path / "bad.pt", change)
+    bad = rewrite_policy_file(runs["acmpc"][1], tmp_path / "bad.pt", change, reseal="checksum" not in match)
     with pytest.raises(ConfigError, match=match):
-        load_policy(bad)
+        if "control loop" in match:
+            track = load_track("hover")
+            Flight(FlightConfig(hil="px4-sitl"), load_drone("4s"), track, PolicyRunner(str(bad), load_drone("4s"),
+                                                                                       track))
+        else:
+            load_policy(bad)
 
 
 def test_cli_export_and_bench_policy(runs, tmp_path):

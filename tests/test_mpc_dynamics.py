@@ -110,3 +110,24 @@ def test_unknown_model_and_integrator():
         make_model("bicycle")
     with pytest.raises(ConfigError, match="unknown integrator"):
         make_model("rotor", integrator="rk45")
+
+
+def test_native_model_table_agrees_and_unknown_ids_raise():
+    from acmpc.dynamics import MODELS, QuadParams, make_model
+    from acmpc.solver import DiffMPC
+
+    for kind in MODELS:
+        m = make_model(kind, QuadParams.reference())
+        assert _native.model_sizes(m.kind_id) == (m.nx, m.nu)
+    assert _native.model_sizes(7) == (-1, -1)
+    m = make_model("rotor", QuadParams.reference())
+    p = np.ascontiguousarray(m.native_params())
+    x = torch.zeros(1, m.nx, dtype=f64)
+    rc = _native.lib().acmpc_dynamics(7, p.ctypes.data, 1, x.data_ptr(), x.data_ptr(), None, x.data_ptr(),
+                                      x.data_ptr(), None)
+    assert rc == -1  # an unknown id is refused (it used to run the CTBR model silently)
+    mpc = DiffMPC(m, 2)
+    mpc._core.model = type("Fake", (), {"kind_id": 9, "nx": m.nx, "nu": m.nu})()
+    with pytest.raises(ValueError, match="no model with id 9"):
+        mpc._core.solve(x, torch.ones(2, 1, m.nx + m.nu, dtype=f64), torch.zeros(2, 1, m.nx + m.nu, dtype=f64),
+                        None)

@@ -1175,22 +1175,34 @@ void dyn(const double* pp, int B, const double* x, const double* u, const double
       uint8_t *flags
 #define BACK_CALL pp, N, B, x, u, C, dense, c, active, skip, gx, gu, exact, dtau, dx0, flags
 
+// Model ids (the one table both sides use; acmpc.dynamics.MODELS lists them in this order): 0 Rotor, 1 Ctbr.
+// Every entry point returns 0, or -1 for an unknown model id (nothing written).
+#define DISPATCH(CALL_ROTOR, CALL_CTBR) \
+  switch (model) {                      \
+    case 0: CALL_ROTOR; return 0;       \
+    case 1: CALL_CTBR; return 0;        \
+    default: return -1;                 \
+  }
+
 extern "C" {
-int acmpc_abi_version() { return 3; }
-void acmpc_solve_f64(SOLVE_ARGS(double)) {
-  if (model == 0) solve<Rotor, double>(SOLVE_CALL); else solve<Ctbr, double>(SOLVE_CALL);
+int acmpc_abi_version() { return 4; }
+// state / input size of a model id (-1: unknown): the Python side checks its table against this one
+int acmpc_model_nx(int model) { return model == 0 ? Rotor::NX : model == 1 ? Ctbr::NX : -1; }
+int acmpc_model_nu(int model) { return model == 0 ? Rotor::NU : model == 1 ? Ctbr::NU : -1; }
+int acmpc_solve_f64(SOLVE_ARGS(double)) {
+  DISPATCH((solve<Rotor, double>(SOLVE_CALL)), (solve<Ctbr, double>(SOLVE_CALL)))
 }
-void acmpc_solve_f32(SOLVE_ARGS(float)) {
-  if (model == 0) solve<Rotor, float>(SOLVE_CALL); else solve<Ctbr, float>(SOLVE_CALL);
+int acmpc_solve_f32(SOLVE_ARGS(float)) {
+  DISPATCH((solve<Rotor, float>(SOLVE_CALL)), (solve<Ctbr, float>(SOLVE_CALL)))
 }
-void acmpc_backward_f64(BACK_ARGS(double)) {
-  if (model == 0) backward<Rotor, double>(BACK_CALL); else backward<Ctbr, double>(BACK_CALL);
+int acmpc_backward_f64(BACK_ARGS(double)) {
+  DISPATCH((backward<Rotor, double>(BACK_CALL)), (backward<Ctbr, double>(BACK_CALL)))
 }
-void acmpc_backward_f32(BACK_ARGS(float)) {
-  if (model == 0) backward<Rotor, float>(BACK_CALL); else backward<Ctbr, float>(BACK_CALL);
+int acmpc_backward_f32(BACK_ARGS(float)) {
+  DISPATCH((backward<Rotor, float>(BACK_CALL)), (backward<Ctbr, float>(BACK_CALL)))
 }
-void acmpc_dynamics(int model, const double* pp, int B, const double* x, const double* u, const double* lam,
-                    double* xn, double* F, double* H) {
-  if (model == 0) dyn<Rotor>(pp, B, x, u, lam, xn, F, H); else dyn<Ctbr>(pp, B, x, u, lam, xn, F, H);
+int acmpc_dynamics(int model, const double* pp, int B, const double* x, const double* u, const double* lam,
+                   double* xn, double* F, double* H) {
+  DISPATCH((dyn<Rotor>(pp, B, x, u, lam, xn, F, H)), (dyn<Ctbr>(pp, B, x, u, lam, xn, F, H)))
 }
 }

@@ -42,7 +42,7 @@ def test_exported_hover_policy_through_px4(tmp_path: Path):
     from hil.export import export_run
     from hil.fly import FlyArgs, fly
 
-    policy = export_run(HOVER_RUN, tmp_path / "policy.pt")
+    policy = export_run(HOVER_RUN, tmp_path / "policy.qpol")
     r = fly(FlyArgs(hil="px4-sitl", px4_build=BUILD, track="hover", policy=str(policy), laps=2, out=str(tmp_path),
                     yes=True), echo=print)
     print(r)
