@@ -47,7 +47,8 @@ class RotorAero:
     def __init__(self, drone: DroneParams, num_drones: int, terms: AeroTerms):
         B = num_drones
         self.terms = terms
-        self.k = np.full(B, drone.thrust_coeff)  # (B,) N/(rad/s)^2
+        self.k = np.full(B, drone.thrust_coeff)  # (B,) N/(rad/s)^2, the plant's (randomizable)
+        self.k_nominal = float(drone.thrust_coeff)  # what the inner loop / ESC assumes
         self.tau = np.full(B, drone.motor_tau)  # (B,) s
         self.kappa = np.full(B, drone.yaw_torque_coeff)  # (B,) N m / N
         self.r = drone.rotor_positions.copy()  # (4, 3) m
@@ -65,8 +66,12 @@ class RotorAero:
         return omega_rotor + alpha[:, None] * (omega_cmd - omega_rotor)
 
     def speed_for_thrust(self, thrust: np.ndarray) -> np.ndarray:
-        """Static inverse of the nominal thrust map: (B, 4) N -> (B, 4) rad/s (what an ESC is asked for)."""
-        return np.sqrt(np.maximum(thrust, 0.0) / self.k[:, None])
+        """Static inverse of the *nominal* thrust map (B, 4) N -> (B, 4) rad/s, clipped to the motor's range: what
+        an ESC is asked for. The plant's (possibly randomized) ``k`` is not known to the inner loop, as on a real
+        vehicle, so ``thrust_coeff_scale`` x0.8 gives 20 % less thrust at the same command (before 2026-12-16 the
+        randomized k was inverted here and the scale had no effect)."""
+        omega = np.sqrt(np.maximum(thrust, 0.0) / self.k_nominal)
+        return np.minimum(omega, self.omega_max[:, None])
 
     def wrench(self, omega_rotor: np.ndarray, v_body: np.ndarray, w_body: np.ndarray) -> tuple[np.ndarray, ...]:
         """Body force (B, 3) N, body torque (B, 3) N m and rotor thrusts (B, 4) N for the current state."""

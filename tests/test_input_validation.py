@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 from acmpc.config import TrainConfig
 from cli import main
 from quadrace import ConfigError
+from quadrace.drone import drone_from_dict, load_drone
 from quadrace.track import load_track, track_from_dict
 from quadrace.yaml_files import loads
 
@@ -136,3 +137,16 @@ def test_fuzz_yaml_text_only_raises_config_errors(text):
 
 def test_yaml_safe_dump_of_a_track_round_trips():
     assert yaml.safe_dump(TRACK) and track_from_dict(loads(yaml.safe_dump(TRACK)), "t").num_gates == 2
+
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.dictionaries(st.sampled_from(sorted(load_drone("4s").to_dict())),
+                       st.none() | st.booleans() | st.integers(-10, 10**6) | st.floats() | st.text(max_size=5)
+                       | st.lists(st.floats(), max_size=5) | st.lists(st.integers(-3, 3), max_size=12), max_size=4))
+def test_fuzz_drone_loader_only_raises_config_errors(changes):
+    base = load_drone("4s").to_dict()
+    try:
+        drone_from_dict({**base, **changes}, "fuzz.yaml")
+    except ConfigError:
+        pass

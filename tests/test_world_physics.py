@@ -149,3 +149,21 @@ def test_per_drone_randomization_arrays_equal_one_at_a_time():
     np.testing.assert_allclose(batched.aero.k, single.aero.k)
     np.testing.assert_allclose(batched.aero.tau, single.aero.tau)
     np.testing.assert_allclose(batched.m.body_mass[ids], DRONE.mass * scales)
+
+
+@pytest.mark.parametrize("scale", [0.8, 1.2])
+def test_thrust_map_randomization_changes_the_plant_not_the_inner_loop(scale):
+    """The inner loop keeps the nominal thrust map (as an ESC does): x0.8 -> 20 % less thrust at the same command;
+    rotor speed never exceeds the motor's maximum (x0.8 at full command used to ask 2,608 rad/s of 2,333)."""
+    from quadrace.sim import Randomization
+
+    sim = Simulator(DRONE, load_track("hover"), 2, "nominal")
+    sim.set_state(np.arange(2), np.array([[0.0, 0, 5], [3.0, 0, 5]]), np.tile([1.0, 0, 0, 0], (2, 1)))
+    sim.randomize(np.array([1]), Randomization(thrust_coeff_scale=scale))
+    for c in (DRONE.gravity, DRONE.accel_max):
+        cmd = np.tile([c, 0.0, 0.0, 0.0], (2, 1))
+        omega = sim.aero.speed_for_thrust(sim.ctrl.rotor_thrusts(cmd[:, 0], cmd[:, 1:], np.zeros((2, 3))))
+        assert np.all(omega <= DRONE.omega_max + 1e-9)
+        np.testing.assert_allclose(omega[0], omega[1])  # same command, same ESC speed
+        _, _, thrust = sim.aero.wrench(omega, np.zeros((2, 3)), np.zeros((2, 3)))
+        assert thrust[1].sum() == pytest.approx(scale * thrust[0].sum(), rel=1e-9)
