@@ -115,6 +115,10 @@ AERO_CHOICE = click.Choice(["nominal", "realistic"])
               help="curriculum: fraction of resets started before a random gate [0]")
 @click.option("--squash", type=click.Choice(["tanh", "clip", "tanh_mean"]), default=None,
               help="action distribution (acmpc/distributions.py) [tanh]")
+@click.option("--randomize", default=None, help="plant randomization profile (assets/randomization/<name>.yaml "
+              "or a path), redrawn per drone at every reset; needs the profile's --aero-model")
+@click.option("--action-rate-penalty", type=float, default=None,
+              help="smoothness term: reward -= w * |normalized action change|^2 per step [0]")
 @click.option("--seeds", default=None, help="train one run per seed, e.g. 0,1,2, into OUT/s<seed> and report "
               "the spread (OUT/seeds.md); re-run to resume")
 @click.option("--jobs", type=int, default=1, show_default=True, help="with --seeds: seeds trained in parallel "
@@ -122,7 +126,7 @@ AERO_CHOICE = click.Choice(["nominal", "realistic"])
 @_friendly_errors
 def train(track, agent, horizon, mpc_model, cost, mpve, mpve_weight, gae_lambda, aero_model, drones, samples,
           iterations, n_steps, minibatch, epochs, hidden, seed, out, resume, config_file, eval_episodes,
-          threads, gate_start_prob, squash, seeds, jobs) -> None:
+          threads, gate_start_prob, squash, randomize, action_rate_penalty, seeds, jobs) -> None:
     """Train an AC-MPC or AC-MLP racing policy with PPO (progress bar, TensorBoard, atomic checkpoints)."""
     from acmpc.config import TrainConfig
     from acmpc.evaluate import config_with_overrides, evaluate, format_summary
@@ -139,7 +143,8 @@ def train(track, agent, horizon, mpc_model, cost, mpve, mpve_weight, gae_lambda,
         track=track, agent=agent, horizon=horizon, mpc_model=mpc_model, cost=cost, mpve=mpve,
         mpve_weight=mpve_weight, gae_lambda=gae_lambda, aero_model=aero_model, drones=drones, total_samples=samples,
         iterations=iterations, n_steps=n_steps, minibatch_size=minibatch, epochs=epochs, hidden=hidden_list,
-        seed=seed, eval_episodes=eval_episodes, threads=threads, gate_start_prob=gate_start_prob, squash=squash)
+        seed=seed, eval_episodes=eval_episodes, threads=threads, gate_start_prob=gate_start_prob, squash=squash,
+        randomize=randomize, action_rate_penalty=action_rate_penalty)
     cfg = config_with_overrides(base, **flags)
     asked = {k: v for k, v in flags.items() if v is not None}  # what a resume must honour or refuse
     if resume and config_file:
@@ -209,12 +214,25 @@ def Path_stem(track: str) -> str:
 @click.option("--episodes", default=64, show_default=True)
 @click.option("--model", "aero", type=AERO_CHOICE, default=None, help="simulator [the run's]")
 @click.option("--seed", default=12345, show_default=True)
+@click.option("--matrix", is_flag=True, help="transfer matrix: the same starts on nominal, realistic, realistic + "
+              "40 ms latency and plants drawn from --profile; writes eval_matrix.json / .png")
+@click.option("--profile", default="transfer", show_default=True,
+              help="randomization profile of the matrix (assets/randomization/<name>.yaml or a path)")
 @click.option("--json", "as_json", is_flag=True)
 @_friendly_errors
-def eval_cmd(run: str, track: str | None, episodes: int, aero: str | None, seed: int, as_json: bool) -> None:
-    """Deterministic evaluation of a run: success rate, lap time, speed, gates, crashes, plots."""
-    from acmpc.evaluate import evaluate, format_summary
+def eval_cmd(run: str, track: str | None, episodes: int, aero: str | None, seed: int, matrix: bool, profile: str,
+             as_json: bool) -> None:
+    """Deterministic evaluation of a run: success rate, lap time, speed, gates, crashes, smoothness, plots."""
+    from acmpc.evaluate import evaluate, evaluate_matrix, format_matrix, format_summary
 
+    if episodes < 1:
+        raise ConfigError(f"--episodes must be >= 1, got {episodes}")
+    if matrix:
+        if track or aero:
+            raise ConfigError("--matrix chooses the models itself and uses the run's track; drop --track/--model")
+        r = evaluate_matrix(run, profile, episodes=episodes, seed=seed)
+        click.echo(json.dumps(r, default=str) if as_json else format_matrix(r))
+        return
     s = evaluate(run, track=track, episodes=episodes, aero=aero, seed=seed)
     click.echo(json.dumps(s) if as_json else format_summary(s))
 

@@ -58,6 +58,8 @@ class TrainConfig:
     drone: str = "4s"
     start_cube: float = 1.0  # m
     gate_start_prob: float = 0.0  # curriculum: fraction of resets before a random gate (quadrace.env.EnvConfig)
+    action_rate_penalty: float = 0.0  # smoothness term of the reward (quadrace.env.EnvConfig); 0 = the paper's
+    randomize: str | None = None  # plant randomization profile (assets/randomization/<name>.yaml or a path)
     # --- agent
     agent: str = "acmpc"  # acmpc | acmlp
     horizon: int = 2  # MPC horizon N (mpc.pytorch's T: N cost stages, N-1 dynamics steps)
@@ -167,7 +169,8 @@ class TrainConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise bad(name, v, "must be a finite number > 0")
-        for name in ("lr_final", "ent_coef", "vf_coef", "max_grad_norm", "mpve_weight", "start_cube"):
+        for name in ("lr_final", "ent_coef", "vf_coef", "max_grad_norm", "mpve_weight", "start_cube",
+                     "action_rate_penalty"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise bad(name, v, "must be a finite number >= 0")

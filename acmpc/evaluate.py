@@ -7,6 +7,7 @@ Starts are spread over the start cube by the env's reset distribution.
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +21,7 @@ from acmpc.policy import ActionScale, ActorCritic, shift_warm_start, state_size
 from acmpc.ppo import make_agent, make_env
 from quadrace import ConfigError
 from quadrace.env import CRASH_NAMES
+from quadrace.smoothness import command_smoothness
 from quadrace.tasks import TASKS
 
 
@@ -48,12 +50,86 @@ def evaluate(run: str | Path, track: str | None = None, episodes: int = 64, aero
     return summary
 
 
+def matrix_cells(profile: Any) -> list[tuple[str, str, dict[str, Any]]]:
+    """(name, aero model, EnvConfig overrides) of the transfer matrix: the same starts on nominal, realistic,
+    realistic + 40 ms latency (the paper's test), and plants drawn from ``profile`` (one per episode)."""
+    return [("nominal", "nominal", {}), ("realistic", "realistic", {}),
+            ("realistic+40ms", "realistic", {"latency_range": (0.04, 0.04)}),
+            (f"randomized:{profile.name}", profile.model, profile.env_overrides())]
+
+
+def evaluate_matrix(run: str | Path, profile_name: str = "transfer", episodes: int = 64, seed: int = 12345,
+                    out: str | Path | None = None) -> dict[str, Any]:
+    """``quadrace eval RUN --matrix``: one table over ``matrix_cells``; writes ``eval_matrix.json`` / ``.png``
+    (success and lap time per cell) into ``out`` (default: the run folder)."""
+    from quadrace.drone import load_drone
+    from quadrace.randomization import load_profile
+
+    cfg, agent, norm = load_policy(run)
+    profile = load_profile(profile_name, load_drone(cfg.drone))
+    rows = []
+    for name, model, overrides in matrix_cells(profile):
+        summary, _, _, _ = evaluate_agent(cfg, agent, norm, None, episodes, model, seed, env_overrides=overrides)
+        rows.append({"cell": name, **{k: summary[k] for k in (
+            "aero_model", "success_rate", "lap_time_mean", "lap_time_std", "mean_speed", "gates_passed_mean",
+            "crashes", "mpc_failures", "cmd_delta_mean", "rate_delta_mean", "rate_hf_rms")}})
+    result = {"run": str(run), "profile": profile.name, "profile_ranges": profile.ranges, "episodes": episodes,
+              "seed": seed, "cells": rows}
+    folder = Path(out or run)
+    folder.mkdir(parents=True, exist_ok=True)
+    from acmpc.checkpoint import atomic_write_text
+
+    atomic_write_text(folder / "eval_matrix.json", json.dumps(result, indent=1, default=_json_default))
+    result["png"] = str(_matrix_plot(folder / "eval_matrix.png", rows, str(run)))
+    return result
+
+
+def _json_default(v: Any) -> Any:
+    return float(v) if isinstance(v, (np.floating, np.integer)) else str(v)
+
+
+def _matrix_plot(path: Path, rows: list[dict[str, Any]], title: str) -> Path:
+    import matplotlib.pyplot as plt
+
+    names = [r["cell"] for r in rows]
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.5))
+    a.bar(names, [100 * r["success_rate"] for r in rows], color="tab:blue")
+    a.set_ylabel("success (%)")
+    a.set_ylim(0, 105)
+    b.bar(names, [r["lap_time_mean"] or 0.0 for r in rows], color="tab:orange")
+    b.set_ylabel("lap time (s)")
+    for ax in (a, b):
+        ax.tick_params(axis="x", rotation=20)
+    fig.suptitle(f"transfer matrix: {title}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+def format_matrix(result: dict[str, Any]) -> str:
+    lines = [f"transfer matrix of {result['run']} ({result['episodes']} starts per cell, profile "
+             f"'{result['profile']}': {result['profile_ranges']})",
+             f"  {'cell':<24} {'success':>8} {'lap (s)':>12} {'speed':>7} {'gates':>6} {'d-rate':>7} {'hf-rate':>8}"]
+    for r in result["cells"]:
+        lap = f"{r['lap_time_mean']:.2f}+-{r['lap_time_std']:.2f}" if r["lap_time_mean"] is not None else "-"
+        lines.append(f"  {r['cell']:<24} {100 * r['success_rate']:>7.1f}% {lap:>12} {r['mean_speed']:>7.2f} "
+                     f"{r['gates_passed_mean']:>6.2f} {r['rate_delta_mean']:>7.3f} {r['rate_hf_rms']:>8.3f}")
+    lines.append("  d-rate: mean |change of the rate command| per step (rad/s); hf-rate: RMS of the rate commands "
+                 "above 5 Hz (rad/s)")
+    lines.append(f"  written: {result.get('png', '')} and eval_matrix.json")
+    return "\n".join(lines)
+
+
 @torch.no_grad()
 def evaluate_agent(cfg: TrainConfig, agent: ActorCritic, norm: RunningMeanStd, track: str | None = None,
-                   episodes: int = 64, aero: str | None = None, seed: int = 12345):
-    """Fly one deterministic episode per drone. Returns (summary, trajectories (T, E, 3), actions (T, E, 4), env)."""
+                   episodes: int = 64, aero: str | None = None, seed: int = 12345,
+                   env_overrides: dict[str, Any] | None = None):
+    """Fly one deterministic episode per drone. Returns (summary, trajectories (T, E, 3), actions (T, E, 4), env).
+    ``env_overrides``: ``EnvConfig`` fields of this evaluation (e.g. randomization ranges, latency)."""
     track_name = track or cfg.track
-    env = make_env(cfg, num_envs=episodes, track=track_name, aero=aero, seed=seed, for_eval=True)
+    env = make_env(cfg, num_envs=episodes, track=track_name, aero=aero, seed=seed, for_eval=True,
+                   env_overrides=env_overrides)
     if env.obs_dim != norm.mean.shape[0]:
         raise ConfigError(f"track '{track_name}' has observation size {env.obs_dim}, the policy was trained "
                           f"with {norm.mean.shape[0]} (task {cfg.track})")
@@ -102,6 +178,7 @@ def evaluate_agent(cfg: TrainConfig, agent: ActorCritic, norm: RunningMeanStd, t
         "return_mean": float(result["return"].mean()), "crashes": crashes, "mpc_failures": mpc_fail,
     }
     summary.update(env.task.eval_metrics(final_p, final_v, result["crash"]))
+    summary.update(command_smoothness(thrust_a, env.sim.control_dt))
     return summary, traj_a, thrust_a, env
 
 
@@ -138,6 +215,9 @@ def format_summary(s: dict[str, Any]) -> str:
     lines.append(f"  gates passed   {s['gates_passed_mean']:.2f}")
     lines.append(f"  return         {s['return_mean']:.2f}")
     lines += task.format_metrics(s)
+    if "rate_hf_rms" in s:
+        lines.append(f"  smoothness     |d rate| {s['rate_delta_mean']:.3f} rad/s per step, |d c| "
+                     f"{s['cmd_delta_mean']:.3f} m/s^2 per step, rates above 5 Hz {s['rate_hf_rms']:.3f} rad/s RMS")
     lines.append(f"  crashes        {s['crashes'] or 'none'}")
     lines.append(f"  MPC failures   {s['mpc_failures']}")
     for k in ("trajectory_png", "commands_png"):

@@ -78,10 +78,25 @@ def value_loss(v_new: torch.Tensor, returns: torch.Tensor) -> torch.Tensor:
 
 # --------------------------------------------------------------------------------------------- building
 def make_env(cfg: TrainConfig, num_envs: int | None = None, track: str | None = None, aero: str | None = None,
-             seed: int | None = None, for_eval: bool = False) -> QuadRaceVectorEnv:
-    env_cfg = EnvConfig(start_cube=cfg.start_cube, gate_start_prob=0.0 if for_eval else cfg.gate_start_prob)
-    return QuadRaceVectorEnv(track or cfg.track, num_envs or cfg.drones, aero or cfg.aero_model, cfg.drone,
-                             env_cfg, seed=cfg.seed if seed is None else seed)
+             seed: int | None = None, for_eval: bool = False,
+             env_overrides: dict[str, Any] | None = None) -> QuadRaceVectorEnv:
+    """The training env of ``cfg`` (its randomization profile, smoothness term); ``for_eval``: no curriculum and
+    no randomization unless ``env_overrides`` asks for it (``acmpc.evaluate`` matrix cells)."""
+    from quadrace.drone import load_drone
+    from quadrace.randomization import load_profile
+
+    kw: dict[str, Any] = {"start_cube": cfg.start_cube, "action_rate_penalty": cfg.action_rate_penalty,
+                          "gate_start_prob": 0.0 if for_eval else cfg.gate_start_prob}
+    model = aero or cfg.aero_model
+    if cfg.randomize and not for_eval:
+        profile = load_profile(cfg.randomize, load_drone(cfg.drone))
+        if profile.model != model:
+            raise ConfigError(f"randomization profile '{profile.name}' is for the {profile.model} model; train "
+                              f"with --aero-model {profile.model} (config aero_model) to use it")
+        kw |= profile.env_overrides()
+    kw |= env_overrides or {}
+    return QuadRaceVectorEnv(track or cfg.track, num_envs or cfg.drones, model, cfg.drone,
+                             EnvConfig(**kw), seed=cfg.seed if seed is None else seed)
 
 
 def make_agent(cfg: TrainConfig, env: QuadRaceVectorEnv) -> ActorCritic:

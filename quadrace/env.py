@@ -52,6 +52,9 @@ class EnvConfig:
     # episodes never count as successes or lap times.
     gate_start_prob: float = 0.0
     disturbances: list[RegionForce] = field(default_factory=list)
+    # Smoothness: reward -= w * sum_k ((a_t,k - a_t-1,k) / half_range_k)^2 (normalized action change per step;
+    # the first step after a reset compares with hover). 0 = off, the reward of the paper.
+    action_rate_penalty: float = 0.0
 
 
 class QuadRaceVectorEnv(gym.vector.VectorEnv):
@@ -71,6 +74,8 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         self.cfg = config or EnvConfig()
         if self.cfg.start_cube < 0:
             raise ConfigError(f"start_cube must be >= 0, got {self.cfg.start_cube}")
+        if not (np.isfinite(self.cfg.action_rate_penalty) and self.cfg.action_rate_penalty >= 0):
+            raise ConfigError(f"action_rate_penalty must be >= 0, got {self.cfg.action_rate_penalty}")
         self.num_envs = int(num_envs)
         self.sim = Simulator(self.drone, self.track, self.num_envs, model)
         self.sim.disturbances = list(self.cfg.disturbances)
@@ -97,6 +102,8 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         self.steps = np.zeros(B, dtype=np.int64)
         self.ep_return = np.zeros(B)
         self.stats = {"action_nonfinite": 0, "action_clipped": 0}
+        self.prev_action = np.tile(self.hover_action, (B, 1))  # (B, 4) last command (smoothness term)
+        self._half_range = 0.5 * (self.action_high - self.action_low)
         self.rng = np.random.default_rng(seed)
         self._seeded = seed is not None
 
@@ -117,6 +124,7 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         self.start_gate[idx] = gate
         self.steps[idx] = 0
         self.ep_return[idx] = 0.0
+        self.prev_action[idx] = self.hover_action
 
     def _randomize(self, idx: np.ndarray) -> None:
         """Draw per-drone plant parameters for the drones being reset (one batched call)."""
@@ -144,7 +152,7 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
             **self.sim.snapshot(),
             "gate_idx": self.gate_idx.copy(), "steps": self.steps.copy(), "ep_return": self.ep_return.copy(),
             "start_gate": self.start_gate.copy(),
-            "rng": self.rng.bit_generator.state, "stats": dict(self.stats),
+            "rng": self.rng.bit_generator.state, "stats": dict(self.stats), "prev_action": self.prev_action.copy(),
         }
 
     def set_state(self, st: dict) -> None:
@@ -153,6 +161,8 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         self.start_gate[:] = st["start_gate"]
         self.rng.bit_generator.state = st["rng"]
         self.stats = dict(st["stats"])
+        if "prev_action" in st:  # runs saved before the smoothness term had none (and did not use it)
+            self.prev_action[:] = st["prev_action"]
 
     def mpc_state(self) -> np.ndarray:
         """(B, 13) world state [p, q (wxyz), v, omega] for the MPC (float64)."""
@@ -188,6 +198,10 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         crashed = crash > 0
         res = self.task.step(self.gate_idx, self.start_gate, p_prev, p, quat_to_matrix(q), v, w, crashed)
         reward, finished = res.reward, res.finished
+        if self.cfg.action_rate_penalty:
+            jump = (a - self.prev_action) / self._half_range
+            reward = reward - self.cfg.action_rate_penalty * np.sum(jump**2, axis=1)
+        self.prev_action[:] = a
         self.gate_idx[:] = res.stage
         gates_passed = self.task.progress(self.gate_idx, self.start_gate)
         self.ep_return += reward

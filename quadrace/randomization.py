@@ -1,0 +1,73 @@
+"""Domain-randomization profiles: per-drone plant ranges drawn at every reset (``assets/randomization/*.yaml``).
+
+A profile names the aero ``model`` it applies to and ranges ``[low, high]`` (uniform) for the fields of
+``quadrace.env.EnvConfig`` that randomize the plant: ``mass_scale``, ``thrust_coeff_scale`` (the plant's thrust map;
+the inner loop keeps the nominal one), ``motor_tau`` (s), ``latency`` (s, realistic model only). Fields left out
+stay nominal. Checked: known fields, numbers, low <= high, positive scales, and that the weakest, heaviest plant
+still lifts itself with margin (thrust-to-weight >= 1.5).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from quadrace import ASSETS_DIR, ConfigError
+from quadrace.drone import DroneParams
+from quadrace.yaml_files import read_yaml, resolve
+
+PROFILES_DIR = ASSETS_DIR / "randomization"
+FIELDS = {"mass_scale": (0.2, 5.0), "thrust_coeff_scale": (0.2, 5.0), "motor_tau": (0.001, 0.5),
+          "latency": (0.0, 0.2)}
+MIN_THRUST_TO_WEIGHT = 1.5
+
+
+@dataclass(frozen=True)
+class Profile:
+    name: str
+    model: str
+    ranges: dict[str, tuple[float, float]]
+
+    def env_overrides(self) -> dict[str, tuple[float, float]]:
+        """Keyword arguments of ``EnvConfig`` (``<field>_range``)."""
+        return {f"{k}_range": v for k, v in self.ranges.items()}
+
+
+def profile_from_dict(data: Any, drone: DroneParams, source: str) -> Profile:
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: expected a mapping of randomized fields")
+    known = {"name", "description", "model", *FIELDS}
+    for key in data:
+        if key not in known:
+            raise ConfigError(f"{source}: unknown field '{key}' (known: {', '.join(sorted(known))})")
+    model = data.get("model", "realistic")
+    if model not in ("nominal", "realistic"):
+        raise ConfigError(f"{source}: field 'model' must be nominal or realistic, got {model!r}")
+    ranges = {}
+    for key, (lo_ok, hi_ok) in FIELDS.items():
+        if key not in data:
+            continue
+        v = data[key]
+        if not (isinstance(v, list) and len(v) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                           for x in v)):
+            raise ConfigError(f"{source}: field '{key}' must be [low, high], got {v!r}")
+        lo, hi = float(v[0]), float(v[1])
+        if not lo <= hi:
+            raise ConfigError(f"{source}: field '{key}' has low {lo} > high {hi}")
+        if lo < lo_ok or hi > hi_ok:
+            raise ConfigError(f"{source}: field '{key}' range [{lo}, {hi}] is outside [{lo_ok}, {hi_ok}]")
+        ranges[key] = (lo, hi)
+    if "latency" in ranges and model != "realistic":
+        raise ConfigError(f"{source}: latency is only simulated on the realistic model")
+    weakest = ranges.get("thrust_coeff_scale", (1.0, 1.0))[0] * drone.collective_thrust_max
+    heaviest = ranges.get("mass_scale", (1.0, 1.0))[1] * drone.mass * drone.gravity
+    if weakest / heaviest < MIN_THRUST_TO_WEIGHT:
+        raise ConfigError(f"{source}: the weakest, heaviest plant has thrust-to-weight {weakest / heaviest:.2f} "
+                          f"(< {MIN_THRUST_TO_WEIGHT}): it cannot fly a race; narrow thrust_coeff_scale / mass_scale")
+    return Profile(str(data.get("name", Path(source).stem)), model, ranges)
+
+
+def load_profile(name_or_path: str | Path, drone: DroneParams) -> Profile:
+    path = resolve(name_or_path, PROFILES_DIR, "randomization profile")
+    return profile_from_dict(read_yaml(path, "randomization profile"), drone, str(path))

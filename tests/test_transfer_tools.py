@@ -1,0 +1,108 @@
+"""Tools for transfer: the smoothness term and metric, randomization profiles, the evaluation matrix."""
+
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from cli import main
+from quadrace import ConfigError
+from quadrace.drone import load_drone
+from quadrace.env import EnvConfig, QuadRaceVectorEnv
+from quadrace.randomization import load_profile, profile_from_dict
+from quadrace.smoothness import command_smoothness
+
+DT = 0.02
+DRONE = load_drone("4s")
+
+
+def _actions(wx):
+    a = np.zeros((len(wx), 1, 4))
+    a[:, 0, 0] = 9.81
+    a[:, 0, 1] = wx
+    return a
+
+
+def test_smoothness_of_scripted_sequences():
+    t = np.arange(200) * DT
+    calm = command_smoothness(_actions(np.full(200, 0.5)), DT)
+    assert calm["rate_delta_mean"] == 0.0 and calm["rate_hf_rms"] == pytest.approx(0.0, abs=1e-12)
+    slow = command_smoothness(_actions(2.0 * np.sin(2 * np.pi * 1.0 * t)), DT)
+    assert slow["rate_hf_rms"] < 1e-6 and slow["rate_hf_fraction"] < 1e-6
+    jitter = command_smoothness(_actions(2.0 * np.sin(2 * np.pi * 10.0 * t)), DT)
+    assert jitter["rate_hf_rms"] == pytest.approx(2.0 / np.sqrt(6.0), rel=1e-6)  # one of 3 axes, RMS A / sqrt 2
+    assert jitter["rate_hf_fraction"] == pytest.approx(1.0, abs=1e-9)
+    padded = np.concatenate([_actions(2.0 * np.sin(2 * np.pi * 10.0 * t)), np.full((50, 1, 4), np.nan)])
+    assert command_smoothness(padded, DT)["rate_hf_rms"] == pytest.approx(jitter["rate_hf_rms"])
+
+
+def test_action_rate_penalty_is_exactly_the_normalized_change_and_off_reproduces_the_reward():
+    rng = np.random.default_rng(0)
+    envs = [QuadRaceVectorEnv("hover", 4, "nominal", config=EnvConfig(action_rate_penalty=w), seed=3)
+            for w in (0.0, 0.5)]
+    for e in envs:
+        e.reset(seed=3)
+    prev = np.tile(envs[0].hover_action, (4, 1))
+    half = 0.5 * (envs[0].action_high - envs[0].action_low)
+    for _ in range(5):
+        a = envs[0].hover_action + rng.normal(size=(4, 4)) * [1.0, 0.5, 0.5, 0.2]
+        r0 = envs[0].step(a)[1]
+        r1 = envs[1].step(a)[1]
+        a_clean = np.clip(a, envs[0].action_low, envs[0].action_high)
+        np.testing.assert_allclose(r0 - r1, 0.5 * np.sum(((a_clean - prev) / half) ** 2, axis=1), rtol=1e-9)
+        prev = a_clean
+    with pytest.raises(ConfigError, match="action_rate_penalty"):
+        QuadRaceVectorEnv("hover", 1, config=EnvConfig(action_rate_penalty=-1.0))
+
+
+@pytest.mark.parametrize("data,needle", [
+    ({"mass": [0.9, 1.1]}, "unknown field 'mass'"),
+    ({"mass_scale": [1.1, 0.9]}, "low 1.1 > high 0.9"),
+    ({"mass_scale": 1.1}, r"\[low, high\]"),
+    ({"thrust_coeff_scale": [0.2, 0.3]}, "thrust-to-weight"),
+    ({"motor_tau": [-0.01, 0.03]}, "outside"),
+    ({"model": "nominal", "latency": [0.0, 0.04]}, "only simulated on the realistic"),
+])
+def test_bad_profiles_name_the_field(data, needle):
+    with pytest.raises(ConfigError, match=needle) as exc:
+        profile_from_dict(data, DRONE, "p.yaml")
+    assert "p.yaml" in str(exc.value)
+
+
+def test_shipped_profile_and_unknown_name():
+    p = load_profile("transfer", DRONE)
+    assert p.model == "realistic" and p.ranges["latency"] == (0.0, 0.04)
+    with pytest.raises(ConfigError, match="built-in: transfer"):
+        load_profile("nowhere", DRONE)
+
+
+def test_profile_randomizes_the_training_plant_per_drone():
+    from acmpc.config import TrainConfig
+    from acmpc.ppo import make_env
+
+    env = make_env(TrainConfig(track="hover", drones=16, randomize="transfer", aero_model="realistic"))
+    env.reset(seed=1)
+    k = env.sim.aero.k / DRONE.thrust_coeff
+    assert 0.9 <= k.min() < k.max() <= 1.1 and np.ptp(k) > 0.05
+    assert np.any(env.sim.delay_steps > 0)
+    with pytest.raises(ConfigError, match="--aero-model realistic"):
+        make_env(TrainConfig(track="hover", drones=2, randomize="transfer"))
+
+
+def test_eval_matrix_on_a_tiny_policy(tmp_path):
+    from acmpc.config import TrainConfig
+    from acmpc.evaluate import evaluate_matrix, format_matrix
+    from acmpc.ppo import Trainer
+
+    cfg = TrainConfig(track="hover", agent="acmlp", drones=4, n_steps=10, iterations=1, hidden=[16, 16],
+                      minibatch_size=40, epochs=1)
+    Trainer(cfg, tmp_path / "r", quiet=True).train(progress=False)
+    r = evaluate_matrix(tmp_path / "r", episodes=4)
+    assert [c["cell"] for c in r["cells"]] == ["nominal", "realistic", "realistic+40ms", "randomized:transfer"]
+    assert all(0.0 <= c["success_rate"] <= 1.0 and np.isfinite(c["rate_delta_mean"]) for c in r["cells"])
+    assert json.loads((tmp_path / "r" / "eval_matrix.json").read_text())["profile"] == "transfer"
+    assert (tmp_path / "r" / "eval_matrix.png").stat().st_size > 5000
+    assert "realistic+40ms" in format_matrix(r)
+    res = CliRunner().invoke(main, ["eval", str(tmp_path / "r"), "--matrix", "--profile", "nowhere"])
+    assert res.exit_code == 2 and "unknown randomization profile 'nowhere'" in res.output
