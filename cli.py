@@ -398,6 +398,9 @@ def fly(hil_target: str, policy: str, track_name: str, drone: str, connect: str,
         iters = f", mean iterations {r.mpc_iters_mean:.2f}" if r.mpc_iters_mean is not None else ""
         click.echo("policy step mean {mean:.3f} ms, p99 {p99:.3f} ms, max {max:.3f} ms; ".format(**r.policy_ms)
                    + f"MPC failures {r.mpc_failures}, unconverged {r.mpc_unconverged}{iters}")
+    if r.smoothness:
+        click.echo("race-phase commands: |d rate| {rate_delta_mean:.3f} rad/s per tick, rates above 5 Hz "
+                   "{rate_hf_rms:.3f} rad/s RMS".format(**r.smoothness))
     if r.hold_error_m:
         click.echo("hover hold error |p - target|: mean {mean:.3f} m, max {max:.3f} m, final {final:.3f} m, "
                    "second half mean {second_half_mean:.3f} m / max {second_half_max:.3f} m".format(**r.hold_error_m))

@@ -9,26 +9,27 @@ Any envelope trigger sends PX4 Land or Hold and ends the flight with that cause.
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, replace
-from pathlib import Path
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
 from hil import px4_msgs
-from hil.controllers import BrakeController, GateFollower, PositionController
+from hil.controllers import BrakeController, PositionController
+from hil.flight_log import FlightLog, save_result
 from hil.mavlink_io import MAV, LinkError, MavLink
 from hil.offboard import Offboard, OffboardError, hover_thrust, normalized_thrust, px4_params_for
+from hil.policy_runner import PolicyRunner
 from hil.safety import DISARM, HOLD, Envelope, SafetyMonitor, Trigger
 from hil.state import VehicleState
 from quadrace import ConfigError
 from quadrace.drone import DroneParams
-from quadrace.rotations import quat_to_matrix
-from quadrace.tasks import make_task
+from quadrace.smoothness import command_smoothness
 from quadrace.track import Track
+
+__all__ = ["HIL_TARGETS", "Flight", "FlightConfig", "FlightLog", "FlightResult", "PolicyRunner", "save_result"]
 
 HIL_TARGETS = ("px4-sitl", "px4-sih", "real")
 
@@ -72,130 +73,12 @@ class FlightResult:
     files: dict[str, str] = field(default_factory=dict)
     bridge: dict[str, Any] = field(default_factory=dict)
     link: dict[str, Any] = field(default_factory=dict)  # offboard link counters (Flight._link_summary)
+    smoothness: dict[str, float] = field(default_factory=dict)  # race-phase commands (quadrace.smoothness)
     notes: list[str] = field(default_factory=list)
 
     @property
     def ok(self) -> bool:
         return not self.crashed and self.trigger is None and self.gates_passed >= self.gates_total
-
-
-class PolicyRunner:
-    """Uniform ``act(state) -> [c, wx, wy, wz]`` over built-in controllers and exported policies.
-
-    Keeps the racing target-gate counter the observation needs (advanced with ``Track.crossed``). ``last`` is the
-    exported policy's last ``PolicyOutput`` (its MPC failure flag feeds the safety monitor: ``solver_ok``)."""
-
-    def __init__(self, spec: str, drone: DroneParams, track: Track):
-        self.spec, self.track, self.drone = spec, track, drone
-        self.task = make_task(track)
-        self.gate_idx = 0
-        self._p_prev: np.ndarray | None = None
-        self.exported = None
-        self.last = None
-        if spec == "builtin:gates":
-            self._gates = GateFollower(drone, track)
-        elif spec == "builtin:hover":
-            self._pos = PositionController(drone)
-        else:
-            from hil.export import load_policy
-
-            self.exported = load_policy(spec, expect_drone=drone)
-            if self.exported.manifest["task"] != track.task:
-                raise ConfigError(f"{spec}: policy task {self.exported.manifest['task']!r} does not match track "
-                                  f"{track.name!r} ({track.task})")
-
-    def act(self, s: VehicleState) -> np.ndarray:
-        if self._p_prev is not None and bool(self.task.advance(np.array([self.gate_idx]), self._p_prev[None],
-                                                               s.p[None])[0]):
-            self.gate_idx += 1
-        self._p_prev = s.p.copy()
-        if self.spec == "builtin:gates":
-            return self._gates.act(s)
-        if self.spec == "builtin:hover":
-            return self._pos.act(s, self.task.start_centre())
-        self.last = self.exported.step(self._observation(s), self._x0(s))
-        return self.last.action
-
-    @property
-    def solver_ok(self) -> bool:
-        return self.last is None or not self.last.failed
-
-    def reset(self) -> None:
-        """Start of the policy phase: MPC warm start back to hover (as after an env reset), counters cleared."""
-        self.last = None
-        if self.exported is not None:
-            self.exported.reset()
-            self.exported.reset_stats()
-
-    @property
-    def stats(self) -> dict[str, int]:
-        return dict(self.exported.stats) if self.exported is not None else {}
-
-    def _observation(self, s: VehicleState) -> np.ndarray:
-        R = quat_to_matrix(s.q)[None]
-        return self.task.observation(np.array([self.gate_idx]), s.p[None], R, s.v[None], s.omega[None])[0]
-
-    def _x0(self, s: VehicleState) -> np.ndarray:
-        x = np.concatenate([s.p, s.q, s.v, s.omega])
-        return x[: self.exported.nx]
-
-
-class FlightLog:
-    """Per-tick arrays; saved as npz + CSV + PNG plots."""
-
-    COLS = ("t", "phase", "px", "py", "pz", "vx", "vy", "vz", "qw", "qx", "qy", "qz", "wx", "wy", "wz",
-            "c", "cmd_wx", "cmd_wy", "cmd_wz", "thrust", "gate")
-
-    def __init__(self) -> None:
-        self.rows: list[list[float]] = []
-
-    def add(self, t: float, phase: int, s: VehicleState, action: np.ndarray, thrust: float, gate: int) -> None:
-        self.rows.append([t, phase, *s.p, *s.v, *s.q, *s.omega, *action, thrust, gate])
-
-    def save(self, out: Path, track: Track, truth: list[np.ndarray] | None = None) -> dict[str, str]:
-        out.mkdir(parents=True, exist_ok=True)
-        a = np.array(self.rows) if self.rows else np.zeros((0, len(self.COLS)))
-        files = {"npz": str(out / "flight.npz"), "csv": str(out / "flight.csv")}
-        extra = {"truth_p": np.array(truth)} if truth else {}
-        np.savez(files["npz"], **{c: a[:, i] for i, c in enumerate(self.COLS)}, **extra)
-        np.savetxt(files["csv"], a, delimiter=",", header=",".join(self.COLS), comments="")
-        if len(a):
-            files["png"] = str(self._plot(a, out / "flight.png", track, np.array(truth) if truth else None))
-        return files
-
-    def _plot(self, a: np.ndarray, path: Path, track: Track, truth: np.ndarray | None) -> Path:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        col = {c: a[:, i] for i, c in enumerate(self.COLS)}
-        fig, ax = plt.subplots(2, 2, figsize=(12, 9))
-        ax[0, 0].plot(col["px"], col["py"], label="state used by the policy")
-        if truth is not None and len(truth):
-            ax[0, 0].plot(truth[:, 0], truth[:, 1], "--", lw=0.8, label="world truth")
-        for c in track.gate_corners() if track.num_gates else []:
-            ax[0, 0].plot(c[[0, 1], 0], c[[0, 1], 1], "r-", lw=3)
-        ax[0, 0].set(xlabel="x (m)", ylabel="y (m)", title="trajectory (top) and gates", aspect="equal")
-        ax[0, 0].legend()
-        ax[0, 1].plot(col["t"], col["pz"], label="z (m)")
-        ax[0, 1].plot(col["t"], col["thrust"], label="normalized thrust")
-        ax[0, 1].plot(col["t"], col["phase"], ":", label="phase")
-        ax[0, 1].set(xlabel="t (s)", title="altitude, thrust, phase")
-        ax[0, 1].legend()
-        for axis in "xyz":
-            ax[1, 0].plot(col["t"], col[f"cmd_w{axis}"], label=f"setpoint w{axis}")
-            ax[1, 0].plot(col["t"], col[f"w{axis}"], "--", label=f"measured w{axis}")
-        ax[1, 0].set(xlabel="t (s)", ylabel="rad/s", title="body rates: setpoint vs PX4 response")
-        ax[1, 0].legend(ncol=2, fontsize=7)
-        ax[1, 1].plot(col["t"], col["c"], label="c (m/s^2)")
-        ax[1, 1].plot(col["t"], col["gate"], label="gate index")
-        ax[1, 1].set(xlabel="t (s)", title="collective thrust, gates")
-        ax[1, 1].legend()
-        fig.tight_layout()
-        fig.savefig(path, dpi=90)
-        plt.close(fig)
-        return path
 
 
 PHASE_IDLE, PHASE_TAKEOFF, PHASE_RACE, PHASE_LAND, PHASE_BRAKE = 0, 1, 2, 3, 4
@@ -337,6 +220,8 @@ class Flight:
         rows = [row for row in self.log.rows if row[1] == PHASE_RACE]
         for key, value in self.policy.task.flight_metrics(np.array(rows)[:, 2:5] if rows else []).items():
             setattr(r, key, value)  # hover: hold_error_m
+        if rows:  # the commands of the race phase: [c, cmd_wx, cmd_wy, cmd_wz] (FlightLog.COLS 15..18)
+            r.smoothness = command_smoothness(np.array(rows)[:, None, 15:19], self.period)
 
     def race_tick(self, s: VehicleState) -> tuple[np.ndarray, Trigger | None]:
         """One policy step (timed) and its health check: non-finite action or MPC failure -> a trigger."""
@@ -491,15 +376,6 @@ class Flight:
 
 def _stats_ms(ms: np.ndarray) -> dict[str, float]:
     return {"mean": float(ms.mean()), "p99": float(np.percentile(ms, 99)), "max": float(ms.max())}
-
-
-def save_result(result: FlightResult, log: FlightLog, out: str | Path, track: Track,
-                truth: list[np.ndarray] | None = None) -> FlightResult:
-    out = Path(out)
-    result.files |= log.save(out, track, truth)
-    (out / "result.json").write_text(json.dumps(asdict(result), indent=1, default=float))
-    result.files["json"] = str(out / "result.json")
-    return result
 
 
 def mode_name(msg: Any) -> str:

@@ -81,3 +81,14 @@ def test_slow_geofence_breach_and_other_triggers_still_go_to_px4():
     assert not f.brake_instead(Trigger("geofence", "out", "hold"), slow)
     fast = VehicleState(t=0.0, p=np.zeros(3), q=np.array([1.0, 0, 0, 0]), v=np.array([20.0, 0.0, 0.0]))
     assert not f.brake_instead(Trigger("tilt", "too far", "land"), fast)
+
+
+def test_flight_summary_reports_the_race_phase_command_smoothness():
+    from hil.runtime import PHASE_RACE
+
+    f = _flight()
+    s = VehicleState(t=0.0, p=np.zeros(3), q=np.array([1.0, 0, 0, 0]), v=np.zeros(3))
+    for k in range(100):  # 2 s at 50 Hz: wx jitters at 10 Hz with amplitude 1 rad/s
+        f.log.add(k * 0.02, PHASE_RACE, s, np.array([9.81, np.sin(2 * np.pi * 10 * k * 0.02), 0.0, 0.0]), 0.2, 0)
+    f._policy_summary()
+    assert f.result.smoothness["rate_hf_rms"] == pytest.approx(1.0 / np.sqrt(6.0), rel=1e-6)

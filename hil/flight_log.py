@@ -1,0 +1,80 @@
+"""A flight's record: per-tick arrays (npz + CSV + PNG) and ``result.json``."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hil.state import VehicleState
+from quadrace.track import Track
+
+
+class FlightLog:
+    """Per-tick arrays; saved as npz + CSV + PNG plots."""
+
+    COLS = ("t", "phase", "px", "py", "pz", "vx", "vy", "vz", "qw", "qx", "qy", "qz", "wx", "wy", "wz",
+            "c", "cmd_wx", "cmd_wy", "cmd_wz", "thrust", "gate")
+
+    def __init__(self) -> None:
+        self.rows: list[list[float]] = []
+
+    def add(self, t: float, phase: int, s: VehicleState, action: np.ndarray, thrust: float, gate: int) -> None:
+        self.rows.append([t, phase, *s.p, *s.v, *s.q, *s.omega, *action, thrust, gate])
+
+    def save(self, out: Path, track: Track, truth: list[np.ndarray] | None = None) -> dict[str, str]:
+        out.mkdir(parents=True, exist_ok=True)
+        a = np.array(self.rows) if self.rows else np.zeros((0, len(self.COLS)))
+        files = {"npz": str(out / "flight.npz"), "csv": str(out / "flight.csv")}
+        extra = {"truth_p": np.array(truth)} if truth else {}
+        np.savez(files["npz"], **{c: a[:, i] for i, c in enumerate(self.COLS)}, **extra)
+        np.savetxt(files["csv"], a, delimiter=",", header=",".join(self.COLS), comments="")
+        if len(a):
+            files["png"] = str(self._plot(a, out / "flight.png", track, np.array(truth) if truth else None))
+        return files
+
+    def _plot(self, a: np.ndarray, path: Path, track: Track, truth: np.ndarray | None) -> Path:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        col = {c: a[:, i] for i, c in enumerate(self.COLS)}
+        fig, ax = plt.subplots(2, 2, figsize=(12, 9))
+        ax[0, 0].plot(col["px"], col["py"], label="state used by the policy")
+        if truth is not None and len(truth):
+            ax[0, 0].plot(truth[:, 0], truth[:, 1], "--", lw=0.8, label="world truth")
+        for c in track.gate_corners() if track.num_gates else []:
+            ax[0, 0].plot(c[[0, 1], 0], c[[0, 1], 1], "r-", lw=3)
+        ax[0, 0].set(xlabel="x (m)", ylabel="y (m)", title="trajectory (top) and gates", aspect="equal")
+        ax[0, 0].legend()
+        ax[0, 1].plot(col["t"], col["pz"], label="z (m)")
+        ax[0, 1].plot(col["t"], col["thrust"], label="normalized thrust")
+        ax[0, 1].plot(col["t"], col["phase"], ":", label="phase")
+        ax[0, 1].set(xlabel="t (s)", title="altitude, thrust, phase")
+        ax[0, 1].legend()
+        for axis in "xyz":
+            ax[1, 0].plot(col["t"], col[f"cmd_w{axis}"], label=f"setpoint w{axis}")
+            ax[1, 0].plot(col["t"], col[f"w{axis}"], "--", label=f"measured w{axis}")
+        ax[1, 0].set(xlabel="t (s)", ylabel="rad/s", title="body rates: setpoint vs PX4 response")
+        ax[1, 0].legend(ncol=2, fontsize=7)
+        ax[1, 1].plot(col["t"], col["c"], label="c (m/s^2)")
+        ax[1, 1].plot(col["t"], col["gate"], label="gate index")
+        ax[1, 1].set(xlabel="t (s)", title="collective thrust, gates")
+        ax[1, 1].legend()
+        fig.tight_layout()
+        fig.savefig(path, dpi=90)
+        plt.close(fig)
+        return path
+
+
+def save_result(result: Any, log: FlightLog, out: str | Path, track: Track,
+                truth: list[np.ndarray] | None = None) -> Any:
+    out = Path(out)
+    result.files |= log.save(out, track, truth)
+    (out / "result.json").write_text(json.dumps(asdict(result), indent=1, default=float))
+    result.files["json"] = str(out / "result.json")
+    return result

@@ -1,0 +1,74 @@
+"""What flies in the race phase: a built-in controller or an exported policy behind one ``act(state)`` call."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hil.controllers import GateFollower, PositionController
+from hil.state import VehicleState
+from quadrace import ConfigError
+from quadrace.drone import DroneParams
+from quadrace.rotations import quat_to_matrix
+from quadrace.tasks import make_task
+from quadrace.track import Track
+
+
+class PolicyRunner:
+    """Uniform ``act(state) -> [c, wx, wy, wz]`` over built-in controllers and exported policies.
+
+    Keeps the racing target-gate counter the observation needs (advanced with ``Track.crossed``). ``last`` is the
+    exported policy's last ``PolicyOutput`` (its MPC failure flag feeds the safety monitor: ``solver_ok``)."""
+
+    def __init__(self, spec: str, drone: DroneParams, track: Track):
+        self.spec, self.track, self.drone = spec, track, drone
+        self.task = make_task(track)
+        self.gate_idx = 0
+        self._p_prev: np.ndarray | None = None
+        self.exported = None
+        self.last = None
+        if spec == "builtin:gates":
+            self._gates = GateFollower(drone, track)
+        elif spec == "builtin:hover":
+            self._pos = PositionController(drone)
+        else:
+            from hil.export import load_policy
+
+            self.exported = load_policy(spec, expect_drone=drone)
+            if self.exported.manifest["task"] != track.task:
+                raise ConfigError(f"{spec}: policy task {self.exported.manifest['task']!r} does not match track "
+                                  f"{track.name!r} ({track.task})")
+
+    def act(self, s: VehicleState) -> np.ndarray:
+        if self._p_prev is not None and bool(self.task.advance(np.array([self.gate_idx]), self._p_prev[None],
+                                                               s.p[None])[0]):
+            self.gate_idx += 1
+        self._p_prev = s.p.copy()
+        if self.spec == "builtin:gates":
+            return self._gates.act(s)
+        if self.spec == "builtin:hover":
+            return self._pos.act(s, self.task.start_centre())
+        self.last = self.exported.step(self._observation(s), self._x0(s))
+        return self.last.action
+
+    @property
+    def solver_ok(self) -> bool:
+        return self.last is None or not self.last.failed
+
+    def reset(self) -> None:
+        """Start of the policy phase: MPC warm start back to hover (as after an env reset), counters cleared."""
+        self.last = None
+        if self.exported is not None:
+            self.exported.reset()
+            self.exported.reset_stats()
+
+    @property
+    def stats(self) -> dict[str, int]:
+        return dict(self.exported.stats) if self.exported is not None else {}
+
+    def _observation(self, s: VehicleState) -> np.ndarray:
+        R = quat_to_matrix(s.q)[None]
+        return self.task.observation(np.array([self.gate_idx]), s.p[None], R, s.v[None], s.omega[None])[0]
+
+    def _x0(self, s: VehicleState) -> np.ndarray:
+        x = np.concatenate([s.p, s.q, s.v, s.omega])
+        return x[: self.exported.nx]
