@@ -214,14 +214,18 @@ def Path_stem(track: str) -> str:
 @click.option("--episodes", default=64, show_default=True)
 @click.option("--model", "aero", type=AERO_CHOICE, default=None, help="simulator [the run's]")
 @click.option("--seed", default=12345, show_default=True)
+@click.option("--video", default=None, help="also render the first --video-episodes episodes to this .mp4/.gif")
+@click.option("--video-episodes", type=click.IntRange(1, 64), default=2, show_default=True)
+@click.option("--camera", type=click.Choice(["chase", "top", "fpv", "gate"]), default="chase", show_default=True)
+@click.option("--fps", type=float, default=50.0, show_default=True, help="video frame rate")
 @click.option("--matrix", is_flag=True, help="transfer matrix: the same starts on nominal, realistic, realistic + "
               "40 ms latency and plants drawn from --profile; writes eval_matrix.json / .png")
 @click.option("--profile", default="transfer", show_default=True,
               help="randomization profile of the matrix (assets/randomization/<name>.yaml or a path)")
 @click.option("--json", "as_json", is_flag=True)
 @_friendly_errors
-def eval_cmd(run: str, track: str | None, episodes: int, aero: str | None, seed: int, matrix: bool, profile: str,
-             as_json: bool) -> None:
+def eval_cmd(run: str, track: str | None, episodes: int, aero: str | None, seed: int, video: str | None,
+             video_episodes: int, camera: str, fps: float, matrix: bool, profile: str, as_json: bool) -> None:
     """Deterministic evaluation of a run: success rate, lap time, speed, gates, crashes, smoothness, plots."""
     from acmpc.evaluate import evaluate, evaluate_matrix, format_matrix, format_summary
 
@@ -233,8 +237,74 @@ def eval_cmd(run: str, track: str | None, episodes: int, aero: str | None, seed:
         r = evaluate_matrix(run, profile, episodes=episodes, seed=seed)
         click.echo(json.dumps(r, default=str) if as_json else format_matrix(r))
         return
-    s = evaluate(run, track=track, episodes=episodes, aero=aero, seed=seed)
+    s = evaluate(run, track=track, episodes=episodes, aero=aero, seed=seed, record=video_episodes if video else 0)
+    replays = s.pop("replays", None)
+    if video:
+        s["video"] = _render_replays(replays, s["track"], video, camera, fps)
     click.echo(json.dumps(s) if as_json else format_summary(s))
+
+
+def _render_replays(replays, track_name: str, out: str, camera: str, fps: float, drone: str = "4s",
+                    width: int = 640, height: int = 480) -> str:
+    """Render replays to a video file (quadrace.render); prints the rendering speed."""
+    import time
+
+    from quadrace.drone import load_drone
+    from quadrace.render import TrackRenderer, frames, write_video
+    from quadrace.track import load_track
+
+    if not (0 < fps <= 120):
+        raise ConfigError(f"--fps must be in (0, 120], got {fps}")
+    track = load_track(track_name)
+    renderer = TrackRenderer(load_drone(drone), track, width, height)
+    t0 = time.perf_counter()
+    n = write_video(out, frames(renderer, replays, camera, fps), fps)
+    wall = time.perf_counter() - t0
+    click.echo(f"video: {out} ({n} frames, {n / fps:.1f} s at {fps:g} fps; rendered and encoded at "
+               f"{n / max(wall, 1e-9):.1f} frames/s)", err=True)
+    return out
+
+
+@main.command()
+@click.argument("source")
+@click.option("--out", required=True, help="video file: .mp4 (imageio-ffmpeg) or .gif")
+@click.option("--camera", type=click.Choice(["chase", "top", "fpv", "gate"]), default="chase", show_default=True)
+@click.option("--fps", type=float, default=50.0, show_default=True)
+@click.option("--episodes", type=click.IntRange(1, 64), default=1, show_default=True,
+              help="run folders: deterministic episodes to roll out and show one after another")
+@click.option("--model", "aero", type=AERO_CHOICE, default=None, help="run folders: simulator [the run's]")
+@click.option("--track", "track_name", default=None,
+              help="the track (run folders: the run's; replay files: the recorded one; flight logs: required)")
+@click.option("--size", default="640x480", show_default=True, help="WIDTHxHEIGHT in pixels")
+@click.option("--save-states", default=None, help="also write the replayed states to this .npz")
+@_friendly_errors
+def replay(source: str, out: str, camera: str, fps: float, episodes: int, aero: str | None,
+           track_name: str | None, size: str, save_states: str | None) -> None:
+    """Render a video of a run (rolls out deterministic episodes), a replay file (eval --video --save-states) or a
+    flight log (flight.npz): recorded states only, no physics drift. Needs MUJOCO_GL=egl on a headless machine."""
+    from quadrace.render import load_replays, replay_track, save_replays
+
+    try:
+        width, height = (int(x) for x in size.lower().split("x"))
+    except ValueError:
+        raise ConfigError(f"--size must be WIDTHxHEIGHT, got {size!r}") from None
+    src = Path(source)
+    if src.is_dir():
+        from acmpc.evaluate import evaluate
+
+        s = evaluate(src, track=track_name, episodes=episodes, aero=aero, plots=False, record=episodes)
+        replays, track_name = s.pop("replays"), s["track"]
+        click.echo(f"rolled out {episodes} episode(s): success {100 * s['success_rate']:.0f} %", err=True)
+    elif src.suffix == ".npz" and src.exists():
+        replays = load_replays(src)
+        track_name = track_name or replay_track(src)
+        if track_name is None:
+            raise ConfigError(f"{src} is a flight log and does not name its track: pass --track")
+    else:
+        raise ConfigError(f"replay source {source!r}: expected a run folder, a replay .npz or a flight.npz")
+    if save_states:
+        save_replays(save_states, replays, track_name)
+    _render_replays(replays, track_name, out, camera, fps, width=width, height=height)
 
 
 @bench.command("train")

@@ -40,10 +40,11 @@ def load_policy(run: str | Path) -> tuple[TrainConfig, ActorCritic, RunningMeanS
 
 
 def evaluate(run: str | Path, track: str | None = None, episodes: int = 64, aero: str | None = None,
-             seed: int = 12345, plots: bool = True) -> dict[str, Any]:
-    """Load a run's checkpoint and evaluate it; plots go into the run folder."""
+             seed: int = 12345, plots: bool = True, record: int = 0) -> dict[str, Any]:
+    """Load a run's checkpoint and evaluate it; plots go into the run folder. ``record``: see ``evaluate_agent``
+    (the replays, when asked for, are in ``summary["replays"]``: pop them before writing JSON)."""
     cfg, agent, norm = load_policy(run)
-    summary, traj, actions, env = evaluate_agent(cfg, agent, norm, track, episodes, aero, seed)
+    summary, traj, actions, env = evaluate_agent(cfg, agent, norm, track, episodes, aero, seed, record=record)
     summary["run"] = str(run)
     if plots:
         summary.update(_plots(Path(run), env, traj, actions, f"{Path(summary['track']).stem}_{summary['aero_model']}"))
@@ -124,9 +125,11 @@ def format_matrix(result: dict[str, Any]) -> str:
 @torch.no_grad()
 def evaluate_agent(cfg: TrainConfig, agent: ActorCritic, norm: RunningMeanStd, track: str | None = None,
                    episodes: int = 64, aero: str | None = None, seed: int = 12345,
-                   env_overrides: dict[str, Any] | None = None):
+                   env_overrides: dict[str, Any] | None = None, record: int = 0):
     """Fly one deterministic episode per drone. Returns (summary, trajectories (T, E, 3), actions (T, E, 4), env).
-    ``env_overrides``: ``EnvConfig`` fields of this evaluation (e.g. randomization ranges, latency)."""
+    ``env_overrides``: ``EnvConfig`` fields of this evaluation (e.g. randomization ranges, latency).
+    ``record``: keep the full states of the first ``record`` episodes as ``quadrace.render.Replay``s in
+    ``summary["replays"]`` (for videos)."""
     track_name = track or cfg.track
     env = make_env(cfg, num_envs=episodes, track=track_name, aero=aero, seed=seed, for_eval=True,
                    env_overrides=env_overrides)
@@ -141,7 +144,7 @@ def evaluate_agent(cfg: TrainConfig, agent: ActorCritic, norm: RunningMeanStd, t
     active = np.ones(episodes, dtype=bool)
     result = {k: np.zeros(episodes) for k in ("return", "length", "success", "gates", "crash")}
     final_p, final_v = np.zeros((episodes, 3)), np.zeros((episodes, 3))
-    traj, thrust, mpc_fail = [], [], 0
+    traj, thrust, mpc_fail, rec = [], [], 0, []
     for _ in range(env.max_steps + 1):
         obs_n = norm.normalize(obs) if cfg.normalize_obs else obs
         out = agent.actor(torch.as_tensor(obs_n), torch.as_tensor(env.mpc_state()[:, :nx], dtype=torch.float32),
@@ -152,6 +155,9 @@ def evaluate_agent(cfg: TrainConfig, agent: ActorCritic, norm: RunningMeanStd, t
             u_prev = shift_warm_start(out.u)
         traj.append(np.where(active[:, None], env.sim.qpos[:, :3], np.nan))
         thrust.append(np.where(active[:, None], action, np.nan))
+        if record:
+            rec.append((env.sim.qpos[:record, 3:7].copy(), env.sim.qvel[:record, :3].copy(),
+                        env.gate_idx[:record].copy()))
         obs, _, term, trunc, info = env.step(action)
         done = (term | trunc) & active
         if np.any(done):
@@ -179,7 +185,24 @@ def evaluate_agent(cfg: TrainConfig, agent: ActorCritic, norm: RunningMeanStd, t
     }
     summary.update(env.task.eval_metrics(final_p, final_v, result["crash"]))
     summary.update(command_smoothness(thrust_a, env.sim.control_dt))
+    if record:
+        summary["replays"] = _replays(rec, traj_a, thrust_a, result, env, min(record, episodes))
     return summary, traj_a, thrust_a, env
+
+
+def _replays(rec, traj: np.ndarray, actions: np.ndarray, result: dict[str, np.ndarray], env, k: int) -> list:
+    from quadrace.render import Replay
+
+    out = []
+    q, v, gate = (np.array([r[i] for r in rec]) for i in range(3))
+    for e in range(k):
+        n = int(np.isfinite(traj[:, e, 0]).sum())
+        ok = bool(result["success"][e])
+        crash = CRASH_NAMES.get(int(result["crash"][e])) if result["crash"][e] > 0 else None
+        out.append(Replay(np.arange(n) * env.sim.control_dt, traj[:n, e], q[:n, e], v[:n, e], actions[:n, e],
+                          gate[:n, e], label=f"episode {e}", crash=crash,
+                          lap_time=float(result["length"][e] * env.sim.control_dt) if ok else None))
+    return out
 
 
 def _plots(run: Path, env, traj: np.ndarray, actions: np.ndarray, tag: str) -> dict[str, str]:

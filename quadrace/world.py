@@ -53,7 +53,23 @@ def _gate_bars(track: Track, gi: int) -> list[tuple[np.ndarray, np.ndarray]]:
     ]
 
 
-def build_world(drone: DroneParams, track: Track, num_drones: int, physics_dt: float = 0.0025) -> World:
+def _add_scenery(spec: mujoco.MjSpec, ground: mujoco.MjsGeom) -> None:
+    """Visual assets for rendering only (quadrace.render): a sky gradient and a grid floor; no effect on physics."""
+    spec.add_texture(name="sky", type=mujoco.mjtTexture.mjTEXTURE_SKYBOX, builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT,
+                     rgb1=[0.45, 0.65, 0.9], rgb2=[0.95, 0.97, 1.0], width=256, height=1536)
+    spec.add_texture(name="grid", type=mujoco.mjtTexture.mjTEXTURE_2D, builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER,
+                     rgb1=[0.30, 0.40, 0.30], rgb2=[0.36, 0.46, 0.36], mark=mujoco.mjtMark.mjMARK_EDGE,
+                     markrgb=[0.8, 0.85, 0.8], width=512, height=512)
+    mat = spec.add_material(name="grid")
+    mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "grid"
+    mat.texrepeat = [100.0, 100.0]  # 2 m squares on the 200 m plane
+    ground.material = "grid"
+    ground.rgba = [1.0, 1.0, 1.0, 1.0]
+
+
+def build_world(drone: DroneParams, track: Track, num_drones: int, physics_dt: float = 0.0025,
+                scenery: bool = False) -> World:
+    """``scenery``: add sky and floor textures (rendering only; the physics is the same either way)."""
     spec = mujoco.MjSpec()
     spec.modelname = f"quadrace_{track.name}_{num_drones}"
     spec.option.timestep = physics_dt
@@ -66,6 +82,8 @@ def build_world(drone: DroneParams, track: Track, num_drones: int, physics_dt: f
     ground.size = [100.0, 100.0, 0.1]
     ground.contype, ground.conaffinity = 0, 1
     ground.rgba = [0.35, 0.4, 0.35, 1.0]
+    if scenery:
+        _add_scenery(spec, ground)
     for gi in range(track.num_gates):
         R = track.gate_rot[gi]
         quat = matrix_to_quat(R)
