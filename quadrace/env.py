@@ -232,15 +232,35 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
 
 
 class QuadRaceEnv(gym.Env):
-    """A single drone (a ``QuadRaceVectorEnv`` of one), standard Gymnasium API without autoreset."""
+    """A single drone (a ``QuadRaceVectorEnv`` of one), standard Gymnasium API without autoreset.
 
-    metadata = {"render_modes": []}
+    ``render_mode="rgb_array"``: ``render()`` returns a (480, 640, 3) uint8 chase-camera frame of the current state
+    (``quadrace.render``; needs MUJOCO_GL=egl or osmesa on a headless machine)."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
 
     def __init__(self, track: str | Track = "circle", model: str = "nominal", drone: str | DroneParams = "4s",
-                 config: EnvConfig | None = None):
+                 config: EnvConfig | None = None, render_mode: str | None = None):
+        if render_mode not in (None, "rgb_array"):
+            raise ConfigError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.venv = QuadRaceVectorEnv(track, 1, model, drone, config)
         self.observation_space = self.venv.single_observation_space
         self.action_space = self.venv.single_action_space
+        self.render_mode = render_mode
+        self._renderer = None
+
+    def render(self):
+        if self.render_mode is None:
+            return None
+        from quadrace.render import Replay, TrackRenderer
+
+        v = self.venv
+        if self._renderer is None:
+            self._renderer = TrackRenderer(v.drone, v.track)
+        s = v.sim
+        rep = Replay(np.array([v.steps[0] * s.control_dt]), s.qpos[:1, :3].copy(), s.qpos[:1, 3:7].copy(),
+                     s.qvel[:1, :3].copy(), v.prev_action[:1].copy(), v.gate_idx[:1].copy())
+        return self._renderer.frame(rep, 0, "chase")
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)

@@ -127,3 +127,18 @@ def test_video_encoding_and_its_errors(tmp_path):
             write_video(tmp_path / "v.mp4", iter(imgs), 10)
     else:
         assert write_video(tmp_path / "v.mp4", iter(imgs), 10) == 5
+
+
+def test_gymnasium_rgb_array_render():
+    r = _egl(r"""
+import json
+from quadrace.env import QuadRaceEnv
+env = QuadRaceEnv("circle", render_mode="rgb_array")
+env.reset(seed=0)
+a = env.render()
+env.step(env.action_space.sample())
+b = env.render()
+print(json.dumps({"shape": list(a.shape), "dtype": str(a.dtype), "std": float(a.std()), "none":
+                  QuadRaceEnv("circle").render() is None}))
+""")
+    assert r["shape"] == [480, 640, 3] and r["dtype"] == "uint8" and r["std"] > 10 and r["none"]
