@@ -176,7 +176,9 @@ class Flight:
             raise ConfigError("pre-flight checklist not confirmed; nothing armed")
         off.stream_idle(1.2)  # proof of life >= 1 s before arming in / switching to OFFBOARD
         if cfg.dry_run:
-            return self._dry_run()
+            result = self._dry_run()
+            self._link_summary(link)
+            return result
         off.arm(retry_for=cfg.arm_retry)
         off.start_offboard()
         if not off.wait_mode(lambda m: m.offboard and m.armed, 3.0, keep_streaming=0.0):

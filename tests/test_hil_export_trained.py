@@ -164,3 +164,29 @@ def test_cli_export_and_bench_policy(runs, tmp_path):
     assert res["kind"] == "acmpc" and 0 < res["mean_ms"] <= res["p99_ms"] and res["mpc_failures"] == 0
     r = cli.invoke(main, ["export", str(tmp_path / "no_run"), "--out", str(tmp_path / "x.pt")])
     assert r.exit_code != 0 and "checkpoint" in r.output
+
+
+def test_dry_run_flight_of_an_exported_policy_against_scripted_px4(runs):
+    """The whole runtime up to arming with a data-only policy file: connect (link locked to PX4), parameters,
+    ODOMETRY state, checklist, 2 s of the policy on the live state, idle setpoints; nothing armed."""
+    from hil.mavlink_io import MavLink
+    from hil.testing import ScriptedPx4Offboard
+
+    link = MavLink("udpin://127.0.0.1:0")
+    peer = ScriptedPx4Offboard(link.port)
+    peer.start()
+    try:
+        track = load_track("hover")
+        runner = PolicyRunner(str(runs["acmpc"][1]), load_drone("4s"), track)
+        flight = Flight(FlightConfig(hil="px4-sitl", dry_run=True, connect_timeout=5.0, state_timeout=5.0),
+                        load_drone("4s"), track, runner, echo=lambda _: None)
+        r = flight.run(link)
+    finally:
+        peer.stop_flag.set()
+        peer.join(2)
+        link.close()
+    assert "dry run: not armed" in r.notes and not peer.armed
+    assert link.locked_peer is not None and r.link["foreign_datagrams"] == 0
+    assert peer.params["COM_OBL_RC_ACT"][1] == 6  # the safety parameters were set on "PX4"
+    assert len(flight.log.rows) == 100 and runner.stats["steps"] == 100 and runner.stats["mpc_failures"] == 0
+    assert len(peer.setpoints) >= 100
