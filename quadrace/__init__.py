@@ -7,8 +7,10 @@ from pathlib import Path
 
 __version__ = "0.1.0"
 
-#: Folder with the MJCF drone asset, drone configs and track files.
-ASSETS_DIR = Path(__file__).resolve().parent.parent / "assets"
+#: Folder with the MJCF drone asset, drone configs, track files and randomization profiles: ``assets/`` of the
+#: checkout (editable install), or ``quadrace/assets`` inside an installed wheel.
+_HERE = Path(__file__).resolve().parent
+ASSETS_DIR = _HERE.parent / "assets" if (_HERE.parent / "assets" / "tracks").is_dir() else _HERE / "assets"
 
 
 class ConfigError(ValueError):

@@ -1,0 +1,35 @@
+"""The wheel carries what the package needs at run time: the assets and the MPC core's source."""
+
+import glob
+import os
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_wheel_has_assets_and_native_source_and_runs_from_its_own_files(tmp_path):
+    res = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", str(ROOT),
+                          "-w", str(tmp_path / "wh")], capture_output=True, text=True, timeout=300)
+    if res.returncode != 0 and "No module named" in res.stderr:
+        pytest.skip(f"no build backend in this environment: {res.stderr.strip().splitlines()[-1]}")
+    assert res.returncode == 0, res.stderr
+    wheel = glob.glob(str(tmp_path / "wh" / "*.whl"))[0]
+    names = zipfile.ZipFile(wheel).namelist()
+    for need in ("acmpc/csrc/diffmpc.cpp", "quadrace/assets/drones/4s.xml", "quadrace/assets/drones/4s.yaml",
+                 "quadrace/assets/tracks/circle.yaml", "quadrace/assets/randomization/transfer.yaml", "cli.py"):
+        assert need in names, need
+    site = tmp_path / "site"
+    zipfile.ZipFile(wheel).extractall(site)
+    code = ("import quadrace; from quadrace.track import load_track; from acmpc import _native; "
+            f"assert str(quadrace.ASSETS_DIR).startswith({str(site)!r}); "
+            "assert load_track('circle').num_gates == 8; "
+            "assert _native.SRC.exists() and _native.lib().acmpc_abi_version() == _native.ABI_VERSION; print('ok')")
+    env = dict(os.environ, PYTHONPATH=str(site), ACMPC_CACHE=str(tmp_path / "cache"))
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
