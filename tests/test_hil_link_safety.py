@@ -4,6 +4,7 @@ import os
 import socket
 import threading
 import time
+from struct import error as struct_error
 
 import numpy as np
 import pytest
@@ -216,3 +217,56 @@ def test_fuzz_any_garbage_then_a_good_frame_in_any_chunking(prefix, which, split
     rx = MavCodec(255, 190)
     out = rx.decode(data[:split]) + rx.decode(data[split:])
     assert out and out[-1].get_msgbuf() == g
+
+
+_FLOATS = st.floats(allow_nan=True, allow_infinity=True, width=32)
+_MSGS = [
+    lambda f, i: MAV.MAVLink_command_long_message(1, 1, i % 65536, 0, *f[:7]),
+    lambda f, i: MAV.MAVLink_heartbeat_message(i % 30, 12, i % 256, i, 4, 3),
+    lambda f, i: MAV.MAVLink_command_ack_message(i % 65536, i % 256, 0, 0, 255, 190),
+    lambda f, i: MAV.MAVLink_param_value_message(b"MPC_THR_HOVER", f[0], i % 11, 100, 0),
+    lambda f, i: MAV.MAVLink_statustext_message(i % 8, b"x" * (i % 50)),
+    lambda f, i: MAV.MAVLink_attitude_target_message(i, 0, [f[0], f[1], f[2], f[3]], f[4], f[5], f[6], f[0]),
+    lambda f, i: MAV.MAVLink_gps_global_origin_message(i, -i, i, 0),
+    lambda f, i: MAV.MAVLink_extended_sys_state_message(i % 5, i % 5),
+    lambda f, i: MAV.MAVLink_hil_actuator_controls_message(i, [f[k % 7] for k in range(16)], i, i % 256),
+    lambda f, i: MAV.MAVLink_odometry_message(i, i % 30, i % 30, f[0], f[1], f[2], [f[3], f[4], f[5], f[6]],
+                                              *f[:6], [0.0] * 21, [0.0] * 21, 0, i % 5, 0),
+]
+
+
+@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(kind=st.integers(0, len(_MSGS) - 1), fields=st.lists(_FLOATS, min_size=7, max_size=7),
+       i=st.integers(0, 2**31 - 1))
+def test_fuzz_message_handlers_never_raise(kind, fields, i):
+    """Any decoded message with any field values (NaN, inf, huge, wrong enums) through the offboard client's and
+    the lockstep bridge's handlers: dropped or applied, never an exception that would end the flight loop."""
+    try:
+        wire = MavCodec(1, 1).encode(_MSGS[kind](fields, i))
+    except (OverflowError, ValueError, TypeError, struct_error):  # not encodable: cannot arrive on the wire either
+        return
+    msgs = MavCodec(255, 190).decode(wire)
+    assert len(msgs) == 1
+    off = Offboard(_NullLink())
+    off._handle(msgs[0])
+    assert len(off.tel.statustext) <= 64
+    _fuzz_bridge()._handle(msgs[0])
+
+
+class _NullLink:
+    url = "null"
+
+    def send(self, msg) -> None:
+        pass
+
+    def poll(self, timeout=0.0):
+        return []
+
+
+_BRIDGE = []
+
+
+def _fuzz_bridge():
+    if not _BRIDGE:
+        _BRIDGE.append(_bridge())
+    return _BRIDGE[0]
