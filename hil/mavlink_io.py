@@ -271,8 +271,11 @@ class MavLink:
             raise LinkError(f"{self.url}: send failed: {exc}") from None
 
     def lock_peer(self, addr: tuple[str, int]) -> None:
-        """UDP in: talk only to ``addr`` from now on (the autopilot's address, taken from its first heartbeat)."""
-        self._locked, self._peer = addr, addr
+        """UDP: hear only ``addr`` from now on (the autopilot's address, taken from its first heartbeat); ``udpin``
+        also replies there (``udpout`` keeps sending to the address it was given)."""
+        self._locked = addr
+        if self.scheme != "udpout":
+            self._peer = addr
 
     @property
     def locked_peer(self) -> tuple[str, int] | None:
