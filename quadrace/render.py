@@ -127,6 +127,7 @@ class TrackRenderer:
         m.vis.headlight.ambient[:] = 0.45
         m.vis.headlight.diffuse[:] = 0.6
         m.vis.map.znear = 0.005
+        m.vis.quality.offsamples = 2  # 4x MSAA halves the frame rate of software (Mesa) GL; 2x looks the same here
         m.vis.rgba.haze[:] = (0.55, 0.7, 0.9, 1.0)
         for gid in range(m.ngeom):
             if world.geom_drone[gid] >= 0 or m.geom_bodyid[gid] == world.body_ids[0]:

@@ -56,13 +56,13 @@ def _gate_bars(track: Track, gi: int) -> list[tuple[np.ndarray, np.ndarray]]:
 def _add_scenery(spec: mujoco.MjSpec, ground: mujoco.MjsGeom) -> None:
     """Visual assets for rendering only (quadrace.render): a sky gradient and a grid floor; no effect on physics."""
     spec.add_texture(name="sky", type=mujoco.mjtTexture.mjTEXTURE_SKYBOX, builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT,
-                     rgb1=[0.45, 0.65, 0.9], rgb2=[0.95, 0.97, 1.0], width=256, height=1536)
+                     rgb1=[0.45, 0.65, 0.9], rgb2=[0.95, 0.97, 1.0], width=32, height=192)
     spec.add_texture(name="grid", type=mujoco.mjtTexture.mjTEXTURE_2D, builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER,
                      rgb1=[0.30, 0.40, 0.30], rgb2=[0.36, 0.46, 0.36], mark=mujoco.mjtMark.mjMARK_EDGE,
-                     markrgb=[0.8, 0.85, 0.8], width=512, height=512)
+                     markrgb=[0.8, 0.85, 0.8], width=64, height=64)
     mat = spec.add_material(name="grid")
     mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "grid"
-    mat.texrepeat = [100.0, 100.0]  # 2 m squares on the 200 m plane
+    mat.texrepeat = [100.0, 100.0]  # 2 m squares on the 200 m plane (small textures: software GL renders fast)
     ground.material = "grid"
     ground.rgba = [1.0, 1.0, 1.0, 1.0]
 
