@@ -209,7 +209,17 @@ def Path_stem(track: str) -> str:
 
 
 @main.command("eval")
-@click.argument("run")
+@click.argument("run", required=False)
+@click.option("--controller", type=click.Choice(["acmpc", "acmlp", "mpc", "l1mpc"]), default=None,
+              help="which controller flies: a trained run (acmpc/acmlp, default: the run's) or a model-based "
+              "baseline on --reference (mpc: tracking MPC, l1mpc: tracking MPC + L1 adaptive thrust)")
+@click.option("--reference", default=None, help="mpc/l1mpc: the reference to track (quadrace plan TRACK --out F)")
+@click.option("--start-cube", type=float, default=None, help="side (m) of the start-position cube [the run's / 1]")
+@click.option("--chunk", type=click.IntRange(1, 100_000), default=1024, show_default=True,
+              help="--controller: drones flown together (10,000 episodes run as ceil(10,000 / chunk) batches)")
+@click.option("--out", "out_dir", default=None, help="--controller: folder for plots and eval.json [the run's]")
+@click.option("--gust", default=None, help="--controller: a world-frame force region 'FX,FY,FZ@ZMIN:ZMAX' (N, m) on "
+              "every drone, e.g. the paper's vertical-track gust '11.5,0,0@8:10'")
 @click.option("--track", default=None, help="evaluate on another track (same task type)")
 @click.option("--episodes", default=64, show_default=True)
 @click.option("--model", "aero", type=AERO_CHOICE, default=None, help="simulator [the run's]")
@@ -224,13 +234,22 @@ def Path_stem(track: str) -> str:
               help="randomization profile of the matrix (assets/randomization/<name>.yaml or a path)")
 @click.option("--json", "as_json", is_flag=True)
 @_friendly_errors
-def eval_cmd(run: str, track: str | None, episodes: int, aero: str | None, seed: int, video: str | None,
-             video_episodes: int, camera: str, fps: float, matrix: bool, profile: str, as_json: bool) -> None:
-    """Deterministic evaluation of a run: success rate, lap time, speed, gates, crashes, smoothness, plots."""
+def eval_cmd(run: str | None, controller: str | None, reference: str | None, start_cube: float | None, chunk: int,
+             out_dir: str | None, gust: str | None, track: str | None, episodes: int, aero: str | None, seed: int,
+             video: str | None, video_episodes: int, camera: str, fps: float, matrix: bool, profile: str,
+             as_json: bool) -> None:
+    """Deterministic evaluation of a run (or of a model-based baseline, --controller mpc|l1mpc --reference F):
+    success rate, lap time, speed, gates, crashes, smoothness, plots."""
     from acmpc.evaluate import evaluate, evaluate_matrix, format_matrix, format_summary
 
     if episodes < 1:
         raise ConfigError(f"--episodes must be >= 1, got {episodes}")
+    if controller is not None or reference is not None or start_cube is not None or gust is not None:
+        _eval_controller(run, controller, reference, start_cube, chunk, out_dir, gust, track, episodes, aero, seed,
+                         video, matrix, as_json)
+        return
+    if run is None:
+        raise ConfigError("give a run folder, or --controller mpc|l1mpc --reference ref.npz")
     if matrix:
         if track or aero:
             raise ConfigError("--matrix chooses the models itself and uses the run's track; drop --track/--model")
@@ -242,6 +261,106 @@ def eval_cmd(run: str, track: str | None, episodes: int, aero: str | None, seed:
     if video:
         s["video"] = _render_replays(replays, s["track"], video, camera, fps)
     click.echo(json.dumps(s) if as_json else format_summary(s))
+
+
+def parse_gust(text: str):
+    """'FX,FY,FZ@ZMIN:ZMAX' -> quadrace.sim.RegionForce (a force on drones whose altitude is in [ZMIN, ZMAX])."""
+    import math
+
+    from quadrace.sim import RegionForce
+
+    try:
+        force_s, band = text.split("@")
+        force = tuple(float(v) for v in force_s.split(","))
+        zmin, zmax = (float(v) for v in band.split(":"))
+    except ValueError:
+        raise ConfigError(f"--gust must be 'FX,FY,FZ@ZMIN:ZMAX' (N, m), got {text!r}") from None
+    if len(force) != 3 or not all(math.isfinite(v) for v in (*force, zmin, zmax)) or zmin >= zmax:
+        raise ConfigError(f"--gust needs 3 finite force components and ZMIN < ZMAX, got {text!r}")
+    return RegionForce(force=force, box_min=(-math.inf, -math.inf, zmin), box_max=(math.inf, math.inf, zmax))
+
+
+def _eval_controller(run, controller, reference, start_cube, chunk, out_dir, gust, track, episodes, aero, seed,
+                     video, matrix, as_json) -> None:
+    from acmpc.checkpoint import atomic_write_text
+    from acmpc.evaluate import evaluate_controller, format_summary
+
+    if video or matrix:
+        raise ConfigError("--video and --matrix work on a run folder alone (without --controller/--reference/"
+                          "--start-cube)")
+    if controller is None:
+        if run is None:
+            raise ConfigError("--reference needs --controller mpc or l1mpc")
+        from acmpc.checkpoint import load_checkpoint
+
+        controller = load_checkpoint(run)["config"]["agent"]
+    if controller in ("mpc", "l1mpc") and run is not None:
+        raise ConfigError(f"--controller {controller} flies a reference, not a run: drop '{run}'")
+    overrides = {"disturbances": [parse_gust(gust)]} if gust else None
+    s = evaluate_controller(controller, run=run, reference=reference, track=track, episodes=episodes, aero=aero,
+                            seed=seed, start_cube=start_cube, chunk=chunk, out=out_dir, progress=not as_json,
+                            env_overrides=overrides)
+    if gust:
+        s["gust"] = gust
+    folder = Path(out_dir) if out_dir else (Path(run) if run else None)
+    if folder is not None:
+        atomic_write_text(folder / f"eval_{controller}.json", json.dumps(s, indent=1, default=str))
+    if as_json:
+        click.echo(json.dumps(s, default=str))
+        return
+    s["run"] = run or reference
+    click.echo(format_summary(s))
+    click.echo(f"  controller     {controller}: {s['controller_ms_per_step']:.2f} ms per control step for "
+               f"{s['batch_size']} drones; {s['wall_s']:.1f} s in all (start cube {s['start_cube']} m)")
+
+
+@main.command()
+@click.argument("track_name", metavar="TRACK")
+@click.option("--out", default=None, help="reference file (.npz) [runs/references/<track>_<settings>.npz]")
+@click.option("--thrust-margin", type=float, default=1.0, show_default=True,
+              help="fraction of the rotor thrust limit the plan may use")
+@click.option("--rate-margin", type=float, default=1.0, show_default=True,
+              help="fraction of the body-rate limits the plan may use")
+@click.option("--nodes", type=int, default=20, show_default=True, help="nodes per segment (one segment per gate)")
+@click.option("--gate-tol", type=float, default=0.3, show_default=True,
+              help="m: each segment ends within this distance of its gate's centre")
+@click.option("--mode", type=click.Choice(["segments"]), default="segments", show_default=True)
+@click.option("--drone", default="4s", show_default=True)
+@click.option("--force", is_flag=True, help="plan again even if --out holds a plan with the same settings")
+@click.option("--show", "show_png", default=None, help="also plot the plan (top/side view, speed, thrust, rates)")
+@click.option("--bound", is_flag=True, help="also solve the point-mass lower bound and print it")
+@click.option("--json", "as_json", is_flag=True)
+@_friendly_errors
+def plan(track_name: str, out: str | None, thrust_margin: float, rate_margin: float, nodes: int, gate_tol: float,
+         mode: str, drone: str, force: bool, show_png: str | None, bound: bool, as_json: bool) -> None:
+    """Time-optimal reference through TRACK's gates (full rotor model, CasADi + IPOPT): quadrace[baselines]."""
+    from acmpc.baselines.plan_files import plan_cached, plot_reference
+    from acmpc.baselines.planner import PlanSettings, point_mass_bound
+    from quadrace.drone import load_drone
+    from quadrace.track import load_track
+
+    settings = PlanSettings(mode=mode, nodes=nodes, thrust_margin=thrust_margin, rate_margin=rate_margin,
+                            gate_tol=gate_tol).validate()
+    trk, drn = load_track(track_name), load_drone(drone)
+    ref, path, cached = plan_cached(trk, drn, settings, out, force=force)
+    m = dict(ref.meta)
+    m["file"], m["cached"] = str(path), cached
+    if bound:
+        b = point_mass_bound(trk, drn, settings)
+        m["point_mass_lap_time"], m["point_mass_solve_time_s"] = b["lap_time"], b["solve_time_s"]
+    if show_png:
+        m["png"] = str(plot_reference(ref, trk, show_png))
+    if as_json:
+        click.echo(json.dumps(m, default=str))
+        return
+    click.echo(f"plan of '{trk.name}' ({'cached' if cached else 'solved'}): lap {m['lap_time']:.3f} s, "
+               f"peak speed {m['peak_speed']:.1f} m/s, segments {[round(t, 3) for t in m['segment_times']]}")
+    click.echo(f"  IPOPT {m['ipopt_status']}, {m['ipopt_iterations']} iterations, {m['solve_time_s']:.2f} s; "
+               f"thrust margin {thrust_margin}, rate margin {rate_margin}, {nodes} nodes/segment, gate tol "
+               f"{gate_tol} m")
+    if bound:
+        click.echo(f"  point-mass bound: {m['point_mass_lap_time']:.3f} s ({m['point_mass_solve_time_s']:.2f} s)")
+    click.echo(f"  written: {path}" + (f", {m['png']}" if show_png else ""))
 
 
 def _render_replays(replays, track_name: str, out: str, camera: str, fps: float, drone: str = "4s",

@@ -8,16 +8,16 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
 from acmpc.checkpoint import load_checkpoint
 from acmpc.config import TrainConfig
 from acmpc.normalizer import RunningMeanStd
-from acmpc.policy import ActionScale, ActorCritic, shift_warm_start, state_size
+from acmpc.policy import ActorCritic
 from acmpc.ppo import make_agent, make_env
 from quadrace import ConfigError
 from quadrace.env import CRASH_NAMES
@@ -122,7 +122,6 @@ def format_matrix(result: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-@torch.no_grad()
 def evaluate_agent(cfg: TrainConfig, agent: ActorCritic, norm: RunningMeanStd, track: str | None = None,
                    episodes: int = 64, aero: str | None = None, seed: int = 12345,
                    env_overrides: dict[str, Any] | None = None, record: int = 0):
@@ -130,31 +129,65 @@ def evaluate_agent(cfg: TrainConfig, agent: ActorCritic, norm: RunningMeanStd, t
     ``env_overrides``: ``EnvConfig`` fields of this evaluation (e.g. randomization ranges, latency).
     ``record``: keep the full states of the first ``record`` episodes as ``quadrace.render.Replay``s in
     ``summary["replays"]`` (for videos)."""
+    from acmpc.controllers import PolicyController
+
     track_name = track or cfg.track
     env = make_env(cfg, num_envs=episodes, track=track_name, aero=aero, seed=seed, for_eval=True,
                    env_overrides=env_overrides)
     if env.obs_dim != norm.mean.shape[0]:
         raise ConfigError(f"track '{track_name}' has observation size {env.obs_dim}, the policy was trained "
                           f"with {norm.mean.shape[0]} (task {cfg.track})")
+    batch = fly_episodes(env, PolicyController(cfg, agent, norm), seed, record=record)
+    summary = summarize([batch], env, cfg.agent, track_name, aero or cfg.aero_model)
+    if record:
+        summary["replays"] = _replays(batch.rec, batch.traj, batch.actions, batch.result, env,
+                                      min(record, episodes))
+    return summary, batch.traj, batch.actions, env
+
+
+@dataclasses.dataclass
+class EpisodeBatch:
+    """What ``fly_episodes`` saw: per-episode arrays ``result`` (E,) (return, length, success, gates, crash),
+    final_p / final_v (E, 3), traj (T, E, 3) positions and actions (T, E, 4) (NaN once an episode ended), starts
+    (E, 13) the initial states [p, q, v, omega], failures (solver failures), rec (render records)."""
+
+    result: dict[str, np.ndarray]
+    final_p: np.ndarray
+    final_v: np.ndarray
+    traj: np.ndarray
+    actions: np.ndarray
+    starts: np.ndarray
+    failures: int
+    rec: list
+    act_seconds: float = 0.0  # wall time inside controller.act
+    steps: int = 0  # control steps flown
+
+
+def fly_episodes(env, controller, seed: int, record: int = 0, starts: np.ndarray | None = None) -> EpisodeBatch:
+    """The one evaluation loop: reset ``env`` (``seed``; ``starts`` (E, 13) overrides the drawn initial states),
+    fly ``controller`` (``acmpc.controllers``) until every drone's episode has ended (no autoreset counted)."""
+    E = env.num_envs
     obs, _ = env.reset(seed=seed)
-    scale = ActionScale.for_env(env)
-    is_mpc = cfg.agent == "acmpc"
-    nx = state_size(agent.actor)
-    u_prev = agent.actor.hover_u(episodes) if is_mpc else None
-    active = np.ones(episodes, dtype=bool)
-    result = {k: np.zeros(episodes) for k in ("return", "length", "success", "gates", "crash")}
-    final_p, final_v = np.zeros((episodes, 3)), np.zeros((episodes, 3))
-    traj, thrust, mpc_fail, rec = [], [], 0, []
+    if starts is not None:
+        starts = np.asarray(starts, dtype=float)
+        if starts.shape != (E, 13):
+            raise ConfigError(f"starts must be ({E}, 13) [p, q, v, omega], got {starts.shape}")
+        env.sim.set_state(np.arange(E), starts[:, :3], starts[:, 3:7], starts[:, 7:10], starts[:, 10:13])
+        obs = env._observe()
+    x_start = env.mpc_state().copy()
+    controller.reset(env)
+    active = np.ones(E, dtype=bool)
+    result = {k: np.zeros(E) for k in ("return", "length", "success", "gates", "crash")}
+    final_p, final_v = np.zeros((E, 3)), np.zeros((E, 3))
+    traj, cmds, rec = [], [], []
+    act_s, steps = 0.0, 0
     for _ in range(env.max_steps + 1):
-        obs_n = norm.normalize(obs) if cfg.normalize_obs else obs
-        out = agent.actor(torch.as_tensor(obs_n), torch.as_tensor(env.mpc_state()[:, :nx], dtype=torch.float32),
-                          u_prev)
-        action = scale.to_physical(out.mean.numpy())
-        if is_mpc:
-            mpc_fail += int(out.failed[torch.as_tensor(active)].sum())
-            u_prev = shift_warm_start(out.u)
+        t0 = time.perf_counter()
+        action = controller.act(obs, env, active)
+        act_s += time.perf_counter() - t0
+        steps += 1
         traj.append(np.where(active[:, None], env.sim.qpos[:, :3], np.nan))
-        thrust.append(np.where(active[:, None], action, np.nan))
+        cmds.append(np.where(active[:, None], action, np.nan))
         if record:
             rec.append((env.sim.qpos[:record, 3:7].copy(), env.sim.qvel[:record, :3].copy(),
                         env.gate_idx[:record].copy()))
@@ -168,26 +201,108 @@ def evaluate_agent(cfg: TrainConfig, agent: ActorCritic, norm: RunningMeanStd, t
             active &= ~done
         if not active.any():
             break
-    traj_a, thrust_a = np.array(traj), np.array(thrust)
+    return EpisodeBatch(result, final_p, final_v, np.array(traj), np.array(cmds), x_start, controller.failures, rec,
+                        act_s, steps)
+
+
+def evaluate_controller(name: str, *, run: str | Path | None = None, reference: str | Path | None = None,
+                        track: str | None = None, episodes: int = 64, aero: str | None = None, seed: int = 12345,
+                        start_cube: float | None = None, env_overrides: dict[str, Any] | None = None,
+                        chunk: int = 1024, out: str | Path | None = None, plots: bool = True,
+                        progress: bool = False, tracking=None, l1=None) -> dict[str, Any]:
+    """``quadrace eval --controller NAME``: any controller of ``acmpc.controllers`` on the same starts, world and
+    metrics. Episodes are flown in chunks of ``chunk`` drones (chunk k uses seed + k), so 10,000 rollouts fit
+    in memory; learned controllers come from ``run``, model-based ones from ``reference``. ``start_cube`` (m)
+    overrides the start-position cube (the paper's out-of-distribution test: 3 m). Plots go into ``out``."""
+    from acmpc.controllers import make_controller
+    from quadrace.env import EnvConfig, QuadRaceVectorEnv
+
+    if episodes < 1 or chunk < 1:
+        raise ConfigError(f"episodes and chunk must be >= 1, got {episodes}, {chunk}")
+    controller, cfg = make_controller(name, run=run, reference=reference, settings=tracking, l1=l1)
+    overrides = dict(env_overrides or {})
+    if start_cube is not None:
+        if not start_cube >= 0:
+            raise ConfigError(f"start cube must be >= 0 m, got {start_cube}")
+        overrides["start_cube"] = float(start_cube)
+    if cfg is None:
+        ref = controller.ref
+        track_name = track or ref.meta.get("track")
+        drone_name = ref.meta.get("drone", "4s")
+        model = aero or "nominal"
+    else:
+        track_name, model = track or cfg.track, aero or cfg.aero_model
+
+    def build(n: int, k: int):
+        if cfg is not None:
+            return make_env(cfg, num_envs=n, track=track_name, aero=model, seed=seed + k, for_eval=True,
+                            env_overrides=overrides)
+        return QuadRaceVectorEnv(track_name, n, model, drone_name, EnvConfig(**overrides), seed=seed + k)
+
+    sizes = [min(chunk, episodes - i) for i in range(0, episodes, chunk)]
+    batches, env = [], None
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=episodes, unit="ep", desc=f"eval {name}")
+    t0 = time.perf_counter()
+    for k, n in enumerate(sizes):
+        env = build(n, k)
+        batches.append(fly_episodes(env, controller, seed + k))
+        if bar is not None:
+            bar.update(n)
+    if bar is not None:
+        bar.close()
+    summary = summarize(batches, env, name, track_name, model)
+    summary.update({"run": str(run) if run is not None else None, "controller": name,
+                    "reference": str(reference) if reference is not None else None,
+                    "start_cube": overrides.get("start_cube", env.cfg.start_cube), "seed": seed,
+                    "wall_s": time.perf_counter() - t0, "chunk": chunk})
+    if cfg is None:
+        summary["reference_lap_time"] = controller.ref.meta.get("lap_time")
+    folder = Path(out) if out is not None else (Path(run) if run is not None else None)
+    if plots and folder is not None:
+        folder.mkdir(parents=True, exist_ok=True)
+        b = batches[0]
+        summary.update(_plots(folder, env, b.traj, b.actions, f"{Path(track_name).stem}_{model}_{name}"))
+    return summary
+
+
+def _pad_time(arrays: list[np.ndarray]) -> np.ndarray:
+    """Concatenate (T_i, E_i, k) arrays along episodes, NaN-padding the shorter time axes."""
+    T = max(a.shape[0] for a in arrays)
+    return np.concatenate([np.pad(a, ((0, T - a.shape[0]), (0, 0), (0, 0)), constant_values=np.nan)
+                           for a in arrays], axis=1)
+
+
+def summarize(batches: list[EpisodeBatch], env, agent: str, track_name: str, aero: str) -> dict[str, Any]:
+    """One summary over the episodes of all ``batches`` (chunks of one evaluation, same env settings)."""
+    result = {k: np.concatenate([b.result[k] for b in batches]) for k in batches[0].result}
+    final_p = np.concatenate([b.final_p for b in batches])
+    final_v = np.concatenate([b.final_v for b in batches])
+    traj_a = batches[0].traj if len(batches) == 1 else _pad_time([b.traj for b in batches])
+    thrust_a = batches[0].actions if len(batches) == 1 else _pad_time([b.actions for b in batches])
+    dt = env.sim.control_dt
     success = result["success"].astype(bool)
-    lap = result["length"][success] * env.sim.control_dt
+    lap = result["length"][success] * dt
     path_len = np.nansum(np.linalg.norm(np.diff(traj_a, axis=0), axis=-1), axis=0)
-    speed = path_len / np.maximum(result["length"] * env.sim.control_dt, 1e-9)
+    speed = path_len / np.maximum(result["length"] * dt, 1e-9)
     crashes = {CRASH_NAMES[int(c)]: int(np.sum(result["crash"] == c)) for c in np.unique(result["crash"]) if c > 0}
     summary: dict[str, Any] = {
-        "run": None, "track": track_name, "task": env.task.name, "aero_model": aero or cfg.aero_model,
-        "agent": cfg.agent,
-        "episodes": episodes, "success_rate": float(success.mean()),
+        "run": None, "track": track_name, "task": env.task.name, "aero_model": aero, "agent": agent,
+        "episodes": int(success.shape[0]), "success_rate": float(success.mean()),
         "lap_time_mean": float(lap.mean()) if lap.size else None,
         "lap_time_std": float(lap.std()) if lap.size else None,
         "mean_speed": float(speed.mean()), "gates_passed_mean": float(result["gates"].mean()),
-        "return_mean": float(result["return"].mean()), "crashes": crashes, "mpc_failures": mpc_fail,
+        "return_mean": float(result["return"].mean()), "crashes": crashes,
+        "mpc_failures": int(sum(b.failures for b in batches)),
+        "controller_ms_per_step": 1e3 * sum(b.act_seconds for b in batches) / max(sum(b.steps for b in batches), 1),
+        "batch_size": int(batches[0].result["success"].shape[0]),
     }
     summary.update(env.task.eval_metrics(final_p, final_v, result["crash"]))
-    summary.update(command_smoothness(thrust_a, env.sim.control_dt))
-    if record:
-        summary["replays"] = _replays(rec, traj_a, thrust_a, result, env, min(record, episodes))
-    return summary, traj_a, thrust_a, env
+    summary.update(command_smoothness(thrust_a, dt))
+    return summary
 
 
 def _replays(rec, traj: np.ndarray, actions: np.ndarray, result: dict[str, np.ndarray], env, k: int) -> list:

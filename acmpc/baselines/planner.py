@@ -1,0 +1,266 @@
+"""Time-optimal reference through a track's gates: a multiple-shooting NLP on the full rotor-level model
+(CasADi + IPOPT, the optional extra ``quadrace[baselines]``).
+
+Model (the world's drone, ``assets/drones/``; the same equations as ``acmpc.dynamics`` 'rotor', no drag):
+x = [p (3), q (4, wxyz), v (3), omega (3)], u = rotor thrusts f (4, N) in the world's rotor order,
+p' = v, q' = 0.5 q (x) [0, omega], v' = R(q) [0, 0, sum f] / m - g e_z, omega' = J^-1 (tau - omega x J omega),
+[sum f, tau] = allocation @ f; one RK4 step per node.
+
+Formulation ``segments`` (default; design notes: ``docs/baselines.md``): one segment per gate to pass, ``nodes``
+nodes each, a free duration T_s per segment (dt_s = T_s / nodes); minimize sum T_s subject to
+    x_0 = the track's start at rest (level, start yaw), the dynamics at every node,
+    0 <= f <= thrust_margin * f_max, |omega| <= the drone's rate limits, z >= z_min, inside the world box,
+    at the last node of segment s: |p - gate_s| <= gate_tol and v . gate_x >= 0 (through it, forward).
+Initial guess: straight lines through the gate centres at ``speed_guess``, level attitude, hover thrust.
+
+Not modelled (and so the reference has no margin for them): drag, motor lag, the rate loop, latency. The
+solution sits on the thrust limit most of the time (time-optimal = bang-bang): plan a derated variant
+(``thrust_margin`` 0.9) for a tracking controller that needs margin.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+from acmpc.baselines.reference import Reference, drone_hash, track_hash
+from quadrace import ConfigError
+from quadrace.drone import DroneParams
+from quadrace.rotations import quat_from_yaw
+from quadrace.track import Track
+
+MODES = ("segments",)
+INSTALL_HINT = "the planner needs CasADi: pip install 'quadrace[baselines]' (or pip install casadi)"
+
+
+class PlanError(ConfigError):
+    """The NLP has no solution we trust (IPOPT's status and the worst violated gate / bound are named)."""
+
+
+@dataclass(frozen=True)
+class PlanSettings:
+    """nodes per segment; thrust_margin: fraction of the rotor thrust limit the plan may use; gate_tol (m):
+    radius of the ball around a gate centre the segment must end in; z_min (m): lowest altitude; box_margin
+    (m) from the world box faces; speed_guess (m/s) of the straight-line initial guess; max_iter of IPOPT."""
+
+    mode: str = "segments"
+    nodes: int = 20
+    thrust_margin: float = 1.0
+    rate_margin: float = 1.0  # fraction of the drone's body-rate limits the plan may use
+    # |angular acceleration| per axis <= accel_margin * K * rate_limit (rad/s^2), K the world's rate-loop gain:
+    # the most a P rate loop gives from rest. Without it the plan uses the rotors' full differential thrust
+    # (~680 rad/s^2 about x), which the world's inner loop (time constant 1/K = 50 ms) cannot follow. 0 = off.
+    accel_margin: float = 0.0
+    gate_tol: float = 0.3
+    z_min: float = 0.2
+    box_margin: float = 0.2
+    speed_guess: float = 8.0
+    max_iter: int = 3000
+
+    def validate(self) -> PlanSettings:
+        if self.mode not in MODES:
+            raise ConfigError(f"plan mode must be one of {MODES}, got {self.mode!r}")
+        if not (isinstance(self.nodes, int) and 2 <= self.nodes <= 200):
+            raise ConfigError(f"nodes must be an integer in [2, 200], got {self.nodes!r}")
+        for name in ("thrust_margin", "rate_margin"):
+            if not 0.2 <= getattr(self, name) <= 1.0:
+                raise ConfigError(f"{name} must be in [0.2, 1.0], got {getattr(self, name)}")
+        for name in ("gate_tol", "speed_guess"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"{name} must be > 0, got {getattr(self, name)}")
+        return self
+
+
+def _casadi():
+    try:
+        import casadi
+    except ImportError:
+        raise ConfigError(INSTALL_HINT) from None
+    return casadi
+
+
+def _dynamics(ca, drone: DroneParams):
+    """CasADi function x' = f(x, u) of the rotor-level model (and the angular acceleration as a 2nd output)."""
+    x, u = ca.SX.sym("x", 13), ca.SX.sym("u", 4)
+    q, v, w = x[3:7], x[7:10], x[10:13]
+    A = drone.allocation
+    J = np.asarray(drone.inertia, dtype=float)
+    thrust = ca.sum1(u)
+    tau = ca.mtimes(ca.DM(A[1:]), u)
+    qw, qx, qy, qz = q[0], q[1], q[2], q[3]
+    re3 = ca.vertcat(2 * (qw * qy + qx * qz), 2 * (qy * qz - qw * qx), qw * qw - qx * qx - qy * qy + qz * qz)
+    qdot = 0.5 * ca.vertcat(-qx * w[0] - qy * w[1] - qz * w[2], qw * w[0] + qy * w[2] - qz * w[1],
+                            qw * w[1] - qx * w[2] + qz * w[0], qw * w[2] + qx * w[1] - qy * w[0])
+    vdot = re3 * thrust / drone.mass - ca.DM([0, 0, drone.gravity])
+    Jw = ca.vertcat(J[0] * w[0], J[1] * w[1], J[2] * w[2])
+    wdot = (tau - ca.cross(w, Jw)) / ca.DM(J)
+    return ca.Function("f", [x, u], [ca.vertcat(v, qdot, vdot, wdot)]), ca.Function("alpha", [x, u], [wdot])
+
+
+def _rk4(f, x, u, h):
+    k1 = f(x, u)
+    k2 = f(x + 0.5 * h * k1, u)
+    k3 = f(x + 0.5 * h * k2, u)
+    k4 = f(x + h * k3, u)
+    return x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+def _targets(track: Track) -> tuple[np.ndarray, np.ndarray]:
+    """Gate centres (S, 3) and pass directions (S, 3) in flying order, laps included."""
+    idx = np.arange(track.total_gates) % track.num_gates
+    return track.gate_pos[idx], track.gate_rot[idx][:, :, 0]
+
+
+def initial_guess(track: Track, drone: DroneParams, s: PlanSettings) -> dict[str, np.ndarray]:
+    """Straight lines start -> gate 1 -> ... at ``speed_guess``: X (13, S*N+1), U (4, S*N), T (S,)."""
+    gates, _ = _targets(track)
+    pts = np.vstack([track.start_pos, gates])
+    S, N = gates.shape[0], s.nodes
+    T = np.maximum(np.linalg.norm(np.diff(pts, axis=0), axis=1) / s.speed_guess, 0.1)
+    X = np.zeros((13, S * N + 1))
+    q0 = quat_from_yaw(track.start_yaw)
+    for k in range(S):
+        a, b = pts[k], pts[k + 1]
+        frac = np.arange(N) / N
+        X[0:3, k * N:(k + 1) * N] = (a[:, None] + (b - a)[:, None] * frac[None])
+        X[7:10, k * N:(k + 1) * N] = ((b - a) / T[k])[:, None]
+    X[0:3, -1] = pts[-1]
+    X[7:10, -1] = X[7:10, -2]
+    X[3:7] = q0[:, None]
+    U = np.full((4, S * N), drone.mass * drone.gravity / 4)
+    return {"X": X, "U": U, "T": T}
+
+
+def _gate_constraints(ca, opti, s: PlanSettings, k: int, p_end, v_end, gates: np.ndarray, gate_x: np.ndarray):
+    d = p_end - gates[k]
+    opti.subject_to(ca.dot(d, d) <= s.gate_tol**2)
+    opti.subject_to(ca.dot(v_end, gate_x[k]) >= 0)
+
+
+def point_mass_bound(track: Track, drone: DroneParams, settings: PlanSettings | None = None) -> dict[str, Any]:
+    """The same race for a point mass whose thrust acceleration |a + g e_z| <= thrust_margin * 4 f_max / m
+    (no attitude, no rate limit): a lower bound on the lap time of the full model (and its initial guess).
+    Returns lap_time, segment_times, p (S*N+1, 3), v, solve_time_s, status."""
+    ca = _casadi()
+    s = (settings or PlanSettings()).validate()
+    gates, gate_x = _targets(track)
+    S, N = gates.shape[0], s.nodes
+    a_max = s.thrust_margin * 4 * drone.thrust_max / drone.mass
+    opti = ca.Opti()
+    P, V, A, T = opti.variable(3, S * N + 1), opti.variable(3, S * N + 1), opti.variable(3, S * N), opti.variable(S)
+    opti.subject_to(P[:, 0] == track.start_pos)
+    opti.subject_to(V[:, 0] == 0)
+    g = ca.DM([0, 0, drone.gravity])
+    for k in range(S):
+        h = T[k] / N
+        for j in range(k * N, (k + 1) * N):
+            opti.subject_to(P[:, j + 1] == P[:, j] + h * V[:, j] + 0.5 * h * h * (A[:, j] - g))
+            opti.subject_to(V[:, j + 1] == V[:, j] + h * (A[:, j] - g))
+        _gate_constraints(ca, opti, s, k, P[:, (k + 1) * N], V[:, (k + 1) * N], gates, gate_x)
+    for j in range(S * N):
+        opti.subject_to(ca.sumsqr(A[:, j]) <= a_max**2)
+    opti.subject_to(P[2, :] >= s.z_min)
+    opti.subject_to(opti.bounded(0.02, T, 30.0))
+    opti.minimize(ca.sum1(T))
+    guess = initial_guess(track, drone, s)
+    opti.set_initial(P, guess["X"][0:3])
+    opti.set_initial(V, guess["X"][7:10])
+    opti.set_initial(A, np.tile(g.full(), (1, S * N)))
+    opti.set_initial(T, guess["T"])
+    opti.solver("ipopt", {"print_time": False, "ipopt.sb": "yes"}, {"print_level": 0, "max_iter": s.max_iter})
+    t0 = time.perf_counter()
+    try:
+        sol = opti.solve()
+    except RuntimeError:
+        raise PlanError(f"track '{track.name}': the point-mass bound did not solve "
+                        f"(IPOPT: {opti.stats().get('return_status')})") from None
+    Tv = np.atleast_1d(np.asarray(sol.value(T), dtype=float))
+    return {"lap_time": float(Tv.sum()), "segment_times": Tv.tolist(), "p": np.asarray(sol.value(P)).T,
+            "v": np.asarray(sol.value(V)).T, "solve_time_s": time.perf_counter() - t0,
+            "status": str(opti.stats()["return_status"])}
+
+
+def plan(track: Track, drone: DroneParams, settings: PlanSettings | None = None,
+         verbose: bool = False) -> Reference:
+    """Solve the time-optimal NLP of ``track`` for ``drone``; raise :class:`PlanError` if IPOPT does not
+    succeed. Returns a :class:`Reference` (one sample per node) whose meta has the lap time, segment times,
+    solve time (s), IPOPT status and iterations."""
+    ca = _casadi()
+    s = (settings or PlanSettings()).validate()
+    if track.task != "racing" or track.num_gates == 0:
+        raise ConfigError(f"track '{track.name}' has no gates: the planner plans races (hover needs no plan)")
+    gates, gate_x = _targets(track)
+    S, N = gates.shape[0], s.nodes
+    f, alpha = _dynamics(ca, drone)
+    opti = ca.Opti()
+    X = opti.variable(13, S * N + 1)
+    U = opti.variable(4, S * N)
+    T = opti.variable(S)
+    x0 = np.concatenate([track.start_pos, quat_from_yaw(track.start_yaw), np.zeros(6)])
+    opti.subject_to(X[:, 0] == x0)
+    f_max = s.thrust_margin * drone.thrust_max
+    rates = s.rate_margin * np.asarray(drone.rate_limits, dtype=float)
+    alpha_max = s.accel_margin * np.asarray(drone.rate_gain, dtype=float) * np.asarray(drone.rate_limits, dtype=float)
+    lo = np.maximum(track.box_min + s.box_margin, [-np.inf, -np.inf, s.z_min])
+    hi = track.box_max - s.box_margin
+    for k in range(S):
+        h = T[k] / N
+        for j in range(k * N, (k + 1) * N):
+            opti.subject_to(X[:, j + 1] == _rk4(f, X[:, j], U[:, j], h))
+            if s.accel_margin > 0:
+                opti.subject_to(opti.bounded(-alpha_max, alpha(X[:, j], U[:, j]), alpha_max))
+        _gate_constraints(ca, opti, s, k, X[0:3, (k + 1) * N], X[7:10, (k + 1) * N], gates, gate_x)
+    opti.subject_to(opti.bounded(drone.thrust_min, ca.vec(U), f_max))
+    for a in range(3):
+        opti.subject_to(opti.bounded(-rates[a], X[10 + a, :], rates[a]))
+        opti.subject_to(opti.bounded(lo[a], X[a, :], hi[a]))
+    opti.subject_to(opti.bounded(0.02, T, 30.0))
+    opti.minimize(ca.sum1(T))
+    guess = initial_guess(track, drone, s)
+    opti.set_initial(X, guess["X"])
+    opti.set_initial(U, guess["U"])
+    opti.set_initial(T, guess["T"])
+    opti.solver("ipopt", {"print_time": False, "ipopt.sb": "yes"},
+                {"print_level": 5 if verbose else 0, "max_iter": s.max_iter, "tol": 1e-7})
+    t0 = time.perf_counter()
+    try:
+        sol = opti.solve()
+        ok, val = True, sol.value
+    except RuntimeError:
+        ok, val = False, opti.debug.value
+    solve_s = time.perf_counter() - t0
+    stats = opti.stats()
+    status = str(stats.get("return_status", "unknown"))
+    if not ok or status not in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
+        raise PlanError(_failure(track, s, status, gates, val(X), val(U), f_max))
+    Xv, Uv, Tv = np.asarray(val(X)), np.asarray(val(U)), np.atleast_1d(np.asarray(val(T), dtype=float))
+    t = np.concatenate([[0.0], np.cumsum(np.repeat(Tv / N, N))])
+    thrust = np.hstack([Uv, Uv[:, -1:]]).T  # the last node holds the last input
+    meta: dict[str, Any] = {
+        "planner": "time-optimal", "track": track.name, "track_hash": track_hash(track), "drone": drone.name,
+        "drone_hash": drone_hash(drone), "settings": asdict(s), "lap_time": float(Tv.sum()),
+        "segment_times": [float(v) for v in Tv], "solve_time_s": solve_s, "ipopt_status": status,
+        "ipopt_iterations": int(stats.get("iter_count", -1)),
+        "peak_speed": float(np.linalg.norm(Xv[7:10], axis=0).max()),
+    }
+    return Reference(t=t, p=Xv[0:3].T, q=Xv[3:7].T, v=Xv[7:10].T, omega=Xv[10:13].T, thrust=thrust,
+                     c=thrust.sum(1) / drone.mass, meta=meta)
+
+
+def _failure(track: Track, s: PlanSettings, status: str, gates: np.ndarray, X: Any, U: Any, f_max: float) -> str:
+    """Name what is wrong at IPOPT's last iterate: the gate missed by the most, else the thrust bound."""
+    X, U = np.asarray(X), np.asarray(U)
+    ends = X[0:3, s.nodes::s.nodes].T  # (S, 3) segment ends
+    miss = np.linalg.norm(ends - gates, axis=1) - s.gate_tol
+    k = int(np.argmax(miss))
+    msg = f"track '{track.name}': the planner found no time-optimal path (IPOPT: {status})"
+    if miss[k] > 1e-3:
+        g = k % track.num_gates
+        msg += (f"; segment {k + 1} ends {miss[k] + s.gate_tol:.2f} m from gate {g + 1} at "
+                f"{np.round(gates[k], 2).tolist()} (tolerance {s.gate_tol} m): is that gate reachable?")
+    if s.thrust_margin < 1.0 or np.max(U) > f_max + 1e-3:
+        msg += f"; thrust margin {s.thrust_margin} (<= {f_max:.2f} N per rotor) may be too low"
+    return msg + "; no reference written"

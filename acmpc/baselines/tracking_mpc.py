@@ -1,0 +1,184 @@
+"""Tracking MPC: the batched iLQR of ``acmpc.solver`` with a time-indexed tracking cost on the CTBR model.
+
+Model (``settings.model``, ``acmpc.dynamics``): 'rotor' (default, as AC-MPC's default MPC): x = [p, q (wxyz),
+v, omega] (13), u = rotor thrusts (4, N); or 'ctbr': x = [p, q, v] (10), u = [T (N), wx, wy, wz (rad/s)];
+dt = ``settings.dt``, ``settings.horizon`` cost stages. The same model mismatch as AC-MPC's MPC: no drag, no
+motor lag. The rotor model's first input is handed to the world through its CTBR interface by inverting the
+world's known P rate loop (``rotor_to_ctbr``). Measured on the SplitS reference, nominal world: the 'ctbr'
+model (body rates reached instantly) oscillates against the world's 50 ms rate loop and hits gate 1 with every
+weight set tried; 'rotor' knows omega is a state.
+
+Cost per stage t (the LSQ tracking cost of uzh-rpg/rpg_mpc, weights from its SplitS set converted to our units,
+docs/baselines.md)::
+
+    (tau_t - r_t)' W_t (tau_t - r_t),  tau = [x; u],  r_t = reference at t_now + t dt,
+    W_t = diag(Q_p, Q_q (4), Q_v, R_T, R_w) with Q * exp(-t/N s_x), R * exp(-t/N s_u)
+
+which is the solver's 0.5 tau' C tau + c' tau with C = 2 W, c = -C r. The reference quaternion's sign is
+flipped per stage when it points away from the measured one (q and -q are the same attitude). The reference
+advances with time only (the paper's "tracking"): a drone that falls behind is not re-planned. Warm start: the
+previous solution shifted by one control period. A failed solve (non-finite inputs, numerical breakdown)
+returns the solver's clamped warm start and is counted in ``stats``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from acmpc.baselines.reference import Reference
+from acmpc.dynamics import MODELS, QuadParams, make_model
+from acmpc.solver import DiffMPC, MPCSettings
+from quadrace import ConfigError
+from quadrace.drone import DroneParams
+
+
+@dataclass(frozen=True)
+class TrackingWeights:
+    """Q_p (1/m^2), Q_q (per quaternion component), Q_v (s^2/m^2), R_T (1/N^2), R_w (s^2/rad^2); s_x, s_u: the
+    exponential decay of state / input weights over the horizon; r_terminal: input weight of the last stage
+    (keeps its C positive definite)."""
+
+    q_pos: tuple[float, float, float] = (1000.0, 1000.0, 100.0)
+    q_att: float = 1000.0
+    q_vel: float = 0.1
+    q_rate: float = 0.05  # (rotor model only) s^2/rad^2 on body rates
+    r_thrust: float = 0.18  # rpg_mpc's 0.1 on mass-normalized thrust / m^2 (rotor model: per rotor thrust)
+    r_rate: tuple[float, float, float] = (1.0, 1.0, 10.0)
+    scale_x: float = 0.1
+    scale_u: float = 10.0
+    r_terminal: float = 1e-3
+
+
+@dataclass(frozen=True)
+class TrackingSettings:
+    model: str = "rotor"  # 'rotor' (13 states, rotor thrusts) or 'ctbr' (10 states, collective + rates)
+    dt: float = 0.05  # s, MPC step
+    horizon: int = 20  # cost stages (horizon - 1 steps: 0.95 s)
+    iterations: int = 10  # iLQR iterations per control step (warm-started; measured: 3 flies far worse)
+    # Upper bound of the MPC's collective thrust as a fraction of 4 f_max: the world's mixer clips each rotor,
+    # so a collective command at the limit leaves no differential thrust for the rate loop (no torque).
+    thrust_fraction: float = 1.0
+    weights: TrackingWeights = field(default_factory=TrackingWeights)
+
+    def validate(self) -> TrackingSettings:
+        if self.model not in MODELS:
+            raise ConfigError(f"tracking MPC: model must be one of {MODELS}, got {self.model!r}")
+        if not 0.3 <= self.thrust_fraction <= 1.0:
+            raise ConfigError(f"tracking MPC: thrust_fraction must be in [0.3, 1], got {self.thrust_fraction}")
+        if not self.dt > 0 or self.horizon < 2 or self.iterations < 1:
+            raise ConfigError(f"tracking MPC: need dt > 0, horizon >= 2, iterations >= 1; got dt {self.dt}, "
+                              f"horizon {self.horizon}, iterations {self.iterations}")
+        return self
+
+
+def stage_weights(s: TrackingSettings) -> np.ndarray:
+    """(N, nt) diagonal of W_t per stage (nt = 14 ctbr, 17 rotor)."""
+    w = s.weights
+    N = s.horizon
+    frac = np.arange(N) / N
+    qx = [w.q_pos, np.full(4, w.q_att), np.full(3, w.q_vel)]
+    if s.model == "rotor":
+        qx.append(np.full(3, w.q_rate))
+        ru = np.full(4, w.r_thrust)
+    else:
+        ru = np.concatenate([[w.r_thrust], w.r_rate])
+    qx = np.concatenate(qx)
+    W = np.concatenate([qx[None] * np.exp(-frac * w.scale_x)[:, None], ru[None] * np.exp(-frac * w.scale_u)[:, None]],
+                       axis=1)
+    W[-1, qx.shape[0]:] = w.r_terminal
+    return W
+
+
+class TrackingMPC:
+    """Batched tracking controller for B drones.
+
+    ``reset(idx)``: those drones start their reference clock at 0 and the hover warm start.
+    ``act(state (B, 13), t (B,) s since each drone's start) -> (B, 4)`` world action [c (m/s^2), wx, wy, wz].
+    ``accel`` (B, 3): optional world-frame disturbance acceleration for the prediction (an adaptive element's
+    estimate; ``reference_stages``).
+    """
+
+    name = "mpc"
+
+    def __init__(self, reference: Reference, drone: DroneParams, batch: int, control_dt: float,
+                 settings: TrackingSettings | None = None):
+        self.ref, self.drone, self.B = reference, drone, int(batch)
+        self.settings = (settings or TrackingSettings()).validate()
+        self.control_dt = float(control_dt)
+        params = QuadParams.from_drone(drone)
+        params = dataclasses.replace(params, thrust_max=params.thrust_max * self.settings.thrust_fraction)
+        self.model = make_model(self.settings.model, params, dt=self.settings.dt)
+        self.mpc = DiffMPC(self.model, self.settings.horizon,
+                           MPCSettings(max_iter=self.settings.iterations, tol=1e-6, ls_max_iter=5))
+        N = self.settings.horizon
+        W = torch.as_tensor(stage_weights(self.settings))
+        self.C = (2.0 * W)[:, None, :].expand(N, self.B, W.shape[1]).contiguous()
+        self._J = np.asarray(drone.inertia, dtype=float)
+        self._alloc = np.asarray(drone.allocation, dtype=float)
+        self._gain = np.asarray(drone.rate_gain, dtype=float)
+        self._rates = np.asarray(drone.rate_limits, dtype=float)
+        self.u = self.model.hover_u.expand(N, self.B, 4).clone()
+        self.stats = {"steps": 0, "failed": 0, "unconverged": 0}
+
+    def reset(self, idx: np.ndarray | None = None) -> None:
+        idx = np.arange(self.B) if idx is None else np.asarray(idx)
+        self.u[:, torch.as_tensor(idx)] = self.model.hover_u
+
+    def reference_stages(self, state: np.ndarray, t: np.ndarray, accel: np.ndarray | None = None) -> np.ndarray:
+        """(N, B, nt) tau_ref per stage: [p, q (sign-matched to the measured q), v, T, omega] (ctbr) or
+        [p, q, v, omega, rotor thrusts] (rotor).
+
+        ``accel`` (B, 3) m/s^2: a world-frame disturbance acceleration d held over the horizon. The model has no
+        disturbance input, so the MPC plans in the frame that falls with d: p~ = p - d tau^2 / 2, v~ = v - d tau
+        (tau = time ahead) obeys the undisturbed model exactly, so the reference is shifted by the same amounts."""
+        N, dt = self.settings.horizon, self.settings.dt
+        tau = dt * np.arange(N)
+        r = self.ref.sample(t[None, :] + tau[:, None])  # (N, B, ...)
+        if accel is not None:
+            r["p"] = r["p"] - 0.5 * tau[:, None, None] ** 2 * accel[None]
+            r["v"] = r["v"] - tau[:, None, None] * accel[None]
+        q = r["q"]
+        q = np.where((np.sum(q * state[None, :, 3:7], axis=-1) < 0)[..., None], -q, q)
+        if self.settings.model == "rotor":
+            return np.concatenate([r["p"], q, r["v"], r["omega"], r["thrust"]], axis=-1)
+        return np.concatenate([r["p"], q, r["v"], (r["c"] * self.drone.mass)[..., None], r["omega"]], axis=-1)
+
+    def solve(self, state: np.ndarray, t: np.ndarray, accel: np.ndarray | None = None):
+        tau_ref = torch.as_tensor(self.reference_stages(state, t, accel))
+        c = -self.C * tau_ref
+        x0 = torch.as_tensor(state[:, : self.model.nx], dtype=torch.float64)
+        with torch.no_grad():
+            sol = self.mpc(x0, self.C, c, u_init=self.u)
+        self.stats["steps"] += 1
+        self.stats["failed"] += int(sol.failed.sum())
+        self.stats["unconverged"] += int((~sol.converged & ~sol.failed).sum())
+        # warm start for the next control step: the solution shifted by control_dt (linear in the stage index)
+        frac = min(self.control_dt / self.settings.dt, 1.0)
+        u = sol.u
+        self.u = torch.cat([(1 - frac) * u[:-1] + frac * u[1:], u[-1:]], 0).contiguous()
+        return sol
+
+    def act(self, state: np.ndarray, t: np.ndarray, accel: np.ndarray | None = None) -> np.ndarray:
+        sol = self.solve(state, t, accel)
+        u0 = sol.u[0].numpy()
+        if self.settings.model == "ctbr":
+            return np.concatenate([u0[:, :1] / self.drone.mass, u0[:, 1:]], axis=1)
+        return self.rotor_to_ctbr(u0, state[:, 10:13])
+
+    def rotor_to_ctbr(self, f: np.ndarray, omega: np.ndarray) -> np.ndarray:
+        """Rotor thrusts f (B, 4) N -> the world's action [c, omega_cmd] (B, 4).
+
+        The world's inner loop (``quadrace.rate_controller``) is a P rate loop, omega' = K (omega_cmd - omega)
+        (plus gyroscopic feed-forward), so over one control period T the rate moves by
+        (omega_cmd - omega)(1 - exp(-K T)). The MPC's plan moves it by alpha T with alpha = J^-1 (tau(f) -
+        omega x J omega); equating the two gives omega_cmd = omega + alpha T / (1 - exp(-K T)). Motor lag is
+        not inverted. Rates are clipped to the drone's limits (then the rotation is smaller than planned)."""
+        wrench = f @ self._alloc.T  # (B, 4): [T, tau]
+        J, K, T = self._J, self._gain, self.control_dt
+        alpha = (wrench[:, 1:] - np.cross(omega, J * omega)) / J
+        w_cmd = np.clip(omega + alpha * T / (1.0 - np.exp(-K * T)), -self._rates, self._rates)
+        return np.concatenate([wrench[:, :1] / self.drone.mass, w_cmd], axis=1)

@@ -1,0 +1,121 @@
+"""Every controller the evaluation harness can fly, behind one small contract.
+
+``Controller``: ``reset(env)`` once the env's episodes have started; ``act(obs (B, obs_dim), env, active (B,))
+-> (B, 4)`` the world action [c (m/s^2), wx, wy, wz (rad/s)] for all B drones; ``failures`` counts solver
+failures on active drones (MPC-based controllers; they fall back to the solver's clamped warm start, and the
+env replaces anything non-finite by hover).
+
+- ``PolicyController``: a trained AC-MPC / AC-MLP actor, deterministic (the policy mean).
+- ``TrackingController``: the tracking MPC (``acmpc.baselines.tracking_mpc``) on a reference, optionally with
+  the L1 element (``acmpc.baselines.l1_adaptive``) on its collective thrust ("l1mpc"). Each drone's reference
+  clock is its own episode time (``env.steps``).
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+import torch
+
+from acmpc.baselines.l1_adaptive import L1Adaptive, L1Settings
+from acmpc.baselines.reference import Reference
+from acmpc.baselines.tracking_mpc import TrackingMPC, TrackingSettings
+from acmpc.normalizer import RunningMeanStd
+from acmpc.policy import ActionScale, ActorCritic, shift_warm_start, state_size
+from quadrace.rotations import quat_to_matrix
+
+CONTROLLERS = ("acmpc", "acmlp", "mpc", "l1mpc")
+MODEL_BASED = ("mpc", "l1mpc")
+
+
+class Controller(Protocol):
+    name: str
+    failures: int
+
+    def reset(self, env) -> None: ...
+
+    def act(self, obs: np.ndarray, env, active: np.ndarray) -> np.ndarray: ...
+
+
+class PolicyController:
+    """A trained actor (``acmpc.ppo``): normalizes observations as in training, flies the mean action."""
+
+    def __init__(self, cfg, agent: ActorCritic, norm: RunningMeanStd):
+        self.cfg, self.agent, self.norm = cfg, agent, norm
+        self.name = cfg.agent
+        self.failures = 0
+        self._u_prev = None
+
+    def reset(self, env) -> None:
+        self.scale = ActionScale.for_env(env)
+        self.nx = state_size(self.agent.actor)
+        self._u_prev = self.agent.actor.hover_u(env.num_envs) if self.cfg.agent == "acmpc" else None
+        self.failures = 0
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, env, active: np.ndarray) -> np.ndarray:
+        obs_n = self.norm.normalize(obs) if self.cfg.normalize_obs else obs
+        x = torch.as_tensor(env.mpc_state()[:, : self.nx], dtype=torch.float32)
+        out = self.agent.actor(torch.as_tensor(obs_n), x, self._u_prev)
+        if self._u_prev is not None:
+            self.failures += int(out.failed[torch.as_tensor(active)].sum())
+            self._u_prev = shift_warm_start(out.u)
+        return self.scale.to_physical(out.mean.numpy())
+
+
+class TrackingController:
+    """Tracking MPC (``l1=None``: "mpc") or L1-MPC (``l1``: its settings) on ``reference``."""
+
+    def __init__(self, reference: Reference, settings: TrackingSettings | None = None,
+                 l1: L1Settings | None = None):
+        self.ref, self.settings, self.l1_settings = reference, settings or TrackingSettings(), l1
+        self.name = "mpc" if l1 is None else "l1mpc"
+        self.failures = 0
+        self.mpc: TrackingMPC | None = None
+        self.l1: L1Adaptive | None = None
+
+    def reset(self, env) -> None:
+        B, dt = env.num_envs, env.sim.control_dt
+        self.ref.check_matches(env.track, env.drone)
+        self.mpc = TrackingMPC(self.ref, env.drone, B, dt, self.settings)
+        if self.l1_settings is not None:
+            self.l1 = L1Adaptive(B, dt, float(env.action_high[0]), env.drone.gravity, self.l1_settings)
+        self.failures = 0
+
+    def act(self, obs: np.ndarray, env, active: np.ndarray) -> np.ndarray:
+        assert self.mpc is not None, "reset(env) first"
+        state = env.mpc_state()
+        accel = None
+        if self.l1 is not None:  # adapt on the newest measurement before planning
+            self.l1.update(state[:, 7:10], quat_to_matrix(state[:, 3:7]))
+            accel = self.l1.unmatched_accel()
+        before = self.mpc.stats["failed"]
+        a = self.mpc.act(state, env.steps * env.sim.control_dt, accel)
+        self.failures += self.mpc.stats["failed"] - before
+        if self.l1 is not None:
+            a[:, 0] = self.l1.compensate(a[:, 0])
+        return a
+
+
+def make_controller(name: str, *, run=None, reference: str | Reference | None = None,
+                    settings: TrackingSettings | None = None, l1: L1Settings | None = None):
+    """``name`` in :data:`CONTROLLERS`: learned ones from ``run`` (a run folder), model-based ones from
+    ``reference`` (a reference file or object). Returns (controller, TrainConfig or None)."""
+    from quadrace import ConfigError
+
+    if name not in CONTROLLERS:
+        raise ConfigError(f"unknown controller '{name}' (known: {', '.join(CONTROLLERS)})")
+    if name in MODEL_BASED:
+        if reference is None:
+            raise ConfigError(f"controller '{name}' needs a reference: --reference ref.npz (quadrace plan TRACK)")
+        ref = reference if isinstance(reference, Reference) else Reference.load(reference)
+        return TrackingController(ref, settings, (l1 or L1Settings()) if name == "l1mpc" else None), None
+    if run is None:
+        raise ConfigError(f"controller '{name}' is a trained policy: give its run folder")
+    from acmpc.evaluate import load_policy
+
+    cfg, agent, norm = load_policy(run)
+    if cfg.agent != name:
+        raise ConfigError(f"{run}: the run is an {cfg.agent} policy, not {name}")
+    return PolicyController(cfg, agent, norm), cfg
