@@ -21,7 +21,8 @@ def test_wheel_has_assets_and_native_source_and_runs_from_its_own_files(tmp_path
     wheel = glob.glob(str(tmp_path / "wh" / "*.whl"))[0]
     names = zipfile.ZipFile(wheel).namelist()
     for need in ("acmpc/csrc/diffmpc.cpp", "quadrace/assets/drones/4s.xml", "quadrace/assets/drones/4s.yaml",
-                 "quadrace/assets/tracks/circle.yaml", "quadrace/assets/randomization/transfer.yaml", "cli.py"):
+                 "quadrace/assets/tracks/circle.yaml", "quadrace/assets/randomization/transfer.yaml", "cli.py",
+                 "acmpc/baselines/planner.py", "acmpc/controllers.py"):
         assert need in names, need
     site = tmp_path / "site"
     zipfile.ZipFile(wheel).extractall(site)

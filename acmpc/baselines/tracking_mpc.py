@@ -8,7 +8,8 @@ world's known P rate loop (``rotor_to_ctbr``). Measured on the SplitS reference,
 model (body rates reached instantly) oscillates against the world's 50 ms rate loop and hits gate 1 with every
 weight set tried; 'rotor' knows omega is a state.
 
-Cost per stage t (the LSQ tracking cost of uzh-rpg/rpg_mpc, weights from its SplitS set converted to our units,
+Cost per stage t (the LSQ tracking cost of uzh-rpg/rpg_mpc; state weights from its SplitS set in our units, input
+weights retuned here, see ``TrackingWeights``;
 docs/baselines.md)::
 
     (tau_t - r_t)' W_t (tau_t - r_t),  tau = [x; u],  r_t = reference at t_now + t dt,
@@ -38,18 +39,25 @@ from quadrace.drone import DroneParams
 
 @dataclass(frozen=True)
 class TrackingWeights:
-    """Q_p (1/m^2), Q_q (per quaternion component), Q_v (s^2/m^2), R_T (1/N^2), R_w (s^2/rad^2); s_x, s_u: the
-    exponential decay of state / input weights over the horizon; r_terminal: input weight of the last stage
-    (keeps its C positive definite)."""
+    """Q_p (1/m^2), Q_q (per quaternion component), Q_v (s^2/m^2), Q_w (s^2/rad^2, rotor model), R_T (1/N^2:
+    collective thrust for ctbr, each rotor's for rotor), R_w (s^2/rad^2, ctbr); s_x, s_u: exponential decay of
+    the state / input weights over the horizon; r_terminal: input weight of the last stage.
+
+    State weights and s_x are rpg_mpc's SplitS set. Changed here (measured, docs/baselines.md): its input decay
+    s_u = 10 leaves the late stages' inputs almost free (weight e^-9.5 R), the problem then has near-non-unique
+    solutions and rounding noise of 1e-16 changed the thrust command by 6 m/s^2 within 20 steps (62 % of the
+    solves unconverged after 10 iterations); with s_u = 0, R_T = 3 and Q_w = 1 the solves converge (>= 99 %),
+    results agree to 1e-14 batched or one at a time, and SplitS success (80 % thrust reference, 64 starts) went
+    from 67 % to 98 %."""
 
     q_pos: tuple[float, float, float] = (1000.0, 1000.0, 100.0)
     q_att: float = 1000.0
     q_vel: float = 0.1
-    q_rate: float = 0.05  # (rotor model only) s^2/rad^2 on body rates
-    r_thrust: float = 0.18  # rpg_mpc's 0.1 on mass-normalized thrust / m^2 (rotor model: per rotor thrust)
+    q_rate: float = 1.0
+    r_thrust: float = 3.0
     r_rate: tuple[float, float, float] = (1.0, 1.0, 10.0)
     scale_x: float = 0.1
-    scale_u: float = 10.0
+    scale_u: float = 0.0
     r_terminal: float = 1e-3
 
 
@@ -177,7 +185,8 @@ class TrackingMPC:
         (omega_cmd - omega)(1 - exp(-K T)). The MPC's plan moves it by alpha T with alpha = J^-1 (tau(f) -
         omega x J omega); equating the two gives omega_cmd = omega + alpha T / (1 - exp(-K T)). Motor lag is
         not inverted. Rates are clipped to the drone's limits (then the rotation is smaller than planned)."""
-        wrench = f @ self._alloc.T  # (B, 4): [T, tau]
+        # (B, 4) [T, tau]; an elementwise product + row sum, not a BLAS matmul whose rounding depends on B
+        wrench = (f[:, None, :] * self._alloc[None]).sum(-1)
         J, K, T = self._J, self._gain, self.control_dt
         alpha = (wrench[:, 1:] - np.cross(omega, J * omega)) / J
         w_cmd = np.clip(omega + alpha * T / (1.0 - np.exp(-K * T)), -self._rates, self._rates)

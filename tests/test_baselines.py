@@ -1,0 +1,310 @@
+"""Model-based baselines: time-optimal planner, reference files, tracking MPC, L1 adaptive element, harness."""
+
+import math
+import sys
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from acmpc.baselines.l1_adaptive import L1Adaptive, L1Settings
+from acmpc.baselines.reference import Reference, drone_hash, track_hash
+from acmpc.controllers import TrackingController
+from acmpc.evaluate import fly_episodes
+from quadrace import ConfigError
+from quadrace.drone import load_drone
+from quadrace.env import EnvConfig, QuadRaceVectorEnv
+from quadrace.rotations import quat_from_axis_angle, quat_to_matrix
+from quadrace.track import load_track
+
+TOY = """name: toy2
+task: racing
+laps: 1
+time_limit: 6.0
+gates:
+  - {pos: [4.0, 0.0, 2.0], yaw_deg: 0}
+  - {pos: [8.0, 2.0, 2.5], yaw_deg: 30}
+start: {pos: [0.0, 0.0, 2.0], yaw_deg: 0}
+world_box: {min: [-3, -5, 0], max: [12, 6, 6]}
+"""
+
+
+@pytest.fixture(scope="module")
+def drone():
+    return load_drone("4s")
+
+
+@pytest.fixture(scope="module")
+def toy(tmp_path_factory):
+    p = tmp_path_factory.mktemp("tracks") / "toy2.yaml"
+    p.write_text(TOY)
+    return load_track(p)
+
+
+@pytest.fixture(scope="module")
+def toy_plan(toy, drone):
+    pytest.importorskip("casadi")
+    from acmpc.baselines.planner import PlanSettings, plan
+
+    return plan(toy, drone, PlanSettings(nodes=10))
+
+
+# ------------------------------------------------------------------ planner
+def test_planner_solves_a_two_gate_track_within_bounds(toy, toy_plan, drone):
+    from acmpc.baselines.planner import PlanSettings, point_mass_bound
+
+    ref, s = toy_plan, PlanSettings(nodes=10)
+    assert ref.meta["ipopt_status"] in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+    assert ref.thrust.min() >= drone.thrust_min - 1e-6 and ref.thrust.max() <= drone.thrust_max + 1e-6
+    assert np.all(np.abs(ref.omega) <= np.asarray(drone.rate_limits) + 1e-6)
+    ends = ref.p[s.nodes:: s.nodes]
+    assert np.all(np.linalg.norm(ends - toy.gate_pos, axis=1) <= s.gate_tol + 1e-5)
+    np.testing.assert_allclose(ref.p[0], toy.start_pos, atol=1e-9)
+    np.testing.assert_allclose(ref.v[0], 0.0, atol=1e-9)
+    assert ref.meta["lap_time"] == pytest.approx(ref.duration)
+    # the rotor model can only be slower than a point mass with the same total thrust
+    bound = point_mass_bound(toy, drone, s)
+    assert bound["lap_time"] <= ref.meta["lap_time"] + 1e-6
+    assert ref.meta["lap_time"] < 1.3 * bound["lap_time"]  # and not absurdly slower: the NLP really optimized
+
+
+def test_planner_reports_an_infeasible_thrust_margin_and_writes_nothing(toy, drone, tmp_path):
+    pytest.importorskip("casadi")
+    from acmpc.baselines.plan_files import plan_cached
+    from acmpc.baselines.planner import PlanError, PlanSettings
+
+    # 20 % of 34 N = 6.8 N < m g = 7.4 N: the drone cannot even hover
+    with pytest.raises(PlanError, match="thrust margin 0.2.*no reference written"):
+        plan_cached(toy, drone, PlanSettings(nodes=6, thrust_margin=0.2, max_iter=150), tmp_path / "r.npz")
+    assert not (tmp_path / "r.npz").exists()
+
+
+def test_planner_without_casadi_says_how_to_install(monkeypatch, toy, drone):
+    from acmpc.baselines import planner
+
+    monkeypatch.setitem(sys.modules, "casadi", None)  # import casadi -> ImportError
+    with pytest.raises(ConfigError, match=r"pip install 'quadrace\[baselines\]'"):
+        planner.plan(toy, drone)
+
+
+def test_plan_cache_reuses_the_same_settings_only(toy, drone, tmp_path):
+    pytest.importorskip("casadi")
+    from acmpc.baselines.plan_files import plan_cached
+    from acmpc.baselines.planner import PlanSettings
+
+    out = tmp_path / "p.npz"
+    a, _, cached_a = plan_cached(toy, drone, PlanSettings(nodes=6), out)
+    b, _, cached_b = plan_cached(toy, drone, PlanSettings(nodes=6), out)
+    c, _, cached_c = plan_cached(toy, drone, PlanSettings(nodes=6, thrust_margin=0.9), out)
+    assert (cached_a, cached_b, cached_c) == (False, True, False)
+    assert b.meta["lap_time"] == a.meta["lap_time"] < c.meta["lap_time"]
+
+
+# ------------------------------------------------------------------ reference files and sampling
+def _line_reference(drone, track, T=2.0, K=41, flip_every_other=False):
+    """Vertical hover-to-hover move z: 2 -> 2.5 m (cosine profile), level: a dynamically consistent reference."""
+    t = np.linspace(0, T, K)
+    z = track.target[2] + 0.25 * (1 - np.cos(np.pi * t / T))
+    vz = 0.25 * np.pi / T * np.sin(np.pi * t / T)
+    az = 0.25 * (np.pi / T) ** 2 * np.cos(np.pi * t / T)
+    p = np.tile(track.target, (K, 1))
+    p[:, 2] = z
+    v = np.zeros((K, 3))
+    v[:, 2] = vz
+    q = np.tile([1.0, 0, 0, 0], (K, 1))
+    if flip_every_other:
+        q[1::2] *= -1
+    f = np.tile((drone.mass * (drone.gravity + az) / 4)[:, None], (1, 4))
+    return Reference(t=t, p=p, q=q, v=v, omega=np.zeros((K, 3)), thrust=f, c=f.sum(1) / drone.mass,
+                     meta={"track": track.name, "track_hash": track_hash(track), "drone": drone.name,
+                           "drone_hash": drone_hash(drone)})
+
+
+def test_reference_sampling_interpolates_and_holds_the_ends(drone):
+    track = load_track("hover")
+    ref = _line_reference(drone, track)
+    s = ref.sample(ref.t)
+    np.testing.assert_allclose(s["p"], ref.p, atol=1e-12)
+    mid = ref.sample(np.array([0.5 * (ref.t[3] + ref.t[4])]))
+    np.testing.assert_allclose(mid["p"][0], 0.5 * (ref.p[3] + ref.p[4]), atol=1e-12)
+    np.testing.assert_allclose(ref.sample(np.array([-1.0, 99.0]))["p"], ref.p[[0, -1]], atol=1e-12)
+    assert ref.sample(np.zeros((5, 7)))["q"].shape == (5, 7, 4)
+
+
+def test_reference_quaternion_signs_are_made_continuous(drone):
+    track = load_track("hover")
+    ref = _line_reference(drone, track, flip_every_other=True)  # q and -q alternate: the same attitude
+    assert np.all(np.sum(ref.q[1:] * ref.q[:-1], axis=1) > 0)
+    s = ref.sample(np.linspace(0, ref.duration, 97))["q"]
+    np.testing.assert_allclose(np.linalg.norm(s, axis=-1), 1.0, atol=1e-12)
+    np.testing.assert_allclose(np.abs(s[:, 0]), 1.0, atol=1e-12)  # never a degenerate mix of q and -q
+
+
+def test_tracking_matches_the_reference_quaternion_sign_to_the_drone(drone):
+    from acmpc.baselines.tracking_mpc import TrackingMPC
+
+    track = load_track("hover")
+    mpc = TrackingMPC(_line_reference(drone, track), drone, 2, 0.02)
+    state = np.zeros((2, 13))
+    state[:, :3] = track.target
+    state[0, 3], state[1, 3] = 1.0, -1.0  # the same attitude, opposite signs
+    tau = mpc.reference_stages(state, np.zeros(2))
+    assert np.all(tau[:, 0, 3] > 0) and np.all(tau[:, 1, 3] < 0)
+
+
+def test_reference_file_round_trip_and_refusals(drone, tmp_path):
+    track = load_track("hover")
+    ref = _line_reference(drone, track)
+    path = ref.save(tmp_path / "r.npz")
+    back = Reference.load(path)
+    np.testing.assert_array_equal(back.p, ref.p)
+    assert back.meta["track_hash"] == track_hash(track)
+    back.check_matches(track, drone)
+    with pytest.raises(ConfigError, match="planned for track 'hover'.*not for track 'circle'"):
+        back.check_matches(load_track("circle"), drone)
+    with pytest.raises(ConfigError, match="planned for drone"):
+        back.check_matches(track, drone.replace(mass=0.9))
+    np.savez(tmp_path / "foreign.npz", a=np.zeros(3))
+    with pytest.raises(ConfigError, match="foreign.npz: not a reference file"):
+        Reference.load(tmp_path / "foreign.npz")
+    (tmp_path / "junk.npz").write_bytes(b"not a zip")
+    with pytest.raises(ConfigError, match="junk.npz: not a reference file"):
+        Reference.load(tmp_path / "junk.npz")
+    with pytest.raises(ConfigError, match="non-finite"):
+        Reference(t=ref.t, p=ref.p * np.nan, q=ref.q, v=ref.v, omega=ref.omega, thrust=ref.thrust, c=ref.c)
+
+
+# ------------------------------------------------------------------ tracking MPC in the world
+@pytest.mark.parametrize("model", ["rotor", "ctbr"])
+def test_tracking_mpc_follows_a_hover_to_hover_reference(drone, model):
+    from acmpc.baselines.tracking_mpc import TrackingSettings
+
+    track = load_track("hover")
+    ref = _line_reference(drone, track)
+    cfg = EnvConfig(start_cube=0.0, hover_tilt_max=0.0, start_speed_max=0.0, time_limit=3.0)
+    env = QuadRaceVectorEnv(track, 2, "nominal", drone, cfg, seed=0)
+    batch = fly_episodes(env, TrackingController(ref, TrackingSettings(model=model)), seed=0)
+    t = np.arange(batch.traj.shape[0]) * env.sim.control_dt
+    err = np.linalg.norm(batch.traj - ref.sample(t)["p"][:, None], axis=-1)
+    assert np.nanmax(err) < 0.1, np.nanmax(err)
+    assert np.nanmax(np.abs(batch.traj[-1, :, 2] - 2.5 - track.target[2] + 2.0)) < 0.05
+    assert batch.failures == 0 and np.all(np.isfinite(batch.actions[: batch.steps]))
+
+
+def test_rotor_commands_pass_through_the_worlds_rate_loop_unchanged(drone):
+    """rotor_to_ctbr inverts the inner loop: the first physics step applies the MPC's rotor thrusts."""
+    from acmpc.baselines.tracking_mpc import TrackingMPC
+    from quadrace.rate_controller import RateController
+
+    mpc = TrackingMPC(_line_reference(drone, load_track("hover")), drone, 3, 0.02)
+    f = np.array([[2.0, 2.0, 2.0, 2.0], [1.0, 3.0, 2.0, 2.0], [3.0, 2.5, 1.0, 2.2]])
+    w = np.array([[0.0, 0, 0], [0.2, -0.3, 0.1], [0.3, 0.1, -0.2]])
+    a = mpc.rotor_to_ctbr(f, w)
+    K, T = np.asarray(drone.rate_gain), 0.02
+    # the world's loop uses tau = J K (w_cmd - w) + w x J w; rotor_to_ctbr scales the step by K T / (1 - e^-KT)
+    a_exact = a.copy()
+    a_exact[:, 1:] = w + (a[:, 1:] - w) * (1 - np.exp(-K * T)) / (K * T)
+    np.testing.assert_allclose(RateController(drone, 3).rotor_thrusts(a_exact[:, 0], a_exact[:, 1:], w), f,
+                               atol=1e-9)
+
+
+# ------------------------------------------------------------------ L1 adaptive element
+def _l1_run(sigma_body, c=9.81, R=None, steps=300, settings=None, compensate=False):
+    """Feed the L1 element exact Euler dynamics v+ = v + T (R e_z c_applied + R sigma_body - g e_z)."""
+    T = 0.02
+    l1 = L1Adaptive(1, T, 45.0, 9.81, settings or L1Settings())
+    R = np.eye(3)[None] if R is None else R[None]
+    v = np.zeros((1, 3))
+    for _ in range(steps):
+        l1.update(v, R)
+        c_cmd = l1.compensate(np.array([c])) if compensate else np.array([c])
+        if not compensate:
+            l1.c_prev = c_cmd
+        acc = R[0] @ (np.array([0, 0, c_cmd[0]]) + sigma_body) - np.array([0, 0, 9.81])
+        v = v + T * acc
+    return l1, v
+
+
+@pytest.mark.parametrize("tilted", [False, True])
+def test_l1_estimate_converges_to_the_predicted_value(tilted):
+    s = L1Settings()
+    R = quat_to_matrix(quat_from_axis_angle(np.array([1.0, 0.5, 0.0]) / math.hypot(1, 0.5), 0.4)) if tilted else None
+    sigma = np.array([0.0, 0.0, -2.0])  # m/s^2 along body z
+    l1, _ = _l1_run(sigma, R=R, settings=s)
+    np.testing.assert_allclose(l1.sigma[0], np.exp(-s.a * 0.02) * sigma, atol=1e-6)  # the Euler predictor's bias
+
+
+def test_l1_compensation_cancels_extra_mass_with_the_right_signs():
+    # +50 % mass at a nominal-mass thrust command: the drone feels (c + u) / 1.5, i.e. sigma_m = -(c + u) / 3
+    T, l1 = 0.02, L1Adaptive(1, 0.02, 45.0, 9.81)
+    v, R = np.zeros((1, 3)), np.eye(3)[None]
+    for _ in range(600):
+        l1.update(v, R)
+        c_cmd = l1.compensate(np.array([9.81]))
+        v = v + T * np.array([[0.0, 0.0, c_cmd[0] / 1.5 - 9.81]])
+    assert l1.sigma[0, 2] < 0 and l1.u[0] > 0  # less lift than commanded -> more thrust
+    assert l1.c_prev[0] == pytest.approx(1.5 * 9.81, rel=1e-4)  # the hover thrust of the heavier drone
+    assert abs(l1.c_prev[0] / 1.5 - 9.81) < 1e-3  # no vertical acceleration left
+
+
+def test_l1_purely_unmatched_force_is_estimated_not_compensated():
+    sigma = np.array([3.0, -1.0, 0.0])  # body x/y: thrust cannot act there
+    l1, _ = _l1_run(sigma, compensate=True, settings=L1Settings())
+    e = np.exp(-L1Settings().a * 0.02)
+    np.testing.assert_allclose(l1.sigma[0, :2], e * sigma[:2], atol=1e-6)
+    assert abs(l1.u[0]) < 1e-6 and l1.unmatched_accel() is None  # mode A
+    lb, _ = _l1_run(sigma, compensate=True, settings=L1Settings(unmatched_ff=True))
+    np.testing.assert_allclose(lb.unmatched_accel()[0], sigma, atol=1e-4)  # mode B: de-biased, world frame
+
+
+def test_l1_holds_its_filter_while_the_thrust_is_saturated():
+    l1 = L1Adaptive(1, 0.02, 20.0, 9.81)
+    l1.sigma[:] = [0.0, 0.0, -30.0]  # a huge missing thrust
+    c1 = l1.compensate(np.array([19.0]))
+    u1 = l1.u.copy()
+    c2 = l1.compensate(np.array([19.0]))
+    assert c1[0] == c2[0] == 20.0 and l1.saturated[0] and np.array_equal(l1.u, u1)
+
+
+# ------------------------------------------------------------------ harness
+def test_harness_gives_the_same_results_batched_and_one_at_a_time(drone):
+    track = load_track("hover")
+    ref = Reference.hover(track, drone, duration=2.0)
+    cfg = EnvConfig(time_limit=2.0, start_cube=0.3, hover_tilt_max=0.1, start_speed_max=0.1)
+    batched = fly_episodes(QuadRaceVectorEnv(track, 3, "nominal", drone, cfg, seed=4), TrackingController(ref), 4)
+    for i in range(3):
+        env = QuadRaceVectorEnv(track, 1, "nominal", drone, cfg, seed=9)
+        one = fly_episodes(env, TrackingController(ref), 9, starts=batched.starts[i:i + 1])
+        for k in ("success", "length", "crash"):
+            assert one.result[k][0] == batched.result[k][i]
+        np.testing.assert_allclose(one.final_p[0], batched.final_p[i], atol=1e-9)
+        n = int(np.isfinite(one.actions[:, 0, 0]).sum())
+        np.testing.assert_allclose(one.actions[:n, 0], batched.actions[:n, i], atol=1e-9)
+
+
+def test_harness_refuses_a_reference_for_another_track(drone):
+    ref = Reference.hover(load_track("hover"), drone)
+    env = QuadRaceVectorEnv("circle", 1, "nominal", drone, seed=0)
+    with pytest.raises(ConfigError, match="not for track 'circle'"):
+        fly_episodes(env, TrackingController(ref), 0)
+
+
+def test_cli_plan_and_eval_a_baseline(toy, tmp_path):
+    pytest.importorskip("casadi")
+    from cli import main
+
+    track_file = tmp_path / "toy2.yaml"
+    track_file.write_text(TOY)
+    out = tmp_path / "toy.npz"
+    r = CliRunner().invoke(main, ["plan", str(track_file), "--out", str(out), "--nodes", "8", "--thrust-margin",
+                                  "0.8", "--gate-tol", "0.1"])
+    assert r.exit_code == 0, r.output
+    assert "lap" in r.output and out.exists()
+    r = CliRunner().invoke(main, ["eval", "--controller", "mpc", "--reference", str(out), "--track", str(track_file),
+                                  "--episodes", "2", "--start-cube", "0", "--out", str(tmp_path / "ev"), "--json"])
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "ev" / "eval_mpc.json").exists()
+    r = CliRunner().invoke(main, ["eval", "--controller", "l1mpc"])
+    assert r.exit_code == 2 and "needs a reference" in r.output
+    r = CliRunner().invoke(main, ["eval", "--controller", "mpc", "--reference", str(out), "--gust", "1,2@3"])
+    assert r.exit_code == 2 and "--gust must be" in r.output
