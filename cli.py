@@ -79,6 +79,80 @@ def bench_mpc(model: str, horizons: str, batches: str, as_json: bool) -> None:
     mpc_bench(model=model, horizons=hs, batches=bs, as_json=as_json)
 
 
+@bench.command("tracking")
+@click.option("--reference", default=None, help="reference file (quadrace plan) [a hover reference on 'hover']")
+@click.option("--controller", type=click.Choice(["mpc", "l1mpc"]), default="mpc", show_default=True)
+@click.option("--batches", default="1,64,1024", show_default=True, help="drones flown together")
+@click.option("--json", "as_json", is_flag=True)
+@_friendly_errors
+def bench_tracking(reference: str | None, controller: str, batches: str, as_json: bool) -> None:
+    """Time per control step of the tracking MPC / L1-MPC, flying B drones in the world (one episode each)."""
+    from acmpc.baselines.reference import Reference
+    from acmpc.evaluate import evaluate_controller
+    from quadrace.drone import load_drone
+    from quadrace.track import load_track
+
+    try:
+        bs = [int(b) for b in batches.split(",")]
+    except ValueError:
+        raise ConfigError(f"--batches must be comma-separated integers, got {batches!r}") from None
+    if reference is None:
+        import tempfile
+
+        reference = str(Path(tempfile.mkdtemp()) / "hover.npz")
+        Reference.hover(load_track("hover"), load_drone("4s"), duration=5.0).save(reference)
+    rows = []
+    for b in bs:
+        s = evaluate_controller(controller, reference=reference, episodes=b, chunk=b, plots=False)
+        rows.append({"controller": controller, "batch": b, "ms_per_step": s["controller_ms_per_step"],
+                     "us_per_drone_step": 1e3 * s["controller_ms_per_step"] / b, "success_rate": s["success_rate"],
+                     "track": s["track"]})
+    if as_json:
+        click.echo(json.dumps(rows))
+        return
+    for r in rows:
+        click.echo(f"{r['controller']:>6} on {r['track']}: B = {r['batch']:>5}: {r['ms_per_step']:8.2f} ms per control "
+                   f"step ({r['us_per_drone_step']:.0f} us per drone), success {100 * r['success_rate']:.0f} %")
+
+
+# --------------------------------------------------------------------------------------------- studies
+@main.group()
+def study() -> None:
+    """The paper's experiments as commands (tables land in their --out folder; docs/results.md quotes them)."""
+
+
+@study.command("table1")
+@click.option("--out", default="runs/study_table1", show_default=True)
+@click.option("--run", "runs", multiple=True, metavar="AGENT:TRACK=RUN",
+              help="a learned controller's run folder, e.g. acmpc:horizontal=runs/h_mpc (repeat per cell)")
+@click.option("--episodes", default=10_000, show_default=True, help="starts per cell (the paper: 10,000)")
+@click.option("--start-cube", default=3.0, show_default=True, help="m, side of the start cube (the paper: 3 m)")
+@click.option("--thrust-margin", default=0.8, show_default=True, help="of the MPC baselines' reference")
+@click.option("--rate-margin", default=0.8, show_default=True)
+@click.option("--gate-tol", default=0.05, show_default=True)
+@click.option("--only", default=None, help="comma-separated controllers to run (acmlp,mpc,l1mpc,acmpc)")
+@click.option("--chunk", default=1024, show_default=True)
+@_friendly_errors
+def study_table1(out: str, runs: tuple[str, ...], episodes: int, start_cube: float, thrust_margin: float,
+                 rate_margin: float, gate_tol: float, only: str | None, chunk: int) -> None:
+    """Table I: success rate and speed of AC-MLP, MPC, L1-MPC, AC-MPC on Horizontal, Vertical, Vertical + gust."""
+    from acmpc.studies.table1 import run_table1
+
+    parsed = {}
+    for r in runs:
+        try:
+            left, folder = r.split("=", 1)
+            agent, track = left.split(":")
+        except ValueError:
+            raise ConfigError(f"--run must be AGENT:TRACK=RUN, got {r!r}") from None
+        parsed[(agent, track)] = folder
+    res = run_table1(out, parsed, episodes=episodes, start_cube=start_cube, thrust_margin=thrust_margin,
+                     rate_margin=rate_margin, gate_tol=gate_tol, chunk=chunk,
+                     only=only.split(",") if only else None, log=click.echo)
+    click.echo(res["markdown"])
+    click.echo(f"written: {out}/table1.json, {out}/table1.md")
+
+
 # --------------------------------------------------------------------------------------------- training
 AGENT_CHOICE = click.Choice(["acmpc", "acmlp"])
 COST_CHOICE = click.Choice(["diag", "cholesky", "full"])
