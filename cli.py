@@ -398,7 +398,8 @@ def _eval_controller(run, controller, reference, start_cube, chunk, out_dir, gus
 @click.option("--nodes", type=int, default=20, show_default=True, help="nodes per segment (one segment per gate)")
 @click.option("--gate-tol", type=float, default=0.3, show_default=True,
               help="m: each segment ends within this distance of its gate's centre")
-@click.option("--mode", type=click.Choice(["segments"]), default="segments", show_default=True)
+@click.option("--mode", type=click.Choice(["segments", "cpc"]), default="segments", show_default=True,
+              help="segments: a duration per gate (fast); cpc: progress variables, gates passed at any node (slow)")
 @click.option("--drone", default="4s", show_default=True)
 @click.option("--force", is_flag=True, help="plan again even if --out holds a plan with the same settings")
 @click.option("--show", "show_png", default=None, help="also plot the plan (top/side view, speed, thrust, rates)")

@@ -68,6 +68,19 @@ def test_planner_solves_a_two_gate_track_within_bounds(toy, toy_plan, drone):
     assert ref.meta["lap_time"] < 1.3 * bound["lap_time"]  # and not absurdly slower: the NLP really optimized
 
 
+def test_cpc_formulation_agrees_with_segments_on_a_toy_track(toy, drone):
+    pytest.importorskip("casadi")
+    from acmpc.baselines.planner import PlanSettings, plan
+
+    cpc = plan(toy, drone, PlanSettings(mode="cpc", nodes=16))  # 4.5 m / 16 nodes < the 0.3 m tolerance
+    assert cpc.meta["lap_time"] == pytest.approx(cpc.meta["segments_lap_time"], rel=0.01)
+    # every gate is reached within the tolerance at the node where its progress drops, in order
+    t_pass = np.cumsum(cpc.meta["segment_times"])
+    p_pass = cpc.sample(t_pass)["p"]
+    assert np.all(np.linalg.norm(p_pass - toy.gate_pos, axis=1) <= 0.3 + 1e-4)
+    assert np.all(np.diff(t_pass) > 0)
+
+
 def test_planner_reports_an_infeasible_thrust_margin_and_writes_nothing(toy, drone, tmp_path):
     pytest.importorskip("casadi")
     from acmpc.baselines.plan_files import plan_cached

@@ -32,7 +32,7 @@ from quadrace.drone import DroneParams
 from quadrace.rotations import quat_from_yaw
 from quadrace.track import Track
 
-MODES = ("segments",)
+MODES = ("segments", "cpc")
 INSTALL_HINT = "the planner needs CasADi: pip install 'quadrace[baselines]' (or pip install casadi)"
 
 
@@ -187,42 +187,31 @@ def plan(track: Track, drone: DroneParams, settings: PlanSettings | None = None,
          verbose: bool = False) -> Reference:
     """Solve the time-optimal NLP of ``track`` for ``drone``; raise :class:`PlanError` if IPOPT does not
     succeed. Returns a :class:`Reference` (one sample per node) whose meta has the lap time, segment times,
-    solve time (s), IPOPT status and iterations."""
-    ca = _casadi()
+    solve time (s), IPOPT status and iterations. ``settings.mode``: 'segments' or 'cpc' (``plan_cpc``)."""
     s = (settings or PlanSettings()).validate()
     if track.task != "racing" or track.num_gates == 0:
         raise ConfigError(f"track '{track.name}' has no gates: the planner plans races (hover needs no plan)")
-    gates, gate_x = _targets(track)
-    S, N = gates.shape[0], s.nodes
-    f, alpha = _dynamics(ca, drone)
-    opti = ca.Opti()
-    X = opti.variable(13, S * N + 1)
-    U = opti.variable(4, S * N)
-    T = opti.variable(S)
+    if s.mode == "cpc":
+        return plan_cpc(track, drone, s, verbose)
+    return _plan_segments(track, drone, s, verbose)
+
+
+def _common_bounds(ca, opti, X, U, track: Track, drone: DroneParams, s: PlanSettings) -> float:
+    """Start state, thrust, rate and box bounds shared by both formulations. Returns f_max (N per rotor)."""
     x0 = np.concatenate([track.start_pos, quat_from_yaw(track.start_yaw), np.zeros(6)])
     opti.subject_to(X[:, 0] == x0)
     f_max = s.thrust_margin * drone.thrust_max
     rates = s.rate_margin * np.asarray(drone.rate_limits, dtype=float)
-    alpha_max = s.accel_margin * np.asarray(drone.rate_gain, dtype=float) * np.asarray(drone.rate_limits, dtype=float)
     lo = np.maximum(track.box_min + s.box_margin, [-np.inf, -np.inf, s.z_min])
     hi = track.box_max - s.box_margin
-    for k in range(S):
-        h = T[k] / N
-        for j in range(k * N, (k + 1) * N):
-            opti.subject_to(X[:, j + 1] == _rk4(f, X[:, j], U[:, j], h))
-            if s.accel_margin > 0:
-                opti.subject_to(opti.bounded(-alpha_max, alpha(X[:, j], U[:, j]), alpha_max))
-        _gate_constraints(ca, opti, s, k, X[0:3, (k + 1) * N], X[7:10, (k + 1) * N], gates, gate_x)
     opti.subject_to(opti.bounded(drone.thrust_min, ca.vec(U), f_max))
     for a in range(3):
         opti.subject_to(opti.bounded(-rates[a], X[10 + a, :], rates[a]))
         opti.subject_to(opti.bounded(lo[a], X[a, :], hi[a]))
-    opti.subject_to(opti.bounded(0.02, T, 30.0))
-    opti.minimize(ca.sum1(T))
-    guess = initial_guess(track, drone, s)
-    opti.set_initial(X, guess["X"])
-    opti.set_initial(U, guess["U"])
-    opti.set_initial(T, guess["T"])
+    return f_max
+
+
+def _solve(opti, s: PlanSettings, verbose: bool):
     opti.solver("ipopt", {"print_time": False, "ipopt.sb": "yes"},
                 {"print_level": 5 if verbose else 0, "max_iter": s.max_iter, "tol": 1e-7})
     t0 = time.perf_counter()
@@ -231,10 +220,110 @@ def plan(track: Track, drone: DroneParams, settings: PlanSettings | None = None,
         ok, val = True, sol.value
     except RuntimeError:
         ok, val = False, opti.debug.value
-    solve_s = time.perf_counter() - t0
     stats = opti.stats()
     status = str(stats.get("return_status", "unknown"))
-    if not ok or status not in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
+    ok = ok and status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+    return ok, val, status, int(stats.get("iter_count", -1)), time.perf_counter() - t0
+
+
+def plan_cpc(track: Track, drone: DroneParams, s: PlanSettings, verbose: bool = False) -> Reference:
+    """CPC-style progress formulation (Foehn et al. 2021, Science Robotics): one total time T on a uniform grid
+    of ``nodes`` x gates nodes; per gate j a progress variable lambda_j (1 -> 0) that may only drop by mu_j,k
+    at a node within ``gate_tol`` of the gate (complementarity mu (|p - g|^2 - nu) = 0, 0 <= nu <= tol^2), gates
+    in order (lambda_j <= lambda_j+1). The gate may be passed at any node, not only at segment ends, so it can
+    beat 'segments' slightly; it needs dist / node < tol to be well posed, is ~10-60x slower to solve, and is
+    initialized here from the segments solution (resampled onto the uniform grid) so it refines it."""
+    ca = _casadi()
+    seg = _plan_segments(track, drone, PlanSettings(**{**asdict(s), "mode": "segments"}), verbose=False)
+    gates, _ = _targets(track)
+    S, N = gates.shape[0], s.nodes
+    K = S * N
+    f, _ = _dynamics(ca, drone)
+    opti = ca.Opti()
+    X, U, T = opti.variable(13, K + 1), opti.variable(4, K), opti.variable()
+    lam, mu, nu = opti.variable(S, K + 1), opti.variable(S, K), opti.variable(S, K)
+    f_max = _common_bounds(ca, opti, X, U, track, drone, s)
+    h = T / K
+    opti.subject_to(lam[:, 0] == 1)
+    opti.subject_to(lam[:, K] == 0)
+    for k in range(K):
+        opti.subject_to(X[:, k + 1] == _rk4(f, X[:, k], U[:, k], h))
+        opti.subject_to(lam[:, k + 1] == lam[:, k] - mu[:, k])
+        for j in range(S):
+            d = X[0:3, k + 1] - gates[j]
+            opti.subject_to(mu[j, k] * (ca.dot(d, d) - nu[j, k]) == 0)
+        if S > 1:
+            opti.subject_to(lam[:-1, k + 1] <= lam[1:, k + 1])
+    opti.subject_to(opti.bounded(0, ca.vec(mu), 1))
+    opti.subject_to(opti.bounded(0, ca.vec(nu), s.gate_tol**2))
+    opti.subject_to(opti.bounded(0.02, T, 60.0))
+    opti.minimize(T)
+    # initial guess: the segments solution on the uniform grid; each gate's progress drops where it passed it
+    tg = np.linspace(0.0, seg.duration, K + 1)
+    r = seg.sample(tg)
+    opti.set_initial(X, np.vstack([r["p"].T, r["q"].T, r["v"].T, r["omega"].T]))
+    opti.set_initial(U, r["thrust"][:-1].T)
+    opti.set_initial(T, seg.duration)
+    t_gate = np.cumsum(seg.meta["segment_times"])
+    k_gate = np.clip(np.searchsorted(tg, t_gate) - 1, 0, K - 1)
+    lam0, mu0 = np.ones((S, K + 1)), np.zeros((S, K))
+    for j in range(S):
+        lam0[j, k_gate[j] + 1:] = 0.0
+        mu0[j, k_gate[j]] = 1.0
+    opti.set_initial(lam, lam0)
+    opti.set_initial(mu, mu0)
+    opti.set_initial(nu, np.full((S, K), 0.5 * s.gate_tol**2))
+    ok, val, status, iters, solve_s = _solve(opti, s, verbose)
+    if not ok:
+        raise PlanError(f"track '{track.name}': the CPC formulation found no time-optimal path (IPOPT: {status}, "
+                        f"{iters} iterations); the segments plan solved ({seg.meta['lap_time']:.3f} s): use "
+                        f"--mode segments or more --nodes (need distance per node < gate tol {s.gate_tol} m); "
+                        f"no reference written")
+    Xv, Uv, Tv = np.asarray(val(X)), np.asarray(val(U)), float(val(T))
+    muv = np.asarray(val(mu)).reshape(S, K)
+    k_pass = np.argmax(muv, axis=1) + 1  # node where each gate's progress dropped
+    t = np.linspace(0.0, Tv, K + 1)
+    passes = t[k_pass]
+    thrust = np.hstack([Uv, Uv[:, -1:]]).T
+    meta: dict[str, Any] = {
+        "planner": "time-optimal (cpc)", "track": track.name, "track_hash": track_hash(track), "drone": drone.name,
+        "drone_hash": drone_hash(drone), "settings": asdict(s), "lap_time": Tv,
+        "segment_times": np.diff(np.concatenate([[0.0], passes])).tolist(), "solve_time_s": solve_s,
+        "ipopt_status": status, "ipopt_iterations": iters, "segments_lap_time": seg.meta["lap_time"],
+        "segments_solve_time_s": seg.meta["solve_time_s"],
+        "peak_speed": float(np.linalg.norm(Xv[7:10], axis=0).max()), "f_max": f_max,
+        "max_node_spacing": float(np.linalg.norm(np.diff(Xv[0:3], axis=1), axis=0).max()),
+    }
+    return Reference(t=t, p=Xv[0:3].T, q=Xv[3:7].T, v=Xv[7:10].T, omega=Xv[10:13].T, thrust=thrust,
+                     c=thrust.sum(1) / drone.mass, meta=meta)
+
+
+def _plan_segments(track: Track, drone: DroneParams, s: PlanSettings, verbose: bool) -> Reference:
+    ca = _casadi()
+    gates, gate_x = _targets(track)
+    S, N = gates.shape[0], s.nodes
+    f, alpha = _dynamics(ca, drone)
+    opti = ca.Opti()
+    X = opti.variable(13, S * N + 1)
+    U = opti.variable(4, S * N)
+    T = opti.variable(S)
+    f_max = _common_bounds(ca, opti, X, U, track, drone, s)
+    alpha_max = s.accel_margin * np.asarray(drone.rate_gain, dtype=float) * np.asarray(drone.rate_limits, dtype=float)
+    for k in range(S):
+        h = T[k] / N
+        for j in range(k * N, (k + 1) * N):
+            opti.subject_to(X[:, j + 1] == _rk4(f, X[:, j], U[:, j], h))
+            if s.accel_margin > 0:
+                opti.subject_to(opti.bounded(-alpha_max, alpha(X[:, j], U[:, j]), alpha_max))
+        _gate_constraints(ca, opti, s, k, X[0:3, (k + 1) * N], X[7:10, (k + 1) * N], gates, gate_x)
+    opti.subject_to(opti.bounded(0.02, T, 30.0))
+    opti.minimize(ca.sum1(T))
+    guess = initial_guess(track, drone, s)
+    opti.set_initial(X, guess["X"])
+    opti.set_initial(U, guess["U"])
+    opti.set_initial(T, guess["T"])
+    ok, val, status, iters, solve_s = _solve(opti, s, verbose)
+    if not ok:
         raise PlanError(_failure(track, s, status, gates, val(X), val(U), f_max))
     Xv, Uv, Tv = np.asarray(val(X)), np.asarray(val(U)), np.atleast_1d(np.asarray(val(T), dtype=float))
     t = np.concatenate([[0.0], np.cumsum(np.repeat(Tv / N, N))])
@@ -243,8 +332,7 @@ def plan(track: Track, drone: DroneParams, settings: PlanSettings | None = None,
         "planner": "time-optimal", "track": track.name, "track_hash": track_hash(track), "drone": drone.name,
         "drone_hash": drone_hash(drone), "settings": asdict(s), "lap_time": float(Tv.sum()),
         "segment_times": [float(v) for v in Tv], "solve_time_s": solve_s, "ipopt_status": status,
-        "ipopt_iterations": int(stats.get("iter_count", -1)),
-        "peak_speed": float(np.linalg.norm(Xv[7:10], axis=0).max()),
+        "ipopt_iterations": iters, "peak_speed": float(np.linalg.norm(Xv[7:10], axis=0).max()),
     }
     return Reference(t=t, p=Xv[0:3].T, q=Xv[3:7].T, v=Xv[7:10].T, omega=Xv[10:13].T, thrust=thrust,
                      c=thrust.sum(1) / drone.mass, meta=meta)
