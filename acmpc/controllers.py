@@ -91,7 +91,7 @@ class TrackingController:
             self.l1.update(state[:, 7:10], quat_to_matrix(state[:, 3:7]))
             accel = self.l1.unmatched_accel()
         before = self.mpc.stats["failed"]
-        a = self.mpc.act(state, env.steps * env.sim.control_dt, accel)
+        a = self.mpc.act(state, env.steps * env.sim.control_dt, accel, rows=active)
         self.failures += self.mpc.stats["failed"] - before
         if self.l1 is not None:
             a[:, 0] = self.l1.compensate(a[:, 0])

@@ -321,3 +321,22 @@ def test_cli_plan_and_eval_a_baseline(toy, tmp_path):
     assert r.exit_code == 2 and "needs a reference" in r.output
     r = CliRunner().invoke(main, ["eval", "--controller", "mpc", "--reference", str(out), "--gust", "1,2@3"])
     assert r.exit_code == 2 and "--gust must be" in r.output
+
+
+def test_tracking_mpc_solves_only_the_active_drones_and_gives_them_the_same_commands(drone):
+    from acmpc.baselines.tracking_mpc import TrackingMPC
+
+    track = load_track("hover")
+    ref = _line_reference(drone, track)
+    rng = np.random.default_rng(0)
+    state = np.zeros((3, 13))
+    state[:, :3] = track.target + rng.uniform(-0.3, 0.3, (3, 3))
+    state[:, 3] = 1.0
+    t = np.array([0.0, 0.4, 0.8])
+    full = TrackingMPC(ref, drone, 3, 0.02).act(state, t)
+    part_mpc = TrackingMPC(ref, drone, 3, 0.02)
+    rows = np.array([True, False, True])
+    part = part_mpc.act(state, t, rows=rows)
+    np.testing.assert_allclose(part[rows], full[rows], atol=1e-12)
+    np.testing.assert_allclose(part[1], [drone.gravity, 0, 0, 0])
+    assert part_mpc.stats["steps"] == 1

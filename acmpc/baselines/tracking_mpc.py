@@ -155,23 +155,39 @@ class TrackingMPC:
             return np.concatenate([r["p"], q, r["v"], r["omega"], r["thrust"]], axis=-1)
         return np.concatenate([r["p"], q, r["v"], (r["c"] * self.drone.mass)[..., None], r["omega"]], axis=-1)
 
-    def solve(self, state: np.ndarray, t: np.ndarray, accel: np.ndarray | None = None):
+    def solve(self, state: np.ndarray, t: np.ndarray, accel: np.ndarray | None = None,
+              rows: np.ndarray | None = None):
+        """Solve for the drones ``rows`` (default all; state, t, accel are already those rows' values)."""
+        idx = torch.arange(self.B) if rows is None else torch.as_tensor(np.flatnonzero(rows))
+        C = self.C if rows is None else self.C[:, idx].contiguous()
+        u_init = self.u if rows is None else self.u[:, idx].contiguous()
         tau_ref = torch.as_tensor(self.reference_stages(state, t, accel))
-        c = -self.C * tau_ref
+        c = -C * tau_ref
         x0 = torch.as_tensor(state[:, : self.model.nx], dtype=torch.float64)
         with torch.no_grad():
-            sol = self.mpc(x0, self.C, c, u_init=self.u)
+            sol = self.mpc(x0, C, c, u_init=u_init)
         self.stats["steps"] += 1
         self.stats["failed"] += int(sol.failed.sum())
         self.stats["unconverged"] += int((~sol.converged & ~sol.failed).sum())
         # warm start for the next control step: the solution shifted by control_dt (linear in the stage index)
         frac = min(self.control_dt / self.settings.dt, 1.0)
         u = sol.u
-        self.u = torch.cat([(1 - frac) * u[:-1] + frac * u[1:], u[-1:]], 0).contiguous()
+        self.u[:, idx] = torch.cat([(1 - frac) * u[:-1] + frac * u[1:], u[-1:]], 0)
         return sol
 
-    def act(self, state: np.ndarray, t: np.ndarray, accel: np.ndarray | None = None) -> np.ndarray:
-        sol = self.solve(state, t, accel)
+    def act(self, state: np.ndarray, t: np.ndarray, accel: np.ndarray | None = None,
+            rows: np.ndarray | None = None) -> np.ndarray:
+        """(B, 4) world actions; with ``rows`` (B,) bool only those drones are solved (finished episodes cost
+        nothing) and the others get the hover command."""
+        if rows is not None and not rows.all():
+            out = np.tile(np.array([self.drone.gravity, 0.0, 0.0, 0.0]), (self.B, 1))
+            if rows.any():
+                out[rows] = self._act(state[rows], t[rows], None if accel is None else accel[rows], rows)
+            return out
+        return self._act(state, t, accel, None)
+
+    def _act(self, state: np.ndarray, t: np.ndarray, accel: np.ndarray | None, rows: np.ndarray | None):
+        sol = self.solve(state, t, accel, rows)
         u0 = sol.u[0].numpy()
         if self.settings.model == "ctbr":
             return np.concatenate([u0[:, :1] / self.drone.mass, u0[:, 1:]], axis=1)
