@@ -608,6 +608,9 @@ def checkpoint_upgrade(run: str, trust: bool) -> None:
                    "SIH dynamics, gates flown virtually; real: a vehicle over --connect with --mocap")
 @click.option("--policy", default="builtin:gates", show_default=True,
               help="export file from `quadrace export`, or builtin:gates / builtin:hover")
+@click.option("--controller", type=click.Choice(["mpc", "l1mpc"]), default=None,
+              help="fly a model-based baseline on --reference instead of --policy (tracking MPC / L1-MPC)")
+@click.option("--reference", default=None, help="with --controller: the reference (quadrace plan TRACK --out F)")
 @click.option("--track", "track_name", default="circle", show_default=True)
 @click.option("--drone", default="4s", show_default=True)
 @click.option("--connect", default="udpin://127.0.0.1:14540", show_default=True,
@@ -627,7 +630,8 @@ def checkpoint_upgrade(run: str, trust: bool) -> None:
 @click.option("--yes", is_flag=True, help="skip the interactive pre-flight confirmation")
 @click.option("--out", default="flight", show_default=True, help="folder for flight.npz/.csv/.png, result.json")
 @_friendly_errors
-def fly(hil_target: str, policy: str, track_name: str, drone: str, connect: str, mocap: str | None,
+def fly(hil_target: str, policy: str, controller: str | None, reference: str | None, track_name: str, drone: str,
+        connect: str, mocap: str | None,
         state_source: str, px4_build: str | None, model: str, laps: int | None, max_tilt: float, dry_run: bool,
         keep_logs: bool, yes: bool, out: str) -> None:
     """Fly a policy through PX4 offboard (body rates + collective thrust). See docs/hil.md.
@@ -642,6 +646,11 @@ def fly(hil_target: str, policy: str, track_name: str, drone: str, connect: str,
     from hil.fly import fly as run_flight
     from hil.mavlink_io import LinkError
     from hil.offboard import OffboardError
+
+    if (controller is None) != (reference is None):
+        raise ConfigError("--controller mpc|l1mpc and --reference go together")
+    if controller is not None:
+        policy = f"reference:{reference}" + (":l1" if controller == "l1mpc" else "")
 
     args = FlyArgs(hil=hil_target, policy=policy, track=track_name, drone=drone, connect=connect, mocap=mocap,
                    state_source=state_source, px4_build=px4_build, model=model, laps=laps, dry_run=dry_run,

@@ -13,6 +13,49 @@ from quadrace.tasks import make_task
 from quadrace.track import Track
 
 
+class ReferenceTracker:
+    """``reference:PATH`` (tracking MPC) or ``reference:PATH:l1`` (L1-MPC): the model-based baselines of
+    ``acmpc.baselines`` on one vehicle; the reference clock starts at the first state of the policy phase.
+    ``ok`` is False after a failed MPC solve (the safety monitor's ``solver_ok``)."""
+
+    def __init__(self, spec: str, drone: DroneParams, track: Track, control_dt: float = 0.02):
+        from acmpc.baselines.l1_adaptive import L1Adaptive
+        from acmpc.baselines.reference import Reference
+        from acmpc.baselines.tracking_mpc import TrackingMPC
+
+        rest = spec[len("reference:"):]
+        use_l1 = rest.endswith(":l1")
+        path = rest[:-3] if use_l1 else rest
+        self.ref = Reference.load(path)
+        self.ref.check_matches(track, drone, source=path)
+        self.drone, self.dt = drone, control_dt
+        self.mpc = TrackingMPC(self.ref, drone, 1, control_dt)
+        self.l1 = L1Adaptive(1, control_dt, drone.accel_max, drone.gravity) if use_l1 else None
+        self.t0: float | None = None
+        self.ok = True
+
+    def reset(self) -> None:
+        self.mpc.reset()
+        if self.l1 is not None:
+            self.l1.reset()
+        self.t0, self.ok = None, True
+
+    def act(self, s: VehicleState) -> np.ndarray:
+        if self.t0 is None:
+            self.t0 = s.t
+        x = np.concatenate([s.p, s.q, s.v, s.omega])[None]
+        accel = None
+        if self.l1 is not None:
+            self.l1.update(s.v[None], quat_to_matrix(s.q)[None])
+            accel = self.l1.unmatched_accel()
+        before = self.mpc.stats["failed"]
+        a = self.mpc.act(x, np.array([s.t - self.t0]), accel)
+        self.ok = self.mpc.stats["failed"] == before
+        if self.l1 is not None:
+            a[:, 0] = self.l1.compensate(a[:, 0])
+        return a[0]
+
+
 class PolicyRunner:
     """Uniform ``act(state) -> [c, wx, wy, wz]`` over built-in controllers and exported policies.
 
@@ -26,10 +69,13 @@ class PolicyRunner:
         self._p_prev: np.ndarray | None = None
         self.exported = None
         self.last = None
+        self._tracking = None
         if spec == "builtin:gates":
             self._gates = GateFollower(drone, track)
         elif spec == "builtin:hover":
             self._pos = PositionController(drone)
+        elif spec.startswith("reference:"):
+            self._tracking = ReferenceTracker(spec, drone, track)
         else:
             from hil.export import load_policy
 
@@ -47,22 +93,30 @@ class PolicyRunner:
             return self._gates.act(s)
         if self.spec == "builtin:hover":
             return self._pos.act(s, self.task.start_centre())
+        if self._tracking is not None:
+            return self._tracking.act(s)
         self.last = self.exported.step(self._observation(s), self._x0(s))
         return self.last.action
 
     @property
     def solver_ok(self) -> bool:
+        if self._tracking is not None:
+            return self._tracking.ok
         return self.last is None or not self.last.failed
 
     def reset(self) -> None:
         """Start of the policy phase: MPC warm start back to hover (as after an env reset), counters cleared."""
         self.last = None
+        if self._tracking is not None:
+            self._tracking.reset()
         if self.exported is not None:
             self.exported.reset()
             self.exported.reset_stats()
 
     @property
     def stats(self) -> dict[str, int]:
+        if self._tracking is not None:
+            return dict(self._tracking.mpc.stats)
         return dict(self.exported.stats) if self.exported is not None else {}
 
     def _observation(self, s: VehicleState) -> np.ndarray:

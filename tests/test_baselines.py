@@ -321,6 +321,8 @@ def test_cli_plan_and_eval_a_baseline(toy, tmp_path):
     assert r.exit_code == 2 and "needs a reference" in r.output
     r = CliRunner().invoke(main, ["eval", "--controller", "mpc", "--reference", str(out), "--gust", "1,2@3"])
     assert r.exit_code == 2 and "--gust must be" in r.output
+    r = CliRunner().invoke(main, ["fly", "--hil", "px4-sitl", "--controller", "mpc", "--dry-run"])
+    assert r.exit_code == 2 and "go together" in r.output
 
 
 def test_tracking_mpc_solves_only_the_active_drones_and_gives_them_the_same_commands(drone):
@@ -340,3 +342,24 @@ def test_tracking_mpc_solves_only_the_active_drones_and_gives_them_the_same_comm
     np.testing.assert_allclose(part[rows], full[rows], atol=1e-12)
     np.testing.assert_allclose(part[1], [drone.gravity, 0, 0, 0])
     assert part_mpc.stats["steps"] == 1
+
+
+@pytest.mark.parametrize("suffix", ["", ":l1"])
+def test_flight_runtime_flies_a_reference_with_the_tracking_controllers(drone, tmp_path, suffix):
+    """quadrace fly --controller mpc|l1mpc --reference F: the same controllers behind the HIL runtime's act(state)."""
+    from hil.policy_runner import PolicyRunner
+    from hil.state import VehicleState
+
+    track = load_track("hover")
+    path = Reference.hover(track, drone).save(tmp_path / "h.npz")
+    runner = PolicyRunner(f"reference:{path}{suffix}", drone, track)
+    runner.reset()
+    env = QuadRaceVectorEnv(track, 1, "nominal", drone, EnvConfig(start_cube=0.6, time_limit=10.0), seed=1)
+    env.reset(seed=1)
+    for k in range(200):
+        a = runner.act(VehicleState.from_sim(env.sim.state(), 100.0 + 0.02 * k))  # any clock origin
+        env.step(a[None])
+    assert np.linalg.norm(env.sim.qpos[0, :3] - track.target) < 0.05
+    assert runner.solver_ok and runner.stats["steps"] == 200
+    with pytest.raises(ConfigError, match="not for track 'circle'"):
+        PolicyRunner(f"reference:{path}{suffix}", drone, load_track("circle"))
