@@ -314,7 +314,8 @@ def eval_cmd(run: str | None, controller: str | None, reference: str | None, sta
              as_json: bool) -> None:
     """Deterministic evaluation of a run (or of a model-based baseline, --controller mpc|l1mpc --reference F):
     success rate, lap time, speed, gates, crashes, smoothness, plots."""
-    from acmpc.evaluate import evaluate, evaluate_matrix, format_matrix, format_summary
+    from acmpc.evaluate import evaluate, format_summary
+    from acmpc.transfer_matrix import evaluate_matrix, format_matrix
 
     if episodes < 1:
         raise ConfigError(f"--episodes must be >= 1, got {episodes}")

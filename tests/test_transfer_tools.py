@@ -92,8 +92,8 @@ def test_profile_randomizes_the_training_plant_per_drone():
 
 def test_eval_matrix_on_a_tiny_policy(tmp_path):
     from acmpc.config import TrainConfig
-    from acmpc.evaluate import evaluate_matrix, format_matrix
     from acmpc.ppo import Trainer
+    from acmpc.transfer_matrix import evaluate_matrix, format_matrix
 
     cfg = TrainConfig(track="hover", agent="acmlp", drones=4, n_steps=10, iterations=1, hidden=[16, 16],
                       minibatch_size=40, epochs=1)
