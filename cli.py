@@ -132,9 +132,10 @@ def study() -> None:
 @click.option("--gate-tol", default=0.05, show_default=True)
 @click.option("--only", default=None, help="comma-separated controllers to run (acmlp,mpc,l1mpc,acmpc)")
 @click.option("--chunk", default=1024, show_default=True)
+@click.option("--fresh", is_flag=True, help="start over even if --out holds a Table I with other settings")
 @_friendly_errors
 def study_table1(out: str, runs: tuple[str, ...], episodes: int, start_cube: float, thrust_margin: float,
-                 rate_margin: float, gate_tol: float, only: str | None, chunk: int) -> None:
+                 rate_margin: float, gate_tol: float, only: str | None, chunk: int, fresh: bool) -> None:
     """Table I: success rate and speed of AC-MLP, MPC, L1-MPC, AC-MPC on Horizontal, Vertical, Vertical + gust."""
     from acmpc.studies.table1 import run_table1
 
@@ -148,7 +149,7 @@ def study_table1(out: str, runs: tuple[str, ...], episodes: int, start_cube: flo
         parsed[(agent, track)] = folder
     res = run_table1(out, parsed, episodes=episodes, start_cube=start_cube, thrust_margin=thrust_margin,
                      rate_margin=rate_margin, gate_tol=gate_tol, chunk=chunk,
-                     only=only.split(",") if only else None, log=click.echo)
+                     only=only.split(",") if only else None, fresh=fresh, log=click.echo)
     click.echo(res["markdown"])
     click.echo(f"written: {out}/table1.json, {out}/table1.md")
 

@@ -47,9 +47,17 @@ def gust_disturbance():
 
 def run_table1(out: str | Path, runs: dict[tuple[str, str], str], episodes: int = 10_000, start_cube: float = 3.0,
                thrust_margin: float = 0.8, rate_margin: float = 0.8, gate_tol: float = 0.05, seed: int = 12345,
-               chunk: int = 1024, only: list[str] | None = None, log=print) -> dict[str, Any]:
+               chunk: int = 1024, only: list[str] | None = None, fresh: bool = False, nodes: int = 20,
+               log=print) -> dict[str, Any]:
     """``runs``: {(agent, track): run folder} for the learned controllers (missing ones are left out and said
-    so). Returns the result dict (also in ``out/table1.json``; ``out/table1.md`` is the table)."""
+    so). Returns the result dict (also in ``out/table1.json``; ``out/table1.md`` is the table). An ``out``
+    holding a Table I with other settings is refused unless ``fresh``."""
+    for (agent, track), folder in runs.items():
+        if agent not in ("acmlp", "acmpc") or track not in ("horizontal", "vertical"):
+            raise ConfigError(f"--run {agent}:{track}=...: the learned Table I cells are acmlp|acmpc on "
+                              f"horizontal|vertical")
+        if not Path(folder).is_dir():
+            raise ConfigError(f"--run {agent}:{track}={folder}: no such run folder")
     from acmpc.baselines.plan_files import plan_cached
     from acmpc.baselines.planner import PlanSettings
     from acmpc.evaluate import evaluate_controller
@@ -61,13 +69,20 @@ def run_table1(out: str | Path, runs: dict[tuple[str, str], str], episodes: int 
     path = out / "table1.json"
     settings = {"episodes": episodes, "start_cube": start_cube, "thrust_margin": thrust_margin,
                 "rate_margin": rate_margin, "gate_tol": gate_tol, "seed": seed, "gust": GUST}
-    result: dict[str, Any] = {"settings": settings, "cells": {}}
-    if path.exists():
-        old = json.loads(path.read_text())
-        if old.get("settings") == json.loads(json.dumps(settings)):
-            result = old  # resume: same settings, keep the finished cells
+    if nodes != 20:  # (kept out of the default settings so results of 2026-12-17 still resume)
+        settings["nodes"] = nodes
+    result: dict[str, Any] = {"study": "table1", "settings": settings, "cells": {}}
+    if path.exists() and not fresh:
+        try:
+            old = json.loads(path.read_text())
+        except json.JSONDecodeError as exc:
+            raise ConfigError(f"{path}: not a study result ({exc}); use another --out or --fresh") from None
+        if old.get("study", "table1") != "table1" or old.get("settings") != json.loads(json.dumps(settings)):
+            raise ConfigError(f"{path} holds a study with other settings ({old.get('settings')}); use another "
+                              f"--out, the same settings to resume, or --fresh to start over")
+        result = old  # resume: same settings, keep the finished cells
     drone = load_drone("4s")
-    plan_settings = PlanSettings(thrust_margin=thrust_margin, rate_margin=rate_margin, gate_tol=gate_tol)
+    plan_settings = PlanSettings(thrust_margin=thrust_margin, rate_margin=rate_margin, gate_tol=gate_tol, nodes=nodes)
     refs = {}
     for track in ("horizontal", "vertical"):
         ref, ref_path, _ = plan_cached(load_track(track), drone, plan_settings, out / f"reference_{track}.npz")

@@ -1,0 +1,49 @@
+"""Study bookkeeping (quadrace study table1 in its tiny form): schema, resume skips finished cells, refusals."""
+
+import json
+
+import pytest
+
+from quadrace import ConfigError
+
+pytest.importorskip("casadi")
+
+
+def test_table1_tiny_writes_its_table_and_resumes_without_recomputing(tmp_path):
+    from acmpc.studies.table1 import CONTROLLERS, SETTINGS, run_table1
+
+    out = tmp_path / "t1"
+    kw = {"episodes": 2, "start_cube": 0.5, "chunk": 2, "only": ["mpc"], "nodes": 8, "log": lambda *_: None}
+    res = run_table1(out, {}, **kw)
+    cells = json.loads((out / "table1.json").read_text())["cells"]
+    assert set(cells) == {f"mpc/{s}" for s in SETTINGS}
+    for c in cells.values():
+        assert 0.0 <= c["success_rate"] <= 1.0 and c["episodes"] == 2 and c["mean_speed"] >= 0
+    md = (out / "table1.md").read_text()
+    assert md.count("\n| ") == 2 * len(CONTROLLERS) and "MPC (paper) | 64.94" in md and "MPC (ours) | " in md
+    assert res["references"]["vertical"]["lap_time"] > 0
+    # a rerun with the same settings reuses every cell (nothing flown: the wall times stay)
+    again = run_table1(out, {}, **kw)
+    assert {k: v["wall_s"] for k, v in again["cells"].items()} == {k: v["wall_s"] for k, v in cells.items()}
+    with pytest.raises(ConfigError, match="other settings"):
+        run_table1(out, {}, **{**kw, "episodes": 3})
+    with pytest.raises(ConfigError, match="no such run folder"):
+        run_table1(tmp_path / "t2", {("acmpc", "horizontal"): str(tmp_path / "nope")}, **kw)
+
+
+def test_gust_acts_only_inside_its_band():
+    import numpy as np
+
+    from acmpc.studies.table1 import gust_disturbance
+    from quadrace.drone import load_drone
+    from quadrace.sim import Simulator
+    from quadrace.track import load_track
+
+    sim = Simulator(load_drone("4s"), load_track("vertical"), 2)
+    sim.disturbances = [gust_disturbance()]
+    sim.set_state(np.arange(2), np.array([[0.0, 0, 9.0], [3.0, 3, 12.0]]), np.tile([1.0, 0, 0, 0], (2, 1)),
+                  np.zeros((2, 3)), np.zeros((2, 3)))
+    for _ in range(10):
+        sim.step(np.tile([9.81, 0, 0, 0], (2, 1)))
+    v = sim.qvel[:, :3]
+    assert v[0, 0] > 0.2 * 11.5 / 0.752 * 0.5 and abs(v[1, 0]) < 1e-6  # +x push in the band, none above it
