@@ -154,6 +154,36 @@ def study_table1(out: str, runs: tuple[str, ...], episodes: int, start_cube: flo
     click.echo(f"written: {out}/table1.json, {out}/table1.md")
 
 
+@study.command("timing")
+@click.option("--out", default="runs/study_timing", show_default=True)
+@click.option("--horizons", default="2,5,10,50", show_default=True, help="AC-MPC horizons for the inference times")
+@click.option("--train-horizons", default="2,5,10", show_default=True, help="AC-MPC horizons for samples/s")
+@click.option("--steps", default=300, show_default=True, help="inference steps timed per agent")
+@click.option("--train-iterations", default=3, show_default=True)
+@click.option("--run", "runs", multiple=True, metavar="AGENT=RUN", help="also time a trained policy (acmpc=RUN)")
+@_friendly_errors
+def study_timing(out: str, horizons: str, train_horizons: str, steps: int, train_iterations: int,
+                 runs: tuple[str, ...]) -> None:
+    """Inference step time and training samples/s, AC-MLP vs AC-MPC N = 2, 5, 10, 50, next to the paper's."""
+    from acmpc.studies.timing import run_timing
+
+    try:
+        hs = [int(h) for h in horizons.split(",") if h]
+        ths = [int(h) for h in train_horizons.split(",") if h]
+    except ValueError:
+        raise ConfigError(f"--horizons must be comma-separated integers, got {horizons!r}") from None
+    parsed = {}
+    for r in runs:
+        agent, sep, folder = r.partition("=")
+        if not sep or agent not in ("acmlp", "acmpc"):
+            raise ConfigError(f"--run must be acmlp=RUN or acmpc=RUN, got {r!r}")
+        parsed[agent] = folder
+    res = run_timing(out, hs, steps=steps, train_horizons=ths, train_iterations=train_iterations, runs=parsed,
+                     log=click.echo)
+    click.echo(res["markdown"])
+    click.echo(f"written: {out}/timing.json, {out}/timing.md")
+
+
 # --------------------------------------------------------------------------------------------- training
 AGENT_CHOICE = click.Choice(["acmpc", "acmlp"])
 COST_CHOICE = click.Choice(["diag", "cholesky", "full"])

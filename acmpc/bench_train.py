@@ -11,16 +11,18 @@ from acmpc.ppo import Trainer
 
 
 def bench_train(agents: list[str], track: str = "circle", drones: int = 100, iterations: int = 2,
-                n_steps: int = 50, seed: int = 0, hidden: list[int] | None = None) -> list[dict]:
+                n_steps: int = 50, seed: int = 0, hidden: list[int] | None = None, horizon: int = 2) -> list[dict]:
     rows = []
     for agent in agents:
         cfg = TrainConfig(track=track, agent=agent, drones=drones, n_steps=n_steps, iterations=iterations + 1,
-                          minibatch_size=min(25_000, drones * n_steps), seed=seed, hidden=hidden or [512, 512])
+                          minibatch_size=min(25_000, drones * n_steps), seed=seed, hidden=hidden or [512, 512],
+                          horizon=horizon)
         with tempfile.TemporaryDirectory() as tmp:
             tr = Trainer(cfg, tmp, quiet=True)
             hist = tr.train(progress=False)[1:]  # the first iteration warms up
         rows.append({
-            "agent": agent, "samples_per_iteration": cfg.samples_per_iteration,
+            "agent": agent, "horizon": horizon if agent == "acmpc" else None,
+            "samples_per_iteration": cfg.samples_per_iteration,
             "samples_per_s": float(np.mean([h["samples_per_s"] for h in hist])),
             "rollout_s": float(np.mean([h["rollout_s"] for h in hist])),
             "update_s": float(np.mean([h["update_s"] for h in hist])),

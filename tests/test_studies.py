@@ -6,10 +6,9 @@ import pytest
 
 from quadrace import ConfigError
 
-pytest.importorskip("casadi")
-
 
 def test_table1_tiny_writes_its_table_and_resumes_without_recomputing(tmp_path):
+    pytest.importorskip("casadi")
     from acmpc.studies.table1 import CONTROLLERS, SETTINGS, run_table1
 
     out = tmp_path / "t1"
@@ -47,3 +46,18 @@ def test_gust_acts_only_inside_its_band():
         sim.step(np.tile([9.81, 0, 0, 0], (2, 1)))
     v = sim.qvel[:, :3]
     assert v[0, 0] > 0.2 * 11.5 / 0.752 * 0.5 and abs(v[1, 0]) < 1e-6  # +x push in the band, none above it
+
+
+def test_timing_tiny_schema_and_resume(tmp_path):
+    from acmpc.studies.timing import run_timing
+
+    kw = {"horizons": [2], "steps": 5, "train_horizons": [], "train_iterations": 1, "log": lambda *_: None}
+    res = run_timing(tmp_path / "t", **kw)
+    cells = res["cells"]
+    assert {"inference/acmlp", "inference/acmpc/N2", "training/acmlp"} == set(cells)
+    for k in ("inference/acmlp", "inference/acmpc/N2"):
+        assert cells[k]["mean_ms"] > 0 and cells[k]["p99_ms"] >= cells[k]["mean_ms"] * 0.5
+    assert cells["training/acmlp"]["samples_per_s"] > 0
+    assert "| AC-MPC N = 2 | untrained [512, 512] |" in res["markdown"]
+    again = run_timing(tmp_path / "t", **kw)
+    assert again["cells"]["inference/acmlp"]["wall_s"] == cells["inference/acmlp"]["wall_s"]  # not re-measured
