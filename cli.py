@@ -184,6 +184,33 @@ def study_timing(out: str, horizons: str, train_horizons: str, steps: int, train
     click.echo(f"written: {out}/timing.json, {out}/timing.md")
 
 
+@study.command("parameters")
+@click.option("--out", default="runs/study_parameters", show_default=True)
+@click.option("--run", "runs", multiple=True, metavar="AGENT=RUN", help="acmpc=RUN and/or acmlp=RUN (one track)")
+@click.option("--episodes", default=64, show_default=True, help="episodes per point (the paper: 64)")
+@click.option("--only", default=None, help="comma-separated parameters (mass,inertia_xy,rate_limits)")
+@_friendly_errors
+def study_parameters(out: str, runs: tuple[str, ...], episodes: int, only: str | None) -> None:
+    """Success of nominal-trained policies vs mass (to +36 %), XY inertia (+-80 %) and body-rate limits (+-40 %)."""
+    from acmpc.studies.parameters import SWEEPS, run_parameters
+
+    parsed = {}
+    for r in runs:
+        agent, sep, folder = r.partition("=")
+        if not sep:
+            raise ConfigError(f"--run must be AGENT=RUN, got {r!r}")
+        parsed[agent] = folder
+    sweeps = SWEEPS
+    if only:
+        unknown = [p for p in only.split(",") if p not in SWEEPS]
+        if unknown:
+            raise ConfigError(f"unknown parameters {unknown} (known: {', '.join(SWEEPS)})")
+        sweeps = {p: SWEEPS[p] for p in only.split(",")}
+    res = run_parameters(out, parsed, episodes=episodes, sweeps=sweeps, log=click.echo)
+    click.echo(res["markdown"])
+    click.echo(f"written: {out}/parameters.json, parameters.md, " + ", ".join(res["png"]))
+
+
 # --------------------------------------------------------------------------------------------- training
 AGENT_CHOICE = click.Choice(["acmpc", "acmlp"])
 COST_CHOICE = click.Choice(["diag", "cholesky", "full"])

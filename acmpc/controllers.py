@@ -39,16 +39,21 @@ class Controller(Protocol):
 
 
 class PolicyController:
-    """A trained actor (``acmpc.ppo``): normalizes observations as in training, flies the mean action."""
+    """A trained actor (``acmpc.ppo``): normalizes observations as in training, flies the mean action.
+
+    The action map is the one of the training env (a policy's normalized action means what it meant in
+    training), so an evaluation env with other rate limits clips the commands instead of rescaling them."""
 
     def __init__(self, cfg, agent: ActorCritic, norm: RunningMeanStd):
+        from acmpc.ppo import make_env
+
         self.cfg, self.agent, self.norm = cfg, agent, norm
         self.name = cfg.agent
         self.failures = 0
         self._u_prev = None
+        self.scale = ActionScale.for_env(make_env(cfg, num_envs=1, for_eval=True))
 
     def reset(self, env) -> None:
-        self.scale = ActionScale.for_env(env)
         self.nx = state_size(self.agent.actor)
         self._u_prev = self.agent.actor.hover_u(env.num_envs) if self.cfg.agent == "acmpc" else None
         self.failures = 0

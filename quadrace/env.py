@@ -47,6 +47,7 @@ class EnvConfig:
     motor_tau_range: tuple[float, float] | None = None
     latency_range: tuple[float, float] | None = None
     rate_limits: tuple[float, float, float] | None = None  # rad/s; None = the drone's (rate-limit studies)
+    inertia_scale: tuple[float, float, float] | None = None  # plant inertia x this per body axis (parameter studies)
     # Training curriculum (racing): this fraction of resets starts 1-3 m before a random gate, flying at 0-5 m/s
     # through it, with that gate as the target (as Song et al. 2023 start drones along the track). Those
     # episodes never count as successes or lap times.
@@ -85,6 +86,10 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         rates = np.asarray(self.cfg.rate_limits if self.cfg.rate_limits is not None else d.rate_limits, dtype=float)
         if rates.shape != (3,) or np.any(rates <= 0):
             raise ConfigError(f"rate_limits must be 3 positive numbers (rad/s), got {self.cfg.rate_limits!r}")
+        if self.cfg.inertia_scale is not None:
+            ins = np.asarray(self.cfg.inertia_scale, dtype=float)
+            if ins.shape != (3,) or not np.all(np.isfinite(ins)) or np.any(ins <= 0):
+                raise ConfigError(f"inertia_scale must be 3 positive numbers, got {self.cfg.inertia_scale!r}")
         self.action_low = np.array([0.0, *(-rates)], dtype=np.float64)
         self.action_high = np.array([d.accel_max, *rates], dtype=np.float64)
         self.hover_action = np.array([d.gravity, 0.0, 0.0, 0.0])
@@ -133,7 +138,8 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         def draw(rng_range: tuple[float, float] | None) -> np.ndarray | None:
             return None if rng_range is None else self.rng.uniform(rng_range[0], rng_range[1], size=k)
 
-        r = Randomization(mass_scale=draw(cfg.mass_scale_range),
+        inertia = None if cfg.inertia_scale is None else np.tile(np.asarray(cfg.inertia_scale, dtype=float), (k, 1))
+        r = Randomization(mass_scale=draw(cfg.mass_scale_range), inertia_scale=inertia,
                           thrust_coeff_scale=draw(cfg.thrust_coeff_scale_range),
                           motor_tau=draw(cfg.motor_tau_range), latency=draw(cfg.latency_range))
         self.sim.randomize(idx, r)

@@ -54,7 +54,7 @@ class Randomization:
     autopilot would). Each field is a scale factor or value; None = nominal."""
 
     mass_scale: float | None = None
-    inertia_scale: float | None = None
+    inertia_scale: float | np.ndarray | None = None  # scalar / (k,) for all axes, or (k, 3) per body axis
     thrust_coeff_scale: float | None = None
     drag_scale: float | None = None
     motor_tau: float | None = None
@@ -192,8 +192,9 @@ class Simulator:
 
         if r.mass_scale is not None:
             self.m.body_mass[body] = self._nominal_mass[idx] * col(r.mass_scale)[:, 0]
-        if r.inertia_scale is not None:
-            self.m.body_inertia[body] = self._nominal_inertia[idx] * col(r.inertia_scale)
+        if r.inertia_scale is not None:  # scalar / (k,): all axes; (k, 3): per body axis
+            s = np.asarray(r.inertia_scale, dtype=float)
+            self.m.body_inertia[body] = self._nominal_inertia[idx] * (s if s.ndim == 2 else col(s))
         if r.thrust_coeff_scale is not None:
             self.aero.k[idx] = d.thrust_coeff * col(r.thrust_coeff_scale)[:, 0]
         if r.drag_scale is not None:

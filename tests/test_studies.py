@@ -61,3 +61,34 @@ def test_timing_tiny_schema_and_resume(tmp_path):
     assert "| AC-MPC N = 2 | untrained [512, 512] |" in res["markdown"]
     again = run_timing(tmp_path / "t", **kw)
     assert again["cells"]["inference/acmlp"]["wall_s"] == cells["inference/acmlp"]["wall_s"]  # not re-measured
+
+
+def test_parameters_tiny_sweep_applies_each_parameter(tmp_path):
+    import numpy as np
+
+    from acmpc.config import TrainConfig
+    from acmpc.ppo import Trainer
+    from acmpc.studies.parameters import overrides_for, run_parameters
+    from quadrace.drone import load_drone
+    from quadrace.env import EnvConfig, QuadRaceVectorEnv
+
+    run = tmp_path / "run"
+    cfg = TrainConfig(track="hover", agent="acmlp", drones=4, n_steps=10, iterations=1, hidden=[16, 16],
+                      minibatch_size=40, epochs=1)
+    Trainer(cfg, run, quiet=True).train(progress=False)
+    sweeps = {"mass": [1.0, 1.27], "inertia_xy": [0.2], "rate_limits": [0.6]}
+    res = run_parameters(tmp_path / "p", {"acmlp": str(run)}, episodes=2, sweeps=sweeps, log=lambda *_: None)
+    assert set(res["cells"]) == {"mass/acmlp/1", "mass/acmlp/1.27", "inertia_xy/acmlp/0.2", "rate_limits/acmlp/0.6"}
+    assert all(0 <= c["success_rate"] <= 1 for c in res["cells"].values()) and len(res["png"]) == 3
+    # the overrides reach the plant: mass and x/y inertia scaled, rate commands clipped
+    drone = load_drone("4s")
+    env = QuadRaceVectorEnv("hover", 2, config=EnvConfig(**overrides_for("inertia_xy", 0.2, drone),
+                                                         **overrides_for("mass", 1.27, drone)), seed=0)
+    env.reset(seed=0)
+    ids = env.sim.world.body_ids
+    np.testing.assert_allclose(env.sim.m.body_inertia[ids], np.tile(drone.inertia * np.array([0.2, 0.2, 1.0]), (2, 1)))
+    np.testing.assert_allclose(env.sim.m.body_mass[ids], 1.27 * drone.mass)
+    env = QuadRaceVectorEnv("hover", 1, config=EnvConfig(**overrides_for("rate_limits", 0.6, drone)), seed=0)
+    np.testing.assert_allclose(env.action_high[1:], 0.6 * drone.rate_limits)
+    with pytest.raises(ConfigError, match="no such run folder"):
+        run_parameters(tmp_path / "q", {"acmpc": str(tmp_path / "nope")}, episodes=2, log=lambda *_: None)
