@@ -211,6 +211,27 @@ def study_parameters(out: str, runs: tuple[str, ...], episodes: int, only: str |
     click.echo(f"written: {out}/parameters.json, parameters.md, " + ", ".join(res["png"]))
 
 
+@study.command("laptimes")
+@click.option("--out", default="runs/study_laptimes", show_default=True)
+@click.option("--run", "runs", multiple=True, metavar="AGENT=RUN", help="acmpc=RUN and/or acmlp=RUN")
+@click.option("--episodes", default=64, show_default=True)
+@click.option("--start-cube", default=0.5, show_default=True, help="m (the paper: 0.5)")
+@_friendly_errors
+def study_laptimes(out: str, runs: tuple[str, ...], episodes: int, start_cube: float) -> None:
+    """Lap time and success on the nominal and realistic worlds, next to the paper's SplitS numbers."""
+    from acmpc.studies.laptimes import run_laptimes
+
+    parsed = {}
+    for r in runs:
+        agent, sep, folder = r.partition("=")
+        if not sep:
+            raise ConfigError(f"--run must be AGENT=RUN, got {r!r}")
+        parsed[agent] = folder
+    res = run_laptimes(out, parsed, episodes=episodes, start_cube=start_cube, log=click.echo)
+    click.echo(res["markdown"])
+    click.echo(f"written: {out}/laptimes.json, {out}/laptimes.md")
+
+
 # --------------------------------------------------------------------------------------------- training
 AGENT_CHOICE = click.Choice(["acmpc", "acmlp"])
 COST_CHOICE = click.Choice(["diag", "cholesky", "full"])
