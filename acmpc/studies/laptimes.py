@@ -86,7 +86,7 @@ def format_laptimes(res: dict[str, Any]) -> str:
     s = res["settings"]
     lines = ["| agent | track | model | success % | lap (s) | speed (m/s) | paper (SplitS) |",
              "|---|---|---|---|---|---|---|"]
-    for key, c in sorted(res["cells"].items()):
+    for _key, c in sorted(res["cells"].items()):
         lap = f"{c['lap_time_mean']:.3f} +- {c['lap_time_std']:.3f}" if c["lap_time_mean"] else "-"
         lines.append(f"| {c['agent']} | {c['track']} | {c['model']} | {100 * c['success_rate']:.1f} | {lap} | "
                      f"{c['mean_speed']:.2f} | {PAPER[(c['agent'], c['model'])]} |")
