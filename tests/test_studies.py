@@ -92,3 +92,17 @@ def test_parameters_tiny_sweep_applies_each_parameter(tmp_path):
     np.testing.assert_allclose(env.action_high[1:], 0.6 * drone.rate_limits)
     with pytest.raises(ConfigError, match="no such run folder"):
         run_parameters(tmp_path / "q", {"acmpc": str(tmp_path / "nope")}, episodes=2, log=lambda *_: None)
+
+
+def test_laptimes_tiny_schema(tmp_path):
+    from acmpc.config import TrainConfig
+    from acmpc.ppo import Trainer
+    from acmpc.studies.laptimes import run_laptimes
+
+    run = tmp_path / "run"
+    cfg = TrainConfig(track="hover", agent="acmlp", drones=4, n_steps=10, iterations=1, hidden=[16, 16],
+                      minibatch_size=40, epochs=1)
+    Trainer(cfg, run, quiet=True).train(progress=False)
+    res = run_laptimes(tmp_path / "l", {"acmlp": str(run)}, episodes=2, reference_lap=False, log=lambda *_: None)
+    assert set(res["cells"]) == {"acmlp/nominal", "acmlp/realistic"}
+    assert "| acmlp | hover | realistic |" in res["markdown"] and "5.179 s" in res["markdown"]
