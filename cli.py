@@ -116,6 +116,17 @@ def bench_tracking(reference: str | None, controller: str, batches: str, as_json
 
 
 # --------------------------------------------------------------------------------------------- studies
+def _agent_runs(runs: tuple[str, ...]) -> dict[str, str]:
+    """--run AGENT=RUN (repeatable) -> {agent: folder} (the study checks agents and folders)."""
+    parsed = {}
+    for r in runs:
+        agent, sep, folder = r.partition("=")
+        if not sep:
+            raise ConfigError(f"--run must be AGENT=RUN (e.g. acmpc=runs/NAME), got {r!r}")
+        parsed[agent] = folder
+    return parsed
+
+
 @main.group()
 def study() -> None:
     """The paper's experiments as commands (tables land in their --out folder; docs/results.md quotes them)."""
@@ -172,12 +183,7 @@ def study_timing(out: str, horizons: str, train_horizons: str, steps: int, train
         ths = [int(h) for h in train_horizons.split(",") if h]
     except ValueError:
         raise ConfigError(f"--horizons must be comma-separated integers, got {horizons!r}") from None
-    parsed = {}
-    for r in runs:
-        agent, sep, folder = r.partition("=")
-        if not sep or agent not in ("acmlp", "acmpc"):
-            raise ConfigError(f"--run must be acmlp=RUN or acmpc=RUN, got {r!r}")
-        parsed[agent] = folder
+    parsed = _agent_runs(runs)
     res = run_timing(out, hs, steps=steps, train_horizons=ths, train_iterations=train_iterations, runs=parsed,
                      log=click.echo)
     click.echo(res["markdown"])
@@ -194,12 +200,7 @@ def study_parameters(out: str, runs: tuple[str, ...], episodes: int, only: str |
     """Success of nominal-trained policies vs mass (to +36 %), XY inertia (+-80 %) and body-rate limits (+-40 %)."""
     from acmpc.studies.parameters import SWEEPS, run_parameters
 
-    parsed = {}
-    for r in runs:
-        agent, sep, folder = r.partition("=")
-        if not sep:
-            raise ConfigError(f"--run must be AGENT=RUN, got {r!r}")
-        parsed[agent] = folder
+    parsed = _agent_runs(runs)
     sweeps = SWEEPS
     if only:
         unknown = [p for p in only.split(",") if p not in SWEEPS]
@@ -221,12 +222,7 @@ def study_laptimes(out: str, runs: tuple[str, ...], episodes: int, start_cube: f
     """Lap time and success on the nominal and realistic worlds, next to the paper's SplitS numbers."""
     from acmpc.studies.laptimes import run_laptimes
 
-    parsed = {}
-    for r in runs:
-        agent, sep, folder = r.partition("=")
-        if not sep:
-            raise ConfigError(f"--run must be AGENT=RUN, got {r!r}")
-        parsed[agent] = folder
+    parsed = _agent_runs(runs)
     res = run_laptimes(out, parsed, episodes=episodes, start_cube=start_cube, log=click.echo)
     click.echo(res["markdown"])
     click.echo(f"written: {out}/laptimes.json, {out}/laptimes.md")

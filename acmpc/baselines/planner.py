@@ -50,10 +50,6 @@ class PlanSettings:
     nodes: int = 20
     thrust_margin: float = 1.0
     rate_margin: float = 1.0  # fraction of the drone's body-rate limits the plan may use
-    # |angular acceleration| per axis <= accel_margin * K * rate_limit (rad/s^2), K the world's rate-loop gain:
-    # the most a P rate loop gives from rest. Without it the plan uses the rotors' full differential thrust
-    # (~680 rad/s^2 about x), which the world's inner loop (time constant 1/K = 50 ms) cannot follow. 0 = off.
-    accel_margin: float = 0.0
     gate_tol: float = 0.3
     z_min: float = 0.2
     box_margin: float = 0.2
@@ -83,7 +79,7 @@ def _casadi():
 
 
 def _dynamics(ca, drone: DroneParams):
-    """CasADi function x' = f(x, u) of the rotor-level model (and the angular acceleration as a 2nd output)."""
+    """CasADi function x' = f(x, u) of the rotor-level model."""
     x, u = ca.SX.sym("x", 13), ca.SX.sym("u", 4)
     q, v, w = x[3:7], x[7:10], x[10:13]
     A = drone.allocation
@@ -97,7 +93,7 @@ def _dynamics(ca, drone: DroneParams):
     vdot = re3 * thrust / drone.mass - ca.DM([0, 0, drone.gravity])
     Jw = ca.vertcat(J[0] * w[0], J[1] * w[1], J[2] * w[2])
     wdot = (tau - ca.cross(w, Jw)) / ca.DM(J)
-    return ca.Function("f", [x, u], [ca.vertcat(v, qdot, vdot, wdot)]), ca.Function("alpha", [x, u], [wdot])
+    return ca.Function("f", [x, u], [ca.vertcat(v, qdot, vdot, wdot)])
 
 
 def _rk4(f, x, u, h):
@@ -238,7 +234,7 @@ def plan_cpc(track: Track, drone: DroneParams, s: PlanSettings, verbose: bool = 
     gates, _ = _targets(track)
     S, N = gates.shape[0], s.nodes
     K = S * N
-    f, _ = _dynamics(ca, drone)
+    f = _dynamics(ca, drone)
     opti = ca.Opti()
     X, U, T = opti.variable(13, K + 1), opti.variable(4, K), opti.variable()
     lam, mu, nu = opti.variable(S, K + 1), opti.variable(S, K), opti.variable(S, K)
@@ -302,19 +298,16 @@ def _plan_segments(track: Track, drone: DroneParams, s: PlanSettings, verbose: b
     ca = _casadi()
     gates, gate_x = _targets(track)
     S, N = gates.shape[0], s.nodes
-    f, alpha = _dynamics(ca, drone)
+    f = _dynamics(ca, drone)
     opti = ca.Opti()
     X = opti.variable(13, S * N + 1)
     U = opti.variable(4, S * N)
     T = opti.variable(S)
     f_max = _common_bounds(ca, opti, X, U, track, drone, s)
-    alpha_max = s.accel_margin * np.asarray(drone.rate_gain, dtype=float) * np.asarray(drone.rate_limits, dtype=float)
     for k in range(S):
         h = T[k] / N
         for j in range(k * N, (k + 1) * N):
             opti.subject_to(X[:, j + 1] == _rk4(f, X[:, j], U[:, j], h))
-            if s.accel_margin > 0:
-                opti.subject_to(opti.bounded(-alpha_max, alpha(X[:, j], U[:, j]), alpha_max))
         _gate_constraints(ca, opti, s, k, X[0:3, (k + 1) * N], X[7:10, (k + 1) * N], gates, gate_x)
     opti.subject_to(opti.bounded(0.02, T, 30.0))
     opti.minimize(ca.sum1(T))

@@ -8,12 +8,12 @@ paper's numbers are SplitS's), optionally with the time-optimal reference's lap 
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 from typing import Any
 
 from acmpc.checkpoint import atomic_write_text
+from acmpc.studies.cells import check_runs, open_study, save
 from quadrace import ConfigError
 
 PAPER = {("acmlp", "nominal"): "5.09 +- 0.008 s, 100 %", ("acmlp", "realistic"): "5.179 s, 100 %",
@@ -28,21 +28,9 @@ def run_laptimes(out: str | Path, runs: dict[str, str], episodes: int = 64, star
 
     if not runs:
         raise ConfigError("give at least one trained run: --run acmpc=RUN --run acmlp=RUN")
-    for agent, folder in runs.items():
-        if agent not in ("acmlp", "acmpc"):
-            raise ConfigError(f"--run {agent}=...: agents are acmlp and acmpc")
-        if not Path(folder).is_dir():
-            raise ConfigError(f"--run {agent}={folder}: no such run folder")
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / "laptimes.json"
+    check_runs(runs)
     settings = {"episodes": episodes, "start_cube": start_cube, "seed": seed, "runs": runs}
-    res: dict[str, Any] = {"study": "laptimes", "settings": settings, "cells": {}}
-    if path.exists():
-        old = json.loads(path.read_text())
-        if old.get("settings") != json.loads(json.dumps(settings)):
-            raise ConfigError(f"{path} holds a lap-time study with other settings; use another --out")
-        res = old
+    path, res = open_study(out, "laptimes", settings)
     for agent, folder in sorted(runs.items()):
         track = load_checkpoint(folder)["config"]["track"]
         for model in MODELS:
@@ -56,13 +44,13 @@ def run_laptimes(out: str | Path, runs: dict[str, str], episodes: int = 64, star
                                  "lap_time_mean": s["lap_time_mean"], "lap_time_std": s["lap_time_std"],
                                  "mean_speed": s["mean_speed"], "crashes": s["crashes"],
                                  "wall_s": time.perf_counter() - t0}
-            atomic_write_text(path, json.dumps(res, indent=1, default=str))
+            save(path, res)
             log(f"  {key}: success {100 * s['success_rate']:.1f} %, lap {s['lap_time_mean']}")
     if reference_lap and "reference" not in res:
         res["reference"] = _reference_lap(res)
-        atomic_write_text(path, json.dumps(res, indent=1, default=str))
+        save(path, res)
     md = format_laptimes(res)
-    atomic_write_text(out / "laptimes.md", md)
+    atomic_write_text(path.with_suffix(".md"), md)
     res["markdown"] = md
     return res
 

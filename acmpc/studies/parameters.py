@@ -13,12 +13,12 @@ Resumable: one JSON written after every point; figures ``parameters_<name>.png``
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 from typing import Any
 
 from acmpc.checkpoint import atomic_write_text
+from acmpc.studies.cells import check_runs, open_study, save
 from quadrace import ConfigError
 
 SWEEPS: dict[str, list[float]] = {
@@ -47,27 +47,14 @@ def run_parameters(out: str | Path, runs: dict[str, str], episodes: int = 64, se
 
     if not runs:
         raise ConfigError("give at least one trained run: --run acmpc=RUN --run acmlp=RUN")
-    tracks = {}
-    for agent, folder in runs.items():
-        if agent not in ("acmlp", "acmpc"):
-            raise ConfigError(f"--run {agent}=...: agents are acmlp and acmpc")
-        if not Path(folder).is_dir():
-            raise ConfigError(f"--run {agent}={folder}: no such run folder")
-        tracks[agent] = load_checkpoint(folder)["config"]["track"]
+    check_runs(runs)
+    tracks = {agent: load_checkpoint(folder)["config"]["track"] for agent, folder in runs.items()}
     if len(set(tracks.values())) > 1:
         raise ConfigError(f"the runs were trained on different tracks ({tracks}): compare agents on one track")
     sweeps = sweeps or SWEEPS
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / "parameters.json"
     settings = {"episodes": episodes, "seed": seed, "sweeps": sweeps, "runs": runs}
-    res: dict[str, Any] = {"study": "parameters", "settings": settings, "track": next(iter(tracks.values())),
-                           "cells": {}}
-    if path.exists():
-        old = json.loads(path.read_text())
-        if old.get("settings") != json.loads(json.dumps(settings)):
-            raise ConfigError(f"{path} holds a parameter study with other settings; use another --out")
-        res = old
+    path, res = open_study(out, "parameters", settings, track=next(iter(tracks.values())))
+    out = path.parent
     drone = load_drone("4s")
     for param, values in sweeps.items():
         for agent, folder in sorted(runs.items()):
@@ -81,7 +68,7 @@ def run_parameters(out: str | Path, runs: dict[str, str], episodes: int = 64, se
                 res["cells"][key] = {"param": param, "agent": agent, "scale": v, "success_rate": s["success_rate"],
                                      "lap_time_mean": s["lap_time_mean"], "crashes": s["crashes"],
                                      "gates_passed_mean": s["gates_passed_mean"], "wall_s": time.perf_counter() - t0}
-                atomic_write_text(path, json.dumps(res, indent=1, default=str))
+                save(path, res)
                 log(f"  {key}: success {100 * s['success_rate']:.1f} %")
     md = format_parameters(res)
     atomic_write_text(out / "parameters.md", md)

@@ -13,13 +13,13 @@ rerun skips the cells already done with the same settings, so a killed study res
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from pathlib import Path
 from typing import Any
 
 from acmpc.checkpoint import atomic_write_text
+from acmpc.studies.cells import check_runs, open_study, save
 from quadrace import ConfigError
 
 #: Table I of Romero et al. (AC-MPC, T-RO 2025): success rate %, average speed m/s (docs/baselines.md)
@@ -53,34 +53,21 @@ def run_table1(out: str | Path, runs: dict[tuple[str, str], str], episodes: int 
     so). Returns the result dict (also in ``out/table1.json``; ``out/table1.md`` is the table). An ``out``
     holding a Table I with other settings is refused unless ``fresh``."""
     for (agent, track), folder in runs.items():
-        if agent not in ("acmlp", "acmpc") or track not in ("horizontal", "vertical"):
-            raise ConfigError(f"--run {agent}:{track}=...: the learned Table I cells are acmlp|acmpc on "
-                              f"horizontal|vertical")
-        if not Path(folder).is_dir():
-            raise ConfigError(f"--run {agent}:{track}={folder}: no such run folder")
+        if track not in ("horizontal", "vertical"):
+            raise ConfigError(f"--run {agent}:{track}=...: the learned Table I cells are on horizontal|vertical")
+        check_runs({agent: folder})
     from acmpc.baselines.plan_files import plan_cached
     from acmpc.baselines.planner import PlanSettings
     from acmpc.evaluate import evaluate_controller
     from quadrace.drone import load_drone
     from quadrace.track import load_track
 
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / "table1.json"
     settings = {"episodes": episodes, "start_cube": start_cube, "thrust_margin": thrust_margin,
                 "rate_margin": rate_margin, "gate_tol": gate_tol, "seed": seed, "gust": GUST}
     if nodes != 20:  # (kept out of the default settings so results of 2026-12-17 still resume)
         settings["nodes"] = nodes
-    result: dict[str, Any] = {"study": "table1", "settings": settings, "cells": {}}
-    if path.exists() and not fresh:
-        try:
-            old = json.loads(path.read_text())
-        except json.JSONDecodeError as exc:
-            raise ConfigError(f"{path}: not a study result ({exc}); use another --out or --fresh") from None
-        if old.get("study", "table1") != "table1" or old.get("settings") != json.loads(json.dumps(settings)):
-            raise ConfigError(f"{path} holds a study with other settings ({old.get('settings')}); use another "
-                              f"--out, the same settings to resume, or --fresh to start over")
-        result = old  # resume: same settings, keep the finished cells
+    path, result = open_study(out, "table1", settings, fresh=fresh)
+    out = path.parent
     drone = load_drone("4s")
     plan_settings = PlanSettings(thrust_margin=thrust_margin, rate_margin=rate_margin, gate_tol=gate_tol, nodes=nodes)
     refs = {}
@@ -112,7 +99,7 @@ def run_table1(out: str | Path, runs: dict[tuple[str, str], str], episodes: int 
                                       "mpc_failures", "controller_ms_per_step", "episodes")}
             cell.update({"source": kw.get("run") or kw.get("reference"), "wall_s": time.perf_counter() - t0})
             result["cells"][key] = cell
-            atomic_write_text(path, json.dumps(result, indent=1, default=str))
+            save(path, result)
             log(f"  {key}: success {100 * cell['success_rate']:.2f} %, speed {cell['mean_speed']:.2f} m/s "
                 f"({cell['wall_s']:.0f} s)")
     md = format_table1(result)

@@ -15,7 +15,6 @@ Resumable like every study (one JSON written after each cell).
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 from typing import Any
@@ -24,6 +23,7 @@ import numpy as np
 import torch
 
 from acmpc.checkpoint import atomic_write_text
+from acmpc.studies.cells import open_study, save
 
 PAPER_INFERENCE_MS = {"acmlp": 0.5, 2: 13.5, 5: 37.5, 10: 69.9, 50: 210.0}
 PAPER_TRAINING = {"acmlp": "21 min", 2: "11h30", 5: "22h06", 10: "39h36"}
@@ -83,10 +83,9 @@ def run_timing(out: str | Path, horizons: list[int] = (2, 5, 10, 50), steps: int
     from acmpc.bench_train import bench_train
 
     torch.set_num_threads(1)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / "timing.json"
-    res: dict[str, Any] = json.loads(path.read_text()) if path.exists() else {"study": "timing", "cells": {}}
+    settings = {"horizons": list(horizons), "steps": steps, "train_horizons": list(train_horizons),
+                "train_iterations": train_iterations, "runs": runs or {}}
+    path, res = open_study(out, "timing", settings)
     cells = res["cells"]
     runs = runs or {}
     jobs = [("inference", "acmlp", 0)] + [("inference", "acmpc", n) for n in horizons]
@@ -105,11 +104,11 @@ def run_timing(out: str | Path, horizons: list[int] = (2, 5, 10, 50), steps: int
             cell = bench_train([agent], iterations=train_iterations, hidden=[256, 256], horizon=n or 2)[0]
         cell["wall_s"] = time.perf_counter() - t0
         cells[key] = cell
-        atomic_write_text(path, json.dumps(res, indent=1))
+        save(path, res)
         log(f"  {key}: " + (f"{cell['samples_per_s']:.0f} samples/s" if kind == "training"
                             else f"{cell['mean_ms']:.2f} ms mean, {cell['p99_ms']:.2f} ms p99"))
     md = format_timing(res)
-    atomic_write_text(out / "timing.md", md)
+    atomic_write_text(path.with_suffix(".md"), md)
     res["markdown"] = md
     return res
 
