@@ -62,6 +62,7 @@ class ActorOutput:
     x: torch.Tensor | None = None  # (N, B, nx) MPC predicted states (drone-centred frame)
     failed: torch.Tensor | None = None  # (B,) MPC failure flags
     iters: torch.Tensor | None = None
+    converged: torch.Tensor | None = None  # (B,) the solver's convergence test held at the returned iterate
 
 
 def centre_state(x0: torch.Tensor) -> torch.Tensor:
@@ -150,7 +151,7 @@ class MPCActor(nn.Module):
         C, c = self.costmap(obs)
         mean, sol = mpc_mean(self.mpc, self.kind, self.mass, self.scale, C, c, self.centred(x0), u_init)
         return ActorOutput(mean=mean, loc=loc_from_action(self.squash, mean), u=sol.u, x=sol.x, failed=sol.failed,
-                           iters=sol.iters)
+                           iters=sol.iters, converged=sol.converged)
 
 
 def state_size(actor: nn.Module) -> int:

@@ -213,6 +213,7 @@ class Trainer:
         self.u_prev = self.agent.actor.hover_u(cfg.drones) if self.is_mpc else None
         self.history: list[dict[str, float]] = []
         self.mpc_failures = 0
+        self.mpc_unconverged = 0  # solves that ended at max_iter without meeting the solver's convergence test
         self.best_lap = float("nan")  # s, fastest successful training lap so far (real starts only)
         self._collapse_warned = False
         if ckpt is not None:
@@ -239,7 +240,8 @@ class Trainer:
             "config": self.cfg.to_dict(), "iteration": self.iteration, "samples": self.samples,
             "agent": self.agent.state_dict(), "optimizer": self.opt.state_dict(), "normalizer": self.norm.state_dict(),
             "env_state": self.env.get_state(), "obs": self.obs, "u_prev": self.u_prev,
-            "torch_rng": torch.get_rng_state(), "mpc_failures": self.mpc_failures, "best_lap": self.best_lap,
+            "torch_rng": torch.get_rng_state(), "mpc_failures": self.mpc_failures,
+            "mpc_unconverged": self.mpc_unconverged, "best_lap": self.best_lap,
             "obs_dim": self.env.obs_dim, "track": self.cfg.track, "agent_kind": self.cfg.agent,
         }
 
@@ -262,6 +264,7 @@ class Trainer:
         torch.set_rng_state(ckpt["torch_rng"])
         self.iteration, self.samples = ckpt["iteration"], ckpt["samples"]
         self.mpc_failures = ckpt.get("mpc_failures", 0)
+        self.mpc_unconverged = ckpt.get("mpc_unconverged", 0)
         self.best_lap = ckpt.get("best_lap", float("nan"))
         self._truncate_metrics()
 
@@ -329,6 +332,7 @@ class Trainer:
             if self.is_mpc:
                 buf.u_init[t] = self.u_prev.numpy()
                 self.mpc_failures += int(out.failed.sum())
+                self.mpc_unconverged += int((~out.converged & ~out.failed).sum())
                 if cfg.mpve:
                     buf.x_pred[t] = out.x.numpy()
                     buf.gate_idx[t] = env.gate_idx
@@ -461,7 +465,7 @@ class Trainer:
                    dynamic_ncols=True)
         while self.iteration < total:
             t0 = time.perf_counter()
-            failures_before = self.mpc_failures
+            failures_before, unconverged_before = self.mpc_failures, self.mpc_unconverged
             buf, stats, mpc_time = self.rollout()
             t_roll = time.perf_counter() - t0
             losses = self.update(buf)
@@ -471,7 +475,10 @@ class Trainer:
             row = {"iteration": self.iteration, "samples": self.samples,
                    "samples_per_s": cfg.samples_per_iteration / dt,
                    "rollout_s": t_roll, "update_s": dt - t_roll, "mpc_solve_ms": 1e3 * mpc_time / cfg.n_steps,
-                   "mpc_nonconvergence_rate": (self.mpc_failures - failures_before) / cfg.samples_per_iteration,
+                   # per solve (one per sample): failed = bad input / numerical breakdown (fallback action used);
+                   # nonconvergence = finite answer, but the convergence test not met within mpc_max_iter
+                   "mpc_failure_rate": (self.mpc_failures - failures_before) / cfg.samples_per_iteration,
+                   "mpc_nonconvergence_rate": (self.mpc_unconverged - unconverged_before) / cfg.samples_per_iteration,
                    "reward_mean": float(buf.rewards.mean()), **stats.summary(), **losses,
                    "sim_warnings": float(sum(self.env.sim.warnings.values())),
                    **{f"std_{k}": float(v)

@@ -214,3 +214,12 @@ def test_resume_honours_allowed_changes_and_refuses_the_rest(tmp_path):
     (tmp_path / "half" / "metrics.jsonl").write_text("{}\n")
     with pytest.raises(ConfigError, match="logs of another run but no checkpoint"):
         Trainer(dataclasses.replace(tiny_cfg()), tmp_path / "half", quiet=True)
+
+
+def test_training_logs_mpc_failures_and_nonconvergence_separately(tmp_path):
+    """mpc_nonconvergence_rate counts finite answers that missed the convergence test (1 iteration allowed here:
+    most do), mpc_failure_rate the failed solves (none on this problem)."""
+    tr = Trainer(tiny_cfg(agent="acmpc", iterations=1, mpc_max_iter=1, mpc_tol=1e-12), tmp_path / "r", quiet=True)
+    row = tr.train(progress=False)[-1]
+    assert row["mpc_failure_rate"] == 0.0
+    assert 0.5 < row["mpc_nonconvergence_rate"] <= 1.0
