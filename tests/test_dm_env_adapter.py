@@ -1,0 +1,36 @@
+"""dm_env adapter: dm_env's own conformance mixin, plus the termination / truncation discounts."""
+
+import unittest
+
+import numpy as np
+from dm_env import test_utils
+
+from quadrace.dm_env_adapter import QuadRaceDmEnv
+from quadrace.env import EnvConfig
+
+
+class QuadRaceDmEnvConformance(test_utils.EnvironmentTestMixin, unittest.TestCase):
+    def make_object_under_test(self):
+        return QuadRaceDmEnv(track="circle", seed=0, config=EnvConfig(time_limit=0.5))
+
+    def make_action_sequence(self):
+        rng = np.random.default_rng(0)
+        spec = self.environment.action_spec()
+        for _ in range(60):
+            yield rng.uniform(spec.minimum, spec.maximum).astype(spec.dtype)
+
+
+def test_crash_terminates_with_zero_discount_and_timeout_truncates_with_one():
+    env = QuadRaceDmEnv(track="hover", seed=1, config=EnvConfig(time_limit=0.2))
+    env.reset()
+    ts = env.step(np.array([9.81, 0.0, 0.0, 0.0]))
+    while not ts.last():
+        ts = env.step(np.array([9.81, 0.0, 0.0, 0.0]))
+    assert ts.discount == 1.0  # hovering until the 0.2 s limit: truncated
+    assert env.step(np.zeros(4)).first()  # the step after LAST starts a new episode
+    env = QuadRaceDmEnv(track="circle", seed=1)
+    env.reset()
+    ts = env.step(np.zeros(4))  # no thrust: falls to the ground
+    while not ts.last():
+        ts = env.step(np.zeros(4))
+    assert ts.discount == 0.0 and ts.reward < 0
