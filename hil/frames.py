@@ -38,6 +38,16 @@ def flu_to_frd(v: np.ndarray) -> np.ndarray:
 frd_to_flu = flu_to_frd  # also an involution
 
 
+def rotor_geometry_frd(rotor_positions: np.ndarray, rotor_spin: np.ndarray, yaw_torque_coeff: float
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Our rotor table (FLU positions (n, 3) m, reaction-torque signs (n,)) in PX4's control-allocation terms:
+    FRD positions (n, 3) and KM (n,), PX4's yaw moment coefficient. PX4's rotor yaw moment is -CT KM axis_z with
+    axis (0, 0, -1) FRD, i.e. +KM along FRD z = -KM along FLU z; ours is spin * kappa along FLU z, so
+    KM = -spin * kappa."""
+    pos = flu_to_frd(np.asarray(rotor_positions, dtype=float))
+    return pos, -np.asarray(rotor_spin, dtype=float) * float(yaw_torque_coeff)
+
+
 def _canonical(q: np.ndarray) -> np.ndarray:
     """Unit norm and w >= 0 (q and -q are the same rotation; a fixed sign makes outputs comparable)."""
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)

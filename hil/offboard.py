@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from hil import px4_msgs
+from hil import frames, px4_msgs
 from hil.mavlink_io import MAV, MavLink
 from hil.px4_msgs import Px4Mode
 from hil.state import VehicleState
@@ -61,10 +61,9 @@ def px4_torque_units(drone: DroneParams) -> np.ndarray:
     larger of the two), yaw by its largest entry; so PX4's rate-loop gains are in normalized torque, not N m.
     For the 4s frame (CT 8.5 N, arms 0.075 / 0.10 m, KM 0.022): 1.803, 1.803, 0.748 N m (the flight ULog's
     actuator_motors vs vehicle_torque_setpoint gives the same)."""
-    E = np.zeros((3, len(drone.rotor_spin)))  # FRD moments per unit actuator output (thrust u * CT along -z)
-    for i, (pos, spin) in enumerate(zip(drone.rotor_positions, drone.rotor_spin, strict=True)):
-        px, py, km = pos[0], -pos[1], -spin * drone.yaw_torque_coeff
-        E[:, i] = drone.thrust_max * np.array([-py, px, km])
+    pos, km = frames.rotor_geometry_frd(drone.rotor_positions, drone.rotor_spin, drone.yaw_torque_coeff)
+    # FRD moments per unit actuator output (thrust u * CT along -z): roll -y, pitch x, yaw KM
+    E = drone.thrust_max * np.stack([-pos[:, 1], pos[:, 0], km])
     mix = np.linalg.pinv(E)  # (n, 3) actuator per N m
     nz = np.maximum((np.abs(mix) > 1e-3).sum(axis=0), 1)
     rp = max(float(np.sqrt(np.sum(mix[:, j] ** 2) / (nz[j] / 2.0))) for j in (0, 1))
@@ -93,13 +92,12 @@ def px4_params_for(drone: DroneParams, sitl: bool) -> dict[str, float | int]:
     for ax, name in enumerate(("ROLL", "PITCH", "YAW")):
         params |= {f"MC_{name}RATE_P": round(float(P[ax]), 5), f"MC_{name}RATE_I": 0.0,
                    f"MC_{name}RATE_D": 0.0, f"MC_{name}RATE_FF": 0.0, f"MC_{name}RATE_K": 1.0}
-    for i, (pos, spin) in enumerate(zip(drone.rotor_positions, drone.rotor_spin, strict=True)):
-        params[f"CA_ROTOR{i}_PX"] = round(float(pos[0]), 4)  # FRD x = FLU x
-        params[f"CA_ROTOR{i}_PY"] = round(float(-pos[1]), 4)  # FRD y = -FLU y
+    pos, km = frames.rotor_geometry_frd(drone.rotor_positions, drone.rotor_spin, drone.yaw_torque_coeff)
+    for i in range(len(km)):
+        params[f"CA_ROTOR{i}_PX"] = round(float(pos[i, 0]), 4)
+        params[f"CA_ROTOR{i}_PY"] = round(float(pos[i, 1]), 4)
         params[f"CA_ROTOR{i}_CT"] = round(float(drone.thrust_max), 4)
-        # PX4 yaw moment = -CT KM axis_z with axis (0,0,-1) FRD, i.e. +KM in FRD z = -KM in FLU z;
-        # our reaction torque per newton is spin * kappa in FLU z, so KM = -spin * kappa.
-        params[f"CA_ROTOR{i}_KM"] = round(float(-spin * drone.yaw_torque_coeff), 4)
+        params[f"CA_ROTOR{i}_KM"] = round(float(km[i]), 4)
     return params
 
 
@@ -191,7 +189,6 @@ class Offboard:
             if name in self._wanted_params:
                 self.tel.params[name] = (float(msg.param_value), int(msg.param_type))
         elif kind == "ATTITUDE_TARGET":
-            from hil import frames
 
             rates = frames.frd_to_flu(np.array([msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate]))
             if np.all(np.isfinite(rates)):
