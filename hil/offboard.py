@@ -189,7 +189,6 @@ class Offboard:
             if name in self._wanted_params:
                 self.tel.params[name] = (float(msg.param_value), int(msg.param_type))
         elif kind == "ATTITUDE_TARGET":
-
             rates = frames.frd_to_flu(np.array([msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate]))
             if np.all(np.isfinite(rates)):
                 self.tel.rates_setpoint_echo.append((now, rates))
