@@ -45,7 +45,7 @@ class PolicyController:
     training), so an evaluation env with other rate limits clips the commands instead of rescaling them."""
 
     def __init__(self, cfg, agent: ActorCritic, norm: RunningMeanStd):
-        from acmpc.ppo import make_env
+        from acmpc.build import make_env
 
         self.cfg, self.agent, self.norm = cfg, agent, norm
         self.name = cfg.agent

@@ -13,11 +13,10 @@ from typing import Any
 
 import numpy as np
 
-from acmpc.checkpoint import load_checkpoint
+from acmpc.build import load_run, make_env
 from acmpc.config import TrainConfig
 from acmpc.normalizer import RunningMeanStd
 from acmpc.policy import ActorCritic
-from acmpc.ppo import make_agent, make_env
 from quadrace import ConfigError
 from quadrace.env import CRASH_NAMES
 from quadrace.smoothness import command_smoothness
@@ -25,17 +24,8 @@ from quadrace.tasks import TASKS
 
 
 def load_policy(run: str | Path) -> tuple[TrainConfig, ActorCritic, RunningMeanStd]:
-    ckpt = load_checkpoint(run)
-    cfg = TrainConfig.from_checkpoint(ckpt["config"], source=str(run))
-    env = make_env(cfg, num_envs=1)
-    agent = make_agent(cfg, env)
-    try:
-        agent.load_state_dict(ckpt["agent"])
-    except RuntimeError as exc:
-        raise ConfigError(f"{run}: checkpoint does not match its own config ({exc})") from None
-    norm = RunningMeanStd((env.obs_dim,))
-    norm.load_state_dict(ckpt["normalizer"])
-    return cfg, agent.eval(), norm
+    """(config, agent in eval mode, normalizer) of a run: ``acmpc.build.load_run``."""
+    return load_run(run)
 
 
 def evaluate(run: str | Path, track: str | None = None, episodes: int = 64, aero: str | None = None,

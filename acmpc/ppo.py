@@ -24,13 +24,13 @@ import numpy as np
 import torch
 from torch import nn
 
+from acmpc.build import make_agent, make_env
 from acmpc.checkpoint import CHECKPOINT_NAME, append_jsonl, load_checkpoint, save_checkpoint, save_config
 from acmpc.config import TrainConfig
 from acmpc.mpve import mpve_targets, predicted_obs_and_rewards
 from acmpc.normalizer import RunningMeanStd
-from acmpc.policy import ActionScale, ActorCritic, MLPActor, MPCActor, shift_warm_start, state_size
+from acmpc.policy import ActionScale, shift_warm_start, state_size
 from quadrace import ConfigError
-from quadrace.env import EnvConfig, QuadRaceVectorEnv
 
 ACTION_AXES = ("c", "wx", "wy", "wz")  # names of the 4 normalized action axes in logs
 
@@ -77,37 +77,7 @@ def value_loss(v_new: torch.Tensor, returns: torch.Tensor) -> torch.Tensor:
 
 
 # --------------------------------------------------------------------------------------------- building
-def make_env(cfg: TrainConfig, num_envs: int | None = None, track: str | None = None, aero: str | None = None,
-             seed: int | None = None, for_eval: bool = False,
-             env_overrides: dict[str, Any] | None = None) -> QuadRaceVectorEnv:
-    """The training env of ``cfg`` (its randomization profile, smoothness term); ``for_eval``: no curriculum and
-    no randomization unless ``env_overrides`` asks for it (``acmpc.evaluate`` matrix cells)."""
-    from quadrace.drone import load_drone
-    from quadrace.randomization import load_profile
-
-    kw: dict[str, Any] = {"start_cube": cfg.start_cube, "action_rate_penalty": cfg.action_rate_penalty,
-                          "gate_start_prob": 0.0 if for_eval else cfg.gate_start_prob}
-    model = aero or cfg.aero_model
-    if cfg.randomize and not for_eval:
-        profile = load_profile(cfg.randomize, load_drone(cfg.drone))
-        if profile.model != model:
-            raise ConfigError(f"randomization profile '{profile.name}' is for the {profile.model} model; train "
-                              f"with --aero-model {profile.model} (config aero_model) to use it")
-        kw |= profile.env_overrides()
-    kw |= env_overrides or {}
-    return QuadRaceVectorEnv(track or cfg.track, num_envs or cfg.drones, model, cfg.drone,
-                             EnvConfig(**kw), seed=cfg.seed if seed is None else seed)
-
-
-def make_agent(cfg: TrainConfig, env: QuadRaceVectorEnv) -> ActorCritic:
-    scale = ActionScale.for_env(env)
-    if cfg.agent == "acmlp":
-        actor: nn.Module = MLPActor(env.obs_dim, cfg.hidden, cfg.squash)
-    else:
-        actor = MPCActor(env.obs_dim, env.drone, scale, cfg.horizon, cfg.mpc_model, cfg.cost, cfg.hidden,
-                         cfg.q_min, cfg.q_max, cfg.p_max, cfg.mpc_max_iter, cfg.mpc_tol, cfg.squash,
-                         dt=env.sim.control_dt)
-    return ActorCritic(actor, env.obs_dim, cfg.hidden, cfg.log_std_init)
+# make_env / make_agent live in acmpc.build (inference needs them without the trainer); imported above.
 
 
 @dataclass

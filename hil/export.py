@@ -434,9 +434,8 @@ def mpc_block(actor: Any) -> dict[str, Any]:
 def export_run(run: str | Path, out: str | Path) -> Path:
     """``quadrace export runs/NAME``: the trained actor (AC-MLP: the actor network; AC-MPC: the cost map + the MPC
     block) and everything flight needs, in one data-only file."""
-    from acmpc.evaluate import load_policy as load_run  # training stack: needed to export, not to fly
+    from acmpc.build import load_run, make_env  # the actor and its env, not the PPO trainer
     from acmpc.policy import state_size
-    from acmpc.ppo import make_env
 
     cfg, agent, norm = load_run(run)
     env = make_env(cfg, num_envs=1)

@@ -33,9 +33,9 @@ PAPER_TRAINING = {"acmlp": "21 min", 2: "11h30", 5: "22h06", 10: "39h36"}
 def inference_times(agent: str, horizon: int = 2, steps: int = 300, warmup: int = 20, seed: int = 0,
                     hidden: list[int] | None = None, run: str | None = None) -> dict[str, Any]:
     """Mean / p99 / max ms of one deployed actor step (batch 1) along a rollout of that actor on its track."""
+    from acmpc.build import make_agent, make_env
     from acmpc.config import TrainConfig
     from acmpc.policy import ActionScale, shift_warm_start, state_size
-    from acmpc.ppo import make_agent, make_env
 
     torch.manual_seed(seed)
     norm = None
