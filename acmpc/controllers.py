@@ -18,12 +18,12 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from acmpc.baselines.l1_adaptive import L1Adaptive, L1Settings
+from acmpc.baselines.l1_adaptive import L1Settings
+from acmpc.baselines.l1_mpc import L1MPC
 from acmpc.baselines.reference import Reference
 from acmpc.baselines.tracking_mpc import TrackingMPC, TrackingSettings
 from acmpc.normalizer import RunningMeanStd
 from acmpc.policy import ActionScale, ActorCritic, shift_warm_start, state_size
-from quadrace.rotations import quat_to_matrix
 
 CONTROLLERS = ("acmpc", "acmlp", "mpc", "l1mpc")
 MODEL_BASED = ("mpc", "l1mpc")
@@ -70,36 +70,29 @@ class PolicyController:
 
 
 class TrackingController:
-    """Tracking MPC (``l1=None``: "mpc") or L1-MPC (``l1``: its settings) on ``reference``."""
+    """Tracking MPC (``l1=None``: "mpc") or L1-MPC (``l1``: its settings) on ``reference``
+    (``acmpc.baselines.l1_mpc.L1MPC``, one per evaluation chunk)."""
 
     def __init__(self, reference: Reference, settings: TrackingSettings | None = None,
                  l1: L1Settings | None = None):
         self.ref, self.settings, self.l1_settings = reference, settings or TrackingSettings(), l1
         self.name = "mpc" if l1 is None else "l1mpc"
         self.failures = 0
-        self.mpc: TrackingMPC | None = None
-        self.l1: L1Adaptive | None = None
+        self.ctl: L1MPC | None = None
+
+    @property
+    def mpc(self) -> TrackingMPC | None:
+        return None if self.ctl is None else self.ctl.mpc
 
     def reset(self, env) -> None:
-        B, dt = env.num_envs, env.sim.control_dt
         self.ref.check_matches(env.track, env.drone)
-        self.mpc = TrackingMPC(self.ref, env.drone, B, dt, self.settings)
-        if self.l1_settings is not None:
-            self.l1 = L1Adaptive(B, dt, float(env.action_high[0]), env.drone.gravity, self.l1_settings)
+        self.ctl = L1MPC(self.ref, env.drone, env.num_envs, env.sim.control_dt, self.settings, self.l1_settings)
         self.failures = 0
 
     def act(self, obs: np.ndarray, env, active: np.ndarray) -> np.ndarray:
-        assert self.mpc is not None, "reset(env) first"
-        state = env.mpc_state()
-        accel = None
-        if self.l1 is not None:  # adapt on the newest measurement before planning
-            self.l1.update(state[:, 7:10], quat_to_matrix(state[:, 3:7]))
-            accel = self.l1.unmatched_accel()
-        before = self.mpc.stats["failed"]
-        a = self.mpc.act(state, env.steps * env.sim.control_dt, accel, rows=active)
-        self.failures += self.mpc.stats["failed"] - before
-        if self.l1 is not None:
-            a[:, 0] = self.l1.compensate(a[:, 0])
+        assert self.ctl is not None, "reset(env) first"
+        a, failed = self.ctl.act(env.mpc_state(), env.steps * env.sim.control_dt, rows=active)
+        self.failures += failed
         return a
 
 

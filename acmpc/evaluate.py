@@ -22,10 +22,7 @@ from quadrace.env import CRASH_NAMES
 from quadrace.smoothness import command_smoothness
 from quadrace.tasks import TASKS
 
-
-def load_policy(run: str | Path) -> tuple[TrainConfig, ActorCritic, RunningMeanStd]:
-    """(config, agent in eval mode, normalizer) of a run: ``acmpc.build.load_run``."""
-    return load_run(run)
+load_policy = load_run  # (config, agent in eval mode, normalizer) of a run folder
 
 
 def evaluate(run: str | Path, track: str | None = None, episodes: int = 64, aero: str | None = None,
@@ -87,11 +84,7 @@ def fly_episodes(env, controller, seed: int, record: int = 0, starts: np.ndarray
     E = env.num_envs
     obs, _ = env.reset(seed=seed)
     if starts is not None:
-        starts = np.asarray(starts, dtype=float)
-        if starts.shape != (E, 13):
-            raise ConfigError(f"starts must be ({E}, 13) [p, q, v, omega], got {starts.shape}")
-        env.sim.set_state(np.arange(E), starts[:, :3], starts[:, 3:7], starts[:, 7:10], starts[:, 10:13])
-        obs = env._observe()
+        obs = env.place(starts)
     x_start = env.mpc_state().copy()
     controller.reset(env)
     active = np.ones(E, dtype=bool)

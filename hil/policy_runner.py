@@ -15,44 +15,34 @@ from quadrace.track import Track
 
 class ReferenceTracker:
     """``reference:PATH`` (tracking MPC) or ``reference:PATH:l1`` (L1-MPC): the model-based baselines of
-    ``acmpc.baselines`` on one vehicle; the reference clock starts at the first state of the policy phase.
-    ``ok`` is False after a failed MPC solve (the safety monitor's ``solver_ok``)."""
+    ``acmpc.baselines`` (``L1MPC``) on one vehicle; the reference clock starts at the first state of the policy
+    phase. ``ok`` is False after a failed MPC solve (the safety monitor's ``solver_ok``)."""
 
     def __init__(self, spec: str, drone: DroneParams, track: Track, control_dt: float = 0.02):
-        from acmpc.baselines.l1_adaptive import L1Adaptive
+        from acmpc.baselines.l1_adaptive import L1Settings
+        from acmpc.baselines.l1_mpc import L1MPC
         from acmpc.baselines.reference import Reference
-        from acmpc.baselines.tracking_mpc import TrackingMPC
 
         rest = spec[len("reference:"):]
         use_l1 = rest.endswith(":l1")
         path = rest[:-3] if use_l1 else rest
         self.ref = Reference.load(path)
         self.ref.check_matches(track, drone, source=path)
-        self.drone, self.dt = drone, control_dt
-        self.mpc = TrackingMPC(self.ref, drone, 1, control_dt)
-        self.l1 = L1Adaptive(1, control_dt, drone.accel_max, drone.gravity) if use_l1 else None
+        self.ctl = L1MPC(self.ref, drone, 1, control_dt, l1=L1Settings() if use_l1 else None)
+        self.mpc = self.ctl.mpc
         self.t0: float | None = None
         self.ok = True
 
     def reset(self) -> None:
-        self.mpc.reset()
-        if self.l1 is not None:
-            self.l1.reset()
+        self.ctl.reset()
         self.t0, self.ok = None, True
 
     def act(self, s: VehicleState) -> np.ndarray:
         if self.t0 is None:
             self.t0 = s.t
         x = np.concatenate([s.p, s.q, s.v, s.omega])[None]
-        accel = None
-        if self.l1 is not None:
-            self.l1.update(s.v[None], quat_to_matrix(s.q)[None])
-            accel = self.l1.unmatched_accel()
-        before = self.mpc.stats["failed"]
-        a = self.mpc.act(x, np.array([s.t - self.t0]), accel)
-        self.ok = self.mpc.stats["failed"] == before
-        if self.l1 is not None:
-            a[:, 0] = self.l1.compensate(a[:, 0])
+        a, failed = self.ctl.act(x, np.array([s.t - self.t0]))
+        self.ok = failed == 0
         return a[0]
 
 

@@ -170,6 +170,15 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         if "prev_action" in st:  # runs saved before the smoothness term had none (and did not use it)
             self.prev_action[:] = st["prev_action"]
 
+    def place(self, states: np.ndarray) -> np.ndarray:
+        """Put every drone at ``states`` (B, 13) [p, q, v, omega] right after a reset (the same starts for another
+        batch size or another controller); the task counters stay those of the reset. Returns the observation."""
+        x = np.asarray(states, dtype=float)
+        if x.shape != (self.num_envs, 13) or not np.all(np.isfinite(x)):
+            raise ConfigError(f"states must be finite ({self.num_envs}, 13) [p, q, v, omega], got {x.shape}")
+        self.sim.set_state(np.arange(self.num_envs), x[:, :3], x[:, 3:7], x[:, 7:10], x[:, 10:13])
+        return self._observe()
+
     def mpc_state(self) -> np.ndarray:
         """(B, 13) world state [p, q (wxyz), v, omega] for the MPC (float64)."""
         return np.concatenate([self.sim.qpos, self.sim.qvel], axis=1)

@@ -110,8 +110,6 @@ class TrackingMPC:
     estimate; ``reference_stages``).
     """
 
-    name = "mpc"
-
     def __init__(self, reference: Reference, drone: DroneParams, batch: int, control_dt: float,
                  settings: TrackingSettings | None = None):
         self.ref, self.drone, self.B = reference, drone, int(batch)
