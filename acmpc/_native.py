@@ -16,7 +16,7 @@ import tempfile
 from pathlib import Path
 
 SRC = Path(__file__).resolve().parent / "csrc" / "diffmpc.cpp"
-ABI_VERSION = 4
+ABI_VERSION = 5
 # -march=native: the library is built on the machine that runs it (cache key includes the CPU)
 FLAGS = ["-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno"]
 
@@ -77,7 +77,7 @@ def lib() -> ctypes.CDLL:
         raise RuntimeError(f"{path}: ABI {L.acmpc_abi_version()} != {ABI_VERSION}")
     vp, i32 = ctypes.c_void_p, ctypes.c_int
     for fn in (L.acmpc_solve_f64, L.acmpc_solve_f32):
-        fn.argtypes = [i32, vp, vp, i32, i32, vp, vp, i32, vp, vp, vp, vp, vp, vp, vp, vp, vp, vp]
+        fn.argtypes = [i32, vp, vp, i32, i32, vp, vp, i32, vp, vp, vp, vp, vp, vp, vp, vp, vp, vp, vp]
         fn.restype = i32  # 0 ok, -1 unknown model id
     for fn in (L.acmpc_backward_f64, L.acmpc_backward_f32):
         fn.argtypes = [i32, vp, i32, i32, vp, vp, vp, i32, vp, vp, vp, vp, vp, i32, vp, vp, vp]

@@ -175,3 +175,47 @@ def _fmt_row(r: dict) -> str:
             f"{f(r['fwd_ms'], 8, 3)} {f(r['ref_fwd_ms'], 7, 1)} {f(r['speedup_fwd'], 6, 0)} | "
             f"{f(r['fwd_bwd_ms'], 10, 3)} {f(r['ref_fwd_bwd_ms'], 7, 1)} {f(r['speedup_fwd_bwd'], 6, 0)} | "
             f"{r['mean_iters']:>5.2f} {r['converged_frac']:>5.2f}")
+
+
+def _solve_with_grad(m: QuadModel, N: int, pr: dict, s: MPCSettings, dtype: torch.dtype):
+    """Solve in ``dtype``; return the solution and d(sum u_0)/dp flattened per problem (B, N * nt)."""
+    p = pr["p"].to(dtype).clone().requires_grad_(True)
+    sol = DiffMPC(m, N, s)(pr["x0"].to(dtype), pr["q"].to(dtype), p)
+    sol.u[0].sum().backward()
+    B = p.shape[1]
+    return sol, p.grad.double().permute(1, 0, 2).reshape(B, -1)
+
+
+def accuracy_check(model: str = "rotor", horizons: tuple[int, ...] = (2, 5, 10), batch: int = 1024,
+                   settings: MPCSettings | None = None, q_range: float = 1e5, seed: int = 0) -> list[dict]:
+    """How honest is ``converged`` at the training settings? Held-out problems vs a tight float64 solve.
+
+    For each horizon: ``batch`` problems of :func:`make_problem` (cost weights up to ``q_range``, the cost map's
+    ``q_max``), solved in float32 at ``settings`` (default: the trainer's, ``TrainConfig`` mpc_max_iter / mpc_tol /
+    mpc_u_tol) and with :meth:`MPCSettings.tight` in float64 (the optimum u*). Row: converged fraction, mean
+    iterations, max |u - u*| (N or rad/s) over the flagged-converged and the other problems, the u_tol the flag
+    promises, and the worst cosine between the implicit gradient d(sum u_0)/dp of a converged solve and the
+    optimum's (1 = same direction; < 0 = pointing the wrong way).
+    """
+    from acmpc.config import TrainConfig
+
+    if settings is None:
+        cfg = TrainConfig()
+        settings = MPCSettings(max_iter=cfg.mpc_max_iter, tol=cfg.mpc_tol, u_tol=cfg.mpc_u_tol)
+    m = bench_model(model)
+    rows = []
+    for N in horizons:
+        pr = make_problem(N, batch, seed=seed + 7 + N, model=m, dtype=torch.float64, q_range=q_range)
+
+        ref, g_ref = _solve_with_grad(m, N, pr, MPCSettings.tight(), torch.float64)
+        sol, g = _solve_with_grad(m, N, pr, settings, torch.float32)
+        err = (sol.u.detach().double() - ref.u.detach()).abs().amax(dim=(0, 2))
+        ok = sol.converged & ref.converged
+        cos = torch.nn.functional.cosine_similarity(g, g_ref, dim=1)
+        rows.append({"N": N, "B": batch, "converged_frac": float(sol.converged.double().mean()),
+                     "mean_iters": float(sol.iters.double().mean()), "u_tol": settings.u_tol,
+                     "max_err_converged": float(err[ok].max()) if ok.any() else None,
+                     "max_err_unconverged": float(err[~sol.converged].max()) if (~sol.converged).any() else None,
+                     "min_grad_cos_converged": float(cos[ok].min()) if ok.any() else None,
+                     "ref_converged_frac": float(ref.converged.double().mean())})
+    return rows

@@ -11,12 +11,14 @@ from acmpc.ppo import Trainer
 
 
 def bench_train(agents: list[str], track: str = "circle", drones: int = 100, iterations: int = 2,
-                n_steps: int = 50, seed: int = 0, hidden: list[int] | None = None, horizon: int = 2) -> list[dict]:
+                n_steps: int = 50, seed: int = 0, hidden: list[int] | None = None, horizon: int = 2,
+                threads: int = 1) -> list[dict]:
+    """``threads``: torch intra-op threads (the trainer's ``threads``; 0 = torch's default, all cores)."""
     rows = []
     for agent in agents:
         cfg = TrainConfig(track=track, agent=agent, drones=drones, n_steps=n_steps, iterations=iterations + 1,
                           minibatch_size=min(25_000, drones * n_steps), seed=seed, hidden=hidden or [512, 512],
-                          horizon=horizon)
+                          horizon=horizon, threads=threads)
         with tempfile.TemporaryDirectory() as tmp:
             tr = Trainer(cfg, tmp, quiet=True)
             hist = tr.train(progress=False)[1:]  # the first iteration warms up

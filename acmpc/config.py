@@ -69,7 +69,8 @@ class TrainConfig:
     q_max: float = 1e5
     p_max: float = 100.0  # linear cost term bound, p in [-p_max, p_max] (symmetric, as the public code)
     mpc_max_iter: int = 5
-    mpc_tol: float = 1e-3
+    mpc_tol: float = 1e-3  # converged if the absolute projected gradient (cost per N or rad/s) is below this, or
+    mpc_u_tol: float = 1e-2  # ... the last full Newton step moved no input more than this (N, rad/s)
     hidden: list[int] = field(default_factory=lambda: [512, 512])
     init_log_std: float | None = None  # None = -1.2 (acmpc) / 0.0 (acmlp), per axis, of the pre-squash Gaussian
     squash: str = "tanh"  # action distribution: tanh (squashed Gaussian) | clip | tanh_mean (acmpc.distributions)
@@ -165,7 +166,7 @@ class TrainConfig:
         for name in ("seed", "threads", "eval_episodes"):
             if getattr(self, name) < 0:
                 raise bad(name, getattr(self, name), "must be >= 0")
-        for name in ("lr", "clip", "mpc_tol", "q_max", "p_max"):
+        for name in ("lr", "clip", "mpc_tol", "mpc_u_tol", "q_max", "p_max"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise bad(name, v, "must be a finite number > 0")

@@ -27,18 +27,18 @@ from torch.autograd.function import once_differentiable
 
 
 class MPCFunction(torch.autograd.Function):
-    """apply(x0, C, c, u_init, mpc) -> (u, x, converged, failed, iters, residual, cost, active)."""
+    """apply(x0, C, c, u_init, mpc) -> (u, x, converged, failed, iters, residual, cost, active, step)."""
 
     @staticmethod
     def forward(ctx, x0, C, c, u_init, mpc):
         core = mpc._core
         x0d, Cd, cd = x0.detach().contiguous(), C.detach().contiguous(), c.detach().contiguous()
-        u, x, conv, failed, iters, res, cost, act = core.solve(x0d, Cd, cd, u_init)
+        u, x, conv, failed, iters, res, cost, act, step = core.solve(x0d, Cd, cd, u_init)
         skip = failed | ~conv if mpc.settings.detach_unconverged else failed
         ctx.save_for_backward(Cd, cd, u, x, act, skip)
         ctx.mpc = mpc
-        ctx.mark_non_differentiable(conv, failed, iters, res, cost, act)
-        return u, x, conv, failed, iters, res, cost, act
+        ctx.mark_non_differentiable(conv, failed, iters, res, cost, act, step)
+        return u, x, conv, failed, iters, res, cost, act, step
 
     @staticmethod
     @once_differentiable  # the adjoint solve is not itself differentiated: create_graph=True raises, not lies

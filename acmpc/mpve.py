@@ -43,3 +43,36 @@ def mpve_targets(rewards: torch.Tensor, v_last: torch.Tensor, gamma: float) -> t
         acc = rewards[t] + gamma * acc
         out[t] = acc
     return out
+
+
+def rollout_predictions(task: Task, x_pred: np.ndarray, x0: np.ndarray, u_init: np.ndarray, omega0: np.ndarray,
+                        gate_idx: np.ndarray, obs: np.ndarray, mpc_model: str, normalize) -> tuple[torch.Tensor,
+                                                                                                 torch.Tensor]:
+    """A rollout's MPC predictions as MPVE inputs: observations (N, T*B, obs_dim) (normalized by ``normalize``;
+    the real observation at t = 0) and predicted rewards (N-1, T*B).
+
+    x_pred (T, N, B, nx) predicted states; x0 (T, B, nx); u_init (T, N, B, nu) the warm starts; omega0 (T, B, 3)
+    the body rates at t (ctbr states have none: rates along the prediction are the commanded ones); gate_idx (T, B);
+    obs (T, B, obs_dim) the normalized real observations.
+    """
+    T, N, B = x_pred.shape[:3]
+    xp = x_pred.transpose(1, 0, 2, 3).reshape(N, T * B, -1).astype(np.float64)
+    p0 = x0[..., :3].reshape(T * B, 3).astype(np.float64)
+    if mpc_model == "rotor":
+        omega = xp[..., 10:13]
+    else:
+        u = u_init.transpose(1, 0, 2, 3).reshape(N, T * B, -1)
+        omega = np.concatenate([omega0.reshape(1, T * B, 3), u[: N - 1, :, 1:4]], axis=0)
+    o, rew = predicted_obs_and_rewards(task, xp, p0, gate_idx.reshape(T * B), omega)
+    obs_n = normalize(o)
+    obs_n[0] = obs.reshape(T * B, -1)  # the real observation at t = 0
+    return torch.as_tensor(obs_n), torch.as_tensor(rew, dtype=torch.float32)
+
+
+def mpve_loss(value, m_obs: torch.Tensor, m_rew: torch.Tensor, gamma: float) -> torch.Tensor:
+    """Critic loss on the predicted states: V(o_k) against the k-step model targets (``mpve_targets``, no
+    gradient through the targets). m_obs (H+1, M, obs_dim), m_rew (H, M); ``value`` maps (M', obs_dim) -> (M',)."""
+    H, M = m_rew.shape
+    with torch.no_grad():
+        y = mpve_targets(m_rew, value(m_obs[H]), gamma)
+    return 0.5 * ((value(m_obs[:H].reshape(H * M, -1)) - y.reshape(H * M)) ** 2).mean()

@@ -125,15 +125,17 @@ class MPCActor(nn.Module):
     def __init__(self, obs_dim: int, drone: DroneParams, scale: ActionScale, horizon: int = 2,
                  mpc_model: str = "rotor", cost: str = "diag", hidden: list[int] | None = None,
                  q_min: float = 0.1, q_max: float = 1e5, p_max: float = 100.0, max_iter: int = 5,
-                 tol: float = 1e-3, squash: str = "tanh", dt: float = 0.02):
-        """``dt``: the MPC model's step (s) = the env's control period (``make_agent`` passes it)."""
+                 tol: float = 1e-3, squash: str = "tanh", dt: float = 0.02, u_tol: float = 1e-2):
+        """``dt``: the MPC model's step (s) = the env's control period (``make_agent`` passes it). ``tol`` /
+        ``u_tol``: the solver's convergence thresholds (absolute projected gradient / last Newton step in N or
+        rad/s; :mod:`acmpc.solver`)."""
         super().__init__()
         self.squash = squash
         from acmpc.dynamics import make_model
         from acmpc.solver import DiffMPC, MPCSettings
 
         self.model = make_model(mpc_model, drone, dt=dt, integrator="rk4")
-        self.mpc = DiffMPC(self.model, horizon=horizon, settings=MPCSettings(max_iter=max_iter, tol=tol))
+        self.mpc = DiffMPC(self.model, horizon=horizon, settings=MPCSettings(max_iter=max_iter, tol=tol, u_tol=u_tol))
         self.kind, self.N, self.scale, self.mass = mpc_model, horizon, scale, drone.mass
         tau_ref = torch.cat([self.model.hover_state(1)[0], self.model.hover_u]).float()
         self.costmap = CostMap(obs_dim, self.model.nx + self.model.nu, horizon, cost, hidden, q_min, q_max, p_max,

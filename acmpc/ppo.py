@@ -16,7 +16,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -25,11 +24,20 @@ import torch
 from torch import nn
 
 from acmpc.build import make_agent, make_env
-from acmpc.checkpoint import CHECKPOINT_NAME, append_jsonl, load_checkpoint, save_checkpoint, save_config
+from acmpc.checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint, save_config
 from acmpc.config import TrainConfig
-from acmpc.mpve import mpve_targets, predicted_obs_and_rewards
+from acmpc.mpve import mpve_loss, rollout_predictions
 from acmpc.normalizer import RunningMeanStd
 from acmpc.policy import ActionScale, shift_warm_start, state_size
+from acmpc.rollout_buffer import EpisodeStats, Rollout, compute_gae
+from acmpc.run_folder import (
+    check_new_run_folder,
+    last_good_message,
+    remove_orphan_temps,
+    resumed_config,
+    truncate_metrics,
+)
+from acmpc.train_log import TrainingLog
 from quadrace import ConfigError
 
 ACTION_AXES = ("c", "wx", "wy", "wz")  # names of the 4 normalized action axes in logs
@@ -39,27 +47,7 @@ class TrainingDiverged(RuntimeError):
     """A loss or gradient became NaN/inf; the last good checkpoint is kept."""
 
 
-# --------------------------------------------------------------------------------------------- pure pieces
-def compute_gae(rewards: np.ndarray, values: np.ndarray, dones: np.ndarray, last_value: np.ndarray,
-                gamma: float, lam: float) -> tuple[np.ndarray, np.ndarray]:
-    """Generalized advantage estimation.
-
-    rewards, values, dones (T, B): ``dones[t]`` = the episode ended at step t (terminated or truncated; truncated
-    rewards already include gamma * V(final_obs)). last_value (B,) = V(obs after the last step).
-    Returns advantages and returns (T, B).
-    """
-    T = rewards.shape[0]
-    adv = np.zeros_like(rewards)
-    last = np.zeros_like(last_value)
-    for t in reversed(range(T)):  # a loop over time is inherent to GAE (T = 250), batched over drones
-        next_value = last_value if t == T - 1 else values[t + 1]
-        nonterminal = 1.0 - dones[t]
-        delta = rewards[t] + gamma * next_value * nonterminal - values[t]
-        last = delta + gamma * lam * nonterminal * last
-        adv[t] = last
-    return adv, adv + values
-
-
+# --------------------------------------------------------------------------------------------- the losses
 def ppo_policy_loss(logp_new: torch.Tensor, logp_old: torch.Tensor, adv: torch.Tensor, clip: float
                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Clipped surrogate (to minimize), approx KL ((r - 1) - log r), clip fraction."""
@@ -76,74 +64,9 @@ def value_loss(v_new: torch.Tensor, returns: torch.Tensor) -> torch.Tensor:
     return 0.5 * ((v_new - returns) ** 2).mean()
 
 
-# --------------------------------------------------------------------------------------------- building
-# make_env / make_agent live in acmpc.build (inference needs them without the trainer); imported above.
-
-
-@dataclass
-class Rollout:
-    """Time-major buffers (T, B, ...) of one iteration."""
-
-    obs: np.ndarray
-    x0: np.ndarray
-    actions: np.ndarray
-    logp: np.ndarray
-    values: np.ndarray
-    rewards: np.ndarray
-    dones: np.ndarray
-    u_init: np.ndarray | None = None  # (T, N, B, nu) warm starts used in the rollout
-    x_pred: np.ndarray | None = None  # (T, N, B, nx) MPC predictions (for MPVE)
-    gate_idx: np.ndarray | None = None  # (T, B)
-    omega0: np.ndarray | None = None  # (T, B, 3)
-
-
-@dataclass
-class EpisodeStats:
-    returns: list[float] = field(default_factory=list)
-    success: list[float] = field(default_factory=list)
-    lap_times: list[float] = field(default_factory=list)
-    gates: list[float] = field(default_factory=list)
-    lengths: list[float] = field(default_factory=list)
-
-    def add(self, info: dict[str, Any]) -> None:
-        """Returns over all episodes; success, gates and lengths over real starts (not curriculum starts)."""
-        self.returns += info["episode_return"][info["_episode"]].tolist()
-        mask = info["_episode"] & (info["start_gate"] == 0)
-        self.success += info["success"][mask].astype(float).tolist()
-        self.gates += info["gates_passed"][mask].astype(float).tolist()
-        self.lengths += info["episode_length"][mask].astype(float).tolist()
-        self.lap_times += info["lap_time"][mask & info["success"]].tolist()
-
-    def summary(self) -> dict[str, float]:
-        def mean(x: list[float]) -> float:
-            return float(np.mean(x)) if x else float("nan")
-
-        return {"episodes": float(len(self.returns)), "return": mean(self.returns), "success_rate": mean(self.success),
-                "lap_time": mean(self.lap_times), "gates_passed": mean(self.gates), "ep_length": mean(self.lengths)}
-
-
 # --------------------------------------------------------------------------------------------- the trainer
-RESUMABLE = ("iterations", "total_samples", "threads", "eval_episodes", "checkpoint_every")  # may change on resume
-
-
-def resumed_config(saved: TrainConfig, changes: dict[str, Any], completed: int, source: str) -> TrainConfig:
-    """The checkpoint's config with the allowed ``changes``; a change to anything that shaped the run so far
-    (track, agent, network, drones, ...) is refused rather than silently ignored."""
-    changes = dict(changes)
-    if "total_samples" in changes and "iterations" not in changes:
-        changes["iterations"] = None  # a sample budget replaces a stored iteration count
-    fixed = {k: v for k, v in changes.items() if k not in RESUMABLE and getattr(saved, k) != v}
-    if fixed:
-        what = ", ".join(f"{k} ({getattr(saved, k)!r} -> {v!r})" for k, v in fixed.items())
-        raise ConfigError(f"{source}: a resumed run cannot change {what}; only {', '.join(RESUMABLE)} may "
-                          "change (start a new run for the others)")
-    cfg = dataclasses.replace(saved, **{k: v for k, v in changes.items() if k in RESUMABLE}).validate()
-    if cfg.num_iterations < completed:
-        raise ConfigError(f"{source}: the run has completed {completed} iterations; asking for "
-                          f"{cfg.num_iterations} would not continue it (give more, or evaluate it as it is)")
-    return cfg
-
-
+# make_env / make_agent live in acmpc.build (inference needs them without the trainer); the rollout buffers and
+# GAE in acmpc.rollout_buffer; resume rules and run-folder clean-ups in acmpc.run_folder.
 class Trainer:
     def __init__(self, cfg: TrainConfig, out: str | Path, resume: bool = False, quiet: bool = False,
                  changes: dict[str, Any] | None = None):
@@ -152,13 +75,9 @@ class Trainer:
         self.out = Path(out)
         self.quiet = quiet
         ckpt = None
-        if not resume and (self.out / CHECKPOINT_NAME).exists():
-            raise ConfigError(f"run folder {self.out} already holds a checkpoint: continue it with "
-                              f"`--resume {self.out}` or pick another --out")
-        if not resume and any((self.out / name).exists() for name in ("metrics.jsonl", "tb")):
-            raise ConfigError(f"run folder {self.out} holds logs of another run but no checkpoint (killed before "
-                              "its first checkpoint?): remove it or pick another --out")
-        self._remove_orphan_temps()
+        if not resume:
+            check_new_run_folder(self.out)
+        remove_orphan_temps(self.out)
         if resume:
             ckpt = load_checkpoint(self.out)
             source = str(self.out / CHECKPOINT_NAME)
@@ -190,21 +109,8 @@ class Trainer:
             self._restore(ckpt)
         self.out.mkdir(parents=True, exist_ok=True)
         save_config(self.out / "config.yaml", self.cfg.to_dict())
-        self._tb = None
 
     # ---------------- checkpointing
-    def _last_good(self) -> str:
-        ck = self.out / CHECKPOINT_NAME
-        if ck.exists():
-            return f"The last good checkpoint is {ck} (resume with --resume {self.out})"
-        return "No checkpoint was written yet (it diverged before the first one); nothing to resume"
-
-    def _remove_orphan_temps(self) -> None:
-        """Temp files of writes cut by a kill (``atomic_write_bytes`` renames only complete ones)."""
-        if self.out.is_dir():
-            for tmp in self.out.glob(".*.tmp"):
-                tmp.unlink(missing_ok=True)
-
     def _payload(self) -> dict[str, Any]:
         return {
             "config": self.cfg.to_dict(), "iteration": self.iteration, "samples": self.samples,
@@ -236,28 +142,13 @@ class Trainer:
         self.mpc_failures = ckpt.get("mpc_failures", 0)
         self.mpc_unconverged = ckpt.get("mpc_unconverged", 0)
         self.best_lap = ckpt.get("best_lap", float("nan"))
-        self._truncate_metrics()
-
-    def _truncate_metrics(self) -> None:
-        """Drop metrics rows written after the checkpoint (a killed run logs up to checkpoint_every - 1 more),
-        so the resumed run's log has each iteration once. Unparseable (cut) lines are dropped too."""
-        import json
-
-        from acmpc.checkpoint import atomic_write_text
-
-        path = self.out / "metrics.jsonl"
-        if not path.exists():
-            return
-        keep = []
-        for line in path.read_text().splitlines():
-            try:
-                if json.loads(line)["iteration"] <= self.iteration:
-                    keep.append(line)
-            except (ValueError, KeyError):
-                continue
-        atomic_write_text(path, "".join(k + "\n" for k in keep))
+        truncate_metrics(self.out, self.iteration)
 
     # ---------------- rollout
+    def _normalize(self, obs: np.ndarray) -> np.ndarray:
+        """float32 observations as the networks see them (running mean/std if ``normalize_obs``)."""
+        return self.norm.normalize(obs) if self.cfg.normalize_obs else obs.astype(np.float32)
+
     def _policy_step(self, obs_n: np.ndarray, x0: np.ndarray):
         obs_t = torch.as_tensor(obs_n)
         x0_t = torch.as_tensor(x0, dtype=torch.float32)
@@ -287,14 +178,14 @@ class Trainer:
         for t in range(T):
             if cfg.normalize_obs:
                 self.norm.update(self.obs)
-            obs_n = self.norm.normalize(self.obs) if cfg.normalize_obs else self.obs.astype(np.float32)
+            obs_n = self._normalize(self.obs)
             x0 = env.mpc_state()[:, :nx]
             t0 = time.perf_counter()
             out, value = self._policy_step(obs_n, x0)
             mpc_time += time.perf_counter() - t0
             if not (torch.isfinite(out.mean).all() and torch.isfinite(self.agent.log_std).all()):
                 raise TrainingDiverged(f"policy output became non-finite at iteration {self.iteration}; stopping. "
-                                       + self._last_good())
+                                       + last_good_message(self.out))
             dist = self.agent.dist(out)
             a = dist.sample()  # pre-squash sample z; the world receives dist.to_world(z)
             buf.obs[t], buf.x0[t], buf.actions[t] = obs_n, x0, a.numpy()
@@ -310,7 +201,7 @@ class Trainer:
             obs, reward, term, trunc, info = env.step(self.agent_action_to_env(dist.to_world(a).numpy()))
             done = term | trunc
             if np.any(trunc):  # bootstrap truncated episodes with V(final obs)
-                fin = self.norm.normalize(info["final_obs"]) if cfg.normalize_obs else info["final_obs"]
+                fin = self._normalize(info["final_obs"])
                 v_fin = self.agent.value(torch.as_tensor(fin)).numpy()
                 reward = reward + cfg.gamma * v_fin * trunc
             buf.rewards[t], buf.dones[t] = reward, done
@@ -323,7 +214,7 @@ class Trainer:
                     shifted[:, torch.as_tensor(done)] = self.agent.actor.hover_u(int(done.sum()))
                 self.u_prev = shifted
             self.obs = obs
-        obs_n = self.norm.normalize(self.obs) if cfg.normalize_obs else self.obs.astype(np.float32)
+        obs_n = self._normalize(self.obs)
         last_value = self.agent.value(torch.as_tensor(obs_n)).numpy()
         self._last_value = last_value
         return buf, stats, mpc_time
@@ -332,23 +223,6 @@ class Trainer:
         return self.scale.to_physical(a_norm)
 
     # ---------------- update
-    def _mpve_data(self, buf: Rollout) -> tuple[torch.Tensor, torch.Tensor] | None:
-        if not (self.is_mpc and self.cfg.mpve):
-            return None
-        T, B = buf.rewards.shape
-        N = self.cfg.horizon
-        xp = buf.x_pred.transpose(1, 0, 2, 3).reshape(N, T * B, -1).astype(np.float64)
-        p0 = buf.x0[..., :3].reshape(T * B, 3).astype(np.float64)
-        if self.cfg.mpc_model == "rotor":
-            omega = xp[..., 10:13]
-        else:
-            u = buf.u_init.transpose(1, 0, 2, 3).reshape(N, T * B, -1)
-            omega = np.concatenate([buf.omega0.reshape(1, T * B, 3), u[: N - 1, :, 1:4]], axis=0)
-        obs, rew = predicted_obs_and_rewards(self.env.task, xp, p0, buf.gate_idx.reshape(T * B), omega)
-        obs_n = self.norm.normalize(obs) if self.cfg.normalize_obs else obs.astype(np.float32)
-        obs_n[0] = buf.obs.reshape(T * B, -1)  # the real observation at t = 0
-        return torch.as_tensor(obs_n), torch.as_tensor(rew, dtype=torch.float32)
-
     def update(self, buf: Rollout) -> dict[str, float]:
         cfg = self.cfg
         T, B = buf.rewards.shape
@@ -361,7 +235,10 @@ class Trainer:
         }
         u_init = torch.as_tensor(buf.u_init.transpose(1, 0, 2, 3).reshape(cfg.horizon, n, -1)) \
             if self.is_mpc else None
-        mpve = self._mpve_data(buf)
+        mpve = None
+        if self.is_mpc and cfg.mpve:
+            mpve = rollout_predictions(self.env.task, buf.x_pred, buf.x0, buf.u_init, buf.omega0, buf.gate_idx,
+                                       buf.obs, cfg.mpc_model, self._normalize)
         lr = cfg.learning_rate(self.samples, self.iteration)
         for g in self.opt.param_groups:
             g["lr"] = lr
@@ -381,22 +258,18 @@ class Trainer:
                 ent = dist.entropy().mean()
                 loss = pg + cfg.vf_coef * v_loss - cfg.ent_coef * ent
                 if mpve is not None:
-                    m_obs, m_rew = mpve[0][:, idx], mpve[1][:, idx]
-                    H = m_rew.shape[0]
-                    with torch.no_grad():
-                        y = mpve_targets(m_rew, self.agent.value(m_obs[H]), cfg.gamma)
-                    m_loss = value_loss(self.agent.value(m_obs[:H].reshape(H * mb, -1)), y.reshape(H * mb))
+                    m_loss = mpve_loss(self.agent.value, mpve[0][:, idx], mpve[1][:, idx], cfg.gamma)
                     loss = loss + cfg.mpve_weight * cfg.vf_coef * m_loss
-                    logs["mpve_loss"].append(float(m_loss))
+                    logs["mpve_loss"].append(float(m_loss.detach()))
                 if not torch.isfinite(loss):
                     raise TrainingDiverged(f"loss became {float(loss)} at iteration {self.iteration}; stopping. "
-                                           + self._last_good())
+                                           + last_good_message(self.out))
                 self.opt.zero_grad(set_to_none=True)
                 loss.backward()
                 gnorm = nn.utils.clip_grad_norm_(self.agent.parameters(), cfg.max_grad_norm)
                 if not torch.isfinite(gnorm):
                     raise TrainingDiverged(f"gradient norm became {float(gnorm)} at iteration {self.iteration}; "
-                                           + self._last_good())
+                                           + last_good_message(self.out))
                 self.opt.step()
                 for k, v in (("pg_loss", pg), ("v_loss", v_loss), ("entropy", ent), ("kl", kl), ("clipfrac", cf)):
                     logs[k].append(float(v.detach()))
@@ -415,24 +288,13 @@ class Trainer:
         return self._std_geomean() < 0.5 * math.exp(self.cfg.log_std_init) and not row["success_rate"] > 0
 
     # ---------------- main loop
-    def tb(self):
-        if self._tb is None:
-            from torch.utils.tensorboard import SummaryWriter
-
-            # purge_step (TB steps are samples): a resumed run first drops the events logged after its checkpoint
-            self._tb = SummaryWriter(str(self.out / "tb"), purge_step=self.samples + 1 if self.samples else None)
-        return self._tb
-
     def train(self, progress: bool = True, stop_after: int | None = None) -> list[dict[str, float]]:
         """Run until ``cfg.num_iterations`` (or ``stop_after`` more iterations, to simulate an interruption)."""
-        from tqdm import tqdm
-
         cfg = self.cfg
         total = cfg.num_iterations
         if stop_after is not None:
             total = min(total, self.iteration + stop_after)
-        bar = tqdm(total=total, initial=self.iteration, disable=not progress or self.quiet, unit="it",
-                   dynamic_ncols=True)
+        log = TrainingLog(self.out, self.samples, total, self.iteration, show=progress and not self.quiet)
         while self.iteration < total:
             t0 = time.perf_counter()
             failures_before, unconverged_before = self.mpc_failures, self.mpc_unconverged
@@ -458,29 +320,13 @@ class Trainer:
             row["best_lap_time"] = self.best_lap
             row["entropy_collapse"] = float(self._entropy_collapsed(row))
             self.history.append(row)
-            append_jsonl(self.out / "metrics.jsonl", row)
-            for k, v in row.items():
-                if isinstance(v, float) and math.isfinite(v):
-                    self.tb().add_scalar(k, v, self.samples)
+            log.write(row)  # before the checkpoint: rows past the checkpoint are dropped on resume (run_folder)
             if self.iteration % cfg.checkpoint_every == 0 or self.iteration == cfg.num_iterations:
                 self.save()
-            bar.set_postfix({"sps": f"{row['samples_per_s']:.0f}", "ret": f"{row['return']:.1f}",
-                             "succ": f"{row['success_rate']:.2f}", "gates": f"{row['gates_passed']:.1f}",
-                             "lap": f"{self.best_lap:.2f}", "ent": f"{row['entropy']:.2f}",
-                             "kl": f"{row['kl']:.3f}", "ev": f"{row['explained_variance']:.2f}"})
             if row["entropy_collapse"] and not self._collapse_warned:
                 self._collapse_warned = True
-                msg = (f"warning: exploration collapsed at iteration {self.iteration}: policy std "
-                       f"{self._std_geomean():.3f} < half its initial {math.exp(cfg.log_std_init):.3f} while the "
-                       f"success rate is 0 (see docs/training.md, 'Diagnostics')")
-                if self.quiet:
-                    import warnings
-
-                    warnings.warn(msg, RuntimeWarning, stacklevel=2)
-                else:
-                    bar.write(msg)
-            bar.update(1)
-        bar.close()
-        if self._tb is not None:
-            self._tb.flush()
+                log.warn(f"warning: exploration collapsed at iteration {self.iteration}: policy std "
+                         f"{self._std_geomean():.3f} < half its initial {math.exp(cfg.log_std_init):.3f} while the "
+                         f"success rate is 0 (see docs/training.md, 'Diagnostics')")
+        log.close()
         return self.history

@@ -12,9 +12,17 @@ Algorithm (Tassa et al. 2014, control-limited DDP with Gauss-Newton stage Hessia
 current trajectory, Riccati backward pass with a projected-Newton box QP per stage (clamped inputs get zero
 feedback), forward rollout of the clamped feedback policy with a backtracking line search on the true cost,
 Levenberg-Marquardt regularization of Q_uu when a stage QP is not convex or no step decreases the cost.
-Converged means the solver-independent first-order check holds at the returned iterate:
-``residual = max |projected dJ/du| / scale <= tol`` with ``scale = 1 + max(|C_uu,ii| max|u_bound| + |c_u|)``
-(the reference harness's ``proj_grad_rel``).
+Converged (absolute units, documented in docs/training.md "MPC convergence") means, for the returned tensor:
+
+- ``residual = max |projected dJ/du_{t,i}|`` over the free inputs (cost units per input unit) ``<= tol``
+  (stationary), or
+- ``step <= u_tol``: the last iteration was a full (alpha = 1, unregularized) Newton step that moved no input
+  by more than ``u_tol`` (input units: N for rotor thrusts, N and rad/s for ctbr) -- the estimate of the
+  distance to the optimum that bounds |u - u*| where the gradient test cannot (ill-conditioned costs).
+
+In float32 the rounding of the returned u is added to ``step`` (so the flag describes what is handed out, not
+the internal float64 iterate). The active set uses the same tolerances: an input within ``u_tol`` of a bound
+whose gradient does not point inward by more than ``tol`` is held at it.
 
 The hot loop is C++ (``acmpc/csrc/diffmpc.cpp``, float64 inside whatever the tensor dtype); gradients come
 from :mod:`acmpc.implicit` (implicit differentiation, never unrolled).
@@ -37,8 +45,9 @@ GRADIENTS = ("exact", "gn")
 class MPCSettings:
     """Solver settings.
 
-    max_iter: iLQR iterations (each: one backward pass + line search). tol: convergence threshold on the
-    relative projected gradient (see module doc). step_tol: also stop when the accepted step's 2-norm over the
+    max_iter: iLQR iterations (each: one backward pass + line search). tol: threshold on the absolute projected
+    gradient (cost per input unit); u_tol: threshold on the last full Newton step, per input, in input units
+    (N, rad/s) -- see the module doc. step_tol: also stop when the accepted step's 2-norm over the
     whole trajectory is below this (N; mpc.pytorch's ``eps``; 0 disables). ls_decay / ls_max_iter: step
     sizes 1, decay, decay^2, ... (mpc.pytorch's linesearch_decay / max_linesearch_iter). reg_*: LM
     regularization of Q_uu. qp_max_iter: projected-Newton iterations of each stage box QP.
@@ -47,6 +56,7 @@ class MPCSettings:
 
     max_iter: int = 50
     tol: float = 1e-9
+    u_tol: float = 1e-6
     step_tol: float = 0.0
     ls_decay: float = 0.2
     ls_max_iter: int = 10
@@ -59,17 +69,17 @@ class MPCSettings:
     @classmethod
     def acmpc(cls) -> MPCSettings:
         """The AC-MPC paper's mpc.pytorch settings: lqr_iter 5, eps 0.1, line search 5 x 0.2."""
-        return cls(max_iter=5, step_tol=0.1, ls_decay=0.2, ls_max_iter=5, tol=1e-6)
+        return cls(max_iter=5, step_tol=0.1, ls_decay=0.2, ls_max_iter=5, tol=1e-6, u_tol=1e-3)
 
     @classmethod
     def tight(cls) -> MPCSettings:
         """Reference accuracy (tests): iterate to the float64 floor."""
-        return cls(max_iter=200, tol=1e-14, ls_max_iter=20)
+        return cls(max_iter=200, tol=1e-10, u_tol=1e-12, ls_max_iter=20)
 
     def native(self, hover_u: np.ndarray) -> np.ndarray:
         s = np.zeros(16)
-        s[:9] = [self.max_iter, self.tol, self.step_tol, self.ls_decay, self.ls_max_iter, self.reg_init,
-                 self.reg_max, self.reg_factor, self.qp_max_iter]
+        s[:10] = [self.max_iter, self.tol, self.step_tol, self.ls_decay, self.ls_max_iter, self.reg_init,
+                  self.reg_max, self.reg_factor, self.qp_max_iter, self.u_tol]
         s[10:14] = hover_u
         return s
 
@@ -81,7 +91,9 @@ class MPCSolution:
     u (N, B, nu) optimal inputs and x (N, B, nx) predicted states (x[0] = x0), both differentiable w.r.t.
     x0, C, c; converged (B,) bool; failed (B,) bool (bad inputs or numerical breakdown: u is then the clamped
     warm start or hover, x its rollout, gradients zero); iters (B,) int32 iLQR iterations; residual (B,)
-    relative projected gradient (inf for failed); cost (B,) objective (nan for failed); active (N, B, nu) bool
+    absolute projected gradient (inf for failed); step (B,) distance estimate to the optimum in input units
+    (last full Newton step + float32 rounding; inf when the last step was damped or none was taken);
+    cost (B,) objective (nan for failed); active (N, B, nu) bool
     inputs held at a bound (the active set the gradient keeps fixed).
     """
 
@@ -93,6 +105,7 @@ class MPCSolution:
     residual: torch.Tensor
     cost: torch.Tensor
     active: torch.Tensor
+    step: torch.Tensor
 
 
 def _ptr(t: torch.Tensor | None) -> int | None:
@@ -119,7 +132,8 @@ class _Core:
         self.sblock = np.ascontiguousarray(self.settings.native(self.model.hover_u.numpy()))
 
     def solve(self, x0, C, c, u_init):
-        """Tensors already contiguous, same float dtype, CPU. Returns (u, x, conv, failed, iters, res, cost, act)."""
+        """Tensors already contiguous, same float dtype, CPU. Returns (u, x, conv, failed, iters, res, cost, act,
+        step)."""
         N, B = c.shape[0], c.shape[1]
         nx, nu = self.model.nx, self.model.nu
         dt = c.dtype
@@ -128,16 +142,17 @@ class _Core:
         act = torch.empty(N, B, nu, dtype=torch.bool)
         iters = torch.empty(B, dtype=torch.int32)
         res = torch.empty(B, dtype=torch.float64)
+        step = torch.empty(B, dtype=torch.float64)
         conv = torch.empty(B, dtype=torch.bool)
         failed = torch.empty(B, dtype=torch.bool)
         cost = torch.empty(B, dtype=torch.float64)
         fn = _native.lib().acmpc_solve_f64 if dt == torch.float64 else _native.lib().acmpc_solve_f32
         rc = fn(self.model.kind_id, self.params.ctypes.data, self.sblock.ctypes.data, N, B, x0.data_ptr(),
                 C.data_ptr(), int(C.dim() == 4), c.data_ptr(), _ptr(u_init), u.data_ptr(), x.data_ptr(),
-                act.data_ptr(), iters.data_ptr(), res.data_ptr(), conv.data_ptr(), failed.data_ptr(),
-                cost.data_ptr())
+                act.data_ptr(), iters.data_ptr(), res.data_ptr(), step.data_ptr(), conv.data_ptr(),
+                failed.data_ptr(), cost.data_ptr())
         _native.check(rc, "MPC solve", self.model.kind_id)
-        return u, x, conv, failed, iters, res, cost, act
+        return u, x, conv, failed, iters, res, cost, act, step
 
     def backward(self, x, u, C, c, act, skip, gx, gu):
         """Adjoint LQR at the solution: (dtau (N,B,nt), dx0 (B,nx), flags (B,) uint8 0 ok/1 GN fallback/2 zero)."""
@@ -205,11 +220,11 @@ class DiffMPC:
 
         needs_grad = torch.is_grad_enabled() and (x0.requires_grad or C.requires_grad or c.requires_grad)
         if needs_grad:
-            u, x, conv, failed, iters, res, cost, act = MPCFunction.apply(
+            u, x, conv, failed, iters, res, cost, act, step = MPCFunction.apply(
                 x0.to(device="cpu", dtype=dt), C.to(device="cpu", dtype=dt), c.to(device="cpu", dtype=dt),
                 None if u_init is None else prep(u_init), self)
         else:
-            u, x, conv, failed, iters, res, cost, act = self._core.solve(
+            u, x, conv, failed, iters, res, cost, act, step = self._core.solve(
                 prep(x0), prep(C), prep(c), None if u_init is None else prep(u_init))
         st = self.stats
         st["calls"] += 1
@@ -220,7 +235,7 @@ class DiffMPC:
         if device.type != "cpu":
             u, x = u.to(device), x.to(device)
         return MPCSolution(u=u, x=x, converged=conv, failed=failed, iters=iters, residual=res, cost=cost,
-                           active=act)
+                           active=act, step=step)
 
 
 __all__ = ["DiffMPC", "MPCSettings", "MPCSolution", "GRADIENTS"]

@@ -78,3 +78,8 @@ def save_result(result: Any, log: FlightLog, out: str | Path, track: Track,
     (out / "result.json").write_text(json.dumps(asdict(result), indent=1, default=float))
     result.files["json"] = str(out / "result.json")
     return result
+
+
+def stats_ms(ms: np.ndarray) -> dict[str, float]:
+    """mean / p99 / max of a series of durations in ms (loop periods, policy steps)."""
+    return {"mean": float(ms.mean()), "p99": float(np.percentile(ms, 99)), "max": float(ms.max())}

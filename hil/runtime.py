@@ -11,17 +11,26 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
-from typing import Any
+from dataclasses import replace
 
 import numpy as np
 
-from hil import px4_msgs
 from hil.controllers import BrakeController, PositionController
-from hil.flight_log import FlightLog, save_result
+from hil.flight_config import (
+    HIL_TARGETS,
+    PHASE_BRAKE,
+    PHASE_IDLE,
+    PHASE_LAND,
+    PHASE_RACE,
+    PHASE_TAKEOFF,
+    FlightConfig,
+    FlightResult,
+)
+from hil.flight_log import FlightLog, save_result, stats_ms
 from hil.mavlink_io import MAV, LinkError, MavLink
-from hil.offboard import Offboard, OffboardError, hover_thrust, normalized_thrust, px4_params_for
+from hil.offboard import Offboard, OffboardError
 from hil.policy_runner import PolicyRunner
+from hil.px4_params import hover_thrust, normalized_thrust, px4_params_for
 from hil.safety import DISARM, HOLD, Envelope, SafetyMonitor, Trigger
 from hil.state import VehicleState
 from quadrace import ConfigError
@@ -29,60 +38,8 @@ from quadrace.drone import DroneParams
 from quadrace.smoothness import command_smoothness
 from quadrace.track import Track
 
-__all__ = ["HIL_TARGETS", "Flight", "FlightConfig", "FlightLog", "FlightResult", "PolicyRunner", "save_result"]
-
-HIL_TARGETS = ("px4-sitl", "px4-sih", "real")
-
-
-@dataclass
-class FlightConfig:
-    hil: str = "px4-sitl"
-    connect: str = "udpin://127.0.0.1:14540"
-    rate_hz: float = 50.0
-    connect_timeout: float = 30.0
-    state_timeout: float = 30.0  # s to wait for the first state estimate
-    takeoff_timeout: float = 25.0
-    arm_retry: float = 30.0  # s of re-trying while PX4's preflight checks settle after boot
-    laps: int | None = None  # default: the track's
-    state_source: str = "px4"  # px4 (ODOMETRY telemetry) | mocap (emulated in SITL: world truth; real: mocap)
-    dry_run: bool = False
-    set_params: bool = True
-    out: str = "flight"
-    envelope: Envelope | None = None
-    hold_speed: float = 3.0  # m/s: a geofence breach faster than this brakes first (PX4's Hold only below it)
-
-
-@dataclass
-class FlightResult:
-    target: str
-    gates_passed: int = 0
-    gates_total: int = 0
-    lap_times: list[float] = field(default_factory=list)
-    crashed: bool = False
-    trigger: str | None = None
-    landed: bool = False
-    hover_thrust: float | None = None  # measured mean normalized thrust while holding the start point
-    hover_thrust_theory: float | None = None
-    loop_period_ms: dict[str, float] = field(default_factory=dict)
-    policy_ms: dict[str, float] = field(default_factory=dict)  # wall time of one policy step (obs -> action)
-    mpc_failures: int = 0  # AC-MPC solves flagged failed (each one also ends the flight: trigger "solver")
-    mpc_unconverged: int = 0  # solves that stopped at max_iter above tol (normal with the trained settings)
-    mpc_iters_mean: float | None = None
-    hold_error_m: dict[str, float] = field(default_factory=dict)  # hover: |p - target| in the policy phase
-    setpoints_sent: int = 0
-    files: dict[str, str] = field(default_factory=dict)
-    bridge: dict[str, Any] = field(default_factory=dict)
-    link: dict[str, Any] = field(default_factory=dict)  # offboard link counters (Flight._link_summary)
-    smoothness: dict[str, float] = field(default_factory=dict)  # race-phase commands (quadrace.smoothness)
-    notes: list[str] = field(default_factory=list)
-
-    @property
-    def ok(self) -> bool:
-        return not self.crashed and self.trigger is None and self.gates_passed >= self.gates_total
-
-
-PHASE_IDLE, PHASE_TAKEOFF, PHASE_RACE, PHASE_LAND, PHASE_BRAKE = 0, 1, 2, 3, 4
-
+__all__ = ["HIL_TARGETS", "PHASE_BRAKE", "PHASE_IDLE", "PHASE_LAND", "PHASE_RACE", "PHASE_TAKEOFF", "Flight",
+           "FlightConfig", "FlightLog", "FlightResult", "PolicyRunner", "save_result"]
 
 class Flight:
     """One flight. ``state_fn`` (optional) supplies the state (emulated/real mocap); default: PX4's ODOMETRY."""
@@ -193,7 +150,7 @@ class Flight:
             except KeyboardInterrupt:
                 self._end(Trigger("operator", "second Ctrl-C", DISARM))
         p = np.array(self._periods[1:]) * 1e3 if len(self._periods) > 1 else np.zeros(1)
-        self.result.loop_period_ms = _stats_ms(p)
+        self.result.loop_period_ms = stats_ms(p)
         self._policy_summary()
         self.result.setpoints_sent = off.setpoints_sent
         self._link_summary(link)
@@ -213,7 +170,7 @@ class Flight:
     def _policy_summary(self) -> None:
         r = self.result
         if self._policy_s:
-            r.policy_ms = _stats_ms(np.array(self._policy_s) * 1e3)
+            r.policy_ms = stats_ms(np.array(self._policy_s) * 1e3)
         st = self.policy.stats
         if st.get("steps"):
             r.mpc_failures, r.mpc_unconverged = st["mpc_failures"], st["mpc_unconverged"]
@@ -375,10 +332,3 @@ class Flight:
                 pass
         return ok
 
-
-def _stats_ms(ms: np.ndarray) -> dict[str, float]:
-    return {"mean": float(ms.mean()), "p99": float(np.percentile(ms, 99)), "max": float(ms.max())}
-
-
-def mode_name(msg: Any) -> str:
-    return px4_msgs.decode_heartbeat(msg).name

@@ -6,16 +6,8 @@ import numpy as np
 import pytest
 
 from hil.mavlink_io import MavLink
-from hil.offboard import (
-    ArmRefused,
-    NoAutopilot,
-    Offboard,
-    OffboardError,
-    hover_thrust,
-    normalized_thrust,
-    px4_params_for,
-    px4_torque_units,
-)
+from hil.offboard import ArmRefused, NoAutopilot, Offboard, OffboardError
+from hil.px4_params import hover_thrust, normalized_thrust, px4_params_for, px4_torque_units
 from hil.testing import ScriptedPx4Offboard
 from quadrace.drone import load_drone
 

@@ -35,7 +35,8 @@ def test_reference_optimum_float64(case, ref_model):
     err = (sol.u - _t(case["u_exact"])).abs().amax(dim=(0, 2))
     assert float(err[ok].max()) < 1e-5, err
     assert bool(sol.converged.all()) and not bool(sol.failed.any())
-    assert bool((sol.residual <= MPCSettings.tight().tol).all())
+    tight = MPCSettings.tight()  # converged = stationary or a last Newton step below u_tol (absolute units)
+    assert bool(((sol.residual <= tight.tol) | (sol.step <= tight.u_tol)).all())
     assert torch.equal(sol.active, torch.tensor(case["active_mask"]))
     # the predicted states are the rollout of u
     x = sol.x[0]
@@ -160,3 +161,31 @@ def test_bad_shapes_raise(ref_model):
         mpc(pr["x0"][:, :10], pr["q"], pr["p"])
     with pytest.raises(ValueError, match="gradient"):
         DiffMPC(ref_model, 3, gradient="unrolled")
+
+
+def test_converged_means_close_at_training_settings():
+    """Held-out problems (cost weights up to the cost map's q_max), float32, the trainer's settings: every solve
+    flagged converged is within u_tol of the tight float64 optimum and its gradient points the same way."""
+    from acmpc.bench import accuracy_check
+
+    for model in ("rotor", "ctbr"):
+        for r in accuracy_check(model, horizons=(2, 5), batch=96, seed=3):
+            assert r["ref_converged_frac"] == 1.0
+            assert r["converged_frac"] > 0.9, r
+            assert r["max_err_converged"] <= r["u_tol"], r
+            assert r["min_grad_cos_converged"] > 0.99, r
+
+
+def test_float32_flag_describes_the_returned_tensor(ref_model):
+    """A u_tol below float32 resolution cannot be met by a float32 answer: the flag says so, float64 meets it."""
+    N = 5
+    pr = make_problem(N, 16, seed=11, dtype=f64)
+    s = MPCSettings(max_iter=50, tol=0.0, u_tol=1e-9)
+    d = DiffMPC(ref_model, N, s)(pr["x0"], pr["q"], pr["p"])
+    f = DiffMPC(ref_model, N, s)(pr["x0"].float(), pr["q"].float(), pr["p"].float())
+    assert bool(d.converged.all()) and bool((d.step <= 1e-9).all())
+    rounding = (f.u.double() - f.u.float().double()).abs()  # 0: the float32 values themselves
+    assert float(rounding.max()) == 0.0
+    assert bool((f.converged == (f.step <= 1e-9)).all())
+    assert not bool(f.converged.any())  # thrusts ~5 N: float32 spacing ~5e-7 N >> 1e-9 N
+    assert bool((f.step > 1e-8).all())

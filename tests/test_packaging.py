@@ -22,7 +22,8 @@ def test_wheel_has_assets_and_native_source_and_runs_from_its_own_files(tmp_path
     names = zipfile.ZipFile(wheel).namelist()
     for need in ("acmpc/csrc/diffmpc.cpp", "quadrace/assets/drones/4s.xml", "quadrace/assets/drones/4s.yaml",
                  "quadrace/assets/tracks/circle.yaml", "quadrace/assets/randomization/transfer.yaml", "cli.py",
-                 "acmpc/baselines/planner.py", "acmpc/controllers.py"):
+                 "acmpc/baselines/planner.py", "acmpc/controllers.py", "acmpc/commands/train.py", "hil/commands.py",
+                 "quadrace/commands.py"):
         assert need in names, need
     site = tmp_path / "site"
     zipfile.ZipFile(wheel).extractall(site)
@@ -34,3 +35,7 @@ def test_wheel_has_assets_and_native_source_and_runs_from_its_own_files(tmp_path
     out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True,
                          timeout=300)
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
+    # the command line from the wheel's own files: every command module is packaged
+    cli = subprocess.run([sys.executable, "-c", "import cli; cli.main(['bench', '--help'])"], cwd=tmp_path, env=env,
+                         capture_output=True, text=True, timeout=300)
+    assert cli.returncode == 0 and "mpc-accuracy" in cli.stdout, cli.stderr

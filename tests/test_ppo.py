@@ -176,13 +176,15 @@ def test_tiny_hover_training_improves_return(tmp_path):
     """AC-MPC on hover: the deterministic policy's return on fixed starts improves after a short training."""
     from acmpc.evaluate import evaluate_agent
 
-    cfg = tiny_cfg(agent="acmpc", drones=64, n_steps=50, minibatch_size=800, epochs=4, iterations=24,
+    # 48 iterations: at 24 the gain was seed luck (2026-12-17, seeds 0/1/2: +6.5/-0.9/-0.9 on the old solver);
+    # at 48 both solvers gained +11..+49 on all three seeds
+    cfg = tiny_cfg(agent="acmpc", drones=64, n_steps=50, minibatch_size=800, epochs=4, iterations=48,
                    hidden=[64, 64], seed=0, checkpoint_every=100)
     tr = Trainer(cfg, tmp_path / "learn", quiet=True)
     before, *_ = evaluate_agent(tr.cfg, tr.agent, tr.norm, episodes=32, seed=7)
     tr.train(progress=False)
     after, *_ = evaluate_agent(tr.cfg, tr.agent, tr.norm, episodes=32, seed=7)
-    assert after["return_mean"] > before["return_mean"] + 5.0, (before["return_mean"], after["return_mean"])
+    assert after["return_mean"] > before["return_mean"] + 10.0, (before["return_mean"], after["return_mean"])
 
 
 def test_diverging_before_the_first_checkpoint_says_there_is_none(tmp_path):

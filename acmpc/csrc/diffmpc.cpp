@@ -41,10 +41,10 @@ struct Params {
 
 struct Settings {
   int max_iter, ls_max, qp_max;
-  double tol, step_tol, ls_decay, reg_init, reg_max, reg_factor;
+  double tol, step_tol, ls_decay, reg_init, reg_max, reg_factor, u_tol;
   explicit Settings(const double* s) {
     max_iter = (int)s[0]; tol = s[1]; step_tol = s[2]; ls_decay = s[3]; ls_max = (int)s[4];
-    reg_init = s[5]; reg_max = s[6]; reg_factor = s[7]; qp_max = (int)s[8];
+    reg_init = s[5]; reg_max = s[6]; reg_factor = s[7]; qp_max = (int)s[8]; u_tol = s[9];
   }
 };
 
@@ -796,14 +796,10 @@ struct Problem {
     }
   }
 
-  // costates and the relative projected-gradient residual (needs linearize()); active[t*NU+i] filled
-  double residual(const Params& P, uint8_t* active) {
-    double scale = 1.0;
-    for (int t = 0; t < N; ++t)
-      for (int i = 0; i < NU; ++i) {
-        const double um = std::max(std::fabs(P.lo[i]), std::fabs(P.hi[i]));
-        scale = std::max(scale, 1.0 + std::fabs(C[t * NT * NT + (NX + i) * (NT + 1)]) * um + std::fabs(c[t * NT + NX + i]));
-      }
+  // costates and the absolute projected-gradient residual max |dJ/du| over free inputs (cost units per input
+  // unit; needs linearize()). active[t*NU+i] filled: an input within u_tol of a bound whose gradient does not
+  // point inward by more than g_tol is held there (the same tolerances that define convergence)
+  double residual(const Params& P, uint8_t* active, double u_tol = 0.0, double g_tol = 0.0) {
     double res = 0.0;
     double lnext[NX];
     for (int t = N - 1; t >= 0; --t) {
@@ -821,13 +817,13 @@ struct Problem {
       }
       for (int i = 0; i < NU; ++i) {
         const double ui = u[t * NU + i];
-        const bool act = (ui <= P.lo[i] && gu[i] > 0.0) || (ui >= P.hi[i] && gu[i] < 0.0);
+        const bool act = (ui <= P.lo[i] + u_tol && gu[i] > -g_tol) || (ui >= P.hi[i] - u_tol && gu[i] < g_tol);
         if (active) active[t * NU + i] = act;
         if (!act) res = std::max(res, std::fabs(gu[i]));
       }
       std::memcpy(lnext, lt, sizeof lnext);
     }
-    return res / scale;
+    return res;
   }
 
   // Riccati backward pass with box-QP per stage; false if a stage Hessian is not PD. dV: expected reduction
@@ -927,8 +923,8 @@ inline void store(T* dst, const double* src, int n) {
 // ---------------------------------------------------------------------------------------- batched solve
 template <class M, class T>
 void solve(const double* pp, const double* sp, int N, int B, const T* x0in, const T* Cin, int dense, const T* cin,
-           const T* uinit, T* uout, T* xout, uint8_t* active, int32_t* iters, double* resid, uint8_t* conv,
-           uint8_t* failed, double* cost) {
+           const T* uinit, T* uout, T* xout, uint8_t* active, int32_t* iters, double* resid, double* stepout,
+           uint8_t* conv, uint8_t* failed, double* cost) {
   constexpr int NX = M::NX, NU = M::NU;
   const Params P(pp);
   const Settings S(sp);
@@ -956,7 +952,7 @@ void solve(const double* pp, const double* sp, int N, int B, const T* x0in, cons
       }
     (void)warm_ok;
     int it = 0;
-    double res = INFINITY, J = INFINITY;
+    double res = INFINITY, J = INFINITY, dist = INFINITY;  // dist: max |du| of the last full Newton step
     bool fail = !ok_in, converged = false;
     std::fill(act.begin(), act.end(), 0);
     if (!fail) {
@@ -974,9 +970,12 @@ void solve(const double* pp, const double* sp, int N, int B, const T* x0in, cons
       bool small_step = false;
       for (;;) {
         pr.linearize(P);
-        res = pr.residual(P, &act[0]);
+        res = pr.residual(P, &act[0], S.u_tol, S.tol);
         if (!std::isfinite(res)) { fail = it == 0; break; }
-        if (res <= S.tol) { converged = true; break; }
+        // converged: stationary (absolute projected gradient), or the last step was a full (alpha = 1) Newton
+        // step no input of which moved more than u_tol (input units): the distance estimate to the optimum
+        if (res <= S.tol) { converged = true; dist = 0.0; break; }
+        if (dist <= S.u_tol) { converged = true; break; }
         if (it >= S.max_iter || small_step) break;
         // backward pass, increasing the regularization until every stage QP is convex
         double dV[2];
@@ -988,23 +987,30 @@ void solve(const double* pp, const double* sp, int N, int B, const T* x0in, cons
         if (!bw) break;
         // line search: alpha = 1, decay, ... until the cost decreases
         double alpha = 1.0, Jn = INFINITY;
-        bool acc = false;
+        bool acc = false, full = false;
         for (int ls = 0; ls < S.ls_max; ++ls) {
           Jn = pr.forward(P, x0, alpha);
           // a decrease, or (full step only) a change within the cost's rounding level: near the optimum the
           // decrease ~ residual^2 drops below it and would otherwise stall the Newton-like steps
           const bool dec = Jn < J || (ls == 0 && Jn - J <= 1e-13 * pr.Jabs);
-          if (dec && all_finite(&pr.xt[0], N * NX)) { acc = true; break; }
+          if (dec && all_finite(&pr.xt[0], N * NX)) { acc = true; full = ls == 0; break; }
           alpha *= S.ls_decay;
         }
         ++it;
         if (!acc) {  // no decrease: more regularization (shorter, more gradient-like steps) next time
+          dist = INFINITY;
           mu = std::max(mu * S.reg_factor, 1e-6);
           if (mu > S.reg_max) break;
           continue;
         }
-        double du2 = 0.0;
-        for (int i = 0; i < N * NU; ++i) du2 += (pr.ut[i] - pr.u[i]) * (pr.ut[i] - pr.u[i]);
+        double du2 = 0.0, dmax = 0.0;
+        for (int i = 0; i < N * NU; ++i) {
+          const double d = pr.ut[i] - pr.u[i];
+          du2 += d * d;
+          dmax = std::max(dmax, std::fabs(d));
+        }
+        // a damped step (alpha < 1) or a regularized one says nothing about the distance left
+        dist = full && mu <= std::max(S.reg_init, 1e-6) ? dmax : INFINITY;
         pr.x.swap(pr.xt);
         pr.u.swap(pr.ut);
         J = Jn;
@@ -1026,7 +1032,12 @@ void solve(const double* pp, const double* sp, int N, int B, const T* x0in, cons
       converged = false;
       std::fill(act.begin(), act.end(), 0);
       J = NAN;
+      dist = INFINITY;
     }
+    // the flag describes the returned tensor: in float32 the rounding of u adds to the distance estimate
+    double rnd = 0.0;
+    for (int i = 0; i < N * NU; ++i) rnd = std::max(rnd, std::fabs(pr.u[i] - (double)(T)pr.u[i]));
+    if (converged && dist + rnd > S.u_tol) converged = false;
     for (int t = 0; t < N; ++t) {
       store(uout + ((long)t * B + b) * NU, &pr.u[t * NU], NU);
       store(xout + ((long)t * B + b) * NX, &pr.x[t * NX], NX);
@@ -1034,6 +1045,7 @@ void solve(const double* pp, const double* sp, int N, int B, const T* x0in, cons
     }
     iters[b] = it;
     resid[b] = fail ? INFINITY : res;
+    stepout[b] = dist + rnd;
     conv[b] = converged;
     failed[b] = fail;
     cost[b] = J;
@@ -1166,9 +1178,9 @@ void dyn(const double* pp, int B, const double* x, const double* u, const double
 // ---------------------------------------------------------------------------------------- C ABI
 #define SOLVE_ARGS(T)                                                                                          \
   int model, const double *pp, const double *sp, int N, int B, const T *x0, const T *C, int dense, const T *c, \
-      const T *uinit, T *uout, T *xout, uint8_t *active, int32_t *iters, double *resid, uint8_t *conv,         \
-      uint8_t *failed, double *cost
-#define SOLVE_CALL pp, sp, N, B, x0, C, dense, c, uinit, uout, xout, active, iters, resid, conv, failed, cost
+      const T *uinit, T *uout, T *xout, uint8_t *active, int32_t *iters, double *resid, double *stepout,       \
+      uint8_t *conv, uint8_t *failed, double *cost
+#define SOLVE_CALL pp, sp, N, B, x0, C, dense, c, uinit, uout, xout, active, iters, resid, stepout, conv, failed, cost
 #define BACK_ARGS(T)                                                                                            \
   int model, const double *pp, int N, int B, const T *x, const T *u, const T *C, int dense, const T *c,          \
       const uint8_t *active, const uint8_t *skip, const T *gx, const T *gu, int exact, T *dtau, T *dx0,         \
@@ -1185,7 +1197,7 @@ void dyn(const double* pp, int B, const double* x, const double* u, const double
   }
 
 extern "C" {
-int acmpc_abi_version() { return 4; }
+int acmpc_abi_version() { return 5; }
 // state / input size of a model id (-1: unknown): the Python side checks its table against this one
 int acmpc_model_nx(int model) { return model == 0 ? Rotor::NX : model == 1 ? Ctbr::NX : -1; }
 int acmpc_model_nu(int model) { return model == 0 ? Rotor::NU : model == 1 ? Ctbr::NU : -1; }

@@ -1,0 +1,124 @@
+"""``quadrace bench mpc | mpc-accuracy | tracking | train``: the learning layer's hot paths, as printed numbers."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import click
+
+from quadrace.command_support import friendly_errors, int_list
+
+
+@click.command("mpc")
+@click.option("--model", default="rotor", show_default=True, help="MPC dynamics: rotor|ctbr")
+@click.option("--horizons", default="2,5,10", show_default=True)
+@click.option("--batches", default="1,64,1024", show_default=True)
+@click.option("--json", "as_json", is_flag=True)
+@friendly_errors
+def bench_mpc(model: str, horizons: str, batches: str, as_json: bool) -> None:
+    """Forward and forward+backward time of the differentiable MPC vs mpc.pytorch's table."""
+    from acmpc.bench import mpc_bench
+
+    hs, bs = int_list(horizons, "--horizons"), int_list(batches, "--batches")
+    mpc_bench(model=model, horizons=hs, batches=bs, as_json=as_json)
+
+
+@click.command("mpc-accuracy")
+@click.option("--model", default="rotor", show_default=True, help="MPC dynamics: rotor|ctbr")
+@click.option("--horizons", default="2,5,10", show_default=True)
+@click.option("--batch", default=1024, show_default=True, type=click.IntRange(1, 100_000))
+@click.option("--max-iter", default=None, type=click.IntRange(1, 1000), help="[the trainer's mpc_max_iter]")
+@click.option("--tol", default=None, type=click.FloatRange(0.0, 1e6), help="[the trainer's mpc_tol]")
+@click.option("--u-tol", default=None, type=click.FloatRange(0.0, 1e6), help="[the trainer's mpc_u_tol]")
+@click.option("--json", "as_json", is_flag=True)
+@friendly_errors
+def bench_mpc_accuracy(model: str, horizons: str, batch: int, max_iter: int | None, tol: float | None,
+                       u_tol: float | None, as_json: bool) -> None:
+    """Does 'converged' mean what it says? |u - u*| and gradient direction vs a tight solve, held-out problems."""
+    from acmpc.bench import accuracy_check
+    from acmpc.config import TrainConfig
+    from acmpc.solver import MPCSettings
+
+    hs = int_list(horizons, "--horizons")
+    cfg = TrainConfig()
+    s = MPCSettings(max_iter=max_iter or cfg.mpc_max_iter, tol=cfg.mpc_tol if tol is None else tol,
+                    u_tol=cfg.mpc_u_tol if u_tol is None else u_tol)
+    import torch
+
+    torch.set_num_threads(1)
+    rows = accuracy_check(model, tuple(hs), batch, s)
+    if as_json:
+        click.echo(json.dumps(rows))
+        return
+    click.echo(f"model={model}, float32 at max_iter={s.max_iter} tol={s.tol:g} u_tol={s.u_tol:g} vs tight float64")
+    def g(r, k):
+        return "-" if r[k] is None else f"{r[k]:.3g}"
+
+    for r in rows:
+        click.echo(f"N={r['N']:>3} B={r['B']}: converged {r['converged_frac']:.3f}, iters {r['mean_iters']:.2f}, "
+                   f"max|u-u*| converged {g(r, 'max_err_converged')} (u_tol {r['u_tol']:g}), "
+                   f"unconverged {g(r, 'max_err_unconverged')}, min grad cosine {g(r, 'min_grad_cos_converged')}")
+
+
+@click.command("tracking")
+@click.option("--reference", default=None, help="reference file (quadrace plan) [a hover reference on 'hover']")
+@click.option("--controller", type=click.Choice(["mpc", "l1mpc"]), default="mpc", show_default=True)
+@click.option("--batches", default="1,64,1024", show_default=True, help="drones flown together")
+@click.option("--json", "as_json", is_flag=True)
+@friendly_errors
+def bench_tracking(reference: str | None, controller: str, batches: str, as_json: bool) -> None:
+    """Time per control step of the tracking MPC / L1-MPC, flying B drones in the world (one episode each)."""
+    from acmpc.baselines.reference import Reference
+    from acmpc.evaluate import evaluate_controller
+    from quadrace.drone import load_drone
+    from quadrace.track import load_track
+
+    bs = int_list(batches, "--batches")
+    if reference is None:
+        import tempfile
+
+        reference = str(Path(tempfile.mkdtemp()) / "hover.npz")
+        Reference.hover(load_track("hover"), load_drone("4s"), duration=5.0).save(reference)
+    rows = []
+    for b in bs:
+        s = evaluate_controller(controller, reference=reference, episodes=b, chunk=b, plots=False)
+        rows.append({"controller": controller, "batch": b, "ms_per_step": s["controller_ms_per_step"],
+                     "us_per_drone_step": 1e3 * s["controller_ms_per_step"] / b, "success_rate": s["success_rate"],
+                     "track": s["track"]})
+    if as_json:
+        click.echo(json.dumps(rows))
+        return
+    for r in rows:
+        click.echo(f"{r['controller']:>6} on {r['track']}: B = {r['batch']:>5}: {r['ms_per_step']:8.2f} ms per control "
+                   f"step ({r['us_per_drone_step']:.0f} us per drone), success {100 * r['success_rate']:.0f} %")
+
+
+@click.command("train")
+@click.option("--agent", type=click.Choice(["acmpc", "acmlp", "both"]), default="both", show_default=True)
+@click.option("--track", default="circle", show_default=True)
+@click.option("--drones", default=100, show_default=True)
+@click.option("--iterations", default=2, show_default=True)
+@click.option("--n-steps", default=50, show_default=True)
+@click.option("--hidden", default="512,512", show_default=True, help="network sizes (the paper's by default)")
+@click.option("--threads", default=1, show_default=True, type=click.IntRange(0, 256),
+              help="torch threads (0 = torch's default: all cores)")
+@click.option("--json", "as_json", is_flag=True)
+@friendly_errors
+def bench_train(agent: str, track: str, drones: int, iterations: int, n_steps: int, hidden: str,
+                threads: int, as_json: bool) -> None:
+    """Training samples/s (rollout + PPO update, paper hyperparameters) of AC-MPC and/or AC-MLP."""
+    from acmpc.bench_train import bench_train as run
+
+    sizes = int_list(hidden, "--hidden")
+    rows = run(["acmpc", "acmlp"] if agent == "both" else [agent], track, drones, iterations, n_steps, hidden=sizes,
+               threads=threads)
+    if as_json:
+        click.echo(json.dumps(rows))
+        return
+    for r in rows:
+        click.echo(f"{r['agent']:>6}: {r['samples_per_s']:8.0f} samples/s  (rollout {r['rollout_s']:.2f} s, "
+                   f"update {r['update_s']:.2f} s per {r['samples_per_iteration']} samples)")
+    if len(rows) == 2:
+        click.echo(f"AC-MPC time per sample = {rows[1]['samples_per_s'] / rows[0]['samples_per_s']:.2f} x AC-MLP's")
+

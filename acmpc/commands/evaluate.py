@@ -1,0 +1,182 @@
+"""``quadrace eval`` (a run, a transfer matrix, or any controller through one harness) and ``quadrace replay``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import click
+
+from quadrace import ConfigError
+from quadrace.command_support import AERO_CHOICE, friendly_errors
+
+
+@click.command("eval")
+@click.argument("run", required=False)
+@click.option("--controller", type=click.Choice(["acmpc", "acmlp", "mpc", "l1mpc"]), default=None,
+              help="which controller flies: a trained run (acmpc/acmlp, default: the run's) or a model-based "
+              "baseline on --reference (mpc: tracking MPC, l1mpc: tracking MPC + L1 adaptive thrust)")
+@click.option("--reference", default=None, help="mpc/l1mpc: the reference to track (quadrace plan TRACK --out F)")
+@click.option("--start-cube", type=float, default=None, help="side (m) of the start-position cube [the run's / 1]")
+@click.option("--chunk", type=click.IntRange(1, 100_000), default=1024, show_default=True,
+              help="--controller: drones flown together (10,000 episodes run as ceil(10,000 / chunk) batches)")
+@click.option("--out", "out_dir", default=None, help="--controller: folder for plots and eval.json [the run's]")
+@click.option("--gust", default=None, help="--controller: a world-frame force region 'FX,FY,FZ@ZMIN:ZMAX' (N, m) on "
+              "every drone, e.g. the paper's vertical-track gust '11.5,0,0@8:10'")
+@click.option("--track", default=None, help="evaluate on another track (same task type)")
+@click.option("--episodes", default=64, show_default=True)
+@click.option("--model", "aero", type=AERO_CHOICE, default=None, help="simulator [the run's]")
+@click.option("--seed", default=12345, show_default=True)
+@click.option("--video", default=None, help="also render the first --video-episodes episodes to this .mp4/.gif")
+@click.option("--video-episodes", type=click.IntRange(1, 64), default=2, show_default=True)
+@click.option("--camera", type=click.Choice(["chase", "top", "fpv", "gate"]), default="chase", show_default=True)
+@click.option("--fps", type=float, default=50.0, show_default=True, help="video frame rate")
+@click.option("--matrix", is_flag=True, help="transfer matrix: the same starts on nominal, realistic, realistic + "
+              "40 ms latency and plants drawn from --profile; writes eval_matrix.json / .png")
+@click.option("--profile", default="transfer", show_default=True,
+              help="randomization profile of the matrix (assets/randomization/<name>.yaml or a path)")
+@click.option("--json", "as_json", is_flag=True)
+@friendly_errors
+def eval_cmd(run: str | None, controller: str | None, reference: str | None, start_cube: float | None, chunk: int,
+             out_dir: str | None, gust: str | None, track: str | None, episodes: int, aero: str | None, seed: int,
+             video: str | None, video_episodes: int, camera: str, fps: float, matrix: bool, profile: str,
+             as_json: bool) -> None:
+    """Deterministic evaluation of a run (or of a model-based baseline, --controller mpc|l1mpc --reference F):
+    success rate, lap time, speed, gates, crashes, smoothness, plots."""
+    from acmpc.evaluate import evaluate, format_summary
+    from acmpc.transfer_matrix import evaluate_matrix, format_matrix
+
+    if episodes < 1:
+        raise ConfigError(f"--episodes must be >= 1, got {episodes}")
+    if controller is not None or reference is not None or start_cube is not None or gust is not None:
+        _eval_controller(run, controller, reference, start_cube, chunk, out_dir, gust, track, episodes, aero, seed,
+                         video, matrix, as_json)
+        return
+    if run is None:
+        raise ConfigError("give a run folder, or --controller mpc|l1mpc --reference ref.npz")
+    if matrix:
+        if track or aero:
+            raise ConfigError("--matrix chooses the models itself and uses the run's track; drop --track/--model")
+        r = evaluate_matrix(run, profile, episodes=episodes, seed=seed)
+        click.echo(json.dumps(r, default=str) if as_json else format_matrix(r))
+        return
+    s = evaluate(run, track=track, episodes=episodes, aero=aero, seed=seed, record=video_episodes if video else 0)
+    replays = s.pop("replays", None)
+    if video:
+        s["video"] = _render_replays(replays, s["track"], video, camera, fps)
+    click.echo(json.dumps(s) if as_json else format_summary(s))
+
+
+def parse_gust(text: str):
+    """'FX,FY,FZ@ZMIN:ZMAX' -> quadrace.sim.RegionForce (a force on drones whose altitude is in [ZMIN, ZMAX])."""
+    import math
+
+    from quadrace.sim import RegionForce
+
+    try:
+        force_s, band = text.split("@")
+        force = tuple(float(v) for v in force_s.split(","))
+        zmin, zmax = (float(v) for v in band.split(":"))
+    except ValueError:
+        raise ConfigError(f"--gust must be 'FX,FY,FZ@ZMIN:ZMAX' (N, m), got {text!r}") from None
+    if len(force) != 3 or not all(math.isfinite(v) for v in (*force, zmin, zmax)) or zmin >= zmax:
+        raise ConfigError(f"--gust needs 3 finite force components and ZMIN < ZMAX, got {text!r}")
+    return RegionForce(force=force, box_min=(-math.inf, -math.inf, zmin), box_max=(math.inf, math.inf, zmax))
+
+
+def _eval_controller(run, controller, reference, start_cube, chunk, out_dir, gust, track, episodes, aero, seed,
+                     video, matrix, as_json) -> None:
+    from acmpc.checkpoint import atomic_write_text
+    from acmpc.evaluate import evaluate_controller, format_summary
+
+    if video or matrix:
+        raise ConfigError("--video and --matrix work on a run folder alone (without --controller/--reference/"
+                          "--start-cube)")
+    if controller is None:
+        if run is None:
+            raise ConfigError("--reference needs --controller mpc or l1mpc")
+        from acmpc.checkpoint import load_checkpoint
+
+        controller = load_checkpoint(run)["config"]["agent"]
+    if controller in ("mpc", "l1mpc") and run is not None:
+        raise ConfigError(f"--controller {controller} flies a reference, not a run: drop '{run}'")
+    overrides = {"disturbances": [parse_gust(gust)]} if gust else None
+    s = evaluate_controller(controller, run=run, reference=reference, track=track, episodes=episodes, aero=aero,
+                            seed=seed, start_cube=start_cube, chunk=chunk, out=out_dir, progress=not as_json,
+                            env_overrides=overrides)
+    if gust:
+        s["gust"] = gust
+    folder = Path(out_dir) if out_dir else (Path(run) if run else None)
+    if folder is not None:
+        atomic_write_text(folder / f"eval_{controller}.json", json.dumps(s, indent=1, default=str))
+    if as_json:
+        click.echo(json.dumps(s, default=str))
+        return
+    s["run"] = run or reference
+    click.echo(format_summary(s))
+    click.echo(f"  controller     {controller}: {s['controller_ms_per_step']:.2f} ms per control step for "
+               f"{s['batch_size']} drones; {s['wall_s']:.1f} s in all (start cube {s['start_cube']} m)")
+
+
+def _render_replays(replays, track_name: str, out: str, camera: str, fps: float, drone: str = "4s",
+                    width: int = 640, height: int = 480) -> str:
+    """Render replays to a video file (quadrace.render); prints the rendering speed."""
+    import time
+
+    from quadrace.drone import load_drone
+    from quadrace.render import TrackRenderer, frames, write_video
+    from quadrace.track import load_track
+
+    if not (0 < fps <= 120):
+        raise ConfigError(f"--fps must be in (0, 120], got {fps}")
+    track = load_track(track_name)
+    renderer = TrackRenderer(load_drone(drone), track, width, height)
+    t0 = time.perf_counter()
+    n = write_video(out, frames(renderer, replays, camera, fps), fps)
+    wall = time.perf_counter() - t0
+    click.echo(f"video: {out} ({n} frames, {n / fps:.1f} s at {fps:g} fps; rendered and encoded at "
+               f"{n / max(wall, 1e-9):.1f} frames/s)", err=True)
+    return out
+
+
+@click.command()
+@click.argument("source")
+@click.option("--out", required=True, help="video file: .mp4 (imageio-ffmpeg) or .gif")
+@click.option("--camera", type=click.Choice(["chase", "top", "fpv", "gate"]), default="chase", show_default=True)
+@click.option("--fps", type=float, default=50.0, show_default=True)
+@click.option("--episodes", type=click.IntRange(1, 64), default=1, show_default=True,
+              help="run folders: deterministic episodes to roll out and show one after another")
+@click.option("--model", "aero", type=AERO_CHOICE, default=None, help="run folders: simulator [the run's]")
+@click.option("--track", "track_name", default=None,
+              help="the track (run folders: the run's; replay files: the recorded one; flight logs: required)")
+@click.option("--size", default="640x480", show_default=True, help="WIDTHxHEIGHT in pixels")
+@click.option("--save-states", default=None, help="also write the replayed states to this .npz")
+@friendly_errors
+def replay(source: str, out: str, camera: str, fps: float, episodes: int, aero: str | None,
+           track_name: str | None, size: str, save_states: str | None) -> None:
+    """Render a video of a run (rolls out deterministic episodes), a replay file (eval --video --save-states) or a
+    flight log (flight.npz): recorded states only, no physics drift. Needs MUJOCO_GL=egl on a headless machine."""
+    from quadrace.render import load_replays, replay_track, save_replays
+
+    try:
+        width, height = (int(x) for x in size.lower().split("x"))
+    except ValueError:
+        raise ConfigError(f"--size must be WIDTHxHEIGHT, got {size!r}") from None
+    src = Path(source)
+    if src.is_dir():
+        from acmpc.evaluate import evaluate
+
+        s = evaluate(src, track=track_name, episodes=episodes, aero=aero, plots=False, record=episodes)
+        replays, track_name = s.pop("replays"), s["track"]
+        click.echo(f"rolled out {episodes} episode(s): success {100 * s['success_rate']:.0f} %", err=True)
+    elif src.suffix == ".npz" and src.exists():
+        replays = load_replays(src)
+        track_name = track_name or replay_track(src)
+        if track_name is None:
+            raise ConfigError(f"{src} is a flight log and does not name its track: pass --track")
+    else:
+        raise ConfigError(f"replay source {source!r}: expected a run folder, a replay .npz or a flight.npz")
+    if save_states:
+        save_replays(save_states, replays, track_name)
+    _render_replays(replays, track_name, out, camera, fps, width=width, height=height)
+

@@ -1,0 +1,170 @@
+"""``quadrace study ...`` (the paper's experiments) and ``quadrace plan`` (time-optimal references)."""
+
+from __future__ import annotations
+
+import json
+
+import click
+
+from quadrace import ConfigError
+from quadrace.command_support import friendly_errors, int_list
+
+
+def _agent_runs(runs: tuple[str, ...]) -> dict[str, str]:
+    """--run AGENT=RUN (repeatable) -> {agent: folder} (the study checks agents and folders)."""
+    parsed = {}
+    for r in runs:
+        agent, sep, folder = r.partition("=")
+        if not sep:
+            raise ConfigError(f"--run must be AGENT=RUN (e.g. acmpc=runs/NAME), got {r!r}")
+        parsed[agent] = folder
+    return parsed
+
+
+@click.group()
+def study() -> None:
+    """The paper's experiments as commands (tables land in their --out folder; docs/results.md quotes them)."""
+
+
+@study.command("table1")
+@click.option("--out", default="runs/study_table1", show_default=True)
+@click.option("--run", "runs", multiple=True, metavar="AGENT:TRACK=RUN",
+              help="a learned controller's run folder, e.g. acmpc:horizontal=runs/h_mpc (repeat per cell)")
+@click.option("--episodes", default=10_000, show_default=True, help="starts per cell (the paper: 10,000)")
+@click.option("--start-cube", default=3.0, show_default=True, help="m, side of the start cube (the paper: 3 m)")
+@click.option("--thrust-margin", default=0.8, show_default=True, help="of the MPC baselines' reference")
+@click.option("--rate-margin", default=0.8, show_default=True)
+@click.option("--gate-tol", default=0.05, show_default=True)
+@click.option("--only", default=None, help="comma-separated controllers to run (acmlp,mpc,l1mpc,acmpc)")
+@click.option("--chunk", default=1024, show_default=True)
+@click.option("--fresh", is_flag=True, help="start over even if --out holds a Table I with other settings")
+@friendly_errors
+def study_table1(out: str, runs: tuple[str, ...], episodes: int, start_cube: float, thrust_margin: float,
+                 rate_margin: float, gate_tol: float, only: str | None, chunk: int, fresh: bool) -> None:
+    """Table I: success rate and speed of AC-MLP, MPC, L1-MPC, AC-MPC on Horizontal, Vertical, Vertical + gust."""
+    from acmpc.studies.table1 import run_table1
+
+    parsed = {}
+    for r in runs:
+        try:
+            left, folder = r.split("=", 1)
+            agent, track = left.split(":")
+        except ValueError:
+            raise ConfigError(f"--run must be AGENT:TRACK=RUN, got {r!r}") from None
+        parsed[(agent, track)] = folder
+    res = run_table1(out, parsed, episodes=episodes, start_cube=start_cube, thrust_margin=thrust_margin,
+                     rate_margin=rate_margin, gate_tol=gate_tol, chunk=chunk,
+                     only=only.split(",") if only else None, fresh=fresh, log=click.echo)
+    click.echo(res["markdown"])
+    click.echo(f"written: {out}/table1.json, {out}/table1.md")
+
+
+@study.command("timing")
+@click.option("--out", default="runs/study_timing", show_default=True)
+@click.option("--horizons", default="2,5,10,50", show_default=True, help="AC-MPC horizons for the inference times")
+@click.option("--train-horizons", default="2,5,10", show_default=True, help="AC-MPC horizons for samples/s")
+@click.option("--steps", default=300, show_default=True, help="inference steps timed per agent")
+@click.option("--train-iterations", default=3, show_default=True)
+@click.option("--run", "runs", multiple=True, metavar="AGENT=RUN", help="also time a trained policy (acmpc=RUN)")
+@friendly_errors
+def study_timing(out: str, horizons: str, train_horizons: str, steps: int, train_iterations: int,
+                 runs: tuple[str, ...]) -> None:
+    """Inference step time and training samples/s, AC-MLP vs AC-MPC N = 2, 5, 10, 50, next to the paper's."""
+    from acmpc.studies.timing import run_timing
+
+    hs = int_list(horizons, "--horizons", allow_empty=True)
+    ths = int_list(train_horizons, "--train-horizons", allow_empty=True)
+    parsed = _agent_runs(runs)
+    res = run_timing(out, hs, steps=steps, train_horizons=ths, train_iterations=train_iterations, runs=parsed,
+                     log=click.echo)
+    click.echo(res["markdown"])
+    click.echo(f"written: {out}/timing.json, {out}/timing.md")
+
+
+@study.command("parameters")
+@click.option("--out", default="runs/study_parameters", show_default=True)
+@click.option("--run", "runs", multiple=True, metavar="AGENT=RUN", help="acmpc=RUN and/or acmlp=RUN (one track)")
+@click.option("--episodes", default=64, show_default=True, help="episodes per point (the paper: 64)")
+@click.option("--only", default=None, help="comma-separated parameters (mass,inertia_xy,rate_limits)")
+@friendly_errors
+def study_parameters(out: str, runs: tuple[str, ...], episodes: int, only: str | None) -> None:
+    """Success of nominal-trained policies vs mass (to +36 %), XY inertia (+-80 %) and body-rate limits (+-40 %)."""
+    from acmpc.studies.parameters import SWEEPS, run_parameters
+
+    parsed = _agent_runs(runs)
+    sweeps = SWEEPS
+    if only:
+        unknown = [p for p in only.split(",") if p not in SWEEPS]
+        if unknown:
+            raise ConfigError(f"unknown parameters {unknown} (known: {', '.join(SWEEPS)})")
+        sweeps = {p: SWEEPS[p] for p in only.split(",")}
+    res = run_parameters(out, parsed, episodes=episodes, sweeps=sweeps, log=click.echo)
+    click.echo(res["markdown"])
+    click.echo(f"written: {out}/parameters.json, parameters.md, " + ", ".join(res["png"]))
+
+
+@study.command("laptimes")
+@click.option("--out", default="runs/study_laptimes", show_default=True)
+@click.option("--run", "runs", multiple=True, metavar="AGENT=RUN", help="acmpc=RUN and/or acmlp=RUN")
+@click.option("--episodes", default=64, show_default=True)
+@click.option("--start-cube", default=0.5, show_default=True, help="m (the paper: 0.5)")
+@friendly_errors
+def study_laptimes(out: str, runs: tuple[str, ...], episodes: int, start_cube: float) -> None:
+    """Lap time and success on the nominal and realistic worlds, next to the paper's SplitS numbers."""
+    from acmpc.studies.laptimes import run_laptimes
+
+    parsed = _agent_runs(runs)
+    res = run_laptimes(out, parsed, episodes=episodes, start_cube=start_cube, log=click.echo)
+    click.echo(res["markdown"])
+    click.echo(f"written: {out}/laptimes.json, {out}/laptimes.md")
+
+
+@click.command()
+@click.argument("track_name", metavar="TRACK")
+@click.option("--out", default=None, help="reference file (.npz) [runs/references/<track>_<settings>.npz]")
+@click.option("--thrust-margin", type=float, default=1.0, show_default=True,
+              help="fraction of the rotor thrust limit the plan may use")
+@click.option("--rate-margin", type=float, default=1.0, show_default=True,
+              help="fraction of the body-rate limits the plan may use")
+@click.option("--nodes", type=int, default=20, show_default=True, help="nodes per segment (one segment per gate)")
+@click.option("--gate-tol", type=float, default=0.3, show_default=True,
+              help="m: each segment ends within this distance of its gate's centre")
+@click.option("--mode", type=click.Choice(["segments", "cpc"]), default="segments", show_default=True,
+              help="segments: a duration per gate (fast); cpc: progress variables, gates passed at any node (slow)")
+@click.option("--drone", default="4s", show_default=True)
+@click.option("--force", is_flag=True, help="plan again even if --out holds a plan with the same settings")
+@click.option("--show", "show_png", default=None, help="also plot the plan (top/side view, speed, thrust, rates)")
+@click.option("--bound", is_flag=True, help="also solve the point-mass lower bound and print it")
+@click.option("--json", "as_json", is_flag=True)
+@friendly_errors
+def plan(track_name: str, out: str | None, thrust_margin: float, rate_margin: float, nodes: int, gate_tol: float,
+         mode: str, drone: str, force: bool, show_png: str | None, bound: bool, as_json: bool) -> None:
+    """Time-optimal reference through TRACK's gates (full rotor model, CasADi + IPOPT): quadrace[baselines]."""
+    from acmpc.baselines.plan_files import plan_cached, plot_reference
+    from acmpc.baselines.planner import PlanSettings, point_mass_bound
+    from quadrace.drone import load_drone
+    from quadrace.track import load_track
+
+    settings = PlanSettings(mode=mode, nodes=nodes, thrust_margin=thrust_margin, rate_margin=rate_margin,
+                            gate_tol=gate_tol).validate()
+    trk, drn = load_track(track_name), load_drone(drone)
+    ref, path, cached = plan_cached(trk, drn, settings, out, force=force)
+    m = dict(ref.meta)
+    m["file"], m["cached"] = str(path), cached
+    if bound:
+        b = point_mass_bound(trk, drn, settings)
+        m["point_mass_lap_time"], m["point_mass_solve_time_s"] = b["lap_time"], b["solve_time_s"]
+    if show_png:
+        m["png"] = str(plot_reference(ref, trk, show_png))
+    if as_json:
+        click.echo(json.dumps(m, default=str))
+        return
+    click.echo(f"plan of '{trk.name}' ({'cached' if cached else 'solved'}): lap {m['lap_time']:.3f} s, "
+               f"peak speed {m['peak_speed']:.1f} m/s, segments {[round(t, 3) for t in m['segment_times']]}")
+    click.echo(f"  IPOPT {m['ipopt_status']}, {m['ipopt_iterations']} iterations, {m['solve_time_s']:.2f} s; "
+               f"thrust margin {thrust_margin}, rate margin {rate_margin}, {nodes} nodes/segment, gate tol "
+               f"{gate_tol} m")
+    if bound:
+        click.echo(f"  point-mass bound: {m['point_mass_lap_time']:.3f} s ({m['point_mass_solve_time_s']:.2f} s)")
+    click.echo(f"  written: {path}" + (f", {m['png']}" if show_png else ""))
+

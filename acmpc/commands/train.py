@@ -1,0 +1,150 @@
+"""``quadrace train`` (one run or several seeds) and ``quadrace checkpoint upgrade``."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import click
+
+from quadrace import ConfigError
+from quadrace.command_support import AERO_CHOICE, friendly_errors, int_list
+
+AGENT_CHOICE = click.Choice(["acmpc", "acmlp"])
+
+
+COST_CHOICE = click.Choice(["diag", "cholesky", "full"])
+
+
+MPC_CHOICE = click.Choice(["rotor", "ctbr"])
+
+
+@click.command()
+@click.option("--track", default=None, help="track name or YAML path [circle]")
+@click.option("--agent", type=AGENT_CHOICE, default=None, help="actor [acmpc]")
+@click.option("--horizon", type=int, default=None, help="MPC horizon N >= 2 [2]")
+@click.option("--mpc-model", type=MPC_CHOICE, default=None, help="MPC dynamics [rotor]")
+@click.option("--cost", type=COST_CHOICE, default=None, help="cost-map parameterization [diag]")
+@click.option("--mpve/--no-mpve", default=None, help="model-predictive value expansion in the critic loss")
+@click.option("--mpve-weight", type=float, default=None)
+@click.option("--gae-lambda", type=float, default=None)
+@click.option("--aero-model", type=AERO_CHOICE, default=None, help="training simulator [nominal]")
+@click.option("--drones", type=int, default=None, help="parallel drones [100]")
+@click.option("--samples", type=int, default=None, help="total environment samples")
+@click.option("--iterations", type=int, default=None, help="PPO iterations (overrides --samples)")
+@click.option("--n-steps", type=int, default=None, help="steps per drone per iteration [250]")
+@click.option("--minibatch", type=int, default=None, help="minibatch size [25000]")
+@click.option("--epochs", type=int, default=None, help="epochs per iteration [10]")
+@click.option("--hidden", default=None, help="hidden sizes, e.g. 512,512")
+@click.option("--seed", type=int, default=None)
+@click.option("--out", default=None, help="run folder [runs/<track>_<agent>_s<seed>]")
+@click.option("--resume", default=None, help="continue the run in this folder from its last checkpoint")
+@click.option("--config", "config_file", default=None, help="YAML file of TrainConfig fields")
+@click.option("--eval-episodes", type=int, default=None, help="episodes of the final eval [64]; 0 = skip")
+@click.option("--threads", type=int, default=None,
+              help="torch intra-op threads [1]; 0 = torch default (all cores: faster on an idle machine, "
+                   "collapses on a shared one)")
+@click.option("--gate-start-prob", type=float, default=None,
+              help="curriculum: fraction of resets started before a random gate [0]")
+@click.option("--squash", type=click.Choice(["tanh", "clip", "tanh_mean"]), default=None,
+              help="action distribution (acmpc/distributions.py) [tanh]")
+@click.option("--randomize", default=None, help="plant randomization profile (assets/randomization/<name>.yaml "
+              "or a path), redrawn per drone at every reset; needs the profile's --aero-model")
+@click.option("--action-rate-penalty", type=float, default=None,
+              help="smoothness term: reward -= w * |normalized action change|^2 per step [0]")
+@click.option("--seeds", default=None, help="train one run per seed, e.g. 0,1,2, into OUT/s<seed> and report "
+              "the spread (OUT/seeds.md); re-run to resume")
+@click.option("--jobs", type=int, default=1, show_default=True, help="with --seeds: seeds trained in parallel "
+              "processes (one torch thread each)")
+@friendly_errors
+def train(track, agent, horizon, mpc_model, cost, mpve, mpve_weight, gae_lambda, aero_model, drones, samples,
+          iterations, n_steps, minibatch, epochs, hidden, seed, out, resume, config_file, eval_episodes,
+          threads, gate_start_prob, squash, randomize, action_rate_penalty, seeds, jobs) -> None:
+    """Train an AC-MPC or AC-MLP racing policy with PPO (progress bar, TensorBoard, atomic checkpoints)."""
+    from acmpc.config import TrainConfig
+    from acmpc.evaluate import config_with_overrides, evaluate, format_summary
+    from acmpc.ppo import Trainer, TrainingDiverged
+
+    base = TrainConfig.from_yaml(config_file) if config_file else TrainConfig()
+    hidden_list = int_list(hidden, "--hidden") if hidden else None
+    flags = dict(
+        track=track, agent=agent, horizon=horizon, mpc_model=mpc_model, cost=cost, mpve=mpve,
+        mpve_weight=mpve_weight, gae_lambda=gae_lambda, aero_model=aero_model, drones=drones, total_samples=samples,
+        iterations=iterations, n_steps=n_steps, minibatch_size=minibatch, epochs=epochs, hidden=hidden_list,
+        seed=seed, eval_episodes=eval_episodes, threads=threads, gate_start_prob=gate_start_prob, squash=squash,
+        randomize=randomize, action_rate_penalty=action_rate_penalty)
+    cfg = config_with_overrides(base, **flags)
+    asked = {k: v for k, v in flags.items() if v is not None}  # what a resume must honour or refuse
+    if resume and config_file:
+        raise ConfigError("--resume takes its settings from the checkpoint; --config cannot be combined with it")
+    if seeds is not None:
+        _train_seeds(cfg, seeds, out, resume, jobs)
+        return
+    if resume:
+        if not Path(resume).is_dir():
+            raise ConfigError(f"--resume: run folder not found: {resume}")
+        run_dir = resume
+    else:
+        run_dir = out or f"runs/{_track_stem(cfg.track)}_{cfg.agent}_s{cfg.seed}"
+    trainer = Trainer(cfg, run_dir, resume=bool(resume), changes=asked if resume else None)
+    cfg = trainer.cfg
+    click.echo(f"training {cfg.agent} on '{cfg.track}' ({cfg.aero_model}): {cfg.num_iterations} iterations x "
+               f"{cfg.samples_per_iteration} samples, {cfg.drones} drones -> {run_dir}")
+    finished_before = bool(resume) and trainer.iteration >= cfg.num_iterations
+    try:
+        trainer.train()
+    except TrainingDiverged as exc:
+        click.echo(f"error: {exc}", err=True)
+        sys.exit(1)
+    last = trainer.history[-1] if trainer.history else {}
+    if last:
+        click.echo(f"done: {trainer.samples} samples, last iteration {last['samples_per_s']:.0f} samples/s, "
+                   f"success {last['success_rate']:.2f}, return {last['return']:.2f}")
+    if cfg.eval_episodes and finished_before and Path(run_dir, "eval.json").exists():
+        click.echo(f"the run was already complete; its eval is {run_dir}/eval.json (re-run it with `quadrace eval`)")
+    elif cfg.eval_episodes:
+        from acmpc.checkpoint import atomic_write_text
+
+        summary = evaluate(run_dir, episodes=cfg.eval_episodes)
+        atomic_write_text(f"{run_dir}/eval.json", json.dumps(summary, indent=1))
+        click.echo(format_summary(summary))
+
+
+def _train_seeds(cfg, seeds: str, out: str | None, resume: str | None, jobs: int) -> None:
+    from acmpc.seeds import format_table, train_seeds
+
+    seed_list = int_list(seeds, "--seeds")
+    if len(set(seed_list)) != len(seed_list) or min(seed_list) < 0:
+        raise ConfigError(f"--seeds must be distinct non-negative integers, got {seeds!r}")
+    if jobs < 1:
+        raise ConfigError(f"--jobs must be >= 1, got {jobs}")
+    if resume:
+        raise ConfigError("--seeds resumes by itself: run the same command with the same --out again")
+    folder = out or f"runs/{_track_stem(cfg.track)}_{cfg.agent}_seeds"
+    click.echo(f"training {cfg.agent} on '{cfg.track}' for seeds {seed_list} ({jobs} at a time) -> {folder}")
+    result = train_seeds(cfg, seed_list, folder, jobs=jobs)
+    click.echo(format_table(result))
+    click.echo(f"written: {folder}/seeds.md, {folder}/seeds.json")
+
+
+def _track_stem(track: str) -> str:
+    return Path(track).stem
+
+
+@click.group()
+def checkpoint() -> None:
+    """Checkpoint files (data only since 2026-12-16: see acmpc/checkpoint.py)."""
+
+
+@checkpoint.command("upgrade")
+@click.argument("run")
+@click.option("--trust", is_flag=True, help="I trust this file: unpickling an old checkpoint can run code from it")
+@friendly_errors
+def checkpoint_upgrade(run: str, trust: bool) -> None:
+    """Convert a schema-1 checkpoint (written before 2026-12-16) to the data-only schema 2 (old file kept .v1)."""
+    from acmpc.checkpoint import upgrade_checkpoint
+
+    backup = upgrade_checkpoint(run, trust)
+    click.echo(f"upgraded {run} (old file kept as {backup})")
+

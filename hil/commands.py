@@ -1,0 +1,114 @@
+"""``quadrace fly``, ``quadrace export`` and ``quadrace bench policy``: the flight layer's commands."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import click
+
+from quadrace import ConfigError
+from quadrace.command_support import friendly_errors
+
+
+@click.command("policy")
+@click.argument("policy_file")
+@click.option("--steps", default=500, show_default=True)
+@click.option("--json", "as_json", is_flag=True)
+@friendly_errors
+def bench_policy_cmd(policy_file: str, steps: int, as_json: bool) -> None:
+    """Per-step latency (mean, p99) of an exported policy on one core."""
+    from hil.bench import bench_policy
+
+    result = bench_policy(policy_file, steps=steps)
+    click.echo(json.dumps(result) if as_json else "\n".join(f"{k:>18}: {v}" for k, v in result.items()))
+
+
+@click.command("export")
+@click.argument("run")
+@click.option("--out", required=True, help="output file, e.g. policy.qpol (data only: manifest + weights, docs/hil.md)")
+@friendly_errors
+def export_cmd(run: str, out: str) -> None:
+    """Export a trained run (runs/NAME) to one file for flight (weights, normalization, drone, track, scaling)."""
+    from hil.export import export_run
+
+    click.echo(f"wrote {export_run(run, out)}")
+
+
+@click.command()
+@click.option("--hil", "hil_target", required=True, type=click.Choice(["px4-sitl", "px4-sih", "real"]),
+              help="px4-sitl: our MuJoCo world is PX4's lockstep simulator (TCP 4560); px4-sih: PX4's built-in "
+                   "SIH dynamics, gates flown virtually; real: a vehicle over --connect with --mocap")
+@click.option("--policy", default="builtin:gates", show_default=True,
+              help="export file from `quadrace export`, or builtin:gates / builtin:hover")
+@click.option("--controller", type=click.Choice(["mpc", "l1mpc"]), default=None,
+              help="fly a model-based baseline on --reference instead of --policy (tracking MPC / L1-MPC)")
+@click.option("--reference", default=None, help="with --controller: the reference (quadrace plan TRACK --out F)")
+@click.option("--track", "track_name", default="circle", show_default=True)
+@click.option("--drone", default="4s", show_default=True)
+@click.option("--connect", default="udpin://127.0.0.1:14540", show_default=True,
+              help="offboard MAVLink link: udpin://host:port, serial:///dev/ttyACM0:921600, tcp://host:port "
+                   "(loopback by default; a vehicle on the network needs udpin://0.0.0.0:14540 explicitly)")
+@click.option("--mocap", default=None, help="real only: BACKEND://HOST (vicon, optitrack, qualisys, vrpn, ...)")
+@click.option("--state", "state_source", default="px4", type=click.Choice(["px4", "mocap"]), show_default=True,
+              help="policy state: PX4's estimate (ODOMETRY) or mocap (emulated in px4-sitl: the world's pose)")
+@click.option("--px4-build", default=None, help="start PX4 SITL from this build folder (holds bin/px4, etc/)")
+@click.option("--model", default="realistic", show_default=True, help="px4-sitl aero model: nominal|realistic")
+@click.option("--laps", default=None, type=int,
+              help="laps to fly (default: the track's); hover: hold for N x the track's time_limit")
+@click.option("--max-tilt", "max_tilt", type=float, default=80.0, show_default=True,
+              help="safety envelope: tilt (deg) above which the flight lands; racing policies launch at ~88")
+@click.option("--dry-run", is_flag=True, help="everything but arming")
+@click.option("--keep-logs", is_flag=True, help="keep PX4's work folder (default: its log and ULog go to --out)")
+@click.option("--yes", is_flag=True, help="skip the interactive pre-flight confirmation")
+@click.option("--out", default="flight", show_default=True, help="folder for flight.npz/.csv/.png, result.json")
+@friendly_errors
+def fly(hil_target: str, policy: str, controller: str | None, reference: str | None, track_name: str, drone: str,
+        connect: str, mocap: str | None,
+        state_source: str, px4_build: str | None, model: str, laps: int | None, max_tilt: float, dry_run: bool,
+        keep_logs: bool, yes: bool, out: str) -> None:
+    """Fly a policy through PX4 offboard (body rates + collective thrust). See docs/hil.md.
+
+    \b
+    quadrace fly --hil px4-sitl --px4-build ~/PX4-Autopilot/build/px4_sitl_default
+    quadrace fly --hil px4-sih --policy policy.qpol
+    quadrace fly --hil real --connect serial:///dev/ttyACM0:921600 --mocap vicon://192.168.1.10 --state mocap
+    Exit code 0: all gates, no crash, no safety trigger; 1: flown but not clean; 2: bad input or refused.
+    """
+    from hil.fly import FlyArgs
+    from hil.fly import fly as run_flight
+    from hil.mavlink_io import LinkError
+    from hil.offboard import OffboardError
+
+    if (controller is None) != (reference is None):
+        raise ConfigError("--controller mpc|l1mpc and --reference go together")
+    if controller is not None:
+        policy = f"reference:{reference}" + (":l1" if controller == "l1mpc" else "")
+
+    args = FlyArgs(hil=hil_target, policy=policy, track=track_name, drone=drone, connect=connect, mocap=mocap,
+                   state_source=state_source, px4_build=px4_build, model=model, laps=laps, dry_run=dry_run,
+                   yes=yes or hil_target != "real", out=out, max_tilt_deg=max_tilt, keep_logs=keep_logs)
+    try:
+        r = run_flight(args, echo=click.echo)
+    except (OffboardError, LinkError) as exc:
+        click.echo(f"error: {exc}", err=True)
+        sys.exit(2)
+    laps_txt = ", ".join(f"{t:.2f} s" for t in r.lap_times) or "-"
+    click.echo(f"gates passed {r.gates_passed}/{r.gates_total}, laps {laps_txt}, crash {'YES' if r.crashed else 'no'}"
+               f", trigger {r.trigger or '-'}, landed {r.landed}")
+    click.echo(f"hover thrust {r.hover_thrust} (theory {r.hover_thrust_theory:.4f}); files: {r.files}")
+    if r.loop_period_ms:
+        click.echo("control loop period mean {mean:.2f} ms, p99 {p99:.2f} ms, max {max:.2f} ms".format(
+            **r.loop_period_ms))
+    if r.policy_ms:
+        iters = f", mean iterations {r.mpc_iters_mean:.2f}" if r.mpc_iters_mean is not None else ""
+        click.echo("policy step mean {mean:.3f} ms, p99 {p99:.3f} ms, max {max:.3f} ms; ".format(**r.policy_ms)
+                   + f"MPC failures {r.mpc_failures}, unconverged {r.mpc_unconverged}{iters}")
+    if r.smoothness:
+        click.echo("race-phase commands: |d rate| {rate_delta_mean:.3f} rad/s per tick, rates above 5 Hz "
+                   "{rate_hf_rms:.3f} rad/s RMS".format(**r.smoothness))
+    if r.hold_error_m:
+        click.echo("hover hold error |p - target|: mean {mean:.3f} m, max {max:.3f} m, final {final:.3f} m, "
+                   "second half mean {second_half_mean:.3f} m / max {second_half_max:.3f} m".format(**r.hold_error_m))
+    sys.exit(0 if r.ok or dry_run else 1)
+

@@ -1,0 +1,168 @@
+"""A loaded policy export, ready to fly: the network (rebuilt by ``hil.export.load_policy``), the observation
+normalization, the action map, and for AC-MPC the iLQR rebuilt from the manifest's ``mpc`` block with the
+trainer's warm start. The file format and its checks are in ``hil/export.py`` and ``hil/policy_file.py``."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from quadrace import ConfigError
+from quadrace.drone import DroneParams
+from quadrace.track import Track
+
+KINDS = ("mlp", "acmpc")
+MPC_KEYS = ("horizon", "model", "integrator", "dt", "settings", "centred", "warm_start", "action_map", "mass",
+            "nu", "tau_ref")
+SETTING_RANGES = {"max_iter": (1, 1000), "tol": (0.0, 1e6), "u_tol": (0.0, 1e6), "step_tol": (0.0, 1e6),
+                  "ls_decay": (0.0, 1.0),
+                  "ls_max_iter": (1, 100), "reg_init": (0.0, 1e12), "reg_max": (0.0, 1e12),
+                  "reg_factor": (1.0, 1e6), "qp_max_iter": (1, 1000)}
+
+
+@dataclass
+class PolicyOutput:
+    """One deterministic policy step: ``action`` [c, wx, wy, wz] (physical) and, for AC-MPC, the solver's flags."""
+
+    action: np.ndarray
+    failed: bool = False  # MPC failure (non-finite inputs or numerical breakdown; the action is then the fallback)
+    converged: bool = True
+    iters: int = 0
+
+
+class MPCRuntime:
+    """The MPC half of an AC-MPC export, rebuilt from the manifest: ``DiffMPC`` on ``make_model(model, drone)`` with
+    the trained settings, a drone-centred x0 and the warm start of the trainer's rollout (previous u shifted by one
+    stage; hover after ``reset``). Action mapping and normalization: ``acmpc.policy.mpc_mean`` (the actor's code)."""
+
+    def __init__(self, mpc: dict[str, Any], drone: DroneParams, action: Any, source: str = "<policy>"):
+        import torch
+
+        from acmpc.dynamics import make_model
+        from acmpc.solver import DiffMPC, MPCSettings
+
+        missing = [k for k in MPC_KEYS if k not in mpc]
+        if missing:
+            raise ConfigError(f"{source}: AC-MPC manifest lacks mpc.{', mpc.'.join(missing)}")
+        if mpc["model"] not in ("rotor", "ctbr") or mpc["action_map"] != mpc["model"]:
+            raise ConfigError(f"{source}: unsupported MPC model / action map {mpc['model']!r} / {mpc['action_map']!r}")
+        if mpc["integrator"] not in ("rk4", "euler"):
+            raise ConfigError(f"{source}: unsupported integrator {mpc['integrator']!r} (rk4|euler)")
+        if mpc["centred"] != "positions" or mpc["warm_start"] != "shift":
+            raise ConfigError(f"{source}: unsupported MPC convention centred={mpc['centred']!r}, "
+                              f"warm_start={mpc['warm_start']!r} (this quadrace runs 'positions' / 'shift')")
+        h = mpc["horizon"]
+        if isinstance(h, bool) or not isinstance(h, int) or h < 2:
+            raise ConfigError(f"{source}: mpc.horizon must be an integer >= 2, got {h!r}")
+        known = {f.name for f in dataclasses.fields(MPCSettings)}
+        if not isinstance(mpc["settings"], dict) or set(mpc["settings"]) - known:
+            extra = sorted(set(mpc["settings"]) - known) if isinstance(mpc["settings"], dict) else mpc["settings"]
+            raise ConfigError(f"{source}: unknown MPC solver settings {extra} (exported by a newer quadrace?)")
+        for key, value in mpc["settings"].items():
+            lo, hi = SETTING_RANGES.get(key, (None, None))
+            if lo is None:
+                continue
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not lo <= value <= hi \
+                    or (isinstance(lo, int) and not isinstance(value, int)):
+                raise ConfigError(f"{source}: mpc.settings.{key} = {value!r} is outside [{lo}, {hi}]")
+        dt = mpc["dt"]
+        if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not 0.0 < dt <= 0.1:
+            raise ConfigError(f"{source}: mpc.dt = {dt!r} s must be in (0, 0.1]")
+        if not isinstance(mpc["mass"], (int, float)) or not np.isclose(float(mpc["mass"]), drone.mass, rtol=1e-9):
+            raise ConfigError(f"{source}: mpc.mass {mpc['mass']} differs from the manifest drone's {drone.mass}")
+        self.dt = float(dt)
+        self.model = make_model(mpc["model"], drone, dt=self.dt, integrator=mpc["integrator"])
+        if int(mpc["nu"]) != self.model.nu:
+            raise ConfigError(f"{source}: mpc.nu {mpc['nu']} does not match the {mpc['model']} model ({self.model.nu})")
+        self.settings = MPCSettings(**mpc["settings"])
+        self.mpc = DiffMPC(self.model, horizon=h, settings=self.settings)
+        self.kind, self.N, self.mass = mpc["model"], h, float(mpc["mass"])
+        self.scale = action
+        self.tau_ref = np.asarray(mpc["tau_ref"], dtype=float)
+        hover_ref = torch.cat([self.model.hover_state(1)[0], self.model.hover_u]).double().numpy()
+        if self.tau_ref.shape != hover_ref.shape or not np.allclose(self.tau_ref, hover_ref, rtol=1e-5, atol=1e-6):
+            raise ConfigError(f"{source}: mpc.tau_ref must be the {mpc['model']} model's hover reference "
+                              f"(state, input) for this drone, {np.round(hover_ref, 4).tolist()}")
+        self._hover = torch.as_tensor(np.asarray(self.model.hover_u), dtype=torch.float32).expand(h, 1, -1).clone()
+        self.u_prev: Any = None
+
+    def reset(self) -> None:
+        """Forget the warm start (next solve starts from hover), as after an env reset."""
+        self.u_prev = None
+
+    def step(self, C: Any, c: Any, x0: Any) -> tuple[Any, Any]:
+        """C, c from the cost map, x0 (1, nx) float32 world state -> (a_n (1, 4), MPCSolution); shifts the warm
+        start."""
+
+        from acmpc.policy import centre_state, mpc_mean, shift_warm_start
+
+        u_init = self._hover.clone() if self.u_prev is None else self.u_prev
+        mean, sol = mpc_mean(self.mpc, self.kind, self.mass, self.scale, C, c, centre_state(x0), u_init)
+        self.u_prev = shift_warm_start(sol.u)  # the trainer's rollout warm start
+        return mean, sol
+
+
+@dataclass
+class ExportedPolicy:
+    """A loaded export: ``step(obs (obs_dim,), x0 (nx,)) -> PolicyOutput`` (action [c, wx, wy, wz] in physical units
+    plus the MPC flags); ``act`` returns the action only. ``stats`` counts steps, MPC failures and unconverged."""
+
+    module: Any  # the rebuilt network (MLPActor or CostMap), eval mode
+    manifest: dict[str, Any]
+    drone: DroneParams
+    track: Track
+    action: Any  # acmpc.policy.ActionScale
+    sha256: str  # the file's seal (manifest["sha256"])
+    mpc: MPCRuntime | None = None
+    norm: Any = None  # acmpc.normalizer.RunningMeanStd or None
+
+    def __post_init__(self) -> None:
+        self.reset_stats()
+
+    def reset_stats(self) -> None:
+        self.stats = {"steps": 0, "mpc_failures": 0, "mpc_unconverged": 0, "mpc_iters": 0}
+
+    @property
+    def kind(self) -> str:
+        return str(self.manifest["kind"])
+
+    @property
+    def obs_dim(self) -> int:
+        return int(self.manifest["obs_dim"])
+
+    @property
+    def nx(self) -> int:
+        return int(self.manifest["nx"])
+
+    def normalize(self, obs: np.ndarray) -> np.ndarray:
+        return obs.astype(np.float32) if self.norm is None else self.norm.normalize(obs)
+
+    def reset(self) -> None:
+        if self.mpc is not None:
+            self.mpc.reset()
+
+    def step(self, obs: np.ndarray, x0: np.ndarray) -> PolicyOutput:
+        import torch
+
+        obs_t = torch.as_tensor(self.normalize(np.asarray(obs))[None])
+        x0_t = torch.as_tensor(np.asarray(x0, dtype=np.float32)[None])
+        with torch.no_grad():
+            if self.mpc is None:
+                out = PolicyOutput(self.action.to_physical(self.module(obs_t).mean.numpy()[0].astype(float)))
+            else:
+                C, c = self.module(obs_t)
+                a_n, sol = self.mpc.step(C, c, x0_t)
+                out = PolicyOutput(self.action.to_physical(a_n.numpy()[0].astype(float)), failed=bool(sol.failed[0]),
+                                   converged=bool(sol.converged[0]), iters=int(sol.iters[0]))
+        st = self.stats
+        st["steps"] += 1
+        st["mpc_failures"] += int(out.failed)
+        st["mpc_unconverged"] += int(not out.converged and not out.failed)
+        st["mpc_iters"] += out.iters
+        return out
+
+    def act(self, obs: np.ndarray, x0: np.ndarray) -> np.ndarray:
+        return self.step(obs, x0).action

@@ -1,0 +1,61 @@
+"""What a flight is asked to do (``FlightConfig``) and what it reports (``FlightResult``, written to
+``result.json`` by ``hil.flight_log.save_result``); the phase codes of the flight log."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from hil.safety import Envelope
+
+HIL_TARGETS = ("px4-sitl", "px4-sih", "real")
+
+
+@dataclass
+class FlightConfig:
+    hil: str = "px4-sitl"
+    connect: str = "udpin://127.0.0.1:14540"
+    rate_hz: float = 50.0
+    connect_timeout: float = 30.0
+    state_timeout: float = 30.0  # s to wait for the first state estimate
+    takeoff_timeout: float = 25.0
+    arm_retry: float = 30.0  # s of re-trying while PX4's preflight checks settle after boot
+    laps: int | None = None  # default: the track's
+    state_source: str = "px4"  # px4 (ODOMETRY telemetry) | mocap (emulated in SITL: world truth; real: mocap)
+    dry_run: bool = False
+    set_params: bool = True
+    out: str = "flight"
+    envelope: Envelope | None = None
+    hold_speed: float = 3.0  # m/s: a geofence breach faster than this brakes first (PX4's Hold only below it)
+
+
+@dataclass
+class FlightResult:
+    target: str
+    gates_passed: int = 0
+    gates_total: int = 0
+    lap_times: list[float] = field(default_factory=list)
+    crashed: bool = False
+    trigger: str | None = None
+    landed: bool = False
+    hover_thrust: float | None = None  # measured mean normalized thrust while holding the start point
+    hover_thrust_theory: float | None = None
+    loop_period_ms: dict[str, float] = field(default_factory=dict)
+    policy_ms: dict[str, float] = field(default_factory=dict)  # wall time of one policy step (obs -> action)
+    mpc_failures: int = 0  # AC-MPC solves flagged failed (each one also ends the flight: trigger "solver")
+    mpc_unconverged: int = 0  # solves that stopped at max_iter without meeting tol / u_tol (acmpc.solver)
+    mpc_iters_mean: float | None = None
+    hold_error_m: dict[str, float] = field(default_factory=dict)  # hover: |p - target| in the policy phase
+    setpoints_sent: int = 0
+    files: dict[str, str] = field(default_factory=dict)
+    bridge: dict[str, Any] = field(default_factory=dict)
+    link: dict[str, Any] = field(default_factory=dict)  # offboard link counters (Flight._link_summary)
+    smoothness: dict[str, float] = field(default_factory=dict)  # race-phase commands (quadrace.smoothness)
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return not self.crashed and self.trigger is None and self.gates_passed >= self.gates_total
+
+
+PHASE_IDLE, PHASE_TAKEOFF, PHASE_RACE, PHASE_LAND, PHASE_BRAKE = 0, 1, 2, 3, 4

@@ -1,0 +1,73 @@
+"""Our drone in PX4's units: collective thrust -> PX4's normalized thrust, PX4's torque units, and the parameter
+set that makes PX4 fly our airframe with the training inner loop (``quadrace.rate_controller``).
+
+Thrust model (px4_notes §5d): PX4 passes the normalized thrust t in [0, 1] through the rate controller and the
+allocator; with THR_MDL_FAC matched to the motors the total thrust is t * N * T_max, so
+    t = c * m / (N * T_max),  hover t = m g / (N T_max)     (c = mass-normalized collective thrust, m/s^2).
+On our PX4 SITL bridge the motors are linear in thrust (THR_MDL_FAC = 0). On a real vehicle identify THR_MDL_FAC
+(thrust stand or PX4's thrust-curve guide) or the hover thrust will be off.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hil import frames
+from quadrace.drone import DroneParams
+
+
+def normalized_thrust(c: float | np.ndarray, drone: DroneParams) -> np.ndarray:
+    """Collective c (m/s^2) -> PX4 normalized thrust in [0, 1] (linear thrust path, see module doc)."""
+    return np.clip(np.asarray(c) * drone.mass / drone.collective_thrust_max, 0.0, 1.0)
+
+
+def hover_thrust(drone: DroneParams) -> float:
+    return float(drone.mass * drone.gravity / drone.collective_thrust_max)
+
+
+def px4_torque_units(drone: DroneParams) -> np.ndarray:
+    """N m per unit of PX4's normalized torque setpoint (roll, pitch, yaw) on our airframe.
+
+    PX4's multirotor allocator (``ControlAllocationPseudoInverse``, ``normalize_rpy``) scales the pseudo-inverse
+    of the rotor effectiveness: roll and pitch columns by one common factor sqrt(|col|^2 / (n_nonzero / 2)) (the
+    larger of the two), yaw by its largest entry; so PX4's rate-loop gains are in normalized torque, not N m.
+    For the 4s frame (CT 8.5 N, arms 0.075 / 0.10 m, KM 0.022): 1.803, 1.803, 0.748 N m (the flight ULog's
+    actuator_motors vs vehicle_torque_setpoint gives the same)."""
+    pos, km = frames.rotor_geometry_frd(drone.rotor_positions, drone.rotor_spin, drone.yaw_torque_coeff)
+    # FRD moments per unit actuator output (thrust u * CT along -z): roll -y, pitch x, yaw KM
+    E = drone.thrust_max * np.stack([-pos[:, 1], pos[:, 0], km])
+    mix = np.linalg.pinv(E)  # (n, 3) actuator per N m
+    nz = np.maximum((np.abs(mix) > 1e-3).sum(axis=0), 1)
+    rp = max(float(np.sqrt(np.sum(mix[:, j] ** 2) / (nz[j] / 2.0))) for j in (0, 1))
+    return np.array([1.0 / rp, 1.0 / rp, 1.0 / float(mix[:, 2].max())])
+
+
+def px4_params_for(drone: DroneParams, sitl: bool) -> dict[str, float | int]:
+    """PX4 parameters for flying ``drone`` in body-rate offboard (names/values explained in docs/hil.md).
+
+    Safety ones always; the airframe geometry, thrust and rate-loop gains only for our SITL world (on a real
+    vehicle they come from its own tuning). The rate loop is set to the training inner loop
+    (``quadrace.rate_controller``: torque = J rate_gain (omega_cmd - omega), no integrator, no filtering):
+    P = J rate_gain / px4_torque_units, I = D = FF = 0 and PX4's 2 Hz yaw-torque low-pass off.
+    """
+    params: dict[str, float | int] = {
+        "COM_OBL_RC_ACT": 4,  # offboard loss -> Land (PX4's default with no RC falls back to Return = climb)
+        "COM_OF_LOSS_T": 0.5,
+        "MPC_THR_HOVER": round(hover_thrust(drone), 4),  # land detector + hover-thrust estimator init
+        "COM_RC_IN_MODE": 4,  # no RC required (SITL / mocap lab)
+        "NAV_DLL_ACT": 0,
+    }
+    if not sitl:
+        return params
+    P = drone.inertia * drone.rate_gain / px4_torque_units(drone)
+    params |= {"THR_MDL_FAC": 0.0, "CA_ROTOR_COUNT": 4, "MC_YAW_TQ_CUTOFF": 0.0}
+    for ax, name in enumerate(("ROLL", "PITCH", "YAW")):
+        params |= {f"MC_{name}RATE_P": round(float(P[ax]), 5), f"MC_{name}RATE_I": 0.0,
+                   f"MC_{name}RATE_D": 0.0, f"MC_{name}RATE_FF": 0.0, f"MC_{name}RATE_K": 1.0}
+    pos, km = frames.rotor_geometry_frd(drone.rotor_positions, drone.rotor_spin, drone.yaw_torque_coeff)
+    for i in range(len(km)):
+        params[f"CA_ROTOR{i}_PX"] = round(float(pos[i, 0]), 4)
+        params[f"CA_ROTOR{i}_PY"] = round(float(pos[i, 1]), 4)
+        params[f"CA_ROTOR{i}_CT"] = round(float(drone.thrust_max), 4)
+        params[f"CA_ROTOR{i}_KM"] = round(float(km[i]), 4)
+    return params
