@@ -160,19 +160,8 @@ class Trainer:
         cfg, env = self.cfg, self.env
         T, B = cfg.n_steps, cfg.drones
         nx = state_size(self.agent.actor)
-        buf = Rollout(
-            obs=np.zeros((T, B, env.obs_dim), np.float32), x0=np.zeros((T, B, nx), np.float32),
-            actions=np.zeros((T, B, 4), np.float32), logp=np.zeros((T, B), np.float32),
-            values=np.zeros((T, B), np.float32), rewards=np.zeros((T, B), np.float32),
-            dones=np.zeros((T, B), np.float32),
-        )
-        if self.is_mpc:
-            N, nu = cfg.horizon, self.agent.actor.model.nu
-            buf.u_init = np.zeros((T, N, B, nu), np.float32)
-            if cfg.mpve:
-                buf.x_pred = np.zeros((T, N, B, nx), np.float32)
-                buf.gate_idx = np.zeros((T, B), np.int64)
-                buf.omega0 = np.zeros((T, B, 3), np.float32)
+        mpc = (cfg.horizon, self.agent.actor.model.nu) if self.is_mpc else None
+        buf = Rollout.allocate(T, B, env.obs_dim, nx, mpc=mpc, mpve=self.is_mpc and cfg.mpve)
         stats = EpisodeStats()
         mpc_time = 0.0
         for t in range(T):

@@ -24,6 +24,23 @@ class Rollout:
     gate_idx: np.ndarray | None = None  # (T, B)
     omega0: np.ndarray | None = None  # (T, B, 3)
 
+    @classmethod
+    def allocate(cls, T: int, B: int, obs_dim: int, nx: int, mpc: tuple[int, int] | None = None,
+                 mpve: bool = False) -> Rollout:
+        """Zeroed buffers; ``mpc`` = (horizon N, nu) adds the warm starts, ``mpve`` the predictions."""
+        f32 = np.float32
+        buf = cls(obs=np.zeros((T, B, obs_dim), f32), x0=np.zeros((T, B, nx), f32), actions=np.zeros((T, B, 4), f32),
+                  logp=np.zeros((T, B), f32), values=np.zeros((T, B), f32), rewards=np.zeros((T, B), f32),
+                  dones=np.zeros((T, B), f32))
+        if mpc is not None:
+            N, nu = mpc
+            buf.u_init = np.zeros((T, N, B, nu), f32)
+            if mpve:
+                buf.x_pred = np.zeros((T, N, B, nx), f32)
+                buf.gate_idx = np.zeros((T, B), np.int64)
+                buf.omega0 = np.zeros((T, B, 3), f32)
+        return buf
+
 
 @dataclass
 class EpisodeStats:

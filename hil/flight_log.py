@@ -83,3 +83,28 @@ def save_result(result: Any, log: FlightLog, out: str | Path, track: Track,
 def stats_ms(ms: np.ndarray) -> dict[str, float]:
     """mean / p99 / max of a series of durations in ms (loop periods, policy steps)."""
     return {"mean": float(ms.mean()), "p99": float(np.percentile(ms, 99)), "max": float(ms.max())}
+
+
+def link_summary(stats: Any, bad_fields: int) -> tuple[dict[str, Any], str | None]:
+    """What the offboard link dropped (``hil.mavlink_codec.LinkStats``): garbage, foreign senders (the link is
+    locked to PX4), bad fields. Returns the counters and a warning when anyone but PX4 sent datagrams."""
+    counters = {"rx_msgs": stats.rx_msgs, "bad_msgs": stats.bad_msgs, "bad_bytes": stats.bad_bytes,
+                "foreign_datagrams": stats.foreign_datagrams, "foreign_senders": list(stats.foreign_senders),
+                "bad_fields": bad_fields}
+    note = None
+    if stats.foreign_datagrams:
+        note = (f"offboard link dropped {stats.foreign_datagrams} datagrams from senders other than PX4: "
+                f"{', '.join(stats.foreign_senders)}")
+    return counters, note
+
+
+def race_summary(rows: list, race_phase: int, task: Any, period: float) -> dict[str, Any]:
+    """The policy phase of a flight log: the task's flight metrics (hover: hold error) and the smoothness of the
+    commands [c, cmd_wx, cmd_wy, cmd_wz] (``FlightLog.COLS`` 15..18) at the control ``period`` (s)."""
+    from quadrace.smoothness import command_smoothness
+
+    race = np.array([row for row in rows if row[1] == race_phase])
+    out = dict(task.flight_metrics(race[:, 2:5] if len(race) else []))
+    if len(race):
+        out["smoothness"] = command_smoothness(race[:, None, 15:19], period)
+    return out

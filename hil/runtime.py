@@ -26,7 +26,7 @@ from hil.flight_config import (
     FlightConfig,
     FlightResult,
 )
-from hil.flight_log import FlightLog, save_result, stats_ms
+from hil.flight_log import FlightLog, link_summary, race_summary, save_result, stats_ms
 from hil.mavlink_io import MAV, LinkError, MavLink
 from hil.offboard import Offboard, OffboardError
 from hil.policy_runner import PolicyRunner
@@ -35,7 +35,6 @@ from hil.safety import DISARM, HOLD, Envelope, SafetyMonitor, Trigger
 from hil.state import VehicleState
 from quadrace import ConfigError
 from quadrace.drone import DroneParams
-from quadrace.smoothness import command_smoothness
 from quadrace.track import Track
 
 __all__ = ["HIL_TARGETS", "PHASE_BRAKE", "PHASE_IDLE", "PHASE_LAND", "PHASE_RACE", "PHASE_TAKEOFF", "Flight",
@@ -157,15 +156,10 @@ class Flight:
         return self.result
 
     def _link_summary(self, link: MavLink) -> None:
-        """What the offboard link dropped: garbage, foreign senders (the link is locked to PX4), bad fields."""
-        st, r = link.stats, self.result
-        r.link = {"rx_msgs": st.rx_msgs, "bad_msgs": st.bad_msgs, "bad_bytes": st.bad_bytes,
-                  "foreign_datagrams": st.foreign_datagrams, "foreign_senders": list(st.foreign_senders),
-                  "bad_fields": self.off.tel.bad_fields if self.off else 0}
-        if st.foreign_datagrams:
-            r.notes.append(f"offboard link dropped {st.foreign_datagrams} datagrams from senders other than PX4: "
-                           f"{', '.join(st.foreign_senders)}")
-            self.echo(f"WARNING: {r.notes[-1]}")
+        self.result.link, note = link_summary(link.stats, self.off.tel.bad_fields if self.off else 0)
+        if note:
+            self.result.notes.append(note)
+            self.echo(f"WARNING: {note}")
 
     def _policy_summary(self) -> None:
         r = self.result
@@ -176,11 +170,8 @@ class Flight:
             r.mpc_failures, r.mpc_unconverged = st["mpc_failures"], st["mpc_unconverged"]
             if self.policy.exported.kind == "acmpc":
                 r.mpc_iters_mean = st["mpc_iters"] / st["steps"]
-        rows = [row for row in self.log.rows if row[1] == PHASE_RACE]
-        for key, value in self.policy.task.flight_metrics(np.array(rows)[:, 2:5] if rows else []).items():
-            setattr(r, key, value)  # hover: hold_error_m
-        if rows:  # the commands of the race phase: [c, cmd_wx, cmd_wy, cmd_wz] (FlightLog.COLS 15..18)
-            r.smoothness = command_smoothness(np.array(rows)[:, None, 15:19], self.period)
+        for key, value in race_summary(self.log.rows, PHASE_RACE, self.policy.task, self.period).items():
+            setattr(r, key, value)  # hover: hold_error_m; smoothness
 
     def race_tick(self, s: VehicleState) -> tuple[np.ndarray, Trigger | None]:
         """One policy step (timed) and its health check: non-finite action or MPC failure -> a trigger."""

@@ -51,7 +51,8 @@ def toy_plan(toy, drone):
 
 # ------------------------------------------------------------------ planner
 def test_planner_solves_a_two_gate_track_within_bounds(toy, toy_plan, drone):
-    from acmpc.baselines.planner import PlanSettings, point_mass_bound
+    from acmpc.baselines.planner import PlanSettings
+    from acmpc.baselines.point_mass import point_mass_bound
 
     ref, s = toy_plan, PlanSettings(nodes=10)
     assert ref.meta["ipopt_status"] in ("Solve_Succeeded", "Solved_To_Acceptable_Level")

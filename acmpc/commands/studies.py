@@ -141,7 +141,8 @@ def plan(track_name: str, out: str | None, thrust_margin: float, rate_margin: fl
          mode: str, drone: str, force: bool, show_png: str | None, bound: bool, as_json: bool) -> None:
     """Time-optimal reference through TRACK's gates (full rotor model, CasADi + IPOPT): quadrace[baselines]."""
     from acmpc.baselines.plan_files import plan_cached, plot_reference
-    from acmpc.baselines.planner import PlanSettings, point_mass_bound
+    from acmpc.baselines.planner import PlanSettings
+    from acmpc.baselines.point_mass import point_mass_bound
     from quadrace.drone import load_drone
     from quadrace.track import load_track
 
