@@ -31,3 +31,20 @@ def bench_train(agents: list[str], track: str = "circle", drones: int = 100, ite
             "mpc_solve_ms": float(np.mean([h["mpc_solve_ms"] for h in hist])),
         })
     return rows
+
+
+def bench_train_ranks(nproc: int, argv: list[str]) -> list[dict]:
+    """``quadrace bench train ARGV --json`` as ``nproc`` torchrun ranks (one thread each); rank 0's rows."""
+    import json
+    import os
+    import subprocess
+
+    from acmpc.launch import check_nproc, torchrun_command
+
+    check_nproc(nproc)
+    res = subprocess.run(torchrun_command(nproc, 0, ["bench", "train", *argv]),
+                         env=dict(os.environ, OMP_NUM_THREADS="1"), capture_output=True, text=True)
+    lines = [line for line in res.stdout.splitlines() if line.startswith("[")]
+    if res.returncode != 0 or not lines:
+        raise RuntimeError(f"bench train with {nproc} ranks failed:\n{res.stderr[-3000:]}")
+    return json.loads(lines[-1])

@@ -14,7 +14,11 @@ class RunningMeanStd:
 
     def update(self, x: np.ndarray) -> None:
         """x (B, *shape)."""
-        b_mean, b_var, b_count = x.mean(axis=0), x.var(axis=0), x.shape[0]
+        self.update_moments(x.mean(axis=0), x.var(axis=0), x.shape[0])
+
+    def update_moments(self, b_mean: np.ndarray, b_var: np.ndarray, b_count: float) -> None:
+        """Fold in a batch given by its mean, (population) variance and count (``acmpc.distributed`` merges the
+        ranks' batches into one this way)."""
         delta = b_mean - self.mean
         total = self.count + b_count
         self.mean = self.mean + delta * b_count / total

@@ -23,9 +23,11 @@ import numpy as np
 import torch
 from torch import nn
 
+from acmpc import distributed
 from acmpc.build import make_agent, make_env
 from acmpc.checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint, save_config
 from acmpc.config import TrainConfig
+from acmpc.distributed import DistContext, RankLost
 from acmpc.mpve import mpve_loss, rollout_predictions
 from acmpc.normalizer import RunningMeanStd
 from acmpc.policy import ActionScale, shift_warm_start, state_size
@@ -35,10 +37,9 @@ from acmpc.run_folder import (
     last_good_message,
     remove_orphan_temps,
     resumed_config,
-    truncate_metrics,
 )
 from acmpc.train_log import TrainingLog
-from quadrace import ConfigError
+from acmpc.trainer_state import checkpoint_payload, restore_trainer
 
 ACTION_AXES = ("c", "wx", "wy", "wz")  # names of the 4 normalized action axes in logs
 
@@ -69,15 +70,20 @@ def value_loss(v_new: torch.Tensor, returns: torch.Tensor) -> torch.Tensor:
 # GAE in acmpc.rollout_buffer; resume rules and run-folder clean-ups in acmpc.run_folder.
 class Trainer:
     def __init__(self, cfg: TrainConfig, out: str | Path, resume: bool = False, quiet: bool = False,
-                 changes: dict[str, Any] | None = None):
+                 changes: dict[str, Any] | None = None, ctx: DistContext | None = None):
         """``resume``: continue the checkpoint in ``out``; ``changes`` = the settings asked for explicitly (the
-        CLI's flags), checked by ``resumed_config`` (default: only ``cfg.iterations`` if set)."""
+        CLI's flags), checked by ``resumed_config`` (default: only ``cfg.iterations`` if set). ``ctx``: this
+        process's rank (default: what torchrun's environment says, else one process; ``acmpc.distributed``)."""
         self.out = Path(out)
-        self.quiet = quiet
+        self.ctx = ctx or distributed.init_from_env()
+        self.quiet = quiet or not self.ctx.is_main
         ckpt = None
+        if not resume and distributed.restarted_by_launcher() and (self.out / CHECKPOINT_NAME).exists():
+            resume = True  # torchrun restarted the job after a rank failed: continue from the last checkpoint
         if not resume:
             check_new_run_folder(self.out)
-        remove_orphan_temps(self.out)
+        if self.ctx.is_main:
+            remove_orphan_temps(self.out)
         if resume:
             ckpt = load_checkpoint(self.out)
             source = str(self.out / CHECKPOINT_NAME)
@@ -91,58 +97,35 @@ class Trainer:
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
         torch.manual_seed(cfg.seed)
-        self.env = make_env(cfg)
+        self.drones = self.ctx.shard(cfg.drones, "drones")  # this rank's share of the world batch
+        self.env = make_env(cfg, num_envs=self.drones, seed=self.ctx.seed(cfg.seed))
         self.agent = make_agent(cfg, self.env)
+        if self.ctx.active:  # same networks on every rank, different action samples
+            distributed.broadcast_module(self.agent, self.ctx)
+            torch.manual_seed(self.ctx.seed(cfg.seed))
         self.opt = torch.optim.Adam(self.agent.parameters(), lr=cfg.lr, eps=1e-5)
         self.norm = RunningMeanStd((self.env.obs_dim,))
         self.scale = ActionScale.for_env(self.env)
         self.is_mpc = cfg.agent == "acmpc"
         self.iteration, self.samples = 0, 0
-        self.obs, _ = self.env.reset(seed=cfg.seed)
-        self.u_prev = self.agent.actor.hover_u(cfg.drones) if self.is_mpc else None
+        self.obs, _ = self.env.reset(seed=self.ctx.seed(cfg.seed))
+        self.u_prev = self.agent.actor.hover_u(self.drones) if self.is_mpc else None
         self.history: list[dict[str, float]] = []
         self.mpc_failures = 0
         self.mpc_unconverged = 0  # solves that ended at max_iter without meeting the solver's convergence test
         self.best_lap = float("nan")  # s, fastest successful training lap so far (real starts only)
         self._collapse_warned = False
         if ckpt is not None:
-            self._restore(ckpt)
-        self.out.mkdir(parents=True, exist_ok=True)
-        save_config(self.out / "config.yaml", self.cfg.to_dict())
+            restore_trainer(self, ckpt)
+        if self.ctx.is_main:
+            self.out.mkdir(parents=True, exist_ok=True)
+            save_config(self.out / "config.yaml", self.cfg.to_dict())
 
-    # ---------------- checkpointing
-    def _payload(self) -> dict[str, Any]:
-        return {
-            "config": self.cfg.to_dict(), "iteration": self.iteration, "samples": self.samples,
-            "agent": self.agent.state_dict(), "optimizer": self.opt.state_dict(), "normalizer": self.norm.state_dict(),
-            "env_state": self.env.get_state(), "obs": self.obs, "u_prev": self.u_prev,
-            "torch_rng": torch.get_rng_state(), "mpc_failures": self.mpc_failures,
-            "mpc_unconverged": self.mpc_unconverged, "best_lap": self.best_lap,
-            "obs_dim": self.env.obs_dim, "track": self.cfg.track, "agent_kind": self.cfg.agent,
-        }
-
+    # ---------------- checkpointing (contents: acmpc.trainer_state)
     def save(self) -> None:
-        save_checkpoint(self.out / CHECKPOINT_NAME, self._payload())
-
-    def _restore(self, ckpt: dict[str, Any]) -> None:
-        src = self.out / CHECKPOINT_NAME
-        if ckpt.get("track") != self.cfg.track or ckpt.get("agent_kind") != self.cfg.agent:
-            raise ConfigError(f"{src}: checkpoint is for track {ckpt.get('track')!r} / agent "
-                              f"{ckpt.get('agent_kind')!r}, not {self.cfg.track!r} / {self.cfg.agent!r}")
-        try:
-            self.agent.load_state_dict(ckpt["agent"])
-            self.opt.load_state_dict(ckpt["optimizer"])
-        except (RuntimeError, KeyError, ValueError) as exc:
-            raise ConfigError(f"{src}: checkpoint does not match this agent ({exc})") from None
-        self.norm.load_state_dict(ckpt["normalizer"])
-        self.env.set_state(ckpt["env_state"])
-        self.obs, self.u_prev = ckpt["obs"], ckpt["u_prev"]
-        torch.set_rng_state(ckpt["torch_rng"])
-        self.iteration, self.samples = ckpt["iteration"], ckpt["samples"]
-        self.mpc_failures = ckpt.get("mpc_failures", 0)
-        self.mpc_unconverged = ckpt.get("mpc_unconverged", 0)
-        self.best_lap = ckpt.get("best_lap", float("nan"))
-        truncate_metrics(self.out, self.iteration)
+        payload = checkpoint_payload(self)  # every rank: its drones' state is gathered
+        if self.ctx.is_main:
+            save_checkpoint(self.out / CHECKPOINT_NAME, payload)
 
     # ---------------- rollout
     def _normalize(self, obs: np.ndarray) -> np.ndarray:
@@ -158,15 +141,19 @@ class Trainer:
     @torch.no_grad()
     def rollout(self) -> tuple[Rollout, EpisodeStats, float]:
         cfg, env = self.cfg, self.env
-        T, B = cfg.n_steps, cfg.drones
+        T, B = cfg.n_steps, self.drones
         nx = state_size(self.agent.actor)
         mpc = (cfg.horizon, self.agent.actor.model.nu) if self.is_mpc else None
         buf = Rollout.allocate(T, B, env.obs_dim, nx, mpc=mpc, mpve=self.is_mpc and cfg.mpve)
         stats = EpisodeStats()
         mpc_time = 0.0
+        failures = unconverged = 0
         for t in range(T):
             if cfg.normalize_obs:
-                self.norm.update(self.obs)
+                if self.ctx.active:  # every rank folds in the same merged batch: identical normalizers
+                    self.norm.update_moments(*distributed.merged_moments(self.obs, self.ctx))
+                else:
+                    self.norm.update(self.obs)
             obs_n = self._normalize(self.obs)
             x0 = env.mpc_state()[:, :nx]
             t0 = time.perf_counter()
@@ -181,8 +168,8 @@ class Trainer:
             buf.logp[t], buf.values[t] = dist.log_prob(a).numpy(), value.numpy()
             if self.is_mpc:
                 buf.u_init[t] = self.u_prev.numpy()
-                self.mpc_failures += int(out.failed.sum())
-                self.mpc_unconverged += int((~out.converged & ~out.failed).sum())
+                failures += int(out.failed.sum())
+                unconverged += int((~out.converged & ~out.failed).sum())
                 if cfg.mpve:
                     buf.x_pred[t] = out.x.numpy()
                     buf.gate_idx[t] = env.gate_idx
@@ -206,13 +193,21 @@ class Trainer:
         obs_n = self._normalize(self.obs)
         last_value = self.agent.value(torch.as_tensor(obs_n)).numpy()
         self._last_value = last_value
+        if self.ctx.active:  # the logged counts and episode statistics are the whole world batch's
+            failures, unconverged = (int(v) for v in distributed.global_sums([failures, unconverged], self.ctx))
+            stats = EpisodeStats.merged(distributed.gather_objects(stats, self.ctx))
+        self.mpc_failures += failures
+        self.mpc_unconverged += unconverged
         return buf, stats, mpc_time
 
     def agent_action_to_env(self, a_norm: np.ndarray) -> np.ndarray:
         return self.scale.to_physical(a_norm)
 
     # ---------------- update
-    def update(self, buf: Rollout) -> dict[str, float]:
+    def update(self, buf: Rollout, schedule: list[list[torch.Tensor]] | None = None) -> dict[str, float]:
+        """``epochs`` passes of minibatch steps over ``buf``. ``schedule`` (epochs x minibatches of indices into
+        the flattened (T * B) samples): the minibatches to use instead of a fresh permutation per epoch (the
+        distributed-equivalence test gives each rank its part of one global schedule)."""
         cfg = self.cfg
         T, B = buf.rewards.shape
         adv, ret = compute_gae(buf.rewards, buf.values, buf.dones, self._last_value, cfg.gamma, cfg.gae_lambda)
@@ -231,17 +226,20 @@ class Trainer:
         lr = cfg.learning_rate(self.samples, self.iteration)
         for g in self.opt.param_groups:
             g["lr"] = lr
-        mb = min(cfg.minibatch_size, n)
+        mb = self.ctx.shard(min(cfg.minibatch_size, n * self.ctx.world), "minibatch_size")  # per rank
         logs: dict[str, list[float]] = {k: [] for k in ("pg_loss", "v_loss", "entropy", "kl", "clipfrac", "mpve_loss")}
-        for _ in range(cfg.epochs):
-            perm = torch.randperm(n)
-            for start in range(0, n - mb + 1, mb):
-                idx = perm[start : start + mb]
+        for epoch in range(cfg.epochs):
+            if schedule is None:
+                perm = torch.randperm(n)
+                batches = [perm[start : start + mb] for start in range(0, n - mb + 1, mb)]
+            else:
+                batches = schedule[epoch]
+            for idx in batches:
                 out = self.agent.actor(flat["obs"][idx], flat["x0"][idx], None if u_init is None else u_init[:, idx])
                 dist = self.agent.dist(out)
                 logp = dist.log_prob(flat["actions"][idx])
                 a = flat["adv"][idx]
-                a = (a - a.mean()) / (a.std() + 1e-8)
+                a = distributed.normalize_advantages(a, self.ctx)  # over the whole minibatch (all ranks)
                 pg, kl, cf = ppo_policy_loss(logp, flat["logp"][idx], a, cfg.clip)
                 v_loss = value_loss(self.agent.value(flat["obs"][idx]), flat["ret"][idx])
                 ent = dist.entropy().mean()
@@ -255,6 +253,7 @@ class Trainer:
                                            + last_good_message(self.out))
                 self.opt.zero_grad(set_to_none=True)
                 loss.backward()
+                distributed.average_gradients(list(self.agent.parameters()), self.ctx)  # mean over ranks
                 gnorm = nn.utils.clip_grad_norm_(self.agent.parameters(), cfg.max_grad_norm)
                 if not torch.isfinite(gnorm):
                     raise TrainingDiverged(f"gradient norm became {float(gnorm)} at iteration {self.iteration}; "
@@ -264,8 +263,11 @@ class Trainer:
                     logs[k].append(float(v.detach()))
         res = {k: float(np.mean(v)) for k, v in logs.items() if v}
         res["lr"] = lr
-        var = np.var(ret)
-        res["explained_variance"] = float(1 - np.var(ret - buf.values) / var) if var > 0 else float("nan")
+        if self.ctx.active:
+            res = distributed.global_logs(res, ret, buf.values, self.ctx)
+        else:
+            var = np.var(ret)
+            res["explained_variance"] = float(1 - np.var(ret - buf.values) / var) if var > 0 else float("nan")
         return res
 
     # ---------------- diagnostics
@@ -284,6 +286,16 @@ class Trainer:
         if stop_after is not None:
             total = min(total, self.iteration + stop_after)
         log = TrainingLog(self.out, self.samples, total, self.iteration, show=progress and not self.quiet)
+        try:
+            self._train_loop(total, log)
+        except RankLost as exc:
+            raise RankLost(f"{exc} at iteration {self.iteration}; stopping. {last_good_message(self.out)}") from None
+        finally:
+            log.close()
+        return self.history
+
+    def _train_loop(self, total: int, log: TrainingLog) -> None:
+        cfg = self.cfg
         while self.iteration < total:
             t0 = time.perf_counter()
             failures_before, unconverged_before = self.mpc_failures, self.mpc_unconverged
@@ -300,7 +312,8 @@ class Trainer:
                    # nonconvergence = finite answer, but the convergence test not met within mpc_max_iter
                    "mpc_failure_rate": (self.mpc_failures - failures_before) / cfg.samples_per_iteration,
                    "mpc_nonconvergence_rate": (self.mpc_unconverged - unconverged_before) / cfg.samples_per_iteration,
-                   "reward_mean": float(buf.rewards.mean()), **stats.summary(), **losses,
+                   "reward_mean": distributed.mean_over_ranks(float(buf.rewards.mean()), self.ctx),
+                   **stats.summary(), **losses,
                    "sim_warnings": float(sum(self.env.sim.warnings.values())),
                    **{f"std_{k}": float(v)
                       for k, v in zip(ACTION_AXES, self.agent.log_std.detach().exp(), strict=True)}}
@@ -309,13 +322,12 @@ class Trainer:
             row["best_lap_time"] = self.best_lap
             row["entropy_collapse"] = float(self._entropy_collapsed(row))
             self.history.append(row)
-            log.write(row)  # before the checkpoint: rows past the checkpoint are dropped on resume (run_folder)
+            if self.ctx.is_main:  # before the checkpoint: rows past the checkpoint are dropped on resume
+                log.write(row)
             if self.iteration % cfg.checkpoint_every == 0 or self.iteration == cfg.num_iterations:
                 self.save()
-            if row["entropy_collapse"] and not self._collapse_warned:
+            if row["entropy_collapse"] and not self._collapse_warned and self.ctx.is_main:
                 self._collapse_warned = True
                 log.warn(f"warning: exploration collapsed at iteration {self.iteration}: policy std "
                          f"{self._std_geomean():.3f} < half its initial {math.exp(cfg.log_std_init):.3f} while the "
                          f"success rate is 0 (see docs/training.md, 'Diagnostics')")
-        log.close()
-        return self.history

@@ -59,6 +59,15 @@ class EpisodeStats:
         self.lengths += info["episode_length"][mask].astype(float).tolist()
         self.lap_times += info["lap_time"][mask & info["success"]].tolist()
 
+    @classmethod
+    def merged(cls, parts: list[EpisodeStats]) -> EpisodeStats:
+        """The statistics of several ranks' episodes as one (rank order)."""
+        out = cls()
+        for p in parts:
+            for f in ("returns", "success", "lap_times", "gates", "lengths"):
+                getattr(out, f).extend(getattr(p, f))
+        return out
+
     def summary(self) -> dict[str, float]:
         def mean(x: list[float]) -> float:
             return float(np.mean(x)) if x else float("nan")

@@ -39,3 +39,26 @@ def int_list(text: str, option: str, allow_empty: bool = False) -> list[int]:
     if not values and not allow_empty:
         raise ConfigError(f"{option} must name at least one integer, got {text!r}")
     return values
+
+
+def argv_from_params(ctx: click.Context, skip: tuple[str, ...] = ()) -> list[str]:
+    """The command line that gives the same parameters as ``ctx`` (options set to their default are left out):
+    how ``train --nproc N`` hands its own arguments to the torchrun ranks."""
+    argv: list[str] = []
+    for p in ctx.command.params:
+        value = ctx.params.get(p.name)
+        if p.name in skip or value is None or value == p.default:
+            continue
+        if isinstance(p, click.Argument):
+            argv.append(str(value))
+        elif getattr(p, "is_flag", False) or isinstance(value, bool):
+            if value:
+                argv.append(p.opts[0])
+            elif p.secondary_opts:
+                argv.append(p.secondary_opts[0])
+        elif getattr(p, "multiple", False):
+            for v in value:
+                argv += [p.opts[0], str(v)]
+        else:
+            argv += [p.opts[0], str(value)]
+    return argv

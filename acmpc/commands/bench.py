@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from quadrace.command_support import friendly_errors, int_list
+from quadrace.command_support import argv_from_params, friendly_errors, int_list
 
 
 @click.command("mpc")
@@ -102,23 +102,35 @@ def bench_tracking(reference: str | None, controller: str, batches: str, as_json
 @click.option("--n-steps", default=50, show_default=True)
 @click.option("--hidden", default="512,512", show_default=True, help="network sizes (the paper's by default)")
 @click.option("--threads", default=1, show_default=True, type=click.IntRange(0, 256),
-              help="torch threads (0 = torch's default: all cores)")
+              help="torch threads per process (0 = torch's default: all cores)")
+@click.option("--nproc", default="1", show_default=True,
+              help="data-parallel ranks to time, e.g. 1,2 (torchrun; --drones is the total over the ranks)")
 @click.option("--json", "as_json", is_flag=True)
 @friendly_errors
 def bench_train(agent: str, track: str, drones: int, iterations: int, n_steps: int, hidden: str,
-                threads: int, as_json: bool) -> None:
+                threads: int, nproc: str, as_json: bool) -> None:
     """Training samples/s (rollout + PPO update, paper hyperparameters) of AC-MPC and/or AC-MLP."""
-    from acmpc.bench_train import bench_train as run
+    import os
 
-    sizes = int_list(hidden, "--hidden")
-    rows = run(["acmpc", "acmlp"] if agent == "both" else [agent], track, drones, iterations, n_steps, hidden=sizes,
-               threads=threads)
+    from acmpc.bench_train import bench_train as run
+    from acmpc.bench_train import bench_train_ranks
+
+    sizes, ranks = int_list(hidden, "--hidden"), int_list(nproc, "--nproc")
+    agents = ["acmpc", "acmlp"] if agent == "both" else [agent]
+    if ranks != [1]:  # each rank count in its own torchrun job
+        rows = [r | {"nproc": n} for n in ranks for r in bench_train_ranks(
+            n, argv_from_params(click.get_current_context(), skip=("nproc", "as_json")) + ["--json"])]
+    else:
+        rows = run(agents, track, drones, iterations, n_steps, hidden=sizes, threads=threads)
+        if int(os.environ.get("RANK", "0")) != 0:
+            return  # a torchrun rank other than 0: rank 0 reports
     if as_json:
         click.echo(json.dumps(rows))
         return
     for r in rows:
-        click.echo(f"{r['agent']:>6}: {r['samples_per_s']:8.0f} samples/s  (rollout {r['rollout_s']:.2f} s, "
+        ranks_txt = f" {r['nproc']} rank(s)" if "nproc" in r else ""
+        click.echo(f"{r['agent']:>6}{ranks_txt}: {r['samples_per_s']:8.0f} samples/s  (rollout {r['rollout_s']:.2f} s, "
                    f"update {r['update_s']:.2f} s per {r['samples_per_iteration']} samples)")
-    if len(rows) == 2:
+    if len(rows) == 2 and "nproc" not in rows[0]:
         click.echo(f"AC-MPC time per sample = {rows[1]['samples_per_s'] / rows[0]['samples_per_s']:.2f} x AC-MLP's")
 

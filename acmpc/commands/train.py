@@ -9,7 +9,7 @@ from pathlib import Path
 import click
 
 from quadrace import ConfigError
-from quadrace.command_support import AERO_CHOICE, friendly_errors, int_list
+from quadrace.command_support import AERO_CHOICE, argv_from_params, friendly_errors, int_list
 
 AGENT_CHOICE = click.Choice(["acmpc", "acmlp"])
 
@@ -57,10 +57,15 @@ MPC_CHOICE = click.Choice(["rotor", "ctbr"])
               "the spread (OUT/seeds.md); re-run to resume")
 @click.option("--jobs", type=int, default=1, show_default=True, help="with --seeds: seeds trained in parallel "
               "processes (one torch thread each)")
+@click.option("--nproc", type=int, default=1, show_default=True,
+              help="data-parallel ranks on this machine (torchrun, Gloo; --drones and --minibatch are the totals "
+                   "over the ranks); several machines: docs/distributed.md")
+@click.option("--max-restarts", type=click.IntRange(0, 100), default=0, show_default=True,
+              help="with --nproc: torchrun restarts the ranks after a failure, resuming from the last checkpoint")
 @friendly_errors
 def train(track, agent, horizon, mpc_model, cost, mpve, mpve_weight, gae_lambda, aero_model, drones, samples,
           iterations, n_steps, minibatch, epochs, hidden, seed, out, resume, config_file, eval_episodes,
-          threads, gate_start_prob, squash, randomize, action_rate_penalty, seeds, jobs) -> None:
+          threads, gate_start_prob, squash, randomize, action_rate_penalty, seeds, jobs, nproc, max_restarts) -> None:
     """Train an AC-MPC or AC-MLP racing policy with PPO (progress bar, TensorBoard, atomic checkpoints)."""
     from acmpc.config import TrainConfig
     from acmpc.evaluate import config_with_overrides, evaluate, format_summary
@@ -79,8 +84,15 @@ def train(track, agent, horizon, mpc_model, cost, mpve, mpve_weight, gae_lambda,
     if resume and config_file:
         raise ConfigError("--resume takes its settings from the checkpoint; --config cannot be combined with it")
     if seeds is not None:
+        if nproc != 1:
+            raise ConfigError("--seeds trains independent runs (--jobs for parallel ones); --nproc cannot be added")
         _train_seeds(cfg, seeds, out, resume, jobs)
         return
+    if nproc != 1 or max_restarts:
+        from acmpc.launch import launch_ranks
+
+        sys.exit(launch_ranks(nproc, max_restarts, cfg if not resume else None,
+                              argv_from_params(click.get_current_context(), skip=("nproc", "max_restarts"))))
     if resume:
         if not Path(resume).is_dir():
             raise ConfigError(f"--resume: run folder not found: {resume}")
@@ -89,8 +101,12 @@ def train(track, agent, horizon, mpc_model, cost, mpve, mpve_weight, gae_lambda,
         run_dir = out or f"runs/{_track_stem(cfg.track)}_{cfg.agent}_s{cfg.seed}"
     trainer = Trainer(cfg, run_dir, resume=bool(resume), changes=asked if resume else None)
     cfg = trainer.cfg
+    if not trainer.ctx.is_main:  # a torchrun rank: train in step with rank 0, which alone reports and evaluates
+        trainer.train()
+        return
+    ranks = f" over {trainer.ctx.world} ranks" if trainer.ctx.active else ""
     click.echo(f"training {cfg.agent} on '{cfg.track}' ({cfg.aero_model}): {cfg.num_iterations} iterations x "
-               f"{cfg.samples_per_iteration} samples, {cfg.drones} drones -> {run_dir}")
+               f"{cfg.samples_per_iteration} samples, {cfg.drones} drones{ranks} -> {run_dir}")
     finished_before = bool(resume) and trainer.iteration >= cfg.num_iterations
     try:
         trainer.train()

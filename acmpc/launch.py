@@ -1,0 +1,52 @@
+"""``quadrace train --nproc N``: start N data-parallel ranks on this machine through torchrun's elastic launcher.
+
+The ranks run ``python -m cli train ARGS`` (the same arguments without ``--nproc``) with torchrun's environment
+(``WORLD_SIZE``, ``RANK``, ``MASTER_ADDR``/``PORT``); ``acmpc.ppo.Trainer`` joins the process group from it
+(``acmpc.distributed``). Several machines: run torchrun yourself (docs/distributed.md).
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import warnings
+
+from acmpc.config import TrainConfig
+from quadrace import ConfigError
+
+
+def check_nproc(nproc: int, cores: int | None = None) -> None:
+    """Refuse nonsense (< 1, or > 4x the cores: each rank is one busy process); warn above the core count."""
+    cores = cores or os.cpu_count() or 1
+    if nproc < 1:
+        raise ConfigError(f"--nproc must be >= 1, got {nproc}")
+    if nproc > 4 * cores:
+        raise ConfigError(f"--nproc {nproc} is more than 4x this machine's {cores} cores: every rank is a busy "
+                          "process (use several machines, docs/distributed.md)")
+    if nproc > cores:
+        warnings.warn(f"--nproc {nproc} > {cores} cores: ranks will share cores and run slower", RuntimeWarning,
+                      stacklevel=2)
+
+
+def torchrun_command(nproc: int, max_restarts: int, cli_args: list[str]) -> list[str]:
+    """``torchrun --standalone`` (one machine, a free port) running ``python -m cli CLI_ARGS`` per rank."""
+    return [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}",
+            f"--max-restarts={max_restarts}", "-m", "cli", *cli_args]
+
+
+def launch_ranks(nproc: int, max_restarts: int, cfg: TrainConfig | None, argv: list[str]) -> int:
+    """Run the ranks to the end; returns torchrun's exit code (non-zero when a rank failed: its error is above).
+    ``cfg`` (None on --resume): checked to split over the ranks before anything starts."""
+    check_nproc(nproc)
+    if "LOCAL_RANK" in os.environ:
+        raise ConfigError("this process is already a torchrun rank: drop --nproc (torchrun's --nproc_per_node "
+                          "sets the ranks)")
+    if cfg is not None:
+        for name, total in (("drones", cfg.drones), ("minibatch_size", min(cfg.minibatch_size,
+                                                                            cfg.samples_per_iteration))):
+            if total % nproc:
+                raise ConfigError(f"{name} = {total} does not split over --nproc {nproc}: use a multiple of {nproc}")
+    env = dict(os.environ)
+    env.setdefault("OMP_NUM_THREADS", "1")  # one intra-op thread per rank (docs/training.md, "Threads")
+    return subprocess.run(torchrun_command(nproc, max_restarts, ["train", *argv]), env=env).returncode

@@ -1,0 +1,67 @@
+"""What a training checkpoint holds and how a trainer is rebuilt from it (``acmpc.ppo.Trainer.save`` / resume)."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+import torch
+
+from acmpc import distributed
+from acmpc.checkpoint import CHECKPOINT_NAME
+from acmpc.run_folder import truncate_metrics
+from quadrace import ConfigError
+
+if TYPE_CHECKING:
+    from acmpc.ppo import Trainer
+
+
+def rank_state(tr: Trainer) -> dict[str, Any]:
+    """What only this rank knows: its drones, their warm starts, its sampling RNG."""
+    return {"env_state": tr.env.get_state(), "obs": tr.obs, "u_prev": tr.u_prev,
+            "torch_rng": torch.get_rng_state()}
+
+
+def checkpoint_payload(tr: Trainer) -> dict[str, Any]:
+    """The checkpoint of ``tr``: rank 0's drones at the top level (as one process writes it), the other ranks'
+    in ``other_ranks`` (collective: every rank calls it)."""
+    ranks = distributed.gather_objects(rank_state(tr), tr.ctx)
+    payload = {
+        "config": tr.cfg.to_dict(), "iteration": tr.iteration, "samples": tr.samples,
+        "agent": tr.agent.state_dict(), "optimizer": tr.opt.state_dict(), "normalizer": tr.norm.state_dict(),
+        **ranks[0], "mpc_failures": tr.mpc_failures,
+        "mpc_unconverged": tr.mpc_unconverged, "best_lap": tr.best_lap,
+        "obs_dim": tr.env.obs_dim, "track": tr.cfg.track, "agent_kind": tr.cfg.agent,
+    }
+    if tr.ctx.active:
+        payload |= {"world_size": tr.ctx.world, "other_ranks": ranks[1:]}
+    return payload
+
+
+def restore_trainer(tr: Trainer, ckpt: dict[str, Any]) -> None:
+    """Load a checkpoint into a freshly built ``tr``. Same rank count: every rank continues its own drones
+    exactly; another one: networks, optimizer, normalizer and counters are kept, the episodes start afresh."""
+    src = tr.out / CHECKPOINT_NAME
+    if ckpt.get("track") != tr.cfg.track or ckpt.get("agent_kind") != tr.cfg.agent:
+        raise ConfigError(f"{src}: checkpoint is for track {ckpt.get('track')!r} / agent "
+                          f"{ckpt.get('agent_kind')!r}, not {tr.cfg.track!r} / {tr.cfg.agent!r}")
+    try:
+        tr.agent.load_state_dict(ckpt["agent"])
+        tr.opt.load_state_dict(ckpt["optimizer"])
+    except (RuntimeError, KeyError, ValueError) as exc:
+        raise ConfigError(f"{src}: checkpoint does not match this agent ({exc})") from None
+    tr.norm.load_state_dict(ckpt["normalizer"])
+    tr.iteration, tr.samples = ckpt["iteration"], ckpt["samples"]
+    if int(ckpt.get("world_size", 1)) == tr.ctx.world:  # each rank continues its own drones exactly
+        st = ckpt if tr.ctx.rank == 0 else ckpt["other_ranks"][tr.ctx.rank - 1]
+        tr.env.set_state(st["env_state"])
+        tr.obs, tr.u_prev = st["obs"], st["u_prev"]
+        torch.set_rng_state(st["torch_rng"])
+    else:  # another rank count: networks, optimizer, normalizer and counters kept; fresh episodes
+        seed = tr.ctx.seed(tr.cfg.seed) + tr.iteration
+        torch.manual_seed(seed)
+        tr.obs, _ = tr.env.reset(seed=seed)
+    tr.mpc_failures = ckpt.get("mpc_failures", 0)
+    tr.mpc_unconverged = ckpt.get("mpc_unconverged", 0)
+    tr.best_lap = ckpt.get("best_lap", float("nan"))
+    if tr.ctx.is_main:
+        truncate_metrics(tr.out, tr.iteration)

@@ -1,0 +1,203 @@
+"""Data-parallel PPO (acmpc.distributed): exact equivalence with one process, normalizer merge, torchrun runs
+that checkpoint and resume on 1 and 2 ranks, and a dead rank ending the job."""
+
+import os
+import socket
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from acmpc.config import TrainConfig
+from acmpc.distributed import DistContext, combine_moments
+from acmpc.ppo import Trainer
+from acmpc.rollout_buffer import Rollout
+
+CFG = dict(track="hover", agent="acmpc", drones=8, n_steps=6, minibatch_size=24, epochs=2, hidden=[16, 16], seed=5,
+           eval_episodes=0, threads=1)
+WORLD = 2
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _rank_slice(buf: dict, r: int, bl: int) -> Rollout:
+    """Rank r's drones of a global (T, B, ...) buffer (u_init is (T, N, B, nu))."""
+    out = {}
+    for k, v in buf.items():
+        if v is None:
+            out[k] = None
+        elif k == "u_init":
+            out[k] = v[:, :, r * bl:(r + 1) * bl].copy()
+        else:
+            out[k] = v[:, r * bl:(r + 1) * bl].copy()
+    return Rollout(**out)
+
+
+def _schedules(T: int, bl: int, epochs: int, mb_local: int, seed: int):
+    """Per-rank local minibatch indices and the one global schedule that is their union."""
+    g = torch.Generator().manual_seed(seed)
+    n_l, B = T * bl, bl * WORLD
+    local = [[[] for _ in range(epochs)] for _ in range(WORLD)]
+    glob = [[] for _ in range(epochs)]
+    for e in range(epochs):
+        perms = [torch.randperm(n_l, generator=g) for _ in range(WORLD)]
+        for k in range(n_l // mb_local):
+            parts = []
+            for r in range(WORLD):
+                idx = perms[r][k * mb_local:(k + 1) * mb_local]
+                local[r][e].append(idx)
+                t, b = idx // bl, idx % bl
+                parts.append(t * B + r * bl + b)  # the same samples in the global (T, B) flattening
+            glob[e].append(torch.cat(parts))
+    return local, glob
+
+
+def _rank_update(rank: int, port: int, tmp: str, buf: dict, last_value: np.ndarray, schedules) -> None:
+    import torch.distributed as dist
+
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    dist.init_process_group("gloo", rank=rank, world_size=WORLD)
+    try:
+        tr = Trainer(TrainConfig(**CFG), f"{tmp}/ranks", quiet=True, ctx=DistContext(rank, WORLD))
+        bl = tr.drones
+        tr._last_value = last_value[rank * bl:(rank + 1) * bl]
+        tr.update(_rank_slice(buf, rank, bl), schedule=schedules[rank])
+        if rank == 0:
+            torch.save({k: v.clone() for k, v in tr.agent.state_dict().items()}, f"{tmp}/ranks.pt")
+    finally:
+        dist.destroy_process_group()
+
+
+def _fields(buf: Rollout) -> dict:
+    return {k: getattr(buf, k) for k in Rollout.__dataclass_fields__}
+
+
+def test_two_ranks_take_the_same_step_as_one_process(tmp_path):
+    """One update: 2 ranks x 4 drones == 1 process x 8 drones on the same samples and minibatches (AC-MPC, so the
+    gradients pass through the MPC); a different minibatch schedule moves the parameters measurably."""
+    ref = Trainer(TrainConfig(**CFG), tmp_path / "one", quiet=True)
+    init = {k: v.clone() for k, v in ref.agent.state_dict().items()}
+    buf = ref.rollout()[0]
+    last_value = ref._last_value.copy()
+    local, glob = _schedules(CFG["n_steps"], CFG["drones"] // WORLD, CFG["epochs"],
+                             CFG["minibatch_size"] // WORLD, seed=0)
+    ref.update(buf, schedule=glob)
+    one = ref.agent.state_dict()
+    torch.multiprocessing.spawn(_rank_update, args=(_free_port(), str(tmp_path), _fields(buf), last_value, local),
+                                nprocs=WORLD, join=True)
+    two = torch.load(tmp_path / "ranks.pt")
+    diff = max(float((one[k] - two[k]).abs().max()) for k in one)
+    moved = max(float((one[k] - init[k]).abs().max()) for k in one)
+    assert diff < 1e-6, diff
+    assert moved > 1e-4  # the update did something, so agreeing is not trivial
+    # sensitivity: another schedule over the same data gives other parameters
+    other = Trainer(TrainConfig(**CFG), tmp_path / "other", quiet=True)
+    other._last_value = last_value
+    other.update(buf, schedule=_schedules(CFG["n_steps"], 4, CFG["epochs"], 12, seed=1)[1])
+    assert max(float((other.agent.state_dict()[k] - one[k]).abs().max()) for k in one) > 1e3 * max(diff, 1e-9)
+
+
+def test_merged_normalizer_moments_equal_one_pass():
+    rng = np.random.default_rng(0)
+    parts = [rng.normal(3.0, 2.0, size=(n, 5)) for n in (7, 13, 1)]
+    mean, var, count = combine_moments([(p.mean(0), p.var(0), float(len(p))) for p in parts])
+    allx = np.concatenate(parts)
+    assert count == len(allx)
+    np.testing.assert_allclose(mean, allx.mean(0), rtol=1e-12)
+    np.testing.assert_allclose(var, allx.var(0), rtol=1e-12)
+
+
+def test_context_shards_and_refuses_uneven_splits():
+    from quadrace import ConfigError
+
+    ctx = DistContext(rank=1, world=4)
+    assert ctx.shard(100, "drones") == 25 and ctx.seed(7) == 1007 and not ctx.is_main
+    with pytest.raises(ConfigError, match="drones = 10 does not split over 4 ranks"):
+        ctx.shard(10, "drones")
+    assert DistContext().seed(7) == 7 and not DistContext().active
+
+
+def _torchrun(args: list[str], cwd, timeout=240):
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    return subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
+                           "-m", "cli", "train", *args], cwd=cwd, env=env, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+TINY = ["--track", "hover", "--agent", "acmlp", "--drones", "8", "--n-steps", "10", "--minibatch", "40",
+        "--epochs", "2", "--hidden", "16,16", "--eval-episodes", "0"]
+
+
+def test_torchrun_two_ranks_checkpoint_and_resume_on_one_and_two(tmp_path):
+    import json
+
+    from acmpc.checkpoint import load_checkpoint
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    run = tmp_path / "run"
+    res = _torchrun([*TINY, "--iterations", "2", "--out", str(run)], cwd=root)
+    assert res.returncode == 0, res.stderr[-3000:]
+    ck = load_checkpoint(run)
+    assert ck["world_size"] == 2 and ck["samples"] == 2 * 8 * 10 and len(ck["other_ranks"]) == 1
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in rows] == [1, 2] and rows[-1]["samples"] == 160
+    # resume on 2 ranks (each its own drones), then on 1 (networks kept, fresh episodes)
+    res = _torchrun(["--resume", str(run), "--iterations", "3"], cwd=root)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert load_checkpoint(run)["iteration"] == 3
+    res = subprocess.run([sys.executable, "-m", "cli", "train", "--resume", str(run), "--iterations", "4"], cwd=root,
+                         capture_output=True, text=True, timeout=240)
+    assert res.returncode == 0, res.stderr[-3000:]
+    ck = load_checkpoint(run)
+    assert ck["iteration"] == 4 and ck["samples"] == 4 * 80 and "world_size" not in ck
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in rows] == [1, 2, 3, 4]
+
+
+def _dying_rank(rank: int, port: int, tmp: str) -> None:
+    import torch.distributed as dist
+
+    from acmpc.distributed import RankLost
+
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    dist.init_process_group("gloo", rank=rank, world_size=WORLD)
+    cfg = TrainConfig(**(CFG | {"agent": "acmlp", "iterations": 3}))
+    tr = Trainer(cfg, f"{tmp}/run", quiet=True, ctx=DistContext(rank, WORLD))
+    if rank == 1:
+        os._exit(3)  # a rank that dies without a word
+    try:
+        tr.train(progress=False)
+    except RankLost as exc:
+        with open(f"{tmp}/rank0.txt", "w") as f:
+            f.write(str(exc))
+        os._exit(0)
+    os._exit(5)  # training went on without its peer: wrong
+
+
+def test_a_dead_rank_ends_the_job_with_a_clear_message(tmp_path):
+    ctx = torch.multiprocessing.start_processes(_dying_rank, args=(_free_port(), str(tmp_path)), nprocs=WORLD,
+                                                join=False, start_method="spawn")
+    for p in ctx.processes:
+        p.join(timeout=120)
+    codes = [p.exitcode for p in ctx.processes]
+    assert codes == [0, 3], codes
+    msg = (tmp_path / "rank0.txt").read_text()
+    assert "rank 0" in msg and "lost" in msg and "No checkpoint was written yet" in msg
+
+
+def test_launcher_refuses_bad_nproc():
+    from acmpc.launch import check_nproc
+    from quadrace import ConfigError
+
+    with pytest.raises(ConfigError, match="must be >= 1"):
+        check_nproc(0, cores=2)
+    with pytest.raises(ConfigError, match="more than 4x"):
+        check_nproc(9, cores=2)
+    with pytest.warns(RuntimeWarning, match="ranks will share cores"):
+        check_nproc(3, cores=2)
