@@ -11,11 +11,11 @@ from __future__ import annotations
 import click
 
 from acmpc.commands.bench import bench_mpc, bench_mpc_accuracy, bench_tracking, bench_train
-from acmpc.commands.evaluate import eval_cmd, replay
+from acmpc.commands.evaluate import eval_cmd, replay, view
 from acmpc.commands.studies import plan, study
 from acmpc.commands.train import checkpoint, train
 from hil.commands import bench_policy_cmd, export_cmd, fly
-from quadrace.commands import bench_env, track, view
+from quadrace.commands import bench_env, track
 
 
 @click.group()

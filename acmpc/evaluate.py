@@ -116,6 +116,46 @@ def fly_episodes(env, controller, seed: int, record: int = 0, starts: np.ndarray
                         act_s, steps)
 
 
+@dataclasses.dataclass
+class ControllerSetup:
+    """A controller and the world it flies in: ``env(n, seed)`` builds n drones of it."""
+
+    controller: Any
+    cfg: Any  # the run's TrainConfig, or None for a model-based controller
+    track: str
+    model: str
+    drone: str
+    overrides: dict[str, Any]
+
+    def env(self, n: int, seed: int):
+        from quadrace.env import EnvConfig, QuadRaceVectorEnv
+
+        if self.cfg is not None:
+            return make_env(self.cfg, num_envs=n, track=self.track, aero=self.model, seed=seed, for_eval=True,
+                            env_overrides=self.overrides)
+        return QuadRaceVectorEnv(self.track, n, self.model, self.drone, EnvConfig(**self.overrides), seed=seed)
+
+
+def controller_setup(name: str, *, run=None, reference=None, track: str | None = None, aero: str | None = None,
+                     start_cube: float | None = None, env_overrides: dict[str, Any] | None = None, tracking=None,
+                     l1=None) -> ControllerSetup:
+    """Build controller ``name`` (``acmpc.controllers.make_controller``) and say where it flies: a run's own
+    track and model (or ``track`` / ``aero``), a reference's track on the nominal model."""
+    from acmpc.controllers import make_controller
+
+    controller, cfg = make_controller(name, run=run, reference=reference, settings=tracking, l1=l1)
+    overrides = dict(env_overrides or {})
+    if start_cube is not None:
+        if not start_cube >= 0:
+            raise ConfigError(f"start cube must be >= 0 m, got {start_cube}")
+        overrides["start_cube"] = float(start_cube)
+    if cfg is None:
+        meta = controller.ref.meta
+        return ControllerSetup(controller, None, track or meta.get("track"), aero or "nominal",
+                               meta.get("drone", "4s"), overrides)
+    return ControllerSetup(controller, cfg, track or cfg.track, aero or cfg.aero_model, cfg.drone, overrides)
+
+
 def evaluate_controller(name: str, *, run: str | Path | None = None, reference: str | Path | None = None,
                         track: str | None = None, episodes: int = 64, aero: str | None = None, seed: int = 12345,
                         start_cube: float | None = None, env_overrides: dict[str, Any] | None = None,
@@ -125,30 +165,15 @@ def evaluate_controller(name: str, *, run: str | Path | None = None, reference: 
     metrics. Episodes are flown in chunks of ``chunk`` drones (chunk k uses seed + k), so 10,000 rollouts fit
     in memory; learned controllers come from ``run``, model-based ones from ``reference``. ``start_cube`` (m)
     overrides the start-position cube (the paper's out-of-distribution test: 3 m). Plots go into ``out``."""
-    from acmpc.controllers import make_controller
-    from quadrace.env import EnvConfig, QuadRaceVectorEnv
-
     if episodes < 1 or chunk < 1:
         raise ConfigError(f"episodes and chunk must be >= 1, got {episodes}, {chunk}")
-    controller, cfg = make_controller(name, run=run, reference=reference, settings=tracking, l1=l1)
-    overrides = dict(env_overrides or {})
-    if start_cube is not None:
-        if not start_cube >= 0:
-            raise ConfigError(f"start cube must be >= 0 m, got {start_cube}")
-        overrides["start_cube"] = float(start_cube)
-    if cfg is None:
-        ref = controller.ref
-        track_name = track or ref.meta.get("track")
-        drone_name = ref.meta.get("drone", "4s")
-        model = aero or "nominal"
-    else:
-        track_name, model = track or cfg.track, aero or cfg.aero_model
+    setup = controller_setup(name, run=run, reference=reference, track=track, aero=aero, start_cube=start_cube,
+                             env_overrides=env_overrides, tracking=tracking, l1=l1)
+    controller, cfg, track_name, model, overrides = (setup.controller, setup.cfg, setup.track, setup.model,
+                                                      setup.overrides)
 
     def build(n: int, k: int):
-        if cfg is not None:
-            return make_env(cfg, num_envs=n, track=track_name, aero=model, seed=seed + k, for_eval=True,
-                            env_overrides=overrides)
-        return QuadRaceVectorEnv(track_name, n, model, drone_name, EnvConfig(**overrides), seed=seed + k)
+        return setup.env(n, seed + k)
 
     sizes = [min(chunk, episodes - i) for i in range(0, episodes, chunk)]
     batches, env = [], None

@@ -60,13 +60,14 @@ def export_cmd(run: str, out: str) -> None:
               help="safety envelope: tilt (deg) above which the flight lands; racing policies launch at ~88")
 @click.option("--dry-run", is_flag=True, help="everything but arming")
 @click.option("--keep-logs", is_flag=True, help="keep PX4's work folder (default: its log and ULog go to --out)")
+@click.option("--video", default=None, help="after landing, render the flight log to this .mp4/.gif (MUJOCO_GL=egl)")
 @click.option("--yes", is_flag=True, help="skip the interactive pre-flight confirmation")
 @click.option("--out", default="flight", show_default=True, help="folder for flight.npz/.csv/.png, result.json")
 @friendly_errors
 def fly(hil_target: str, policy: str, controller: str | None, reference: str | None, track_name: str, drone: str,
         connect: str, mocap: str | None,
         state_source: str, px4_build: str | None, model: str, laps: int | None, max_tilt: float, dry_run: bool,
-        keep_logs: bool, yes: bool, out: str) -> None:
+        keep_logs: bool, video: str | None, yes: bool, out: str) -> None:
     """Fly a policy through PX4 offboard (body rates + collective thrust). See docs/hil.md.
 
     \b
@@ -87,7 +88,7 @@ def fly(hil_target: str, policy: str, controller: str | None, reference: str | N
 
     args = FlyArgs(hil=hil_target, policy=policy, track=track_name, drone=drone, connect=connect, mocap=mocap,
                    state_source=state_source, px4_build=px4_build, model=model, laps=laps, dry_run=dry_run,
-                   yes=yes or hil_target != "real", out=out, max_tilt_deg=max_tilt, keep_logs=keep_logs)
+                   yes=yes or hil_target != "real", out=out, max_tilt_deg=max_tilt, keep_logs=keep_logs, video=video)
     try:
         r = run_flight(args, echo=click.echo)
     except (OffboardError, LinkError) as exc:

@@ -75,9 +75,30 @@ def save_result(result: Any, log: FlightLog, out: str | Path, track: Track,
                 truth: list[np.ndarray] | None = None) -> Any:
     out = Path(out)
     result.files |= log.save(out, track, truth)
-    (out / "result.json").write_text(json.dumps(asdict(result), indent=1, default=float))
     result.files["json"] = str(out / "result.json")
+    _write_json(result)
     return result
+
+
+def _write_json(result: Any) -> None:
+    Path(result.files["json"]).write_text(json.dumps(asdict(result), indent=1, default=float))
+
+
+def render_flight_video(result: Any, path: str | Path, track_name: str, drone: str = "4s", fps: float = 50.0) -> None:
+    """``fly --video``: the flight's recorded states (``flight.npz``) rendered after landing with the replay
+    renderer (``quadrace.render``). A rendering failure (no GL context, no encoder) becomes a note and never the
+    flight's error; ``result.json`` is rewritten with the video or the note."""
+    from quadrace import ConfigError
+    from quadrace.render import load_replays, render_video
+
+    try:
+        n, wall = render_video(load_replays(result.files["npz"]), track_name, path, fps=fps, drone=drone)
+        result.files["video"] = str(path)
+        result.notes.append(f"video {path}: {n} frames rendered at {n / max(wall, 1e-9):.1f} frames/s")
+    except (ConfigError, RuntimeError, OSError, ImportError) as exc:
+        result.notes.append(f"video not rendered ({str(exc).splitlines()[0]}); render it later: MUJOCO_GL=egl "
+                            f"quadrace replay {result.files['npz']} --track {track_name} --out {path}")
+    _write_json(result)
 
 
 def stats_ms(ms: np.ndarray) -> dict[str, float]:

@@ -9,6 +9,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from hil.flight_log import render_flight_video
 from hil.mavlink_io import LinkError, MavLink
 from hil.offboard import OffboardError
 from hil.px4_bridge import BridgeConfig, Px4Bridge, SimWorld
@@ -41,6 +42,7 @@ class FlyArgs:
     seed: int = 0
     max_tilt_deg: float = 80.0  # safety envelope tilt limit (racing policies launch at ~88 deg: docs/hil.md)
     keep_logs: bool = False  # keep PX4's temp work folder (else its console log and ULog are copied to out/)
+    video: str | None = None  # render the flight log to this .mp4 / .gif after landing
 
     def validate(self) -> None:
         """Refuse flight arguments that would silently disable a check or never end (ConfigError -> exit 2)."""
@@ -54,6 +56,8 @@ class FlyArgs:
             raise ConfigError(f"unknown --hil target {self.hil!r} (choose {', '.join(HIL_TARGETS)})")
         if self.state_source not in ("px4", "mocap"):
             raise ConfigError(f"--state must be px4 or mocap, got {self.state_source!r}")
+        if self.video is not None and not self.video.lower().endswith((".mp4", ".gif")):
+            raise ConfigError(f"--video must name a .mp4 or .gif file, got {self.video!r}")
 
 
 def fly(args: FlyArgs, echo: Callable[[str], None] = print,
@@ -134,7 +138,10 @@ def fly(args: FlyArgs, echo: Callable[[str], None] = print,
             px4.stop(remove=False)
             result.files |= {"ulog": str(px4.ulog()), "px4_log": str(px4.log_path)} if args.keep_logs else \
                 px4.save_logs(args.out)
-        return save_result(result, flight.log, args.out, track, truth)
+        result = save_result(result, flight.log, args.out, track, truth)
+        if args.video:
+            render_flight_video(result, args.video, args.track, args.drone)
+        return result
     finally:
         link.close()
         if bridge is not None:

@@ -1,4 +1,4 @@
-"""``quadrace`` commands of the world layer: ``track show``, ``view``, ``bench env`` (registered in ``cli.py``)."""
+"""``quadrace`` commands of the world layer: ``track show``, ``bench env`` (registered in ``cli.py``)."""
 
 from __future__ import annotations
 
@@ -46,13 +46,4 @@ def track_show(name: str, out: str | None) -> None:
     path = plot_track(t, out or f"{t.name}.png")
     click.echo(f"wrote {path} ({len(t.gates)} gates, {t.laps} lap(s))")
 
-
-@click.command()
-@click.option("--track", "track_name", default="circle", show_default=True)
-@friendly_errors
-def view(track_name: str) -> None:
-    """Open the MuJoCo viewer on a track (needs a display)."""
-    from quadrace.viewer import view_track
-
-    view_track(track_name)
 

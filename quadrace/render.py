@@ -127,7 +127,9 @@ class TrackRenderer:
         m.vis.headlight.ambient[:] = 0.45
         m.vis.headlight.diffuse[:] = 0.6
         m.vis.map.znear = 0.005
-        m.vis.quality.offsamples = 2  # 4x MSAA halves the frame rate of software (Mesa) GL; 2x looks the same here
+        # no MSAA: on software (Mesa llvmpipe) GL 2x MSAA cost 3x the frame time (11.7 vs 32.3 frames/s at 640x480,
+        # 2026-12-17) for edges that look the same at this size; mjr_readPixels is where that time goes
+        m.vis.quality.offsamples = 0
         m.vis.rgba.haze[:] = (0.55, 0.7, 0.9, 1.0)
         for gid in range(m.ngeom):
             if world.geom_drone[gid] >= 0 or m.geom_bodyid[gid] == world.body_ids[0]:
@@ -260,3 +262,19 @@ def write_video(path: str | Path, images: Iterator[np.ndarray], fps: float) -> i
             w.append_data(img)
             n += 1
     return n
+
+
+def render_video(replays: list[Replay], track_name: str, out: str | Path, camera: str = "chase", fps: float = 50.0,
+                 drone: str = "4s", width: int = 640, height: int = 480) -> tuple[int, float]:
+    """Render ``replays`` on ``track_name`` to the video file ``out`` (.mp4 / .gif); returns (frames, wall s)."""
+    import time
+
+    from quadrace.drone import load_drone
+    from quadrace.track import load_track
+
+    if not (0 < fps <= 120):
+        raise ConfigError(f"--fps must be in (0, 120], got {fps}")
+    renderer = TrackRenderer(load_drone(drone), load_track(track_name), width, height)
+    t0 = time.perf_counter()
+    n = write_video(out, frames(renderer, replays, camera, fps), fps)
+    return n, time.perf_counter() - t0

@@ -94,6 +94,7 @@ def test_two_ranks_take_the_same_step_as_one_process(tmp_path):
     two = torch.load(tmp_path / "ranks.pt")
     diff = max(float((one[k] - two[k]).abs().max()) for k in one)
     moved = max(float((one[k] - init[k]).abs().max()) for k in one)
+    print(f"2 ranks vs 1 process: max abs param diff {diff:.2e}, update moved them by {moved:.2e}")
     assert diff < 1e-6, diff
     assert moved > 1e-4  # the update did something, so agreeing is not trivial
     # sensitivity: another schedule over the same data gives other parameters

@@ -120,20 +120,10 @@ def _eval_controller(run, controller, reference, start_cube, chunk, out_dir, gus
 
 def _render_replays(replays, track_name: str, out: str, camera: str, fps: float, drone: str = "4s",
                     width: int = 640, height: int = 480) -> str:
-    """Render replays to a video file (quadrace.render); prints the rendering speed."""
-    import time
+    """Render replays to a video file (``quadrace.render.render_video``); prints the rendering speed."""
+    from quadrace.render import render_video
 
-    from quadrace.drone import load_drone
-    from quadrace.render import TrackRenderer, frames, write_video
-    from quadrace.track import load_track
-
-    if not (0 < fps <= 120):
-        raise ConfigError(f"--fps must be in (0, 120], got {fps}")
-    track = load_track(track_name)
-    renderer = TrackRenderer(load_drone(drone), track, width, height)
-    t0 = time.perf_counter()
-    n = write_video(out, frames(renderer, replays, camera, fps), fps)
-    wall = time.perf_counter() - t0
+    n, wall = render_video(replays, track_name, out, camera, fps, drone, width, height)
     click.echo(f"video: {out} ({n} frames, {n / fps:.1f} s at {fps:g} fps; rendered and encoded at "
                f"{n / max(wall, 1e-9):.1f} frames/s)", err=True)
     return out
@@ -180,3 +170,39 @@ def replay(source: str, out: str, camera: str, fps: float, episodes: int, aero: 
         save_replays(save_states, replays, track_name)
     _render_replays(replays, track_name, out, camera, fps, width=width, height=height)
 
+
+@click.command()
+@click.option("--track", "track_name", default=None, help="the track [circle; with --policy: the run's]")
+@click.option("--policy", "run", default=None, help="a run folder: its policy flies live (keys: docs in --help)")
+@click.option("--controller", type=click.Choice(["acmpc", "acmlp", "mpc", "l1mpc"]), default=None,
+              help="which controller flies (default: the run's; mpc/l1mpc need --reference)")
+@click.option("--reference", default=None, help="mpc/l1mpc: the reference to track (quadrace plan TRACK --out F)")
+@click.option("--model", "aero", type=AERO_CHOICE, default=None, help="simulator [the run's / nominal]")
+@click.option("--seed", default=0, show_default=True, help="start of episode k: seed + k")
+@friendly_errors
+def view(track_name: str | None, run: str | None, controller: str | None, reference: str | None, aero: str | None,
+         seed: int) -> None:
+    """The MuJoCo viewer on a track (needs a display); with --policy RUN (or --controller mpc --reference F) a
+    controller flies one drone live in real time.
+
+    \b
+    Keys: space pause/resume, backspace or R new episode, + / - speed x2 / /2.
+    """
+    if run is None and controller is None and reference is None:
+        from quadrace.viewer import view_track
+
+        view_track(track_name or "circle")
+        return
+    from acmpc.evaluate import controller_setup
+    from acmpc.live_view import LiveSession, run_viewer
+
+    if controller is None:
+        if run is None:
+            raise ConfigError("--reference needs --controller mpc or l1mpc")
+        from acmpc.checkpoint import load_checkpoint
+
+        controller = load_checkpoint(run)["config"]["agent"]
+    setup = controller_setup(controller, run=run, reference=reference, track=track_name, aero=aero)
+    session = LiveSession(setup.env(1, seed), setup.controller, seed=seed, echo=click.echo)
+    click.echo(f"{controller} on '{setup.track}' ({setup.model}); space pause, backspace new episode, +/- speed")
+    run_viewer(session)
