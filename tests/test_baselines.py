@@ -364,3 +364,28 @@ def test_flight_runtime_flies_a_reference_with_the_tracking_controllers(drone, t
     assert runner.solver_ok and runner.stats["steps"] == 200
     with pytest.raises(ConfigError, match="not for track 'circle'"):
         PolicyRunner(f"reference:{path}{suffix}", drone, load_track("circle"))
+
+
+def test_periodic_flying_lap_ends_as_it_starts(toy, drone):
+    """--periodic: from the last gate through every gate back to it; the end state is the start state, the
+    start attitude a unit quaternion (an unnormalized one would scale the thrust), bounds and gates kept."""
+    pytest.importorskip("casadi")
+    from acmpc.baselines.planner import PlanSettings, plan
+    from acmpc.baselines.point_mass import point_mass_bound
+
+    s = PlanSettings(nodes=10, periodic=True)
+    ref = plan(toy, drone, s)
+    assert ref.meta["periodic"] and ref.meta["ipopt_status"] in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+    for field in ("p", "v", "q", "omega"):
+        a = getattr(ref, field)
+        assert np.allclose(a[0], a[-1], atol=1e-6), field
+    assert abs(np.linalg.norm(ref.q[0]) - 1.0) < 1e-6  # (this toy turns back after gate 2: a slow pass there)
+    assert ref.thrust.max() <= drone.thrust_max + 1e-6
+    ends = ref.p[s.nodes::s.nodes]  # segment ends: gate 1, gate 2 (= the start)
+    assert np.all(np.linalg.norm(ends - toy.gate_pos, axis=1) <= s.gate_tol + 1e-4)
+    acc = np.linalg.norm(np.diff(ref.v, axis=0) / np.diff(ref.t)[:, None], axis=1)
+    assert acc.max() <= 4 * drone.thrust_max / drone.mass + drone.gravity + 1.0  # physical accelerations
+    with pytest.raises(ConfigError, match="point-mass bound"):
+        point_mass_bound(toy, drone, s)
+    with pytest.raises(ConfigError, match="segments"):
+        plan(toy, drone, PlanSettings(nodes=10, periodic=True, mode="cpc"))

@@ -20,6 +20,7 @@ solution sits on the thrust limit most of the time (time-optimal = bang-bang): p
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -55,6 +56,7 @@ class PlanSettings:
     box_margin: float = 0.2
     speed_guess: float = 8.0
     max_iter: int = 3000
+    periodic: bool = False  # a flying lap: from the last gate through every gate back to it, end state = start
 
     def validate(self) -> PlanSettings:
         if self.mode not in MODES:
@@ -104,16 +106,17 @@ def _rk4(f, x, u, h):
     return x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
-def _targets(track: Track) -> tuple[np.ndarray, np.ndarray]:
-    """Gate centres (S, 3) and pass directions (S, 3) in flying order, laps included."""
-    idx = np.arange(track.total_gates) % track.num_gates
+def _targets(track: Track, periodic: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Gate centres (S, 3) and pass directions (S, 3) in flying order, laps included (``periodic``: one lap)."""
+    idx = np.arange(track.num_gates if periodic else track.total_gates) % track.num_gates
     return track.gate_pos[idx], track.gate_rot[idx][:, :, 0]
 
 
 def initial_guess(track: Track, drone: DroneParams, s: PlanSettings) -> dict[str, np.ndarray]:
-    """Straight lines start -> gate 1 -> ... at ``speed_guess``: X (13, S*N+1), U (4, S*N), T (S,)."""
-    gates, _ = _targets(track)
-    pts = np.vstack([track.start_pos, gates])
+    """Straight lines start -> gate 1 -> ... at ``speed_guess`` (``periodic``: from the last gate):
+    X (13, S*N+1), U (4, S*N), T (S,)."""
+    gates, _ = _targets(track, s.periodic)
+    pts = np.vstack([gates[-1] if s.periodic else track.start_pos, gates])
     S, N = gates.shape[0], s.nodes
     T = np.maximum(np.linalg.norm(np.diff(pts, axis=0), axis=1) / s.speed_guess, 0.1)
     X = np.zeros((13, S * N + 1))
@@ -150,9 +153,15 @@ def plan(track: Track, drone: DroneParams, settings: PlanSettings | None = None,
 
 
 def _common_bounds(ca, opti, X, U, track: Track, drone: DroneParams, s: PlanSettings) -> float:
-    """Start state, thrust, rate and box bounds shared by both formulations. Returns f_max (N per rotor)."""
-    x0 = np.concatenate([track.start_pos, quat_from_yaw(track.start_yaw), np.zeros(6)])
-    opti.subject_to(X[:, 0] == x0)
+    """Start state (at rest at the track's start, or ``periodic``: the end state), thrust, rate and box bounds
+    shared by both formulations. Returns f_max (N per rotor)."""
+    if s.periodic:  # a flying lap: it starts where and how it ends (at the last gate, see _plan_segments)
+        opti.subject_to(X[:, 0] == X[:, -1])
+        # a free start attitude must be a unit quaternion: the model's R(q) e3 scales with |q|^2 (an unnormalized
+        # q would multiply the thrust; from rest q0 is fixed and the kinematics keep |q| = 1)
+        opti.subject_to(ca.sumsqr(X[3:7, 0]) == 1)
+    else:
+        opti.subject_to(X[:, 0] == np.concatenate([track.start_pos, quat_from_yaw(track.start_yaw), np.zeros(6)]))
     f_max = s.thrust_margin * drone.thrust_max
     rates = s.rate_margin * np.asarray(drone.rate_limits, dtype=float)
     lo = np.maximum(track.box_min + s.box_margin, [-np.inf, -np.inf, s.z_min])
@@ -187,6 +196,8 @@ def plan_cpc(track: Track, drone: DroneParams, s: PlanSettings, verbose: bool = 
     beat 'segments' slightly; it needs dist / node < tol to be well posed, is ~10-60x slower to solve, and is
     initialized here from the segments solution (resampled onto the uniform grid) so it refines it."""
     ca = _casadi()
+    if s.periodic:
+        raise ConfigError("the periodic flying lap is planned with --mode segments")
     seg = _plan_segments(track, drone, PlanSettings(**{**asdict(s), "mode": "segments"}), verbose=False)
     gates, _ = _targets(track)
     S, N = gates.shape[0], s.nodes
@@ -253,7 +264,7 @@ def plan_cpc(track: Track, drone: DroneParams, s: PlanSettings, verbose: bool = 
 
 def _plan_segments(track: Track, drone: DroneParams, s: PlanSettings, verbose: bool) -> Reference:
     ca = _casadi()
-    gates, gate_x = _targets(track)
+    gates, gate_x = _targets(track, s.periodic)
     S, N = gates.shape[0], s.nodes
     f = _dynamics(ca, drone)
     opti = ca.Opti()
@@ -268,11 +279,19 @@ def _plan_segments(track: Track, drone: DroneParams, s: PlanSettings, verbose: b
         _gate_constraints(ca, opti, s, k, X[0:3, (k + 1) * N], X[7:10, (k + 1) * N], gates, gate_x)
     opti.subject_to(opti.bounded(0.02, T, 30.0))
     opti.minimize(ca.sum1(T))
-    guess = initial_guess(track, drone, s)
-    opti.set_initial(X, guess["X"])
-    opti.set_initial(U, guess["U"])
-    opti.set_initial(T, guess["T"])
-    ok, val, status, iters, solve_s = _solve(opti, s, verbose)
+    guesses = [lambda: initial_guess(track, drone, s)]
+    if s.periodic:  # straight lines solve most flying laps; a U-turn or a loop needs the two-lap guess
+        guesses.append(lambda: _periodic_guess(track, drone, s, verbose))
+    t_start = time.perf_counter()
+    for make_guess in guesses:
+        guess = make_guess()
+        opti.set_initial(X, guess["X"])
+        opti.set_initial(U, guess["U"])
+        opti.set_initial(T, guess["T"])
+        ok, val, status, iters, _ = _solve(opti, s, verbose)
+        if ok:
+            break
+    solve_s = time.perf_counter() - t_start  # every attempt, the two-lap guess's own solve included
     if not ok:
         raise PlanError(_failure(track, s, status, gates, val(X), val(U), f_max))
     Xv, Uv, Tv = np.asarray(val(X)), np.asarray(val(U)), np.atleast_1d(np.asarray(val(T), dtype=float))
@@ -283,9 +302,20 @@ def _plan_segments(track: Track, drone: DroneParams, s: PlanSettings, verbose: b
         "drone_hash": drone_hash(drone), "settings": asdict(s), "lap_time": float(Tv.sum()),
         "segment_times": [float(v) for v in Tv], "solve_time_s": solve_s, "ipopt_status": status,
         "ipopt_iterations": iters, "peak_speed": float(np.linalg.norm(Xv[7:10], axis=0).max()),
+        "periodic": s.periodic,
     }
     return Reference(t=t, p=Xv[0:3].T, q=Xv[3:7].T, v=Xv[7:10].T, omega=Xv[10:13].T, thrust=thrust,
                      c=thrust.sum(1) / drone.mass, meta=meta)
+
+
+def _periodic_guess(track: Track, drone: DroneParams, s: PlanSettings, verbose: bool) -> dict[str, np.ndarray]:
+    """The flying lap's initial guess: the second lap of the race from rest over two laps (from the first lap's
+    last gate to the second's), nearly periodic already; straight lines leave IPOPT infeasible on tracks that
+    turn back (a U-turn, the vertical track's loop)."""
+    G, N = track.num_gates, s.nodes
+    two = _plan_segments(dataclasses.replace(track, laps=2), drone, dataclasses.replace(s, periodic=False), verbose)
+    X = np.vstack([two.p.T, two.q.T, two.v.T, two.omega.T])
+    return {"X": X[:, G * N:], "U": two.thrust[G * N:-1].T, "T": np.asarray(two.meta["segment_times"][G:])}
 
 
 def _failure(track: Track, s: PlanSettings, status: str, gates: np.ndarray, X: Any, U: Any, f_max: float) -> str:

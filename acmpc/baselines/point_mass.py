@@ -19,6 +19,8 @@ def point_mass_bound(track: Track, drone: DroneParams, settings: PlanSettings | 
     Returns lap_time, segment_times, p (S*N+1, 3), v, solve_time_s, status."""
     ca = _casadi()
     s = (settings or PlanSettings()).validate()
+    if s.periodic:
+        raise PlanError("the point-mass bound is computed for the race from rest, not for a periodic lap")
     gates, gate_x = _targets(track)
     S, N = gates.shape[0], s.nodes
     a_max = s.thrust_margin * 4 * drone.thrust_max / drone.mass

@@ -132,13 +132,15 @@ def study_laptimes(out: str, runs: tuple[str, ...], episodes: int, start_cube: f
 @click.option("--mode", type=click.Choice(["segments", "cpc"]), default="segments", show_default=True,
               help="segments: a duration per gate (fast); cpc: progress variables, gates passed at any node (slow)")
 @click.option("--drone", default="4s", show_default=True)
+@click.option("--periodic", is_flag=True, help="a flying lap: from the last gate through every gate back to it, "
+              "ending in the state it started in (segments mode)")
 @click.option("--force", is_flag=True, help="plan again even if --out holds a plan with the same settings")
 @click.option("--show", "show_png", default=None, help="also plot the plan (top/side view, speed, thrust, rates)")
 @click.option("--bound", is_flag=True, help="also solve the point-mass lower bound and print it")
 @click.option("--json", "as_json", is_flag=True)
 @friendly_errors
 def plan(track_name: str, out: str | None, thrust_margin: float, rate_margin: float, nodes: int, gate_tol: float,
-         mode: str, drone: str, force: bool, show_png: str | None, bound: bool, as_json: bool) -> None:
+         mode: str, drone: str, periodic: bool, force: bool, show_png: str | None, bound: bool, as_json: bool) -> None:
     """Time-optimal reference through TRACK's gates (full rotor model, CasADi + IPOPT): quadrace[baselines]."""
     from acmpc.baselines.plan_files import plan_cached, plot_reference
     from acmpc.baselines.planner import PlanSettings
@@ -147,7 +149,7 @@ def plan(track_name: str, out: str | None, thrust_margin: float, rate_margin: fl
     from quadrace.track import load_track
 
     settings = PlanSettings(mode=mode, nodes=nodes, thrust_margin=thrust_margin, rate_margin=rate_margin,
-                            gate_tol=gate_tol).validate()
+                            gate_tol=gate_tol, periodic=periodic).validate()
     trk, drn = load_track(track_name), load_drone(drone)
     ref, path, cached = plan_cached(trk, drn, settings, out, force=force)
     m = dict(ref.meta)
