@@ -202,3 +202,16 @@ def test_launcher_refuses_bad_nproc():
         check_nproc(9, cores=2)
     with pytest.warns(RuntimeWarning, match="ranks will share cores"):
         check_nproc(3, cores=2)
+
+
+def test_train_nproc_refuses_what_does_not_split_before_starting(tmp_path):
+    from click.testing import CliRunner
+
+    from cli import main
+
+    r = CliRunner().invoke(main, ["train", "--track", "hover", "--drones", "9", "--nproc", "2",
+                                  "--out", str(tmp_path / "x")])
+    assert r.exit_code == 2 and "drones = 9 does not split over --nproc 2" in r.output
+    assert not (tmp_path / "x").exists()
+    r = CliRunner().invoke(main, ["train", "--nproc", "2", "--seeds", "0,1"])
+    assert r.exit_code == 2 and "--seeds" in r.output
