@@ -122,6 +122,9 @@ def bench_train(agent: str, track: str, drones: int, iterations: int, n_steps: i
             n, argv_from_params(click.get_current_context(), skip=("nproc", "as_json")) + ["--json"])]
     else:
         rows = run(agents, track, drones, iterations, n_steps, hidden=sizes, threads=threads)
+        from acmpc.distributed import init_from_env, shutdown
+
+        shutdown(init_from_env())  # under torchrun: leave the process group cleanly
         if int(os.environ.get("RANK", "0")) != 0:
             return  # a torchrun rank other than 0: rank 0 reports
     if as_json:

@@ -68,6 +68,7 @@ def train(track, agent, horizon, mpc_model, cost, mpve, mpve_weight, gae_lambda,
           threads, gate_start_prob, squash, randomize, action_rate_penalty, seeds, jobs, nproc, max_restarts) -> None:
     """Train an AC-MPC or AC-MLP racing policy with PPO (progress bar, TensorBoard, atomic checkpoints)."""
     from acmpc.config import TrainConfig
+    from acmpc.distributed import shutdown
     from acmpc.evaluate import config_with_overrides, evaluate, format_summary
     from acmpc.ppo import Trainer, TrainingDiverged
 
@@ -103,6 +104,7 @@ def train(track, agent, horizon, mpc_model, cost, mpve, mpve_weight, gae_lambda,
     cfg = trainer.cfg
     if not trainer.ctx.is_main:  # a torchrun rank: train in step with rank 0, which alone reports and evaluates
         trainer.train()
+        shutdown(trainer.ctx)
         return
     ranks = f" over {trainer.ctx.world} ranks" if trainer.ctx.active else ""
     click.echo(f"training {cfg.agent} on '{cfg.track}' ({cfg.aero_model}): {cfg.num_iterations} iterations x "
@@ -113,6 +115,7 @@ def train(track, agent, horizon, mpc_model, cost, mpve, mpve_weight, gae_lambda,
     except TrainingDiverged as exc:
         click.echo(f"error: {exc}", err=True)
         sys.exit(1)
+    shutdown(trainer.ctx)  # the other ranks are done; the eval below is rank 0's alone
     last = trainer.history[-1] if trainer.history else {}
     if last:
         click.echo(f"done: {trainer.samples} samples, last iteration {last['samples_per_s']:.0f} samples/s, "
