@@ -215,3 +215,19 @@ def test_train_nproc_refuses_what_does_not_split_before_starting(tmp_path):
     assert not (tmp_path / "x").exists()
     r = CliRunner().invoke(main, ["train", "--nproc", "2", "--seeds", "0,1"])
     assert r.exit_code == 2 and "--seeds" in r.output
+
+
+def test_a_launcher_restart_resumes_from_the_last_checkpoint(tmp_path, monkeypatch):
+    """torchrun --max-restarts: a restarted rank (TORCHELASTIC_RESTART_COUNT > 0) continues the run in --out
+    instead of refusing the folder that holds its checkpoint; a first start still refuses it."""
+    from quadrace import ConfigError
+
+    cfg = TrainConfig(**(CFG | {"agent": "acmlp", "iterations": 3, "checkpoint_every": 1}))
+    Trainer(cfg, tmp_path / "run", quiet=True).train(progress=False, stop_after=2)
+    with pytest.raises(ConfigError, match="already holds a checkpoint"):
+        Trainer(cfg, tmp_path / "run", quiet=True)
+    monkeypatch.setenv("TORCHELASTIC_RESTART_COUNT", "1")
+    tr = Trainer(cfg, tmp_path / "run", quiet=True)
+    assert tr.iteration == 2
+    tr.train(progress=False)
+    assert tr.iteration == 3
