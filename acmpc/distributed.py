@@ -151,7 +151,16 @@ def merged_moments(x: np.ndarray, ctx: DistContext) -> tuple[np.ndarray, np.ndar
     mean, var, count = x.mean(axis=0), x.var(axis=0), float(x.shape[0])
     if not ctx.active:
         return mean, var, count
-    return combine_moments(gather_objects((mean, var, count), ctx))
+    import torch.distributed as dist
+
+    # one tensor all-gather per call (it runs every rollout step when normalize_obs is on): no pickling
+    mine = torch.as_tensor(np.concatenate([mean.ravel(), var.ravel(), [count]]).astype(np.float64))
+    parts = [torch.empty_like(mine) for _ in range(ctx.world)]
+    with _peers(ctx):
+        dist.all_gather(parts, mine)
+    d = mean.size
+    return combine_moments([(p[:d].numpy().reshape(mean.shape), p[d:2 * d].numpy().reshape(mean.shape),
+                             float(p[-1])) for p in parts])
 
 
 def gather_objects(obj: Any, ctx: DistContext) -> list[Any]:

@@ -69,10 +69,11 @@ def rollout_predictions(task: Task, x_pred: np.ndarray, x0: np.ndarray, u_init: 
     return torch.as_tensor(obs_n), torch.as_tensor(rew, dtype=torch.float32)
 
 
-def mpve_loss(value, m_obs: torch.Tensor, m_rew: torch.Tensor, gamma: float) -> torch.Tensor:
-    """Critic loss on the predicted states: V(o_k) against the k-step model targets (``mpve_targets``, no
-    gradient through the targets). m_obs (H+1, M, obs_dim), m_rew (H, M); ``value`` maps (M', obs_dim) -> (M',)."""
+def mpve_pairs(value, m_obs: torch.Tensor, m_rew: torch.Tensor, gamma: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """What the critic's MPVE loss compares: V(o_k) of the predicted observations (H*M,) and their k-step model
+    targets (``mpve_targets``, no gradient through them). m_obs (H+1, M, obs_dim), m_rew (H, M); ``value`` maps
+    (M', obs_dim) -> (M',). The trainer applies its own value loss to the pair."""
     H, M = m_rew.shape
     with torch.no_grad():
         y = mpve_targets(m_rew, value(m_obs[H]), gamma)
-    return 0.5 * ((value(m_obs[:H].reshape(H * M, -1)) - y.reshape(H * M)) ** 2).mean()
+    return value(m_obs[:H].reshape(H * M, -1)), y.reshape(H * M)

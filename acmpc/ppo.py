@@ -28,7 +28,7 @@ from acmpc.build import make_agent, make_env
 from acmpc.checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint, save_config
 from acmpc.config import TrainConfig
 from acmpc.distributed import DistContext, RankLost
-from acmpc.mpve import mpve_loss, rollout_predictions
+from acmpc.mpve import mpve_pairs, rollout_predictions
 from acmpc.normalizer import RunningMeanStd
 from acmpc.policy import ActionScale, shift_warm_start, state_size
 from acmpc.rollout_buffer import EpisodeStats, Rollout, compute_gae
@@ -245,7 +245,7 @@ class Trainer:
                 ent = dist.entropy().mean()
                 loss = pg + cfg.vf_coef * v_loss - cfg.ent_coef * ent
                 if mpve is not None:
-                    m_loss = mpve_loss(self.agent.value, mpve[0][:, idx], mpve[1][:, idx], cfg.gamma)
+                    m_loss = value_loss(*mpve_pairs(self.agent.value, mpve[0][:, idx], mpve[1][:, idx], cfg.gamma))
                     loss = loss + cfg.mpve_weight * cfg.vf_coef * m_loss
                     logs["mpve_loss"].append(float(m_loss.detach()))
                 if not torch.isfinite(loss):

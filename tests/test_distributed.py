@@ -231,3 +231,26 @@ def test_a_launcher_restart_resumes_from_the_last_checkpoint(tmp_path, monkeypat
     assert tr.iteration == 2
     tr.train(progress=False)
     assert tr.iteration == 3
+
+
+def _rank_moments(rank: int, port: int, tmp: str) -> None:
+    import torch.distributed as dist
+
+    from acmpc.distributed import merged_moments
+
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    dist.init_process_group("gloo", rank=rank, world_size=WORLD)
+    try:
+        x = np.random.default_rng(rank).normal(rank, 1.0 + rank, size=(5 + 3 * rank, 4))
+        mean, var, count = merged_moments(x, DistContext(rank, WORLD))
+        np.save(f"{tmp}/m{rank}.npy", np.concatenate([mean, var, [count]]))
+    finally:
+        dist.destroy_process_group()
+
+
+def test_ranks_merge_normalizer_batches_into_the_one_pass_statistics(tmp_path):
+    torch.multiprocessing.spawn(_rank_moments, args=(_free_port(), str(tmp_path)), nprocs=WORLD, join=True)
+    allx = np.concatenate([np.random.default_rng(r).normal(r, 1.0 + r, size=(5 + 3 * r, 4)) for r in range(WORLD)])
+    want = np.concatenate([allx.mean(0), allx.var(0), [len(allx)]])
+    for r in range(WORLD):  # every rank holds the same merged statistics
+        np.testing.assert_allclose(np.load(tmp_path / f"m{r}.npy"), want, rtol=1e-12)
