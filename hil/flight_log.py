@@ -81,7 +81,10 @@ def save_result(result: Any, log: FlightLog, out: str | Path, track: Track,
 
 
 def _write_json(result: Any) -> None:
-    Path(result.files["json"]).write_text(json.dumps(asdict(result), indent=1, default=float))
+    """result.json, written atomically (a kill mid-write never leaves a cut file)."""
+    from acmpc.checkpoint import atomic_write_text
+
+    atomic_write_text(result.files["json"], json.dumps(asdict(result), indent=1, default=float))
 
 
 def render_flight_video(result: Any, path: str | Path, track_name: str, drone: str = "4s", fps: float = 50.0) -> None:
