@@ -6,7 +6,8 @@ STAMP := $(VENV)/.installed
 
 .PHONY: setup train test lint bench clean
 
-$(STAMP): pyproject.toml
+# setup.py / the C++ core: a changed core is rebuilt (acmpc._native refuses a stale build)
+$(STAMP): pyproject.toml setup.py acmpc/csrc/diffmpc.cpp
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	# torch first, pinned, so pip takes the CPU wheel and never resolves a multi-GB CUDA build
 	$(BIN)/pip install -q "torch==2.13.0"

@@ -1,102 +1,47 @@
-"""Build (once, on first use) and load the C++ core ``csrc/diffmpc.cpp`` with ctypes.
+"""The C++ core (``csrc/diffmpc.cpp``), built at install time as the extension ``acmpc._diffmpc`` (pybind11).
 
-No torch headers or build step in pip: ``g++`` compiles one file (~2-5 s) into a cache folder keyed by the
-source hash and compiler flags (``$ACMPC_CACHE`` or ``$XDG_CACHE_HOME/quadrace/acmpc``, falling back to a
-temp folder), written atomically so concurrent first imports are safe. ``CXX`` picks the compiler.
+Importing it needs no compiler and touches nothing outside the package. The bindings are typed: every array
+must have the exact dtype (no silent conversion copies), be C-contiguous and have the shape the model and
+(N, B) imply, else ``TypeError`` / ``ValueError`` names the argument; models are the enum ``Model``.
 """
 
 from __future__ import annotations
 
-import ctypes
 import hashlib
-import os
-import platform
-import subprocess
-import tempfile
+import sys
 from pathlib import Path
 
-SRC = Path(__file__).resolve().parent / "csrc" / "diffmpc.cpp"
-ABI_VERSION = 5
-# -march=native: the library is built on the machine that runs it (cache key includes the CPU)
-FLAGS = ["-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno"]
+SRC = Path(__file__).resolve().parent / "csrc" / "diffmpc.cpp"  # present in a checkout, not in a wheel
+ABI_VERSION = 6
 
-_lib: ctypes.CDLL | None = None
+try:
+    from acmpc import _diffmpc as core
+except ImportError as exc:  # not built, or built for another Python / platform
+    raise ImportError(
+        f"quadrace's native MPC core (acmpc._diffmpc) cannot be loaded with Python "
+        f"{sys.version.split()[0]} ({exc}). It is built when quadrace is installed: reinstall it "
+        "(`make setup` in a checkout, or `pip install --force-reinstall quadrace`); building needs a C++17 "
+        "compiler.") from None
+
+if core.ABI_VERSION != ABI_VERSION:
+    raise ImportError(f"{core.__file__}: native core ABI {core.ABI_VERSION}, this Python code needs "
+                      f"{ABI_VERSION}: reinstall quadrace (`make setup`)")
+if SRC.exists() and hashlib.sha256(SRC.read_bytes()).hexdigest() != core.SOURCE_SHA:
+    # a checkout whose C++ changed since the last build: the old binary would silently run the old code
+    raise ImportError(f"{core.__file__} was built from another version of {SRC}: rebuild it with `make setup` "
+                      "(or `pip install -e .`)")
+
+Model = core.Model
 
 
-def _cpu_tag() -> str:
+def model_enum(name: str) -> core.Model:
+    """The native model of a name in ``acmpc.dynamics.MODELS``; unknown names raise ValueError."""
     try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("flags"):
-                return hashlib.sha1(line.encode()).hexdigest()[:8]
-    except OSError:
-        pass
-    return platform.machine()
+        return core.Model.__members__[name]
+    except KeyError:
+        raise ValueError(f"the native core has no model {name!r}; it has {sorted(core.Model.__members__)}") from None
 
 
-def _cache_dir() -> Path:
-    env = os.environ.get("ACMPC_CACHE")
-    if env:
-        return Path(env)
-    base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache"))
-    return base / "quadrace" / "acmpc"
-
-
-def _build(out: Path, cxx: str) -> None:
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
-    os.close(fd)
-    try:
-        cmd = [cxx, *FLAGS, str(SRC), "-o", tmp]
-        res = subprocess.run(cmd, capture_output=True, text=True)
-        if res.returncode != 0:
-            raise RuntimeError(f"building the MPC core failed: {' '.join(cmd)}\n{res.stderr[-4000:]}")
-        os.replace(tmp, out)  # atomic: a concurrent builder just overwrites an identical file
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
-def lib() -> ctypes.CDLL:
-    """The loaded library (built if needed)."""
-    global _lib
-    if _lib is not None:
-        return _lib
-    cxx = os.environ.get("CXX", "g++")
-    key = hashlib.sha1(SRC.read_bytes() + " ".join([cxx, *FLAGS, _cpu_tag()]).encode()).hexdigest()[:16]
-    name = f"diffmpc_{key}.so"
-    path = _cache_dir() / name
-    if not path.exists():
-        try:
-            _build(path, cxx)
-        except OSError:  # read-only cache: build in a temp folder
-            path = Path(tempfile.gettempdir()) / f"acmpc-{os.getuid()}" / name
-            if not path.exists():
-                _build(path, cxx)
-    L = ctypes.CDLL(str(path))
-    if L.acmpc_abi_version() != ABI_VERSION:
-        raise RuntimeError(f"{path}: ABI {L.acmpc_abi_version()} != {ABI_VERSION}")
-    vp, i32 = ctypes.c_void_p, ctypes.c_int
-    for fn in (L.acmpc_solve_f64, L.acmpc_solve_f32):
-        fn.argtypes = [i32, vp, vp, i32, i32, vp, vp, i32, vp, vp, vp, vp, vp, vp, vp, vp, vp, vp, vp]
-        fn.restype = i32  # 0 ok, -1 unknown model id
-    for fn in (L.acmpc_backward_f64, L.acmpc_backward_f32):
-        fn.argtypes = [i32, vp, i32, i32, vp, vp, vp, i32, vp, vp, vp, vp, vp, i32, vp, vp, vp]
-        fn.restype = i32
-    L.acmpc_dynamics.argtypes = [i32, vp, i32, vp, vp, vp, vp, vp, vp]
-    L.acmpc_dynamics.restype = i32
-    L.acmpc_model_nx.argtypes = L.acmpc_model_nu.argtypes = [i32]
-    L.acmpc_model_nx.restype = L.acmpc_model_nu.restype = i32
-    _lib = L
-    return L
-
-
-def check(rc: int, what: str, model: int) -> None:
-    """Raise on a native entry point's error code (today only: unknown model id)."""
-    if rc != 0:
-        raise ValueError(f"{what}: the native core has no model with id {model} (rc {rc})")
-
-
-def model_sizes(model: int) -> tuple[int, int]:
-    """(nx, nu) of a model id in the C++ table; (-1, -1) if unknown."""
-    L = lib()
-    return L.acmpc_model_nx(model), L.acmpc_model_nu(model)
+def model_sizes(name: str) -> tuple[int, int]:
+    """(nx, nu) of a model in the C++ table."""
+    return tuple(core.model_sizes(model_enum(name)))

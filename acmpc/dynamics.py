@@ -136,8 +136,11 @@ class QuadModel:
         return out
 
     @property
-    def kind_id(self) -> int:
-        return MODELS.index(self.kind)
+    def native_model(self):
+        """This model in the native core's enum (``acmpc._native.Model``)."""
+        from acmpc import _native
+
+        return _native.model_enum(self.kind)
 
     def hover_state(self, batch: int = 1, dtype: torch.dtype = torch.float64) -> torch.Tensor:
         """(batch, nx) state at rest at the origin, level."""

@@ -47,7 +47,7 @@ class MPCFunction(torch.autograd.Function):
         mpc = ctx.mpc
         gu = None if gu is None else gu.to(cd.dtype).contiguous()
         gx = None if gx is None else gx.to(cd.dtype).contiguous()
-        dtau, dx0, flags = mpc._core.backward(x, u, Cd, cd, act, skip.view(torch.uint8), gx, gu)
+        dtau, dx0, flags = mpc._core.backward(x, u, Cd, cd, act, skip, gx, gu)
         counts = flags.bincount(minlength=3).tolist()  # one pass: 0 ok, 1 GN fallback, 2 zeroed
         mpc.stats["grad_gn_fallback"] += counts[1]
         mpc.stats["grad_zeroed"] += counts[2]

@@ -181,7 +181,7 @@ class Trainer:
                 v_fin = self.agent.value(torch.as_tensor(fin)).numpy()
                 reward = reward + cfg.gamma * v_fin * trunc
             buf.rewards[t], buf.dones[t] = reward, done
-            if "_episode" in info:
+            if "episode_end" in info:
                 stats.add(info)
             if self.is_mpc:  # warm start: previous solution shifted by one stage; hover after a reset
                 u = out.u

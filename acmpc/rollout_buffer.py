@@ -52,8 +52,8 @@ class EpisodeStats:
 
     def add(self, info: dict[str, Any]) -> None:
         """Returns over all episodes; success, gates and lengths over real starts (not curriculum starts)."""
-        self.returns += info["episode_return"][info["_episode"]].tolist()
-        mask = info["_episode"] & (info["start_gate"] == 0)
+        self.returns += info["episode_return"][info["episode_end"]].tolist()
+        mask = info["episode_end"] & (info["start_gate"] == 0)
         self.success += info["success"][mask].astype(float).tolist()
         self.gates += info["gates_passed"][mask].astype(float).tolist()
         self.lengths += info["episode_length"][mask].astype(float).tolist()

@@ -108,8 +108,9 @@ class MPCSolution:
     step: torch.Tensor
 
 
-def _ptr(t: torch.Tensor | None) -> int | None:
-    return None if t is None else t.data_ptr()
+def _np(t: torch.Tensor | None) -> np.ndarray | None:
+    """Zero-copy numpy view of a contiguous CPU tensor (the native core writes outputs through it)."""
+    return None if t is None else t.detach().numpy()
 
 
 @dataclass
@@ -124,49 +125,27 @@ class _Core:
     sblock: np.ndarray = field(init=False)
 
     def __post_init__(self) -> None:
-        native = _native.model_sizes(self.model.kind_id)
+        native = _native.model_sizes(self.model.kind)
         if native != (self.model.nx, self.model.nu):  # the Python model table and the C++ one must agree
-            raise ValueError(f"model {self.model.kind!r} (id {self.model.kind_id}): Python (nx, nu) = "
-                             f"({self.model.nx}, {self.model.nu}), native core {native}")
+            raise ValueError(f"model {self.model.kind!r}: Python (nx, nu) = ({self.model.nx}, {self.model.nu}), "
+                             f"native core {native}")
+        self.native = self.model.native_model
         self.params = np.ascontiguousarray(self.model.native_params())
         self.sblock = np.ascontiguousarray(self.settings.native(self.model.hover_u.numpy()))
 
     def solve(self, x0, C, c, u_init):
         """Tensors already contiguous, same float dtype, CPU. Returns (u, x, conv, failed, iters, res, cost, act,
-        step)."""
-        N, B = c.shape[0], c.shape[1]
-        nx, nu = self.model.nx, self.model.nu
-        dt = c.dtype
-        u = torch.empty(N, B, nu, dtype=dt)
-        x = torch.empty(N, B, nx, dtype=dt)
-        act = torch.empty(N, B, nu, dtype=torch.bool)
-        iters = torch.empty(B, dtype=torch.int32)
-        res = torch.empty(B, dtype=torch.float64)
-        step = torch.empty(B, dtype=torch.float64)
-        conv = torch.empty(B, dtype=torch.bool)
-        failed = torch.empty(B, dtype=torch.bool)
-        cost = torch.empty(B, dtype=torch.float64)
-        fn = _native.lib().acmpc_solve_f64 if dt == torch.float64 else _native.lib().acmpc_solve_f32
-        rc = fn(self.model.kind_id, self.params.ctypes.data, self.sblock.ctypes.data, N, B, x0.data_ptr(),
-                C.data_ptr(), int(C.dim() == 4), c.data_ptr(), _ptr(u_init), u.data_ptr(), x.data_ptr(),
-                act.data_ptr(), iters.data_ptr(), res.data_ptr(), step.data_ptr(), conv.data_ptr(),
-                failed.data_ptr(), cost.data_ptr())
-        _native.check(rc, "MPC solve", self.model.kind_id)
-        return u, x, conv, failed, iters, res, cost, act, step
+        step) as tensors."""
+        fn = _native.core.solve_f64 if c.dtype == torch.float64 else _native.core.solve_f32
+        out = fn(self.native, self.params, self.sblock, _np(x0), _np(C), _np(c), _np(u_init))
+        return tuple(map(torch.from_numpy, out))
 
     def backward(self, x, u, C, c, act, skip, gx, gu):
         """Adjoint LQR at the solution: (dtau (N,B,nt), dx0 (B,nx), flags (B,) uint8 0 ok/1 GN fallback/2 zero)."""
-        N, B = c.shape[0], c.shape[1]
-        dt = c.dtype
-        dtau = torch.empty(N, B, self.model.nx + self.model.nu, dtype=dt)
-        dx0 = torch.empty(B, self.model.nx, dtype=dt)
-        flags = torch.empty(B, dtype=torch.uint8)
-        fn = _native.lib().acmpc_backward_f64 if dt == torch.float64 else _native.lib().acmpc_backward_f32
-        rc = fn(self.model.kind_id, self.params.ctypes.data, N, B, x.data_ptr(), u.data_ptr(), C.data_ptr(),
-                int(C.dim() == 4), c.data_ptr(), act.data_ptr(), skip.data_ptr(), _ptr(gx), _ptr(gu),
-                int(self.exact), dtau.data_ptr(), dx0.data_ptr(), flags.data_ptr())
-        _native.check(rc, "MPC backward", self.model.kind_id)
-        return dtau, dx0, flags
+        fn = _native.core.backward_f64 if c.dtype == torch.float64 else _native.core.backward_f32
+        out = fn(self.native, self.params, _np(x), _np(u), _np(C), _np(c), _np(act), _np(skip), _np(gx), _np(gu),
+                 self.exact)
+        return tuple(map(torch.from_numpy, out))
 
 
 class DiffMPC:

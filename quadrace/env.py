@@ -1,8 +1,11 @@
 """Gymnasium environments over ``quadrace.sim`` + a task: a batched ``VectorEnv`` and a single-drone ``Env``.
 
-- ``QuadRaceVectorEnv``: B drones in one MuJoCo world (no drone-drone contacts), stepped together,
-  ``autoreset_mode = SAME_STEP``: a finished drone is reset inside ``step``; its last observation is in
-  ``info["final_obs"]`` (B, obs_dim) with mask ``info["_final_obs"]`` (B,).
+- ``QuadRaceVectorEnv``: B drones in one MuJoCo world (no drone-drone contacts), stepped together.
+  ``autoreset_mode=SAME_STEP`` (default, what the trainer uses): a finished drone is reset inside ``step``; its
+  last observation is in ``info["final_obs"]`` (B, obs_dim) with mask ``info["_final_obs"]`` (B,).
+  ``autoreset_mode=NEXT_STEP`` (what gymnasium's ``NormalizeObservation`` and most libraries expect): ``step``
+  returns the final observation, and the next ``step`` resets that drone (its action ignored, reward 0, not
+  terminated) and returns its first observation.
 - ``QuadRaceEnv``: one drone, passes ``gymnasium.utils.env_checker.check_env``.
 
 Action (B, 4) = [c (m/s^2), wx, wy, wz (rad/s)] in physical units (docs/conventions.md). Non-finite actions are
@@ -11,7 +14,9 @@ replaced by the hover command and out-of-range ones are clipped before they reac
 
 Info per step (arrays (B,)): ``gate_index`` (absolute, laps included), ``crash_reason`` (0 none, 1 ground,
 2 gate, 3 out of world box), ``lap_time`` (s, 0 unless finished this step), ``success``, ``episode_return``,
-``episode_length``, ``gates_passed`` (valid where ``_episode`` is True).
+``episode_length``, ``gates_passed`` (valid where ``episode_end`` is True; gymnasium reserves ``episode`` /
+``_episode`` for its ``RecordEpisodeStatistics`` wrapper). ``render_mode="rgb_array"``: ``render()`` is drone 0's
+chase-camera frame (``quadrace.render``).
 """
 
 from __future__ import annotations
@@ -58,8 +63,18 @@ class EnvConfig:
     action_rate_penalty: float = 0.0
 
 
+def _render_frame(env: QuadRaceVectorEnv, renderer, drone: int = 0) -> np.ndarray:
+    """(480, 640, 3) uint8 chase-camera frame of one drone's current state."""
+    from quadrace.render import Replay
+
+    s, i = env.sim, slice(drone, drone + 1)
+    rep = Replay(np.array([env.steps[drone] * s.control_dt]), s.qpos[i, :3].copy(), s.qpos[i, 3:7].copy(),
+                 s.qvel[i, :3].copy(), env.prev_action[i].copy(), env.gate_idx[i].copy())
+    return renderer.frame(rep, 0, "chase")
+
+
 class QuadRaceVectorEnv(gym.vector.VectorEnv):
-    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
+    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": ["rgb_array"], "render_fps": 50}
 
     def __init__(
         self,
@@ -69,7 +84,20 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         drone: str | DroneParams = "4s",
         config: EnvConfig | None = None,
         seed: int | None = None,
+        autoreset_mode: AutoresetMode | str = AutoresetMode.SAME_STEP,
+        render_mode: str | None = None,
     ):
+        try:
+            mode = AutoresetMode(autoreset_mode) if isinstance(autoreset_mode, str) else autoreset_mode
+        except ValueError:
+            mode = None
+        if mode not in (AutoresetMode.SAME_STEP, AutoresetMode.NEXT_STEP):
+            raise ConfigError(f"autoreset_mode must be 'SameStep' or 'NextStep', got {autoreset_mode!r}")
+        if render_mode not in (None, "rgb_array"):
+            raise ConfigError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.metadata = {**type(self).metadata, "autoreset_mode": mode}
+        self.render_mode = render_mode
+        self._renderer = None
         self.track = track if isinstance(track, Track) else load_track(track)
         self.drone = drone if isinstance(drone, DroneParams) else load_drone(drone)
         self.cfg = config or EnvConfig()
@@ -111,6 +139,7 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         self._half_range = 0.5 * (self.action_high - self.action_low)
         self.rng = np.random.default_rng(seed)
         self._seeded = seed is not None
+        self._pending_reset = np.zeros(B, dtype=bool)  # NEXT_STEP: drones to reset at the next step
 
     # ------------------------------------------------------------------ resets
     def _reset_drones(self, idx: np.ndarray) -> None:
@@ -148,7 +177,17 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         if seed is not None:
             self.rng = np.random.default_rng(seed)
         self._reset_drones(np.arange(self.num_envs))
+        self._pending_reset[:] = False
         return self._observe(), {"gate_index": self.gate_idx.copy()}
+
+    def render(self):
+        if self.render_mode is None:
+            return None
+        from quadrace.render import TrackRenderer
+
+        if self._renderer is None:
+            self._renderer = TrackRenderer(self.drone, self.track)
+        return _render_frame(self, self._renderer)
 
     # ------------------------------------------------------------------ save / restore (exact resume)
     def get_state(self) -> dict:
@@ -210,18 +249,21 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         out = np.any((p < self.track.box_min) | (p > self.track.box_max), axis=1)
         crash = np.where((crash == 0) & out, CRASH_OUT_OF_BOX, crash)
         self.steps += 1
+        pending = self._pending_reset.copy()  # NEXT_STEP: these drones ended last step; reset below, not scored
+        crash = np.where(pending, 0, crash)
         crashed = crash > 0
         res = self.task.step(self.gate_idx, self.start_gate, p_prev, p, quat_to_matrix(q), v, w, crashed)
-        reward, finished = res.reward, res.finished
+        reward, finished = res.reward, res.finished & ~pending
         if self.cfg.action_rate_penalty:
             jump = (a - self.prev_action) / self._half_range
             reward = reward - self.cfg.action_rate_penalty * np.sum(jump**2, axis=1)
+        reward = np.where(pending, 0.0, reward)
         self.prev_action[:] = a
         self.gate_idx[:] = res.stage
         gates_passed = self.task.progress(self.gate_idx, self.start_gate)
         self.ep_return += reward
         terminated = crashed | finished
-        truncated = (self.steps >= self.max_steps) & ~terminated
+        truncated = (self.steps >= self.max_steps) & ~terminated & ~pending
         done = terminated | truncated
         t_now = self.steps * s.control_dt
         success = self.task.success(done, crashed, finished, self.start_gate, p, v)
@@ -234,15 +276,21 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         }
         obs = self._observe()
         if np.any(done):
-            idx = np.flatnonzero(done)
             info.update({
-                "final_obs": obs.copy(), "_final_obs": done.copy(), "_episode": done.copy(),
-                "episode_return": self.ep_return.copy(), "episode_length": self.steps.copy(),
-                "gates_passed": gates_passed, "success": success, "final_pos": p.copy(), "final_vel": v.copy(),
-                "start_gate": self.start_gate.copy(),
+                "episode_end": done.copy(), "episode_return": self.ep_return.copy(),
+                "episode_length": self.steps.copy(), "gates_passed": gates_passed, "success": success,
+                "final_pos": p.copy(), "final_vel": v.copy(), "start_gate": self.start_gate.copy(),
             })
+        same_step = self.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP
+        if same_step and np.any(done):
+            info.update({"final_obs": obs.copy(), "_final_obs": done.copy()})
+        reset = done if same_step else pending
+        if np.any(reset):
+            idx = np.flatnonzero(reset)
             self._reset_drones(idx)
             obs[idx] = self._observe()[idx]
+        if not same_step:
+            self._pending_reset[:] = done
         return obs, reward.astype(np.float64), terminated, truncated, info
 
 
@@ -263,19 +311,16 @@ class QuadRaceEnv(gym.Env):
         self.action_space = self.venv.single_action_space
         self.render_mode = render_mode
         self._renderer = None
+        self._needs_reset = True
 
     def render(self):
         if self.render_mode is None:
             return None
-        from quadrace.render import Replay, TrackRenderer
+        from quadrace.render import TrackRenderer
 
-        v = self.venv
         if self._renderer is None:
-            self._renderer = TrackRenderer(v.drone, v.track)
-        s = v.sim
-        rep = Replay(np.array([v.steps[0] * s.control_dt]), s.qpos[:1, :3].copy(), s.qpos[:1, 3:7].copy(),
-                     s.qvel[:1, :3].copy(), v.prev_action[:1].copy(), v.gate_idx[:1].copy())
-        return self._renderer.frame(rep, 0, "chase")
+            self._renderer = TrackRenderer(self.venv.drone, self.venv.track)
+        return _render_frame(self.venv, self._renderer)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
@@ -285,14 +330,19 @@ class QuadRaceEnv(gym.Env):
             self.venv.rng = self.np_random
             self.venv._seeded = True
         obs, info = self.venv.reset()
+        self._needs_reset = False
         return obs[0], {k: v[0] for k, v in info.items()}
 
     def step(self, action):
+        if self._needs_reset:  # the episode ended (or never began): stepping on would fly a reset drone silently
+            raise gym.error.ResetNeeded("QuadRaceEnv.step() after the episode ended (or before reset()): "
+                                        "call reset() first")
         v = self.venv
         a, bad, clipped = v.sanitize_action(np.asarray(action)[None])
         # Reuse the batched step but keep the final state (no autoreset): step, then undo the reset if done.
         obs, r, term, trunc, info = v.step(a)
         if term[0] or trunc[0]:
             obs = info["final_obs"]
+            self._needs_reset = True
         out = {k: (val[0] if isinstance(val, np.ndarray) and val.shape[:1] == (1,) else val) for k, val in info.items()}
         return obs[0], float(r[0]), bool(term[0]), bool(trunc[0]), out

@@ -223,7 +223,7 @@ def test_gate_starts_place_drones_before_a_gate_and_never_count_as_laps():
     assert np.all((local[:, 0] <= -1.0 + 1e-6) & (local[:, 0] >= -3.0 - 1e-6))  # 1-3 m before its gate
     for _ in range(60):
         _, _, term, trunc, info = env.step(hover(64))
-        if "_episode" in info:
+        if "episode_end" in info:
             assert not np.any(info["success"] & (info["start_gate"] > 0))
     assert np.any(env.gate_idx > env.start_gate)  # some fly through the gate they were aimed at
 

@@ -55,12 +55,9 @@ def test_native_step_jacobian_and_hessian(kind, integ):
     B, nt = 4, m.nx + m.nu
     x, u = _state(m, B, 1)
     lam = torch.randn(B, m.nx, dtype=f64, generator=torch.Generator().manual_seed(2))
-    xn = torch.empty(B, m.nx, dtype=f64)
-    F = torch.empty(B, m.nx, nt, dtype=f64)
-    H = torch.empty(B, nt, nt, dtype=f64)
     p = np.ascontiguousarray(m.native_params())
-    _native.lib().acmpc_dynamics(m.kind_id, p.ctypes.data, B, x.data_ptr(), u.data_ptr(), lam.data_ptr(),
-                                 xn.data_ptr(), F.data_ptr(), H.data_ptr())
+    xn, F, H = map(torch.from_numpy, _native.core.dynamics(m.native_model, p, x.numpy(), u.numpy(), lam.numpy()))
+    assert xn.shape == (B, m.nx) and F.shape == (B, m.nx, nt) and H.shape == (B, nt, nt)
     A, Bm = m.jacobians(x, u)
     assert torch.allclose(xn, m.step(x, u), atol=1e-13)
     assert torch.allclose(F, torch.cat([A, Bm], -1), atol=1e-11)
@@ -112,22 +109,41 @@ def test_unknown_model_and_integrator():
         make_model("rotor", integrator="rk45")
 
 
-def test_native_model_table_agrees_and_unknown_ids_raise():
+def test_native_model_table_agrees_and_bad_arrays_raise():
+    """The bindings are typed: unknown models, wrong dtypes, shapes and read-only outputs raise instead of
+    reading or writing memory they should not."""
     from acmpc.dynamics import MODELS, QuadParams, make_model
-    from acmpc.solver import DiffMPC
 
     for kind in MODELS:
         m = make_model(kind, QuadParams.reference())
-        assert _native.model_sizes(m.kind_id) == (m.nx, m.nu)
-    assert _native.model_sizes(7) == (-1, -1)
+        assert _native.model_sizes(kind) == (m.nx, m.nu)
+    with pytest.raises(ValueError, match="no model 'bicycle'"):
+        _native.model_enum("bicycle")
     m = make_model("rotor", QuadParams.reference())
     p = np.ascontiguousarray(m.native_params())
-    x = torch.zeros(1, m.nx, dtype=f64)
-    rc = _native.lib().acmpc_dynamics(7, p.ctypes.data, 1, x.data_ptr(), x.data_ptr(), None, x.data_ptr(),
-                                      x.data_ptr(), None)
-    assert rc == -1  # an unknown id is refused (it used to run the CTBR model silently)
-    mpc = DiffMPC(m, 2)
-    mpc._core.model = type("Fake", (), {"kind_id": 9, "nx": m.nx, "nu": m.nu})()
-    with pytest.raises(ValueError, match="no model with id 9"):
-        mpc._core.solve(x, torch.ones(2, 1, m.nx + m.nu, dtype=f64), torch.zeros(2, 1, m.nx + m.nu, dtype=f64),
-                        None)
+    B = 2
+    x, u = np.zeros((B, m.nx)), np.full((B, m.nu), 1.8)
+    x[:, 3] = 1.0
+    dyn = _native.core.dynamics
+    with pytest.raises(TypeError):  # an int where the enum is needed
+        dyn(0, p, x, u, None)
+    with pytest.raises(TypeError):  # float32 where float64 is needed: no silent copy
+        dyn(m.native_model, p, x.astype(np.float32), u, None)
+    with pytest.raises(TypeError):  # a strided view is not C-contiguous: refused, not copied
+        dyn(m.native_model, p, np.zeros((m.nx, B)).T, u, None)
+    with pytest.raises(ValueError, match=r"u: shape \(2, 3\) where \(2, 4\) is needed"):
+        dyn(m.native_model, p, x, u[:, :3].copy(), None)
+    with pytest.raises(ValueError, match="params: shape"):
+        dyn(m.native_model, p[:16].copy(), x, u, None)
+    with pytest.raises(ValueError, match="lam: shape"):
+        dyn(m.native_model, p, x, u, np.zeros((B + 1, m.nx)))
+    f32 = np.float32
+    nt = m.nx + m.nu
+    with pytest.raises(ValueError, match=r"C: shape \(2, 2, 17, 3\)"):  # neither diagonal nor dense
+        _native.core.solve_f32(m.native_model, p, np.zeros(16), x.astype(f32), np.ones((2, B, nt, 3), f32),
+                               np.zeros((2, B, nt), f32), None)
+    with pytest.raises(ValueError, match="x0: shape"):
+        _native.core.solve_f32(m.native_model, p, np.zeros(16), x[:1].astype(f32), np.ones((2, B, nt), f32),
+                               np.zeros((2, B, nt), f32), None)
+    xn, F, H = dyn(m.native_model, p, x, u, None)  # the same call, well formed, runs
+    assert np.isfinite(xn).all() and np.isfinite(F).all() and H is None

@@ -1,4 +1,5 @@
-"""The wheel carries what the package needs at run time: the assets and the MPC core's source."""
+"""The wheel carries what the package needs at run time: the assets and the built MPC core (no compiler after
+install)."""
 
 import glob
 import os
@@ -12,7 +13,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_wheel_has_assets_and_native_source_and_runs_from_its_own_files(tmp_path):
+def test_wheel_has_assets_and_the_built_core_and_runs_from_its_own_files_without_a_compiler(tmp_path):
     res = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", str(ROOT),
                           "-w", str(tmp_path / "wh")], capture_output=True, text=True, timeout=300)
     if res.returncode != 0 and "No module named" in res.stderr:
@@ -20,7 +21,9 @@ def test_wheel_has_assets_and_native_source_and_runs_from_its_own_files(tmp_path
     assert res.returncode == 0, res.stderr
     wheel = glob.glob(str(tmp_path / "wh" / "*.whl"))[0]
     names = zipfile.ZipFile(wheel).namelist()
-    for need in ("acmpc/csrc/diffmpc.cpp", "quadrace/assets/drones/4s.xml", "quadrace/assets/drones/4s.yaml",
+    assert any(n.startswith("acmpc/_diffmpc") and n.endswith(".so") for n in names), names
+    assert not any(n.endswith(".cpp") for n in names)  # the source is for building (sdist), not for running
+    for need in ("quadrace/assets/drones/4s.xml", "quadrace/assets/drones/4s.yaml",
                  "quadrace/assets/tracks/circle.yaml", "quadrace/assets/randomization/transfer.yaml", "cli.py",
                  "acmpc/baselines/planner.py", "acmpc/controllers.py", "acmpc/commands/train.py", "hil/commands.py",
                  "quadrace/commands.py"):
@@ -30,8 +33,11 @@ def test_wheel_has_assets_and_native_source_and_runs_from_its_own_files(tmp_path
     code = ("import quadrace; from quadrace.track import load_track; from acmpc import _native; "
             f"assert str(quadrace.ASSETS_DIR).startswith({str(site)!r}); "
             "assert load_track('circle').num_gates == 8; "
-            "assert _native.SRC.exists() and _native.lib().acmpc_abi_version() == _native.ABI_VERSION; print('ok')")
-    env = dict(os.environ, PYTHONPATH=str(site), ACMPC_CACHE=str(tmp_path / "cache"))
+            f"assert _native.core.__file__.startswith({str(site)!r}) and not _native.SRC.exists(); "
+            "assert _native.model_sizes('rotor') == (13, 4); print('ok')")
+    # no compiler reachable: CXX points nowhere and PATH holds only the interpreter's folder
+    env = dict(os.environ, PYTHONPATH=str(site), CXX=str(tmp_path / "no-compiler"),
+               PATH=str(Path(sys.executable).parent))
     out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True,
                          timeout=300)
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr

@@ -2,9 +2,11 @@
 
 import gymnasium as gym
 import numpy as np
+import pytest
 from gymnasium.utils.env_checker import check_env
 
 import quadrace.registration  # noqa: F401  (registers the ids)
+from quadrace import ConfigError
 from quadrace.env import QuadRaceEnv, QuadRaceVectorEnv
 
 
@@ -25,3 +27,100 @@ def test_make_vec_builds_the_batched_world_and_hover_has_its_own_id():
     assert obs.shape == (8, 36) and np.all(np.isfinite(r))
     hover = gym.make("quadrace.registration:quadrace/Hover-v0")
     assert hover.unwrapped.venv.task.name == "hover"
+
+
+def _crashing_action(venv):
+    """Zero thrust: every drone falls and crashes on the ground within ~1 s."""
+    a = np.tile(venv.hover_action, (venv.num_envs, 1))
+    a[:, 0] = 0.0
+    return a
+
+
+def test_gymnasium_vector_wrappers_work_on_the_batched_world():
+    """RecordEpisodeStatistics (our info keys stay out of its reserved names) and NormalizeObservation (needs
+    the NEXT_STEP autoreset mode) run on the batched world and agree with the env's own episode counters."""
+    from gymnasium.wrappers.vector import NormalizeObservation, RecordEpisodeStatistics
+
+    env = QuadRaceVectorEnv("circle", 4, seed=0, autoreset_mode="NextStep")
+    wrapped = RecordEpisodeStatistics(NormalizeObservation(env))
+    wrapped.reset(seed=1)
+    a = _crashing_action(env)
+    seen = 0
+    for _ in range(200):
+        obs, r, term, trunc, info = wrapped.step(a)
+        assert np.all(np.isfinite(obs))
+        if "episode" in info:
+            m = info["_episode"]
+            assert np.array_equal(info["episode"]["l"][m], info["episode_length"][m])
+            np.testing.assert_allclose(info["episode"]["r"][m], info["episode_return"][m], rtol=1e-5)
+            seen += int(m.sum())
+        if seen >= 4:
+            break
+    assert seen >= 4
+    same = RecordEpisodeStatistics(QuadRaceVectorEnv("circle", 2, seed=0))  # SAME_STEP also works with it
+    same.reset(seed=0)
+    for _ in range(100):
+        *_, info = same.step(_crashing_action(same.unwrapped))
+        if "episode" in info:
+            break
+    assert "episode" in info and np.all(info["episode"]["l"][info["_episode"]] > 0)
+
+
+def test_next_step_autoreset_returns_the_final_obs_then_resets_without_scoring():
+    env = QuadRaceVectorEnv("circle", 2, seed=0, autoreset_mode="NextStep")
+    env.reset(seed=3)
+    a = _crashing_action(env)
+    for _ in range(200):
+        obs, r, term, trunc, info = env.step(a)
+        if term[0]:
+            break
+    assert term[0] and "final_obs" not in info
+    assert info["crash_reason"][0] == 1 and env.steps[0] > 0  # not reset yet: obs is the crashed drone's
+    assert np.array_equal(obs[0], env._observe()[0])
+    obs2, r2, term2, trunc2, info2 = env.step(a)  # the reset step: first observation, reward 0, not ended
+    assert r2[0] == 0.0 and not term2[0] and not trunc2[0] and env.steps[0] == 0
+    assert np.array_equal(obs2[0], env._observe()[0])  # the observation of the drone as it is now (reset)
+    with pytest.raises(ConfigError, match="autoreset_mode"):
+        QuadRaceVectorEnv("circle", 1, autoreset_mode="sometimes")
+
+
+def test_single_env_refuses_to_step_after_the_episode_ended():
+    env = QuadRaceEnv("circle")
+    with pytest.raises(gym.error.ResetNeeded):
+        env.step(env.action_space.sample())
+    env.reset(seed=0)
+    a = env.venv.hover_action.astype(np.float32).copy()
+    a[0] = 0.0
+    for _ in range(200):
+        *_, term, trunc, _ = env.step(a)
+        if term or trunc:
+            break
+    assert term
+    with pytest.raises(gym.error.ResetNeeded, match="reset"):
+        env.step(a)
+    env.reset(seed=1)
+    env.step(a)  # fine again
+
+
+def test_sb3_ppo_runs_a_few_updates_on_the_batched_world():
+    """Stable-Baselines3's PPO accepts the adapter as a VecEnv (no per-drone Python envs) and learns from it."""
+    pytest.importorskip("stable_baselines3")
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import VecEnv, VecNormalize
+
+    from quadrace.sb3_vec_env import QuadRaceSB3VecEnv
+
+    torch.manual_seed(0)
+    venv = QuadRaceSB3VecEnv(QuadRaceVectorEnv("hover", 8, seed=0))
+    assert isinstance(venv, VecEnv) and venv.num_envs == 8
+    model = PPO("MlpPolicy", VecNormalize(venv), n_steps=32, batch_size=64, n_epochs=2, seed=0, device="cpu",
+                policy_kwargs={"net_arch": [32, 32]})
+    before = [p.detach().clone() for p in model.policy.parameters()]
+    model.learn(total_timesteps=3 * 8 * 32)
+    assert model.num_timesteps == 3 * 8 * 32
+    assert any(not torch.equal(a, b) for a, b in zip(before, model.policy.parameters(), strict=True))
+    assert len(model.ep_info_buffer) > 0  # episode infos reached SB3's logger (hover episodes end by crashing)
+    obs = venv.reset()
+    obs, r, dones, infos = venv.step(np.tile(venv.env.hover_action, (8, 1)).astype(np.float32))
+    assert obs.dtype == np.float32 and obs.shape == (8, venv.env.obs_dim) and len(infos) == 8

@@ -39,8 +39,8 @@ def test_env_builds_steps_and_stays_finite(name):
         obs, r, term, trunc, info = env.step(a)
         assert np.isfinite(obs).all() and np.isfinite(r).all()
         ended += int((term | trunc).sum())
-        if "_episode" in info:
-            assert np.all(info["gates_passed"][info["_episode"]] >= 0)
+        if "episode_end" in info:
+            assert np.all(info["gates_passed"][info["episode_end"]] >= 0)
     assert ended > 0  # the random drones crash or time out: termination works
 
 

@@ -1,6 +1,6 @@
 // Batched box-constrained iLQR and its implicit-differentiation backward for the quadrotor MPC models.
 //
-// Built automatically on first import by acmpc/_native.py (g++ -O3, loaded with ctypes); no torch headers.
+// Built at install time as the Python extension acmpc._diffmpc (setup.py, pybind11; no torch headers).
 // All arithmetic is float64; tensors come in as float32 or float64 (template IO). One problem at a time
 // (small fixed-size matrices stay in cache); the batch loop is the outer loop.
 //
@@ -16,7 +16,15 @@
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <optional>
+#include <string>
 #include <vector>
+
+#include <pybind11/numpy.h>
+#include <pybind11/pybind11.h>
+#include <pybind11/stl.h>
+
+namespace py = pybind11;
 
 #ifdef ACMPC_PROFILE  // profiling builds: keep the hot functions visible to perf
 #define HOT __attribute__((noinline))
@@ -1175,46 +1183,184 @@ void dyn(const double* pp, int B, const double* x, const double* u, const double
 
 }  // namespace
 
-// ---------------------------------------------------------------------------------------- C ABI
-#define SOLVE_ARGS(T)                                                                                          \
-  int model, const double *pp, const double *sp, int N, int B, const T *x0, const T *C, int dense, const T *c, \
-      const T *uinit, T *uout, T *xout, uint8_t *active, int32_t *iters, double *resid, double *stepout,       \
-      uint8_t *conv, uint8_t *failed, double *cost
-#define SOLVE_CALL pp, sp, N, B, x0, C, dense, c, uinit, uout, xout, active, iters, resid, stepout, conv, failed, cost
-#define BACK_ARGS(T)                                                                                            \
-  int model, const double *pp, int N, int B, const T *x, const T *u, const T *C, int dense, const T *c,          \
-      const uint8_t *active, const uint8_t *skip, const T *gx, const T *gu, int exact, T *dtau, T *dx0,         \
-      uint8_t *flags
-#define BACK_CALL pp, N, B, x, u, C, dense, c, active, skip, gx, gu, exact, dtau, dx0, flags
+// ---------------------------------------------------------------------------------------- Python module
+// acmpc._diffmpc, built at install time by setup.py (pybind11). Every array argument is typed: its dtype must
+// match exactly (noconvert: no silent conversion copies), it must be C-contiguous, and its shape is checked
+// against (N, B, nx, nu) of the model before any pointer is used. Outputs are new numpy arrays allocated here
+// (cheaper than allocating tensors in Python; torch.from_numpy wraps them without a copy). The GIL is released
+// while the core runs.
 
-// Model ids (the one table both sides use; acmpc.dynamics.MODELS lists them in this order): 0 Rotor, 1 Ctbr.
-// Every entry point returns 0, or -1 for an unknown model id (nothing written).
-#define DISPATCH(CALL_ROTOR, CALL_CTBR) \
-  switch (model) {                      \
-    case 0: CALL_ROTOR; return 0;       \
-    case 1: CALL_CTBR; return 0;        \
-    default: return -1;                 \
+namespace {
+
+enum class Model : int { Rotor = 0, Ctbr = 1 };  // acmpc.dynamics.MODELS lists the names in this order
+
+template <class T>
+using Arr = py::array_t<T, py::array::c_style>;
+
+[[noreturn]] void shape_error(const char* name, const py::array& a, const std::vector<py::ssize_t>& want) {
+  std::string got = "(", need = "(";
+  for (py::ssize_t i = 0; i < a.ndim(); ++i) got += std::to_string(a.shape(i)) + (i + 1 < a.ndim() ? ", " : "");
+  for (size_t i = 0; i < want.size(); ++i) need += std::to_string(want[i]) + (i + 1 < want.size() ? ", " : "");
+  throw py::value_error(std::string(name) + ": shape " + got + ") where " + need + ") is needed");
+}
+
+void need_shape(const char* name, const py::array& a, const std::vector<py::ssize_t>& want) {
+  if (a.ndim() != (py::ssize_t)want.size()) shape_error(name, a, want);
+  for (size_t i = 0; i < want.size(); ++i)
+    if (a.shape(i) != want[i]) shape_error(name, a, want);
+}
+
+struct Sizes {
+  py::ssize_t nx, nu;
+};
+
+Sizes sizes(Model m) {
+  switch (m) {
+    case Model::Rotor: return {Rotor::NX, Rotor::NU};
+    case Model::Ctbr: return {Ctbr::NX, Ctbr::NU};
   }
+  throw py::value_error("unknown model id " + std::to_string((int)m));
+}
 
-extern "C" {
-int acmpc_abi_version() { return 5; }
-// state / input size of a model id (-1: unknown): the Python side checks its table against this one
-int acmpc_model_nx(int model) { return model == 0 ? Rotor::NX : model == 1 ? Ctbr::NX : -1; }
-int acmpc_model_nu(int model) { return model == 0 ? Rotor::NU : model == 1 ? Ctbr::NU : -1; }
-int acmpc_solve_f64(SOLVE_ARGS(double)) {
-  DISPATCH((solve<Rotor, double>(SOLVE_CALL)), (solve<Ctbr, double>(SOLVE_CALL)))
+// (N, B) from c (N, B, nt); C is (N, B, nt) diagonal or (N, B, nt, nt) dense: returns the dense flag
+int cost_layout(const py::array& C, const py::array& c, py::ssize_t& N, py::ssize_t& B, py::ssize_t nt) {
+  if (c.ndim() != 3) throw py::value_error("c: (N, B, nt) is needed, got " + std::to_string(c.ndim()) + " dims");
+  N = c.shape(0), B = c.shape(1);
+  need_shape("c", c, {N, B, nt});
+  if (C.ndim() == 3) return need_shape("C", C, {N, B, nt}), 0;
+  need_shape("C", C, {N, B, nt, nt});
+  return 1;
 }
-int acmpc_solve_f32(SOLVE_ARGS(float)) {
-  DISPATCH((solve<Rotor, float>(SOLVE_CALL)), (solve<Ctbr, float>(SOLVE_CALL)))
+
+template <class T>
+py::tuple py_solve(Model model, const Arr<double>& pp, const Arr<double>& sp, const Arr<T>& x0, const Arr<T>& C,
+                   const Arr<T>& c, const std::optional<Arr<T>>& uinit) {
+  const auto [nx, nu] = sizes(model);
+  need_shape("params", pp, {32});
+  need_shape("settings", sp, {16});
+  py::ssize_t N, B;
+  const int dense = cost_layout(C, c, N, B, nx + nu);
+  need_shape("x0", x0, {B, nx});
+  if (uinit) need_shape("u_init", *uinit, {N, B, nu});
+  Arr<T> u({N, B, nu}), x({N, B, nx});
+  Arr<bool> active({N, B, nu}), conv({B}), failed({B});
+  Arr<int32_t> iters({B});
+  Arr<double> resid({B}), step({B}), cost({B});
+  const T* ui = uinit ? uinit->data() : nullptr;
+  T *uo = u.mutable_data(), *xo = x.mutable_data();
+  auto* ao = reinterpret_cast<uint8_t*>(active.mutable_data());
+  auto* co = reinterpret_cast<uint8_t*>(conv.mutable_data());
+  auto* fo = reinterpret_cast<uint8_t*>(failed.mutable_data());
+  int32_t* io = iters.mutable_data();
+  double *ro = resid.mutable_data(), *so = step.mutable_data(), *ko = cost.mutable_data();
+  {
+    py::gil_scoped_release nogil;
+    const int n = (int)N, b = (int)B;
+    if (model == Model::Rotor)
+      solve<Rotor, T>(pp.data(), sp.data(), n, b, x0.data(), C.data(), dense, c.data(), ui, uo, xo, ao, io, ro, so,
+                      co, fo, ko);
+    else
+      solve<Ctbr, T>(pp.data(), sp.data(), n, b, x0.data(), C.data(), dense, c.data(), ui, uo, xo, ao, io, ro, so,
+                     co, fo, ko);
+  }
+  return py::make_tuple(u, x, conv, failed, iters, resid, cost, active, step);
 }
-int acmpc_backward_f64(BACK_ARGS(double)) {
-  DISPATCH((backward<Rotor, double>(BACK_CALL)), (backward<Ctbr, double>(BACK_CALL)))
+
+template <class T>
+py::tuple py_backward(Model model, const Arr<double>& pp, const Arr<T>& x, const Arr<T>& u, const Arr<T>& C,
+                      const Arr<T>& c, const Arr<bool>& active, const Arr<bool>& skip,
+                      const std::optional<Arr<T>>& gx, const std::optional<Arr<T>>& gu, bool exact) {
+  const auto [nx, nu] = sizes(model);
+  need_shape("params", pp, {32});
+  py::ssize_t N, B;
+  const int dense = cost_layout(C, c, N, B, nx + nu);
+  need_shape("x", x, {N, B, nx});
+  need_shape("u", u, {N, B, nu});
+  need_shape("active", active, {N, B, nu});
+  need_shape("skip", skip, {B});
+  if (gx) need_shape("grad_x", *gx, {N, B, nx});
+  if (gu) need_shape("grad_u", *gu, {N, B, nu});
+  Arr<T> dtau({N, B, nx + nu}), dx0({B, nx});
+  Arr<uint8_t> flags({B});
+  const auto* ac = reinterpret_cast<const uint8_t*>(active.data());
+  const auto* sk = reinterpret_cast<const uint8_t*>(skip.data());
+  const T* gxp = gx ? gx->data() : nullptr;
+  const T* gup = gu ? gu->data() : nullptr;
+  T *dt = dtau.mutable_data(), *dx = dx0.mutable_data();
+  uint8_t* fl = flags.mutable_data();
+  {
+    py::gil_scoped_release nogil;
+    const int n = (int)N, b = (int)B, ex = exact ? 1 : 0;
+    if (model == Model::Rotor)
+      backward<Rotor, T>(pp.data(), n, b, x.data(), u.data(), C.data(), dense, c.data(), ac, sk, gxp, gup, ex, dt,
+                         dx, fl);
+    else
+      backward<Ctbr, T>(pp.data(), n, b, x.data(), u.data(), C.data(), dense, c.data(), ac, sk, gxp, gup, ex, dt, dx,
+                        fl);
+  }
+  return py::make_tuple(dtau, dx0, flags);
 }
-int acmpc_backward_f32(BACK_ARGS(float)) {
-  DISPATCH((backward<Rotor, float>(BACK_CALL)), (backward<Ctbr, float>(BACK_CALL)))
+
+py::tuple py_dynamics(Model model, const Arr<double>& pp, const Arr<double>& x, const Arr<double>& u,
+                      const std::optional<Arr<double>>& lam) {
+  const auto [nx, nu] = sizes(model);
+  need_shape("params", pp, {32});
+  if (x.ndim() != 2) throw py::value_error("x: (B, nx) is needed");
+  const py::ssize_t B = x.shape(0), nt = nx + nu;
+  need_shape("x", x, {B, nx});
+  need_shape("u", u, {B, nu});
+  if (lam) need_shape("lam", *lam, {B, nx});
+  Arr<double> xn({B, nx}), F({B, nx, nt});
+  py::object H = py::none();
+  double* Ho = nullptr;
+  if (lam) {
+    Arr<double> h({B, nt, nt});
+    Ho = h.mutable_data();
+    H = h;
+  }
+  double *xo = xn.mutable_data(), *Fo = F.mutable_data();
+  const double* lp = lam ? lam->data() : nullptr;
+  {
+    py::gil_scoped_release nogil;
+    if (model == Model::Rotor)
+      dyn<Rotor>(pp.data(), (int)B, x.data(), u.data(), lp, xo, Fo, Ho);
+    else
+      dyn<Ctbr>(pp.data(), (int)B, x.data(), u.data(), lp, xo, Fo, Ho);
+  }
+  return py::make_tuple(xn, F, H);
 }
-int acmpc_dynamics(int model, const double* pp, int B, const double* x, const double* u, const double* lam,
-                   double* xn, double* F, double* H) {
-  DISPATCH((dyn<Rotor>(pp, B, x, u, lam, xn, F, H)), (dyn<Ctbr>(pp, B, x, u, lam, xn, F, H)))
-}
+
+#ifndef QUADRACE_SOURCE_SHA
+#define QUADRACE_SOURCE_SHA "unknown"
+#endif
+
+}  // namespace
+
+PYBIND11_MODULE(_diffmpc, m) {
+  using namespace pybind11::literals;
+  m.doc() = "quadrace's batched box-constrained iLQR and its implicit-differentiation backward (C++ core)";
+  m.attr("ABI_VERSION") = 6;
+  m.attr("SOURCE_SHA") = QUADRACE_SOURCE_SHA;  // sha256 of this file at build time (stale-build check)
+  py::enum_<Model>(m, "Model").value("rotor", Model::Rotor).value("ctbr", Model::Ctbr);
+  m.def(
+      "model_sizes", [](Model mdl) { auto s = sizes(mdl); return py::make_tuple(s.nx, s.nu); }, "model"_a,
+      "(nx, nu) of a model");
+#define SOLVE_ARGS_PY                                                                                   \
+  "model"_a, "params"_a.noconvert(), "settings"_a.noconvert(), "x0"_a.noconvert(), "C"_a.noconvert(), \
+      "c"_a.noconvert(), "u_init"_a.noconvert().none(true)
+#define SOLVE_DOC \
+  "iLQR solve -> (u (N,B,nu), x (N,B,nx), converged (B,), failed (B,), iters (B,) int32, residual (B,), " \
+  "cost (B,), active (N,B,nu), step (B,))"
+#define BACK_ARGS_PY                                                                                            \
+  "model"_a, "params"_a.noconvert(), "x"_a.noconvert(), "u"_a.noconvert(), "C"_a.noconvert(), "c"_a.noconvert(), \
+      "active"_a.noconvert(), "skip"_a.noconvert(), "grad_x"_a.noconvert().none(true),                          \
+      "grad_u"_a.noconvert().none(true), "exact"_a
+#define BACK_DOC "adjoint LQR at the solution -> (dtau (N,B,nt), dx0 (B,nx), flags (B,) uint8 0 ok/1 GN/2 zeroed)"
+  m.def("solve_f64", &py_solve<double>, SOLVE_ARGS_PY, SOLVE_DOC);
+  m.def("solve_f32", &py_solve<float>, SOLVE_ARGS_PY, SOLVE_DOC);
+  m.def("backward_f64", &py_backward<double>, BACK_ARGS_PY, BACK_DOC);
+  m.def("backward_f32", &py_backward<float>, BACK_ARGS_PY, BACK_DOC);
+  m.def("dynamics", &py_dynamics, "model"_a, "params"_a.noconvert(), "x"_a.noconvert(), "u"_a.noconvert(),
+        "lam"_a.noconvert().none(true),
+        "one RK4/Euler step -> (x_next (B,nx), F = [A B] (B,nx,nt), H = Hessian of lam' f (B,nt,nt) or None)");
 }

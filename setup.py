@@ -1,0 +1,43 @@
+"""Builds the native MPC core ``acmpc/csrc/diffmpc.cpp`` as the extension module ``acmpc._diffmpc`` (pybind11);
+everything else about the package is in pyproject.toml.
+
+``QUADRACE_PORTABLE=1`` drops ``-march=native`` (a wheel for other machines; results may then differ from a
+native build in the last bits, FMA); ``CXX`` picks the compiler.
+"""
+
+import hashlib
+import os
+import shlex
+import shutil
+from pathlib import Path
+
+from pybind11.setup_helpers import Pybind11Extension, build_ext
+from setuptools import setup
+
+HERE = Path(__file__).resolve().parent
+SRC = "acmpc/csrc/diffmpc.cpp"
+# -fno-wrapv undoes Python's -fwrapv: signed-overflow wrapping blocks loop optimizations, and with it the results
+# differed from the earlier g++ -O3 build in the last bit; without it they are bit-identical
+FLAGS = ["-O3", "-fno-math-errno", "-fno-wrapv"]
+if os.environ.get("QUADRACE_PORTABLE", "0") in ("", "0"):
+    FLAGS.append("-march=native")
+SHA = hashlib.sha256((HERE / SRC).read_bytes()).hexdigest()
+
+
+class BuildExt(build_ext):
+    """pybind11's build_ext, with one clear line when there is no C++ compiler."""
+
+    def build_extensions(self):
+        cxx = getattr(self.compiler, "compiler_cxx", None) or ["c++"]
+        cxx = shlex.split(cxx) if isinstance(cxx, str) else cxx
+        if shutil.which(cxx[0]) is None:
+            raise SystemExit(f"quadrace: building its MPC core needs a C++17 compiler and '{cxx[0]}' was not "
+                             "found: install one (Debian/Ubuntu: apt-get install g++) or set CXX=...")
+        super().build_extensions()
+
+
+setup(
+    ext_modules=[Pybind11Extension("acmpc._diffmpc", [SRC], cxx_std=17, extra_compile_args=FLAGS,
+                                   define_macros=[("QUADRACE_SOURCE_SHA", f'"{SHA}"')])],
+    cmdclass={"build_ext": BuildExt},
+)
