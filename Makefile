@@ -1,17 +1,25 @@
 # Two commands for a newcomer: `make train` (set up + short circle-track run) and `make test`.
 PY ?= python3
 VENV ?= .venv
+# PyTorch is installed first, pinned, so pip never resolves the multi-GB CUDA build on its own. Where pip's own
+# configuration does not already offer the CPU wheel, point it at PyTorch's CPU wheel index (the URL is on
+# pytorch.org's install selector): make setup TORCH_PIP_ARGS="--index-url <that URL>". For a GPU, TORCH_PIP_ARGS
+# names the CUDA index instead.
+TORCH ?= torch==2.13.0
+TORCH_PIP_ARGS ?=
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup train test lint bench clean
+.PHONY: setup train test wheel-smoke lint bench clean
 
 # setup.py / the C++ core: a changed core is rebuilt (acmpc._native refuses a stale build)
 $(STAMP): pyproject.toml setup.py acmpc/csrc/diffmpc.cpp
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
-	# torch first, pinned, so pip takes the CPU wheel and never resolves a multi-GB CUDA build
-	$(BIN)/pip install -q "torch==2.13.0"
+	$(BIN)/pip install -q $(TORCH_PIP_ARGS) "$(TORCH)"
 	$(BIN)/pip install -q -e ".[dev]"
+	# mpc.pytorch, the live reference of `quadrace bench mpc` and its test: its metadata pins numpy<2, its code
+	# runs on numpy 2 (measured), so it is installed without its dependencies
+	$(BIN)/pip install -q --no-deps "mpc==0.0.6"
 	touch $(STAMP)
 
 setup: $(STAMP)
@@ -21,6 +29,10 @@ train: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -x tests
+
+# Build a wheel, install it into a fresh venv (nothing from the checkout), run train / eval / bench from it
+wheel-smoke:
+	PY=$(PY) TORCH="$(TORCH)" TORCH_PIP_ARGS="$(TORCH_PIP_ARGS)" .ci/wheel_smoke
 
 lint: $(STAMP)
 	$(BIN)/ruff check quadrace acmpc hil cli.py tests

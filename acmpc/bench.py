@@ -8,11 +8,14 @@ reference harness; float32, 1 thread, mean over whole cycles of 3 problem instan
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import math
 import statistics
 import time
 
+import numpy as np
 import torch
 
 from acmpc.dynamics import MODELS, QuadModel, QuadParams, make_model
@@ -20,7 +23,10 @@ from acmpc.solver import DiffMPC, MPCSettings
 from quadrace import ConfigError
 from quadrace.drone import DroneParams
 
-#: mpc.pytorch 0.0.6 on this machine (float32, RK4, AC-MPC settings, 1 thread), mean ms: (fwd, fwd+bwd)
+#: Recorded mpc.pytorch 0.0.6 times (float32, RK4, AC-MPC settings, 1 thread), mean ms: (fwd, fwd+bwd), measured
+#: 2026-12-14 on the project's 2-core CPU machine with the harness of shared/diffmpc. Used only when mpc.pytorch
+#: is not installed, and labelled so: a ratio against another day's number is not a measurement.
+REFERENCE_SOURCE = "recorded 2026-12-14, project 2-core CPU"
 REFERENCE_MS = {(2, 1): (12.3, 16.8), (2, 64): (20.7, 27.6), (2, 1024): (98.0, 150.0), (5, 1): (23.3, 28.7),
                 (5, 1024): (469.0, 534.0), (10, 1): (46.0, 55.0), (10, 64): (121.0, 140.0),
                 (10, 1024): (1197.0, 1357.0)}
@@ -92,8 +98,99 @@ def _timeit(fn, min_repeats: int, budget_s: float, multiple: int) -> float:
     return 1e3 * statistics.mean(ts)
 
 
+def mpc_pytorch():
+    """(mpc.mpc module, GradMethods, QuadCost) of an installed mpc.pytorch, or None. Its deprecation warnings
+    (Tensor.lu, uint8 masks) are silenced so they stay out of the timings."""
+    import warnings
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            from mpc import mpc as mpc_mod
+            from mpc.mpc import GradMethods, QuadCost
+    except ImportError:
+        return None
+    return mpc_mod, GradMethods, QuadCost
+
+
+class _NativeDynamics(torch.nn.Module):
+    """mpc.pytorch's dynamics interface (forward(x, u) -> x_next, grad_input(x, u) -> (A, B)) on the same C++ step
+    and Jacobian our solver uses: mpc.pytorch's time is then its solver's, not a slow model's (the torch model
+    of acmpc.dynamics takes ~2 ms per step at B = 1, which would inflate the ratio)."""
+
+    def __init__(self, model: QuadModel):
+        super().__init__()
+        from acmpc import _native
+
+        self.core, self.enum, self.nx = _native.core, model.native_model, model.nx
+        self.params = np.ascontiguousarray(model.native_params())
+
+    def _step(self, x, u):
+        xn, F, _ = self.core.dynamics(self.enum, self.params, np.ascontiguousarray(x.detach().double().numpy()),
+                                      np.ascontiguousarray(u.detach().double().numpy()), None)
+        return torch.from_numpy(xn).to(x.dtype), torch.from_numpy(F).to(x.dtype)
+
+    def forward(self, x, u):
+        return self._step(x, u)[0]
+
+    def grad_input(self, x, u):
+        F = self._step(x, u)[1]
+        return F[..., : self.nx], F[..., self.nx:]
+
+
+def _mpc_pytorch_calls(lib, model: QuadModel, N: int, B: int, probs: list[dict], state: dict):
+    """fwd / fwd+bwd closures solving the same problems with mpc.pytorch at AC-MPC's settings (what the paper's
+    code passes to mpc.MPC: 5 iterations, eps 0.1, line search 5 x 0.2, analytic Jacobians)."""
+    import warnings
+
+    mpc_mod, GradMethods, QuadCost = lib
+    dt = torch.float32
+    dx = _NativeDynamics(model)
+    nu = model.nu
+    lo = model.u_lower.to(dt).expand(N, B, nu).contiguous()
+    hi = model.u_upper.to(dt).expand(N, B, nu).contiguous()
+    u0 = model.hover_u.to(dt).expand(N, B, nu).contiguous()
+
+    def solve(q, p, x0):
+        ctrl = mpc_mod.MPC(model.nx, nu, N, u_lower=lo, u_upper=hi, u_init=u0, lqr_iter=5, eps=0.1,
+                           linesearch_decay=0.2, max_linesearch_iter=5, exit_unconverged=False,
+                           detach_unconverged=False, grad_method=GradMethods.ANALYTIC, verbose=-1, n_batch=B)
+        return ctrl(x0, QuadCost(torch.diag_embed(q), p), dx)[1]
+
+    def quiet(fn):
+        """Its deprecation warnings and pnqp's "[WARNING] ... Did not converge" prints stay out of the output
+        (the prints are counted in state["qp_warnings"])."""
+
+        def run():
+            out = io.StringIO()
+            with warnings.catch_warnings(), contextlib.redirect_stdout(out):
+                warnings.simplefilter("ignore")
+                fn()
+            state["qp_warnings"] = state.get("qp_warnings", 0) + out.getvalue().count("pnqp warning")
+
+        return run
+
+    def fwd():
+        pr = probs[state["k"] % len(probs)]
+        state["k"] += 1
+        with torch.no_grad():
+            solve(pr["q"], pr["p"], pr["x0"])
+
+    def fwd_bwd():
+        pr = probs[state["k"] % len(probs)]
+        state["k"] += 1
+        q = pr["q"].clone().requires_grad_(True)
+        p = pr["p"].clone().requires_grad_(True)
+        solve(q, p, pr["x0"])[0].sum().backward()
+
+    return quiet(fwd), quiet(fwd_bwd)
+
+
 def bench_one(model: QuadModel, N: int, B: int, settings: MPCSettings, budget_s: float = 1.0,
-              n_problems: int = 3, gradient: str = "exact") -> dict:
+              n_problems: int = 3, gradient: str = "exact", live: bool = True) -> dict:
+    """Our fwd / fwd+bwd times on ``n_problems`` problems; with ``live`` and mpc.pytorch installed, mpc.pytorch's
+    on the same problems in the same process, alternating (ratio ``ref_source`` = "mpc.pytorch live"); else the
+    recorded table (``ref_source`` says so)."""
     probs = [make_problem(N, B, seed=1000 * k + N, model=model) for k in range(n_problems)]
     state = {"k": 0, "iters": [], "conv": []}
 
@@ -118,19 +215,32 @@ def bench_one(model: QuadModel, N: int, B: int, settings: MPCSettings, budget_s:
         fwd_bwd()
     state.update(k=0, iters=[], conv=[])
     reps = 3 * n_problems
+    lib = mpc_pytorch() if live else None
+    if lib is not None:  # same problems, same process, one right after the other
+        ref_state = {"k": 0}
+        ref_fwd, ref_fwd_bwd = _mpc_pytorch_calls(lib, model, N, B, probs, ref_state)
+        ref_fwd()
+        ref_fwd_bwd()
     fwd_ms = _timeit(fwd, reps, budget_s, n_problems)
     iters, conv = list(state["iters"]), list(state["conv"])
     state["k"] = 0
     fb_ms = _timeit(fwd_bwd, reps, budget_s, n_problems)
-    ref = REFERENCE_MS.get((N, B)) if model.kind == "rotor" else None
+    if lib is not None:
+        ref_state["k"] = 0
+        ref: tuple[float, float] | None = (_timeit(ref_fwd, reps, budget_s, n_problems),
+                                           _timeit(ref_fwd_bwd, reps, budget_s, n_problems))
+        source = "mpc.pytorch live"
+    else:
+        ref = REFERENCE_MS.get((N, B)) if model.kind == "rotor" else None
+        source = REFERENCE_SOURCE if ref else None
     return {"N": N, "B": B, "fwd_ms": fwd_ms, "fwd_bwd_ms": fb_ms,
             "ref_fwd_ms": ref[0] if ref else None, "ref_fwd_bwd_ms": ref[1] if ref else None,
             "speedup_fwd": ref[0] / fwd_ms if ref else None, "speedup_fwd_bwd": ref[1] / fb_ms if ref else None,
-            "mean_iters": statistics.mean(iters), "converged_frac": statistics.mean(conv)}
+            "ref_source": source, "mean_iters": statistics.mean(iters), "converged_frac": statistics.mean(conv)}
 
 
 def mpc_bench(model: str, horizons: list[int], batches: list[int], as_json: bool,
-              budget_s: float = 1.0) -> list[dict]:
+              budget_s: float = 1.0, live: bool = True) -> list[dict]:
     """Time the MPC layer for each (N, B); print a table (or one JSON list) and return the rows.
 
     Rows: N, B, fwd_ms, fwd_bwd_ms (mean ms, float32, 1 thread), the reference's ms and the speedups
@@ -145,7 +255,7 @@ def mpc_bench(model: str, horizons: list[int], batches: list[int], as_json: bool
         rows = []
         for N in horizons:
             for B in batches:
-                r = bench_one(m, N, B, MPCSettings.acmpc(), budget_s=budget_s)
+                r = bench_one(m, N, B, MPCSettings.acmpc(), budget_s=budget_s, live=live)
                 rows.append(r)
                 if not as_json:
                     if len(rows) == 1:
@@ -156,8 +266,12 @@ def mpc_bench(model: str, horizons: list[int], batches: list[int], as_json: bool
     if as_json:
         print(json.dumps(rows))
     else:
+        sources = sorted({r["ref_source"] for r in rows if r["ref_source"]})
+        ref = " and ".join(sources) if sources else "none (mpc.pytorch not installed, no recorded entry)"
         print(f"model={model}, float32, 1 thread, settings=acmpc (max 5 iters, eps 0.1, line search 5 x 0.2); "
-              "x = reference (mpc.pytorch) / ours")
+              f"x = reference (mpc.pytorch) / ours; reference: {ref}")
+        if live and mpc_pytorch() is None and sources:
+            print("  (a live side-by-side ratio needs mpc.pytorch: pip install --no-deps mpc==0.0.6)")
     return rows
 
 

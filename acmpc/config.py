@@ -50,57 +50,74 @@ def _typed(name: str, value: Any, annotation: str, source: str) -> Any:
     return value
 
 
+def _opt(default: Any, help: str, flag: str | None = None, choices: tuple[str, ...] | None = None) -> Any:
+    """A field with the metadata ``quadrace train`` builds its option from (``acmpc.commands.train``): one source for
+    name, type, default and help."""
+    meta = {"help": help, "flag": flag, "choices": choices}
+    if isinstance(default, list):
+        return field(default_factory=lambda: list(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
 @dataclass
 class TrainConfig:
     # --- task
-    track: str = "circle"
-    aero_model: str = "nominal"  # simulator used for training: nominal | realistic
-    drone: str = "4s"
-    start_cube: float = 1.0  # m
-    gate_start_prob: float = 0.0  # curriculum: fraction of resets before a random gate (quadrace.env.EnvConfig)
-    action_rate_penalty: float = 0.0  # smoothness term of the reward (quadrace.env.EnvConfig); 0 = the paper's
-    randomize: str | None = None  # plant randomization profile (assets/randomization/<name>.yaml or a path)
+    track: str = _opt("circle", "track name or YAML path")
+    aero_model: str = _opt("nominal", "training simulator", choices=("nominal", "realistic"))
+    drone: str = _opt("4s", "drone name (assets/drones/<name>.yaml) or path")
+    start_cube: float = _opt(1.0, "side (m) of the start-position cube")
+    gate_start_prob: float = _opt(0.0, "curriculum: fraction of resets started before a random gate "
+                                       "(quadrace.env.EnvConfig)")
+    action_rate_penalty: float = _opt(0.0, "smoothness term: reward -= w * |normalized action change|^2 per step "
+                                           "(0 = the paper's reward)")
+    randomize: str | None = _opt(None, "plant randomization profile (assets/randomization/<name>.yaml or a path), "
+                                       "redrawn per drone at every reset; needs the profile's --aero-model")
     # --- agent
-    agent: str = "acmpc"  # acmpc | acmlp
-    horizon: int = 2  # MPC horizon N (mpc.pytorch's T: N cost stages, N-1 dynamics steps)
-    mpc_model: str = "rotor"  # rotor | ctbr
-    cost: str = "diag"  # diag | cholesky | full
-    q_min: float = 0.1  # bounds of the cost-map's Q diagonal (paper: 0.1 .. 1e5)
-    q_max: float = 1e5
-    p_max: float = 100.0  # linear cost term bound, p in [-p_max, p_max] (symmetric, as the public code)
-    mpc_max_iter: int = 5
-    mpc_tol: float = 1e-3  # converged if the absolute projected gradient (cost per N or rad/s) is below this, or
-    mpc_u_tol: float = 1e-2  # ... the last full Newton step moved no input more than this (N, rad/s)
-    hidden: list[int] = field(default_factory=lambda: [512, 512])
-    init_log_std: float | None = None  # None = -1.2 (acmpc) / 0.0 (acmlp), per axis, of the pre-squash Gaussian
-    squash: str = "tanh"  # action distribution: tanh (squashed Gaussian) | clip | tanh_mean (acmpc.distributions)
+    agent: str = _opt("acmpc", "actor", choices=AGENTS)
+    horizon: int = _opt(2, "MPC horizon N >= 2 (mpc.pytorch's T: N cost stages, N-1 dynamics steps)")
+    mpc_model: str = _opt("rotor", "MPC dynamics", choices=MPC_MODELS)
+    cost: str = _opt("diag", "cost-map parameterization", choices=COSTS)
+    q_min: float = _opt(0.1, "lower bound of the cost map's Q diagonal (paper: 0.1)")
+    q_max: float = _opt(1e5, "upper bound of the cost map's Q diagonal (paper: 1e5)")
+    p_max: float = _opt(100.0, "linear cost term bound, p in [-p_max, p_max]")
+    mpc_max_iter: int = _opt(5, "iLQR iterations per MPC solve at most")
+    mpc_tol: float = _opt(1e-3, "MPC converged if the absolute projected gradient (cost per N or rad/s) is below "
+                                "this, or ...")
+    mpc_u_tol: float = _opt(1e-2, "... the last full Newton step moved no input more than this (N, rad/s)")
+    hidden: list[int] = _opt([512, 512], "hidden layer sizes of actor and critic, e.g. 512,512")
+    init_log_std: float | None = _opt(None, "initial log-std per axis of the pre-squash Gaussian (unset: -1.2 "
+                                            "for acmpc, 0.0 for acmlp)")
+    squash: str = _opt("tanh", "action distribution (acmpc/distributions.py)", choices=SQUASHES)
     # --- PPO (paper values)
-    gamma: float = 0.98
-    gae_lambda: float = 0.95
-    n_steps: int = 250  # steps per drone per update
-    minibatch_size: int = 25_000
-    epochs: int = 10
-    clip: float = 0.2
-    lr: float = 3e-4
-    lr_final: float = 1e-5  # linear schedule lr -> lr_final ...
-    lr_anneal_samples: int | None = 20_000_000  # ... over this many samples (None: over the configured run)
-    ent_coef: float = 0.001
-    vf_coef: float = 0.5
-    max_grad_norm: float = 0.5
-    normalize_obs: bool = False  # running mean/std normalization; off: it stalled racing (docs/training.md)
+    gamma: float = _opt(0.98, "discount")
+    gae_lambda: float = _opt(0.95, "GAE lambda")
+    n_steps: int = _opt(250, "steps per drone per iteration")
+    minibatch_size: int = _opt(25_000, "minibatch size (samples)", flag="--minibatch")
+    epochs: int = _opt(10, "epochs per iteration")
+    clip: float = _opt(0.2, "PPO ratio clip")
+    lr: float = _opt(3e-4, "initial learning rate, annealed linearly to --lr-final ...")
+    lr_final: float = _opt(1e-5, "final learning rate ...")
+    lr_anneal_samples: int | None = _opt(20_000_000, "... over this many samples (unset in YAML as null: over the "
+                                                     "configured run)")
+    ent_coef: float = _opt(0.001, "entropy bonus coefficient")
+    vf_coef: float = _opt(0.5, "value-loss coefficient")
+    max_grad_norm: float = _opt(0.5, "gradient-norm clip")
+    normalize_obs: bool = _opt(False, "running mean/std observation normalization (off: it stalled racing, "
+                                      "docs/training.md)")
     # --- MPVE
-    mpve: bool = False
-    mpve_weight: float = 1.0
+    mpve: bool = _opt(False, "model-predictive value expansion in the critic loss")
+    mpve_weight: float = _opt(1.0, "weight of the MPVE term")
     # --- run
-    drones: int = 100
-    total_samples: int = 5_000_000
-    iterations: int | None = None  # overrides total_samples when set
-    seed: int = 0
-    checkpoint_every: int = 5  # iterations
+    drones: int = _opt(100, "parallel drones (with --nproc: the total over the ranks)")
+    total_samples: int = _opt(5_000_000, "total environment samples", flag="--samples")
+    iterations: int | None = _opt(None, "PPO iterations (overrides --samples)")
+    seed: int = _opt(0, "seed of networks, env and sampling")
+    checkpoint_every: int = _opt(5, "iterations between checkpoints")
     # torch intra-op threads. 1 by default: small MLP updates barely gain from a second thread, and two
     # multi-threaded processes on a shared 2-core machine ran 25x slower (docs/training.md); 0 = torch default
-    threads: int = 1
-    eval_episodes: int = 64
+    threads: int = _opt(1, "torch intra-op threads; 0 = torch default (all cores: faster on an idle machine, "
+                           "collapses on a shared one)")
+    eval_episodes: int = _opt(64, "episodes of the final eval; 0 = skip")
 
     @property
     def log_std_init(self) -> float:

@@ -41,6 +41,20 @@ def int_list(text: str, option: str, allow_empty: bool = False) -> list[int]:
     return values
 
 
+class IntList(click.ParamType):
+    """An option of comma-separated integers ('512,512' -> [512, 512])."""
+
+    name = "INTS"
+
+    def convert(self, value, param, ctx):
+        if isinstance(value, list):
+            return value
+        try:
+            return int_list(value, param.opts[0] if param else "value")
+        except ConfigError as exc:
+            self.fail(str(exc), param, ctx)
+
+
 def argv_from_params(ctx: click.Context, skip: tuple[str, ...] = ()) -> list[str]:
     """The command line that gives the same parameters as ``ctx`` (options set to their default are left out):
     how ``train --nproc N`` hands its own arguments to the torchrun ranks."""
@@ -59,6 +73,8 @@ def argv_from_params(ctx: click.Context, skip: tuple[str, ...] = ()) -> list[str
         elif getattr(p, "multiple", False):
             for v in value:
                 argv += [p.opts[0], str(v)]
+        elif isinstance(value, list):  # an IntList option: back to its comma form
+            argv += [p.opts[0], ",".join(map(str, value))]
         else:
             argv += [p.opts[0], str(value)]
     return argv

@@ -189,3 +189,18 @@ def test_float32_flag_describes_the_returned_tensor(ref_model):
     assert bool((f.converged == (f.step <= 1e-9)).all())
     assert not bool(f.converged.any())  # thrusts ~5 N: float32 spacing ~5e-7 N >> 1e-9 N
     assert bool((f.step > 1e-8).all())
+
+
+@pytest.mark.parametrize("live", [True, False])
+def test_bench_mpc_ratio_is_live_when_mpc_pytorch_is_installed_and_labelled_otherwise(live):
+    """`quadrace bench mpc`: with mpc.pytorch installed the reference is timed on the same problems in the same
+    run; without it (or --recorded) the recorded table is used and named as such, never passed off as live."""
+    from acmpc.bench import REFERENCE_SOURCE, bench_model, bench_one, mpc_pytorch
+
+    row = bench_one(bench_model("rotor"), 2, 1, MPCSettings.acmpc(), budget_s=0.0, n_problems=1, live=live)
+    assert row["fwd_ms"] > 0 and row["fwd_bwd_ms"] > 0
+    if live and mpc_pytorch() is not None:
+        assert row["ref_source"] == "mpc.pytorch live" and row["ref_fwd_ms"] > 0
+        assert row["speedup_fwd"] == pytest.approx(row["ref_fwd_ms"] / row["fwd_ms"])
+    else:
+        assert row["ref_source"] == REFERENCE_SOURCE and row["ref_fwd_ms"] == 12.3

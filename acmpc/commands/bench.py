@@ -14,14 +14,17 @@ from quadrace.command_support import argv_from_params, friendly_errors, int_list
 @click.option("--model", default="rotor", show_default=True, help="MPC dynamics: rotor|ctbr")
 @click.option("--horizons", default="2,5,10", show_default=True)
 @click.option("--batches", default="1,64,1024", show_default=True)
+@click.option("--live/--recorded", default=True, show_default=True,
+              help="time mpc.pytorch on the same problems in the same run when it is installed (pip install "
+                   "--no-deps mpc==0.0.6); --recorded: the table recorded on 2026-12-14")
 @click.option("--json", "as_json", is_flag=True)
 @friendly_errors
-def bench_mpc(model: str, horizons: str, batches: str, as_json: bool) -> None:
-    """Forward and forward+backward time of the differentiable MPC vs mpc.pytorch's table."""
+def bench_mpc(model: str, horizons: str, batches: str, live: bool, as_json: bool) -> None:
+    """Forward and forward+backward time of the differentiable MPC vs mpc.pytorch (live, side by side)."""
     from acmpc.bench import mpc_bench
 
     hs, bs = int_list(horizons, "--horizons"), int_list(batches, "--batches")
-    mpc_bench(model=model, horizons=hs, batches=bs, as_json=as_json)
+    mpc_bench(model=model, horizons=hs, batches=bs, as_json=as_json, live=live)
 
 
 @click.command("mpc-accuracy")

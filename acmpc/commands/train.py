@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -9,50 +10,41 @@ from pathlib import Path
 import click
 
 from quadrace import ConfigError
-from quadrace.command_support import AERO_CHOICE, argv_from_params, friendly_errors, int_list
-
-AGENT_CHOICE = click.Choice(["acmpc", "acmlp"])
+from quadrace.command_support import IntList, argv_from_params, friendly_errors, int_list
 
 
-COST_CHOICE = click.Choice(["diag", "cholesky", "full"])
+def _default_text(value) -> str:
+    if value is None:
+        return "unset"
+    return ",".join(map(str, value)) if isinstance(value, list) else str(value)
 
 
-MPC_CHOICE = click.Choice(["rotor", "ctbr"])
+def train_config_options(fn):
+    """One click option per ``TrainConfig`` field: flag, type, choices, help and the shown default all come from
+    the dataclass (``acmpc/config.py``). Every option defaults to None = "not given", so a ``--config`` file or
+    a resumed checkpoint is only overridden by what the command line names."""
+    from acmpc.config import TrainConfig
+
+    types = {"int": int, "float": float, "str": str, "list[int]": IntList()}
+    for f in reversed(dataclasses.fields(TrainConfig)):
+        meta = f.metadata
+        flag = meta.get("flag") or "--" + f.name.replace("_", "-")
+        kind = str(f.type).replace("| None", "").strip()
+        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+        help_text = f"{meta['help']} [{_default_text(default)}]"
+        if kind == "bool":
+            fn = click.option(f"{flag}/--no-{flag[2:]}", f.name, default=None, help=help_text)(fn)
+            continue
+        ptype = click.Choice(meta["choices"]) if meta.get("choices") else types[kind]
+        fn = click.option(flag, f.name, type=ptype, default=None, help=help_text)(fn)
+    return fn
 
 
 @click.command()
-@click.option("--track", default=None, help="track name or YAML path [circle]")
-@click.option("--agent", type=AGENT_CHOICE, default=None, help="actor [acmpc]")
-@click.option("--horizon", type=int, default=None, help="MPC horizon N >= 2 [2]")
-@click.option("--mpc-model", type=MPC_CHOICE, default=None, help="MPC dynamics [rotor]")
-@click.option("--cost", type=COST_CHOICE, default=None, help="cost-map parameterization [diag]")
-@click.option("--mpve/--no-mpve", default=None, help="model-predictive value expansion in the critic loss")
-@click.option("--mpve-weight", type=float, default=None)
-@click.option("--gae-lambda", type=float, default=None)
-@click.option("--aero-model", type=AERO_CHOICE, default=None, help="training simulator [nominal]")
-@click.option("--drones", type=int, default=None, help="parallel drones [100]")
-@click.option("--samples", type=int, default=None, help="total environment samples")
-@click.option("--iterations", type=int, default=None, help="PPO iterations (overrides --samples)")
-@click.option("--n-steps", type=int, default=None, help="steps per drone per iteration [250]")
-@click.option("--minibatch", type=int, default=None, help="minibatch size [25000]")
-@click.option("--epochs", type=int, default=None, help="epochs per iteration [10]")
-@click.option("--hidden", default=None, help="hidden sizes, e.g. 512,512")
-@click.option("--seed", type=int, default=None)
+@train_config_options
 @click.option("--out", default=None, help="run folder [runs/<track>_<agent>_s<seed>]")
 @click.option("--resume", default=None, help="continue the run in this folder from its last checkpoint")
 @click.option("--config", "config_file", default=None, help="YAML file of TrainConfig fields")
-@click.option("--eval-episodes", type=int, default=None, help="episodes of the final eval [64]; 0 = skip")
-@click.option("--threads", type=int, default=None,
-              help="torch intra-op threads [1]; 0 = torch default (all cores: faster on an idle machine, "
-                   "collapses on a shared one)")
-@click.option("--gate-start-prob", type=float, default=None,
-              help="curriculum: fraction of resets started before a random gate [0]")
-@click.option("--squash", type=click.Choice(["tanh", "clip", "tanh_mean"]), default=None,
-              help="action distribution (acmpc/distributions.py) [tanh]")
-@click.option("--randomize", default=None, help="plant randomization profile (assets/randomization/<name>.yaml "
-              "or a path), redrawn per drone at every reset; needs the profile's --aero-model")
-@click.option("--action-rate-penalty", type=float, default=None,
-              help="smoothness term: reward -= w * |normalized action change|^2 per step [0]")
 @click.option("--seeds", default=None, help="train one run per seed, e.g. 0,1,2, into OUT/s<seed> and report "
               "the spread (OUT/seeds.md); re-run to resume")
 @click.option("--jobs", type=int, default=1, show_default=True, help="with --seeds: seeds trained in parallel "
@@ -63,9 +55,7 @@ MPC_CHOICE = click.Choice(["rotor", "ctbr"])
 @click.option("--max-restarts", type=click.IntRange(0, 100), default=0, show_default=True,
               help="with --nproc: torchrun restarts the ranks after a failure, resuming from the last checkpoint")
 @friendly_errors
-def train(track, agent, horizon, mpc_model, cost, mpve, mpve_weight, gae_lambda, aero_model, drones, samples,
-          iterations, n_steps, minibatch, epochs, hidden, seed, out, resume, config_file, eval_episodes,
-          threads, gate_start_prob, squash, randomize, action_rate_penalty, seeds, jobs, nproc, max_restarts) -> None:
+def train(out, resume, config_file, seeds, jobs, nproc, max_restarts, **flags) -> None:
     """Train an AC-MPC or AC-MLP racing policy with PPO (progress bar, TensorBoard, atomic checkpoints)."""
     from acmpc.config import TrainConfig
     from acmpc.distributed import shutdown
@@ -73,14 +63,7 @@ def train(track, agent, horizon, mpc_model, cost, mpve, mpve_weight, gae_lambda,
     from acmpc.ppo import Trainer, TrainingDiverged
 
     base = TrainConfig.from_yaml(config_file) if config_file else TrainConfig()
-    hidden_list = int_list(hidden, "--hidden") if hidden else None
-    flags = dict(
-        track=track, agent=agent, horizon=horizon, mpc_model=mpc_model, cost=cost, mpve=mpve,
-        mpve_weight=mpve_weight, gae_lambda=gae_lambda, aero_model=aero_model, drones=drones, total_samples=samples,
-        iterations=iterations, n_steps=n_steps, minibatch_size=minibatch, epochs=epochs, hidden=hidden_list,
-        seed=seed, eval_episodes=eval_episodes, threads=threads, gate_start_prob=gate_start_prob, squash=squash,
-        randomize=randomize, action_rate_penalty=action_rate_penalty)
-    cfg = config_with_overrides(base, **flags)
+    cfg = config_with_overrides(base, **flags)  # flags: the TrainConfig fields the command line named
     asked = {k: v for k, v in flags.items() if v is not None}  # what a resume must honour or refuse
     if resume and config_file:
         raise ConfigError("--resume takes its settings from the checkpoint; --config cannot be combined with it")
