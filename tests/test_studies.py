@@ -106,3 +106,77 @@ def test_laptimes_tiny_schema(tmp_path):
     res = run_laptimes(tmp_path / "l", {"acmlp": str(run)}, episodes=2, reference_lap=False, log=lambda *_: None)
     assert set(res["cells"]) == {"acmlp/nominal", "acmlp/realistic"}
     assert "| acmlp | hover | realistic |" in res["markdown"] and "5.179 s" in res["markdown"]
+
+
+def test_hessian_features_of_a_quadratic_critic_are_its_known_hessian():
+    """V(o) = 0.5 o'Ao + b'o: the features are J'AJ exactly (float64 HVPs), for any J."""
+    import numpy as np
+    import torch
+
+    from acmpc.studies.hessian import features, value_hessians
+
+    rng = np.random.default_rng(0)
+    d, n = 7, 5
+    M = rng.standard_normal((d, d))
+    A = M + M.T
+    b = rng.standard_normal(d)
+
+    class Quadratic(torch.nn.Module):
+        def forward(self, o):
+            At, bt = torch.as_tensor(A, dtype=o.dtype), torch.as_tensor(b, dtype=o.dtype)
+            return (0.5 * (o @ At) * o).sum(-1) + o @ bt
+
+    obs = rng.standard_normal((n, d))
+    J = rng.standard_normal((n, d, 6))
+    H = value_hessians(Quadratic(), obs, J, batch=2)
+    np.testing.assert_allclose(H, np.einsum("nok,op,npl->nkl", J, A, J), rtol=1e-10, atol=1e-10)
+    assert features(H).shape == (n, 21)
+
+
+def test_hessian_probe_finds_a_planted_link_and_none_in_noise():
+    """The ridge probe with episode-grouped CV: y linear in X -> held-out R^2 ~ 1; y independent of X -> ~ 0;
+    the split never cuts an episode."""
+    import numpy as np
+
+    from acmpc.studies.hessian import episode_split, probe, shuffled_null
+
+    rng = np.random.default_rng(1)
+    n, groups = 3000, np.repeat(np.arange(60), 50)
+    X = rng.standard_normal((n, 21))
+    y_link = X @ rng.standard_normal((21, 6)) + 0.05 * rng.standard_normal((n, 6))
+    y_noise = rng.standard_normal((n, 6))
+    test = episode_split(groups, seed=0)
+    assert 0.1 < test.mean() < 0.3
+    assert all(len(set(test[groups == g])) == 1 for g in np.unique(groups))
+    good = probe(X, y_link, groups, test, boot=50)
+    bad = probe(X, y_noise, groups, test, boot=50)
+    assert good["r2_mean"] > 0.99 and good["ci95"][0] > 0.98
+    assert bad["r2_mean"] < 0.05
+    null = shuffled_null(X, y_link, groups, test, n=5, seed=0)
+    assert max(null) < 0.2  # i.i.d. rows: moving labels between episodes destroys the link
+
+
+def test_hessian_study_quick_schema_and_resume(tmp_path, monkeypatch):
+    import acmpc.studies.hessian as hessian_study
+    from acmpc.config import TrainConfig
+    from acmpc.ppo import Trainer
+    from acmpc.studies.hessian import run_hessian
+
+    run = tmp_path / "run"
+    cfg = TrainConfig(track="circle", agent="acmpc", drones=4, n_steps=10, iterations=1, hidden=[16, 16],
+                      minibatch_size=40, epochs=1)
+    Trainer(cfg, run, quiet=True).train(progress=False)
+    kw = dict(samples=256, drones=8, random_critics=1, shuffles=3, boot=10, log=lambda *_: None)
+    res = run_hessian(tmp_path / "h", {"acmpc": str(run)}, **kw)
+    assert {"trained", "untrained_0", "random_features", "state_only", "shuffled"} <= set(res["cells"])
+    assert len(res["cells"]["trained"]["features"]["r2"]) == 6 and 0 <= res["cells"]["shuffled"]["p_value"] <= 1
+    assert res["data"]["used"] + res["data"]["excluded_near_gates"] == 256
+    assert "| Hessian of the trained critic |" in res["markdown"] and (tmp_path / "h" / "hessian.md").exists()
+    def no_recompute(*a, **k):
+        raise AssertionError("a finished probe was recomputed")
+
+    monkeypatch.setattr(hessian_study, "value_hessians", no_recompute)
+    again = run_hessian(tmp_path / "h", {"acmpc": str(run)}, **kw)  # resumed: no Hessian is computed again
+    assert again["cells"]["trained"] == res["cells"]["trained"]
+    with pytest.raises(ConfigError, match="needs --run acmpc"):
+        run_hessian(tmp_path / "x", {"acmlp": str(run)}, **kw)

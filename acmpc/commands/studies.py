@@ -171,3 +171,30 @@ def plan(track_name: str, out: str | None, thrust_margin: float, rate_margin: fl
         click.echo(f"  point-mass bound: {m['point_mass_lap_time']:.3f} s ({m['point_mass_solve_time_s']:.2f} s)")
     click.echo(f"  written: {path}" + (f", {m['png']}" if show_png else ""))
 
+
+
+@study.command("hessian")
+@click.option("--out", default="runs/study_hessian", show_default=True)
+@click.option("--run", "runs", multiple=True, metavar="AGENT=RUN",
+              help="acmpc=RUN (required: its cost map is the target), acmlp=RUN (adds the AC-MLP critic control)")
+@click.option("--samples", default=2**16, show_default=True, help="control steps recorded (the design: 2^19)")
+@click.option("--drones", default=64, show_default=True)
+@click.option("--random-critics", default=5, show_default=True, help="untrained-critic controls")
+@click.option("--shuffles", default=200, show_default=True, help="shuffled-label permutations")
+@click.option("--boot", default=1000, show_default=True, help="episode-block bootstrap resamples")
+@click.option("--seed", default=0, show_default=True)
+@click.option("--quick", is_flag=True, help="minutes-scale check: 4,096 steps, 2 untrained critics, 20 shuffles, "
+              "100 bootstrap resamples")
+@click.option("--fresh", is_flag=True, help="start over even if --out holds a Hessian study with other settings")
+@friendly_errors
+def study_hessian(out: str, runs: tuple[str, ...], samples: int, drones: int, random_critics: int, shuffles: int,
+                  boot: int, seed: int, quick: bool, fresh: bool) -> None:
+    """Does the critic's Hessian w.r.t. position/velocity predict the learned (scale-free, log) cost weights?"""
+    from acmpc.studies.hessian import run_hessian
+
+    if quick:
+        samples, random_critics, shuffles, boot = 4096, 2, 20, 100
+    res = run_hessian(out, _agent_runs(runs), samples=samples, drones=drones, seed=seed,
+                      random_critics=random_critics, shuffles=shuffles, boot=boot, fresh=fresh, log=click.echo)
+    click.echo(res["markdown"])
+    click.echo(f"written: {out}/hessian.json, {out}/hessian.md")
