@@ -47,3 +47,41 @@ def track_show(name: str, out: str | None) -> None:
     click.echo(f"wrote {path} ({len(t.gates)} gates, {t.laps} lap(s))")
 
 
+
+
+@click.command("aero")
+@click.option("--drone", default="4s", show_default=True, help="drone name or YAML path")
+@click.option("--plot", "png", default=None, help="also write the figure (thrust ratio curves, trimmed flight)")
+@click.option("--json", "as_json", is_flag=True, help="print one JSON object")
+@friendly_errors
+def aero(drone: str, png: str | None, as_json: bool) -> None:
+    """What the realistic rotor model does: thrust ratio vs climb / edgewise speed, trimmed level flight, top
+    level-flight speed (docs/aero.md)."""
+    import numpy as np
+
+    from quadrace.aero_curves import plot, thrust_ratio_curves, top_level_speed, trim_level_flight
+    from quadrace.drone import load_drone
+
+    d = load_drone(drone)
+    speeds = np.array([0.0, 2.0, 5.0, 10.0, 15.0, 20.0, 25.0])
+    curves = thrust_ratio_curves(d, speeds)
+    trims = [trim_level_flight(d, float(v)) for v in speeds]
+    out = {"drone": d.name, "speeds": speeds.tolist(), **{k: v.tolist() for k, v in curves.items() if k != "speed"},
+           "trim": [t.__dict__ for t in trims], "top_level_speed": top_level_speed(d)}
+    if png:
+        plot(d, png)
+        out["png"] = png
+    if as_json:
+        click.echo(json.dumps(out))
+        return
+    click.echo(f"{d.name}: T / (k Omega_h^2) at the hover rotor speed")
+    click.echo(f"{'speed m/s':>10} {'climb':>7} {'descent':>8} {'edgewise':>9}")
+    for i, v in enumerate(speeds):
+        click.echo(f"{v:>10.0f} {curves['climb'][i]:>7.3f} {curves['descent'][i]:>8.3f} {curves['edgewise'][i]:>9.3f}")
+    click.echo("trimmed level flight (realistic):")
+    click.echo(f"{'speed m/s':>10} {'tilt deg':>9} {'Omega rad/s':>12} {'T/(k Omega^2)':>14}")
+    for t in trims:
+        click.echo(f"{t.speed:>10.0f} {t.tilt_deg:>9.1f} {t.omega:>12.0f} {t.thrust_ratio:>14.3f}")
+    click.echo(f"top level-flight speed: {out['top_level_speed']:.1f} m/s (motor limit {d.omega_max:.0f} rad/s)")
+    if png:
+        click.echo(f"written: {png}")

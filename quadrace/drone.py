@@ -27,13 +27,9 @@ class AeroParams:
     drag_quadratic: np.ndarray = field(default_factory=lambda: np.array([0.005, 0.005, 0.01]))  # N/(m/s)^2
     prop_diameter: float = 0.127  # m
     zero_thrust_advance_ratio: float = 0.8  # J0 (-)
-    h_force_coeff: float = 2.0e-5  # N/(m/s)/(rad/s)
+    h_force_coeff: float = 2.0e-5  # N/(m/s)/(rad/s), the optional separate H-force (off in realistic)
+    air_density: float = 1.204  # kg/m^3
     latency: float = 0.0  # s
-
-    @property
-    def inflow_coeff(self) -> float:
-        """a = 2 pi / (D J0) in 1/m, so that T = k Omega^2 - k a Omega v_axial (C_T linear in J)."""
-        return 2.0 * np.pi / (self.prop_diameter * self.zero_thrust_advance_ratio)
 
 
 @dataclass(frozen=True)
@@ -120,7 +116,8 @@ _VECTOR_SHAPES = {
     "drag_quadratic": (3,),
 }
 _POSITIVE = {"mass", "inertia", "thrust_coeff", "thrust_max", "motor_tau", "rate_limits", "gravity",
-             "rate_gain", "collision_half_size", "prop_diameter", "zero_thrust_advance_ratio"}
+             "rate_gain", "collision_half_size", "prop_diameter", "zero_thrust_advance_ratio",
+             "air_density"}
 _NONNEGATIVE = {"thrust_min", "yaw_torque_coeff", "drag_linear", "drag_quadratic", "h_force_coeff", "latency"}
 
 

@@ -130,6 +130,7 @@ class Simulator:
             "body_mass": m.body_mass.copy(), "body_inertia": m.body_inertia.copy(),
             "aero_k": a.k.copy(), "aero_tau": a.tau.copy(), "aero_drag_lin": a.drag_lin.copy(),
             "aero_drag_quad": a.drag_quad.copy(),
+            "v_induced": None if a.v_induced is None else a.v_induced.copy(),
         }
 
     def restore(self, st: dict) -> None:
@@ -142,6 +143,8 @@ class Simulator:
         self._buf_head, self.delay_steps = st["buf_head"], np.array(st["delay_steps"])
         m.body_mass[:], m.body_inertia[:] = st["body_mass"], st["body_inertia"]
         a.k[:], a.tau[:] = st["aero_k"], st["aero_tau"]
+        vi = st.get("v_induced")  # older snapshots: none, the inflow model starts from its hover value
+        a.v_induced = None if vi is None else np.array(vi)
         if "aero_drag_lin" in st:
             a.drag_lin[:], a.drag_quad[:] = st["aero_drag_lin"], st["aero_drag_quad"]
         mujoco.mj_forward(m, d)
@@ -166,6 +169,9 @@ class Simulator:
             hover = np.sqrt(self.drone.mass * self.drone.gravity / 4.0 / self.aero.k[idx])
             rotor_speed = np.repeat(hover[:, None], 4, axis=1)
         self.rotor_speed[idx] = rotor_speed
+        if self.aero.v_induced is not None:  # the inflow warm start of a placed drone: its hover value
+            vh = self.aero.rotor.constants(self.aero.k[idx])[2]
+            self.aero.v_induced[idx] = vh[:, None] * self.rotor_speed[idx]
         hover_cmd = np.zeros((k, 4))
         hover_cmd[:, 0] = self.drone.gravity
         self._cmd_buf[:, idx] = hover_cmd
@@ -259,12 +265,12 @@ class Simulator:
 
     def _physics_step(self, omega_cmd: np.ndarray, crash: np.ndarray) -> None:
         dt = self.physics_dt
-        self.rotor_speed = self.aero.motor_step(self.rotor_speed, omega_cmd, dt)
+        self.rotor_speed, omega_mean = self.aero.motor_step(self.rotor_speed, omega_cmd, dt)
         q = self.qpos[:, 3:7]
         R = quat_to_matrix(q)  # (B, 3, 3) body -> world
         v_world = self.qvel[:, :3]
         v_body = np.matmul(v_world[:, None, :], R)[:, 0]  # R^T v
-        force_b, torque_b, _ = self.aero.wrench(self.rotor_speed, v_body, self.qvel[:, 3:6])
+        force_b, torque_b, _ = self.aero.wrench(omega_mean, v_body, self.qvel[:, 3:6], advance=True)
         self.specific_force = force_b / self.m.body_mass[self.world.body_ids][:, None]
         force_w = np.matmul(R, force_b[:, :, None])[:, :, 0]
         extra = self._disturbance_force(self.qpos[:, :3])

@@ -67,7 +67,9 @@ def test_drag_decelerates_in_realistic_only(model, decelerates):
         sim.step(hover_action())
     vx = sim.state().v[0, 0]
     if decelerates:
-        assert vx < 4.0  # ~0.26/0.752 1/s linear drag alone gives ~4.2 after 0.5 s
+        # dv/dt = -(0.26 v + 0.005 v^2) / 0.752 from 5 m/s gives 4.14 m/s after 0.5 s (no separate H-force:
+        # the identified linear drag holds the rotor drag)
+        assert 4.05 < vx < 4.25
     else:
         assert vx == pytest.approx(5.0, abs=1e-9)
 
@@ -167,3 +169,110 @@ def test_thrust_map_randomization_changes_the_plant_not_the_inner_loop(scale):
         np.testing.assert_allclose(omega[0], omega[1])  # same command, same ESC speed
         _, _, thrust = sim.aero.wrench(omega, np.zeros((2, 3)), np.zeros((2, 3)))
         assert thrust[1].sum() == pytest.approx(scale * thrust[0].sum(), rel=1e-9)
+
+
+# ---------------------------------------------------------------- rotor inflow (blade element + momentum theory)
+def _rotor():
+    from quadrace.aero import AeroTerms, RotorAero
+
+    return RotorAero(DRONE, 1, AeroTerms.for_model("realistic"))
+
+
+def _T(aero, omega, v_c, v_e, iterations=None):
+    k = np.array([[DRONE.thrust_coeff]])
+    return aero.rotor.thrust(k, np.array([[omega]]), np.array([[v_c]]), np.array([[v_e]]),
+                             iterations=iterations)
+
+
+def test_rotor_thrust_at_rest_is_the_hover_map_and_obeys_momentum_theory():
+    aero = _rotor()
+    for omega in (300.0, 1086.0, 2300.0):
+        T, vi = _T(aero, omega, 0.0, 0.0, iterations=30)
+        assert T[0, 0] == pytest.approx(DRONE.thrust_coeff * omega**2, rel=1e-9)
+        # the induced velocity closes the momentum equation T = 2 rho A v_i |v_i|
+        assert T[0, 0] == pytest.approx(aero.rotor.two_rho_a * vi[0, 0] ** 2, rel=1e-9)
+    for v_c, v_e in ((3.0, 0.0), (0.0, 8.0), (5.0, 5.0)):
+        T, vi = _T(aero, 1500.0, v_c, v_e, iterations=30)
+        s = np.sqrt(v_e**2 + (vi + v_c) ** 2)
+        assert T[0, 0] == pytest.approx(aero.rotor.two_rho_a * vi[0, 0] * s[0, 0], rel=1e-8)
+
+
+def test_rotor_zero_thrust_advance_ratio_and_no_double_counted_z_damping():
+    """No thrust in an axial climb at J = J0 (any rotor speed); the rotors' axial damping at hover plus the
+    body's linear z drag is the identified 0.42 N/(m/s) (agile_flight's BEM drag set), counted once."""
+    aero = _rotor()
+    a = DRONE.aero
+    for omega in (800.0, 1500.0, 2300.0):
+        v0 = a.zero_thrust_advance_ratio * omega * a.prop_diameter / (2 * np.pi)
+        assert _T(aero, omega, v0, 0.0, 30)[0][0, 0] == pytest.approx(0.0, abs=1e-9)
+        assert _T(aero, omega, 0.98 * v0, 0.0, 30)[0][0, 0] > 0
+    wh = np.sqrt(DRONE.mass * DRONE.gravity / 4 / DRONE.thrust_coeff)
+    h = 1e-3
+    slope = (_T(aero, wh, h, 0.0, 30)[0] - _T(aero, wh, -h, 0.0, 30)[0])[0, 0] / (2 * h)
+    assert -4 * slope + a.drag_linear[2] == pytest.approx(0.42, abs=0.005)
+
+
+def test_rotor_climb_lowers_descent_and_edgewise_flow_raise_thrust_and_nothing_breaks():
+    aero = _rotor()
+    T0 = _T(aero, 1500.0, 0.0, 0.0)[0][0, 0]
+    assert _T(aero, 1500.0, 4.0, 0.0)[0][0, 0] < T0 < _T(aero, 1500.0, -4.0, 0.0)[0][0, 0]
+    assert T0 < _T(aero, 1500.0, 0.0, 5.0)[0][0, 0] < _T(aero, 1500.0, 0.0, 10.0)[0][0, 0]  # translational lift
+    # a grid over rotor speed, climb/descent (vortex ring state included) and edgewise speed: finite, >= 0,
+    # zero at standstill, never above what the blades give with no inflow at all
+    om, vc, ve = np.meshgrid([0.0, 50.0, 1086.0, 2333.0], np.linspace(-40, 40, 41), np.linspace(0, 40, 9))
+    k = np.full(om.shape, DRONE.thrust_coeff)
+    T, vi = aero.rotor.thrust(k, om, vc, ve)
+    b0 = aero.rotor.constants(np.array(DRONE.thrust_coeff))[0]
+    assert np.all(np.isfinite(T)) and np.all(T >= 0) and np.all(np.isfinite(vi)) and np.all(vi >= 0)
+    assert np.all(T[om == 0] == 0)
+    c1 = aero.rotor.constants(np.array(DRONE.thrust_coeff))[1]
+    assert np.all(T <= om**2 * b0 * (1 + 1.5 * 0.3**2) + c1 * om * np.maximum(-vc, 0) + 1e-9)
+
+
+def test_warm_started_inflow_tracks_the_converged_solution_in_flight():
+    """One Newton step per physics step from the last one's v_i stays within 1 % of a converged solve."""
+    from quadrace.rotations import quat_to_matrix
+
+    sim = make_sim("realistic", n=3)
+    sim.set_state(np.arange(3), np.array([[0, 0, 5.0]] * 3), np.array([[1.0, 0, 0, 0]] * 3),
+                  v=np.array([[5.0, 0, 0], [0, 0, -4.0], [3.0, 3.0, 3.0]]))
+    rng = np.random.default_rng(0)
+    worst = 0.0
+    for t in range(150):
+        a = np.tile([9.81 + 12 * np.sin(t / 15), 0, 0, 0], (3, 1))
+        a[:, 1:] = rng.uniform(-3, 3, (3, 3))
+        sim.step(a)
+        R = quat_to_matrix(sim.qpos[:, 3:7])
+        vb = np.matmul(sim.qvel[:, None, :3], R)[:, 0]
+        w, r = sim.qvel[:, 3:6], sim.aero.r[None]
+        hx, hy = vb[:, 0:1] - w[:, 2:3] * r[..., 1], vb[:, 1:2] + w[:, 2:3] * r[..., 0]
+        hz = vb[:, 2:3] + w[:, 0:1] * r[..., 1] - w[:, 1:2] * r[..., 0]
+        k = sim.aero.k[:, None]
+        exact = sim.aero.rotor.thrust(k, sim.rotor_speed, hz, np.hypot(hx, hy), iterations=30)[0]
+        warm = sim.aero.rotor.thrust(k, sim.rotor_speed, hz, np.hypot(hx, hy), vi0=sim.aero.v_induced)[0]
+        worst = max(worst, float(np.max(np.abs(warm - exact) / np.maximum(exact, 0.1))))
+    assert worst < 0.01
+
+
+def test_motor_forces_use_the_step_averaged_rotor_speed():
+    """The mean of the exact lag over a physics step, not its end value (that led the lag by half a step)."""
+    from quadrace.aero import AeroTerms, RotorAero
+
+    aero = RotorAero(DRONE, 1, AeroTerms())
+    w0, wc, dt = np.full((1, 4), 1000.0), np.full((1, 4), 2000.0), 0.0025
+    end, mean = aero.motor_step(w0, wc, dt)
+    ts = np.linspace(0.0, dt, 100_001)
+    w_t = wc[0, 0] + (w0[0, 0] - wc[0, 0]) * np.exp(-ts / DRONE.motor_tau)
+    assert end[0, 0] == pytest.approx(w_t[-1], rel=1e-12)
+    assert mean[0, 0] == pytest.approx(np.trapezoid(w_t, ts) / dt, rel=1e-9)
+
+
+def test_realistic_top_level_speed_allows_the_papers_21_m_s():
+    """The AC-MPC paper flew this drone at 21 m/s; the realistic model must let it (it was 23 m/s at the limit
+    with the axial-only inflow of before 2026-12-17)."""
+    from quadrace.aero_curves import top_level_speed, trim_level_flight
+
+    top = top_level_speed(DRONE)
+    assert 21.0 < top < 40.0
+    trim = trim_level_flight(DRONE, 21.0)
+    assert np.isfinite(trim.omega) and trim.omega < DRONE.omega_max and 0 < trim.thrust_ratio < 1

@@ -23,16 +23,23 @@ gravity: 9.81                     # m/s^2
 rate_gain: [20.0, 20.0, 10.0]     # 1/s, body-rate P gain of the inner loop (tuned here, see docs/aero.md)
 collision_half_size: [0.12, 0.14, 0.03]  # m, box around arms + props for contacts
 aero:
-  # Linear body/rotor drag, body axes: F = -D v_b   [AC-MPC paper / Song 2023 "realistic" sim]
-  drag_linear: [0.26, 0.28, 0.42]         # N / (m/s)
+  # Linear drag, body axes: F = -D v_b. x, y: rotor drag (H-force, linear in airspeed at a given rotor speed,
+  # Faessler 2018) and body drag, identified together  [agile_flight blackbird.yaml "BEM drag model, used for
+  # MPC": 0.26, 0.28, 0.42]. z: the identified 0.42 N/(m/s) lumps the rotors' axial inflow (thrust falls with
+  # climb speed), which the rotor model below computes per rotor from each hub's velocity: 4 x 0.0674 = 0.270
+  # N/(m/s) at hover. The body keeps the rest, 0.42 - 0.27 = 0.15, so the total at hover is the identified value
+  # and nothing is counted twice (tests/test_world_physics.py checks the sum).
+  drag_linear: [0.26, 0.28, 0.15]         # N / (m/s)
   # Small quadratic (parasitic) drag: F = -Dq |v_b| v_b   [estimate, ~1/2 rho Cd A with Cd A ~ 0.01 m^2]
   drag_quadratic: [0.005, 0.005, 0.01]    # N / (m/s)^2
-  # Axial inflow (propeller theory, C_T linear in advance ratio J = 2 pi V / (Omega D)):
-  # T_i = k Omega_i^2 (1 - J_i / J0)  =>  T_i = k Omega_i^2 - k (2 pi / (D J0)) Omega_i v_axial
-  # climbing (v_axial > 0) reduces thrust, descending increases it.   [McCormick, Aerodynamics of V/STOL]
+  # Rotor inflow (quadrace/aero.py RotorInflow, docs/aero.md): blade element + Glauert momentum theory with the
+  # hub's climb and edgewise velocity; no thrust in an axial climb at the advance ratio J = 2 pi V / (Omega D)
+  # = J0   [McCormick, Aerodynamics of V/STOL Flight; 5x4.x racing props: J0 ~ 0.8 (pitch/diameter ~ 0.9 less
+  # the blade's zero-lift offset); rotor radius as agilib's BEM (0.065 m) within 2 %]
   prop_diameter: 0.127                    # m (5 inch)
   zero_thrust_advance_ratio: 0.8          # J0, typical of 5x4.x racing props
-  # H-force / induced drag, proportional to the rotor speed sum (Faessler 2018, rotor drag):
-  # F_h = -c_h * (sum Omega_i) * [v_bx, v_by, 0]
+  # Optional separate H-force F_h = -c_h (sum Omega_i) [v_bx, v_by, 0] (quadrace.aero.AeroTerms.h_force); off
+  # in `realistic`: the identified linear x/y drag above already contains the rotor drag
   h_force_coeff: 2.0e-5                   # N / (m/s) / (rad/s)  (~0.09 N/(m/s) at hover)
+  air_density: 1.204                      # kg/m^3 (20 C, sea level; agilib's BEM default)
   latency: 0.0                            # s, command latency; the paper tests 0.040
