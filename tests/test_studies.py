@@ -180,3 +180,38 @@ def test_hessian_study_quick_schema_and_resume(tmp_path, monkeypatch):
     assert again["cells"]["trained"] == res["cells"]["trained"]
     with pytest.raises(ConfigError, match="needs --run acmpc"):
         run_hessian(tmp_path / "x", {"acmlp": str(run)}, **kw)
+
+
+@pytest.mark.parametrize("name", ["cost", "mpve", "exploration"])
+def test_learning_curve_studies_quick_schema_and_resume(tmp_path, name, monkeypatch):
+    """`quadrace study cost|mpve|exploration --quick`: every arm trains and evaluates, the table / JSON / PNG are
+    written, and a second call reuses the finished runs instead of training again."""
+    import json
+
+    import acmpc.seeds
+    from acmpc.config import TrainConfig
+    from acmpc.studies.curves import STUDIES, run_curves
+
+    only = list(STUDIES[name])[:2]
+    res = run_curves(name, tmp_path / name, TrainConfig(), [0], quick=True, only=only, log=lambda *_: None)
+    assert list(res["arms"]) == only
+    for arm in only:
+        a = res["arms"][arm]
+        assert len(a["rows"]) == 1 and len(a["curves"][0]["samples"]) == 2
+        assert 0.0 <= a["spread"]["eval_success_rate"]["mean"] <= 1.0
+        saved = TrainConfig.from_yaml(tmp_path / name / arm / "s0" / "config.yaml")  # what the run trained with
+        for k, v in a["change"].items():
+            assert getattr(saved, k) == v
+    data = json.loads((tmp_path / name / f"{name}.json").read_text())
+    assert data["study"] == name and (tmp_path / name / f"{name}.png").exists()
+    assert f"| {only[0]} |" in res["markdown"]
+
+    def no_training(*a, **k):
+        raise AssertionError("a finished run was trained again")
+
+    monkeypatch.setattr(acmpc.seeds, "Trainer", no_training, raising=False)
+    monkeypatch.setattr("acmpc.ppo.Trainer", no_training)
+    again = run_curves(name, tmp_path / name, TrainConfig(), [0], quick=True, only=only, log=lambda *_: None)
+    assert again["arms"][only[0]]["rows"] == res["arms"][only[0]]["rows"]
+    with pytest.raises(ConfigError, match="arms are"):
+        run_curves(name, tmp_path / "x", TrainConfig(), [0], quick=True, only=["nope"], log=lambda *_: None)

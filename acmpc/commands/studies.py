@@ -198,3 +198,37 @@ def study_hessian(out: str, runs: tuple[str, ...], samples: int, drones: int, ra
                       random_critics=random_critics, shuffles=shuffles, boot=boot, fresh=fresh, log=click.echo)
     click.echo(res["markdown"])
     click.echo(f"written: {out}/hessian.json, {out}/hessian.md")
+
+
+def _curves_command(name: str):
+    from acmpc.studies.curves import STUDIES
+
+    arms = ", ".join(STUDIES[name])
+
+    @study.command(name)
+    @click.option("--out", default=f"runs/study_{name}", show_default=True)
+    @click.option("--config", "config_file", default="configs/circle_quick.yaml", show_default=True,
+                  help="base TrainConfig YAML every arm changes")
+    @click.option("--seeds", default="0,1,2", show_default=True, help="seeds per arm (>= 3 for a spread)")
+    @click.option("--jobs", default=1, show_default=True, help="runs trained in parallel (one torch thread each)")
+    @click.option("--only", default=None, help=f"comma-separated arms ({arms})")
+    @click.option("--quick", is_flag=True, help="seconds-scale check of the machinery: hover, tiny networks, "
+                  "2 iterations per run (not the science)")
+    @friendly_errors
+    def command(out: str, config_file: str, seeds: str, jobs: int, only: str | None, quick: bool) -> None:
+        from acmpc.config import TrainConfig
+        from acmpc.studies.curves import run_curves
+
+        res = run_curves(name, out, TrainConfig.from_yaml(config_file), int_list(seeds, "--seeds"), jobs=jobs,
+                         quick=quick, only=only.split(",") if only else None, log=click.echo)
+        click.echo(res["markdown"])
+        click.echo(f"written: {out}/{name}.json, {name}.md, {name}.png")
+
+    command.__doc__ = {"cost": "Learning curves of the diagonal, Cholesky and full cost maps (AC-MPC).",
+                       "mpve": "Learning curves with and without MPVE at GAE lambda 0.5 / 0.8 / 0.95 (AC-MPC).",
+                       "exploration": "Learning curves over the initial log-std, AC-MLP and AC-MPC."}[name]
+    return command
+
+
+for _name in ("cost", "mpve", "exploration"):
+    _curves_command(_name)

@@ -1,0 +1,137 @@
+"""Learning-curve studies: ``quadrace study cost | mpve | exploration``.
+
+Each study is a set of *arms* (named ``TrainConfig`` changes on one base config) trained for several seeds
+each (``acmpc.seeds.train_seeds``: ``OUT/<arm>/s<seed>/`` are ordinary, resumable run folders; a finished seed is
+reused), then compared on the same axes: training success and return against samples (mean and min-max band
+over seeds, one PNG), and a table with the final eval (64 deterministic starts per seed), samples to 90 %
+training success and wall time per run.
+
+- ``cost``: AC-MPC with the diagonal, Cholesky and full cost maps (the paper: diagonal learns best);
+- ``mpve``: AC-MPC with and without model-predictive value expansion at GAE lambda 0.5 / 0.8 / 0.95 (the paper:
+  MPVE helps most at low lambda, at a training-time cost);
+- ``exploration``: the initial log-std of both agents (the paper uses a lower one for AC-MPC).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from acmpc.checkpoint import atomic_write_text
+from acmpc.config import TrainConfig
+from acmpc.seeds import read_metrics, train_seeds
+
+STUDIES: dict[str, dict[str, dict[str, Any]]] = {
+    "cost": {c: {"agent": "acmpc", "cost": c} for c in ("diag", "cholesky", "full")},
+    "mpve": {f"{'mpve' if m else 'no_mpve'}_lambda{lam}": {"agent": "acmpc", "mpve": m, "gae_lambda": lam}
+             for lam in (0.5, 0.8, 0.95) for m in (False, True)},
+    "exploration": {f"{a}_logstd{v:+.1f}": {"agent": a, "init_log_std": v}
+                    for a in ("acmlp", "acmpc") for v in (-2.0, -1.2, -0.5, 0.0)},
+}
+PAPER = {
+    "cost": "diagonal cost map learns best (Cholesky and full slower / lower)",
+    "mpve": "MPVE helps most at low lambda, and costs training time",
+    "exploration": "a lower initial std for AC-MPC than for AC-MLP",
+}
+#: ``--quick``: a seconds-scale check of the machinery (hover, tiny networks), not of the science
+QUICK = dict(track="hover", drones=4, n_steps=16, iterations=2, hidden=[16, 16], minibatch_size=32, epochs=1,
+             eval_episodes=2, threads=1)
+
+
+def run_curves(study: str, out: str | Path, base: TrainConfig, seeds: list[int], jobs: int = 1,
+               quick: bool = False, only: list[str] | None = None, log=print) -> dict[str, Any]:
+    from quadrace import ConfigError
+
+    if study not in STUDIES:
+        raise ConfigError(f"unknown learning-curve study {study!r} (known: {', '.join(STUDIES)})")
+    arms = STUDIES[study]
+    if only:
+        unknown = [a for a in only if a not in arms]
+        if unknown:
+            raise ConfigError(f"--only {unknown}: the {study} study's arms are {', '.join(arms)}")
+        arms = {a: arms[a] for a in only}
+    if quick:
+        base = dataclasses.replace(base, **QUICK)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    res: dict[str, Any] = {"study": study, "seeds": seeds, "base": base.to_dict(), "arms": {}, "paper": PAPER[study]}
+    for arm, change in arms.items():
+        cfg = dataclasses.replace(base, **change).validate()
+        log(f"{study}/{arm}: {change} x seeds {seeds}")
+        result = train_seeds(cfg, seeds, out / arm, jobs=jobs, progress=False)
+        res["arms"][arm] = {"change": change, "spread": result["spread"],
+                            "rows": [_row_summary(r) for r in result["rows"]],
+                            "curves": [_curve(Path(r["run"])) for r in result["rows"]]}
+    res["markdown"] = format_table(res)
+    res["png"] = str(out / f"{study}.png")
+    plot(res, res["png"])
+    atomic_write_text(out / f"{study}.json", json.dumps(res, indent=1, default=float))
+    atomic_write_text(out / f"{study}.md", res["markdown"] + "\n")
+    return res
+
+
+def _row_summary(r: dict[str, Any]) -> dict[str, Any]:
+    keep = ("seed", "run", "samples", "eval_success_rate", "eval_lap_time", "eval_gates_passed",
+            "samples_to_train_success_0.9")
+    return {k: r.get(k) for k in keep}
+
+
+def _curve(run: Path) -> dict[str, list[float]]:
+    """samples, training success, return and cumulative wall time (s, rollout + update) per iteration."""
+    rows = read_metrics(run)
+    wall = np.cumsum([r.get("rollout_s", 0.0) + r.get("update_s", 0.0) for r in rows]).tolist()
+    return {"samples": [r["samples"] for r in rows], "success_rate": [r.get("success_rate") for r in rows],
+            "return": [r.get("return") for r in rows], "wall_s": wall}
+
+
+def format_table(res: dict[str, Any]) -> str:
+    lines = [f"**{res['study']}** ({len(res['seeds'])} seeds each: {res['seeds']}); the paper: {res['paper']}", "",
+             "| arm | change | eval success, mean (min-max) | lap (s) | samples to 90 % training success | "
+             "wall per run (min) |", "|---|---|---|---|---|---|"]
+    for arm, a in res["arms"].items():
+        s, lap, n90 = a["spread"]["eval_success_rate"], a["spread"]["eval_lap_time"], \
+            a["spread"]["samples_to_train_success_0.9"]
+        walls = [c["wall_s"][-1] / 60 for c in a["curves"] if c["wall_s"]]
+        change = ", ".join(f"{k}={v}" for k, v in a["change"].items())
+        lines.append(f"| {arm} | {change} | {100 * s['mean']:.1f} % ({100 * s['min']:.0f}-{100 * s['max']:.0f}) | "
+                     + ("-" if lap["n"] == 0 else f"{lap['mean']:.2f}") + " | "
+                     + ("never" if n90["n"] == 0 else f"{n90['mean'] / 1e6:.2f} M ({n90['n']} of "
+                                                      f"{len(a['rows'])} seeds)")
+                     + f" | {np.mean(walls):.1f} |" if walls else " | - |")
+    return "\n".join(lines)
+
+
+def plot(res: dict[str, Any], path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for arm, a in res["arms"].items():
+        curves = [c for c in a["curves"] if c["samples"]]
+        if not curves:
+            continue
+        n = min(len(c["samples"]) for c in curves)
+        x = np.array(curves[0]["samples"][:n]) / 1e6
+        for ax, key in zip(axes, ("success_rate", "return"), strict=True):
+            y = np.array([[np.nan if v is None else v for v in c[key][:n]] for c in curves], dtype=float)
+            with warnings.catch_warnings():  # iterations without a finished episode are all-NaN
+                warnings.simplefilter("ignore", RuntimeWarning)
+                mean = np.nanmean(y, axis=0)
+            ax.plot(x, mean, label=arm)
+            if len(curves) > 1:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", RuntimeWarning)
+                    ax.fill_between(x, np.nanmin(y, axis=0), np.nanmax(y, axis=0), alpha=0.2)
+    axes[0].set(xlabel="samples (M)", ylabel="training success rate", title=res["study"])
+    axes[1].set(xlabel="samples (M)", ylabel="episode return")
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
