@@ -160,11 +160,18 @@ def evaluate_controller(name: str, *, run: str | Path | None = None, reference: 
                         track: str | None = None, episodes: int = 64, aero: str | None = None, seed: int = 12345,
                         start_cube: float | None = None, env_overrides: dict[str, Any] | None = None,
                         chunk: int = 1024, out: str | Path | None = None, plots: bool = True,
-                        progress: bool = False, tracking=None, l1=None) -> dict[str, Any]:
+                        progress: bool = False, tracking=None, l1=None, ctx=None) -> dict[str, Any] | None:
     """``quadrace eval --controller NAME``: any controller of ``acmpc.controllers`` on the same starts, world and
     metrics. Episodes are flown in chunks of ``chunk`` drones (chunk k uses seed + k), so 10,000 rollouts fit
     in memory; learned controllers come from ``run``, model-based ones from ``reference``. ``start_cube`` (m)
-    overrides the start-position cube (the paper's out-of-distribution test: 3 m). Plots go into ``out``."""
+    overrides the start-position cube (the paper's out-of-distribution test: 3 m). Plots go into ``out``.
+
+    ``ctx`` (``acmpc.distributed.DistContext`` of a torchrun job, ``quadrace eval --nproc N``): rank r flies
+    chunks r, r + N, ...; rank 0 gathers them in chunk order and returns the same summary as one process (the
+    chunks' seeds do not depend on who flies them); the other ranks return None."""
+    from acmpc.distributed import DistContext, gather_objects
+
+    ctx = ctx or DistContext()
     if episodes < 1 or chunk < 1:
         raise ConfigError(f"episodes and chunk must be >= 1, got {episodes}, {chunk}")
     setup = controller_setup(name, run=run, reference=reference, track=track, aero=aero, start_cube=start_cube,
@@ -176,25 +183,32 @@ def evaluate_controller(name: str, *, run: str | Path | None = None, reference: 
         return setup.env(n, seed + k)
 
     sizes = [min(chunk, episodes - i) for i in range(0, episodes, chunk)]
-    batches, env = [], None
+    mine = list(range(ctx.rank, len(sizes), ctx.world))
+    flown, env = [], None
     bar = None
-    if progress:
+    if progress and ctx.is_main:
         from tqdm import tqdm
 
-        bar = tqdm(total=episodes, unit="ep", desc=f"eval {name}")
+        bar = tqdm(total=sum(sizes[k] for k in mine), unit="ep", desc=f"eval {name}")
     t0 = time.perf_counter()
-    for k, n in enumerate(sizes):
-        env = build(n, k)
-        batches.append(fly_episodes(env, controller, seed + k))
+    for k in mine:
+        env = build(sizes[k], k)
+        flown.append((k, fly_episodes(env, controller, seed + k)))
         if bar is not None:
-            bar.update(n)
+            bar.update(sizes[k])
     if bar is not None:
         bar.close()
+    if ctx.active:
+        flown = [item for part in gather_objects(flown, ctx) for item in part]
+        if not ctx.is_main:
+            return None
+    batches = [b for _, b in sorted(flown, key=lambda kb: kb[0])]
+    env = env if env is not None else build(1, 0)  # rank 0 flew no chunk (fewer chunks than ranks)
     summary = summarize(batches, env, name, track_name, model)
     summary.update({"run": str(run) if run is not None else None, "controller": name,
                     "reference": str(reference) if reference is not None else None,
                     "start_cube": overrides.get("start_cube", env.cfg.start_cube), "seed": seed,
-                    "wall_s": time.perf_counter() - t0, "chunk": chunk})
+                    "wall_s": time.perf_counter() - t0, "chunk": chunk, "ranks": ctx.world})
     if cfg is None:
         summary["reference_lap_time"] = controller.ref.meta.get("lap_time")
     folder = Path(out) if out is not None else (Path(run) if run is not None else None)

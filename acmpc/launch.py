@@ -1,4 +1,4 @@
-"""``quadrace train --nproc N``: start N data-parallel ranks on this machine through torchrun's elastic launcher.
+"""``quadrace train|eval --nproc N``: start N ranks on this machine through torchrun's elastic launcher.
 
 The ranks run ``python -m cli train ARGS`` (the same arguments without ``--nproc``) with torchrun's environment
 (``WORLD_SIZE``, ``RANK``, ``MASTER_ADDR``/``PORT``); ``acmpc.ppo.Trainer`` joins the process group from it
@@ -35,9 +35,11 @@ def torchrun_command(nproc: int, max_restarts: int, cli_args: list[str]) -> list
             f"--max-restarts={max_restarts}", "-m", "cli", *cli_args]
 
 
-def launch_ranks(nproc: int, max_restarts: int, cfg: TrainConfig | None, argv: list[str]) -> int:
-    """Run the ranks to the end; returns torchrun's exit code (non-zero when a rank failed: its error is above).
-    ``cfg`` (None on --resume): checked to split over the ranks before anything starts."""
+def launch_ranks(nproc: int, max_restarts: int, cfg: TrainConfig | None, argv: list[str],
+                 command: str = "train") -> int:
+    """Run the ranks of ``quadrace COMMAND ARGV`` to the end; returns torchrun's exit code (non-zero when a rank
+    failed: its error is above). ``cfg`` (training; None on --resume): checked to split over the ranks before
+    anything starts."""
     check_nproc(nproc)
     if "LOCAL_RANK" in os.environ:
         raise ConfigError("this process is already a torchrun rank: drop --nproc (torchrun's --nproc_per_node "
@@ -49,4 +51,4 @@ def launch_ranks(nproc: int, max_restarts: int, cfg: TrainConfig | None, argv: l
                 raise ConfigError(f"{name} = {total} does not split over --nproc {nproc}: use a multiple of {nproc}")
     env = dict(os.environ)
     env.setdefault("OMP_NUM_THREADS", "1")  # one intra-op thread per rank (docs/training.md, "Threads")
-    return subprocess.run(torchrun_command(nproc, max_restarts, ["train", *argv]), env=env).returncode
+    return subprocess.run(torchrun_command(nproc, max_restarts, [command, *argv]), env=env).returncode

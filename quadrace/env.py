@@ -198,6 +198,7 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
             "gate_idx": self.gate_idx.copy(), "steps": self.steps.copy(), "ep_return": self.ep_return.copy(),
             "start_gate": self.start_gate.copy(),
             "rng": self.rng.bit_generator.state, "stats": dict(self.stats), "prev_action": self.prev_action.copy(),
+            "pending_reset": self._pending_reset.copy(),
         }
 
     def set_state(self, st: dict) -> None:
@@ -208,6 +209,7 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         self.stats = dict(st["stats"])
         if "prev_action" in st:  # runs saved before the smoothness term had none (and did not use it)
             self.prev_action[:] = st["prev_action"]
+        self._pending_reset[:] = st.get("pending_reset", False)  # NEXT_STEP only; older states: none pending
 
     def place(self, states: np.ndarray) -> np.ndarray:
         """Put every drone at ``states`` (B, 13) [p, q, v, omega] right after a reset (the same starts for another

@@ -254,3 +254,25 @@ def test_ranks_merge_normalizer_batches_into_the_one_pass_statistics(tmp_path):
     want = np.concatenate([allx.mean(0), allx.var(0), [len(allx)]])
     for r in range(WORLD):  # every rank holds the same merged statistics
         np.testing.assert_allclose(np.load(tmp_path / f"m{r}.npy"), want, rtol=1e-12)
+
+
+def test_eval_nproc_two_gives_the_one_process_summary(tmp_path):
+    """`quadrace eval RUN --nproc 2`: the ranks fly alternate chunks, rank 0 gathers them in chunk order; the
+    summary equals one process's except for timings (chunk k's seed does not depend on who flies it)."""
+    import json
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    run = tmp_path / "run"
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    res = subprocess.run([sys.executable, "-m", "cli", "train", *TINY, "--iterations", "1", "--out", str(run)],
+                         cwd=root, env=env, capture_output=True, text=True, timeout=240)
+    assert res.returncode == 0, res.stderr[-3000:]
+    common = [sys.executable, "-m", "cli", "eval", str(run), "--episodes", "7", "--chunk", "2", "--json"]
+    one = subprocess.run([*common, "--controller", "acmlp"], cwd=root, env=env, capture_output=True, text=True,
+                         timeout=240)
+    two = subprocess.run([*common, "--nproc", "2"], cwd=root, env=env, capture_output=True, text=True, timeout=240)
+    assert one.returncode == 0 and two.returncode == 0, (one.stderr[-2000:], two.stderr[-2000:])
+    a, b = json.loads(one.stdout.strip().splitlines()[-1]), json.loads(two.stdout.strip().splitlines()[-1])
+    assert b["ranks"] == 2 and a["ranks"] == 1 and a["episodes"] == b["episodes"] == 7
+    timing = {"wall_s", "controller_ms_per_step", "ranks"}
+    assert {k: v for k, v in a.items() if k not in timing} == {k: v for k, v in b.items() if k not in timing}

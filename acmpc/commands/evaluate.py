@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import click
 
 from quadrace import ConfigError
-from quadrace.command_support import AERO_CHOICE, friendly_errors
+from quadrace.command_support import AERO_CHOICE, argv_from_params, friendly_errors
 
 
 @click.command("eval")
@@ -35,12 +36,15 @@ from quadrace.command_support import AERO_CHOICE, friendly_errors
               "40 ms latency and plants drawn from --profile; writes eval_matrix.json / .png")
 @click.option("--profile", default="transfer", show_default=True,
               help="randomization profile of the matrix (assets/randomization/<name>.yaml or a path)")
+@click.option("--nproc", type=int, default=1, show_default=True,
+              help="ranks flying the --chunk batches in parallel (torchrun, Gloo; same result as one process); "
+                   "implies the chunked controller evaluation")
 @click.option("--json", "as_json", is_flag=True)
 @friendly_errors
 def eval_cmd(run: str | None, controller: str | None, reference: str | None, start_cube: float | None, chunk: int,
              out_dir: str | None, gust: str | None, track: str | None, episodes: int, aero: str | None, seed: int,
              video: str | None, video_episodes: int, camera: str, fps: float, matrix: bool, profile: str,
-             as_json: bool) -> None:
+             nproc: int, as_json: bool) -> None:
     """Deterministic evaluation of a run (or of a model-based baseline, --controller mpc|l1mpc --reference F):
     success rate, lap time, speed, gates, crashes, smoothness, plots."""
     from acmpc.evaluate import evaluate, format_summary
@@ -48,7 +52,15 @@ def eval_cmd(run: str | None, controller: str | None, reference: str | None, sta
 
     if episodes < 1:
         raise ConfigError(f"--episodes must be >= 1, got {episodes}")
-    if controller is not None or reference is not None or start_cube is not None or gust is not None:
+    if nproc != 1:
+        import sys
+
+        from acmpc.launch import launch_ranks
+
+        sys.exit(launch_ranks(nproc, 0, None, argv_from_params(click.get_current_context(), skip=("nproc",)),
+                              command="eval"))
+    distributed = "LOCAL_RANK" in os.environ  # a torchrun rank of `eval --nproc N`
+    if distributed or controller is not None or reference is not None or start_cube is not None or gust is not None:
         _eval_controller(run, controller, reference, start_cube, chunk, out_dir, gust, track, episodes, aero, seed,
                          video, matrix, as_json)
         return
@@ -100,10 +112,16 @@ def _eval_controller(run, controller, reference, start_cube, chunk, out_dir, gus
         controller = load_checkpoint(run)["config"]["agent"]
     if controller in ("mpc", "l1mpc") and run is not None:
         raise ConfigError(f"--controller {controller} flies a reference, not a run: drop '{run}'")
+    from acmpc.distributed import init_from_env, shutdown
+
     overrides = {"disturbances": [parse_gust(gust)]} if gust else None
+    ctx = init_from_env()
     s = evaluate_controller(controller, run=run, reference=reference, track=track, episodes=episodes, aero=aero,
                             seed=seed, start_cube=start_cube, chunk=chunk, out=out_dir, progress=not as_json,
-                            env_overrides=overrides)
+                            env_overrides=overrides, ctx=ctx)
+    shutdown(ctx)
+    if s is None:  # a rank other than 0: its chunks went to rank 0
+        return
     if gust:
         s["gust"] = gust
     folder = Path(out_dir) if out_dir else (Path(run) if run else None)
