@@ -24,6 +24,10 @@ def make_env(cfg: TrainConfig, num_envs: int | None = None, track: str | None = 
 
     kw: dict[str, Any] = {"start_cube": cfg.start_cube, "action_rate_penalty": cfg.action_rate_penalty,
                           "gate_start_prob": 0.0 if for_eval else cfg.gate_start_prob}
+    if cfg.rate_loop == "px4":
+        from quadrace.rate_controller import PX4RateLoop
+
+        kw["rate_loop"] = PX4RateLoop()
     model = aero or cfg.aero_model
     if cfg.randomize and not for_eval:
         profile = load_profile(cfg.randomize, load_drone(cfg.drone))

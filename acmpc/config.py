@@ -72,6 +72,9 @@ class TrainConfig:
                                            "(0 = the paper's reward)")
     randomize: str | None = _opt(None, "plant randomization profile (assets/randomization/<name>.yaml or a path), "
                                        "redrawn per drone at every reset; needs the profile's --aero-model")
+    rate_loop: str = _opt("quadrace", "body-rate loop of the world: quadrace (ours: P + gyroscopic feed-forward) or "
+                                      "px4 (PX4's rate controller as our SITL bridge sets it: 40 Hz gyro low-pass, "
+                                      "matched P, docs/aero.md)", choices=("quadrace", "px4"))
     # --- agent
     agent: str = _opt("acmpc", "actor", choices=AGENTS)
     horizon: int = _opt(2, "MPC horizon N >= 2 (mpc.pytorch's T: N cost stages, N-1 dynamics steps)")
@@ -158,6 +161,8 @@ class TrainConfig:
             raise bad("squash", self.squash, f"must be one of {', '.join(SQUASHES)}")
         if self.mpc_model not in MPC_MODELS:
             raise bad("mpc_model", self.mpc_model, f"must be one of {', '.join(MPC_MODELS)}")
+        if self.rate_loop not in ("quadrace", "px4"):
+            raise bad("rate_loop", self.rate_loop, "must be quadrace or px4")
         if self.aero_model not in ("nominal", "realistic"):
             raise bad("aero_model", self.aero_model, "must be nominal or realistic")
         if self.horizon < 2:

@@ -1,5 +1,5 @@
-"""``quadrace eval RUN --matrix``: the same starts on nominal, realistic, realistic + 40 ms latency and plants
-drawn from a randomization profile, one table + JSON + PNG (issue 8's transfer check)."""
+"""``quadrace eval RUN --matrix``: the same starts on nominal, realistic, realistic + 40 ms latency, realistic with
+PX4's rate loop and plants drawn from a randomization profile, one table + JSON + PNG (issue 8's transfer check)."""
 
 from __future__ import annotations
 
@@ -14,9 +14,14 @@ from acmpc.evaluate import evaluate_agent, load_policy
 
 def matrix_cells(profile: Any) -> list[tuple[str, str, dict[str, Any]]]:
     """(name, aero model, EnvConfig overrides) of the transfer matrix: the same starts on nominal, realistic,
-    realistic + 40 ms latency (the paper's test), and plants drawn from ``profile`` (one per episode)."""
+    realistic + 40 ms latency (the paper's test), realistic with PX4's rate loop as our SITL bridge sets it (40 Hz
+    gyro low-pass, no gyroscopic feed-forward: the loop a PX4 flight runs), and plants drawn from ``profile``
+    (one per episode)."""
+    from quadrace.rate_controller import PX4RateLoop
+
     return [("nominal", "nominal", {}), ("realistic", "realistic", {}),
             ("realistic+40ms", "realistic", {"latency_range": (0.04, 0.04)}),
+            ("realistic+px4_rate_loop", "realistic", {"rate_loop": PX4RateLoop()}),
             (f"randomized:{profile.name}", profile.model, profile.env_overrides())]
 
 

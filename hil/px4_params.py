@@ -14,6 +14,7 @@ import numpy as np
 
 from hil import frames
 from quadrace.drone import DroneParams
+from quadrace.rate_controller import px4_torque_units  # noqa: F401  (re-exported: PX4 units live with the loop)
 
 
 def normalized_thrust(c: float | np.ndarray, drone: DroneParams) -> np.ndarray:
@@ -23,23 +24,6 @@ def normalized_thrust(c: float | np.ndarray, drone: DroneParams) -> np.ndarray:
 
 def hover_thrust(drone: DroneParams) -> float:
     return float(drone.mass * drone.gravity / drone.collective_thrust_max)
-
-
-def px4_torque_units(drone: DroneParams) -> np.ndarray:
-    """N m per unit of PX4's normalized torque setpoint (roll, pitch, yaw) on our airframe.
-
-    PX4's multirotor allocator (``ControlAllocationPseudoInverse``, ``normalize_rpy``) scales the pseudo-inverse
-    of the rotor effectiveness: roll and pitch columns by one common factor sqrt(|col|^2 / (n_nonzero / 2)) (the
-    larger of the two), yaw by its largest entry; so PX4's rate-loop gains are in normalized torque, not N m.
-    For the 4s frame (CT 8.5 N, arms 0.075 / 0.10 m, KM 0.022): 1.803, 1.803, 0.748 N m (the flight ULog's
-    actuator_motors vs vehicle_torque_setpoint gives the same)."""
-    pos, km = frames.rotor_geometry_frd(drone.rotor_positions, drone.rotor_spin, drone.yaw_torque_coeff)
-    # FRD moments per unit actuator output (thrust u * CT along -z): roll -y, pitch x, yaw KM
-    E = drone.thrust_max * np.stack([-pos[:, 1], pos[:, 0], km])
-    mix = np.linalg.pinv(E)  # (n, 3) actuator per N m
-    nz = np.maximum((np.abs(mix) > 1e-3).sum(axis=0), 1)
-    rp = max(float(np.sqrt(np.sum(mix[:, j] ** 2) / (nz[j] / 2.0))) for j in (0, 1))
-    return np.array([1.0 / rp, 1.0 / rp, 1.0 / float(mix[:, 2].max())])
 
 
 def px4_params_for(drone: DroneParams, sitl: bool) -> dict[str, float | int]:

@@ -22,6 +22,7 @@ chase-camera frame (``quadrace.render``).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -61,6 +62,9 @@ class EnvConfig:
     # Smoothness: reward -= w * sum_k ((a_t,k - a_t-1,k) / half_range_k)^2 (normalized action change per step;
     # the first step after a reset compares with hover). 0 = off, the reward of the paper.
     action_rate_penalty: float = 0.0
+    # The body-rate loop: None = ours (quadrace.rate_controller.RateController, what policies are trained with);
+    # a quadrace.rate_controller.PX4RateLoop = PX4's (gyro low-pass, PID in PX4's units, its loop rate)
+    rate_loop: Any = None
 
 
 def _render_frame(env: QuadRaceVectorEnv, renderer, drone: int = 0) -> np.ndarray:
@@ -108,6 +112,8 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         self.num_envs = int(num_envs)
         self.sim = Simulator(self.drone, self.track, self.num_envs, model)
         self.sim.disturbances = list(self.cfg.disturbances)
+        if self.cfg.rate_loop is not None:
+            self.sim.use_rate_loop(self.cfg.rate_loop)
         self.task = make_task(self.track)
         self.obs_dim = self.task.obs_dim
         d = self.drone

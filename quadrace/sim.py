@@ -92,7 +92,7 @@ class Simulator:
         ids = self.world.body_ids
         assert np.all(np.diff(ids) == 1), "drone bodies must be contiguous"
         self.xfrc = self.d.xfrc_applied[ids[0] : ids[-1] + 1]  # (B, 6) view: world force, world torque
-        self.ctrl = RateController(drone, B)
+        self.ctrl: RateController = RateController(drone, B)
         self.aero = RotorAero(drone, B, self.terms)
         self.rotor_speed = np.zeros((B, 4))
         self.specific_force = np.zeros((B, 3))  # last body-frame non-gravitational acceleration, m/s^2
@@ -120,6 +120,13 @@ class Simulator:
             rotor_speed=self.rotor_speed.copy(),
         )
 
+    def use_rate_loop(self, loop) -> None:
+        """Fly with PX4's rate loop (``quadrace.rate_controller.PX4RateLoop``) instead of ours; None: ours."""
+        from quadrace.rate_controller import PX4RateController
+
+        self.ctrl = RateController(self.drone, self.B) if loop is None else \
+            PX4RateController(self.drone, self.B, loop, self.physics_dt)
+
     def snapshot(self) -> dict:
         """Everything that evolves or is randomized, as plain arrays (for exact save/restore of a run)."""
         d, m, a = self.d, self.m, self.aero
@@ -131,6 +138,7 @@ class Simulator:
             "aero_k": a.k.copy(), "aero_tau": a.tau.copy(), "aero_drag_lin": a.drag_lin.copy(),
             "aero_drag_quad": a.drag_quad.copy(),
             "v_induced": None if a.v_induced is None else a.v_induced.copy(),
+            "rate_loop": self.ctrl.state(),
         }
 
     def restore(self, st: dict) -> None:
@@ -145,6 +153,7 @@ class Simulator:
         a.k[:], a.tau[:] = st["aero_k"], st["aero_tau"]
         vi = st.get("v_induced")  # older snapshots: none, the inflow model starts from its hover value
         a.v_induced = None if vi is None else np.array(vi)
+        self.ctrl.load(st.get("rate_loop") or {})
         if "aero_drag_lin" in st:
             a.drag_lin[:], a.drag_quad[:] = st["aero_drag_lin"], st["aero_drag_quad"]
         mujoco.mj_forward(m, d)
@@ -169,6 +178,7 @@ class Simulator:
             hover = np.sqrt(self.drone.mass * self.drone.gravity / 4.0 / self.aero.k[idx])
             rotor_speed = np.repeat(hover[:, None], 4, axis=1)
         self.rotor_speed[idx] = rotor_speed
+        self.ctrl.reset(idx)
         if self.aero.v_induced is not None:  # the inflow warm start of a placed drone: its hover value
             vh = self.aero.rotor.constants(self.aero.k[idx])[2]
             self.aero.v_induced[idx] = vh[:, None] * self.rotor_speed[idx]

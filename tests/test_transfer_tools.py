@@ -99,7 +99,8 @@ def test_eval_matrix_on_a_tiny_policy(tmp_path):
                       minibatch_size=40, epochs=1)
     Trainer(cfg, tmp_path / "r", quiet=True).train(progress=False)
     r = evaluate_matrix(tmp_path / "r", episodes=4)
-    assert [c["cell"] for c in r["cells"]] == ["nominal", "realistic", "realistic+40ms", "randomized:transfer"]
+    assert [c["cell"] for c in r["cells"]] == ["nominal", "realistic", "realistic+40ms", "realistic+px4_rate_loop",
+                                            "randomized:transfer"]
     assert all(0.0 <= c["success_rate"] <= 1.0 and np.isfinite(c["rate_delta_mean"]) for c in r["cells"])
     assert json.loads((tmp_path / "r" / "eval_matrix.json").read_text())["profile"] == "transfer"
     assert (tmp_path / "r" / "eval_matrix.png").stat().st_size > 5000
