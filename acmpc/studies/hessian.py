@@ -263,7 +263,9 @@ def run_hessian(out: str | Path, runs: dict[str, str], samples: int = 2**16, dro
     y, logq, sat = cost_targets(agent.actor, obs)
     res["data"] = {"samples": int(len(keep)), "excluded_near_gates": int((~keep).sum()), "used": int(keep.sum()),
                    "episodes": int(len(np.unique(groups))), "saturated_fraction": sat, "track": data["track"],
-                   "normalize_obs": bool(data["normalize_obs"]), "critic_activation": "tanh"}
+                   "normalize_obs": bool(data["normalize_obs"]),
+                   "critic_activation": sorted({type(m).__name__ for m in agent.critic.modules()
+                                                if not isinstance(m, (torch.nn.Sequential, torch.nn.Linear))})}
 
     def critic_cell(name: str, critic) -> None:
         if name in cells:
