@@ -40,7 +40,8 @@ def export_cmd(run: str, out: str) -> None:
               help="px4-sitl: our MuJoCo world is PX4's lockstep simulator (TCP 4560); px4-sih: PX4's built-in "
                    "SIH dynamics, gates flown virtually; real: a vehicle over --connect with --mocap")
 @click.option("--policy", default="builtin:gates", show_default=True,
-              help="export file from `quadrace export`, or builtin:gates / builtin:hover")
+              help="export file from `quadrace export`, a shipped policy's name (assets/policies/), or "
+                   "builtin:gates / builtin:hover")
 @click.option("--controller", type=click.Choice(["mpc", "l1mpc"]), default=None,
               help="fly a model-based baseline on --reference instead of --policy (tracking MPC / L1-MPC)")
 @click.option("--reference", default=None, help="with --controller: the reference (quadrace plan TRACK --out F)")

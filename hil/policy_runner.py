@@ -53,6 +53,9 @@ class PolicyRunner:
     exported policy's last ``PolicyOutput`` (its MPC failure flag feeds the safety monitor: ``solver_ok``)."""
 
     def __init__(self, spec: str, drone: DroneParams, track: Track):
+        from hil.shipped import resolve
+
+        spec = resolve(spec)  # a shipped policy's name -> its file
         self.spec, self.track, self.drone = spec, track, drone
         self.task = make_task(track)
         self.gate_idx = 0

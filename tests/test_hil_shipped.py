@@ -1,0 +1,53 @@
+"""Shipped policies (assets/policies/): flown by name, unknown names listed, every shipped file loads, passes the
+export checks and flies one step in the world."""
+
+import numpy as np
+import pytest
+
+import hil.shipped as shipped_mod
+from hil.policy_runner import PolicyRunner
+from hil.shipped import resolve, shipped
+from hil.state import VehicleState
+from quadrace import ConfigError
+from quadrace.drone import load_drone
+from quadrace.track import load_track
+
+
+def test_names_resolve_and_unknown_names_list_the_shipped_ones(tmp_path, monkeypatch):
+    from acmpc.config import TrainConfig
+    from acmpc.ppo import Trainer
+    from hil.export import export_run
+
+    cfg = TrainConfig(track="hover", agent="acmlp", drones=4, n_steps=8, iterations=1, hidden=[16, 16],
+                      minibatch_size=32, epochs=1, eval_episodes=0)
+    Trainer(cfg, tmp_path / "run", quiet=True).train(progress=False)
+    (tmp_path / "policies").mkdir()
+    export_run(tmp_path / "run", tmp_path / "policies" / "tiny_hover.qpol")
+    monkeypatch.setattr(shipped_mod, "POLICY_DIR", tmp_path / "policies")
+    assert list(shipped()) == ["tiny_hover"]
+    assert resolve("tiny_hover") == str(tmp_path / "policies" / "tiny_hover.qpol")
+    assert resolve("builtin:gates") == "builtin:gates"
+    with pytest.raises(ConfigError, match="shipped: tiny_hover"):
+        resolve("circle_race")
+    runner = PolicyRunner("tiny_hover", load_drone("4s"), load_track("hover"))  # flown by name
+    a = runner.act(VehicleState(t=0.0, p=np.array([0.0, 0.0, 5.0]), q=np.array([1.0, 0, 0, 0]), v=np.zeros(3),
+                                omega=np.zeros(3)))
+    assert a.shape == (4,) and np.all(np.isfinite(a))
+
+
+@pytest.mark.parametrize("name", sorted(shipped()) or ["<none shipped>"])
+def test_every_shipped_policy_loads_and_flies_one_step(name):
+    if name == "<none shipped>":
+        pytest.skip("no policy in assets/policies/")
+    from hil.export import load_policy
+    from hil.shipped import card
+
+    info = card(name)
+    pol = load_policy(shipped()[name], expect_drone=load_drone(info.get("drone", "4s")))  # the export checks
+    track = load_track(info["track"])
+    runner = PolicyRunner(name, load_drone(info.get("drone", "4s")), track)
+    p0 = track.start_pos if hasattr(track, "start_pos") else np.array([0.0, 0.0, 2.0])
+    a = runner.act(VehicleState(t=0.0, p=np.asarray(p0, float), q=np.array([1.0, 0, 0, 0]), v=np.zeros(3),
+                                omega=np.zeros(3)))
+    assert pol is not None and a.shape == (4,) and np.all(np.isfinite(a))
+    assert {"run", "trained_on", "eval"} <= set(info)
