@@ -102,7 +102,7 @@ def format_table(res: dict[str, Any]) -> str:
                      + ("-" if lap["n"] == 0 else f"{lap['mean']:.2f}") + " | "
                      + ("never" if n90["n"] == 0 else f"{n90['mean'] / 1e6:.2f} M ({n90['n']} of "
                                                       f"{len(a['rows'])} seeds)")
-                     + f" | {np.mean(walls):.1f} |" if walls else " | - |")
+                     + (f" | {np.mean(walls):.1f} |" if walls else " | - |"))
     return "\n".join(lines)
 
 
