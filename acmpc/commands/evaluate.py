@@ -55,6 +55,9 @@ def eval_cmd(run: str | None, controller: str | None, reference: str | None, sta
     if nproc != 1:
         import sys
 
+        if video or matrix:
+            raise ConfigError("--nproc flies the chunked evaluation; --video and --matrix run in one process")
+
         from acmpc.launch import launch_ranks
 
         sys.exit(launch_ranks(nproc, 0, None, argv_from_params(click.get_current_context(), skip=("nproc",)),
