@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from acmpc.checkpoint import atomic_write_text
 from acmpc.studies.cells import open_study, save
 from quadrace import ConfigError
 
@@ -267,11 +268,13 @@ def run_hessian(out: str | Path, runs: dict[str, str], samples: int = 2**16, dro
                    "critic_activation": sorted({type(m).__name__ for m in agent.critic.modules()
                                                 if not isinstance(m, (torch.nn.Sequential, torch.nn.Linear))})}
 
+    computed: dict[str, np.ndarray] = {}  # Hessians of this process (the shuffled null reuses the trained one)
+
     def critic_cell(name: str, critic) -> None:
         if name in cells:
             return
         log(f"  probe: {name}")
-        H = value_hessians(critic, obs, J)
+        H = computed[name] = value_hessians(critic, obs, J)
         cell = {"features": probe(features(H), y, groups, test, seed, boot=boot),
                 "features_symlog": probe(features(H, symlog=True), y, groups, test, seed, boot=boot),
                 "spearman_q_vs_minus_h": [spearman(logq[:, k], -H[:, k, k]) for k in range(6)]}
@@ -293,14 +296,14 @@ def run_hessian(out: str | Path, runs: dict[str, str], samples: int = 2**16, dro
         cells["state_only"] = {"features": probe(obs, y, groups, test, seed, boot=boot)}
     if "shuffled" not in cells:
         log(f"  shuffled-label null ({shuffles} permutations)")
-        H = value_hessians(agent.critic, obs, J)
+        H = computed["trained"] if "trained" in computed else value_hessians(agent.critic, obs, J)
         null = shuffled_null(features(H), y, groups, test, shuffles, seed)
         real = cells["trained"]["features"]["r2_mean"]
         cells["shuffled"] = {"null_r2_mean": null, "p_value": float((1 + sum(v >= real for v in null))
                                                                      / (1 + len(null)))}
     save(path, res)
     res["markdown"] = format_table(res)
-    (Path(out) / "hessian.md").write_text(res["markdown"] + "\n")
+    atomic_write_text(Path(out) / "hessian.md", res["markdown"] + "\n")
     save(path, res)
     return res
 
