@@ -25,15 +25,16 @@ def matrix_cells(profile: Any) -> list[tuple[str, str, dict[str, Any]]]:
             (f"randomized:{profile.name}", profile.model, profile.env_overrides())]
 
 
-def evaluate_matrix(run: str | Path, profile_name: str = "transfer", episodes: int = 64, seed: int = 12345,
+def evaluate_matrix(run: str | Path, profile_name: str | None = None, episodes: int = 64, seed: int = 12345,
                     out: str | Path | None = None) -> dict[str, Any]:
     """``quadrace eval RUN --matrix``: one table over ``matrix_cells``; writes ``eval_matrix.json`` / ``.png``
-    (success and lap time per cell) into ``out`` (default: the run folder)."""
+    (success and lap time per cell) into ``out`` (default: the run folder). ``profile_name`` None: the profile
+    the run was trained with, else ``transfer``."""
     from quadrace.drone import load_drone
     from quadrace.randomization import load_profile
 
     cfg, agent, norm = load_policy(run)
-    profile = load_profile(profile_name, load_drone(cfg.drone))
+    profile = load_profile(profile_name or cfg.randomize or "transfer", load_drone(cfg.drone))
     rows = []
     for name, model, overrides in matrix_cells(profile):
         summary, _, _, _ = evaluate_agent(cfg, agent, norm, None, episodes, model, seed, env_overrides=overrides)

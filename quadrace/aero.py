@@ -128,6 +128,9 @@ class RotorAero:
                               "is below the hover inflow ratio of this rotor (prop_diameter, thrust_coeff): the "
                               "propeller could not hover; it must be larger")
         self.h_force = np.full(B, a.h_force_coeff)  # (B,)
+        # (B,) blend of the inflow model's thrust with the static map, T = k W^2 + s (T_inflow - k W^2): 1 = the
+        # rotor model, 0 = the static map (the nominal world's rotor); randomized to span both worlds
+        self.inflow_scale = np.ones(B)
         self.v_induced: np.ndarray | None = None  # (B, 4) m/s, the inflow model's warm start (Simulator state)
         self._consts_for: np.ndarray | None = None  # the k the cached inflow constants belong to
         self._lag_for: tuple[np.ndarray, float] | None = None  # the (tau, dt) of the cached lag factors
@@ -177,6 +180,9 @@ class RotorAero:
                                            constants=self._inflow_constants())
             if advance:
                 self.v_induced = vi
+            if np.any(self.inflow_scale != 1.0):
+                static = k * omega_rotor**2
+                thrust = static + self.inflow_scale[:, None] * (thrust - static)
         else:
             thrust = k * omega_rotor**2
         total = thrust.sum(axis=1)

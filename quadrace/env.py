@@ -52,6 +52,8 @@ class EnvConfig:
     thrust_coeff_scale_range: tuple[float, float] | None = None
     motor_tau_range: tuple[float, float] | None = None
     latency_range: tuple[float, float] | None = None
+    drag_scale_range: tuple[float, float] | None = None  # realistic model: drag x this
+    inflow_scale_range: tuple[float, float] | None = None  # realistic model: rotor inflow effects x this
     rate_limits: tuple[float, float, float] | None = None  # rad/s; None = the drone's (rate-limit studies)
     inertia_scale: tuple[float, float, float] | None = None  # plant inertia x this per body axis (parameter studies)
     # Training curriculum (racing): this fraction of resets starts 1-3 m before a random gate, flying at 0-5 m/s
@@ -176,7 +178,8 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         inertia = None if cfg.inertia_scale is None else np.tile(np.asarray(cfg.inertia_scale, dtype=float), (k, 1))
         r = Randomization(mass_scale=draw(cfg.mass_scale_range), inertia_scale=inertia,
                           thrust_coeff_scale=draw(cfg.thrust_coeff_scale_range),
-                          motor_tau=draw(cfg.motor_tau_range), latency=draw(cfg.latency_range))
+                          motor_tau=draw(cfg.motor_tau_range), latency=draw(cfg.latency_range),
+                          drag_scale=draw(cfg.drag_scale_range), inflow_scale=draw(cfg.inflow_scale_range))
         self.sim.randomize(idx, r)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):

@@ -2,8 +2,10 @@
 
 A profile names the aero ``model`` it applies to and ranges ``[low, high]`` (uniform) for the fields of
 ``quadrace.env.EnvConfig`` that randomize the plant: ``mass_scale``, ``thrust_coeff_scale`` (the plant's thrust map;
-the inner loop keeps the nominal one), ``motor_tau`` (s), ``latency`` (s, realistic model only). Fields left out
-stay nominal. Checked: known fields, numbers, low <= high, positive scales, and that the weakest, heaviest plant
+the inner loop keeps the nominal one), ``motor_tau`` (s), ``latency`` (s), ``drag_scale`` (linear and quadratic drag)
+and ``inflow_scale`` (the rotor inflow model's departure from the static thrust map, 0 = static map) -- the last
+three on the realistic model only; ``drag_scale`` and ``inflow_scale`` both reaching 0 put the nominal world
+inside the profile. Fields left out stay nominal. Checked: known fields, numbers, low <= high, positive scales, and that the weakest, heaviest plant
 still lifts itself with margin (thrust-to-weight >= 1.5).
 """
 
@@ -19,7 +21,8 @@ from quadrace.yaml_files import read_yaml, resolve
 
 PROFILES_DIR = ASSETS_DIR / "randomization"
 FIELDS = {"mass_scale": (0.2, 5.0), "thrust_coeff_scale": (0.2, 5.0), "motor_tau": (0.001, 0.5),
-          "latency": (0.0, 0.2)}
+          "latency": (0.0, 0.2), "drag_scale": (0.0, 3.0), "inflow_scale": (0.0, 2.0)}
+REALISTIC_ONLY = ("latency", "drag_scale", "inflow_scale")
 MIN_THRUST_TO_WEIGHT = 1.5
 
 
@@ -58,8 +61,9 @@ def profile_from_dict(data: Any, drone: DroneParams, source: str) -> Profile:
         if lo < lo_ok or hi > hi_ok:
             raise ConfigError(f"{source}: field '{key}' range [{lo}, {hi}] is outside [{lo_ok}, {hi_ok}]")
         ranges[key] = (lo, hi)
-    if "latency" in ranges and model != "realistic":
-        raise ConfigError(f"{source}: latency is only simulated on the realistic model")
+    for key in REALISTIC_ONLY:
+        if key in ranges and model != "realistic":
+            raise ConfigError(f"{source}: {key} is only simulated on the realistic model (set model: realistic)")
     weakest = ranges.get("thrust_coeff_scale", (1.0, 1.0))[0] * drone.collective_thrust_max
     heaviest = ranges.get("mass_scale", (1.0, 1.0))[1] * drone.mass * drone.gravity
     if weakest / heaviest < MIN_THRUST_TO_WEIGHT:

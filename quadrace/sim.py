@@ -56,7 +56,8 @@ class Randomization:
     mass_scale: float | None = None
     inertia_scale: float | np.ndarray | None = None  # scalar / (k,) for all axes, or (k, 3) per body axis
     thrust_coeff_scale: float | None = None
-    drag_scale: float | None = None
+    drag_scale: float | None = None  # linear and quadratic drag x this (realistic model)
+    inflow_scale: float | None = None  # rotor inflow effects x this (0 = static thrust map; realistic model)
     motor_tau: float | None = None
     latency: float | None = None  # s
     extra: dict = field(default_factory=dict)
@@ -136,7 +137,7 @@ class Simulator:
             "cmd_buf": self._cmd_buf.copy(), "buf_head": self._buf_head, "delay_steps": self.delay_steps.copy(),
             "body_mass": m.body_mass.copy(), "body_inertia": m.body_inertia.copy(),
             "aero_k": a.k.copy(), "aero_tau": a.tau.copy(), "aero_drag_lin": a.drag_lin.copy(),
-            "aero_drag_quad": a.drag_quad.copy(),
+            "aero_drag_quad": a.drag_quad.copy(), "aero_inflow_scale": a.inflow_scale.copy(),
             "v_induced": None if a.v_induced is None else a.v_induced.copy(),
             "rate_loop": self.ctrl.state(),
         }
@@ -156,6 +157,8 @@ class Simulator:
         self.ctrl.load(st.get("rate_loop") or {})
         if "aero_drag_lin" in st:
             a.drag_lin[:], a.drag_quad[:] = st["aero_drag_lin"], st["aero_drag_quad"]
+        if "aero_inflow_scale" in st:
+            a.inflow_scale[:] = st["aero_inflow_scale"]
         mujoco.mj_forward(m, d)
 
     def set_state(
@@ -216,6 +219,8 @@ class Simulator:
         if r.drag_scale is not None:
             self.aero.drag_lin[idx] = d.aero.drag_linear * col(r.drag_scale)
             self.aero.drag_quad[idx] = d.aero.drag_quadratic * col(r.drag_scale)
+        if r.inflow_scale is not None:
+            self.aero.inflow_scale[idx] = col(r.inflow_scale)[:, 0]
         if r.motor_tau is not None:
             self.aero.tau[idx] = r.motor_tau
         if r.latency is not None:

@@ -63,6 +63,8 @@ def test_action_rate_penalty_is_exactly_the_normalized_change_and_off_reproduces
     ({"thrust_coeff_scale": [0.2, 0.3]}, "thrust-to-weight"),
     ({"motor_tau": [-0.01, 0.03]}, "outside"),
     ({"model": "nominal", "latency": [0.0, 0.04]}, "only simulated on the realistic"),
+    ({"model": "nominal", "drag_scale": [0.0, 1.0]}, "drag_scale is only simulated on the realistic"),
+    ({"inflow_scale": [0.0, 2.5]}, "'inflow_scale' range"),
 ])
 def test_bad_profiles_name_the_field(data, needle):
     with pytest.raises(ConfigError, match=needle) as exc:
@@ -86,6 +88,10 @@ def test_profile_randomizes_the_training_plant_per_drone():
     k = env.sim.aero.k / DRONE.thrust_coeff
     assert 0.9 <= k.min() < k.max() <= 1.1 and np.ptp(k) > 0.05
     assert np.any(env.sim.delay_steps > 0)
+    span = make_env(TrainConfig(track="hover", drones=64, randomize="transfer_span", aero_model="realistic"))
+    span.reset(seed=1)
+    assert span.sim.aero.inflow_scale.min() < 0.1 and span.sim.aero.inflow_scale.max() > 1.1
+    assert span.sim.aero.drag_lin[:, 0].min() < 0.1 * DRONE.aero.drag_linear[0]
     with pytest.raises(ConfigError, match="--aero-model realistic"):
         make_env(TrainConfig(track="hover", drones=2, randomize="transfer"))
 

@@ -171,6 +171,35 @@ def test_thrust_map_randomization_changes_the_plant_not_the_inner_loop(scale):
         assert thrust[1].sum() == pytest.approx(scale * thrust[0].sum(), rel=1e-9)
 
 
+def test_realistic_with_drag_and_inflow_scaled_to_zero_is_the_nominal_world():
+    """drag_scale = inflow_scale = 0 (latency 0) turns the realistic plant into the nominal one (so a profile whose
+    ranges reach 0 holds the nominal world); inflow x0.5 gives half the inflow model's thrust change."""
+    from quadrace.sim import Randomization
+
+    track = load_track("circle")
+    nominal = Simulator(DRONE, track, 2, "nominal")
+    realistic = Simulator(DRONE, track, 2, "realistic")
+    realistic.randomize(np.arange(2), Randomization(drag_scale=0.0, inflow_scale=0.0))
+    rng = np.random.default_rng(4)
+    for sim in (nominal, realistic):
+        sim.set_state(np.arange(2), np.array([[0.0, 0, 5], [3.0, 0, 5]]), np.tile([1.0, 0, 0, 0], (2, 1)),
+                      v=np.array([[12.0, 0, 0], [0, 8.0, 1.0]]))
+    for _ in range(50):
+        a = np.tile([DRONE.gravity, 0.0, 0.0, 0.0], (2, 1)) + rng.normal(size=(2, 4)) * [3.0, 1.0, 1.0, 0.3]
+        nominal.step(a)
+        realistic.step(a)
+    np.testing.assert_allclose(realistic.state().p, nominal.state().p, atol=1e-9)
+    np.testing.assert_allclose(realistic.state().v, nominal.state().v, atol=1e-9)
+    half = Simulator(DRONE, track, 1, "realistic")
+    omega, v = np.full((1, 4), 1500.0), np.array([[0.0, 0.0, 6.0]])  # climbing at 6 m/s
+    _, _, full = half.aero.wrench(omega, v, np.zeros((1, 3)))
+    half.randomize(np.array([0]), Randomization(inflow_scale=0.5))
+    _, _, halved = half.aero.wrench(omega, v, np.zeros((1, 3)))
+    static = DRONE.thrust_coeff * 1500.0**2
+    assert full[0, 0] < 0.9 * static  # climbing costs thrust
+    assert halved[0, 0] == pytest.approx(static + 0.5 * (full[0, 0] - static), rel=1e-12)
+
+
 # ---------------------------------------------------------------- rotor inflow (blade element + momentum theory)
 def _rotor():
     from quadrace.aero import AeroTerms, RotorAero

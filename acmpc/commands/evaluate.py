@@ -34,8 +34,9 @@ from quadrace.command_support import AERO_CHOICE, argv_from_params, friendly_err
 @click.option("--fps", type=float, default=50.0, show_default=True, help="video frame rate")
 @click.option("--matrix", is_flag=True, help="transfer matrix: the same starts on nominal, realistic, realistic + "
               "40 ms latency and plants drawn from --profile; writes eval_matrix.json / .png")
-@click.option("--profile", default="transfer", show_default=True,
-              help="randomization profile of the matrix (assets/randomization/<name>.yaml or a path)")
+@click.option("--profile", default=None,
+              help="randomization profile of the matrix (assets/randomization/<name>.yaml or a path) "
+                   "[default: the run's training profile, else transfer]")
 @click.option("--nproc", type=int, default=1, show_default=True,
               help="ranks flying the --chunk batches in parallel (torchrun, Gloo; same result as one process); "
                    "implies the chunked controller evaluation")
@@ -43,7 +44,7 @@ from quadrace.command_support import AERO_CHOICE, argv_from_params, friendly_err
 @friendly_errors
 def eval_cmd(run: str | None, controller: str | None, reference: str | None, start_cube: float | None, chunk: int,
              out_dir: str | None, gust: str | None, track: str | None, episodes: int, aero: str | None, seed: int,
-             video: str | None, video_episodes: int, camera: str, fps: float, matrix: bool, profile: str,
+             video: str | None, video_episodes: int, camera: str, fps: float, matrix: bool, profile: str | None,
              nproc: int, as_json: bool) -> None:
     """Deterministic evaluation of a run (or of a model-based baseline, --controller mpc|l1mpc --reference F):
     success rate, lap time, speed, gates, crashes, smoothness, plots."""
