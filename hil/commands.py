@@ -62,13 +62,20 @@ def export_cmd(run: str, out: str) -> None:
 @click.option("--dry-run", is_flag=True, help="everything but arming")
 @click.option("--keep-logs", is_flag=True, help="keep PX4's work folder (default: its log and ULog go to --out)")
 @click.option("--video", default=None, help="after landing, render the flight log to this .mp4/.gif (MUJOCO_GL=egl)")
+@click.option("--operator", default=None,
+              help="second MAVLink link to PX4 for MAVSDK: PX4's own geofence is uploaded and read back before "
+                   "arming, the ULog downloaded after landing (SITL: udpin://127.0.0.1:14550); needed on real")
+@click.option("--no-px4-fence", is_flag=True, help="real: fly without PX4's own geofence (no --operator link)")
+@click.option("--fence-speed", type=float, default=25.0, show_default=True,
+              help="m/s: PX4's geofence = our envelope + the stopping distance from this speed + 1 m")
 @click.option("--yes", is_flag=True, help="skip the interactive pre-flight confirmation")
 @click.option("--out", default="flight", show_default=True, help="folder for flight.npz/.csv/.png, result.json")
 @friendly_errors
 def fly(hil_target: str, policy: str, controller: str | None, reference: str | None, track_name: str, drone: str,
         connect: str, mocap: str | None,
         state_source: str, px4_build: str | None, model: str, laps: int | None, max_tilt: float, dry_run: bool,
-        keep_logs: bool, video: str | None, yes: bool, out: str) -> None:
+        keep_logs: bool, video: str | None, operator: str | None, no_px4_fence: bool, fence_speed: float, yes: bool,
+        out: str) -> None:
     """Fly a policy through PX4 offboard (body rates + collective thrust). See docs/hil.md.
 
     \b
@@ -89,7 +96,8 @@ def fly(hil_target: str, policy: str, controller: str | None, reference: str | N
 
     args = FlyArgs(hil=hil_target, policy=policy, track=track_name, drone=drone, connect=connect, mocap=mocap,
                    state_source=state_source, px4_build=px4_build, model=model, laps=laps, dry_run=dry_run,
-                   yes=yes or hil_target != "real", out=out, max_tilt_deg=max_tilt, keep_logs=keep_logs, video=video)
+                   yes=yes or hil_target != "real", out=out, max_tilt_deg=max_tilt, keep_logs=keep_logs, video=video,
+                   operator=operator, no_px4_fence=no_px4_fence, fence_speed=fence_speed)
     try:
         r = run_flight(args, echo=click.echo)
     except (OffboardError, LinkError) as exc:

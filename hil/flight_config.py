@@ -27,6 +27,10 @@ class FlightConfig:
     out: str = "flight"
     envelope: Envelope | None = None
     hold_speed: float = 3.0  # m/s: a geofence breach faster than this brakes first (PX4's Hold only below it)
+    # The operator link (hil.px4_operator, MAVSDK): PX4's own geofence before arming, the ULog after landing.
+    operator: str | None = None  # MAVLink URL of a second link to PX4, e.g. udpin://127.0.0.1:14550 (SITL's GCS port)
+    fence_speed: float = 25.0  # m/s: PX4's fence = our envelope + the stopping distance from this speed + 1 m
+    fence_action: str = "land"  # PX4's GF_ACTION when its fence is breached (hil.px4_operator.GF_ACTIONS)
 
 
 @dataclass
@@ -51,6 +55,9 @@ class FlightResult:
     bridge: dict[str, Any] = field(default_factory=dict)
     link: dict[str, Any] = field(default_factory=dict)  # offboard link counters (Flight._link_summary)
     smoothness: dict[str, float] = field(default_factory=dict)  # race-phase commands (quadrace.smoothness)
+    operator: dict[str, Any] = field(default_factory=dict)  # hil.px4_operator.OperatorReport: fence, ULog
+    px4_origin_world: list[float] | None = None  # m: where PX4's local origin lies in our world (world = local + it)
+    ulog_compare: dict[str, Any] = field(default_factory=dict)  # hil.ulog.compare_with_flight: PX4's log vs ours
     notes: list[str] = field(default_factory=list)
 
     @property

@@ -75,6 +75,17 @@ def save_result(result: Any, log: FlightLog, out: str | Path, track: Track,
                 truth: list[np.ndarray] | None = None) -> Any:
     out = Path(out)
     result.files |= log.save(out, track, truth)
+    ulog = result.files.get("ulog")
+    if ulog and Path(ulog).exists() and log.rows:  # PX4's own log of this flight: plotted over ours
+        from hil.ulog import compare_with_flight
+        from quadrace import ConfigError
+
+        try:
+            png = out / "ulog_vs_flight.png"
+            result.ulog_compare = compare_with_flight(ulog, result.files["npz"], png, result.px4_origin_world)
+            result.files["ulog_png"] = str(png)
+        except (ConfigError, KeyError, ValueError) as exc:
+            result.notes.append(f"PX4 ULog not compared: {exc}")
     result.files["json"] = str(out / "result.json")
     _write_json(result)
     return result

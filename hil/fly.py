@@ -43,6 +43,9 @@ class FlyArgs:
     max_tilt_deg: float = 80.0  # safety envelope tilt limit (racing policies launch at ~88 deg: docs/hil.md)
     keep_logs: bool = False  # keep PX4's temp work folder (else its console log and ULog are copied to out/)
     video: str | None = None  # render the flight log to this .mp4 / .gif after landing
+    operator: str | None = None  # MAVSDK link to PX4 for its own geofence and the ULog (hil.px4_operator)
+    no_px4_fence: bool = False  # real: fly without PX4's own geofence (must be asked for explicitly)
+    fence_speed: float = 25.0  # m/s: PX4's fence leaves room to stop from this speed
 
     def validate(self) -> None:
         """Refuse flight arguments that would silently disable a check or never end (ConfigError -> exit 2)."""
@@ -56,6 +59,13 @@ class FlyArgs:
             raise ConfigError(f"unknown --hil target {self.hil!r} (choose {', '.join(HIL_TARGETS)})")
         if self.state_source not in ("px4", "mocap"):
             raise ConfigError(f"--state must be px4 or mocap, got {self.state_source!r}")
+        if self.hil == "real" and self.operator is None and not self.no_px4_fence:
+            raise ConfigError("a real flight installs PX4's own geofence through --operator URL (a second MAVLink "
+                              "link to PX4, e.g. a mavlink-router endpoint); --no-px4-fence flies without it")
+        if self.operator is not None and self.no_px4_fence:
+            raise ConfigError("--operator and --no-px4-fence contradict each other")
+        if not (math.isfinite(self.fence_speed) and 0.0 <= self.fence_speed <= 60.0):
+            raise ConfigError(f"--fence-speed must be in [0, 60] m/s, got {self.fence_speed}")
         if self.video is not None and not self.video.lower().endswith((".mp4", ".gif")):
             raise ConfigError(f"--video must name a .mp4 or .gif file, got {self.video!r}")
 
@@ -72,7 +82,8 @@ def fly(args: FlyArgs, echo: Callable[[str], None] = print,
         torch.set_num_threads(1)
     envelope = replace(Envelope.for_track(track.box_min, track.box_max), max_tilt_deg=args.max_tilt_deg)
     cfg = FlightConfig(hil=args.hil, connect=args.connect, dry_run=args.dry_run, laps=args.laps, out=args.out,
-                       state_source=args.state_source, envelope=envelope)
+                       state_source=args.state_source, envelope=envelope, operator=args.operator,
+                       fence_speed=args.fence_speed)
     if args.hil == "real":
         return _fly_real(args, cfg, drone, track, policy, echo, confirm)
     px4 = Px4Process(args.px4_build, args.hil, speed_factor=args.realtime_factor, keep=args.keep_logs) \
@@ -122,6 +133,7 @@ def fly(args: FlyArgs, echo: Callable[[str], None] = print,
                         thrust_drone=None, echo=echo)
         if bridge is not None:  # PX4's local origin is its first GPS fix; place it in our world through home
             flight.origin_from_lla = lambda lat, lon, alt: bridge.sensors.local(lat, lon, alt)
+            flight.lla_from_world = bridge.sensors.geodetic
         else:  # SIH: the virtual track is laid out so that PX4's boot point is the track's start (x, y)
             start = task.start_centre()
             flight.origin_offset = np.array([start[0], start[1], 0.0])

@@ -68,6 +68,9 @@ class Flight:
         # PX4's estimate lives in its local frame (origin = first GPS fix / vision origin): world = local + offset
         self.origin_offset = np.zeros(3)
         self.origin_from_lla: Callable[[float, float, float], np.ndarray] | None = None
+        # world ENU (3,) -> (lat, lon, alt): the SITL bridge's home; None = PX4's GPS_GLOBAL_ORIGIN (real, SIH)
+        self.lla_from_world: Callable[[np.ndarray], tuple[float, float, float]] | None = None
+        self.operator = None  # hil.px4_operator.Px4Operator while cfg.operator is set
         self._interrupts = 0
         self._periods: list[float] = []
         self._policy_s: list[float] = []
@@ -81,6 +84,7 @@ class Flight:
             return None  # no estimate yet, or not yet placed in our world
         if self.origin_from_lla is not None:
             self.origin_offset = self.origin_from_lla(*self.off.tel.origin_lla)
+        self.result.px4_origin_world = [float(x) for x in self.origin_offset]
         return VehicleState(t=est.t, p=est.p + self.origin_offset, q=est.q, v=est.v, omega=est.omega)
 
     def _send(self, action: np.ndarray) -> float:
@@ -95,7 +99,7 @@ class Flight:
         self.echo(f"SAFETY: {trigger}")
         try:
             if trigger.action == DISARM:
-                self.off.disarm(force=True)
+                self._force_disarm()
             elif trigger.action == HOLD:
                 self.off.hold()
             else:
@@ -103,8 +107,71 @@ class Flight:
         except (OffboardError, LinkError) as exc:
             self.result.notes.append(f"failsafe command failed: {exc}")
 
+    def _force_disarm(self) -> None:
+        """Motors off through our link; if that link fails, through the operator's (MAVSDK kill)."""
+        try:
+            self.off.disarm(force=True)
+        except (OffboardError, LinkError) as exc:
+            if self.operator is None:
+                raise
+            self.result.notes.append(f"disarm on the offboard link failed ({exc}); killed through the operator link")
+            self.operator.kill()
+
+    # ------------------------------------------------------------------ operator link (MAVSDK)
+    def _world_to_lla(self) -> Callable[[np.ndarray], tuple[float, float, float]]:
+        if self.lla_from_world is not None:
+            return self.lla_from_world
+        from hil.sensors import SensorConfig, SensorModel
+
+        t0 = time.monotonic()
+        while self.off.tel.origin_lla is None and time.monotonic() - t0 < 3.0:
+            self.off.command(MAV.MAV_CMD_REQUEST_MESSAGE, (MAV.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,), wait_ack=False)
+            self.off.pump(0.2)
+        if self.off.tel.origin_lla is None:
+            raise OffboardError("PX4 has no global origin (GPS_GLOBAL_ORIGIN), so its geofence cannot be placed: "
+                                "set one (SET_GPS_GLOBAL_ORIGIN) on a mocap-only vehicle, or fly with --no-px4-fence")
+        lat, lon, alt = self.off.tel.origin_lla
+        plane = SensorModel(SensorConfig(home_lat=lat, home_lon=lon, home_alt=alt))
+        return lambda p: plane.geodetic(np.asarray(p, dtype=float) - self.origin_offset)
+
+    def _install_px4_fence(self) -> None:
+        """Connect the operator link and install PX4's own geofence (uploaded, read back, compared)."""
+        from hil.px4_operator import Px4Operator, fence_for_envelope
+
+        cfg = self.cfg
+        self.operator = Px4Operator(cfg.operator, timeout=cfg.connect_timeout, log=self.echo)
+        margin = float(self.brake.stopping_distance(cfg.fence_speed)) + 1.0
+        fence = fence_for_envelope(self.env.box_min, self.env.box_max, margin, self._world_to_lla(),
+                                   action=cfg.fence_action)
+        try:
+            self.operator.install_fence(fence)
+        finally:
+            self.result.operator = vars(self.operator.report).copy()
+        self.echo(f"PX4 geofence installed and read back: envelope + {margin:.1f} m (stopping from "
+                  f"{cfg.fence_speed:g} m/s), ceiling {fence.max_height:.1f} m, action {fence.action}")
+
+    def _download_ulog(self) -> None:
+        from pathlib import Path
+
+        from hil.px4_operator import OperatorError
+
+        try:
+            path = self.operator.download_latest_ulog(Path(self.cfg.out) / "px4.ulg")
+            self.result.files["ulog"] = str(path)
+            self.echo(f"PX4 ULog downloaded: {path} ({path.stat().st_size} bytes)")
+        except OperatorError as exc:
+            self.result.notes.append(f"ULog not downloaded: {exc}")
+        self.result.operator = vars(self.operator.report).copy()
+
     # ------------------------------------------------------------------ main
     def run(self, link: MavLink) -> FlightResult:
+        try:
+            return self._run(link)
+        finally:
+            if self.operator is not None:
+                self.operator.close()
+
+    def _run(self, link: MavLink) -> FlightResult:
         cfg = self.cfg
         self.off = off = Offboard(link)
         self.result.hover_thrust_theory = hover_thrust(self.thrust_drone)  # thrust_drone may be set after init
@@ -125,6 +192,8 @@ class Flight:
             if time.monotonic() - t_wait > cfg.state_timeout:
                 raise OffboardError(f"no state estimate within {cfg.state_timeout:.0f} s "
                                     f"({'ODOMETRY from PX4' if self.state_fn is None else 'mocap'})")
+        if cfg.operator:
+            self._install_px4_fence()
         if mode.offboard or mode.name == "AUTO_LAND":  # PX4 refuses to arm there without a stream (px4_notes §2)
             off.stream_idle(1.0)
             off.hold()
@@ -153,6 +222,8 @@ class Flight:
         self._policy_summary()
         self.result.setpoints_sent = off.setpoints_sent
         self._link_summary(link)
+        if self.operator is not None:
+            self._download_ulog()
         return self.result
 
     def _link_summary(self, link: MavLink) -> None:
@@ -186,6 +257,8 @@ class Flight:
         lines = ["Pre-flight checklist:",
                  f"  target {self.cfg.hil}, link {self.cfg.connect}, state {self.cfg.state_source}",
                  f"  geofence {self.env.box_min} .. {self.env.box_max} m, max tilt {self.env.max_tilt_deg} deg",
+                 "  PX4's own geofence: " + ("installed and read back through " + str(self.cfg.operator)
+                                             if self.operator is not None else "NONE (no --operator link)"),
                  "  COM_OBL_RC_ACT = 4 (Land) on offboard loss; kill switch in reach; area clear",
                  f"  hover thrust assumed {hover_thrust(self.thrust_drone):.3f} (THR_MDL_FAC matched?)"]
         return "\n".join(lines)

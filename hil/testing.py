@@ -86,7 +86,10 @@ class ScriptedPx4Offboard(threading.Thread):
         self.stop_flag = threading.Event()
 
     def _send(self, msg) -> None:
-        self.link.send(msg)
+        try:
+            self.link.send(msg)
+        except LinkError:  # nobody listening yet (ICMP port unreachable): PX4 keeps sending too
+            pass
 
     def run(self) -> None:
         from hil import px4_msgs
@@ -156,6 +159,123 @@ class ScriptedPx4Offboard(threading.Thread):
 
     def _ack(self, command: int, result: int) -> None:
         self._send(MAV.MAVLink_command_ack_message(command, result, 0, 0, 255, 190))
+
+
+class ScriptedPx4Operator(threading.Thread):
+    """Plays PX4's GCS link for the operator side (``hil.px4_operator``, MAVSDK) on UDP: heartbeats, the mission
+    protocol for the geofence (upload and download, MAV_MISSION_TYPE_FENCE), parameters, commands (ACKed and
+    recorded), the log protocol (LOG_REQUEST_LIST / LOG_REQUEST_DATA) serving ``ulog`` bytes.
+    ``deny_fence``: the upload is refused (MISSION_ACK DENIED + a STATUSTEXT with this reason);
+    ``shift_fence``: what is stored differs from what was sent by this many 1e-7 deg (a corrupted store)."""
+
+    def __init__(self, port: int, ulog: bytes = b"ULog\x01" + bytes(range(256)) * 8, deny_fence: str | None = None,
+                 shift_fence: int = 0):
+        super().__init__(daemon=True)
+        self.link = MavLink(f"udpout://127.0.0.1:{port}", 1, 1)
+        self.ulog, self.deny_fence, self.shift_fence = ulog, deny_fence, shift_fence
+        self.fence: list = []  # stored MISSION_ITEM_INTs
+        self._incoming: list | None = None
+        self.params: dict[str, tuple[float, int]] = {}
+        self.commands: list = []
+        self.texts: list[str] = []
+        self.stop_flag = threading.Event()
+
+    def run(self) -> None:
+        next_hb = 0.0
+        while not self.stop_flag.is_set():
+            now = time.monotonic()
+            if now >= next_hb:
+                self._send(MAV.MAVLink_heartbeat_message(2, 12, 1, 0, 3, 3))
+                next_hb = now + 0.2
+            for m in self.link.poll(0.01):
+                self._handle(m)
+        self.link.close()
+
+    def _send(self, msg) -> None:
+        try:
+            self.link.send(msg)
+        except LinkError:
+            pass
+
+    def _reply_to(self, m) -> tuple[int, int]:
+        return m.get_srcSystem(), m.get_srcComponent()
+
+    def _handle(self, m) -> None:
+        kind = m.get_type()
+        fence = getattr(m, "mission_type", None) == MAV.MAV_MISSION_TYPE_FENCE
+        if kind == "MISSION_COUNT" and fence:
+            if self.deny_fence:
+                self._send(MAV.MAVLink_statustext_message(3, f"Geofence: {self.deny_fence}".encode()))
+                self._send(MAV.MAVLink_mission_ack_message(*self._reply_to(m), MAV.MAV_MISSION_DENIED, m.mission_type))
+                return
+            self._incoming = [None] * m.count
+            self._send(MAV.MAVLink_mission_request_int_message(*self._reply_to(m), 0, m.mission_type))
+        elif kind == "MISSION_ITEM_INT" and fence and self._incoming is not None:
+            if m.seq < len(self._incoming):
+                m.x += self.shift_fence
+                self._incoming[m.seq] = m
+            missing = [i for i, it in enumerate(self._incoming) if it is None]
+            if missing:
+                self._send(MAV.MAVLink_mission_request_int_message(*self._reply_to(m), missing[0], m.mission_type))
+            else:
+                self.fence, self._incoming = self._incoming, None
+                self._send(MAV.MAVLink_mission_ack_message(*self._reply_to(m), MAV.MAV_MISSION_ACCEPTED,
+                                                          m.mission_type))
+        elif kind == "MISSION_REQUEST_LIST" and fence:
+            self._send(MAV.MAVLink_mission_count_message(*self._reply_to(m), len(self.fence), m.mission_type))
+        elif kind in ("MISSION_REQUEST_INT", "MISSION_REQUEST") and fence and m.seq < len(self.fence):
+            it = self.fence[m.seq]
+            self._send(MAV.MAVLink_mission_item_int_message(*self._reply_to(m), it.seq, it.frame, it.command, 0, 1,
+                                                           it.param1, it.param2, it.param3, it.param4, it.x, it.y,
+                                                           it.z, it.mission_type))
+        elif kind == "PARAM_SET":
+            name = m.param_id.rstrip("\x00")
+            self.params[name] = (m.param_value, m.param_type)
+            self._send(MAV.MAVLink_param_value_message(name.encode(), m.param_value, m.param_type, 100, 0))
+        elif kind == "PARAM_REQUEST_READ":
+            name = m.param_id.rstrip("\x00")
+            if name in self.params:
+                v, t = self.params[name]
+                self._send(MAV.MAVLink_param_value_message(name.encode(), v, t, 100, 0))
+        elif kind == "COMMAND_LONG":
+            self.commands.append((m.command, m.param1, m.param2))
+            self._send(MAV.MAVLink_command_ack_message(m.command, 0, 0, 0, *self._reply_to(m)))
+        elif kind == "LOG_REQUEST_LIST":
+            self._send(MAV.MAVLink_log_entry_message(1, 1, 1, 1766361600, len(self.ulog)))
+        elif kind == "LOG_REQUEST_DATA" and m.id == 1:
+            end = min(len(self.ulog), m.ofs + m.count)
+            for ofs in range(m.ofs, end, 90):
+                chunk = self.ulog[ofs:min(ofs + 90, end)]
+                self._send(MAV.MAVLink_log_data_message(1, ofs, len(chunk), list(chunk) + [0] * (90 - len(chunk))))
+
+
+def write_ulog(path, topics: dict[str, dict[str, np.ndarray]]) -> None:
+    """A minimal PX4 ULog (format version 1: header, flag bits, formats, subscriptions, data) with the given
+    topics: ``{name: {field: (S,) or (S, k) array}}``, ``timestamp`` (uint64 us) first, other fields float32
+    (k > 1: a ``float[k]`` array field). Enough for pyulog to read, for tests of ``hil.ulog``."""
+    import struct
+
+    def msg(kind: bytes, payload: bytes) -> bytes:
+        return struct.pack("<HB", len(payload), kind[0]) + payload
+
+    out = [b"ULog\x01\x12\x35\x01" + struct.pack("<Q", 0), msg(b"B", bytes(16) + bytes(24))]
+    for name, fields in topics.items():
+        spec = ["uint64_t timestamp"] + [f"float{'' if np.ndim(v) == 1 else f'[{np.shape(v)[1]}]'} {k}"
+                                         for k, v in fields.items() if k != "timestamp"]
+        out.append(msg(b"F", f"{name}:{';'.join(spec)};".encode()))
+    rows = []
+    for msg_id, (name, fields) in enumerate(topics.items()):
+        out.append(msg(b"A", struct.pack("<BH", 0, msg_id) + name.encode()))
+        ts = np.asarray(fields["timestamp"], dtype=np.uint64)
+        for i, t in enumerate(ts):
+            body = struct.pack("<HQ", msg_id, int(t))
+            for k, v in fields.items():
+                if k != "timestamp":
+                    body += np.asarray(v[i], dtype="<f4").tobytes()
+            rows.append((int(t), msg_id, msg(b"D", body)))
+    out += [r[2] for r in sorted(rows, key=lambda r: (r[0], r[1]))]
+    with open(path, "wb") as f:
+        f.write(b"".join(out))
 
 
 def rewrite_policy_file(src, dst, change=None, weights=None, reseal: bool = False):

@@ -5,8 +5,8 @@ A profile names the aero ``model`` it applies to and ranges ``[low, high]`` (uni
 the inner loop keeps the nominal one), ``motor_tau`` (s), ``latency`` (s), ``drag_scale`` (linear and quadratic drag)
 and ``inflow_scale`` (the rotor inflow model's departure from the static thrust map, 0 = static map) -- the last
 three on the realistic model only; ``drag_scale`` and ``inflow_scale`` both reaching 0 put the nominal world
-inside the profile. Fields left out stay nominal. Checked: known fields, numbers, low <= high, positive scales, and that the weakest, heaviest plant
-still lifts itself with margin (thrust-to-weight >= 1.5).
+inside the profile. Fields left out stay nominal. Checked: known fields, numbers, low <= high, positive scales,
+and that the weakest, heaviest plant still lifts itself with margin (thrust-to-weight >= 1.5).
 """
 
 from __future__ import annotations

@@ -69,8 +69,13 @@ def replay_track(path: str | Path) -> str | None:
 
 
 def load_replays(path: str | Path) -> list[Replay]:
-    """Episodes from ``save_replays`` or a flight log (``flight.npz`` of ``quadrace fly``)."""
+    """Episodes from ``save_replays``, a flight log (``flight.npz`` of ``quadrace fly``) or PX4's ULog of a
+    flight (``px4.ulg``, placed in our world by the ``result.json`` beside it)."""
     path = Path(path)
+    if path.suffix == ".ulg":  # PX4's own log of a flight (hil.ulog): its estimate, placed in our world
+        from hil.ulog import ulog_replay
+
+        return [ulog_replay(path)]
     try:
         z = np.load(path, allow_pickle=False)
     except (OSError, ValueError) as exc:
