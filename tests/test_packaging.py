@@ -45,3 +45,20 @@ def test_wheel_has_assets_and_the_built_core_and_runs_from_its_own_files_without
     cli = subprocess.run([sys.executable, "-c", "import cli; cli.main(['bench', '--help'])"], cwd=tmp_path, env=env,
                          capture_output=True, text=True, timeout=300)
     assert cli.returncode == 0 and "mpc-accuracy" in cli.stdout, cli.stderr
+
+
+def test_every_declared_dependency_is_imported_by_the_package():
+    """pyproject's run-time dependencies each appear as an import in quadrace/, acmpc/, hil/ or cli.py (a declared
+    package nothing imports is dead weight for every user; docs/dependencies.md says where each is used)."""
+    import re
+    import tomllib
+
+    root = Path(__file__).resolve().parents[1]
+    deps = tomllib.loads((root / "pyproject.toml").read_text())["project"]["dependencies"]
+    import_name = {"dm-env": "dm_env", "pyyaml": "yaml", "tensorboard": "torch.utils.tensorboard"}
+    source = "\n".join(p.read_text() for folder in ("quadrace", "acmpc", "hil")
+                       for p in (root / folder).rglob("*.py")) + (root / "cli.py").read_text()
+    for dep in deps:
+        name = re.split(r"[<>=!~ \[;]", dep, maxsplit=1)[0].strip().lower()
+        mod = import_name.get(name, name.replace("-", "_"))
+        assert re.search(rf"^\s*(import|from) {re.escape(mod)}\b", source, re.M), f"{name}: declared, never imported"
