@@ -7,7 +7,7 @@ import json
 import click
 
 from quadrace import ConfigError
-from quadrace.command_support import friendly_errors, int_list
+from quadrace.command_support import argv_from_params, friendly_errors, int_list
 
 
 def _agent_runs(runs: tuple[str, ...]) -> dict[str, str]:
@@ -38,11 +38,27 @@ def study() -> None:
 @click.option("--only", default=None, help="comma-separated controllers to run (acmlp,mpc,l1mpc,acmpc)")
 @click.option("--chunk", default=1024, show_default=True)
 @click.option("--fresh", is_flag=True, help="start over even if --out holds a Table I with other settings")
+@click.option("--nproc", type=int, default=1, show_default=True,
+              help="ranks on this machine (torchrun): each cell's chunks of starts split over them, same table")
 @friendly_errors
 def study_table1(out: str, runs: tuple[str, ...], episodes: int, start_cube: float, thrust_margin: float,
-                 rate_margin: float, gate_tol: float, only: str | None, chunk: int, fresh: bool) -> None:
+                 rate_margin: float, gate_tol: float, only: str | None, chunk: int, fresh: bool, nproc: int) -> None:
     """Table I: success rate and speed of AC-MLP, MPC, L1-MPC, AC-MPC on Horizontal, Vertical, Vertical + gust."""
+    import os
+    import sys
+
     from acmpc.studies.table1 import run_table1
+
+    if nproc != 1:
+        from acmpc.launch import launch_ranks
+
+        argv = argv_from_params(click.get_current_context(), skip=("nproc",))
+        sys.exit(launch_ranks(nproc, 0, None, ["table1", *argv], command="study"))
+    ctx = None
+    if "LOCAL_RANK" in os.environ:  # a torchrun rank of `study table1 --nproc N`
+        from acmpc.distributed import init_from_env
+
+        ctx = init_from_env()
 
     parsed = {}
     for r in runs:
@@ -54,7 +70,13 @@ def study_table1(out: str, runs: tuple[str, ...], episodes: int, start_cube: flo
         parsed[(agent, track)] = folder
     res = run_table1(out, parsed, episodes=episodes, start_cube=start_cube, thrust_margin=thrust_margin,
                      rate_margin=rate_margin, gate_tol=gate_tol, chunk=chunk,
-                     only=only.split(",") if only else None, fresh=fresh, log=click.echo)
+                     only=only.split(",") if only else None, fresh=fresh, log=click.echo, ctx=ctx)
+    if ctx is not None:
+        from acmpc.distributed import shutdown
+
+        shutdown(ctx)
+    if res is None:
+        return
     click.echo(res["markdown"])
     click.echo(f"written: {out}/table1.json, {out}/table1.md")
 

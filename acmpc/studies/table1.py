@@ -9,6 +9,10 @@ for z in [8, 10] m; its direction is not given there: ours is +x (world).
 Model-based controllers track a reference planned by ``quadrace plan`` with the given margins (cached);
 learned ones come from run folders. Results are written after every cell (``table1.json``, atomically), and a
 rerun skips the cells already done with the same settings, so a killed study resumes.
+
+Distributed (``quadrace study table1 --nproc N``, or torchrun): every cell's chunks of starts are split over the
+ranks (``evaluate_controller``'s chunk k keeps its seed whoever flies it, so the cell equals one process's);
+rank 0 plans the references (the others then read the cache), records, writes and prints.
 """
 
 from __future__ import annotations
@@ -48,10 +52,16 @@ def gust_disturbance():
 def run_table1(out: str | Path, runs: dict[tuple[str, str], str], episodes: int = 10_000, start_cube: float = 3.0,
                thrust_margin: float = 0.8, rate_margin: float = 0.8, gate_tol: float = 0.05, seed: int = 12345,
                chunk: int = 1024, only: list[str] | None = None, fresh: bool = False, nodes: int = 20,
-               log=print) -> dict[str, Any]:
+               log=print, ctx=None) -> dict[str, Any] | None:
     """``runs``: {(agent, track): run folder} for the learned controllers (missing ones are left out and said
     so). Returns the result dict (also in ``out/table1.json``; ``out/table1.md`` is the table). An ``out``
-    holding a Table I with other settings is refused unless ``fresh``."""
+    holding a Table I with other settings is refused unless ``fresh``. ``ctx`` (``acmpc.distributed.DistContext``):
+    a rank of a distributed study; only rank 0 returns the result (the others None)."""
+    from acmpc.distributed import DistContext, gather_objects
+
+    ctx = ctx or DistContext()
+    if not ctx.is_main:
+        log = _quiet
     for (agent, track), folder in runs.items():
         if track not in ("horizontal", "vertical"):
             raise ConfigError(f"--run {agent}:{track}=...: the learned Table I cells are on horizontal|vertical")
@@ -71,9 +81,14 @@ def run_table1(out: str | Path, runs: dict[tuple[str, str], str], episodes: int 
     drone = load_drone("4s")
     plan_settings = PlanSettings(thrust_margin=thrust_margin, rate_margin=rate_margin, gate_tol=gate_tol, nodes=nodes)
     refs = {}
-    for track in ("horizontal", "vertical"):
-        ref, ref_path, _ = plan_cached(load_track(track), drone, plan_settings, out / f"reference_{track}.npz")
-        refs[track] = (str(ref_path), ref.meta["lap_time"])
+    for turn in ((0,) if not ctx.active else (0, 1)):  # distributed: rank 0 plans, then the others read its cache
+        if ctx.active and turn == 1:
+            gather_objects(None, ctx)  # a barrier: rank 0's references are on disk
+        if (turn == 0) != ctx.is_main:
+            continue
+        for track in ("horizontal", "vertical"):
+            ref, ref_path, _ = plan_cached(load_track(track), drone, plan_settings, out / f"reference_{track}.npz")
+            refs[track] = (str(ref_path), ref.meta["lap_time"])
     result["references"] = {k: {"file": v[0], "lap_time": v[1]} for k, v in refs.items()}
     for ctl in only or CONTROLLERS:
         if ctl not in CONTROLLERS:
@@ -94,7 +109,9 @@ def run_table1(out: str | Path, runs: dict[tuple[str, str], str], episodes: int 
                 kw = {"run": run}
             t0 = time.perf_counter()
             s = evaluate_controller(ctl, track=track, episodes=episodes, seed=seed, start_cube=start_cube,
-                                    env_overrides=overrides, chunk=chunk, plots=False, progress=True, **kw)
+                                    env_overrides=overrides, chunk=chunk, plots=False, progress=True, ctx=ctx, **kw)
+            if s is None:  # not rank 0: its chunks went into rank 0's summary
+                continue
             cell = {k: s[k] for k in ("success_rate", "mean_speed", "lap_time_mean", "gates_passed_mean", "crashes",
                                       "mpc_failures", "controller_ms_per_step", "episodes")}
             cell.update({"source": kw.get("run") or kw.get("reference"), "wall_s": time.perf_counter() - t0})
@@ -102,10 +119,16 @@ def run_table1(out: str | Path, runs: dict[tuple[str, str], str], episodes: int 
             save(path, result)
             log(f"  {key}: success {100 * cell['success_rate']:.2f} %, speed {cell['mean_speed']:.2f} m/s "
                 f"({cell['wall_s']:.0f} s)")
+    if not ctx.is_main:
+        return None
     md = format_table1(result)
     atomic_write_text(out / "table1.md", md)
     result["markdown"] = md
     return result
+
+
+def _quiet(*_args: Any, **_kw: Any) -> None:
+    pass
 
 
 def format_table1(result: dict[str, Any]) -> str:
