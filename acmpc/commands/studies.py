@@ -234,14 +234,22 @@ def _curves_command(name: str):
     @click.option("--seeds", default="0,1,2", show_default=True, help="seeds per arm (>= 3 for a spread)")
     @click.option("--jobs", default=1, show_default=True, help="runs trained in parallel (one torch thread each)")
     @click.option("--only", default=None, help=f"comma-separated arms ({arms})")
+    @click.option("--iterations", type=click.IntRange(1, 100_000), default=None,
+                  help="training iterations per run [the config's] (a shorter budget for every arm)")
     @click.option("--quick", is_flag=True, help="seconds-scale check of the machinery: hover, tiny networks, "
                   "2 iterations per run (not the science)")
     @friendly_errors
-    def command(out: str, config_file: str, seeds: str, jobs: int, only: str | None, quick: bool) -> None:
+    def command(out: str, config_file: str, seeds: str, jobs: int, only: str | None, iterations: int | None,
+                quick: bool) -> None:
+        import dataclasses
+
         from acmpc.config import TrainConfig
         from acmpc.studies.curves import run_curves
 
-        res = run_curves(name, out, TrainConfig.from_yaml(config_file), int_list(seeds, "--seeds"), jobs=jobs,
+        base = TrainConfig.from_yaml(config_file)
+        if iterations is not None:
+            base = dataclasses.replace(base, iterations=iterations)
+        res = run_curves(name, out, base, int_list(seeds, "--seeds"), jobs=jobs,
                          quick=quick, only=only.split(",") if only else None, log=click.echo)
         click.echo(res["markdown"])
         click.echo(f"written: {out}/{name}.json, {name}.md, {name}.png")
