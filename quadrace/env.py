@@ -30,7 +30,13 @@ from gymnasium.vector import AutoresetMode
 
 from quadrace import ConfigError
 from quadrace.drone import DroneParams, load_drone
-from quadrace.rotations import quat_from_yaw, quat_multiply, quat_to_matrix, random_small_rotations
+from quadrace.rotations import (
+    quat_from_axis_angle,
+    quat_from_yaw,
+    quat_multiply,
+    quat_to_matrix,
+    random_small_rotations,
+)
 from quadrace.sim import Randomization, RegionForce, Simulator
 from quadrace.tasks import make_task
 from quadrace.track import Track, load_track
@@ -54,6 +60,15 @@ class EnvConfig:
     latency_range: tuple[float, float] | None = None
     drag_scale_range: tuple[float, float] | None = None  # realistic model: drag x this
     inflow_scale_range: tuple[float, float] | None = None  # realistic model: rotor inflow effects x this
+    inertia_scale_range: tuple[float, float] | None = None  # plant inertia x this (all axes)
+    rate_gain_scale_range: tuple[float, float] | None = None  # the body-rate loop's P gain x this
+    # Observation noise (what mocap / an EKF gives): per drone a standard deviation drawn from the range at reset,
+    # then white Gaussian noise on what the policy sees (observation and MPC state) every step; the task's reward
+    # and termination use the true state. Units: m, m/s, rad (a rotation vector), rad/s.
+    pos_noise_range: tuple[float, float] | None = None
+    vel_noise_range: tuple[float, float] | None = None
+    att_noise_range: tuple[float, float] | None = None
+    rate_noise_range: tuple[float, float] | None = None
     rate_limits: tuple[float, float, float] | None = None  # rad/s; None = the drone's (rate-limit studies)
     inertia_scale: tuple[float, float, float] | None = None  # plant inertia x this per body axis (parameter studies)
     # Training curriculum (racing): this fraction of resets starts 1-3 m before a random gate, flying at 0-5 m/s
@@ -148,6 +163,8 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         self.rng = np.random.default_rng(seed)
         self._seeded = seed is not None
         self._pending_reset = np.zeros(B, dtype=bool)  # NEXT_STEP: drones to reset at the next step
+        self.noise_std = np.zeros((B, 4))  # (B, 4) observation noise std: position m, velocity m/s, attitude rad, rate
+        self._measured: np.ndarray | None = None  # (B, 13) the noisy state of the last observation (noise on)
 
     # ------------------------------------------------------------------ resets
     def _reset_drones(self, idx: np.ndarray) -> None:
@@ -176,11 +193,19 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
             return None if rng_range is None else self.rng.uniform(rng_range[0], rng_range[1], size=k)
 
         inertia = None if cfg.inertia_scale is None else np.tile(np.asarray(cfg.inertia_scale, dtype=float), (k, 1))
+        drawn = draw(cfg.inertia_scale_range)
+        if drawn is not None:
+            inertia = drawn[:, None] * (1.0 if inertia is None else inertia)
         r = Randomization(mass_scale=draw(cfg.mass_scale_range), inertia_scale=inertia,
                           thrust_coeff_scale=draw(cfg.thrust_coeff_scale_range),
                           motor_tau=draw(cfg.motor_tau_range), latency=draw(cfg.latency_range),
-                          drag_scale=draw(cfg.drag_scale_range), inflow_scale=draw(cfg.inflow_scale_range))
+                          drag_scale=draw(cfg.drag_scale_range), inflow_scale=draw(cfg.inflow_scale_range),
+                          rate_gain_scale=draw(cfg.rate_gain_scale_range))
         self.sim.randomize(idx, r)
+        for j, rng_range in enumerate((cfg.pos_noise_range, cfg.vel_noise_range, cfg.att_noise_range,
+                                       cfg.rate_noise_range)):
+            if rng_range is not None:
+                self.noise_std[idx, j] = draw(rng_range)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         if seed is not None:
@@ -207,7 +232,8 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
             "gate_idx": self.gate_idx.copy(), "steps": self.steps.copy(), "ep_return": self.ep_return.copy(),
             "start_gate": self.start_gate.copy(),
             "rng": self.rng.bit_generator.state, "stats": dict(self.stats), "prev_action": self.prev_action.copy(),
-            "pending_reset": self._pending_reset.copy(),
+            "pending_reset": self._pending_reset.copy(), "noise_std": self.noise_std.copy(),
+            "measured": None if self._measured is None else self._measured.copy(),
         }
 
     def set_state(self, st: dict) -> None:
@@ -219,6 +245,9 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         if "prev_action" in st:  # runs saved before the smoothness term had none (and did not use it)
             self.prev_action[:] = st["prev_action"]
         self._pending_reset[:] = st.get("pending_reset", False)  # NEXT_STEP only; older states: none pending
+        if "noise_std" in st:  # states saved before observation noise existed had none
+            self.noise_std[:] = st["noise_std"]
+            self._measured = None if st["measured"] is None else np.array(st["measured"])
 
     def place(self, states: np.ndarray) -> np.ndarray:
         """Put every drone at ``states`` (B, 13) [p, q, v, omega] right after a reset (the same starts for another
@@ -230,13 +259,42 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         return self._observe()
 
     def mpc_state(self) -> np.ndarray:
-        """(B, 13) world state [p, q (wxyz), v, omega] for the MPC (float64)."""
+        """(B, 13) world state [p, q (wxyz), v, omega] for the MPC (float64): what the policy measures (the last
+        observation's noisy state when observation noise is on, else the truth)."""
+        if self._measured is not None:
+            return self._measured.copy()
         return np.concatenate([self.sim.qpos, self.sim.qvel], axis=1)
 
     # ------------------------------------------------------------------ observation
-    def _observe(self) -> np.ndarray:
+    def _measure(self, idx: np.ndarray | None) -> np.ndarray:
+        """(B, 13) measured state: the truth plus fresh white noise for drones ``idx`` (None = all); other rows
+        keep the noise of their last measurement (drones reset within a step are measured again)."""
         s = self.sim
-        p, q, v, w = s.qpos[:, :3], s.qpos[:, 3:7], s.qvel[:, :3], s.qvel[:, 3:6]
+        truth = np.concatenate([s.qpos, s.qvel], axis=1)
+        if self._measured is None:
+            self._measured = truth.copy()
+        rows = np.arange(self.num_envs) if idx is None else np.asarray(idx)
+        std, k, rng = self.noise_std[rows], rows.shape[0], self.rng
+        m = truth[rows].copy()
+        m[:, :3] += rng.normal(size=(k, 3)) * std[:, :1]
+        m[:, 7:10] += rng.normal(size=(k, 3)) * std[:, 1:2]
+        m[:, 10:13] += rng.normal(size=(k, 3)) * std[:, 3:4]
+        rotvec = rng.normal(size=(k, 3)) * std[:, 2:3]  # body-frame rotation-vector error
+        angle = np.linalg.norm(rotvec, axis=1)
+        axis = np.where(angle[:, None] > 0, rotvec / np.maximum(angle, 1e-300)[:, None], [1.0, 0.0, 0.0])
+        m[:, 3:7] = quat_multiply(m[:, 3:7], quat_from_axis_angle(axis, angle))
+        self._measured[rows] = m
+        return self._measured
+
+    def _observe(self, idx: np.ndarray | None = None) -> np.ndarray:
+        """Observations (B, obs_dim) of what the policy measures; ``idx``: only those drones were re-measured."""
+        if not np.any(self.noise_std):
+            self._measured = None
+            s = self.sim
+            p, q, v, w = s.qpos[:, :3], s.qpos[:, 3:7], s.qvel[:, :3], s.qvel[:, 3:6]
+        else:
+            m = self._measure(idx)
+            p, q, v, w = m[:, :3], m[:, 3:7], m[:, 7:10], m[:, 10:13]
         return self.task.observation(self.gate_idx, p, quat_to_matrix(q), v, w)
 
     def sanitize_action(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -299,7 +357,7 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         if np.any(reset):
             idx = np.flatnonzero(reset)
             self._reset_drones(idx)
-            obs[idx] = self._observe()[idx]
+            obs[idx] = self._observe(idx)[idx]
         if not same_step:
             self._pending_reset[:] = done
         return obs, reward.astype(np.float64), terminated, truncated, info

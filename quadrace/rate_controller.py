@@ -72,11 +72,13 @@ class RateController:
         """Nothing to forget (a P loop); ``PX4RateController`` clears its filters and integrator here."""
 
     def state(self) -> dict:
-        """What evolves (for ``Simulator.snapshot``): nothing for a P loop."""
-        return {}
+        """What can change (for ``Simulator.snapshot``): the P gains (randomized by ``rate_gain_scale``)."""
+        return {"gain": self.gain.copy()}
 
     def load(self, st: dict) -> None:
-        """Inverse of ``state``."""
+        """Inverse of ``state`` (snapshots from before the gains were randomized hold none: nominal)."""
+        if "gain" in st:
+            self.gain[:] = st["gain"]
 
 
 @dataclass(frozen=True)

@@ -58,6 +58,7 @@ class Randomization:
     thrust_coeff_scale: float | None = None
     drag_scale: float | None = None  # linear and quadratic drag x this (realistic model)
     inflow_scale: float | None = None  # rotor inflow effects x this (0 = static thrust map; realistic model)
+    rate_gain_scale: float | None = None  # the body-rate loop's P gain x this (quadrace's loop; not PX4's model)
     motor_tau: float | None = None
     latency: float | None = None  # s
     extra: dict = field(default_factory=dict)
@@ -221,6 +222,11 @@ class Simulator:
             self.aero.drag_quad[idx] = d.aero.drag_quadratic * col(r.drag_scale)
         if r.inflow_scale is not None:
             self.aero.inflow_scale[idx] = col(r.inflow_scale)[:, 0]
+        if r.rate_gain_scale is not None:
+            if not hasattr(self.ctrl, "gain"):
+                raise ConfigError("rate_gain_scale randomizes quadrace's rate loop; the PX4 rate-loop model has its "
+                                  "own gains (quadrace.rate_controller.PX4RateLoop)")
+            self.ctrl.gain[idx] = d.rate_gain * col(r.rate_gain_scale)
         if r.motor_tau is not None:
             self.aero.tau[idx] = r.motor_tau
         if r.latency is not None:

@@ -65,6 +65,7 @@ def test_action_rate_penalty_is_exactly_the_normalized_change_and_off_reproduces
     ({"model": "nominal", "latency": [0.0, 0.04]}, "only simulated on the realistic"),
     ({"model": "nominal", "drag_scale": [0.0, 1.0]}, "drag_scale is only simulated on the realistic"),
     ({"inflow_scale": [0.0, 2.5]}, "'inflow_scale' range"),
+    ({"att_noise": [0.0, 0.5]}, "'att_noise' range"),
 ])
 def test_bad_profiles_name_the_field(data, needle):
     with pytest.raises(ConfigError, match=needle) as exc:
@@ -113,3 +114,47 @@ def test_eval_matrix_on_a_tiny_policy(tmp_path):
     assert "realistic+40ms" in format_matrix(r)
     res = CliRunner().invoke(main, ["eval", str(tmp_path / "r"), "--matrix", "--profile", "nowhere"])
     assert res.exit_code == 2 and "unknown randomization profile 'nowhere'" in res.output
+
+
+def test_inertia_and_rate_gain_randomization_change_the_plant_as_asked():
+    env = QuadRaceVectorEnv("hover", 2, "nominal", config=EnvConfig(inertia_scale_range=(2.0, 2.0),
+                                                                     rate_gain_scale_range=(0.5, 0.5)), seed=0)
+    ref = QuadRaceVectorEnv("hover", 2, "nominal", seed=0)
+    for e in (env, ref):
+        e.reset(seed=0)
+    ids = env.sim.world.body_ids
+    np.testing.assert_allclose(env.sim.m.body_inertia[ids], 2.0 * ref.sim.m.body_inertia[ids])
+    np.testing.assert_allclose(env.sim.ctrl.gain, 0.5 * ref.sim.ctrl.gain)
+    np.testing.assert_allclose(env.sim.ctrl.inertia, ref.sim.ctrl.inertia)  # the inner loop keeps its model
+    for e in (env, ref):  # a 4 rad/s roll-rate step for 60 ms: the softer loop on the heavier body follows slower
+        for _ in range(3):
+            e.step(np.tile([DRONE.gravity, 4.0, 0.0, 0.0], (2, 1)))
+    assert env.sim.qvel[0, 3] < 0.8 * ref.sim.qvel[0, 3]
+
+
+def test_observation_noise_has_the_drawn_statistics_and_leaves_the_reward_alone():
+    std = {"pos_noise_range": (0.05, 0.05), "vel_noise_range": (0.2, 0.2), "att_noise_range": (0.02, 0.02),
+           "rate_noise_range": (0.1, 0.1)}
+    noisy = QuadRaceVectorEnv("hover", 256, "nominal", config=EnvConfig(**std), seed=5)
+    clean = QuadRaceVectorEnv("hover", 256, "nominal", seed=5)
+    o_n, o_c = noisy.reset(seed=5)[0], clean.reset(seed=5)[0]
+    assert not np.allclose(o_n, o_c)
+    errs = []
+    for _ in range(8):
+        a = np.tile(noisy.hover_action, (256, 1))
+        r_n, r_c = noisy.step(a)[1], clean.step(a)[1]
+        np.testing.assert_allclose(r_n, r_c)  # the task scores the true state
+        m, truth = noisy.mpc_state(), np.concatenate([noisy.sim.qpos, noisy.sim.qvel], axis=1)
+        dq = np.abs(np.sum(m[:, 3:7] * truth[:, 3:7], axis=1))
+        errs.append(np.concatenate([m[:, :3] - truth[:, :3], m[:, 7:10] - truth[:, 7:10], m[:, 10:13] - truth[:, 10:13],
+                                    (2 * np.arccos(np.minimum(dq, 1.0)))[:, None]], axis=1))
+    e = np.concatenate(errs)
+    np.testing.assert_allclose(e[:, :3].std(), 0.05, rtol=0.05)
+    np.testing.assert_allclose(e[:, 3:6].std(), 0.2, rtol=0.05)
+    np.testing.assert_allclose(e[:, 6:9].std(), 0.1, rtol=0.05)
+    assert abs(e[:, :9].mean()) < 0.01
+    # rotation angle of a 3-D Gaussian rotation vector (sigma per axis): Maxwell, mean 2 sigma sqrt(2 / pi)
+    np.testing.assert_allclose(e[:, 9].mean(), 0.02 * 2 * np.sqrt(2 / np.pi), rtol=0.05)
+    p = profile_from_dict({"model": "nominal", "pos_noise": [0.0, 0.01], "rate_gain_scale": [0.7, 1.3]}, DRONE,
+                          "n.yaml")
+    assert p.env_overrides() == {"pos_noise_range": (0.0, 0.01), "rate_gain_scale_range": (0.7, 1.3)}
