@@ -8,8 +8,9 @@ three on the realistic model only; ``drag_scale`` and ``inflow_scale`` both reac
 inside the profile; ``inertia_scale`` (all axes), ``rate_gain_scale`` (the body-rate loop's P gain: another
 autopilot's tuning), and observation noise ``pos_noise`` (m), ``vel_noise`` (m/s), ``att_noise`` (rad),
 ``rate_noise`` (rad/s): per drone a standard deviation drawn from the range, then white noise on what the policy
-sees every step (quadrace.env.EnvConfig). Fields left out stay nominal. Checked: known fields, numbers, low <= high, positive scales,
-and that the weakest, heaviest plant still lifts itself with margin (thrust-to-weight >= 1.5).
+sees every step (quadrace.env.EnvConfig). Fields left out stay nominal. Checked: known fields, numbers,
+low <= high, positive scales, and that the weakest, heaviest plant still lifts itself with margin
+(thrust-to-weight >= 1.5).
 """
 
 from __future__ import annotations
