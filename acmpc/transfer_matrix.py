@@ -1,5 +1,6 @@
-"""``quadrace eval RUN --matrix``: the same starts on nominal, realistic, realistic + 40 ms latency, realistic with
-PX4's rate loop and plants drawn from a randomization profile, one table + JSON + PNG (issue 8's transfer check)."""
+"""``quadrace eval RUN --matrix``: the same starts on nominal, realistic (20 ms latency), realistic at 40 ms latency,
+realistic with PX4's rate loop and plants drawn from a randomization profile, one table + JSON + PNG (issue 8's
+transfer check)."""
 
 from __future__ import annotations
 
@@ -13,10 +14,10 @@ from acmpc.evaluate import evaluate_agent, load_policy
 
 
 def matrix_cells(profile: Any) -> list[tuple[str, str, dict[str, Any]]]:
-    """(name, aero model, EnvConfig overrides) of the transfer matrix: the same starts on nominal, realistic,
-    realistic + 40 ms latency (the paper's test), realistic with PX4's rate loop as our SITL bridge sets it (40 Hz
-    gyro low-pass, no gyroscopic feed-forward: the loop a PX4 flight runs), and plants drawn from ``profile``
-    (one per episode)."""
+    """(name, aero model, EnvConfig overrides) of the transfer matrix: the same starts on nominal, realistic
+    (its default 20 ms command latency), realistic with 40 ms latency (the paper's test), realistic with PX4's
+    rate loop as our SITL bridge sets it (40 Hz gyro low-pass, no gyroscopic feed-forward: the loop a PX4 flight
+    runs), and plants drawn from ``profile`` (one per episode)."""
     from quadrace.rate_controller import PX4RateLoop
 
     return [("nominal", "nominal", {}), ("realistic", "realistic", {}),

@@ -27,12 +27,19 @@ def bench_policy_cmd(policy_file: str, steps: int, as_json: bool) -> None:
 @click.command("export")
 @click.argument("run")
 @click.option("--out", required=True, help="output file, e.g. policy.qpol (data only: manifest + weights, docs/hil.md)")
+@click.option("--card", is_flag=True, help="also write OUT's .json card (what it was trained on, the run's "
+              "eval_matrix.json): a shipped policy in assets/policies/ has one")
 @friendly_errors
-def export_cmd(run: str, out: str) -> None:
+def export_cmd(run: str, out: str, card: bool) -> None:
     """Export a trained run (runs/NAME) to one file for flight (weights, normalization, drone, track, scaling)."""
     from hil.export import export_run
+    from hil.shipped import card_matrix, write_card
 
+    if card:
+        card_matrix(run)  # refused before anything is written
     click.echo(f"wrote {export_run(run, out)}")
+    if card:
+        click.echo(f"wrote {write_card(out, run)}")
 
 
 @click.command()

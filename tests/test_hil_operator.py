@@ -113,20 +113,26 @@ def _stop(*peers):
         p.join(2)
 
 
-def test_real_vehicle_dry_run_installs_px4s_fence_through_the_cli(tmp_path):
-    """`fly --hil real --dry-run` with an operator link: PX4's fence placed through PX4's GPS_GLOBAL_ORIGIN
-    (the mocap-frame origin), uploaded, read back and its parameters set before the checklist; nothing armed."""
+def _real_dry_run(tmp_path, **operator_kw):
+    """`quadrace fly --hil real --dry-run` against a scripted offboard PX4 and a scripted operator link."""
     from click.testing import CliRunner
 
     from cli import main
 
-    off_port, op_port, off, op = _peers()
+    off_port, op_port, off, op = _peers(**operator_kw)
     try:
         r = CliRunner().invoke(main, ["fly", "--hil", "real", "--dry-run", "--yes", "--policy", "builtin:hover",
                                       "--track", "hover", "--connect", f"udpin://127.0.0.1:{off_port}",
                                       "--operator", f"udpin://127.0.0.1:{op_port}", "--out", str(tmp_path / "f")])
     finally:
         _stop(off, op)
+    return r, off, op
+
+
+def test_real_vehicle_dry_run_installs_px4s_fence_through_the_cli(tmp_path):
+    """`fly --hil real --dry-run` with an operator link: PX4's fence placed through PX4's GPS_GLOBAL_ORIGIN
+    (the mocap-frame origin), uploaded, read back and its parameters set before the checklist; nothing armed."""
+    r, off, op = _real_dry_run(tmp_path)
     assert r.exit_code == 0, r.output
     assert "PX4 geofence installed and read back" in r.output and not off.armed
     assert len(op.fence) == 4 and op.params["GF_ACTION"][1] == 6 and "GF_MAX_VER_DIST" in op.params
@@ -140,17 +146,7 @@ def test_real_vehicle_dry_run_installs_px4s_fence_through_the_cli(tmp_path):
 
 
 def test_refused_fence_refuses_the_flight_with_px4s_reason(tmp_path):
-    from click.testing import CliRunner
-
-    from cli import main
-
-    off_port, op_port, off, op = _peers(deny_fence="vertices outside the allowed area")
-    try:
-        r = CliRunner().invoke(main, ["fly", "--hil", "real", "--dry-run", "--yes", "--policy", "builtin:hover",
-                                      "--track", "hover", "--connect", f"udpin://127.0.0.1:{off_port}",
-                                      "--operator", f"udpin://127.0.0.1:{op_port}", "--out", str(tmp_path / "f")])
-    finally:
-        _stop(off, op)
+    r, off, _ = _real_dry_run(tmp_path, deny_fence="vertices outside the allowed area")
     assert r.exit_code == 2 and not off.armed
     assert "PX4 refused the geofence upload" in r.output and "vertices outside the allowed area" in r.output
 

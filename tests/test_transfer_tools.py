@@ -114,6 +114,15 @@ def test_eval_matrix_on_a_tiny_policy(tmp_path):
     assert "realistic+40ms" in format_matrix(r)
     res = CliRunner().invoke(main, ["eval", str(tmp_path / "r"), "--matrix", "--profile", "nowhere"])
     assert res.exit_code == 2 and "unknown randomization profile 'nowhere'" in res.output
+    # a shipped policy's card: export --card carries the run's training world and its matrix
+    res = CliRunner().invoke(main, ["export", str(tmp_path / "r"), "--out", str(tmp_path / "p.qpol"), "--card"])
+    assert res.exit_code == 0, res.output
+    info = json.loads((tmp_path / "p.json").read_text())
+    assert info["trained_on"] == "nominal world" and info["agent"] == "acmlp" and info["samples"] == 40
+    assert [c["cell"] for c in info["eval"]["cells"]][0] == "nominal" and info["config"]["track"] == "hover"
+    (tmp_path / "r" / "eval_matrix.json").unlink()
+    res = CliRunner().invoke(main, ["export", str(tmp_path / "r"), "--out", str(tmp_path / "q.qpol"), "--card"])
+    assert res.exit_code == 2 and "--matrix' before writing a card" in res.output and not (tmp_path / "q.qpol").exists()
 
 
 def test_inertia_and_rate_gain_randomization_change_the_plant_as_asked():

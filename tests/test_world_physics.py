@@ -179,7 +179,7 @@ def test_realistic_with_drag_and_inflow_scaled_to_zero_is_the_nominal_world():
     track = load_track("circle")
     nominal = Simulator(DRONE, track, 2, "nominal")
     realistic = Simulator(DRONE, track, 2, "realistic")
-    realistic.randomize(np.arange(2), Randomization(drag_scale=0.0, inflow_scale=0.0))
+    realistic.randomize(np.arange(2), Randomization(drag_scale=0.0, inflow_scale=0.0, latency=0.0))
     rng = np.random.default_rng(4)
     for sim in (nominal, realistic):
         sim.set_state(np.arange(2), np.array([[0.0, 0, 5], [3.0, 0, 5]]), np.tile([1.0, 0, 0, 0], (2, 1)),

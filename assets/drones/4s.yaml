@@ -42,4 +42,8 @@ aero:
   # in `realistic`: the identified linear x/y drag above already contains the rotor drag
   h_force_coeff: 2.0e-5                   # N / (m/s) / (rad/s)  (~0.09 N/(m/s) at hover)
   air_density: 1.204                      # kg/m^3 (20 C, sea level; agilib's BEM default)
-  latency: 0.0                            # s, command latency; the paper tests 0.040
+  # Command latency of `realistic` (state measured -> rotors commanded), an estimate of an offboard mocap stack:
+  # mocap ~5-10 ms + companion -> PX4 MAVLink ~2.5 ms (median SET_ATTITUDE_TARGET echo measured on PX4 SITL
+  # loopback, shared/hil/px4_notes.md) + PX4 rate loop / ESC update ~5 ms, rounded up. Not measured on a vehicle.
+  # The eval matrix also tests 40 ms (the paper's test; Song et al. 2023 simulate a 40 ms system delay).
+  latency: 0.02                           # s
