@@ -243,9 +243,14 @@ def _param_diff(a: dict[str, Any], b: dict[str, Any], prefix: str = "") -> list[
             same = np.shape(x) == np.shape(y) and np.allclose(np.asarray(x, float), np.asarray(y, float), rtol=1e-6)
         except (TypeError, ValueError):
             same = x == y
-        if not same and key != "name":
+        if not same and key != "name" and prefix + key not in NOT_AIRFRAME:
             out.append(prefix + key)
     return out
+
+
+#: drone-file fields that describe the simulated flight stack, not the airframe a policy was trained for: a
+#: policy flown on the same airframe with another latency setting is the same policy (the manifest keeps its own)
+NOT_AIRFRAME = {"aero.latency", "source"}
 
 
 def _smoke(pol: ExportedPolicy, path: Path) -> None:
