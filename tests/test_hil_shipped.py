@@ -51,3 +51,29 @@ def test_every_shipped_policy_loads_and_flies_one_step(name):
                                 omega=np.zeros(3)))
     assert pol is not None and a.shape == (4,) and np.all(np.isfinite(a))
     assert {"run", "trained_on", "eval"} <= set(info)
+
+
+@pytest.mark.parametrize("name", sorted(shipped()) or ["<none shipped>"])
+def test_every_shipped_policy_flies_its_lap_in_our_world_through_the_flight_runtime(name):
+    """The shipped file, through hil.PolicyRunner (what PX4 flights run), closed loop in the world its card says
+    it flies at 100 %: one deterministic episode finishes its lap near the card's lap time."""
+    if name == "<none shipped>":
+        pytest.skip("no policy in assets/policies/")
+    from hil.policy_rollout import fly_policy_in_world
+    from hil.shipped import card
+
+    cells = {c["cell"]: c for c in card(name)["eval"]["cells"]}
+    model = "realistic" if cells.get("realistic", {}).get("success_rate") == 1.0 else "nominal"
+    (rep,), track = fly_policy_in_world(name, model=model, episodes=1)
+    assert track == card(name)["track"] and rep.crash is None and rep.lap_time is not None
+    assert rep.lap_time == pytest.approx(cells[model]["lap_time_mean"], rel=0.05)
+    assert np.all(np.isfinite(rep.p)) and rep.gate[-1] >= 7
+
+
+def test_replay_of_an_unknown_policy_name_lists_the_shipped_ones():
+    from click.testing import CliRunner
+
+    from cli import main
+
+    r = CliRunner().invoke(main, ["replay", "no_such_policy", "--out", "x.gif"])
+    assert r.exit_code == 2 and "shipped:" in r.output

@@ -166,9 +166,10 @@ def _render_replays(replays, track_name: str, out: str, camera: str, fps: float,
 @friendly_errors
 def replay(source: str, out: str, camera: str, fps: float, episodes: int, aero: str | None,
            track_name: str | None, size: str, save_states: str | None) -> None:
-    """Render a video of a run (rolls out deterministic episodes), a replay file (eval --video --save-states), a
-    flight log (flight.npz) or PX4's ULog of a flight (px4.ulg, its own estimate): recorded states only, no physics
-    drift. Needs MUJOCO_GL=egl on a headless machine."""
+    """Render a video of a run (rolls out deterministic episodes), a shipped policy or export (flown in our world
+    through the flight runtime's PolicyRunner; --model, default realistic), a replay file (eval --video
+    --save-states), a flight log (flight.npz) or PX4's ULog of a flight (px4.ulg, its own estimate): recorded
+    states only, no physics drift. Needs MUJOCO_GL=egl on a headless machine."""
     from quadrace.render import load_replays, replay_track, save_replays
 
     try:
@@ -182,14 +183,22 @@ def replay(source: str, out: str, camera: str, fps: float, episodes: int, aero: 
         s = evaluate(src, track=track_name, episodes=episodes, aero=aero, plots=False, record=episodes)
         replays, track_name = s.pop("replays"), s["track"]
         click.echo(f"rolled out {episodes} episode(s): success {100 * s['success_rate']:.0f} %", err=True)
+    elif src.suffix == ".qpol" or (not src.exists() and "/" not in source and "." not in source):
+        from hil.policy_rollout import fly_policy_in_world  # a shipped policy's name or an export file
+
+        replays, track_name = fly_policy_in_world(source, track=track_name, model=aero or "realistic",
+                                                  episodes=episodes)
+        ok = sum(r.crash is None and r.lap_time is not None for r in replays)
+        click.echo(f"flew {source} in our world ({aero or 'realistic'}): {ok}/{episodes} episode(s) finished",
+                   err=True)
     elif src.suffix in (".npz", ".ulg") and src.exists():
         replays = load_replays(src)
         track_name = track_name or (replay_track(src) if src.suffix == ".npz" else None)
         if track_name is None:
             raise ConfigError(f"{src} is a flight log and does not name its track: pass --track")
     else:
-        raise ConfigError(f"replay source {source!r}: expected a run folder, a replay .npz, a flight.npz or "
-                          "PX4's ULog of a flight (.ulg)")
+        raise ConfigError(f"replay source {source!r}: expected a run folder, a shipped policy's name, an export "
+                          "(.qpol), a replay .npz, a flight.npz or PX4's ULog of a flight (.ulg)")
     if save_states:
         save_replays(save_states, replays, track_name)
     _render_replays(replays, track_name, out, camera, fps, width=width, height=height)

@@ -1,0 +1,54 @@
+"""An exported or shipped policy flown in our world through the flight runtime's own ``PolicyRunner``: the same
+``act(state)`` call, observation and MPC warm start as on PX4, one drone, deterministic. ``quadrace replay NAME``
+renders these episodes; they also check in closed loop that an export flies as its run does."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hil.policy_runner import PolicyRunner
+from hil.state import VehicleState
+from quadrace.drone import load_drone
+from quadrace.env import CRASH_NAMES, QuadRaceVectorEnv
+from quadrace.track import load_track
+
+
+def fly_policy_in_world(spec: str, track: str | None = None, model: str = "realistic", episodes: int = 1,
+                        seed: int = 12345, drone: str | None = None) -> tuple[list, str]:
+    """(``quadrace.render.Replay`` per episode, the track's name) for ``spec`` (a shipped name or a ``.qpol``);
+    ``track`` default: the one the policy was trained on (its manifest)."""
+    from hil.export import load_policy
+    from hil.shipped import resolve
+    from quadrace.render import Replay
+    from quadrace.track import track_from_dict
+
+    path = resolve(spec)
+    pol = load_policy(path)
+    trk = load_track(track) if track else track_from_dict(pol.manifest["track"], source=f"{path}:track")
+    drn = load_drone(drone or pol.manifest["drone"]["name"])
+    runner = PolicyRunner(path, drn, trk)
+    env = QuadRaceVectorEnv(trk, 1, model, drn, seed=seed)
+    dt = env.sim.control_dt
+    out = []
+    for k in range(episodes):
+        env.reset(seed=seed + k)
+        runner.reset()
+        runner.gate_idx, runner._p_prev = 0, None
+        rows, acts, gates, crash, lap = [], [], [], None, None
+        for step in range(env.max_steps):
+            x = env.mpc_state()[0]
+            s = VehicleState(t=step * dt, p=x[:3], q=x[3:7], v=x[7:10], omega=x[10:13])
+            a = runner.act(s)
+            rows.append(x.copy())
+            acts.append(a.copy())
+            gates.append(int(env.gate_idx[0]))
+            _, _, term, trunc, info = env.step(a[None])
+            if term[0] or trunc[0]:
+                reason = int(info["crash_reason"][0])
+                crash = CRASH_NAMES[reason] if reason else None
+                lap = float(info["lap_time"][0]) or None
+                break
+        x = np.array(rows)
+        out.append(Replay(np.arange(len(x)) * dt, x[:, :3], x[:, 3:7], x[:, 7:10], np.array(acts),
+                          np.array(gates), label=f"{spec} on {model}", crash=crash, lap_time=lap))
+    return out, trk.name
