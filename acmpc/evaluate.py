@@ -160,7 +160,8 @@ def evaluate_controller(name: str, *, run: str | Path | None = None, reference: 
                         track: str | None = None, episodes: int = 64, aero: str | None = None, seed: int = 12345,
                         start_cube: float | None = None, env_overrides: dict[str, Any] | None = None,
                         chunk: int = 1024, out: str | Path | None = None, plots: bool = True,
-                        progress: bool = False, tracking=None, l1=None, ctx=None) -> dict[str, Any] | None:
+                        progress: bool = False, tracking=None, l1=None, ctx=None,
+                        setup: ControllerSetup | None = None) -> dict[str, Any] | None:
     """``quadrace eval --controller NAME``: any controller of ``acmpc.controllers`` on the same starts, world and
     metrics. Episodes are flown in chunks of ``chunk`` drones (chunk k uses seed + k), so 10,000 rollouts fit
     in memory; learned controllers come from ``run``, model-based ones from ``reference``. ``start_cube`` (m)
@@ -168,16 +169,17 @@ def evaluate_controller(name: str, *, run: str | Path | None = None, reference: 
 
     ``ctx`` (``acmpc.distributed.DistContext`` of a torchrun job, ``quadrace eval --nproc N``): rank r flies
     chunks r, r + N, ...; rank 0 gathers them in chunk order and returns the same summary as one process (the
-    chunks' seeds do not depend on who flies them); the other ranks return None."""
+    chunks' seeds do not depend on who flies them); the other ranks return None. ``setup``: a controller built
+    elsewhere (``hil.policy_rollout.exported_setup``: an exported / shipped policy) instead of ``name``'s."""
     from acmpc.distributed import DistContext, gather_objects
 
     ctx = ctx or DistContext()
     if episodes < 1 or chunk < 1:
         raise ConfigError(f"episodes and chunk must be >= 1, got {episodes}, {chunk}")
-    setup = controller_setup(name, run=run, reference=reference, track=track, aero=aero, start_cube=start_cube,
-                             env_overrides=env_overrides, tracking=tracking, l1=l1)
-    controller, cfg, track_name, model, overrides = (setup.controller, setup.cfg, setup.track, setup.model,
-                                                      setup.overrides)
+    if setup is None:
+        setup = controller_setup(name, run=run, reference=reference, track=track, aero=aero, start_cube=start_cube,
+                                 env_overrides=env_overrides, tracking=tracking, l1=l1)
+    controller, track_name, model, overrides = setup.controller, setup.track, setup.model, setup.overrides
 
     def build(n: int, k: int):
         return setup.env(n, seed + k)
@@ -209,8 +211,11 @@ def evaluate_controller(name: str, *, run: str | Path | None = None, reference: 
                     "reference": str(reference) if reference is not None else None,
                     "start_cube": overrides.get("start_cube", env.cfg.start_cube), "seed": seed,
                     "wall_s": time.perf_counter() - t0, "chunk": chunk, "ranks": ctx.world})
-    if cfg is None:
+    if hasattr(controller, "ref"):
         summary["reference_lap_time"] = controller.ref.meta.get("lap_time")
+    if hasattr(controller, "spec"):  # an exported / shipped policy
+        summary["policy"] = controller.spec
+        summary["run"] = summary["run"] or f"policy {controller.spec}"
     folder = Path(out) if out is not None else (Path(run) if run is not None else None)
     if plots and folder is not None:
         folder.mkdir(parents=True, exist_ok=True)

@@ -94,12 +94,16 @@ class MPCRuntime:
         self.u_prev = None
 
     def step(self, C: Any, c: Any, x0: Any) -> tuple[Any, Any]:
-        """C, c from the cost map, x0 (1, nx) float32 world state -> (a_n (1, 4), MPCSolution); shifts the warm
-        start."""
+        """C, c from the cost map, x0 (B, nx) float32 world states (B = 1 in flight, any B in an evaluation) ->
+        (a_n (B, 4), MPCSolution); shifts the warm start (per drone)."""
 
         from acmpc.policy import centre_state, mpc_mean, shift_warm_start
 
-        u_init = self._hover.clone() if self.u_prev is None else self.u_prev
+        B = x0.shape[0]
+        if self.u_prev is None or self.u_prev.shape[1] != B:
+            u_init = self._hover.expand(-1, B, -1).clone()
+        else:
+            u_init = self.u_prev
         mean, sol = mpc_mean(self.mpc, self.kind, self.mass, self.scale, C, c, centre_state(x0), u_init)
         self.u_prev = shift_warm_start(sol.u)  # the trainer's rollout warm start
         return mean, sol
@@ -145,24 +149,35 @@ class ExportedPolicy:
             self.mpc.reset()
 
     def step(self, obs: np.ndarray, x0: np.ndarray) -> PolicyOutput:
+        """One vehicle: obs (obs_dim,), x0 (nx,) -> its ``PolicyOutput``."""
+        a, failed, converged, iters = self.step_batch(np.asarray(obs)[None], np.asarray(x0)[None])
+        return PolicyOutput(a[0], failed=bool(failed[0]), converged=bool(converged[0]), iters=int(iters[0]))
+
+    def step_batch(self, obs: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, ...]:
+        """B vehicles at once (an evaluation of the export in our world): obs (B, obs_dim), x0 (B, nx) ->
+        actions (B, 4) physical, failed (B,), converged (B,), iterations (B,); the MPC warm start is per vehicle
+        (``reset`` puts all back to hover). Counted in ``stats`` per vehicle step."""
         import torch
 
-        obs_t = torch.as_tensor(self.normalize(np.asarray(obs))[None])
-        x0_t = torch.as_tensor(np.asarray(x0, dtype=np.float32)[None])
+        obs_t = torch.as_tensor(self.normalize(np.asarray(obs)))
+        x0_t = torch.as_tensor(np.asarray(x0, dtype=np.float32))
+        B = obs_t.shape[0]
         with torch.no_grad():
             if self.mpc is None:
-                out = PolicyOutput(self.action.to_physical(self.module(obs_t).mean.numpy()[0].astype(float)))
+                a = self.action.to_physical(self.module(obs_t).mean.numpy().astype(float))
+                failed, converged, iters = np.zeros(B, bool), np.ones(B, bool), np.zeros(B, np.int64)
             else:
                 C, c = self.module(obs_t)
                 a_n, sol = self.mpc.step(C, c, x0_t)
-                out = PolicyOutput(self.action.to_physical(a_n.numpy()[0].astype(float)), failed=bool(sol.failed[0]),
-                                   converged=bool(sol.converged[0]), iters=int(sol.iters[0]))
+                a = self.action.to_physical(a_n.numpy().astype(float))
+                failed, converged = np.asarray(sol.failed, bool), np.asarray(sol.converged, bool)
+                iters = np.asarray(sol.iters, np.int64)
         st = self.stats
-        st["steps"] += 1
-        st["mpc_failures"] += int(out.failed)
-        st["mpc_unconverged"] += int(not out.converged and not out.failed)
-        st["mpc_iters"] += out.iters
-        return out
+        st["steps"] += B
+        st["mpc_failures"] += int(failed.sum())
+        st["mpc_unconverged"] += int((~converged & ~failed).sum())
+        st["mpc_iters"] += int(iters.sum())
+        return a, failed, converged, iters
 
     def act(self, obs: np.ndarray, x0: np.ndarray) -> np.ndarray:
         return self.step(obs, x0).action

@@ -52,3 +52,51 @@ def fly_policy_in_world(spec: str, track: str | None = None, model: str = "reali
         out.append(Replay(np.arange(len(x)) * dt, x[:, :3], x[:, 3:7], x[:, 7:10], np.array(acts),
                           np.array(gates), label=f"{spec} on {model}", crash=crash, lap_time=lap))
     return out, trk.name
+
+
+class ExportedController:
+    """An export (shipped name or ``.qpol``) behind the evaluation harness's controller contract
+    (``acmpc.controllers``): the file a flight loads, its network, normalization, action map and MPC warm start,
+    stepped batched over the harness's drones (``ExportedPolicy.step_batch``)."""
+
+    name = "export"
+
+    def __init__(self, spec: str):
+        from hil.export import load_policy
+        from hil.shipped import resolve
+
+        self.spec = spec
+        self.path = resolve(spec)
+        self.policy = load_policy(self.path)
+        self.failures = 0
+
+    def reset(self, env) -> None:
+        from quadrace import ConfigError
+
+        if env.track.task != self.policy.manifest["task"]:
+            raise ConfigError(f"{self.spec}: a {self.policy.manifest['task']} policy cannot fly track "
+                              f"{env.track.name!r} ({env.track.task})")
+        self.policy.reset()
+        self.failures = 0
+
+    def act(self, obs: np.ndarray, env, active: np.ndarray) -> np.ndarray:
+        a, failed, _, _ = self.policy.step_batch(obs, env.mpc_state()[:, : self.policy.nx])
+        self.failures += int(failed[active].sum())
+        return a
+
+
+def exported_setup(spec: str, track: str | None = None, aero: str | None = None, start_cube: float | None = None,
+                   env_overrides: dict | None = None):
+    """``quadrace eval --policy NAME``: the export and the world it flies (its own track unless ``track``; the
+    realistic model unless ``aero``), as ``acmpc.evaluate.ControllerSetup``."""
+    from acmpc.evaluate import ControllerSetup
+    from quadrace import ConfigError
+
+    ctl = ExportedController(spec)
+    overrides = dict(env_overrides or {})
+    if start_cube is not None:
+        if not start_cube >= 0:
+            raise ConfigError(f"start cube must be >= 0 m, got {start_cube}")
+        overrides["start_cube"] = float(start_cube)
+    m = ctl.policy.manifest
+    return ControllerSetup(ctl, None, track or m["track"]["name"], aero or "realistic", m["drone"]["name"], overrides)

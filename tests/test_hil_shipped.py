@@ -77,3 +77,34 @@ def test_replay_of_an_unknown_policy_name_lists_the_shipped_ones():
 
     r = CliRunner().invoke(main, ["replay", "no_such_policy", "--out", "x.gif"])
     assert r.exit_code == 2 and "shipped:" in r.output
+
+
+def test_eval_policy_flies_the_export_batched_as_its_run_evaluated(tmp_path):
+    """`quadrace eval --policy FILE`: the export, stepped batched over the harness's drones (ExportedPolicy
+    .step_batch, per-drone warm starts), gives the run's own deterministic eval on the same starts."""
+    from click.testing import CliRunner
+
+    from acmpc.config import TrainConfig
+    from acmpc.evaluate import evaluate_controller
+    from acmpc.ppo import Trainer
+    from cli import main
+    from hil.export import export_run
+
+    cfg = TrainConfig(track="hover", agent="acmpc", drones=4, n_steps=8, iterations=1, hidden=[16, 16],
+                      minibatch_size=32, epochs=1, eval_episodes=0)
+    Trainer(cfg, tmp_path / "run", quiet=True).train(progress=False)
+    export_run(tmp_path / "run", tmp_path / "p.qpol")
+    kw = {"episodes": 6, "chunk": 3, "aero": "nominal", "plots": False}
+    ours = evaluate_controller("acmpc", run=tmp_path / "run", **kw)
+    r = CliRunner().invoke(main, ["eval", "--policy", str(tmp_path / "p.qpol"), "--episodes", "6", "--chunk", "3",
+                                  "--model", "nominal", "--json"])
+    assert r.exit_code == 0, r.output
+    import json
+
+    theirs = json.loads(r.output.strip().splitlines()[-1])
+    assert theirs["controller"] == "export" and theirs["episodes"] == 6
+    for key in ("success_rate", "gates_passed_mean", "crashes", "mpc_failures"):
+        assert theirs[key] == ours[key], key
+    assert theirs["mean_speed"] == pytest.approx(ours["mean_speed"], rel=1e-4)
+    bad = CliRunner().invoke(main, ["eval", str(tmp_path / "run"), "--policy", str(tmp_path / "p.qpol")])
+    assert bad.exit_code == 2 and "--policy flies an export" in bad.output

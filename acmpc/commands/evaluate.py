@@ -18,6 +18,8 @@ from quadrace.command_support import AERO_CHOICE, argv_from_params, friendly_err
               help="which controller flies: a trained run (acmpc/acmlp, default: the run's) or a model-based "
               "baseline on --reference (mpc: tracking MPC, l1mpc: tracking MPC + L1 adaptive thrust)")
 @click.option("--reference", default=None, help="mpc/l1mpc: the reference to track (quadrace plan TRACK --out F)")
+@click.option("--policy", default=None, help="a shipped policy's name or an export (.qpol) instead of a run: the "
+              "file a flight loads, flown batched in our world (--model default realistic)")
 @click.option("--start-cube", type=float, default=None, help="side (m) of the start-position cube [the run's / 1]")
 @click.option("--chunk", type=click.IntRange(1, 100_000), default=1024, show_default=True,
               help="--controller: drones flown together (10,000 episodes run as ceil(10,000 / chunk) batches)")
@@ -42,7 +44,8 @@ from quadrace.command_support import AERO_CHOICE, argv_from_params, friendly_err
                    "implies the chunked controller evaluation")
 @click.option("--json", "as_json", is_flag=True)
 @friendly_errors
-def eval_cmd(run: str | None, controller: str | None, reference: str | None, start_cube: float | None, chunk: int,
+def eval_cmd(run: str | None, controller: str | None, reference: str | None, policy: str | None,
+             start_cube: float | None, chunk: int,
              out_dir: str | None, gust: str | None, track: str | None, episodes: int, aero: str | None, seed: int,
              video: str | None, video_episodes: int, camera: str, fps: float, matrix: bool, profile: str | None,
              nproc: int, as_json: bool) -> None:
@@ -64,9 +67,13 @@ def eval_cmd(run: str | None, controller: str | None, reference: str | None, sta
         sys.exit(launch_ranks(nproc, 0, None, argv_from_params(click.get_current_context(), skip=("nproc",)),
                               command="eval"))
     distributed = "LOCAL_RANK" in os.environ  # a torchrun rank of `eval --nproc N`
-    if distributed or controller is not None or reference is not None or start_cube is not None or gust is not None:
+    if policy is not None:
+        if run is not None or controller is not None or reference is not None:
+            raise ConfigError("--policy flies an export: drop the run folder / --controller / --reference")
+    if distributed or controller is not None or reference is not None or start_cube is not None or gust is not None \
+            or policy is not None:
         _eval_controller(run, controller, reference, start_cube, chunk, out_dir, gust, track, episodes, aero, seed,
-                         video, matrix, as_json)
+                         video, matrix, as_json, policy)
         return
     if run is None:
         raise ConfigError("give a run folder, or --controller mpc|l1mpc --reference ref.npz")
@@ -101,13 +108,19 @@ def parse_gust(text: str):
 
 
 def _eval_controller(run, controller, reference, start_cube, chunk, out_dir, gust, track, episodes, aero, seed,
-                     video, matrix, as_json) -> None:
+                     video, matrix, as_json, policy=None) -> None:
     from acmpc.checkpoint import atomic_write_text
     from acmpc.evaluate import evaluate_controller, format_summary
 
     if video or matrix:
         raise ConfigError("--video and --matrix work on a run folder alone (without --controller/--reference/"
                           "--start-cube)")
+    overrides = {"disturbances": [parse_gust(gust)]} if gust else None
+    setup = None
+    if policy is not None:
+        from hil.policy_rollout import exported_setup
+
+        setup, controller = exported_setup(policy, track, aero, start_cube, overrides), "export"
     if controller is None:
         if run is None:
             raise ConfigError("--reference needs --controller mpc or l1mpc")
@@ -118,11 +131,10 @@ def _eval_controller(run, controller, reference, start_cube, chunk, out_dir, gus
         raise ConfigError(f"--controller {controller} flies a reference, not a run: drop '{run}'")
     from acmpc.distributed import init_from_env, shutdown
 
-    overrides = {"disturbances": [parse_gust(gust)]} if gust else None
     ctx = init_from_env()
     s = evaluate_controller(controller, run=run, reference=reference, track=track, episodes=episodes, aero=aero,
                             seed=seed, start_cube=start_cube, chunk=chunk, out=out_dir, progress=not as_json,
-                            env_overrides=overrides, ctx=ctx)
+                            env_overrides=overrides, ctx=ctx, setup=setup)
     shutdown(ctx)
     if s is None:  # a rank other than 0: its chunks went to rank 0
         return
