@@ -70,6 +70,18 @@ def test_model_based_controller_flies_live(tmp_path):
     assert np.isfinite(s.env.sim.qpos).all() and s.controller.failures == 0
 
 
+def test_shipped_policy_flies_live():
+    from hil.policy_rollout import exported_setup
+    from hil.shipped import shipped
+
+    if not shipped():
+        pytest.skip("no policy in assets/policies/")
+    setup = exported_setup(sorted(shipped())[0])
+    s = LiveSession(setup.env(1, 0), setup.controller, echo=lambda _: None)
+    s.advance(50)  # 1 s of the race, live-viewer stepping
+    assert np.isfinite(s.env.sim.qpos).all() and s.controller.failures == 0 and s.env.gate_idx[0] >= 1
+
+
 def test_view_without_a_display_says_what_to_do(run, monkeypatch):
     from cli import main
 

@@ -218,7 +218,8 @@ def replay(source: str, out: str, camera: str, fps: float, episodes: int, aero: 
 
 @click.command()
 @click.option("--track", "track_name", default=None, help="the track [circle; with --policy: the run's]")
-@click.option("--policy", "run", default=None, help="a run folder: its policy flies live (keys: docs in --help)")
+@click.option("--policy", "run", default=None, help="a run folder, a shipped policy's name or an export (.qpol): "
+              "it flies live (keys: docs in --help)")
 @click.option("--controller", type=click.Choice(["acmpc", "acmlp", "mpc", "l1mpc"]), default=None,
               help="which controller flies (default: the run's; mpc/l1mpc need --reference)")
 @click.option("--reference", default=None, help="mpc/l1mpc: the reference to track (quadrace plan TRACK --out F)")
@@ -241,13 +242,18 @@ def view(track_name: str | None, run: str | None, controller: str | None, refere
     from acmpc.evaluate import controller_setup
     from acmpc.live_view import LiveSession, run_viewer
 
-    if controller is None:
-        if run is None:
-            raise ConfigError("--reference needs --controller mpc or l1mpc")
-        from acmpc.checkpoint import load_checkpoint
+    if run is not None and not Path(run).is_dir() and controller is None:  # a shipped policy or an export
+        from hil.policy_rollout import exported_setup
 
-        controller = load_checkpoint(run)["config"]["agent"]
-    setup = controller_setup(controller, run=run, reference=reference, track=track_name, aero=aero)
+        setup, controller = exported_setup(run, track_name, aero), "export"
+    else:
+        if controller is None:
+            if run is None:
+                raise ConfigError("--reference needs --controller mpc or l1mpc")
+            from acmpc.checkpoint import load_checkpoint
+
+            controller = load_checkpoint(run)["config"]["agent"]
+        setup = controller_setup(controller, run=run, reference=reference, track=track_name, aero=aero)
     session = LiveSession(setup.env(1, seed), setup.controller, seed=seed, echo=click.echo)
     click.echo(f"{controller} on '{setup.track}' ({setup.model}); space pause, backspace new episode, +/- speed")
     run_viewer(session)
