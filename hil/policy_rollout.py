@@ -9,48 +9,53 @@ import numpy as np
 from hil.policy_runner import PolicyRunner
 from hil.state import VehicleState
 from quadrace.drone import load_drone
-from quadrace.env import CRASH_NAMES, QuadRaceVectorEnv
+from quadrace.env import QuadRaceVectorEnv
 from quadrace.track import load_track
+
+
+class RunnerController:
+    """The flight runtime's ``PolicyRunner`` (one vehicle) behind the evaluation harness's controller contract
+    (``acmpc.controllers``), so ``acmpc.evaluate.fly_episodes`` (the one episode loop) flies it."""
+
+    name = "runner"
+
+    def __init__(self, runner: PolicyRunner):
+        self.runner, self.failures = runner, 0
+
+    def reset(self, env) -> None:
+        self.runner.reset()
+        self.runner.gate_idx, self.runner._p_prev = 0, None
+        self._dt, self._steps, self.failures = env.sim.control_dt, 0, 0
+
+    def act(self, obs: np.ndarray, env, active: np.ndarray) -> np.ndarray:
+        x = env.mpc_state()[0]
+        a = self.runner.act(VehicleState(t=self._steps * self._dt, p=x[:3], q=x[3:7], v=x[7:10], omega=x[10:13]))
+        self._steps += 1
+        self.failures += int(not self.runner.solver_ok)
+        return a[None]
 
 
 def fly_policy_in_world(spec: str, track: str | None = None, model: str = "realistic", episodes: int = 1,
                         seed: int = 12345, drone: str | None = None) -> tuple[list, str]:
-    """(``quadrace.render.Replay`` per episode, the track's name) for ``spec`` (a shipped name or a ``.qpol``);
-    ``track`` default: the one the policy was trained on (its manifest)."""
+    """(``quadrace.render.Replay`` per episode, the track's name) for ``spec`` (a shipped name or a ``.qpol``)
+    flown through ``PolicyRunner``; ``track`` default: the one the policy was trained on (its manifest)."""
+    from acmpc.evaluate import _replays, fly_episodes
     from hil.export import load_policy
     from hil.shipped import resolve
-    from quadrace.render import Replay
     from quadrace.track import track_from_dict
 
     path = resolve(spec)
     pol = load_policy(path)
     trk = load_track(track) if track else track_from_dict(pol.manifest["track"], source=f"{path}:track")
     drn = load_drone(drone or pol.manifest["drone"]["name"])
-    runner = PolicyRunner(path, drn, trk)
+    ctl = RunnerController(PolicyRunner(path, drn, trk))
     env = QuadRaceVectorEnv(trk, 1, model, drn, seed=seed)
-    dt = env.sim.control_dt
     out = []
     for k in range(episodes):
-        env.reset(seed=seed + k)
-        runner.reset()
-        runner.gate_idx, runner._p_prev = 0, None
-        rows, acts, gates, crash, lap = [], [], [], None, None
-        for step in range(env.max_steps):
-            x = env.mpc_state()[0]
-            s = VehicleState(t=step * dt, p=x[:3], q=x[3:7], v=x[7:10], omega=x[10:13])
-            a = runner.act(s)
-            rows.append(x.copy())
-            acts.append(a.copy())
-            gates.append(int(env.gate_idx[0]))
-            _, _, term, trunc, info = env.step(a[None])
-            if term[0] or trunc[0]:
-                reason = int(info["crash_reason"][0])
-                crash = CRASH_NAMES[reason] if reason else None
-                lap = float(info["lap_time"][0]) or None
-                break
-        x = np.array(rows)
-        out.append(Replay(np.arange(len(x)) * dt, x[:, :3], x[:, 3:7], x[:, 7:10], np.array(acts),
-                          np.array(gates), label=f"{spec} on {model}", crash=crash, lap_time=lap))
+        b = fly_episodes(env, ctl, seed + k, record=1)
+        (rep,) = _replays(b.rec, b.traj, b.actions, b.result, env, 1)
+        rep.label = f"{spec} on {model}"
+        out.append(rep)
     return out, trk.name
 
 
