@@ -213,6 +213,7 @@ def evaluate_controller(name: str, *, run: str | Path | None = None, reference: 
                     "wall_s": time.perf_counter() - t0, "chunk": chunk, "ranks": ctx.world})
     if hasattr(controller, "ref"):
         summary["reference_lap_time"] = controller.ref.meta.get("lap_time")
+        summary["mpc_lead"] = [controller.settings.thrust_lead, controller.settings.rate_lead]
     if hasattr(controller, "spec"):  # an exported / shipped policy
         summary["policy"] = controller.spec
         summary["run"] = summary["run"] or f"policy {controller.spec}"

@@ -222,6 +222,32 @@ def test_rotor_commands_pass_through_the_worlds_rate_loop_unchanged(drone):
                                atol=1e-9)
 
 
+@pytest.mark.parametrize("model", ["rotor", "ctbr"])
+def test_input_lead_sends_the_plan_that_far_ahead(drone, model):
+    """thrust_lead / rate_lead (s) pick the plan's input between its first two stages: 0 -> u[0], dt -> u[1],
+    each on its own channel (thrust from one lead, rates from the other)."""
+    import torch
+
+    from acmpc.baselines.tracking_mpc import TrackingMPC, TrackingSettings
+
+    ref = _line_reference(drone, load_track("hover"))
+    state = np.tile(np.r_[ref.p[0], 1.0, 0, 0, 0, np.zeros(6)], (2, 1))
+    mpc = TrackingMPC(ref, drone, 2, 0.02, TrackingSettings(model=model))
+    dt = mpc.settings.dt
+    u = torch.as_tensor(np.random.default_rng(0).uniform(1.0, 3.0, (mpc.settings.horizon, 2, 4)))
+    np.testing.assert_allclose(mpc.planned_input(u, 0.0), u[0].numpy())
+    np.testing.assert_allclose(mpc.planned_input(u, dt), u[1].numpy())
+    np.testing.assert_allclose(mpc.planned_input(u, 0.25 * dt), (0.75 * u[0] + 0.25 * u[1]).numpy())
+    plain = TrackingMPC(ref, drone, 2, 0.02, TrackingSettings(model=model))._act(state, np.zeros(2), None, None)
+    led = TrackingMPC(ref, drone, 2, 0.02, TrackingSettings(model=model, thrust_lead=dt))._act(
+        state, np.zeros(2), None, None)
+    np.testing.assert_allclose(led[:, 1:], plain[:, 1:])  # rates untouched by the thrust lead
+    with pytest.raises(ConfigError, match="thrust_lead must be in"):
+        TrackingSettings(thrust_lead=2 * dt).validate()
+    with pytest.raises(ConfigError, match="rate_lead must be in"):
+        TrackingSettings(rate_lead=-0.01).validate()
+
+
 # ------------------------------------------------------------------ L1 adaptive element
 def _l1_run(sigma_body, c=9.81, R=None, steps=300, settings=None, compensate=False):
     """Feed the L1 element exact Euler dynamics v+ = v + T (R e_z c_applied + R sigma_body - g e_z)."""
@@ -322,6 +348,12 @@ def test_cli_plan_and_eval_a_baseline(toy, tmp_path):
     assert r.exit_code == 2 and "needs a reference" in r.output
     r = CliRunner().invoke(main, ["eval", "--controller", "mpc", "--reference", str(out), "--gust", "1,2@3"])
     assert r.exit_code == 2 and "--gust must be" in r.output
+    r = CliRunner().invoke(main, ["eval", "--controller", "mpc", "--reference", str(out), "--track", str(track_file),
+                                  "--episodes", "2", "--start-cube", "0", "--mpc-lead", "0.033,0.01", "--json"])
+    assert r.exit_code == 0, r.output
+    assert '"mpc_lead": [0.033, 0.01]' in r.output
+    r = CliRunner().invoke(main, ["eval", "--controller", "mpc", "--reference", str(out), "--mpc-lead", "0.033"])
+    assert r.exit_code == 2 and "--mpc-lead must be" in r.output
     r = CliRunner().invoke(main, ["fly", "--hil", "px4-sitl", "--controller", "mpc", "--dry-run"])
     assert r.exit_code == 2 and "go together" in r.output
 

@@ -70,6 +70,12 @@ class TrackingSettings:
     # Upper bound of the MPC's collective thrust as a fraction of 4 f_max: the world's mixer clips each rotor,
     # so a collective command at the limit leaves no differential thrust for the rate loop (no torque).
     thrust_fraction: float = 1.0
+    # s: the command sent is the plan's input this far ahead (linear between the first two stages), a lead for
+    # lags the model does not have (motor lag: tau_m = 33 ms on the 4s drone). Off by default (Table I was
+    # measured without); `quadrace eval --mpc-lead 0.033,0.01` took the 90 % SplitS reference from 58 / 42 % to
+    # 95 / 77 % (64 starts, two seeds) and the 80 % one from 100 to 97 % (docs/baselines.md).
+    thrust_lead: float = 0.0
+    rate_lead: float = 0.0
     weights: TrackingWeights = field(default_factory=TrackingWeights)
 
     def validate(self) -> TrackingSettings:
@@ -77,6 +83,9 @@ class TrackingSettings:
             raise ConfigError(f"tracking MPC: model must be one of {MODELS}, got {self.model!r}")
         if not 0.3 <= self.thrust_fraction <= 1.0:
             raise ConfigError(f"tracking MPC: thrust_fraction must be in [0.3, 1], got {self.thrust_fraction}")
+        for name in ("thrust_lead", "rate_lead"):
+            if not 0.0 <= getattr(self, name) <= self.dt:
+                raise ConfigError(f"tracking MPC: {name} must be in [0, dt = {self.dt}] s, got {getattr(self, name)}")
         if not self.dt > 0 or self.horizon < 2 or self.iterations < 1:
             raise ConfigError(f"tracking MPC: need dt > 0, horizon >= 2, iterations >= 1; got dt {self.dt}, "
                               f"horizon {self.horizon}, iterations {self.iterations}")
@@ -186,10 +195,18 @@ class TrackingMPC:
 
     def _act(self, state: np.ndarray, t: np.ndarray, accel: np.ndarray | None, rows: np.ndarray | None):
         sol = self.solve(state, t, accel, rows)
-        u0 = sol.u[0].numpy()
+        u_thrust, u_rates = self.planned_input(sol.u, self.settings.thrust_lead), self.planned_input(
+            sol.u, self.settings.rate_lead)
         if self.settings.model == "ctbr":
-            return np.concatenate([u0[:, :1] / self.drone.mass, u0[:, 1:]], axis=1)
-        return self.rotor_to_ctbr(u0, state[:, 10:13])
+            return np.concatenate([u_thrust[:, :1] / self.drone.mass, u_rates[:, 1:]], axis=1)
+        out = self.rotor_to_ctbr(u_rates, state[:, 10:13])
+        out[:, 0] = u_thrust.sum(-1) / self.drone.mass  # the allocation's thrust row is the rotors' sum
+        return out
+
+    def planned_input(self, u: torch.Tensor, lead: float) -> np.ndarray:
+        """(B, nu): the plan u (N, B, nu) at ``lead`` s after now, linear between the first two stages."""
+        w = lead / self.settings.dt
+        return ((1.0 - w) * u[0] + w * u[1]).numpy() if w > 0 else u[0].numpy()
 
     def rotor_to_ctbr(self, f: np.ndarray, omega: np.ndarray) -> np.ndarray:
         """Rotor thrusts f (B, 4) N -> the world's action [c, omega_cmd] (B, 4).

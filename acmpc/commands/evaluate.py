@@ -26,6 +26,8 @@ from quadrace.command_support import AERO_CHOICE, argv_from_params, friendly_err
 @click.option("--out", "out_dir", default=None, help="--controller: folder for plots and eval.json [the run's]")
 @click.option("--gust", default=None, help="--controller: a world-frame force region 'FX,FY,FZ@ZMIN:ZMAX' (N, m) on "
               "every drone, e.g. the paper's vertical-track gust '11.5,0,0@8:10'")
+@click.option("--mpc-lead", default=None, help="mpc/l1mpc: 'THRUST,RATES' (s): send the plan's input this far "
+              "ahead, a lead for the motor lag the MPC does not model, e.g. 0.033,0.01 [0,0]")
 @click.option("--track", default=None, help="evaluate on another track (same task type)")
 @click.option("--episodes", default=64, show_default=True)
 @click.option("--model", "aero", type=AERO_CHOICE, default=None, help="simulator [the run's]")
@@ -46,8 +48,9 @@ from quadrace.command_support import AERO_CHOICE, argv_from_params, friendly_err
 @friendly_errors
 def eval_cmd(run: str | None, controller: str | None, reference: str | None, policy: str | None,
              start_cube: float | None, chunk: int,
-             out_dir: str | None, gust: str | None, track: str | None, episodes: int, aero: str | None, seed: int,
-             video: str | None, video_episodes: int, camera: str, fps: float, matrix: bool, profile: str | None,
+             out_dir: str | None, gust: str | None, mpc_lead: str | None, track: str | None, episodes: int,
+             aero: str | None, seed: int, video: str | None, video_episodes: int, camera: str, fps: float,
+             matrix: bool, profile: str | None,
              nproc: int, as_json: bool) -> None:
     """Deterministic evaluation of a run (or of a model-based baseline, --controller mpc|l1mpc --reference F):
     success rate, lap time, speed, gates, crashes, smoothness, plots."""
@@ -73,8 +76,10 @@ def eval_cmd(run: str | None, controller: str | None, reference: str | None, pol
     if distributed or controller is not None or reference is not None or start_cube is not None or gust is not None \
             or policy is not None:
         _eval_controller(run, controller, reference, start_cube, chunk, out_dir, gust, track, episodes, aero, seed,
-                         video, matrix, as_json, policy)
+                         video, matrix, as_json, policy, parse_mpc_lead(mpc_lead))
         return
+    if mpc_lead is not None:
+        raise ConfigError("--mpc-lead is for --controller mpc|l1mpc")
     if run is None:
         raise ConfigError("give a run folder, or --controller mpc|l1mpc --reference ref.npz")
     if matrix:
@@ -107,8 +112,21 @@ def parse_gust(text: str):
     return RegionForce(force=force, box_min=(-math.inf, -math.inf, zmin), box_max=(math.inf, math.inf, zmax))
 
 
+def parse_mpc_lead(text: str | None):
+    """'THRUST,RATES' (s) -> TrackingSettings with those input leads, or None (the defaults)."""
+    if text is None:
+        return None
+    from acmpc.baselines.tracking_mpc import TrackingSettings
+
+    try:
+        thrust, rates = (float(v) for v in text.split(","))
+    except ValueError:
+        raise ConfigError(f"--mpc-lead must be 'THRUST,RATES' in seconds, e.g. 0.033,0.01; got {text!r}") from None
+    return TrackingSettings(thrust_lead=thrust, rate_lead=rates).validate()
+
+
 def _eval_controller(run, controller, reference, start_cube, chunk, out_dir, gust, track, episodes, aero, seed,
-                     video, matrix, as_json, policy=None) -> None:
+                     video, matrix, as_json, policy=None, tracking=None) -> None:
     from acmpc.checkpoint import atomic_write_text
     from acmpc.evaluate import evaluate_controller, format_summary
 
@@ -127,6 +145,8 @@ def _eval_controller(run, controller, reference, start_cube, chunk, out_dir, gus
         from acmpc.checkpoint import load_checkpoint
 
         controller = load_checkpoint(run)["config"]["agent"]
+    if tracking is not None and controller not in ("mpc", "l1mpc"):
+        raise ConfigError(f"--mpc-lead is for --controller mpc|l1mpc, not {controller}")
     if controller in ("mpc", "l1mpc") and run is not None:
         raise ConfigError(f"--controller {controller} flies a reference, not a run: drop '{run}'")
     from acmpc.distributed import init_from_env, shutdown
@@ -134,7 +154,7 @@ def _eval_controller(run, controller, reference, start_cube, chunk, out_dir, gus
     ctx = init_from_env()
     s = evaluate_controller(controller, run=run, reference=reference, track=track, episodes=episodes, aero=aero,
                             seed=seed, start_cube=start_cube, chunk=chunk, out=out_dir, progress=not as_json,
-                            env_overrides=overrides, ctx=ctx, setup=setup)
+                            env_overrides=overrides, ctx=ctx, setup=setup, tracking=tracking)
     shutdown(ctx)
     if s is None:  # a rank other than 0: its chunks went to rank 0
         return

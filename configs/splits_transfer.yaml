@@ -1,0 +1,23 @@
+# Transfer recipe v1 on SplitS (issue 8): configs/circle_transfer.yaml's world and randomization (realistic model +
+# profile transfer_span, whose drag / inflow ranges reach the nominal world) on the SplitS track, with the
+# gate-start curriculum (half the resets start before a random gate): the one SplitS setting that has learned
+# the whole lap here (docs/training.md, 2026-12-14: 100 % at 2 M samples, nominal world); SplitS without it was
+# not retried after issue 15. Budget: 480 iterations x 25,000 = 12 M samples (the paper trained 11 h 30 on a GPU).
+# Check: quadrace eval RUN --matrix --profile transfer_span.
+track: splits
+agent: acmpc
+horizon: 2
+mpc_model: rotor
+cost: diag
+aero_model: realistic
+randomize: transfer_span
+gate_start_prob: 0.5
+drones: 100
+n_steps: 250
+minibatch_size: 2500
+epochs: 10
+hidden: [256, 256]
+iterations: 480
+seed: 0
+threads: 1
+eval_episodes: 64
