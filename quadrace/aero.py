@@ -117,6 +117,7 @@ class RotorAero:
         self.kappa = np.full(B, drone.yaw_torque_coeff)  # (B,) N m / N
         self.r = drone.rotor_positions.copy()  # (4, 3) m
         self.spin = drone.rotor_spin.copy()  # (4,)
+        self._torque_arms = np.stack([self.r[:, 1], -self.r[:, 0], self.spin], axis=1)  # (4, 3): thrusts -> [roll, pitch, yaw / kappa]
         self.omega_max = np.full(B, drone.omega_max)
         a = drone.aero
         self.drag_lin = np.tile(a.drag_linear, (B, 1))  # (B, 3)
@@ -195,7 +196,7 @@ class RotorAero:
         if self.terms.h_force:
             h = self.h_force * omega_rotor.sum(axis=1)
             force[:, :2] -= h[:, None] * v_body[:, :2]
-        torque = np.stack(
-            [thrust @ self.r[:, 1], -(thrust @ self.r[:, 0]), self.kappa * (thrust @ self.spin)], axis=1
-        )
+        # roll = sum f_i y_i, pitch = -sum f_i x_i, yaw = kappa sum s_i f_i: one (B, 4) @ (4, 3) product
+        torque = thrust @ self._torque_arms
+        torque[:, 2] *= self.kappa
         return force, torque, thrust

@@ -25,6 +25,7 @@ import numpy as np
 
 from quadrace import ConfigError
 from quadrace.drone import DroneParams
+from quadrace.rotations import cross
 
 
 def px4_torque_units(drone: DroneParams) -> np.ndarray:
@@ -64,7 +65,7 @@ class RateController:
         """c (B,) m/s^2, omega_cmd (B, 3) rad/s, omega (B, 3) rad/s body -> rotor thrust commands (B, 4) N."""
         J = self.inertia
         Jw = J * omega
-        tau = J * self.gain * (omega_cmd - omega) + np.cross(omega, Jw)
+        tau = J * self.gain * (omega_cmd - omega) + cross(omega, Jw)
         wrench = np.concatenate([(self.mass * c)[:, None], tau], axis=1)  # (B, 4)
         return _allocate(wrench, self.alloc_inv_T, self.thrust_min, self.thrust_max)
 

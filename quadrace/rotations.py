@@ -6,20 +6,35 @@ import numpy as np
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """(..., 4) wxyz -> (..., 3, 3) rotation matrices R with v_world = R @ v_body. q need not be unit."""
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    """(..., 4) wxyz -> (..., 3, 3) rotation matrices R with v_world = R @ v_body. q need not be unit.
+
+    Hot path (every physics step, all drones): each product is formed once (numpy call overhead, not
+    arithmetic, is the cost at B ~ 100-1,000); the entries are those of the textbook formula with s = 2 / |q|^2
+    (the unit quaternion's 2, without normalizing q first)."""
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    R = np.empty(q.shape[:-1] + (3, 3), dtype=q.dtype)
-    R[..., 0, 0] = 1 - 2 * (y * y + z * z)
-    R[..., 0, 1] = 2 * (x * y - w * z)
-    R[..., 0, 2] = 2 * (x * z + w * y)
-    R[..., 1, 0] = 2 * (x * y + w * z)
-    R[..., 1, 1] = 1 - 2 * (x * x + z * z)
-    R[..., 1, 2] = 2 * (y * z - w * x)
-    R[..., 2, 0] = 2 * (x * z - w * y)
-    R[..., 2, 1] = 2 * (y * z + w * x)
-    R[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    s = 2.0 / (w * w + x * x + y * y + z * z)
+    xs, ys, zs = x * s, y * s, z * s
+    wx, wy, wz = w * xs, w * ys, w * zs
+    xx, xy, xz = x * xs, x * ys, x * zs
+    yy, yz, zz = y * ys, y * zs, z * zs
+    R = np.empty(q.shape[:-1] + (3, 3), dtype=s.dtype)
+    R[..., 0, 0] = 1.0 - (yy + zz)
+    R[..., 0, 1] = xy - wz
+    R[..., 0, 2] = xz + wy
+    R[..., 1, 0] = xy + wz
+    R[..., 1, 1] = 1.0 - (xx + zz)
+    R[..., 1, 2] = yz - wx
+    R[..., 2, 0] = xz - wy
+    R[..., 2, 1] = yz + wx
+    R[..., 2, 2] = 1.0 - (xx + yy)
     return R
+
+
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b for (..., 3) arrays: np.cross's result without its per-call axis handling (a hot-path helper)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
 
 
 def quat_from_yaw(yaw: np.ndarray | float) -> np.ndarray:

@@ -102,6 +102,7 @@ class Simulator:
         # Latency delay line (physics-rate ring buffer of commands), per-drone delay in physics steps.
         self._delay_len = int(round(max_latency / physics_dt)) + 1
         self._cmd_buf = np.zeros((self._delay_len, B, 4))
+        self._drone_index = np.arange(B)
         self._buf_head = 0
         self.delay_steps = np.zeros(B, dtype=np.int64)
         if self.terms.latency:
@@ -282,7 +283,7 @@ class Simulator:
         self._buf_head = (self._buf_head + 1) % self._delay_len
         self._cmd_buf[self._buf_head] = action
         rows = (self._buf_head - self.delay_steps) % self._delay_len
-        return self._cmd_buf[rows, np.arange(self.B)]
+        return self._cmd_buf[rows, self._drone_index]
 
     def _physics_step(self, omega_cmd: np.ndarray, crash: np.ndarray) -> None:
         dt = self.physics_dt
