@@ -117,7 +117,8 @@ class RotorAero:
         self.kappa = np.full(B, drone.yaw_torque_coeff)  # (B,) N m / N
         self.r = drone.rotor_positions.copy()  # (4, 3) m
         self.spin = drone.rotor_spin.copy()  # (4,)
-        self._torque_arms = np.stack([self.r[:, 1], -self.r[:, 0], self.spin], axis=1)  # (4, 3): thrusts -> [roll, pitch, yaw / kappa]
+        # (4, 3): rotor thrusts -> [roll, pitch, yaw / kappa] torque
+        self._torque_arms = np.stack([self.r[:, 1], -self.r[:, 0], self.spin], axis=1)
         self.omega_max = np.full(B, drone.omega_max)
         a = drone.aero
         self.drag_lin = np.tile(a.drag_linear, (B, 1))  # (B, 3)
