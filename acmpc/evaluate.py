@@ -214,6 +214,8 @@ def evaluate_controller(name: str, *, run: str | Path | None = None, reference: 
     if hasattr(controller, "ref"):
         summary["reference_lap_time"] = controller.ref.meta.get("lap_time")
         summary["mpc_lead"] = [controller.settings.thrust_lead, controller.settings.rate_lead]
+        if controller.l1_settings is not None:
+            summary["l1"] = dataclasses.asdict(controller.l1_settings)
     if hasattr(controller, "spec"):  # an exported / shipped policy
         summary["policy"] = controller.spec
         summary["run"] = summary["run"] or f"policy {controller.spec}"

@@ -354,6 +354,12 @@ def test_cli_plan_and_eval_a_baseline(toy, tmp_path):
     assert '"mpc_lead": [0.033, 0.01]' in r.output
     r = CliRunner().invoke(main, ["eval", "--controller", "mpc", "--reference", str(out), "--mpc-lead", "0.033"])
     assert r.exit_code == 2 and "--mpc-lead must be" in r.output
+    r = CliRunner().invoke(main, ["eval", "--controller", "l1mpc", "--reference", str(out), "--track", str(track_file),
+                                  "--episodes", "2", "--start-cube", "0", "--l1-unmatched-ff", "--json"])
+    assert r.exit_code == 0, r.output
+    assert '"unmatched_ff": true' in r.output
+    r = CliRunner().invoke(main, ["eval", "--controller", "mpc", "--reference", str(out), "--l1-unmatched-ff"])
+    assert r.exit_code == 2 and "is for --controller l1mpc" in r.output
     r = CliRunner().invoke(main, ["fly", "--hil", "px4-sitl", "--controller", "mpc", "--dry-run"])
     assert r.exit_code == 2 and "go together" in r.output
 

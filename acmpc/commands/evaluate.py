@@ -28,6 +28,8 @@ from quadrace.command_support import AERO_CHOICE, argv_from_params, friendly_err
               "every drone, e.g. the paper's vertical-track gust '11.5,0,0@8:10'")
 @click.option("--mpc-lead", default=None, help="mpc/l1mpc: 'THRUST,RATES' (s): send the plan's input this far "
               "ahead, a lead for the motor lag the MPC does not model, e.g. 0.033,0.01 [0,0]")
+@click.option("--l1-unmatched-ff", is_flag=True, help="l1mpc: mode B, also feed the L1 element's unmatched (sideways) "
+              "disturbance estimate into the MPC's prediction (docs/baselines.md) [mode A: thrust channel only]")
 @click.option("--track", default=None, help="evaluate on another track (same task type)")
 @click.option("--episodes", default=64, show_default=True)
 @click.option("--model", "aero", type=AERO_CHOICE, default=None, help="simulator [the run's]")
@@ -48,7 +50,8 @@ from quadrace.command_support import AERO_CHOICE, argv_from_params, friendly_err
 @friendly_errors
 def eval_cmd(run: str | None, controller: str | None, reference: str | None, policy: str | None,
              start_cube: float | None, chunk: int,
-             out_dir: str | None, gust: str | None, mpc_lead: str | None, track: str | None, episodes: int,
+             out_dir: str | None, gust: str | None, mpc_lead: str | None, l1_unmatched_ff: bool, track: str | None,
+             episodes: int,
              aero: str | None, seed: int, video: str | None, video_episodes: int, camera: str, fps: float,
              matrix: bool, profile: str | None,
              nproc: int, as_json: bool) -> None:
@@ -76,10 +79,10 @@ def eval_cmd(run: str | None, controller: str | None, reference: str | None, pol
     if distributed or controller is not None or reference is not None or start_cube is not None or gust is not None \
             or policy is not None:
         _eval_controller(run, controller, reference, start_cube, chunk, out_dir, gust, track, episodes, aero, seed,
-                         video, matrix, as_json, policy, parse_mpc_lead(mpc_lead))
+                         video, matrix, as_json, policy, parse_mpc_lead(mpc_lead), l1_unmatched_ff)
         return
-    if mpc_lead is not None:
-        raise ConfigError("--mpc-lead is for --controller mpc|l1mpc")
+    if mpc_lead is not None or l1_unmatched_ff:
+        raise ConfigError("--mpc-lead / --l1-unmatched-ff are for --controller mpc|l1mpc")
     if run is None:
         raise ConfigError("give a run folder, or --controller mpc|l1mpc --reference ref.npz")
     if matrix:
@@ -126,7 +129,7 @@ def parse_mpc_lead(text: str | None):
 
 
 def _eval_controller(run, controller, reference, start_cube, chunk, out_dir, gust, track, episodes, aero, seed,
-                     video, matrix, as_json, policy=None, tracking=None) -> None:
+                     video, matrix, as_json, policy=None, tracking=None, l1_unmatched_ff=False) -> None:
     from acmpc.checkpoint import atomic_write_text
     from acmpc.evaluate import evaluate_controller, format_summary
 
@@ -147,6 +150,13 @@ def _eval_controller(run, controller, reference, start_cube, chunk, out_dir, gus
         controller = load_checkpoint(run)["config"]["agent"]
     if tracking is not None and controller not in ("mpc", "l1mpc"):
         raise ConfigError(f"--mpc-lead is for --controller mpc|l1mpc, not {controller}")
+    l1 = None
+    if l1_unmatched_ff:
+        if controller != "l1mpc":
+            raise ConfigError(f"--l1-unmatched-ff is for --controller l1mpc, not {controller}")
+        from acmpc.baselines.l1_adaptive import L1Settings
+
+        l1 = L1Settings(unmatched_ff=True)
     if controller in ("mpc", "l1mpc") and run is not None:
         raise ConfigError(f"--controller {controller} flies a reference, not a run: drop '{run}'")
     from acmpc.distributed import init_from_env, shutdown
@@ -154,7 +164,7 @@ def _eval_controller(run, controller, reference, start_cube, chunk, out_dir, gus
     ctx = init_from_env()
     s = evaluate_controller(controller, run=run, reference=reference, track=track, episodes=episodes, aero=aero,
                             seed=seed, start_cube=start_cube, chunk=chunk, out=out_dir, progress=not as_json,
-                            env_overrides=overrides, ctx=ctx, setup=setup, tracking=tracking)
+                            env_overrides=overrides, ctx=ctx, setup=setup, tracking=tracking, l1=l1)
     shutdown(ctx)
     if s is None:  # a rank other than 0: its chunks went to rank 0
         return
