@@ -67,7 +67,8 @@ def test_every_shipped_policy_flies_its_lap_in_our_world_through_the_flight_runt
     (rep,), track = fly_policy_in_world(name, model=model, episodes=1)
     assert track == card(name)["track"] and rep.crash is None and rep.lap_time is not None
     assert rep.lap_time == pytest.approx(cells[model]["lap_time_mean"], rel=0.05)
-    assert np.all(np.isfinite(rep.p)) and rep.gate[-1] >= 7
+    # the gate counter of the last step: the lap's last gate (counting from 0) or past it
+    assert np.all(np.isfinite(rep.p)) and rep.gate[-1] >= len(load_track(track).gate_pos) - 1
 
 
 def test_replay_of_an_unknown_policy_name_lists_the_shipped_ones():
