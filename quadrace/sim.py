@@ -105,6 +105,7 @@ class Simulator:
         self._drone_index = np.arange(B)
         self._buf_head = 0
         self.delay_steps = np.zeros(B, dtype=np.int64)
+        self._uniform_delay: int | None = 0
         if self.terms.latency:
             self.set_latency(np.full(B, drone.aero.latency))
         self.time = 0.0
@@ -152,6 +153,7 @@ class Simulator:
         self.time = st.get("sim_time", self.time)
         self.rotor_speed[:], self._cmd_buf[:] = st["rotor_speed"], st["cmd_buf"]
         self._buf_head, self.delay_steps = st["buf_head"], np.array(st["delay_steps"])
+        self._note_delays()
         m.body_mass[:], m.body_inertia[:] = st["body_mass"], st["body_inertia"]
         a.k[:], a.tau[:] = st["aero_k"], st["aero_tau"]
         vi = st.get("v_induced")  # older snapshots: none, the inflow model starts from its hover value
@@ -199,6 +201,12 @@ class Simulator:
         if np.any(steps < 0) or np.any(steps >= self._delay_len):
             raise ConfigError(f"latency must be in [0, {(self._delay_len - 1) * self.physics_dt:.3f}] s")
         self.delay_steps = np.broadcast_to(steps, (self.B,)).copy()
+        self._note_delays()
+
+    def _note_delays(self) -> None:
+        """Cache whether every drone has the same delay (then the delay line reads one row, no gather)."""
+        d = self.delay_steps
+        self._uniform_delay = int(d[0]) if np.all(d == d[0]) else None
 
     def randomize(self, idx: np.ndarray, r: Randomization) -> None:
         """Apply plant parameter changes to drones ``idx`` (k,) (the inner loop keeps the nominal drone).
@@ -278,10 +286,12 @@ class Simulator:
         return crash
 
     def _delayed(self, action: np.ndarray) -> np.ndarray:
-        if not self.terms.latency or not np.any(self.delay_steps):
+        if not self.terms.latency or self._uniform_delay == 0:
             return action
         self._buf_head = (self._buf_head + 1) % self._delay_len
         self._cmd_buf[self._buf_head] = action
+        if self._uniform_delay is not None:  # the same latency for all (no randomization)
+            return self._cmd_buf[(self._buf_head - self._uniform_delay) % self._delay_len]
         rows = (self._buf_head - self.delay_steps) % self._delay_len
         return self._cmd_buf[rows, self._drone_index]
 

@@ -121,6 +121,23 @@ def test_latency_delays_response():
     assert abs(sims[0.04]) < 1e-6  # 40 ms = two control steps of pure delay
 
 
+def test_uniform_and_per_drone_latency_lines_agree():
+    """The delay line reads one row when every drone has the same latency and gathers per drone otherwise: drones
+    with the same latency fly the same in both cases, the one with more lags further."""
+    rates = {}
+    for lats in ((0.02, 0.02, 0.02), (0.02, 0.02, 0.06)):
+        sim = make_sim("realistic", n=3)
+        sim.set_latency(np.array(lats))
+        a = hover_action(3)
+        for k in range(6):
+            a[:, 1] = 2.0 + k  # a changing command, so a wrong row shows
+            sim.step(a)
+        rates[lats] = sim.state().omega[:, 0]
+    uniform, mixed = rates.values()
+    np.testing.assert_array_equal(uniform[:2], mixed[:2])
+    assert uniform[0] == uniform[2] and abs(mixed[2] - uniform[2]) > 0.1
+
+
 def test_mass_randomization_changes_plant_only():
     sim = make_sim(n=2)
     from quadrace.sim import Randomization
