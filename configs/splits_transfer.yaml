@@ -2,7 +2,8 @@
 # profile transfer_span, whose drag / inflow ranges reach the nominal world) on the SplitS track, with the
 # gate-start curriculum (half the resets start before a random gate): the one SplitS setting that has learned
 # the whole lap here (docs/training.md, 2026-12-14: 100 % at 2 M samples, nominal world); SplitS without it was
-# not retried after issue 15. Budget: 480 iterations x 25,000 = 12 M samples (the paper trained 11 h 30 on a GPU).
+# not retried after issue 15. Budget: 400 iterations x 25,000 = 10 M samples (the shipped splits_acmpc_transfer;
+# the paper trained 11 h 30 on a GPU).
 # Check: quadrace eval RUN --matrix --profile transfer_span.
 track: splits
 agent: acmpc
@@ -17,7 +18,7 @@ n_steps: 250
 minibatch_size: 2500
 epochs: 10
 hidden: [256, 256]
-iterations: 480
+iterations: 400
 seed: 0
 threads: 1
 eval_episodes: 64

@@ -1,6 +1,6 @@
 # Transfer recipe v1 on SplitS for AC-MLP (issue 8, the paper's comparison): configs/circle_transfer_mlp.yaml's
 # agent settings with configs/splits_transfer.yaml's track, world, randomization, curriculum and budget
-# (480 iterations x 25,000 = 12 M samples).
+# (400 iterations x 25,000 = 10 M samples: the shipped splits_acmlp_transfer).
 track: splits
 agent: acmlp
 drones: 100
@@ -8,7 +8,7 @@ n_steps: 250
 minibatch_size: 2500
 epochs: 10
 hidden: [256, 256]
-iterations: 480
+iterations: 400
 gate_start_prob: 0.5
 squash: tanh
 init_log_std: 0.0
