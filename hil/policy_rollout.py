@@ -24,7 +24,6 @@ class RunnerController:
 
     def reset(self, env) -> None:
         self.runner.reset()
-        self.runner.gate_idx, self.runner._p_prev = 0, None
         self._dt, self._steps, self.failures = env.sim.control_dt, 0, 0
 
     def act(self, obs: np.ndarray, env, active: np.ndarray) -> np.ndarray:

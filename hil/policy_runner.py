@@ -98,8 +98,10 @@ class PolicyRunner:
         return self.last is None or not self.last.failed
 
     def reset(self) -> None:
-        """Start of the policy phase: MPC warm start back to hover (as after an env reset), counters cleared."""
+        """Start of the policy phase: MPC warm start back to hover (as after an env reset), gate progress and
+        counters cleared."""
         self.last = None
+        self.gate_idx, self._p_prev = 0, None
         if self._tracking is not None:
             self._tracking.reset()
         if self.exported is not None:
