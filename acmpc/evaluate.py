@@ -136,6 +136,16 @@ class ControllerSetup:
         return QuadRaceVectorEnv(self.track, n, self.model, self.drone, EnvConfig(**self.overrides), seed=seed)
 
 
+def start_cube_overrides(env_overrides: dict[str, Any] | None, start_cube: float | None) -> dict[str, Any]:
+    """A copy of ``env_overrides`` with the start-position cube side (m) set when given (checked >= 0)."""
+    overrides = dict(env_overrides or {})
+    if start_cube is not None:
+        if not start_cube >= 0:
+            raise ConfigError(f"start cube must be >= 0 m, got {start_cube}")
+        overrides["start_cube"] = float(start_cube)
+    return overrides
+
+
 def controller_setup(name: str, *, run=None, reference=None, track: str | None = None, aero: str | None = None,
                      start_cube: float | None = None, env_overrides: dict[str, Any] | None = None, tracking=None,
                      l1=None) -> ControllerSetup:
@@ -144,11 +154,7 @@ def controller_setup(name: str, *, run=None, reference=None, track: str | None =
     from acmpc.controllers import make_controller
 
     controller, cfg = make_controller(name, run=run, reference=reference, settings=tracking, l1=l1)
-    overrides = dict(env_overrides or {})
-    if start_cube is not None:
-        if not start_cube >= 0:
-            raise ConfigError(f"start cube must be >= 0 m, got {start_cube}")
-        overrides["start_cube"] = float(start_cube)
+    overrides = start_cube_overrides(env_overrides, start_cube)
     if cfg is None:
         meta = controller.ref.meta
         return ControllerSetup(controller, None, track or meta.get("track"), aero or "nominal",

@@ -93,14 +93,9 @@ def exported_setup(spec: str, track: str | None = None, aero: str | None = None,
                    env_overrides: dict | None = None):
     """``quadrace eval --policy NAME``: the export and the world it flies (its own track unless ``track``; the
     realistic model unless ``aero``), as ``acmpc.evaluate.ControllerSetup``."""
-    from acmpc.evaluate import ControllerSetup
-    from quadrace import ConfigError
+    from acmpc.evaluate import ControllerSetup, start_cube_overrides
 
     ctl = ExportedController(spec)
-    overrides = dict(env_overrides or {})
-    if start_cube is not None:
-        if not start_cube >= 0:
-            raise ConfigError(f"start cube must be >= 0 m, got {start_cube}")
-        overrides["start_cube"] = float(start_cube)
+    overrides = start_cube_overrides(env_overrides, start_cube)
     m = ctl.policy.manifest
     return ControllerSetup(ctl, None, track or m["track"]["name"], aero or "realistic", m["drone"]["name"], overrides)

@@ -35,6 +35,7 @@ from acmpc.dynamics import MODELS, QuadParams, make_model
 from acmpc.solver import DiffMPC, MPCSettings
 from quadrace import ConfigError
 from quadrace.drone import DroneParams
+from quadrace.rotations import cross
 
 
 @dataclass(frozen=True)
@@ -219,6 +220,6 @@ class TrackingMPC:
         # (B, 4) [T, tau]; an elementwise product + row sum, not a BLAS matmul whose rounding depends on B
         wrench = (f[:, None, :] * self._alloc[None]).sum(-1)
         J, K, T = self._J, self._gain, self.control_dt
-        alpha = (wrench[:, 1:] - np.cross(omega, J * omega)) / J
+        alpha = (wrench[:, 1:] - cross(omega, J * omega)) / J
         w_cmd = np.clip(omega + alpha * T / (1.0 - np.exp(-K * T)), -self._rates, self._rates)
         return np.concatenate([wrench[:, :1] / self.drone.mass, w_cmd], axis=1)
