@@ -105,6 +105,9 @@ class TrainConfig:
     ent_coef: float = _opt(0.001, "entropy bonus coefficient")
     vf_coef: float = _opt(0.5, "value-loss coefficient")
     max_grad_norm: float = _opt(0.5, "gradient-norm clip")
+    smooth_coef: float = _opt(0.0, "temporal action smoothness in the actor loss (CAPS, Mysore et al. 2021): loss "
+                                   "+= w * mean |mu(o_t) - mu(o_t+1)|^2 over consecutive steps of one episode, on the "
+                                   "deterministic normalized action (0 = off; acmpc/action_smoothness.py)")
     normalize_obs: bool = _opt(False, "running mean/std observation normalization (off: it stalled racing, "
                                       "docs/training.md)")
     # --- MPVE
@@ -193,7 +196,7 @@ class TrainConfig:
             if not (math.isfinite(v) and v > 0):
                 raise bad(name, v, "must be a finite number > 0")
         for name in ("lr_final", "ent_coef", "vf_coef", "max_grad_norm", "mpve_weight", "start_cube",
-                     "action_rate_penalty"):
+                     "action_rate_penalty", "smooth_coef"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise bad(name, v, "must be a finite number >= 0")

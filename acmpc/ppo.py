@@ -24,6 +24,7 @@ import torch
 from torch import nn
 
 from acmpc import distributed
+from acmpc.action_smoothness import next_step_index, temporal_loss
 from acmpc.build import make_agent, make_env
 from acmpc.checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint, save_config
 from acmpc.config import TrainConfig
@@ -227,7 +228,9 @@ class Trainer:
         for g in self.opt.param_groups:
             g["lr"] = lr
         mb = self.ctx.shard(min(cfg.minibatch_size, n * self.ctx.world), "minibatch_size")  # per rank
-        logs: dict[str, list[float]] = {k: [] for k in ("pg_loss", "v_loss", "entropy", "kl", "clipfrac", "mpve_loss")}
+        nxt = torch.as_tensor(next_step_index(buf.dones)) if cfg.smooth_coef else None
+        logs: dict[str, list[float]] = {k: [] for k in ("pg_loss", "v_loss", "entropy", "kl", "clipfrac", "mpve_loss",
+                                                        "smooth_loss")}
         for epoch in range(cfg.epochs):
             if schedule is None:
                 perm = torch.randperm(n)
@@ -248,6 +251,13 @@ class Trainer:
                     m_loss = value_loss(*mpve_pairs(self.agent.value, mpve[0][:, idx], mpve[1][:, idx], cfg.gamma))
                     loss = loss + cfg.mpve_weight * cfg.vf_coef * m_loss
                     logs["mpve_loss"].append(float(m_loss.detach()))
+                if nxt is not None:  # CAPS temporal term: the same drone's next step, within its episode
+                    has = nxt[idx] >= 0
+                    j = nxt[idx][has]
+                    out_next = self.agent.actor(flat["obs"][j], flat["x0"][j], None if u_init is None else u_init[:, j])
+                    s_loss = temporal_loss(out.mean[has], out_next.mean)
+                    loss = loss + cfg.smooth_coef * s_loss
+                    logs["smooth_loss"].append(float(s_loss.detach()))
                 if not torch.isfinite(loss):
                     raise TrainingDiverged(f"loss became {float(loss)} at iteration {self.iteration}; stopping. "
                                            + last_good_message(self.out))
