@@ -205,6 +205,8 @@ def test_learning_curve_studies_quick_schema_and_resume(tmp_path, name, monkeypa
     data = json.loads((tmp_path / name / f"{name}.json").read_text())
     assert data["study"] == name and (tmp_path / name / f"{name}.png").exists()
     assert f"| {only[0]} |" in res["markdown"]
+    rows = [ln for ln in res["markdown"].splitlines() if ln.startswith("| ") and "---" not in ln]
+    assert len(rows) == 1 + len(only) and all(ln.count("|") == 9 for ln in rows), rows  # header + one per arm
 
     def no_training(*a, **k):
         raise AssertionError("a finished run was trained again")

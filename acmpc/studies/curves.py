@@ -91,19 +91,29 @@ def _curve(run: Path) -> dict[str, list[float]]:
 
 def format_table(res: dict[str, Any]) -> str:
     lines = [f"**{res['study']}** ({len(res['seeds'])} seeds each: {res['seeds']}); the paper: {res['paper']}", "",
-             "| arm | change | eval success, mean (min-max) | lap (s) | samples to 90 % training success | "
-             "wall per run (min) |", "|---|---|---|---|---|---|"]
+             "| arm | change | eval success, mean (min-max) | lap (s) | eval gates | training return, last 5 "
+             "iterations | samples to 90 % training success | wall per run (min) |",
+             "|---|---|---|---|---|---|---|---|"]
     for arm, a in res["arms"].items():
         s, lap, n90 = a["spread"]["eval_success_rate"], a["spread"]["eval_lap_time"], \
             a["spread"]["samples_to_train_success_0.9"]
         walls = [c["wall_s"][-1] / 60 for c in a["curves"] if c["wall_s"]]
         change = ", ".join(f"{k}={v}" for k, v in a["change"].items())
+        gates = a["spread"]["eval_gates_passed"]
         lines.append(f"| {arm} | {change} | {100 * s['mean']:.1f} % ({100 * s['min']:.0f}-{100 * s['max']:.0f}) | "
                      + ("-" if lap["n"] == 0 else f"{lap['mean']:.2f}") + " | "
+                     + ("-" if gates["n"] == 0 else f"{gates['mean']:.2f}") + " | "
+                     + _final_return(a["curves"]) + " | "
                      + ("never" if n90["n"] == 0 else f"{n90['mean'] / 1e6:.2f} M ({n90['n']} of "
                                                       f"{len(a['rows'])} seeds)")
                      + (f" | {np.mean(walls):.1f} |" if walls else " | - |"))
     return "\n".join(lines)
+
+
+def _final_return(curves: list[dict[str, list[float]]], last: int = 5) -> str:
+    """Mean episode return of each seed's last ``last`` iterations, averaged over the seeds ("-" if none)."""
+    per_seed = [np.mean(r) for c in curves if (r := [v for v in c["return"][-last:] if v is not None])]
+    return "-" if not per_seed else f"{np.mean(per_seed):.1f}"
 
 
 def plot(res: dict[str, Any], path: str) -> None:
