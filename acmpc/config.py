@@ -68,8 +68,9 @@ class TrainConfig:
     start_cube: float = _opt(1.0, "side (m) of the start-position cube")
     gate_start_prob: float = _opt(0.0, "curriculum: fraction of resets started before a random gate "
                                        "(quadrace.env.EnvConfig)")
-    action_rate_penalty: float = _opt(0.0, "smoothness term: reward -= w * |normalized action change|^2 per step "
-                                           "(0 = the paper's reward)")
+    action_rate_penalty: float = _opt(0.0, "reward -= w * |normalized change of the sampled action|^2 per step "
+                                           "(0 = the paper's reward; measured: it mostly penalizes the exploration "
+                                           "noise, use --smooth-coef for smoother policies, docs/training.md)")
     randomize: str | None = _opt(None, "plant randomization profile (assets/randomization/<name>.yaml or a path), "
                                        "redrawn per drone at every reset; needs the profile's --aero-model")
     rate_loop: str = _opt("quadrace", "body-rate loop of the world: quadrace (ours: P + gyroscopic feed-forward) or "
