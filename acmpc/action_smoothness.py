@@ -8,8 +8,8 @@ AC-MPC, differentiated through the solver like the PPO loss). Why a loss and not
 penalty (``EnvConfig.action_rate_penalty``): that penalty sees the *sampled* actions, whose step-to-step change is
 dominated by the exploration noise (E|a_t - a_t-1|^2 = |mu_t - mu_t-1|^2 + sigma_t^2 + sigma_t-1^2 per axis), so
 a weight large enough to matter for the mean's jitter mostly rewards a smaller sigma: on the circle transfer
-recipe, weight 1 took the policy entropy from 0.81 to -2.7 in 35 iterations and it never passed a gate
-(docs/training.md). L_T acts on the mean only and leaves exploration to PPO.
+recipe, weight 1 took the policy entropy from 0.81 to -2.7 in 35 iterations while the return stayed at its
+starting -15 (docs/training.md). L_T acts on the mean only and leaves exploration to PPO.
 """
 
 from __future__ import annotations
