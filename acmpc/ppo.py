@@ -252,8 +252,9 @@ class Trainer:
                     loss = loss + cfg.mpve_weight * cfg.vf_coef * m_loss
                     logs["mpve_loss"].append(float(m_loss.detach()))
                 if nxt is not None:  # CAPS temporal term: the same drone's next step, within its episode
-                    has = nxt[idx] >= 0
-                    j = nxt[idx][has]
+                    j = nxt[idx]
+                    has = j >= 0
+                    j = j[has]
                     out_next = self.agent.actor(flat["obs"][j], flat["x0"][j], None if u_init is None else u_init[:, j])
                     s_loss = temporal_loss(out.mean[has], out_next.mean)
                     loss = loss + cfg.smooth_coef * s_loss
