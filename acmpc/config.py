@@ -125,6 +125,9 @@ class TrainConfig:
     threads: int = _opt(1, "torch intra-op threads; 0 = torch default (all cores: faster on an idle machine, "
                            "collapses on a shared one)")
     eval_episodes: int = _opt(64, "episodes of the final eval; 0 = skip")
+    select_every: int = _opt(0, "iterations between evals on the training world that keep the best policy so far "
+                                "as RUN/best (success, then lap; acmpc/checkpoint_selection.py); 0 = off")
+    select_episodes: int = _opt(64, "starts (and randomized plants) of each selection eval")
 
     @property
     def log_std_init(self) -> float:
@@ -189,7 +192,9 @@ class TrainConfig:
         for name in ("total_samples", "checkpoint_every", "mpc_max_iter"):
             if getattr(self, name) < 1:
                 raise bad(name, getattr(self, name), "must be >= 1")
-        for name in ("seed", "threads", "eval_episodes"):
+        if self.select_episodes < 1:
+            raise bad("select_episodes", self.select_episodes, "must be >= 1")
+        for name in ("seed", "threads", "eval_episodes", "select_every"):
             if getattr(self, name) < 0:
                 raise bad(name, getattr(self, name), "must be >= 0")
         for name in ("lr", "clip", "mpc_tol", "mpc_u_tol", "q_max", "p_max"):

@@ -27,6 +27,7 @@ from acmpc import distributed
 from acmpc.action_smoothness import next_step_index, temporal_loss
 from acmpc.build import make_agent, make_env
 from acmpc.checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint, save_config
+from acmpc.checkpoint_selection import is_better, selection_eval, write_best
 from acmpc.config import TrainConfig
 from acmpc.distributed import DistContext, RankLost
 from acmpc.mpve import mpve_pairs, rollout_predictions
@@ -115,6 +116,7 @@ class Trainer:
         self.mpc_failures = 0
         self.mpc_unconverged = 0  # solves that ended at max_iter without meeting the solver's convergence test
         self.best_lap = float("nan")  # s, fastest successful training lap so far (real starts only)
+        self.best_selection: dict[str, Any] | None = None  # best selection eval so far (RUN/best), rank 0
         self._collapse_warned = False
         if ckpt is not None:
             restore_trainer(self, ckpt)
@@ -289,6 +291,15 @@ class Trainer:
         """Policy std (geometric mean over the axes) below half its initial value while nothing succeeds."""
         return self._std_geomean() < 0.5 * math.exp(self.cfg.log_std_init) and not row["success_rate"] > 0
 
+    def _select(self) -> dict[str, float]:
+        """Selection eval on the training world; a better policy than any before becomes RUN/best
+        (``acmpc.checkpoint_selection``). Before the checkpoint, which stores the best score."""
+        result = selection_eval(self)
+        if is_better(result, self.best_selection):
+            self.best_selection = result
+            write_best(self, result)
+        return {"select_success": result["success"], "select_lap": result["lap"], "select_return": result["return"]}
+
     # ---------------- main loop
     def train(self, progress: bool = True, stop_after: int | None = None) -> list[dict[str, float]]:
         """Run until ``cfg.num_iterations`` (or ``stop_after`` more iterations, to simulate an interruption)."""
@@ -332,6 +343,9 @@ class Trainer:
                 self.best_lap = float(np.nanmin([self.best_lap, *stats.lap_times]))
             row["best_lap_time"] = self.best_lap
             row["entropy_collapse"] = float(self._entropy_collapsed(row))
+            if self.ctx.is_main and cfg.select_every and (self.iteration % cfg.select_every == 0
+                                                          or self.iteration == cfg.num_iterations):
+                row |= self._select()
             self.history.append(row)
             if self.ctx.is_main:  # before the checkpoint: rows past the checkpoint are dropped on resume
                 log.write(row)

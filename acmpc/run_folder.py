@@ -14,7 +14,8 @@ from acmpc.checkpoint import CHECKPOINT_NAME, atomic_write_text
 from acmpc.config import TrainConfig
 from quadrace import ConfigError
 
-RESUMABLE = ("iterations", "total_samples", "threads", "eval_episodes", "checkpoint_every")  # may change on resume
+RESUMABLE = ("iterations", "total_samples", "threads", "eval_episodes", "checkpoint_every",
+             "select_every")  # may change on resume
 
 
 def resumed_config(saved: TrainConfig, changes: dict[str, Any], completed: int, source: str) -> TrainConfig:

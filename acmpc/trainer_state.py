@@ -8,6 +8,7 @@ import torch
 
 from acmpc import distributed
 from acmpc.checkpoint import CHECKPOINT_NAME
+from acmpc.checkpoint_selection import best_after_resume
 from acmpc.run_folder import truncate_metrics
 from quadrace import ConfigError
 
@@ -29,7 +30,7 @@ def checkpoint_payload(tr: Trainer) -> dict[str, Any]:
         "config": tr.cfg.to_dict(), "iteration": tr.iteration, "samples": tr.samples,
         "agent": tr.agent.state_dict(), "optimizer": tr.opt.state_dict(), "normalizer": tr.norm.state_dict(),
         **ranks[0], "mpc_failures": tr.mpc_failures,
-        "mpc_unconverged": tr.mpc_unconverged, "best_lap": tr.best_lap,
+        "mpc_unconverged": tr.mpc_unconverged, "best_lap": tr.best_lap, "selection_best": tr.best_selection,
         "obs_dim": tr.env.obs_dim, "track": tr.cfg.track, "agent_kind": tr.cfg.agent,
     }
     if tr.ctx.active:
@@ -41,6 +42,9 @@ def restore_trainer(tr: Trainer, ckpt: dict[str, Any]) -> None:
     """Load a checkpoint into a freshly built ``tr``. Same rank count: every rank continues its own drones
     exactly; another one: networks, optimizer, normalizer and counters are kept, the episodes start afresh."""
     src = tr.out / CHECKPOINT_NAME
+    if ckpt.get("policy_only"):
+        raise ConfigError(f"{src}: a selected policy (RUN/best, acmpc/checkpoint_selection.py) holds the policy "
+                          "only and does not resume; resume the run folder above it")
     if ckpt.get("track") != tr.cfg.track or ckpt.get("agent_kind") != tr.cfg.agent:
         raise ConfigError(f"{src}: checkpoint is for track {ckpt.get('track')!r} / agent "
                           f"{ckpt.get('agent_kind')!r}, not {tr.cfg.track!r} / {tr.cfg.agent!r}")
@@ -63,5 +67,6 @@ def restore_trainer(tr: Trainer, ckpt: dict[str, Any]) -> None:
     tr.mpc_failures = ckpt.get("mpc_failures", 0)
     tr.mpc_unconverged = ckpt.get("mpc_unconverged", 0)
     tr.best_lap = ckpt.get("best_lap", float("nan"))
+    tr.best_selection = best_after_resume(tr.out, ckpt.get("selection_best"))
     if tr.ctx.is_main:
         truncate_metrics(tr.out, tr.iteration)

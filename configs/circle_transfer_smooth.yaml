@@ -20,3 +20,5 @@ seed: 0
 threads: 1
 eval_episodes: 64
 smooth_coef: 2.0
+# keep the best policy on the training world as RUN/best (every 8 iterations; training itself is unchanged)
+select_every: 8

@@ -103,6 +103,14 @@ def train(out, resume, config_file, seeds, jobs, nproc, max_restarts, **flags) -
     if last:
         click.echo(f"done: {trainer.samples} samples, last iteration {last['samples_per_s']:.0f} samples/s, "
                    f"success {last['success_rate']:.2f}, return {last['return']:.2f}")
+    best = trainer.best_selection
+    if best is not None:
+        from acmpc.checkpoint_selection import BEST_DIR, selection_world
+
+        lap = f", lap {best['lap']:.2f} s" if best["lap"] == best["lap"] else ""
+        click.echo(f"best policy: iteration {best['iteration']} ({best['samples'] / 1e6:.2f} M samples), success "
+                   f"{best['success']:.2f}{lap} on {selection_world(cfg)} -> {run_dir}/{BEST_DIR} "
+                   f"(quadrace eval {run_dir}/{BEST_DIR} --matrix)")
     if cfg.eval_episodes and finished_before and Path(run_dir, "eval.json").exists():
         click.echo(f"the run was already complete; its eval is {run_dir}/eval.json (re-run it with `quadrace eval`)")
     elif cfg.eval_episodes:
