@@ -4,9 +4,9 @@ PPO's last iterate is not its best: a run can end in a phase where it trades suc
 smooth recipe's seed 2 ended at 0.83 training success after 0.93 a few iterations before; docs/training.md).
 Every ``select_every`` iterations (and after the last one) the trainer flies the policy mean from
 ``select_episodes`` fixed starts on the world it trains on: its aero model and, when the run randomizes, the
-same ``select_episodes`` plants of its profile each time (drawn with ``SELECT_SEED``). The best score so far,
-success rate first, then the mean lap time, then the mean return, is written as ``RUN/best/`` (an ordinary policy folder:
-``quadrace eval RUN/best``, ``quadrace export RUN/best``, ``--matrix``).
+same ``select_episodes`` plants of its profile each time (drawn with ``SELECT_SEED``). The best score so far
+(success rate first, then the mean lap time, then the mean return) is written as ``RUN/best/``, an ordinary
+policy folder: ``quadrace eval RUN/best``, ``quadrace export RUN/best``, ``--matrix``.
 
 The selection never sees the test: ``SELECT_SEED`` is not the seed of ``quadrace eval`` / ``--matrix`` (12345),
 and the nominal / latency / PX4 rate-loop cells of the matrix are not the training world.
@@ -57,7 +57,7 @@ def training_world_overrides(cfg) -> dict[str, Any]:
 
 def selection_eval(tr: Trainer) -> dict[str, Any]:
     """Fly ``tr``'s policy mean from the fixed selection starts: {"iteration", "samples", "success", "lap",
-    "gates", "return"}. Leaves the trainer's torch RNG as it found it (turning selection on does not change training)."""
+    "gates", "return"}. Leaves the trainer's torch RNG as it found it (selection does not change training)."""
     from acmpc.evaluate import evaluate_agent
 
     cfg = tr.cfg
