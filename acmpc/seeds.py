@@ -9,10 +9,14 @@ shared machine slow each other down many times over).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
-from concurrent.futures import ProcessPoolExecutor
+import signal
+import sys
+import threading
+from collections.abc import Iterator
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
@@ -127,18 +131,33 @@ def train_seeds(cfg: TrainConfig, seeds: list[int], out: str | Path, jobs: int =
     if jobs <= 1:
         rows = [train_one(c, r, progress=progress) for c, r in zip(cfgs, runs, strict=True)]
     else:
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn")) as pool:
-            rows = list(pool.map(train_one, cfgs, runs))
+        # a Pool, not a ProcessPoolExecutor: leaving its block terminates the workers, and SIGTERM on this process
+        # leaves it (a `kill` of a study used to leave its trainings running on as orphans)
+        with get_context("spawn").Pool(jobs) as pool, _sigterm_exits():
+            rows = pool.starmap(train_one, zip(cfgs, runs, strict=True), chunksize=1)
     result = summarize(rows)
     atomic_write_text(out / "seeds.json", json.dumps(result, indent=1, default=float))
     atomic_write_text(out / "seeds.md", format_table(result) + "\n")
     return result
 
 
+@contextlib.contextmanager
+def _sigterm_exits() -> Iterator[None]:
+    """Inside: SIGTERM raises SystemExit(143) (so the worker pool's block is left and its workers terminated)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
 def _check_same(saved: TrainConfig, cfg: TrainConfig, where: Path) -> None:
     from quadrace import ConfigError
 
-    ignore = {"seed", "threads", "iterations", "total_samples", "eval_episodes"}
+    ignore = {"seed", "threads", "iterations", "total_samples", "eval_episodes", "select_every"}
     a, b = saved.to_dict(), cfg.to_dict()
     b["init_log_std"] = cfg.log_std_init  # the Trainer stores the resolved default
     diff = [k for k in a if k not in ignore and a[k] != b.get(k)]
