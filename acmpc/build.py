@@ -47,7 +47,7 @@ def make_agent(cfg: TrainConfig, env: QuadRaceVectorEnv) -> ActorCritic:
     else:
         actor = MPCActor(env.obs_dim, env.drone, scale, cfg.horizon, cfg.mpc_model, cfg.cost, cfg.hidden,
                          cfg.q_min, cfg.q_max, cfg.p_max, cfg.mpc_max_iter, cfg.mpc_tol, cfg.squash,
-                         dt=env.sim.control_dt, u_tol=cfg.mpc_u_tol)
+                         dt=env.sim.control_dt, u_tol=cfg.mpc_u_tol, rate_map=cfg.mpc_rate_map)
     return ActorCritic(actor, env.obs_dim, cfg.hidden, cfg.log_std_init)
 
 

@@ -88,6 +88,10 @@ class TrainConfig:
     mpc_tol: float = _opt(1e-3, "MPC converged if the absolute projected gradient (cost per N or rad/s) is below "
                                 "this, or ...")
     mpc_u_tol: float = _opt(1e-2, "... the last full Newton step moved no input more than this (N, rad/s)")
+    mpc_rate_map: str = _opt("predicted", "rotor model's plan -> rate command: predicted = the MPC's omega one step "
+                                          "ahead; rate_loop_inverse = the command that makes the world's P rate loop "
+                                          "reach it in one step (acmpc.policy.rate_loop_lead)",
+                             choices=("predicted", "rate_loop_inverse"))
     hidden: list[int] = _opt([512, 512], "hidden layer sizes of actor and critic, e.g. 512,512")
     init_log_std: float | None = _opt(None, "initial log-std per axis of the pre-squash Gaussian (unset: -1.2 "
                                             "for acmpc, 0.0 for acmlp)")
@@ -206,6 +210,10 @@ class TrainConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise bad(name, v, "must be a finite number >= 0")
+        if self.mpc_rate_map not in ("predicted", "rate_loop_inverse"):
+            raise bad("mpc_rate_map", self.mpc_rate_map, "must be predicted or rate_loop_inverse")
+        if self.mpc_rate_map != "predicted" and self.agent == "acmpc" and self.mpc_model != "rotor":
+            raise bad("mpc_rate_map", self.mpc_rate_map, "needs mpc_model rotor (ctbr commands its rates directly)")
         if self.init_log_std is not None and not (math.isfinite(self.init_log_std) and -10 <= self.init_log_std <= 3):
             raise bad("init_log_std", self.init_log_std, "must be in [-10, 3] or null")
         if not self.hidden or any(h < 1 or h > 65536 for h in self.hidden):

@@ -78,14 +78,30 @@ def shift_warm_start(u: torch.Tensor) -> torch.Tensor:
     return torch.cat([u[1:], u[-1:]], dim=0).float()
 
 
-def mpc_action(kind: str, u: torch.Tensor, x: torch.Tensor, mass: float) -> torch.Tensor:
+RATE_MAPS = ("predicted", "rate_loop_inverse")
+
+
+def rate_loop_lead(drone: DroneParams, dt: float) -> np.ndarray:
+    """(3,) factor ``1 / (1 - exp(-K dt))`` per body axis of the world's P rate loop (gain K = ``drone.rate_gain``,
+    1/s): over one control period dt that loop moves the rate (omega_cmd - omega) (1 - exp(-K dt)) of the way, so
+    ``omega_cmd = omega_0 + lead (omega_1 - omega_0)`` reaches the MPC's predicted omega_1 after dt (4s drone, 50 Hz:
+    3.03, 3.03, 5.52). The tracking MPC's ``rotor_to_ctbr`` is the same inversion."""
+    return 1.0 / (1.0 - np.exp(-np.asarray(drone.rate_gain, dtype=float) * dt))
+
+
+def mpc_action(kind: str, u: torch.Tensor, x: torch.Tensor, mass: float,
+               rate_lead: torch.Tensor | None = None) -> torch.Tensor:
     """Physical action [c (m/s^2), wx, wy, wz (rad/s)] (B, 4) from an MPC solution u (N, B, nu), x (N, B, nx).
 
-    rotor: c = sum(u_0) / m, rates = the predicted body rates one step ahead x[1, :, 10:13];
+    rotor: c = sum(u_0) / m, rates = the predicted body rates one step ahead x[1, :, 10:13] (``rate_lead`` None:
+    ``mpc_rate_map: predicted``), or with ``rate_lead`` (3,) the command that makes the world's rate loop reach
+    them, ``omega_0 + rate_lead (omega_1 - omega_0)`` (``rate_loop_inverse``, :func:`rate_loop_lead`);
     ctbr: u = [T, wx, wy, wz]: c = u_0[0] / m, rates = u_0[1:4]."""
     if kind == "rotor":
         thrust = u[0].sum(dim=-1, keepdim=True) / mass
         rates = x[1, :, 10:13]
+        if rate_lead is not None:
+            rates = x[0, :, 10:13] + rate_lead.to(x.dtype) * (rates - x[0, :, 10:13])
     else:
         thrust = u[0, :, :1] / mass
         rates = u[0, :, 1:4]
@@ -93,11 +109,11 @@ def mpc_action(kind: str, u: torch.Tensor, x: torch.Tensor, mass: float) -> torc
 
 
 def mpc_mean(mpc, kind: str, mass: float, scale: ActionScale, C: torch.Tensor, c: torch.Tensor,
-             x0_centred: torch.Tensor, u_init: torch.Tensor | None = None):
+             x0_centred: torch.Tensor, u_init: torch.Tensor | None = None, rate_lead: torch.Tensor | None = None):
     """The AC-MPC actor's deterministic step after the cost map, shared by ``MPCActor`` and the flight runtime
     (``hil.export``): solve, map the solution to the action, normalize. Returns (mean (B, 4) in [-1, 1], sol)."""
     sol = mpc(x0_centred.to(C.dtype), C, c, u_init=u_init)
-    mean = scale.to_normalized_t(mpc_action(kind, sol.u, sol.x, mass)).clamp(-1.0, 1.0)
+    mean = scale.to_normalized_t(mpc_action(kind, sol.u, sol.x, mass, rate_lead)).clamp(-1.0, 1.0)
     return mean, sol
 
 
@@ -125,11 +141,17 @@ class MPCActor(nn.Module):
     def __init__(self, obs_dim: int, drone: DroneParams, scale: ActionScale, horizon: int = 2,
                  mpc_model: str = "rotor", cost: str = "diag", hidden: list[int] | None = None,
                  q_min: float = 0.1, q_max: float = 1e5, p_max: float = 100.0, max_iter: int = 5,
-                 tol: float = 1e-3, squash: str = "tanh", dt: float = 0.02, u_tol: float = 1e-2):
+                 tol: float = 1e-3, squash: str = "tanh", dt: float = 0.02, u_tol: float = 1e-2,
+                 rate_map: str = "predicted"):
         """``dt``: the MPC model's step (s) = the env's control period (``make_agent`` passes it). ``tol`` /
         ``u_tol``: the solver's convergence thresholds (absolute projected gradient / last Newton step in N or
-        rad/s; :mod:`acmpc.solver`)."""
+        rad/s; :mod:`acmpc.solver`). ``rate_map``: how the rotor model's plan becomes the rate command
+        (:func:`mpc_action`; ``rate_loop_inverse`` only for ``rotor``)."""
         super().__init__()
+        if rate_map not in RATE_MAPS or (rate_map != "predicted" and mpc_model != "rotor"):
+            raise ValueError(f"rate_map {rate_map!r} needs one of {RATE_MAPS} ('rate_loop_inverse': rotor model)")
+        self.rate_map = rate_map
+        self.rate_lead = None if rate_map == "predicted" else torch.as_tensor(rate_loop_lead(drone, dt))
         self.squash = squash
         from acmpc.dynamics import make_model
         from acmpc.solver import DiffMPC, MPCSettings
@@ -151,7 +173,8 @@ class MPCActor(nn.Module):
 
     def forward(self, obs: torch.Tensor, x0: torch.Tensor, u_init: torch.Tensor | None = None) -> ActorOutput:
         C, c = self.costmap(obs)
-        mean, sol = mpc_mean(self.mpc, self.kind, self.mass, self.scale, C, c, self.centred(x0), u_init)
+        mean, sol = mpc_mean(self.mpc, self.kind, self.mass, self.scale, C, c, self.centred(x0), u_init,
+                             self.rate_lead)
         return ActorOutput(mean=mean, loc=loc_from_action(self.squash, mean), u=sol.u, x=sol.x, failed=sol.failed,
                            iters=sol.iters, converged=sol.converged)
 

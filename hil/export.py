@@ -19,7 +19,8 @@ Manifest:
     network          see above; its arrays' names and shapes must be exactly the rebuilt module's
     mpc              null (mlp) or {"horizon", "model" (rotor|ctbr), "integrator" (rk4|euler), "dt" (s, = the
                      flight's control period), "settings" (``MPCSettings`` fields, ranges checked), "cost",
-                     "centred": "positions" (x0[:3] zeroed), "warm_start": "shift", "action_map" (= model), "mass",
+                     "centred": "positions" (x0[:3] zeroed), "warm_start": "shift", "action_map" (= model, or
+                     "rotor+rate_loop_inverse" with "rate_lead" [3]: acmpc.policy.mpc_action), "mass",
                      "nu", "tau_ref" (the cost map's reference)}
     drone            DroneParams.to_dict(); track: the track as a ``track_from_dict`` mapping
     source           {"run": ..., "created": ...}
@@ -278,8 +279,11 @@ def mpc_block(actor: Any) -> dict[str, Any]:
     m = actor.model
     return {"horizon": int(actor.N), "model": actor.kind, "integrator": m.integrator, "dt": float(m.dt),
             "settings": dataclasses.asdict(actor.mpc.settings), "cost": actor.costmap.kind, "centred": "positions",
-            "warm_start": "shift", "action_map": actor.kind, "mass": float(actor.mass), "nu": int(m.nu),
-            "hover_u": [float(x) for x in m.hover_u], "tau_ref": [float(x) for x in actor.costmap.tau_ref]}
+            "warm_start": "shift", "action_map": actor.kind if getattr(actor, "rate_lead", None) is None
+            else f"{actor.kind}+{actor.rate_map}", "mass": float(actor.mass), "nu": int(m.nu),
+            "hover_u": [float(x) for x in m.hover_u], "tau_ref": [float(x) for x in actor.costmap.tau_ref],
+            **({} if getattr(actor, "rate_lead", None) is None
+               else {"rate_lead": [float(v) for v in actor.rate_lead]})}
 
 
 def export_run(run: str | Path, out: str | Path) -> Path:

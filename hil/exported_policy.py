@@ -47,7 +47,8 @@ class MPCRuntime:
         missing = [k for k in MPC_KEYS if k not in mpc]
         if missing:
             raise ConfigError(f"{source}: AC-MPC manifest lacks mpc.{', mpc.'.join(missing)}")
-        if mpc["model"] not in ("rotor", "ctbr") or mpc["action_map"] != mpc["model"]:
+        if mpc["model"] not in ("rotor", "ctbr") or mpc["action_map"] not in (
+                mpc["model"], "rotor+rate_loop_inverse" if mpc["model"] == "rotor" else None):
             raise ConfigError(f"{source}: unsupported MPC model / action map {mpc['model']!r} / {mpc['action_map']!r}")
         if mpc["integrator"] not in ("rk4", "euler"):
             raise ConfigError(f"{source}: unsupported integrator {mpc['integrator']!r} (rk4|euler)")
@@ -86,6 +87,18 @@ class MPCRuntime:
         if self.tau_ref.shape != hover_ref.shape or not np.allclose(self.tau_ref, hover_ref, rtol=1e-5, atol=1e-6):
             raise ConfigError(f"{source}: mpc.tau_ref must be the {mpc['model']} model's hover reference "
                               f"(state, input) for this drone, {np.round(hover_ref, 4).tolist()}")
+        self.rate_lead = None
+        if mpc["action_map"] == "rotor+rate_loop_inverse":  # the rate command inverts the world's P rate loop
+            from acmpc.policy import rate_loop_lead
+
+            want = rate_loop_lead(drone, self.dt)
+            lead = mpc.get("rate_lead")
+            if not (isinstance(lead, list) and len(lead) == 3 and all(
+                    isinstance(v, (int, float)) and not isinstance(v, bool) for v in lead)
+                    and np.allclose(lead, want, rtol=1e-6)):
+                raise ConfigError(f"{source}: mpc.rate_lead must be 1 / (1 - exp(-rate_gain dt)) of the manifest "
+                                  f"drone, {np.round(want, 6).tolist()}, got {lead!r}")
+            self.rate_lead = torch.as_tensor(want)
         self._hover = torch.as_tensor(np.asarray(self.model.hover_u), dtype=torch.float32).expand(h, 1, -1).clone()
         self.u_prev: Any = None
 
@@ -104,7 +117,8 @@ class MPCRuntime:
             u_init = self._hover.expand(-1, B, -1).clone()
         else:
             u_init = self.u_prev
-        mean, sol = mpc_mean(self.mpc, self.kind, self.mass, self.scale, C, c, centre_state(x0), u_init)
+        mean, sol = mpc_mean(self.mpc, self.kind, self.mass, self.scale, C, c, centre_state(x0), u_init,
+                             self.rate_lead)
         self.u_prev = shift_warm_start(sol.u)  # the trainer's rollout warm start
         return mean, sol
 

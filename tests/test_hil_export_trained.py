@@ -23,6 +23,7 @@ from quadrace.track import load_track
 VARIANTS = {
     "acmpc": dict(agent="acmpc"),
     "acmpc_ctbr_chol": dict(agent="acmpc", mpc_model="ctbr", cost="cholesky"),
+    "acmpc_rate_inverse": dict(agent="acmpc", mpc_rate_map="rate_loop_inverse"),
     "acmlp": dict(agent="acmlp"),
 }
 
@@ -148,6 +149,22 @@ def test_loader_refuses_tampered_acmpc_exports(runs, tmp_path, change, match):
                                                                                        track))
         else:
             load_policy(bad)
+
+
+@pytest.mark.parametrize("change, match", [
+    (lambda m: m["mpc"]["rate_lead"].__setitem__(0, 1.0), "rate_lead must be"),
+    (lambda m: m["mpc"].pop("rate_lead"), "rate_lead must be"),
+    (lambda m: m["mpc"].update(rate_lead=[True, 3.0, 5.5]), "rate_lead must be"),
+    (lambda m: m["mpc"].update(action_map="rotor+rate_loop_forward"), "unsupported MPC model / action map"),
+])
+def test_loader_refuses_a_tampered_rate_map(runs, tmp_path, change, match):
+    """The rate-loop inverse's factors are the manifest drone's (a policy would otherwise over- or under-rotate)."""
+    src = runs["acmpc_rate_inverse"][1]
+    m = read_manifest(src)
+    assert m["mpc"]["action_map"] == "rotor+rate_loop_inverse"
+    np.testing.assert_allclose(m["mpc"]["rate_lead"], [3.033, 3.033, 5.517], atol=1e-3)  # 4s, K 20/20/10, 50 Hz
+    with pytest.raises(ConfigError, match=match):
+        load_policy(rewrite_policy_file(src, tmp_path / "bad.pt", change, reseal=True))
 
 
 def test_cli_export_and_bench_policy(runs, tmp_path):
