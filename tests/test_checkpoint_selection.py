@@ -98,3 +98,19 @@ def test_select_episodes_must_be_positive():
         tiny_cfg(select_episodes=0).validate()
     with pytest.raises(ConfigError, match="select_every"):
         tiny_cfg(select_every=-1).validate()
+
+
+def test_train_command_names_the_selected_policy_and_refuses_to_resume_it(tmp_path):
+    from click.testing import CliRunner
+
+    from cli import main
+
+    run = tmp_path / "run"
+    args = ["train", "--track", "hover", "--agent", "acmlp", "--drones", "4", "--n-steps", "10", "--minibatch", "20",
+            "--epochs", "1", "--iterations", "2", "--hidden", "8", "--eval-episodes", "2", "--select-every", "1",
+            "--select-episodes", "4", "--out", str(run)]
+    res = CliRunner().invoke(main, args)
+    assert res.exit_code == 0, res.output
+    assert f"-> {run}/best (quadrace eval {run}/best --matrix)" in res.output
+    res = CliRunner().invoke(main, ["train", "--resume", str(run / BEST_DIR), "--iterations", "3"])
+    assert res.exit_code == 2 and "does not resume" in res.output
