@@ -90,7 +90,7 @@ class TrainConfig:
     mpc_u_tol: float = _opt(1e-2, "... the last full Newton step moved no input more than this (N, rad/s)")
     mpc_rate_map: str = _opt("predicted", "rotor model's plan -> rate command: predicted = the MPC's omega one step "
                                           "ahead; rate_loop_inverse = the command that makes the world's P rate loop "
-                                          "reach it in one step (acmpc.policy.rate_loop_lead)",
+                                          "reach it in one step (quadrace.rate_controller.rate_loop_lead)",
                              choices=("predicted", "rate_loop_inverse"))
     hidden: list[int] = _opt([512, 512], "hidden layer sizes of actor and critic, e.g. 512,512")
     init_log_std: float | None = _opt(None, "initial log-std per axis of the pre-squash Gaussian (unset: -1.2 "

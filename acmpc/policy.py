@@ -25,6 +25,7 @@ from torch import nn
 from acmpc.costmap import CostMap, mlp
 from acmpc.distributions import ActionDistribution, loc_from_action, squash_action
 from quadrace.drone import DroneParams
+from quadrace.rate_controller import rate_loop_lead
 
 
 @dataclass(frozen=True)
@@ -79,14 +80,6 @@ def shift_warm_start(u: torch.Tensor) -> torch.Tensor:
 
 
 RATE_MAPS = ("predicted", "rate_loop_inverse")
-
-
-def rate_loop_lead(drone: DroneParams, dt: float) -> np.ndarray:
-    """(3,) factor ``1 / (1 - exp(-K dt))`` per body axis of the world's P rate loop (gain K = ``drone.rate_gain``,
-    1/s): over one control period dt that loop moves the rate (omega_cmd - omega) (1 - exp(-K dt)) of the way, so
-    ``omega_cmd = omega_0 + lead (omega_1 - omega_0)`` reaches the MPC's predicted omega_1 after dt (4s drone, 50 Hz:
-    3.03, 3.03, 5.52). The tracking MPC's ``rotor_to_ctbr`` is the same inversion."""
-    return 1.0 / (1.0 - np.exp(-np.asarray(drone.rate_gain, dtype=float) * dt))
 
 
 def mpc_action(kind: str, u: torch.Tensor, x: torch.Tensor, mass: float,

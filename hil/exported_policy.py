@@ -89,7 +89,7 @@ class MPCRuntime:
                               f"(state, input) for this drone, {np.round(hover_ref, 4).tolist()}")
         self.rate_lead = None
         if mpc["action_map"] == "rotor+rate_loop_inverse":  # the rate command inverts the world's P rate loop
-            from acmpc.policy import rate_loop_lead
+            from quadrace.rate_controller import rate_loop_lead
 
             want = rate_loop_lead(drone, self.dt)
             lead = mpc.get("rate_lead")

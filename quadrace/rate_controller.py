@@ -44,6 +44,15 @@ def px4_torque_units(drone: DroneParams) -> np.ndarray:
     return np.array([1.0 / rp, 1.0 / rp, 1.0 / float(np.abs(mix[:, 2]).max())])
 
 
+def rate_loop_lead(drone: DroneParams, dt: float) -> np.ndarray:
+    """(3,) factor ``1 / (1 - exp(-K dt))`` per body axis of :class:`RateController`'s P loop (gain K =
+    ``drone.rate_gain``, 1/s): over one control period dt (s) that loop moves the rate (omega_cmd - omega)
+    (1 - exp(-K dt)) of the way, so ``omega_cmd = omega + lead (omega_target - omega)`` reaches omega_target after
+    dt (4s drone, 50 Hz: 3.03, 3.03, 5.52). Used by the AC-MPC rate map ``rate_loop_inverse`` (``acmpc.policy``)
+    and the tracking MPC's ``rotor_to_ctbr``."""
+    return 1.0 / (1.0 - np.exp(-np.asarray(drone.rate_gain, dtype=float) * dt))
+
+
 def _allocate(wrench: np.ndarray, alloc_inv_T: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     f = np.einsum("bi,bij->bj", wrench, alloc_inv_T)
     return np.clip(f, lo[:, None], hi[:, None])

@@ -7,9 +7,10 @@ import pytest
 import torch
 
 from acmpc.config import TrainConfig
-from acmpc.policy import ActionScale, MPCActor, mpc_action, rate_loop_lead
+from acmpc.policy import ActionScale, MPCActor, mpc_action
 from quadrace import ConfigError
 from quadrace.drone import load_drone
+from quadrace.rate_controller import rate_loop_lead
 from quadrace.sim import Simulator
 from quadrace.track import load_track
 

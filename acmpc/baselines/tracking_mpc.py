@@ -35,6 +35,7 @@ from acmpc.dynamics import MODELS, QuadParams, make_model
 from acmpc.solver import DiffMPC, MPCSettings
 from quadrace import ConfigError
 from quadrace.drone import DroneParams
+from quadrace.rate_controller import rate_loop_lead
 from quadrace.rotations import cross
 
 
@@ -135,7 +136,7 @@ class TrackingMPC:
         self.C = (2.0 * W)[:, None, :].expand(N, self.B, W.shape[1]).contiguous()
         self._J = np.asarray(drone.inertia, dtype=float)
         self._alloc = np.asarray(drone.allocation, dtype=float)
-        self._gain = np.asarray(drone.rate_gain, dtype=float)
+        self._lead = rate_loop_lead(drone, self.control_dt)  # (3,) the P rate loop's one-period inverse
         self._rates = np.asarray(drone.rate_limits, dtype=float)
         self.u = self.model.hover_u.expand(N, self.B, 4).clone()
         self.stats = {"steps": 0, "failed": 0, "unconverged": 0}
@@ -219,7 +220,7 @@ class TrackingMPC:
         not inverted. Rates are clipped to the drone's limits (then the rotation is smaller than planned)."""
         # (B, 4) [T, tau]; an elementwise product + row sum, not a BLAS matmul whose rounding depends on B
         wrench = (f[:, None, :] * self._alloc[None]).sum(-1)
-        J, K, T = self._J, self._gain, self.control_dt
+        J, T = self._J, self.control_dt
         alpha = (wrench[:, 1:] - cross(omega, J * omega)) / J
-        w_cmd = np.clip(omega + alpha * T / (1.0 - np.exp(-K * T)), -self._rates, self._rates)
+        w_cmd = np.clip(omega + alpha * T * self._lead, -self._rates, self._rates)
         return np.concatenate([wrench[:, :1] / self.drone.mass, w_cmd], axis=1)
