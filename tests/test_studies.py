@@ -1,6 +1,7 @@
 """Study bookkeeping (quadrace study table1 in its tiny form): schema, resume skips finished cells, refusals."""
 
 import json
+import math
 
 import pytest
 
@@ -199,6 +200,9 @@ def test_learning_curve_studies_quick_schema_and_resume(tmp_path, name, monkeypa
         a = res["arms"][arm]
         assert len(a["rows"]) == 1 and len(a["curves"][0]["samples"]) == 2
         assert 0.0 <= a["spread"]["eval_success_rate"]["mean"] <= 1.0
+        assert all(v > 0 for v in a["curves"][0]["std"])  # the policy std per iteration, from the metrics
+        if "init_log_std" in a["change"]:  # the arm's initial std reached the policy (2 Adam steps later)
+            assert abs(math.log(a["curves"][0]["std"][0]) - a["change"]["init_log_std"]) < 0.01
         saved = TrainConfig.from_yaml(tmp_path / name / arm / "s0" / "config.yaml")  # what the run trained with
         for k, v in a["change"].items():
             assert getattr(saved, k) == v
@@ -206,7 +210,7 @@ def test_learning_curve_studies_quick_schema_and_resume(tmp_path, name, monkeypa
     assert data["study"] == name and (tmp_path / name / f"{name}.png").exists()
     assert f"| {only[0]} |" in res["markdown"]
     rows = [ln for ln in res["markdown"].splitlines() if ln.startswith("| ") and "---" not in ln]
-    assert len(rows) == 1 + len(only) and all(ln.count("|") == 9 for ln in rows), rows  # header + one per arm
+    assert len(rows) == 1 + len(only) and all(ln.count("|") == 10 for ln in rows), rows  # header + one per arm
 
     def no_training(*a, **k):
         raise AssertionError("a finished run was trained again")

@@ -82,18 +82,24 @@ def _row_summary(r: dict[str, Any]) -> dict[str, Any]:
 
 
 def _curve(run: Path) -> dict[str, list[float]]:
-    """samples, training success, return and cumulative wall time (s, rollout + update) per iteration."""
+    """samples, training success, return, policy std (pre-squash, mean of the four action axes; None in rows
+    that did not log it) and cumulative wall time (s, rollout + update) per iteration."""
     rows = read_metrics(run)
     wall = np.cumsum([r.get("rollout_s", 0.0) + r.get("update_s", 0.0) for r in rows]).tolist()
     return {"samples": [r["samples"] for r in rows], "success_rate": [r.get("success_rate") for r in rows],
-            "return": [r.get("return") for r in rows], "wall_s": wall}
+            "return": [r.get("return") for r in rows], "std": [_mean_std(r) for r in rows], "wall_s": wall}
+
+
+def _mean_std(row: dict[str, Any]) -> float | None:
+    stds = [row.get(f"std_{k}") for k in ("c", "wx", "wy", "wz")]
+    return None if any(v is None for v in stds) else float(np.mean(stds))
 
 
 def format_table(res: dict[str, Any]) -> str:
     lines = [f"**{res['study']}** ({len(res['seeds'])} seeds each: {res['seeds']}); the paper: {res['paper']}", "",
              "| arm | change | eval success, mean (min-max) | lap (s) | eval gates | training return, last 5 "
-             "iterations | samples to 90 % training success | wall per run (min) |",
-             "|---|---|---|---|---|---|---|---|"]
+             "iterations | policy std, last iteration | samples to 90 % training success | wall per run (min) |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for arm, a in res["arms"].items():
         s, lap, n90 = a["spread"]["eval_success_rate"], a["spread"]["eval_lap_time"], \
             a["spread"]["samples_to_train_success_0.9"]
@@ -103,7 +109,7 @@ def format_table(res: dict[str, Any]) -> str:
         lines.append(f"| {arm} | {change} | {100 * s['mean']:.1f} % ({100 * s['min']:.0f}-{100 * s['max']:.0f}) | "
                      + ("-" if lap["n"] == 0 else f"{lap['mean']:.2f}") + " | "
                      + ("-" if gates["n"] == 0 else f"{gates['mean']:.2f}") + " | "
-                     + _final_return(a["curves"]) + " | "
+                     + _final_return(a["curves"]) + " | " + _final_std(a["curves"]) + " | "
                      + ("never" if n90["n"] == 0 else f"{n90['mean'] / 1e6:.2f} M ({n90['n']} of "
                                                       f"{len(a['rows'])} seeds)")
                      + (f" | {np.mean(walls):.1f} |" if walls else " | - |"))
@@ -116,21 +122,28 @@ def _final_return(curves: list[dict[str, list[float]]], last: int = 5) -> str:
     return "-" if not per_seed else f"{np.mean(per_seed):.1f}"
 
 
+def _final_std(curves: list[dict[str, list[float]]]) -> str:
+    """The policy's pre-squash std (mean of the four axes) at each seed's last iteration, averaged over the seeds."""
+    last = [c["std"][-1] for c in curves if c.get("std") and c["std"][-1] is not None]
+    return "-" if not last else f"{np.mean(last):.3f}"
+
+
 def plot(res: dict[str, Any], path: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    fig, axes = plt.subplots(1, 3, figsize=(16, 4))
     for arm, a in res["arms"].items():
         curves = [c for c in a["curves"] if c["samples"]]
         if not curves:
             continue
         n = min(len(c["samples"]) for c in curves)
         x = np.array(curves[0]["samples"][:n]) / 1e6
-        for ax, key in zip(axes, ("success_rate", "return"), strict=True):
-            y = np.array([[np.nan if v is None else v for v in c[key][:n]] for c in curves], dtype=float)
+        for ax, key in zip(axes, ("success_rate", "return", "std"), strict=True):
+            y = np.array([[np.nan if v is None else v for v in c.get(key, [None] * n)[:n]] for c in curves],
+                         dtype=float)
             with warnings.catch_warnings():  # iterations without a finished episode are all-NaN
                 warnings.simplefilter("ignore", RuntimeWarning)
                 mean = np.nanmean(y, axis=0)
@@ -141,6 +154,7 @@ def plot(res: dict[str, Any], path: str) -> None:
                     ax.fill_between(x, np.nanmin(y, axis=0), np.nanmax(y, axis=0), alpha=0.2)
     axes[0].set(xlabel="samples (M)", ylabel="training success rate", title=res["study"])
     axes[1].set(xlabel="samples (M)", ylabel="episode return")
+    axes[2].set(xlabel="samples (M)", ylabel="policy std (pre-squash, mean of 4 axes)", yscale="log")
     axes[0].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
