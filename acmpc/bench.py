@@ -33,12 +33,13 @@ REFERENCE_MS = {(2, 1): (12.3, 16.8), (2, 64): (20.7, 27.6), (2, 1024): (98.0, 1
 
 
 def bench_model(kind: str) -> QuadModel:
-    """``rotor``: the reference problem's constants; ``ctbr``: the 4s drone (there is no ctbr reference)."""
+    """``rotor``: the reference problem's constants; ``ctbr`` / ``ctbr_loop``: the 4s drone (no reference for
+    them)."""
     if kind not in MODELS:
         raise ConfigError(f"unknown MPC model '{kind}' (known: {', '.join(MODELS)})")
     if kind == "rotor":
         return make_model("rotor", QuadParams.reference())
-    return make_model("ctbr", DroneParams())
+    return make_model(kind, DroneParams())
 
 
 def _quat_from_rpy(rpy: torch.Tensor) -> torch.Tensor:
@@ -55,7 +56,8 @@ def make_problem(N: int, B: int, seed: int = 0, dtype: torch.dtype = torch.float
 
     x0: position U(-1,1) m, roll/pitch U(+-15 deg), yaw U(+-30 deg), velocity N(0,1), rates N(0,0.5^2);
     q (N,B,nt) = q_min + q_range sigmoid(z); p = -q tau_ref + p_noise (sigmoid(z') - 0.5) with tau_ref a
-    nearby target at hover input + N(0, u_ref_std^2) (``ctbr``: thrust + 4 N(0, u_ref_std^2), rates N(0, u_ref_std^2)).
+    nearby target at hover input + N(0, u_ref_std^2) (``ctbr``, ``ctbr_loop``: thrust + 4 N(0, u_ref_std^2), rates
+    N(0, u_ref_std^2)).
     Returns dict(x0 (B,nx), q, p (N,B,nt)); C = q (diagonal), c = p.
     """
     model = model or bench_model("rotor")
@@ -77,7 +79,7 @@ def make_problem(N: int, B: int, seed: int = 0, dtype: torch.dtype = torch.float
     tau_ref[:, :, 3] = 1.0
     tau_ref[:, :, 7:10] = torch.randn(N, B, 3, generator=g, dtype=f64)
     noise = u_ref_std * torch.randn(N, B, nu, generator=g, dtype=f64)
-    if model.kind == "ctbr":
+    if model.kind in ("ctbr", "ctbr_loop"):
         noise[..., 0] *= 4.0
     tau_ref[:, :, nx:] = model.hover_u + noise
     zp = logit_std * torch.randn(N, B, nt, generator=g, dtype=f64)

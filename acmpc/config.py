@@ -13,7 +13,7 @@ from quadrace import ConfigError
 
 AGENTS = ("acmpc", "acmlp")
 COSTS = ("diag", "cholesky", "full")
-MPC_MODELS = ("rotor", "ctbr")
+MPC_MODELS = ("rotor", "ctbr", "ctbr_loop")
 
 
 def _typed(name: str, value: Any, annotation: str, source: str) -> Any:

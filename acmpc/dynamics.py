@@ -1,5 +1,6 @@
-"""Discrete quadrotor models for the MPC: ``rotor`` (13 states, 4 rotor thrusts) and ``ctbr`` (10 states,
-collective thrust + body rates), explicit RK4 or Euler, with analytic Jacobians.
+"""Discrete quadrotor models for the MPC: ``rotor`` (13 states, 4 rotor thrusts), ``ctbr`` (10 states,
+collective thrust + body rates) and ``ctbr_loop`` (13 states, collective thrust + body-rate commands through the
+world's rate loop), explicit RK4 or Euler, with analytic Jacobians.
 
 Conventions (docs/conventions.md): world z-up, body FLU, quaternion w-x-y-z rotating body -> world, v in the
 world frame, omega in the body frame, SI units.
@@ -27,7 +28,7 @@ import torch
 from quadrace import ConfigError
 from quadrace.drone import DroneParams
 
-MODELS = ("rotor", "ctbr")
+MODELS = ("rotor", "ctbr", "ctbr_loop")  # the native core's enum order
 INTEGRATORS = ("rk4", "euler")
 
 
@@ -37,7 +38,8 @@ class QuadParams:
 
     ``rotor_xy`` (4, 2) rotor positions (m) and ``rotor_spin`` (4,) yaw-reaction signs in the model's rotor
     order; ``yaw_coeff`` N m per N of thrust; thrusts per rotor in [thrust_min, thrust_max] N;
-    ``rate_limits`` (3,) rad/s bound the ``ctbr`` body-rate inputs.
+    ``rate_limits`` (3,) rad/s bound the ``ctbr`` / ``ctbr_loop`` body-rate inputs; ``rate_gain`` (3,) 1/s is
+    the world's P rate-loop gain (``ctbr_loop``).
     """
 
     mass: float
@@ -49,6 +51,7 @@ class QuadParams:
     thrust_max: float
     rate_limits: tuple[float, float, float]
     gravity: float = 9.81
+    rate_gain: tuple[float, float, float] = (20.0, 20.0, 10.0)
 
     @classmethod
     def from_drone(cls, drone: DroneParams) -> QuadParams:
@@ -63,6 +66,7 @@ class QuadParams:
             thrust_max=float(drone.thrust_max),
             rate_limits=tuple(float(v) for v in drone.rate_limits),
             gravity=float(drone.gravity),
+            rate_gain=tuple(float(v) for v in drone.rate_gain),
         )
 
     @classmethod
@@ -110,7 +114,7 @@ class QuadModel:
             # hover: the allocation's inverse gives zero torque at T = m g (equal thrusts for a symmetric X)
             self.hover_u = torch.linalg.solve(self._alloc, torch.tensor([m * g, 0.0, 0.0, 0.0], dtype=f64))
         else:
-            self.nx, self.nu = 10, 4
+            self.nx, self.nu = (10, 4) if kind == "ctbr" else (13, 4)
             rl = torch.tensor(params.rate_limits, dtype=f64)
             self.u_lower = torch.cat([torch.tensor([4 * params.thrust_min], dtype=f64), -rl])
             self.u_upper = torch.cat([torch.tensor([4 * params.thrust_max], dtype=f64), rl])
@@ -125,7 +129,7 @@ class QuadModel:
     def native_params(self) -> np.ndarray:
         """float64 parameter block for the C++ core (layout documented in csrc/diffmpc.cpp)."""
         p = self.params
-        out = np.zeros(32)
+        out = np.zeros(36)
         out[0], out[1] = p.mass, p.gravity
         out[2:5] = p.inertia
         out[5:21] = p.allocation.reshape(-1)
@@ -133,6 +137,7 @@ class QuadModel:
         out[22] = 1.0 if self.integrator == "rk4" else 0.0
         out[23:27] = self.u_lower.numpy()
         out[27:31] = self.u_upper.numpy()
+        out[31:34] = p.rate_gain
         return out
 
     @property
@@ -176,6 +181,10 @@ class QuadModel:
             wdot = (wrench[..., 1:] - torch.cross(w, w * J, dim=-1)) / J
             return torch.cat([v, self._qdot(q, w), vdot, wdot], -1)
         vdot = (u[..., :1] / m) * self._re3(q) + gvec
+        if self.kind == "ctbr_loop":
+            w = x[..., 10:13]
+            wdot = torch.tensor(self.params.rate_gain, dtype=x.dtype, device=x.device) * (u[..., 1:4] - w)
+            return torch.cat([v, self._qdot(q, w), vdot, wdot], -1)
         return torch.cat([v, self._qdot(q, u[..., 1:4]), vdot], -1)
 
     def jac_cont(self, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -189,6 +198,9 @@ class QuadModel:
         if self.kind == "rotor":
             wx, wy, wz = x[..., 10], x[..., 11], x[..., 12]
             thrust = u.sum(-1)
+        elif self.kind == "ctbr_loop":
+            wx, wy, wz = x[..., 10], x[..., 11], x[..., 12]
+            thrust = u[..., 0]
         else:
             wx, wy, wz = u[..., 1], u[..., 2], u[..., 3]
             thrust = u[..., 0]
@@ -213,6 +225,12 @@ class QuadModel:
                 torch.stack([(jy - jx) * wy, (jy - jx) * wx, z], -1) / jz], -2)
             Bm[..., 7:10, :] = (re3 / m)[..., None].expand(*sh, 3, 4)
             Bm[..., 10:13, :] = self._alloc.to(x)[1:] / J[:, None]
+        elif self.kind == "ctbr_loop":
+            K = torch.diag(torch.tensor(self.params.rate_gain, dtype=x.dtype, device=x.device))
+            A[..., 3:7, 10:13] = xi
+            A[..., 10:13, 10:13] = -K
+            Bm[..., 7:10, 0] = re3 / m
+            Bm[..., 10:13, 1:4] = K
         else:
             Bm[..., 3:7, 1:4] = xi
             Bm[..., 7:10, 0] = re3 / m
@@ -262,7 +280,7 @@ class QuadModel:
 
 def make_model(kind: str, drone: DroneParams | QuadParams | None = None, dt: float = 0.02,
                integrator: str = "rk4") -> QuadModel:
-    """Build the ``rotor`` or ``ctbr`` model from the world's drone (default: the 4s drone's defaults).
+    """Build a model of :data:`MODELS` from the world's drone (default: the 4s drone's defaults).
 
     ``drone`` may also be a :class:`QuadParams` (e.g. ``QuadParams.reference()`` for the reference problem).
     """

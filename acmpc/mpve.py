@@ -23,8 +23,9 @@ def predicted_obs_and_rewards(task: Task | Track, x_pred: np.ndarray, p0: np.nda
     """Observations (H+1, B, obs_dim) of x_0..x_H and rewards (H, B) along an MPC prediction.
 
     x_pred (N, B, nx) drone-centred predicted states [p, q, v, ...] (N = H + 1), p0 (B, 3) world position of
-    x_0, gate_idx (B,) the target gate at x_0, omega (H+1, B, 3) body rates at steps 0..H (rotor model: from
-    the state; ctbr: the measured rate at step 0, then its rate inputs). The task's ``predicted`` does the rest.
+    x_0, gate_idx (B,) the target gate at x_0, omega (H+1, B, 3) body rates at steps 0..H (rotor and ctbr_loop
+    models: from the state; ctbr: the measured rate at step 0, then its rate inputs). The task's ``predicted`` does
+    the rest.
     """
     if isinstance(task, Track):
         task = make_task(task)
@@ -58,7 +59,7 @@ def rollout_predictions(task: Task, x_pred: np.ndarray, x0: np.ndarray, u_init: 
     T, N, B = x_pred.shape[:3]
     xp = x_pred.transpose(1, 0, 2, 3).reshape(N, T * B, -1).astype(np.float64)
     p0 = x0[..., :3].reshape(T * B, 3).astype(np.float64)
-    if mpc_model == "rotor":
+    if mpc_model in ("rotor", "ctbr_loop"):  # omega is a state
         omega = xp[..., 10:13]
     else:
         u = u_init.transpose(1, 0, 2, 3).reshape(N, T * B, -1)

@@ -89,7 +89,8 @@ def mpc_action(kind: str, u: torch.Tensor, x: torch.Tensor, mass: float,
     rotor: c = sum(u_0) / m, rates = the predicted body rates one step ahead x[1, :, 10:13] (``rate_lead`` None:
     ``mpc_rate_map: predicted``), or with ``rate_lead`` (3,) the command that makes the world's rate loop reach
     them, ``omega_0 + rate_lead (omega_1 - omega_0)`` (``rate_loop_inverse``, :func:`rate_loop_lead`);
-    ctbr: u = [T, wx, wy, wz]: c = u_0[0] / m, rates = u_0[1:4]."""
+    ctbr and ctbr_loop: u = [T, wx, wy, wz] (ctbr_loop: the rate commands of its modelled rate loop):
+    c = u_0[0] / m, rates = u_0[1:4]."""
     if kind == "rotor":
         thrust = u[0].sum(dim=-1, keepdim=True) / mass
         rates = x[1, :, 10:13]

@@ -12,16 +12,17 @@ network is rebuilt from the manifest's ``network`` block by quadrace's own class
 Manifest:
     schema, sha256   3; the seal (policy_file.seal) over everything else and the weights
     kind, task       "mlp" | "acmpc";  a ``quadrace.tasks`` name (which observation to build)
-    obs_dim, nx      input sizes; obs_dim = the task's; nx = 13 (p, q, v, omega) or 10 (ctbr)
+    obs_dim, nx      input sizes; obs_dim = the task's; nx = 13 (p, q, v, omega: rotor, ctbr_loop) or 10 (ctbr)
     obs_norm         {"mean": [obs_dim], "var": [obs_dim], "clip": c, "eps": e} or null
     action           {"low": [4], "high": [4], "centre": [4]} piecewise-linear a_n -> [c, wx, wy, wz]; within the
                      drone's limits (0 <= c <= accel_max, |rates| <= rate_limits)
     network          see above; its arrays' names and shapes must be exactly the rebuilt module's
-    mpc              null (mlp) or {"horizon", "model" (rotor|ctbr), "integrator" (rk4|euler), "dt" (s, = the
+    mpc              null (mlp) or {"horizon", "model" (rotor|ctbr|ctbr_loop), "integrator" (rk4|euler), "dt" (s, = the
                      flight's control period), "settings" (``MPCSettings`` fields, ranges checked), "cost",
                      "centred": "positions" (x0[:3] zeroed), "warm_start": "shift", "action_map" (= model, or
                      "rotor+rate_loop_inverse" with "rate_lead" [3]: acmpc.policy.mpc_action), "mass",
-                     "nu", "tau_ref" (the cost map's reference)}
+                     "nu", "tau_ref" (the cost map's reference), and for ctbr_loop "rate_gain" [3] (1/s, = the
+                     drone's: the model's rate loop)}
     drone            DroneParams.to_dict(); track: the track as a ``track_from_dict`` mapping
     source           {"run": ..., "created": ...}
 Schema history: 1 = one traced graph; 2 = TorchScript cost map + MPC block; 3 = data only (no TorchScript).
@@ -166,7 +167,7 @@ def _validate(manifest: dict[str, Any], drone: DroneParams, track: Track, source
         raise ConfigError(f"{source}: obs_dim {manifest['obs_dim']!r} is not the {task} observation's "
                           f"{TASKS[task].obs_dim}")
     if manifest["nx"] not in (10, 13):
-        raise ConfigError(f"{source}: nx {manifest['nx']!r} must be 13 (rotor) or 10 (ctbr)")
+        raise ConfigError(f"{source}: nx {manifest['nx']!r} must be 13 (rotor, ctbr_loop) or 10 (ctbr)")
     a = manifest["action"]
     try:
         low, high, centre = (np.asarray(a[k], dtype=float) for k in ("low", "high", "centre"))
@@ -283,7 +284,8 @@ def mpc_block(actor: Any) -> dict[str, Any]:
             else f"{actor.kind}+{actor.rate_map}", "mass": float(actor.mass), "nu": int(m.nu),
             "hover_u": [float(x) for x in m.hover_u], "tau_ref": [float(x) for x in actor.costmap.tau_ref],
             **({} if getattr(actor, "rate_lead", None) is None
-               else {"rate_lead": [float(v) for v in actor.rate_lead]})}
+               else {"rate_lead": [float(v) for v in actor.rate_lead]}),
+            **({"rate_gain": [float(v) for v in m.params.rate_gain]} if actor.kind == "ctbr_loop" else {})}
 
 
 def export_run(run: str | Path, out: str | Path) -> Path:

@@ -47,7 +47,7 @@ class MPCRuntime:
         missing = [k for k in MPC_KEYS if k not in mpc]
         if missing:
             raise ConfigError(f"{source}: AC-MPC manifest lacks mpc.{', mpc.'.join(missing)}")
-        if mpc["model"] not in ("rotor", "ctbr") or mpc["action_map"] not in (
+        if mpc["model"] not in ("rotor", "ctbr", "ctbr_loop") or mpc["action_map"] not in (
                 mpc["model"], "rotor+rate_loop_inverse" if mpc["model"] == "rotor" else None):
             raise ConfigError(f"{source}: unsupported MPC model / action map {mpc['model']!r} / {mpc['action_map']!r}")
         if mpc["integrator"] not in ("rk4", "euler"):
@@ -87,6 +87,13 @@ class MPCRuntime:
         if self.tau_ref.shape != hover_ref.shape or not np.allclose(self.tau_ref, hover_ref, rtol=1e-5, atol=1e-6):
             raise ConfigError(f"{source}: mpc.tau_ref must be the {mpc['model']} model's hover reference "
                               f"(state, input) for this drone, {np.round(hover_ref, 4).tolist()}")
+        if mpc["model"] == "ctbr_loop":  # its omega' = K (omega_cmd - omega) is the manifest drone's rate loop
+            gain = mpc.get("rate_gain")
+            if not (isinstance(gain, list) and len(gain) == 3 and all(
+                    isinstance(v, (int, float)) and not isinstance(v, bool) for v in gain)
+                    and np.allclose(gain, drone.rate_gain, rtol=1e-9)):
+                raise ConfigError(f"{source}: mpc.rate_gain must be the manifest drone's rate_gain "
+                                  f"{np.asarray(drone.rate_gain).tolist()} (the ctbr_loop model's), got {gain!r}")
         self.rate_lead = None
         if mpc["action_map"] == "rotor+rate_loop_inverse":  # the rate command inverts the world's P rate loop
             from quadrace.rate_controller import rate_loop_lead

@@ -12,7 +12,7 @@ from quadrace.rotations import quat_from_yaw, quat_to_matrix
 from quadrace.tasks import hover, racing
 
 
-@pytest.mark.parametrize("mpc_model", ["rotor", "ctbr"])
+@pytest.mark.parametrize("mpc_model", ["rotor", "ctbr", "ctbr_loop"])
 def test_deterministic_action_is_the_mpc_solution(mpc_model):
     torch.manual_seed(0)
     cfg = TrainConfig(track="hover", agent="acmpc", mpc_model=mpc_model, hidden=[16, 16], horizon=3)

@@ -189,7 +189,7 @@ def test_reference_file_round_trip_and_refusals(drone, tmp_path):
 
 
 # ------------------------------------------------------------------ tracking MPC in the world
-@pytest.mark.parametrize("model", ["rotor", "ctbr"])
+@pytest.mark.parametrize("model", ["rotor", "ctbr", "ctbr_loop"])
 def test_tracking_mpc_follows_a_hover_to_hover_reference(drone, model):
     from acmpc.baselines.tracking_mpc import TrackingSettings
 
@@ -222,7 +222,32 @@ def test_rotor_commands_pass_through_the_worlds_rate_loop_unchanged(drone):
                                atol=1e-9)
 
 
-@pytest.mark.parametrize("model", ["rotor", "ctbr"])
+def test_ctbr_loop_reference_input_is_the_rate_loops_inverse(drone):
+    """ctbr_loop: the reference's input is [m c, omega + omega' / K] (what makes the P loop follow the reference's
+    rates), its state includes omega, and the first planned input goes to the world as it is."""
+    from acmpc.baselines.reference import Reference
+    from acmpc.baselines.tracking_mpc import TrackingMPC, TrackingSettings
+
+    base = _line_reference(drone, load_track("hover"))
+    t = base.t
+    slope = np.array([2.0, -1.0, 0.5])  # rad/s^2
+    ref = Reference(t=t, p=base.p, q=base.q, v=base.v, omega=slope[None] * t[:, None], thrust=base.thrust, c=base.c,
+                    meta=base.meta)
+    mpc = TrackingMPC(ref, drone, 2, 0.02, TrackingSettings(model="ctbr_loop"))
+    state = np.tile(np.r_[ref.p[0], 1.0, 0, 0, 0, np.zeros(6)], (2, 1))
+    r = mpc.reference_stages(state, np.array([0.1, 0.2]))  # (N, B, 17)
+    assert r.shape == (mpc.settings.horizon, 2, 17)
+    tau = np.array([0.1, 0.2])[None, :] + mpc.settings.dt * np.arange(mpc.settings.horizon)[:, None]
+    assert tau.max() + 0.01 < t[-1]  # inside the reference (it holds its ends)
+    np.testing.assert_allclose(r[..., 10:13], slope * tau[..., None], atol=1e-9)
+    np.testing.assert_allclose(r[..., 14:17], slope * tau[..., None] + slope / np.asarray(drone.rate_gain), atol=1e-6)
+    sol = mpc.solve(state, np.zeros(2))
+    a = mpc.act(state, np.zeros(2))
+    assert np.all(np.isfinite(a)) and np.all(np.abs(a[:, 1:]) <= np.asarray(drone.rate_limits) + 1e-9)
+    np.testing.assert_allclose(a[:, 1:], sol.u[0, :, 1:].numpy(), atol=0.2)  # the plan's own first input (warm)
+
+
+@pytest.mark.parametrize("model", ["rotor", "ctbr", "ctbr_loop"])
 def test_input_lead_sends_the_plan_that_far_ahead(drone, model):
     """thrust_lead / rate_lead (s) pick the plan's input between its first two stages: 0 -> u[0], dt -> u[1],
     each on its own channel (thrust from one lead, rates from the other)."""
@@ -354,6 +379,14 @@ def test_cli_plan_and_eval_a_baseline(toy, tmp_path):
     assert '"mpc_lead": [0.033, 0.01]' in r.output
     r = CliRunner().invoke(main, ["eval", "--controller", "mpc", "--reference", str(out), "--mpc-lead", "0.033"])
     assert r.exit_code == 2 and "--mpc-lead must be" in r.output
+    r = CliRunner().invoke(main, ["eval", "--controller", "mpc", "--reference", str(out), "--track", str(track_file),
+                                  "--episodes", "2", "--start-cube", "0", "--mpc-model", "ctbr_loop",
+                                  "--mpc-thrust-fraction", "0.95", "--json"])
+    assert r.exit_code == 0, r.output
+    assert '"mpc_model": "ctbr_loop"' in r.output
+    r = CliRunner().invoke(main, ["eval", "--controller", "mpc", "--reference", str(out), "--mpc-thrust-fraction",
+                                  "0.1"])
+    assert r.exit_code == 2 and "thrust_fraction must be in" in r.output
     r = CliRunner().invoke(main, ["eval", "--controller", "l1mpc", "--reference", str(out), "--track", str(track_file),
                                   "--episodes", "2", "--start-cube", "0", "--l1-unmatched-ff", "--json"])
     assert r.exit_code == 0, r.output

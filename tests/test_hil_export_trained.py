@@ -24,6 +24,7 @@ VARIANTS = {
     "acmpc": dict(agent="acmpc"),
     "acmpc_ctbr_chol": dict(agent="acmpc", mpc_model="ctbr", cost="cholesky"),
     "acmpc_rate_inverse": dict(agent="acmpc", mpc_rate_map="rate_loop_inverse"),
+    "acmpc_ctbr_loop": dict(agent="acmpc", mpc_model="ctbr_loop"),
     "acmlp": dict(agent="acmlp"),
 }
 
@@ -164,6 +165,21 @@ def test_loader_refuses_a_tampered_rate_map(runs, tmp_path, change, match):
     assert m["mpc"]["action_map"] == "rotor+rate_loop_inverse"
     np.testing.assert_allclose(m["mpc"]["rate_lead"], [3.033, 3.033, 5.517], atol=1e-3)  # 4s, K 20/20/10, 50 Hz
     with pytest.raises(ConfigError, match=match):
+        load_policy(rewrite_policy_file(src, tmp_path / "bad.pt", change, reseal=True))
+
+
+@pytest.mark.parametrize("change", [
+    lambda m: m["mpc"]["rate_gain"].__setitem__(0, 40.0),
+    lambda m: m["mpc"].pop("rate_gain"),
+    lambda m: m["mpc"].update(rate_gain="fast"),
+])
+def test_loader_refuses_a_ctbr_loop_export_for_another_rate_loop(runs, tmp_path, change):
+    """A ctbr_loop model plans with the rate loop's gains: the manifest's must be its drone's."""
+    src = runs["acmpc_ctbr_loop"][1]
+    m = read_manifest(src)
+    assert m["mpc"]["model"] == m["mpc"]["action_map"] == "ctbr_loop" and m["nx"] == 13
+    np.testing.assert_allclose(m["mpc"]["rate_gain"], load_drone("4s").rate_gain)
+    with pytest.raises(ConfigError, match="rate_gain must be"):
         load_policy(rewrite_policy_file(src, tmp_path / "bad.pt", change, reseal=True))
 
 

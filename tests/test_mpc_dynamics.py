@@ -22,7 +22,8 @@ def _state(model, B, seed):
     return x, u
 
 
-MODELS = [("rotor", "rk4"), ("rotor", "euler"), ("ctbr", "rk4"), ("ctbr", "euler")]
+MODELS = [("rotor", "rk4"), ("rotor", "euler"), ("ctbr", "rk4"), ("ctbr", "euler"), ("ctbr_loop", "rk4"),
+          ("ctbr_loop", "euler")]
 
 
 @pytest.mark.parametrize("kind,integ", MODELS)
@@ -72,7 +73,7 @@ def test_native_step_jacobian_and_hessian(kind, integ):
 
 def test_hover_is_an_equilibrium_and_params_flow_from_drone():
     d = DroneParams()
-    for kind in ("rotor", "ctbr"):
+    for kind in ("rotor", "ctbr", "ctbr_loop"):
         m = make_model(kind, d)
         x = m.hover_state(2)
         u = m.hover_u.expand(2, -1)
@@ -87,6 +88,31 @@ def test_hover_is_an_equilibrium_and_params_flow_from_drone():
     assert rotor.u_upper.tolist() == [8.5] * 4 and rotor.nx == 13 and ctbr.nx == 10
     # the 4s drone's allocation is the world's
     assert np.allclose(QuadParams.from_drone(d).allocation, d.allocation)
+
+
+def test_ctbr_loop_is_the_worlds_rate_loop():
+    """``ctbr_loop``'s omega' = K (omega_cmd - omega) is the world's P rate loop (gyroscopic feed-forward included):
+    the same command from the same state gives the same angular acceleration as ``RateController`` + the rigid
+    body, while no rotor saturates; its gains and bounds come from the drone."""
+    from quadrace.rate_controller import RateController
+
+    d = DroneParams()
+    m = make_model("ctbr_loop", d)
+    assert m.params.rate_gain == tuple(d.rate_gain) and m.nx == 13
+    assert m.u_upper.tolist() == [4 * d.thrust_max, *d.rate_limits]
+    w = np.array([[1.0, -2.0, 0.5]])
+    cmd = np.array([[12.0, 3.0, 1.0, -0.5]])  # c (m/s^2), omega_cmd (rad/s)
+    ctl = RateController(d, 1)
+    f = ctl.rotor_thrusts(cmd[:, 0], cmd[:, 1:], w)
+    wrench = f @ d.allocation.T  # [T, tau]
+    J = np.asarray(d.inertia)
+    wdot_world = (wrench[:, 1:] - np.cross(w, J * w)) / J
+    x = m.hover_state(1)
+    x[0, 10:13] = torch.as_tensor(w[0])
+    u = torch.tensor([[cmd[0, 0] * d.mass, *cmd[0, 1:]]], dtype=f64)
+    wdot_model = m.f_cont(x, u)[0, 10:13].numpy()
+    assert np.allclose(wrench[0, 0], cmd[0, 0] * d.mass) and np.all(f > d.thrust_min) and np.all(f < d.thrust_max)
+    assert np.allclose(wdot_model, wdot_world[0], rtol=1e-9, atol=1e-9), (wdot_model, wdot_world)
 
 
 def test_reference_params_rotor_order():

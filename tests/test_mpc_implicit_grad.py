@@ -62,7 +62,8 @@ def _tiny(model, N, B, seed, u_ref_std):
     return pr["x0"], pr["q"], pr["p"]
 
 
-@pytest.mark.parametrize("kind,u_ref_std", [("rotor", 0.3), ("rotor", 8.0), ("ctbr", 0.3), ("ctbr", 8.0)])
+@pytest.mark.parametrize("kind,u_ref_std", [("rotor", 0.3), ("rotor", 8.0), ("ctbr", 0.3), ("ctbr", 8.0),
+                                            ("ctbr_loop", 0.3), ("ctbr_loop", 8.0)])
 def test_gradcheck(kind, u_ref_std):
     """Finite differences of the solution map (u and x, w.r.t. x0, q, p) = the exact implicit gradient."""
     model = make_model(kind, QuadParams.reference() if kind == "rotor" else DroneParams())

@@ -1,7 +1,9 @@
 """Tracking MPC: the batched iLQR of ``acmpc.solver`` with a time-indexed tracking cost on the CTBR model.
 
 Model (``settings.model``, ``acmpc.dynamics``): 'rotor' (default, as AC-MPC's default MPC): x = [p, q (wxyz),
-v, omega] (13), u = rotor thrusts (4, N); or 'ctbr': x = [p, q, v] (10), u = [T (N), wx, wy, wz (rad/s)];
+v, omega] (13), u = rotor thrusts (4, N); 'ctbr': x = [p, q, v] (10), u = [T (N), wx, wy, wz (rad/s)]; or
+'ctbr_loop': x = [p, q, v, omega] (13), u = [T (N), omega_cmd (rad/s)] through the world's P rate loop (its
+first input is the world's command as it is);
 dt = ``settings.dt``, ``settings.horizon`` cost stages. The same model mismatch as AC-MPC's MPC: no drag, no
 motor lag. The rotor model's first input is handed to the world through its CTBR interface by inverting the
 world's known P rate loop (``rotor_to_ctbr``). Measured on the SplitS reference, nominal world: the 'ctbr'
@@ -65,7 +67,8 @@ class TrackingWeights:
 
 @dataclass(frozen=True)
 class TrackingSettings:
-    model: str = "rotor"  # 'rotor' (13 states, rotor thrusts) or 'ctbr' (10 states, collective + rates)
+    model: str = "rotor"  # 'rotor' (13 states, rotor thrusts), 'ctbr' (10 states, collective + rates) or
+    # 'ctbr_loop' (13 states, collective + rate commands through the world's rate loop)
     dt: float = 0.05  # s, MPC step
     horizon: int = 20  # cost stages (horizon - 1 steps: 0.95 s)
     iterations: int = 10  # iLQR iterations per control step (warm-started; measured: 3 flies far worse)
@@ -95,16 +98,14 @@ class TrackingSettings:
 
 
 def stage_weights(s: TrackingSettings) -> np.ndarray:
-    """(N, nt) diagonal of W_t per stage (nt = 14 ctbr, 17 rotor)."""
+    """(N, nt) diagonal of W_t per stage (nt = 14 ctbr, 17 rotor and ctbr_loop)."""
     w = s.weights
     N = s.horizon
     frac = np.arange(N) / N
     qx = [w.q_pos, np.full(4, w.q_att), np.full(3, w.q_vel)]
-    if s.model == "rotor":
+    if s.model in ("rotor", "ctbr_loop"):
         qx.append(np.full(3, w.q_rate))
-        ru = np.full(4, w.r_thrust)
-    else:
-        ru = np.concatenate([[w.r_thrust], w.r_rate])
+    ru = np.full(4, w.r_thrust) if s.model == "rotor" else np.concatenate([[w.r_thrust], w.r_rate])
     qx = np.concatenate(qx)
     W = np.concatenate([qx[None] * np.exp(-frac * w.scale_x)[:, None], ru[None] * np.exp(-frac * w.scale_u)[:, None]],
                        axis=1)
@@ -146,8 +147,10 @@ class TrackingMPC:
         self.u[:, torch.as_tensor(idx)] = self.model.hover_u
 
     def reference_stages(self, state: np.ndarray, t: np.ndarray, accel: np.ndarray | None = None) -> np.ndarray:
-        """(N, B, nt) tau_ref per stage: [p, q (sign-matched to the measured q), v, T, omega] (ctbr) or
-        [p, q, v, omega, rotor thrusts] (rotor).
+        """(N, B, nt) tau_ref per stage: [p, q (sign-matched to the measured q), v, T, omega] (ctbr),
+        [p, q, v, omega, rotor thrusts] (rotor) or [p, q, v, omega, T, omega_cmd] (ctbr_loop: omega_cmd = omega +
+        omega' / K, the command that makes the rate loop follow the reference's rates; omega' by a 10 ms
+        forward difference of the reference).
 
         ``accel`` (B, 3) m/s^2: a world-frame disturbance acceleration d held over the horizon. The model has no
         disturbance input, so the MPC plans in the frame that falls with d: p~ = p - d tau^2 / 2, v~ = v - d tau
@@ -162,7 +165,13 @@ class TrackingMPC:
         q = np.where((np.sum(q * state[None, :, 3:7], axis=-1) < 0)[..., None], -q, q)
         if self.settings.model == "rotor":
             return np.concatenate([r["p"], q, r["v"], r["omega"], r["thrust"]], axis=-1)
-        return np.concatenate([r["p"], q, r["v"], (r["c"] * self.drone.mass)[..., None], r["omega"]], axis=-1)
+        T = (r["c"] * self.drone.mass)[..., None]
+        if self.settings.model == "ctbr_loop":
+            h = 0.01
+            w_next = self.ref.sample(t[None, :] + tau[:, None] + h)["omega"]
+            w_cmd = r["omega"] + (w_next - r["omega"]) / (h * np.asarray(self.drone.rate_gain, dtype=float))
+            return np.concatenate([r["p"], q, r["v"], r["omega"], T, w_cmd], axis=-1)
+        return np.concatenate([r["p"], q, r["v"], T, r["omega"]], axis=-1)
 
     def solve(self, state: np.ndarray, t: np.ndarray, accel: np.ndarray | None = None,
               rows: np.ndarray | None = None):
@@ -199,7 +208,7 @@ class TrackingMPC:
         sol = self.solve(state, t, accel, rows)
         u_thrust, u_rates = self.planned_input(sol.u, self.settings.thrust_lead), self.planned_input(
             sol.u, self.settings.rate_lead)
-        if self.settings.model == "ctbr":
+        if self.settings.model in ("ctbr", "ctbr_loop"):
             return np.concatenate([u_thrust[:, :1] / self.drone.mass, u_rates[:, 1:]], axis=1)
         out = self.rotor_to_ctbr(u_rates, state[:, 10:13])
         out[:, 0] = u_thrust.sum(-1) / self.drone.mass  # the allocation's thrust row is the rotors' sum

@@ -28,6 +28,12 @@ from quadrace.command_support import AERO_CHOICE, argv_from_params, friendly_err
               "every drone, e.g. the paper's vertical-track gust '11.5,0,0@8:10'")
 @click.option("--mpc-lead", default=None, help="mpc/l1mpc: 'THRUST,RATES' (s): send the plan's input this far "
               "ahead, a lead for the motor lag the MPC does not model, e.g. 0.033,0.01 [0,0]")
+@click.option("--mpc-model", type=click.Choice(["rotor", "ctbr", "ctbr_loop"]), default=None,
+              help="mpc/l1mpc: the tracking MPC's model (acmpc.dynamics; ctbr_loop = rate commands through the "
+                   "world's rate loop) [rotor]")
+@click.option("--mpc-thrust-fraction", type=float, default=None,
+              help="mpc/l1mpc: the MPC's collective thrust bound as a fraction of 4 f_max (room for the rate loop's "
+                   "differential thrust with the ctbr models) [1]")
 @click.option("--l1-unmatched-ff", is_flag=True, help="l1mpc: mode B, also feed the L1 element's unmatched (sideways) "
               "disturbance estimate into the MPC's prediction (docs/baselines.md) [mode A: thrust channel only]")
 @click.option("--track", default=None, help="evaluate on another track (same task type)")
@@ -50,7 +56,8 @@ from quadrace.command_support import AERO_CHOICE, argv_from_params, friendly_err
 @friendly_errors
 def eval_cmd(run: str | None, controller: str | None, reference: str | None, policy: str | None,
              start_cube: float | None, chunk: int,
-             out_dir: str | None, gust: str | None, mpc_lead: str | None, l1_unmatched_ff: bool, track: str | None,
+             out_dir: str | None, gust: str | None, mpc_lead: str | None, mpc_model: str | None,
+             mpc_thrust_fraction: float | None, l1_unmatched_ff: bool, track: str | None,
              episodes: int,
              aero: str | None, seed: int, video: str | None, video_episodes: int, camera: str, fps: float,
              matrix: bool, profile: str | None,
@@ -79,10 +86,12 @@ def eval_cmd(run: str | None, controller: str | None, reference: str | None, pol
     if distributed or controller is not None or reference is not None or start_cube is not None or gust is not None \
             or policy is not None:
         _eval_controller(run, controller, reference, start_cube, chunk, out_dir, gust, track, episodes, aero, seed,
-                         video, matrix, as_json, policy, parse_mpc_lead(mpc_lead), l1_unmatched_ff)
+                         video, matrix, as_json, policy, tracking_settings(mpc_lead, mpc_model, mpc_thrust_fraction),
+                         l1_unmatched_ff)
         return
-    if mpc_lead is not None or l1_unmatched_ff:
-        raise ConfigError("--mpc-lead / --l1-unmatched-ff are for --controller mpc|l1mpc")
+    if mpc_lead is not None or mpc_model is not None or mpc_thrust_fraction is not None or l1_unmatched_ff:
+        raise ConfigError("--mpc-lead / --mpc-model / --mpc-thrust-fraction / --l1-unmatched-ff are for "
+                          "--controller mpc|l1mpc")
     if run is None:
         raise ConfigError("give a run folder, or --controller mpc|l1mpc --reference ref.npz")
     if matrix:
@@ -115,17 +124,21 @@ def parse_gust(text: str):
     return RegionForce(force=force, box_min=(-math.inf, -math.inf, zmin), box_max=(math.inf, math.inf, zmax))
 
 
-def parse_mpc_lead(text: str | None):
-    """'THRUST,RATES' (s) -> TrackingSettings with those input leads, or None (the defaults)."""
-    if text is None:
+def tracking_settings(lead: str | None, model: str | None, thrust_fraction: float | None = None):
+    """--mpc-lead 'THRUST,RATES' (s), --mpc-model, --mpc-thrust-fraction -> TrackingSettings, or None (the
+    defaults)."""
+    if lead is None and model is None and thrust_fraction is None:
         return None
     from acmpc.baselines.tracking_mpc import TrackingSettings
 
-    try:
-        thrust, rates = (float(v) for v in text.split(","))
-    except ValueError:
-        raise ConfigError(f"--mpc-lead must be 'THRUST,RATES' in seconds, e.g. 0.033,0.01; got {text!r}") from None
-    return TrackingSettings(thrust_lead=thrust, rate_lead=rates).validate()
+    thrust = rates = 0.0
+    if lead is not None:
+        try:
+            thrust, rates = (float(v) for v in lead.split(","))
+        except ValueError:
+            raise ConfigError(f"--mpc-lead must be 'THRUST,RATES' in seconds, e.g. 0.033,0.01; got {lead!r}") from None
+    return TrackingSettings(model=model or "rotor", thrust_lead=thrust, rate_lead=rates,
+                            thrust_fraction=1.0 if thrust_fraction is None else thrust_fraction).validate()
 
 
 def _eval_controller(run, controller, reference, start_cube, chunk, out_dir, gust, track, episodes, aero, seed,
@@ -149,7 +162,8 @@ def _eval_controller(run, controller, reference, start_cube, chunk, out_dir, gus
 
         controller = load_checkpoint(run)["config"]["agent"]
     if tracking is not None and controller not in ("mpc", "l1mpc"):
-        raise ConfigError(f"--mpc-lead is for --controller mpc|l1mpc, not {controller}")
+        raise ConfigError(f"--mpc-lead / --mpc-model / --mpc-thrust-fraction are for --controller mpc|l1mpc, not "
+                          f"{controller}")
     l1 = None
     if l1_unmatched_ff:
         if controller != "l1mpc":

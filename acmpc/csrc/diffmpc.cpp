@@ -8,8 +8,9 @@
 //   min_u  sum_{t=0}^{N-1} 0.5 tau_t' C_t tau_t + c_t' tau_t,   tau_t = [x_t; u_t]   (nt = nx + nu)
 //   s.t.   x_0 = x_init,  x_{t+1} = f(x_t, u_t) for t = 0..N-2,  lo <= u_t <= hi.
 //
-// Parameter block (double[32]): 0 mass, 1 g, 2..4 inertia diag, 5..20 allocation (4x4 row-major, rows
-// [T, tau_x, tau_y, tau_z]), 21 dt, 22 integrator (1 rk4, 0 euler), 23..26 u_lower, 27..30 u_upper.
+// Parameter block (double[36]): 0 mass, 1 g, 2..4 inertia diag, 5..20 allocation (4x4 row-major, rows
+// [T, tau_x, tau_y, tau_z]), 21 dt, 22 integrator (1 rk4, 0 euler), 23..26 u_lower, 27..30 u_upper, 31..33 the
+// body-rate loop's gains K (1/s; ctbr_loop), 34..35 unused.
 // Settings block (double[16]): see acmpc/solver.py MPCSettings.native().
 
 #include <algorithm>
@@ -37,13 +38,14 @@ namespace {
 struct Params {
   double m, g, J[3], A[4][4], dt;
   int rk4;
-  double lo[4], hi[4];
+  double lo[4], hi[4], K[3];
   explicit Params(const double* p) {
     m = p[0]; g = p[1];
     for (int i = 0; i < 3; ++i) J[i] = p[2 + i];
     for (int i = 0; i < 16; ++i) A[i / 4][i % 4] = p[5 + i];
     dt = p[21]; rk4 = p[22] > 0.5;
     for (int i = 0; i < 4; ++i) { lo[i] = p[23 + i]; hi[i] = p[27 + i]; }
+    for (int i = 0; i < 3; ++i) K[i] = p[31 + i];
   }
 };
 
@@ -313,6 +315,85 @@ struct Ctbr {
   }
 };
 constexpr int Ctbr::CI[];
+
+// CTBR commands through the world's first-order body-rate loop (quadrace.rate_controller.RateController with its
+// gyroscopic feed-forward: omega' = K (omega_cmd - omega) exactly while the rotors do not saturate).
+// x = [p, q, v, omega] (13), u = [T (N, collective), omega_cmd (3, rad/s)]; K = P.K (1/s, per body axis).
+struct CtbrLoop {
+  static constexpr int NX = 13, NU = 4, NT = 17, NC = 11;
+  // q, omega and every input: omega_cmd reaches omega (linearly) and omega curves q' within an RK4 step
+  static constexpr int CI[NC] = {3, 4, 5, 6, 10, 11, 12, 13, 14, 15, 16};
+  static void f(const Params& P, const double* x, const double* u, double* o) {
+    const double* q = x + 3; const double* w = x + 10;
+    o[0] = x[7]; o[1] = x[8]; o[2] = x[9];
+    qdot(q, w, o + 3);
+    double r[3]; re3(q, r);
+    o[7] = u[0] / P.m * r[0]; o[8] = u[0] / P.m * r[1]; o[9] = u[0] / P.m * r[2] - P.g;
+    for (int i = 0; i < 3; ++i) o[10 + i] = P.K[i] * (u[1 + i] - w[i]);
+  }
+  static void jac(const Params& P, const double* x, const double* u, double* G) {
+    std::memset(G, 0, sizeof(double) * NX * NT);
+    const double* q = x + 3; const double* w = x + 10;
+    for (int i = 0; i < 3; ++i) G[i * NT + 7 + i] = 1.0;
+    fill_qdot_jac(q, w, G, NT, 3, 3, 10);
+    fill_vdot_q(q, u[0], P.m, G, NT, 7, 3);
+    double r[3]; re3(q, r);
+    for (int i = 0; i < 3; ++i) {
+      G[(7 + i) * NT + 13] = r[i] / P.m;
+      G[(10 + i) * NT + 10 + i] = -P.K[i];
+      G[(10 + i) * NT + 14 + i] = P.K[i];
+    }
+  }
+  static void apply(const Params& P, const double* x, const double* u, const double* D, double* out) {
+    constexpr int C = NC;
+    const double* q = x + 3; const double* w = x + 10;
+    double Om[4][4], Xi[4][3], dR[3][4], r[3];
+    qdot_mats(q, w, Om, Xi);
+    dre3(q, 2.0 * u[0] / P.m, dR);
+    re3(q, r);
+    const double *Dq = D + 3 * C, *Dv = D + 7 * C, *Dw = D + 10 * C;
+    for (int i = 0; i < 3; ++i)
+      for (int b = 0; b < C; ++b) out[i * C + b] = Dv[i * C + b];
+    for (int i = 0; i < 4; ++i)
+      for (int b = 0; b < C; ++b)
+        out[(3 + i) * C + b] = Om[i][0] * Dq[b] + Om[i][1] * Dq[C + b] + Om[i][2] * Dq[2 * C + b] +
+                               Om[i][3] * Dq[3 * C + b] + Xi[i][0] * Dw[b] + Xi[i][1] * Dw[C + b] + Xi[i][2] * Dw[2 * C + b];
+    for (int i = 0; i < 3; ++i)
+      for (int b = 0; b < C; ++b)
+        out[(7 + i) * C + b] = dR[i][0] * Dq[b] + dR[i][1] * Dq[C + b] + dR[i][2] * Dq[2 * C + b] + dR[i][3] * Dq[3 * C + b];
+    for (int i = 0; i < 3; ++i)
+      for (int b = 0; b < C; ++b) out[(10 + i) * C + b] = -P.K[i] * Dw[i * C + b];
+    for (int i = 0; i < 3; ++i) {  // B_c on the input columns (CI positions 7..10)
+      out[(7 + i) * C + 7] += r[i] / P.m;
+      out[(10 + i) * C + 8 + i] += P.K[i];
+    }
+  }
+  static void applyT(const Params& P, const double* x, const double* u, const double* mu, double* out) {
+    const double* q = x + 3; const double* w = x + 10;
+    double Om[4][4], Xi[4][3], dR[3][4];
+    qdot_mats(q, w, Om, Xi);
+    dre3(q, 2.0 * u[0] / P.m, dR);
+    for (int i = 0; i < 3; ++i) { out[i] = 0.0; out[7 + i] = mu[i]; }
+    for (int j = 0; j < 4; ++j) {
+      double s = 0.0;
+      for (int i = 0; i < 4; ++i) s += Om[i][j] * mu[3 + i];
+      for (int i = 0; i < 3; ++i) s += dR[i][j] * mu[7 + i];
+      out[3 + j] = s;
+    }
+    for (int k = 0; k < 3; ++k) {
+      double s = -P.K[k] * mu[10 + k];
+      for (int i = 0; i < 4; ++i) s += Xi[i][k] * mu[3 + i];
+      out[10 + k] = s;
+    }
+  }
+  static void hess(const Params& P, const double* x, const double* u, const double* mu, double* H) {
+    const double* q = x + 3;
+    hess_qdot(mu + 3, H, NT, 3, 10);
+    const int it[1] = {13};
+    hess_vdot(q, mu + 7, u[0], P.m, H, NT, 3, it, 1);  // omega' is linear: no curvature
+  }
+};
+constexpr int CtbrLoop::CI[];
 
 // ---------------------------------------------------------------------------------------- discrete map
 template <class M>
@@ -1192,7 +1273,7 @@ void dyn(const double* pp, int B, const double* x, const double* u, const double
 
 namespace {
 
-enum class Model : int { Rotor = 0, Ctbr = 1 };  // acmpc.dynamics.MODELS lists the names in this order
+enum class Model : int { Rotor = 0, Ctbr = 1, CtbrLoop = 2 };  // acmpc.dynamics.MODELS lists the names in this order
 
 template <class T>
 using Arr = py::array_t<T, py::array::c_style>;
@@ -1218,6 +1299,7 @@ Sizes sizes(Model m) {
   switch (m) {
     case Model::Rotor: return {Rotor::NX, Rotor::NU};
     case Model::Ctbr: return {Ctbr::NX, Ctbr::NU};
+    case Model::CtbrLoop: return {CtbrLoop::NX, CtbrLoop::NU};
   }
   throw py::value_error("unknown model id " + std::to_string((int)m));
 }
@@ -1236,7 +1318,7 @@ template <class T>
 py::tuple py_solve(Model model, const Arr<double>& pp, const Arr<double>& sp, const Arr<T>& x0, const Arr<T>& C,
                    const Arr<T>& c, const std::optional<Arr<T>>& uinit) {
   const auto [nx, nu] = sizes(model);
-  need_shape("params", pp, {32});
+  need_shape("params", pp, {36});
   need_shape("settings", sp, {16});
   py::ssize_t N, B;
   const int dense = cost_layout(C, c, N, B, nx + nu);
@@ -1259,9 +1341,12 @@ py::tuple py_solve(Model model, const Arr<double>& pp, const Arr<double>& sp, co
     if (model == Model::Rotor)
       solve<Rotor, T>(pp.data(), sp.data(), n, b, x0.data(), C.data(), dense, c.data(), ui, uo, xo, ao, io, ro, so,
                       co, fo, ko);
-    else
+    else if (model == Model::Ctbr)
       solve<Ctbr, T>(pp.data(), sp.data(), n, b, x0.data(), C.data(), dense, c.data(), ui, uo, xo, ao, io, ro, so,
                      co, fo, ko);
+    else
+      solve<CtbrLoop, T>(pp.data(), sp.data(), n, b, x0.data(), C.data(), dense, c.data(), ui, uo, xo, ao, io, ro,
+                         so, co, fo, ko);
   }
   return py::make_tuple(u, x, conv, failed, iters, resid, cost, active, step);
 }
@@ -1271,7 +1356,7 @@ py::tuple py_backward(Model model, const Arr<double>& pp, const Arr<T>& x, const
                       const Arr<T>& c, const Arr<bool>& active, const Arr<bool>& skip,
                       const std::optional<Arr<T>>& gx, const std::optional<Arr<T>>& gu, bool exact) {
   const auto [nx, nu] = sizes(model);
-  need_shape("params", pp, {32});
+  need_shape("params", pp, {36});
   py::ssize_t N, B;
   const int dense = cost_layout(C, c, N, B, nx + nu);
   need_shape("x", x, {N, B, nx});
@@ -1294,9 +1379,12 @@ py::tuple py_backward(Model model, const Arr<double>& pp, const Arr<T>& x, const
     if (model == Model::Rotor)
       backward<Rotor, T>(pp.data(), n, b, x.data(), u.data(), C.data(), dense, c.data(), ac, sk, gxp, gup, ex, dt,
                          dx, fl);
-    else
+    else if (model == Model::Ctbr)
       backward<Ctbr, T>(pp.data(), n, b, x.data(), u.data(), C.data(), dense, c.data(), ac, sk, gxp, gup, ex, dt, dx,
                         fl);
+    else
+      backward<CtbrLoop, T>(pp.data(), n, b, x.data(), u.data(), C.data(), dense, c.data(), ac, sk, gxp, gup, ex, dt,
+                            dx, fl);
   }
   return py::make_tuple(dtau, dx0, flags);
 }
@@ -1304,7 +1392,7 @@ py::tuple py_backward(Model model, const Arr<double>& pp, const Arr<T>& x, const
 py::tuple py_dynamics(Model model, const Arr<double>& pp, const Arr<double>& x, const Arr<double>& u,
                       const std::optional<Arr<double>>& lam) {
   const auto [nx, nu] = sizes(model);
-  need_shape("params", pp, {32});
+  need_shape("params", pp, {36});
   if (x.ndim() != 2) throw py::value_error("x: (B, nx) is needed");
   const py::ssize_t B = x.shape(0), nt = nx + nu;
   need_shape("x", x, {B, nx});
@@ -1324,8 +1412,10 @@ py::tuple py_dynamics(Model model, const Arr<double>& pp, const Arr<double>& x, 
     py::gil_scoped_release nogil;
     if (model == Model::Rotor)
       dyn<Rotor>(pp.data(), (int)B, x.data(), u.data(), lp, xo, Fo, Ho);
-    else
+    else if (model == Model::Ctbr)
       dyn<Ctbr>(pp.data(), (int)B, x.data(), u.data(), lp, xo, Fo, Ho);
+    else
+      dyn<CtbrLoop>(pp.data(), (int)B, x.data(), u.data(), lp, xo, Fo, Ho);
   }
   return py::make_tuple(xn, F, H);
 }
@@ -1339,9 +1429,10 @@ py::tuple py_dynamics(Model model, const Arr<double>& pp, const Arr<double>& x, 
 PYBIND11_MODULE(_diffmpc, m) {
   using namespace pybind11::literals;
   m.doc() = "quadrace's batched box-constrained iLQR and its implicit-differentiation backward (C++ core)";
-  m.attr("ABI_VERSION") = 6;
+  m.attr("ABI_VERSION") = 7;
   m.attr("SOURCE_SHA") = QUADRACE_SOURCE_SHA;  // sha256 of this file at build time (stale-build check)
-  py::enum_<Model>(m, "Model").value("rotor", Model::Rotor).value("ctbr", Model::Ctbr);
+  py::enum_<Model>(m, "Model").value("rotor", Model::Rotor).value("ctbr", Model::Ctbr)
+      .value("ctbr_loop", Model::CtbrLoop);
   m.def(
       "model_sizes", [](Model mdl) { auto s = sizes(mdl); return py::make_tuple(s.nx, s.nu); }, "model"_a,
       "(nx, nu) of a model");
