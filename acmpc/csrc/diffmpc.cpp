@@ -130,6 +130,32 @@ inline void dre3(const double* q, double sc, double dR[3][4]) {
   for (int i = 0; i < 3; ++i)
     for (int j = 0; j < 4; ++j) dR[i][j] = sc * D[i][j];
 }
+// rows p, q, v of A_c D for the models with omega as a state (rotor, ctbr_loop): p' = v, q' = Om q + Xi omega,
+// v' = dR q (the thrust column is added by the model); D (NX x C) on the CI columns
+template <int C>
+inline void apply_pqv(const double Om[4][4], const double Xi[4][3], const double dR[3][4], const double* D,
+                      double* out) {
+  const double *Dq = D + 3 * C, *Dv = D + 7 * C, *Dw = D + 10 * C;
+  for (int i = 0; i < 3; ++i)
+    for (int b = 0; b < C; ++b) out[i * C + b] = Dv[i * C + b];
+  for (int i = 0; i < 4; ++i)
+    for (int b = 0; b < C; ++b)
+      out[(3 + i) * C + b] = Om[i][0] * Dq[b] + Om[i][1] * Dq[C + b] + Om[i][2] * Dq[2 * C + b] +
+                             Om[i][3] * Dq[3 * C + b] + Xi[i][0] * Dw[b] + Xi[i][1] * Dw[C + b] + Xi[i][2] * Dw[2 * C + b];
+  for (int i = 0; i < 3; ++i)
+    for (int b = 0; b < C; ++b)
+      out[(7 + i) * C + b] = dR[i][0] * Dq[b] + dR[i][1] * Dq[C + b] + dR[i][2] * Dq[2 * C + b] + dR[i][3] * Dq[3 * C + b];
+}
+// entries p, v, q of A_c' mu shared by every model (omega's column is the model's)
+inline void applyT_pqv(const double Om[4][4], const double dR[3][4], const double* mu, double* out) {
+  for (int i = 0; i < 3; ++i) { out[i] = 0.0; out[7 + i] = mu[i]; }
+  for (int j = 0; j < 4; ++j) {
+    double s = 0.0;
+    for (int i = 0; i < 4; ++i) s += Om[i][j] * mu[3 + i];
+    for (int i = 0; i < 3; ++i) s += dR[i][j] * mu[7 + i];
+    out[3 + j] = s;
+  }
+}
 struct Rotor {
   static constexpr int NX = 13, NU = 4, NT = 17, NC = 11;
   static constexpr int CI[NC] = {3, 4, 5, 6, 10, 11, 12, 13, 14, 15, 16};  // coords with curvature
@@ -179,16 +205,8 @@ struct Rotor {
     const double W[3][3] = {{0, -(jz - jy) * w[2] / jx, -(jz - jy) * w[1] / jx},
                             {-(jx - jz) * w[2] / jy, 0, -(jx - jz) * w[0] / jy},
                             {-(jy - jx) * w[1] / jz, -(jy - jx) * w[0] / jz, 0}};
-    const double *Dq = D + 3 * C, *Dv = D + 7 * C, *Dw = D + 10 * C;
-    for (int i = 0; i < 3; ++i)
-      for (int b = 0; b < C; ++b) out[i * C + b] = Dv[i * C + b];
-    for (int i = 0; i < 4; ++i)
-      for (int b = 0; b < C; ++b)
-        out[(3 + i) * C + b] = Om[i][0] * Dq[b] + Om[i][1] * Dq[C + b] + Om[i][2] * Dq[2 * C + b] +
-                               Om[i][3] * Dq[3 * C + b] + Xi[i][0] * Dw[b] + Xi[i][1] * Dw[C + b] + Xi[i][2] * Dw[2 * C + b];
-    for (int i = 0; i < 3; ++i)
-      for (int b = 0; b < C; ++b)
-        out[(7 + i) * C + b] = dR[i][0] * Dq[b] + dR[i][1] * Dq[C + b] + dR[i][2] * Dq[2 * C + b] + dR[i][3] * Dq[3 * C + b];
+    apply_pqv<C>(Om, Xi, dR, D, out);
+    const double* Dw = D + 10 * C;
     for (int i = 0; i < 3; ++i)
       for (int b = 0; b < C; ++b)
         out[(10 + i) * C + b] = W[i][0] * Dw[b] + W[i][1] * Dw[C + b] + W[i][2] * Dw[2 * C + b];
@@ -209,13 +227,7 @@ struct Rotor {
     const double W[3][3] = {{0, -(jz - jy) * w[2] / jx, -(jz - jy) * w[1] / jx},
                             {-(jx - jz) * w[2] / jy, 0, -(jx - jz) * w[0] / jy},
                             {-(jy - jx) * w[1] / jz, -(jy - jx) * w[0] / jz, 0}};
-    for (int i = 0; i < 3; ++i) { out[i] = 0.0; out[7 + i] = mu[i]; }
-    for (int j = 0; j < 4; ++j) {
-      double s = 0.0;
-      for (int i = 0; i < 4; ++i) s += Om[i][j] * mu[3 + i];
-      for (int i = 0; i < 3; ++i) s += dR[i][j] * mu[7 + i];
-      out[3 + j] = s;
-    }
+    applyT_pqv(Om, dR, mu, out);
     for (int k = 0; k < 3; ++k) {
       double s = 0.0;
       for (int i = 0; i < 4; ++i) s += Xi[i][k] * mu[3 + i];
@@ -299,13 +311,7 @@ struct Ctbr {
     double Om[4][4], Xi[4][3], dR[3][4];
     qdot_mats(q, u + 1, Om, Xi);
     dre3(q, 2.0 * u[0] / P.m, dR);
-    for (int i = 0; i < 3; ++i) { out[i] = 0.0; out[7 + i] = mu[i]; }
-    for (int j = 0; j < 4; ++j) {
-      double s = 0.0;
-      for (int i = 0; i < 4; ++i) s += Om[i][j] * mu[3 + i];
-      for (int i = 0; i < 3; ++i) s += dR[i][j] * mu[7 + i];
-      out[3 + j] = s;
-    }
+    applyT_pqv(Om, dR, mu, out);
   }
   static void hess(const Params& P, const double* x, const double* u, const double* mu, double* H) {
     const double* q = x + 3;
@@ -351,16 +357,8 @@ struct CtbrLoop {
     qdot_mats(q, w, Om, Xi);
     dre3(q, 2.0 * u[0] / P.m, dR);
     re3(q, r);
-    const double *Dq = D + 3 * C, *Dv = D + 7 * C, *Dw = D + 10 * C;
-    for (int i = 0; i < 3; ++i)
-      for (int b = 0; b < C; ++b) out[i * C + b] = Dv[i * C + b];
-    for (int i = 0; i < 4; ++i)
-      for (int b = 0; b < C; ++b)
-        out[(3 + i) * C + b] = Om[i][0] * Dq[b] + Om[i][1] * Dq[C + b] + Om[i][2] * Dq[2 * C + b] +
-                               Om[i][3] * Dq[3 * C + b] + Xi[i][0] * Dw[b] + Xi[i][1] * Dw[C + b] + Xi[i][2] * Dw[2 * C + b];
-    for (int i = 0; i < 3; ++i)
-      for (int b = 0; b < C; ++b)
-        out[(7 + i) * C + b] = dR[i][0] * Dq[b] + dR[i][1] * Dq[C + b] + dR[i][2] * Dq[2 * C + b] + dR[i][3] * Dq[3 * C + b];
+    apply_pqv<C>(Om, Xi, dR, D, out);
+    const double* Dw = D + 10 * C;
     for (int i = 0; i < 3; ++i)
       for (int b = 0; b < C; ++b) out[(10 + i) * C + b] = -P.K[i] * Dw[i * C + b];
     for (int i = 0; i < 3; ++i) {  // B_c on the input columns (CI positions 7..10)
@@ -373,13 +371,7 @@ struct CtbrLoop {
     double Om[4][4], Xi[4][3], dR[3][4];
     qdot_mats(q, w, Om, Xi);
     dre3(q, 2.0 * u[0] / P.m, dR);
-    for (int i = 0; i < 3; ++i) { out[i] = 0.0; out[7 + i] = mu[i]; }
-    for (int j = 0; j < 4; ++j) {
-      double s = 0.0;
-      for (int i = 0; i < 4; ++i) s += Om[i][j] * mu[3 + i];
-      for (int i = 0; i < 3; ++i) s += dR[i][j] * mu[7 + i];
-      out[3 + j] = s;
-    }
+    applyT_pqv(Om, dR, mu, out);
     for (int k = 0; k < 3; ++k) {
       double s = -P.K[k] * mu[10 + k];
       for (int i = 0; i < 4; ++i) s += Xi[i][k] * mu[3 + i];
