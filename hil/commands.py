@@ -52,6 +52,11 @@ def export_cmd(run: str, out: str, card: bool) -> None:
 @click.option("--controller", type=click.Choice(["mpc", "l1mpc"]), default=None,
               help="fly a model-based baseline on --reference instead of --policy (tracking MPC / L1-MPC)")
 @click.option("--reference", default=None, help="with --controller: the reference (quadrace plan TRACK --out F)")
+@click.option("--mpc-model", type=click.Choice(["rotor", "ctbr", "ctbr_loop"]), default=None,
+              help="with --controller: the tracking MPC's model (docs/baselines.md) [rotor]")
+@click.option("--mpc-lead", default=None, help="with --controller: 'THRUST,RATES' (s) input lead [0,0]")
+@click.option("--mpc-thrust-fraction", type=float, default=None,
+              help="with --controller: the MPC's collective bound as a fraction of 4 f_max [1]")
 @click.option("--track", "track_name", default="circle", show_default=True)
 @click.option("--drone", default="4s", show_default=True)
 @click.option("--connect", default="udpin://127.0.0.1:14540", show_default=True,
@@ -78,7 +83,8 @@ def export_cmd(run: str, out: str, card: bool) -> None:
 @click.option("--yes", is_flag=True, help="skip the interactive pre-flight confirmation")
 @click.option("--out", default="flight", show_default=True, help="folder for flight.npz/.csv/.png, result.json")
 @friendly_errors
-def fly(hil_target: str, policy: str, controller: str | None, reference: str | None, track_name: str, drone: str,
+def fly(hil_target: str, policy: str, controller: str | None, reference: str | None, mpc_model: str | None,
+        mpc_lead: str | None, mpc_thrust_fraction: float | None, track_name: str, drone: str,
         connect: str, mocap: str | None,
         state_source: str, px4_build: str | None, model: str, laps: int | None, max_tilt: float, dry_run: bool,
         keep_logs: bool, video: str | None, operator: str | None, no_px4_fence: bool, fence_speed: float, yes: bool,
@@ -100,11 +106,16 @@ def fly(hil_target: str, policy: str, controller: str | None, reference: str | N
         raise ConfigError("--controller mpc|l1mpc and --reference go together")
     if controller is not None:
         policy = f"reference:{reference}" + (":l1" if controller == "l1mpc" else "")
+    elif mpc_model is not None or mpc_lead is not None or mpc_thrust_fraction is not None:
+        raise ConfigError("--mpc-model / --mpc-lead / --mpc-thrust-fraction need --controller mpc|l1mpc")
+    from acmpc.baselines.tracking_mpc import settings_from_options
+
+    tracking = settings_from_options(mpc_lead, mpc_model, mpc_thrust_fraction)
 
     args = FlyArgs(hil=hil_target, policy=policy, track=track_name, drone=drone, connect=connect, mocap=mocap,
                    state_source=state_source, px4_build=px4_build, model=model, laps=laps, dry_run=dry_run,
                    yes=yes or hil_target != "real", out=out, max_tilt_deg=max_tilt, keep_logs=keep_logs, video=video,
-                   operator=operator, no_px4_fence=no_px4_fence, fence_speed=fence_speed)
+                   operator=operator, no_px4_fence=no_px4_fence, fence_speed=fence_speed, tracking=tracking)
     try:
         r = run_flight(args, echo=click.echo)
     except (OffboardError, LinkError) as exc:

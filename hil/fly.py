@@ -6,6 +6,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 
@@ -46,6 +47,7 @@ class FlyArgs:
     operator: str | None = None  # MAVSDK link to PX4 for its own geofence and the ULog (hil.px4_operator)
     no_px4_fence: bool = False  # real: fly without PX4's own geofence (must be asked for explicitly)
     fence_speed: float = 25.0  # m/s: PX4's fence leaves room to stop from this speed
+    tracking: Any = None  # --controller mpc|l1mpc: acmpc.baselines.tracking_mpc.TrackingSettings (None: defaults)
 
     def validate(self) -> None:
         """Refuse flight arguments that would silently disable a check or never end (ConfigError -> exit 2)."""
@@ -74,7 +76,7 @@ def fly(args: FlyArgs, echo: Callable[[str], None] = print,
         confirm: Callable[[str], bool] | None = None) -> FlightResult:
     args.validate()
     drone, track = load_drone(args.drone), load_track(args.track)
-    policy = PolicyRunner(args.policy, drone, track)
+    policy = PolicyRunner(args.policy, drone, track, tracking=args.tracking)
     task = policy.task
     if policy.exported is not None:  # one core for the policy (as `bench policy` measures): no thread-pool jitter
         import torch

@@ -16,9 +16,10 @@ from quadrace.track import Track
 class ReferenceTracker:
     """``reference:PATH`` (tracking MPC) or ``reference:PATH:l1`` (L1-MPC): the model-based baselines of
     ``acmpc.baselines`` (``L1MPC``) on one vehicle; the reference clock starts at the first state of the policy
-    phase. ``ok`` is False after a failed MPC solve (the safety monitor's ``solver_ok``)."""
+    phase. ``ok`` is False after a failed MPC solve (the safety monitor's ``solver_ok``). ``tracking``: the tracking
+    MPC's ``TrackingSettings`` (None: its defaults)."""
 
-    def __init__(self, spec: str, drone: DroneParams, track: Track, control_dt: float = 0.02):
+    def __init__(self, spec: str, drone: DroneParams, track: Track, control_dt: float = 0.02, tracking=None):
         from acmpc.baselines.l1_adaptive import L1Settings
         from acmpc.baselines.l1_mpc import L1MPC
         from acmpc.baselines.reference import Reference
@@ -28,7 +29,7 @@ class ReferenceTracker:
         path = rest[:-3] if use_l1 else rest
         self.ref = Reference.load(path)
         self.ref.check_matches(track, drone, source=path)
-        self.ctl = L1MPC(self.ref, drone, 1, control_dt, l1=L1Settings() if use_l1 else None)
+        self.ctl = L1MPC(self.ref, drone, 1, control_dt, tracking, l1=L1Settings() if use_l1 else None)
         self.mpc = self.ctl.mpc
         self.t0: float | None = None
         self.ok = True
@@ -52,10 +53,13 @@ class PolicyRunner:
     Keeps the racing target-gate counter the observation needs (advanced with ``Track.crossed``). ``last`` is the
     exported policy's last ``PolicyOutput`` (its MPC failure flag feeds the safety monitor: ``solver_ok``)."""
 
-    def __init__(self, spec: str, drone: DroneParams, track: Track):
+    def __init__(self, spec: str, drone: DroneParams, track: Track, tracking=None):
+        """``tracking``: TrackingSettings for a ``reference:`` spec (refused with any other spec)."""
         from hil.shipped import resolve
 
         spec = resolve(spec)  # a shipped policy's name -> its file
+        if tracking is not None and not spec.startswith("reference:"):
+            raise ConfigError(f"{spec}: tracking-MPC settings are for --controller mpc|l1mpc")
         self.spec, self.track, self.drone = spec, track, drone
         self.task = make_task(track)
         self.gate_idx = 0
@@ -68,7 +72,7 @@ class PolicyRunner:
         elif spec == "builtin:hover":
             self._pos = PositionController(drone)
         elif spec.startswith("reference:"):
-            self._tracking = ReferenceTracker(spec, drone, track)
+            self._tracking = ReferenceTracker(spec, drone, track, tracking=tracking)
         else:
             from hil.export import load_policy
 

@@ -395,6 +395,8 @@ def test_cli_plan_and_eval_a_baseline(toy, tmp_path):
     assert r.exit_code == 2 and "is for --controller l1mpc" in r.output
     r = CliRunner().invoke(main, ["fly", "--hil", "px4-sitl", "--controller", "mpc", "--dry-run"])
     assert r.exit_code == 2 and "go together" in r.output
+    r = CliRunner().invoke(main, ["fly", "--hil", "px4-sitl", "--mpc-model", "ctbr_loop", "--dry-run"])
+    assert r.exit_code == 2 and "need --controller" in r.output
 
 
 def test_tracking_mpc_solves_only_the_active_drones_and_gives_them_the_same_commands(drone):
@@ -416,15 +418,19 @@ def test_tracking_mpc_solves_only_the_active_drones_and_gives_them_the_same_comm
     assert part_mpc.stats["steps"] == 1
 
 
-@pytest.mark.parametrize("suffix", ["", ":l1"])
-def test_flight_runtime_flies_a_reference_with_the_tracking_controllers(drone, tmp_path, suffix):
-    """quadrace fly --controller mpc|l1mpc --reference F: the same controllers behind the HIL runtime's act(state)."""
+@pytest.mark.parametrize("suffix, model", [("", None), (":l1", None), ("", "ctbr_loop"), (":l1", "ctbr_loop")])
+def test_flight_runtime_flies_a_reference_with_the_tracking_controllers(drone, tmp_path, suffix, model):
+    """quadrace fly --controller mpc|l1mpc --reference F [--mpc-model M]: the same controllers behind the HIL
+    runtime's act(state)."""
+    from acmpc.baselines.tracking_mpc import settings_from_options
     from hil.policy_runner import PolicyRunner
     from hil.state import VehicleState
 
     track = load_track("hover")
     path = Reference.hover(track, drone).save(tmp_path / "h.npz")
-    runner = PolicyRunner(f"reference:{path}{suffix}", drone, track)
+    tracking = settings_from_options(None, model, None)
+    runner = PolicyRunner(f"reference:{path}{suffix}", drone, track, tracking=tracking)
+    assert runner._tracking.mpc.settings.model == (model or "rotor")
     runner.reset()
     env = QuadRaceVectorEnv(track, 1, "nominal", drone, EnvConfig(start_cube=0.6, time_limit=10.0), seed=1)
     env.reset(seed=1)
@@ -435,6 +441,9 @@ def test_flight_runtime_flies_a_reference_with_the_tracking_controllers(drone, t
     assert runner.solver_ok and runner.stats["steps"] == 200
     with pytest.raises(ConfigError, match="not for track 'circle'"):
         PolicyRunner(f"reference:{path}{suffix}", drone, load_track("circle"))
+    if tracking is not None:
+        with pytest.raises(ConfigError, match="tracking-MPC settings are for"):
+            PolicyRunner("builtin:hover", drone, track, tracking=tracking)
 
 
 def test_periodic_flying_lap_ends_as_it_starts(toy, drone):

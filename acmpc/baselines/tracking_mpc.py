@@ -97,6 +97,22 @@ class TrackingSettings:
         return self
 
 
+def settings_from_options(lead: str | None, model: str | None, thrust_fraction: float | None
+                          ) -> TrackingSettings | None:
+    """The command-line options ``--mpc-lead 'THRUST,RATES'`` (s), ``--mpc-model``, ``--mpc-thrust-fraction`` of
+    ``quadrace eval`` / ``quadrace fly`` -> validated TrackingSettings, or None when none is given (the defaults)."""
+    if lead is None and model is None and thrust_fraction is None:
+        return None
+    thrust = rates = 0.0
+    if lead is not None:
+        try:
+            thrust, rates = (float(v) for v in lead.split(","))
+        except ValueError:
+            raise ConfigError(f"--mpc-lead must be 'THRUST,RATES' in seconds, e.g. 0.033,0.01; got {lead!r}") from None
+    return TrackingSettings(model=model or "rotor", thrust_lead=thrust, rate_lead=rates,
+                            thrust_fraction=1.0 if thrust_fraction is None else thrust_fraction).validate()
+
+
 def stage_weights(s: TrackingSettings) -> np.ndarray:
     """(N, nt) diagonal of W_t per stage (nt = 14 ctbr, 17 rotor and ctbr_loop)."""
     w = s.weights

@@ -125,20 +125,11 @@ def parse_gust(text: str):
 
 
 def tracking_settings(lead: str | None, model: str | None, thrust_fraction: float | None = None):
-    """--mpc-lead 'THRUST,RATES' (s), --mpc-model, --mpc-thrust-fraction -> TrackingSettings, or None (the
-    defaults)."""
-    if lead is None and model is None and thrust_fraction is None:
-        return None
-    from acmpc.baselines.tracking_mpc import TrackingSettings
+    """--mpc-lead, --mpc-model, --mpc-thrust-fraction -> TrackingSettings or None
+    (``acmpc.baselines.tracking_mpc.settings_from_options``)."""
+    from acmpc.baselines.tracking_mpc import settings_from_options
 
-    thrust = rates = 0.0
-    if lead is not None:
-        try:
-            thrust, rates = (float(v) for v in lead.split(","))
-        except ValueError:
-            raise ConfigError(f"--mpc-lead must be 'THRUST,RATES' in seconds, e.g. 0.033,0.01; got {lead!r}") from None
-    return TrackingSettings(model=model or "rotor", thrust_lead=thrust, rate_lead=rates,
-                            thrust_fraction=1.0 if thrust_fraction is None else thrust_fraction).validate()
+    return settings_from_options(lead, model, thrust_fraction)
 
 
 def _eval_controller(run, controller, reference, start_cube, chunk, out_dir, gust, track, episodes, aero, seed,
