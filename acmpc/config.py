@@ -110,6 +110,9 @@ class TrainConfig:
     ent_coef: float = _opt(0.001, "entropy bonus coefficient")
     vf_coef: float = _opt(0.5, "value-loss coefficient")
     max_grad_norm: float = _opt(0.5, "gradient-norm clip")
+    target_kl: float | None = _opt(None, "stop an iteration's epochs once one epoch's mean approximate KL (over all "
+                                         "ranks) exceeds this, as CleanRL / SB3's target_kl (unset: all epochs, the "
+                                         "paper's PPO; measured without it: late collapses with KL 1-10 on SplitS)")
     smooth_coef: float = _opt(0.0, "temporal action smoothness in the actor loss (CAPS, Mysore et al. 2021): loss "
                                    "+= w * mean |mu(o_t) - mu(o_t+1)|^2 over consecutive steps of one episode, on the "
                                    "deterministic normalized action (0 = off; acmpc/action_smoothness.py)")
@@ -214,6 +217,8 @@ class TrainConfig:
             raise bad("mpc_rate_map", self.mpc_rate_map, "must be predicted or rate_loop_inverse")
         if self.mpc_rate_map != "predicted" and self.agent == "acmpc" and self.mpc_model != "rotor":
             raise bad("mpc_rate_map", self.mpc_rate_map, "needs mpc_model rotor (ctbr commands its rates directly)")
+        if self.target_kl is not None and not (math.isfinite(self.target_kl) and self.target_kl > 0):
+            raise bad("target_kl", self.target_kl, "must be a finite number > 0 or null")
         if self.init_log_std is not None and not (math.isfinite(self.init_log_std) and -10 <= self.init_log_std <= 3):
             raise bad("init_log_std", self.init_log_std, "must be in [-10, 3] or null")
         if not self.hidden or any(h < 1 or h > 65536 for h in self.hidden):

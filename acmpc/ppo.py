@@ -233,6 +233,7 @@ class Trainer:
         nxt = torch.as_tensor(next_step_index(buf.dones)) if cfg.smooth_coef else None
         logs: dict[str, list[float]] = {k: [] for k in ("pg_loss", "v_loss", "entropy", "kl", "clipfrac", "mpve_loss",
                                                         "smooth_loss")}
+        epochs_run = 0
         for epoch in range(cfg.epochs):
             if schedule is None:
                 perm = torch.randperm(n)
@@ -274,8 +275,14 @@ class Trainer:
                 self.opt.step()
                 for k, v in (("pg_loss", pg), ("v_loss", v_loss), ("entropy", ent), ("kl", kl), ("clipfrac", cf)):
                     logs[k].append(float(v.detach()))
+            epochs_run += 1
+            if cfg.target_kl is not None and batches:  # every rank sees the same global mean: they stop together
+                epoch_kl = distributed.mean_over_ranks(float(np.mean(logs["kl"][-len(batches):])), self.ctx)
+                if epoch_kl > cfg.target_kl:
+                    break
         res = {k: float(np.mean(v)) for k, v in logs.items() if v}
         res["lr"] = lr
+        res["epochs_run"] = float(epochs_run)
         if self.ctx.active:
             res = distributed.global_logs(res, ret, buf.values, self.ctx)
         else:

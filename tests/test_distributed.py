@@ -58,16 +58,18 @@ def _schedules(T: int, bl: int, epochs: int, mb_local: int, seed: int):
     return local, glob
 
 
-def _rank_update(rank: int, port: int, tmp: str, buf: dict, last_value: np.ndarray, schedules) -> None:
+def _rank_update(rank: int, port: int, tmp: str, buf: dict, last_value: np.ndarray, schedules,
+                 extra: dict | None = None) -> None:
     import torch.distributed as dist
 
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
     dist.init_process_group("gloo", rank=rank, world_size=WORLD)
     try:
-        tr = Trainer(TrainConfig(**CFG), f"{tmp}/ranks", quiet=True, ctx=DistContext(rank, WORLD))
+        tr = Trainer(TrainConfig(**CFG, **(extra or {})), f"{tmp}/ranks", quiet=True, ctx=DistContext(rank, WORLD))
         bl = tr.drones
         tr._last_value = last_value[rank * bl:(rank + 1) * bl]
-        tr.update(_rank_slice(buf, rank, bl), schedule=schedules[rank])
+        res = tr.update(_rank_slice(buf, rank, bl), schedule=schedules[rank])
+        assert res["epochs_run"] == (1 if extra else CFG["epochs"])
         if rank == 0:
             torch.save({k: v.clone() for k, v in tr.agent.state_dict().items()}, f"{tmp}/ranks.pt")
     finally:
@@ -78,10 +80,13 @@ def _fields(buf: Rollout) -> dict:
     return {k: getattr(buf, k) for k in Rollout.__dataclass_fields__}
 
 
-def test_two_ranks_take_the_same_step_as_one_process(tmp_path):
+@pytest.mark.parametrize("extra", [None, {"target_kl": 1e-12}])
+def test_two_ranks_take_the_same_step_as_one_process(tmp_path, extra):
     """One update: 2 ranks x 4 drones == 1 process x 8 drones on the same samples and minibatches (AC-MPC, so the
-    gradients pass through the MPC); a different minibatch schedule moves the parameters measurably."""
-    ref = Trainer(TrainConfig(**CFG), tmp_path / "one", quiet=True)
+    gradients pass through the MPC); a different minibatch schedule moves the parameters measurably. With a
+    target_kl that the first epoch exceeds, both ranks stop after it together (the KL is the global mean), as one
+    process does."""
+    ref = Trainer(TrainConfig(**CFG, **(extra or {})), tmp_path / "one", quiet=True)
     init = {k: v.clone() for k, v in ref.agent.state_dict().items()}
     buf = ref.rollout()[0]
     last_value = ref._last_value.copy()
@@ -89,8 +94,8 @@ def test_two_ranks_take_the_same_step_as_one_process(tmp_path):
                              CFG["minibatch_size"] // WORLD, seed=0)
     ref.update(buf, schedule=glob)
     one = ref.agent.state_dict()
-    torch.multiprocessing.spawn(_rank_update, args=(_free_port(), str(tmp_path), _fields(buf), last_value, local),
-                                nprocs=WORLD, join=True)
+    torch.multiprocessing.spawn(_rank_update, args=(_free_port(), str(tmp_path), _fields(buf), last_value, local,
+                                                    extra), nprocs=WORLD, join=True)
     two = torch.load(tmp_path / "ranks.pt")
     diff = max(float((one[k] - two[k]).abs().max()) for k in one)
     moved = max(float((one[k] - init[k]).abs().max()) for k in one)
@@ -98,7 +103,7 @@ def test_two_ranks_take_the_same_step_as_one_process(tmp_path):
     assert diff < 1e-6, diff
     assert moved > 1e-4  # the update did something, so agreeing is not trivial
     # sensitivity: another schedule over the same data gives other parameters
-    other = Trainer(TrainConfig(**CFG), tmp_path / "other", quiet=True)
+    other = Trainer(TrainConfig(**CFG, **(extra or {})), tmp_path / "other", quiet=True)
     other._last_value = last_value
     other.update(buf, schedule=_schedules(CFG["n_steps"], 4, CFG["epochs"], 12, seed=1)[1])
     assert max(float((other.agent.state_dict()[k] - one[k]).abs().max()) for k in one) > 1e3 * max(diff, 1e-9)

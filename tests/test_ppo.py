@@ -225,3 +225,27 @@ def test_training_logs_mpc_failures_and_nonconvergence_separately(tmp_path):
     row = tr.train(progress=False)[-1]
     assert row["mpc_failure_rate"] == 0.0
     assert 0.5 < row["mpc_nonconvergence_rate"] <= 1.0
+
+
+@pytest.mark.parametrize("agent", ["acmlp", "acmpc"])
+def test_target_kl_stops_the_epochs_and_off_changes_nothing(tmp_path, agent):
+    """target_kl (CleanRL / SB3): an epoch whose mean approximate KL exceeds it ends the iteration's update; unset,
+    every epoch runs and the networks equal a run with a target no epoch reaches."""
+    import json
+
+    def run(name, target):
+        t = Trainer(tiny_cfg(agent=agent, epochs=4, iterations=2, target_kl=target), tmp_path / name, quiet=True)
+        t.train(progress=False)
+        rows = [json.loads(line) for line in (tmp_path / name / "metrics.jsonl").read_text().splitlines()]
+        return t, rows
+
+    off, rows_off = run("off", None)
+    tight, rows_tight = run("tight", 1e-12)
+    loose, rows_loose = run("loose", 1e9)
+    assert [r["epochs_run"] for r in rows_off] == [4, 4] == [r["epochs_run"] for r in rows_loose]
+    assert [r["epochs_run"] for r in rows_tight] == [1, 1]  # the first epoch already moves the policy
+    for a, b in zip(off.agent.parameters(), loose.agent.parameters(), strict=True):
+        assert torch.equal(a, b)
+    assert any(not torch.equal(a, b) for a, b in zip(off.agent.parameters(), tight.agent.parameters(), strict=True))
+    with pytest.raises(ConfigError, match="target_kl"):
+        tiny_cfg(target_kl=-1.0).validate()
