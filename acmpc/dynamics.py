@@ -32,6 +32,11 @@ MODELS = ("rotor", "ctbr", "ctbr_loop")  # the native core's enum order
 INTEGRATORS = ("rk4", "euler")
 
 
+def rate_is_state(kind: str) -> bool:
+    """Whether the model's state holds the body rates (x[10:13]): rotor and ctbr_loop; ctbr's rates are inputs."""
+    return kind != "ctbr"
+
+
 @dataclass(frozen=True)
 class QuadParams:
     """Physical constants of the MPC model (SI units, body FLU).
@@ -106,6 +111,7 @@ class QuadModel:
         f64 = torch.float64
         self._J = torch.tensor(params.inertia, dtype=f64)
         self._alloc = torch.tensor(params.allocation, dtype=f64)
+        self._K = torch.tensor(params.rate_gain, dtype=f64)  # ctbr_loop's rate-loop gains (1/s)
         m, g = params.mass, params.gravity
         if kind == "rotor":
             self.nx, self.nu = 13, 4
@@ -183,7 +189,7 @@ class QuadModel:
         vdot = (u[..., :1] / m) * self._re3(q) + gvec
         if self.kind == "ctbr_loop":
             w = x[..., 10:13]
-            wdot = torch.tensor(self.params.rate_gain, dtype=x.dtype, device=x.device) * (u[..., 1:4] - w)
+            wdot = self._K.to(x) * (u[..., 1:4] - w)
             return torch.cat([v, self._qdot(q, w), vdot, wdot], -1)
         return torch.cat([v, self._qdot(q, u[..., 1:4]), vdot], -1)
 
@@ -226,7 +232,7 @@ class QuadModel:
             Bm[..., 7:10, :] = (re3 / m)[..., None].expand(*sh, 3, 4)
             Bm[..., 10:13, :] = self._alloc.to(x)[1:] / J[:, None]
         elif self.kind == "ctbr_loop":
-            K = torch.diag(torch.tensor(self.params.rate_gain, dtype=x.dtype, device=x.device))
+            K = torch.diag(self._K.to(x))
             A[..., 3:7, 10:13] = xi
             A[..., 10:13, 10:13] = -K
             Bm[..., 7:10, 0] = re3 / m

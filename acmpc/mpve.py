@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from acmpc.dynamics import rate_is_state
 from quadrace.rotations import quat_to_matrix
 from quadrace.tasks import Task, make_task
 from quadrace.track import Track
@@ -59,7 +60,7 @@ def rollout_predictions(task: Task, x_pred: np.ndarray, x0: np.ndarray, u_init: 
     T, N, B = x_pred.shape[:3]
     xp = x_pred.transpose(1, 0, 2, 3).reshape(N, T * B, -1).astype(np.float64)
     p0 = x0[..., :3].reshape(T * B, 3).astype(np.float64)
-    if mpc_model in ("rotor", "ctbr_loop"):  # omega is a state
+    if rate_is_state(mpc_model):
         omega = xp[..., 10:13]
     else:
         u = u_init.transpose(1, 0, 2, 3).reshape(N, T * B, -1)

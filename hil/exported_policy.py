@@ -33,6 +33,13 @@ class PolicyOutput:
     iters: int = 0
 
 
+def _three_numbers_close(value: Any, want: Any, rtol: float) -> bool:
+    """A manifest entry that must be a list of 3 real numbers (no booleans) close to ``want``."""
+    return (isinstance(value, list) and len(value) == 3
+            and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)
+            and bool(np.allclose(value, want, rtol=rtol)))
+
+
 class MPCRuntime:
     """The MPC half of an AC-MPC export, rebuilt from the manifest: ``DiffMPC`` on ``make_model(model, drone)`` with
     the trained settings, a drone-centred x0 and the warm start of the trainer's rollout (previous u shifted by one
@@ -89,9 +96,7 @@ class MPCRuntime:
                               f"(state, input) for this drone, {np.round(hover_ref, 4).tolist()}")
         if mpc["model"] == "ctbr_loop":  # its omega' = K (omega_cmd - omega) is the manifest drone's rate loop
             gain = mpc.get("rate_gain")
-            if not (isinstance(gain, list) and len(gain) == 3 and all(
-                    isinstance(v, (int, float)) and not isinstance(v, bool) for v in gain)
-                    and np.allclose(gain, drone.rate_gain, rtol=1e-9)):
+            if not _three_numbers_close(gain, drone.rate_gain, rtol=1e-9):
                 raise ConfigError(f"{source}: mpc.rate_gain must be the manifest drone's rate_gain "
                                   f"{np.asarray(drone.rate_gain).tolist()} (the ctbr_loop model's), got {gain!r}")
         self.rate_lead = None
@@ -100,9 +105,7 @@ class MPCRuntime:
 
             want = rate_loop_lead(drone, self.dt)
             lead = mpc.get("rate_lead")
-            if not (isinstance(lead, list) and len(lead) == 3 and all(
-                    isinstance(v, (int, float)) and not isinstance(v, bool) for v in lead)
-                    and np.allclose(lead, want, rtol=1e-6)):
+            if not _three_numbers_close(lead, want, rtol=1e-6):
                 raise ConfigError(f"{source}: mpc.rate_lead must be 1 / (1 - exp(-rate_gain dt)) of the manifest "
                                   f"drone, {np.round(want, 6).tolist()}, got {lead!r}")
             self.rate_lead = torch.as_tensor(want)

@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from acmpc.baselines.reference import Reference
-from acmpc.dynamics import MODELS, QuadParams, make_model
+from acmpc.dynamics import MODELS, QuadParams, make_model, rate_is_state
 from acmpc.solver import DiffMPC, MPCSettings
 from quadrace import ConfigError
 from quadrace.drone import DroneParams
@@ -119,7 +119,7 @@ def stage_weights(s: TrackingSettings) -> np.ndarray:
     N = s.horizon
     frac = np.arange(N) / N
     qx = [w.q_pos, np.full(4, w.q_att), np.full(3, w.q_vel)]
-    if s.model in ("rotor", "ctbr_loop"):
+    if rate_is_state(s.model):
         qx.append(np.full(3, w.q_rate))
     ru = np.full(4, w.r_thrust) if s.model == "rotor" else np.concatenate([[w.r_thrust], w.r_rate])
     qx = np.concatenate(qx)

@@ -85,9 +85,11 @@ def eval_cmd(run: str | None, controller: str | None, reference: str | None, pol
             raise ConfigError("--policy flies an export: drop the run folder / --controller / --reference")
     if distributed or controller is not None or reference is not None or start_cube is not None or gust is not None \
             or policy is not None:
+        from acmpc.baselines.tracking_mpc import settings_from_options
+
         _eval_controller(run, controller, reference, start_cube, chunk, out_dir, gust, track, episodes, aero, seed,
-                         video, matrix, as_json, policy, tracking_settings(mpc_lead, mpc_model, mpc_thrust_fraction),
-                         l1_unmatched_ff)
+                         video, matrix, as_json, policy,
+                         settings_from_options(mpc_lead, mpc_model, mpc_thrust_fraction), l1_unmatched_ff)
         return
     if mpc_lead is not None or mpc_model is not None or mpc_thrust_fraction is not None or l1_unmatched_ff:
         raise ConfigError("--mpc-lead / --mpc-model / --mpc-thrust-fraction / --l1-unmatched-ff are for "
@@ -122,14 +124,6 @@ def parse_gust(text: str):
     if len(force) != 3 or not all(math.isfinite(v) for v in (*force, zmin, zmax)) or zmin >= zmax:
         raise ConfigError(f"--gust needs 3 finite force components and ZMIN < ZMAX, got {text!r}")
     return RegionForce(force=force, box_min=(-math.inf, -math.inf, zmin), box_max=(math.inf, math.inf, zmax))
-
-
-def tracking_settings(lead: str | None, model: str | None, thrust_fraction: float | None = None):
-    """--mpc-lead, --mpc-model, --mpc-thrust-fraction -> TrackingSettings or None
-    (``acmpc.baselines.tracking_mpc.settings_from_options``)."""
-    from acmpc.baselines.tracking_mpc import settings_from_options
-
-    return settings_from_options(lead, model, thrust_fraction)
 
 
 def _eval_controller(run, controller, reference, start_cube, chunk, out_dir, gust, track, episodes, aero, seed,
