@@ -41,7 +41,8 @@ def evaluate_matrix(run: str | Path, profile_name: str | None = None, episodes: 
         summary, _, _, _ = evaluate_agent(cfg, agent, norm, None, episodes, model, seed, env_overrides=overrides)
         rows.append({"cell": name, **{k: summary[k] for k in (
             "aero_model", "success_rate", "lap_time_mean", "lap_time_std", "mean_speed", "gates_passed_mean",
-            "crashes", "mpc_failures", "cmd_delta_mean", "rate_delta_mean", "rate_hf_rms")}})
+            "crashes", "mpc_failures", "cmd_delta_mean", "rate_delta_mean", "rate_hf_rms",
+            "rate_hf_rms_periodogram")}})
     result = {"run": str(run), "profile": profile.name, "profile_ranges": profile.ranges, "episodes": episodes,
               "seed": seed, "cells": rows}
     folder = Path(out or run)

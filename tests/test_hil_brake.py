@@ -91,4 +91,4 @@ def test_flight_summary_reports_the_race_phase_command_smoothness():
     for k in range(100):  # 2 s at 50 Hz: wx jitters at 10 Hz with amplitude 1 rad/s
         f.log.add(k * 0.02, PHASE_RACE, s, np.array([9.81, np.sin(2 * np.pi * 10 * k * 0.02), 0.0, 0.0]), 0.2, 0)
     f._policy_summary()
-    assert f.result.smoothness["rate_hf_rms"] == pytest.approx(1.0 / np.sqrt(6.0), rel=1e-6)
+    assert f.result.smoothness["rate_hf_rms"] == pytest.approx(1.0 / np.sqrt(6.0), rel=1e-3)

@@ -28,13 +28,26 @@ def test_smoothness_of_scripted_sequences():
     t = np.arange(200) * DT
     calm = command_smoothness(_actions(np.full(200, 0.5)), DT)
     assert calm["rate_delta_mean"] == 0.0 and calm["rate_hf_rms"] == pytest.approx(0.0, abs=1e-12)
+    assert calm["rate_hf_fraction"] == 0.0
     slow = command_smoothness(_actions(2.0 * np.sin(2 * np.pi * 1.0 * t)), DT)
-    assert slow["rate_hf_rms"] < 1e-6 and slow["rate_hf_fraction"] < 1e-6
+    assert slow["rate_hf_rms"] < 0.005 and slow["rate_hf_fraction"] < 1e-3  # Hann side lobes of a 1 Hz tone
     jitter = command_smoothness(_actions(2.0 * np.sin(2 * np.pi * 10.0 * t)), DT)
-    assert jitter["rate_hf_rms"] == pytest.approx(2.0 / np.sqrt(6.0), rel=1e-6)  # one of 3 axes, RMS A / sqrt 2
-    assert jitter["rate_hf_fraction"] == pytest.approx(1.0, abs=1e-9)
+    assert jitter["rate_hf_rms"] == pytest.approx(2.0 / np.sqrt(6.0), rel=1e-3)  # one of 3 axes, RMS A / sqrt 2
+    assert jitter["rate_hf_fraction"] == pytest.approx(1.0, abs=2e-3)
     padded = np.concatenate([_actions(2.0 * np.sin(2 * np.pi * 10.0 * t)), np.full((50, 1, 4), np.nan)])
     assert command_smoothness(padded, DT)["rate_hf_rms"] == pytest.approx(jitter["rate_hf_rms"])
+
+
+@pytest.mark.parametrize("wx", [3.0 * np.arange(200) / 199, 2.0 * np.sin(2 * np.pi * 0.7 * np.arange(200) * DT)],
+                         ids=["ramp", "0.7 Hz, not a whole number of periods"])
+def test_smooth_commands_that_end_elsewhere_than_they_start_have_no_content_above_5_hz(wx):
+    """A lap starts level and ends banked: the whole-episode FFT sees that end jump as a step and reports it
+    above 5 Hz (the old estimate, kept as rate_hf_rms_periodogram); the Welch estimate must not."""
+    s = command_smoothness(_actions(wx), DT)
+    assert s["rate_hf_rms"] < 0.002
+    assert s["rate_hf_rms_periodogram"] > 0.04  # what the leak looked like
+    jitter = 0.3 * np.sin(2 * np.pi * 8.0 * np.arange(200) * DT)
+    assert command_smoothness(_actions(wx + jitter), DT)["rate_hf_rms"] == pytest.approx(0.3 / np.sqrt(6.0), rel=0.02)
 
 
 def test_action_rate_penalty_is_exactly_the_normalized_change_and_off_reproduces_the_reward():
