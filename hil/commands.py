@@ -7,6 +7,7 @@ import sys
 
 import click
 
+from acmpc.commands.evaluate import tracking_mpc_options
 from quadrace import ConfigError
 from quadrace.command_support import friendly_errors
 
@@ -52,11 +53,7 @@ def export_cmd(run: str, out: str, card: bool) -> None:
 @click.option("--controller", type=click.Choice(["mpc", "l1mpc"]), default=None,
               help="fly a model-based baseline on --reference instead of --policy (tracking MPC / L1-MPC)")
 @click.option("--reference", default=None, help="with --controller: the reference (quadrace plan TRACK --out F)")
-@click.option("--mpc-model", type=click.Choice(["rotor", "ctbr", "ctbr_loop"]), default=None,
-              help="with --controller: the tracking MPC's model (docs/baselines.md) [rotor]")
-@click.option("--mpc-lead", default=None, help="with --controller: 'THRUST,RATES' (s) input lead [0,0]")
-@click.option("--mpc-thrust-fraction", type=float, default=None,
-              help="with --controller: the MPC's collective bound as a fraction of 4 f_max [1]")
+@tracking_mpc_options
 @click.option("--track", "track_name", default="circle", show_default=True)
 @click.option("--drone", default="4s", show_default=True)
 @click.option("--connect", default="udpin://127.0.0.1:14540", show_default=True,

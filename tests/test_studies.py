@@ -31,6 +31,21 @@ def test_table1_tiny_writes_its_table_and_resumes_without_recomputing(tmp_path):
         run_table1(tmp_path / "t2", {("acmpc", "horizontal"): str(tmp_path / "nope")}, **kw)
 
 
+def test_table1_tracking_settings_reach_the_model_based_cells_and_are_part_of_the_settings(tmp_path):
+    pytest.importorskip("casadi")
+    from acmpc.baselines.tracking_mpc import TrackingSettings
+    from acmpc.studies.table1 import run_table1
+
+    kw = {"episodes": 1, "start_cube": 0.5, "chunk": 1, "only": ["mpc"], "nodes": 8, "log": lambda *_: None}
+    loop = TrackingSettings(model="ctbr_loop", thrust_fraction=0.95, thrust_lead=0.033)
+    res = run_table1(tmp_path / "loop", {}, tracking=loop, **kw)
+    assert {c["mpc_model"] for c in res["cells"].values()} == {"ctbr_loop"}
+    assert all(c["mpc_lead"] == [0.033, 0.0] for c in res["cells"].values())
+    assert "model ctbr_loop, collective bound 0.95" in res["markdown"]
+    with pytest.raises(ConfigError, match="other settings"):  # the default settings are another table
+        run_table1(tmp_path / "loop", {}, **kw)
+
+
 def test_gust_acts_only_inside_its_band():
     import numpy as np
 

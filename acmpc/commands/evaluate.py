@@ -12,6 +12,19 @@ from quadrace import ConfigError
 from quadrace.command_support import AERO_CHOICE, argv_from_params, friendly_errors
 
 
+def tracking_mpc_options(f):
+    """``--mpc-lead / --mpc-model / --mpc-thrust-fraction``: the tracking MPC's settings (``quadrace eval``,
+    ``quadrace fly``, ``quadrace study table1``), read by ``tracking_mpc.settings_from_options``."""
+    f = click.option("--mpc-thrust-fraction", type=float, default=None,
+                     help="mpc/l1mpc: the MPC's collective thrust bound as a fraction of 4 f_max (room for the rate "
+                          "loop's differential thrust with the ctbr models) [1]")(f)
+    f = click.option("--mpc-model", type=click.Choice(["rotor", "ctbr", "ctbr_loop"]), default=None,
+                     help="mpc/l1mpc: the tracking MPC's model (acmpc.dynamics; ctbr_loop = rate commands through "
+                          "the world's rate loop) [rotor]")(f)
+    return click.option("--mpc-lead", default=None, help="mpc/l1mpc: 'THRUST,RATES' (s): send the plan's input this "
+                        "far ahead, a lead for the motor lag the MPC does not model, e.g. 0.033,0.01 [0,0]")(f)
+
+
 @click.command("eval")
 @click.argument("run", required=False)
 @click.option("--controller", type=click.Choice(["acmpc", "acmlp", "mpc", "l1mpc"]), default=None,
@@ -26,14 +39,7 @@ from quadrace.command_support import AERO_CHOICE, argv_from_params, friendly_err
 @click.option("--out", "out_dir", default=None, help="--controller: folder for plots and eval.json [the run's]")
 @click.option("--gust", default=None, help="--controller: a world-frame force region 'FX,FY,FZ@ZMIN:ZMAX' (N, m) on "
               "every drone, e.g. the paper's vertical-track gust '11.5,0,0@8:10'")
-@click.option("--mpc-lead", default=None, help="mpc/l1mpc: 'THRUST,RATES' (s): send the plan's input this far "
-              "ahead, a lead for the motor lag the MPC does not model, e.g. 0.033,0.01 [0,0]")
-@click.option("--mpc-model", type=click.Choice(["rotor", "ctbr", "ctbr_loop"]), default=None,
-              help="mpc/l1mpc: the tracking MPC's model (acmpc.dynamics; ctbr_loop = rate commands through the "
-                   "world's rate loop) [rotor]")
-@click.option("--mpc-thrust-fraction", type=float, default=None,
-              help="mpc/l1mpc: the MPC's collective thrust bound as a fraction of 4 f_max (room for the rate loop's "
-                   "differential thrust with the ctbr models) [1]")
+@tracking_mpc_options
 @click.option("--l1-unmatched-ff", is_flag=True, help="l1mpc: mode B, also feed the L1 element's unmatched (sideways) "
               "disturbance estimate into the MPC's prediction (docs/baselines.md) [mode A: thrust channel only]")
 @click.option("--track", default=None, help="evaluate on another track (same task type)")

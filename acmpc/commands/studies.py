@@ -6,6 +6,7 @@ import json
 
 import click
 
+from acmpc.commands.evaluate import tracking_mpc_options
 from quadrace import ConfigError
 from quadrace.command_support import argv_from_params, friendly_errors, int_list
 
@@ -40,10 +41,16 @@ def study() -> None:
 @click.option("--fresh", is_flag=True, help="start over even if --out holds a Table I with other settings")
 @click.option("--nproc", type=int, default=1, show_default=True,
               help="ranks on this machine (torchrun): each cell's chunks of starts split over them, same table")
+@tracking_mpc_options
+@click.option("--l1-unmatched-ff", is_flag=True, help="L1-MPC in mode B (docs/baselines.md) [mode A]")
 @friendly_errors
 def study_table1(out: str, runs: tuple[str, ...], episodes: int, start_cube: float, thrust_margin: float,
-                 rate_margin: float, gate_tol: float, only: str | None, chunk: int, fresh: bool, nproc: int) -> None:
-    """Table I: success rate and speed of AC-MLP, MPC, L1-MPC, AC-MPC on Horizontal, Vertical, Vertical + gust."""
+                 rate_margin: float, gate_tol: float, only: str | None, chunk: int, fresh: bool, nproc: int,
+                 mpc_lead: str | None, mpc_model: str | None, mpc_thrust_fraction: float | None,
+                 l1_unmatched_ff: bool) -> None:
+    """Table I: success rate and speed of AC-MLP, MPC, L1-MPC, AC-MPC on Horizontal, Vertical, Vertical + gust.
+
+    The tracking options set both model-based rows (an --out holds one setting: a new one needs its own --out)."""
     import os
     import sys
 
@@ -68,9 +75,14 @@ def study_table1(out: str, runs: tuple[str, ...], episodes: int, start_cube: flo
         except ValueError:
             raise ConfigError(f"--run must be AGENT:TRACK=RUN, got {r!r}") from None
         parsed[(agent, track)] = folder
+    from acmpc.baselines.l1_adaptive import L1Settings
+    from acmpc.baselines.tracking_mpc import settings_from_options
+
     res = run_table1(out, parsed, episodes=episodes, start_cube=start_cube, thrust_margin=thrust_margin,
                      rate_margin=rate_margin, gate_tol=gate_tol, chunk=chunk,
-                     only=only.split(",") if only else None, fresh=fresh, log=click.echo, ctx=ctx)
+                     only=only.split(",") if only else None, fresh=fresh, log=click.echo, ctx=ctx,
+                     tracking=settings_from_options(mpc_lead, mpc_model, mpc_thrust_fraction),
+                     l1=L1Settings(unmatched_ff=True) if l1_unmatched_ff else None)
     if ctx is not None:
         from acmpc.distributed import shutdown
 

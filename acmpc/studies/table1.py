@@ -17,6 +17,7 @@ rank 0 plans the references (the others then read the cache), records, writes an
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from pathlib import Path
@@ -52,11 +53,12 @@ def gust_disturbance():
 def run_table1(out: str | Path, runs: dict[tuple[str, str], str], episodes: int = 10_000, start_cube: float = 3.0,
                thrust_margin: float = 0.8, rate_margin: float = 0.8, gate_tol: float = 0.05, seed: int = 12345,
                chunk: int = 1024, only: list[str] | None = None, fresh: bool = False, nodes: int = 20,
-               log=print, ctx=None) -> dict[str, Any] | None:
+               log=print, ctx=None, tracking=None, l1=None) -> dict[str, Any] | None:
     """``runs``: {(agent, track): run folder} for the learned controllers (missing ones are left out and said
     so). Returns the result dict (also in ``out/table1.json``; ``out/table1.md`` is the table). An ``out``
     holding a Table I with other settings is refused unless ``fresh``. ``ctx`` (``acmpc.distributed.DistContext``):
-    a rank of a distributed study; only rank 0 returns the result (the others None)."""
+    a rank of a distributed study; only rank 0 returns the result (the others None). ``tracking``
+    (``TrackingSettings``) / ``l1`` (``L1Settings``): the model-based rows' settings (None: the defaults)."""
     from acmpc.distributed import DistContext, gather_objects
 
     ctx = ctx or DistContext()
@@ -76,6 +78,10 @@ def run_table1(out: str | Path, runs: dict[tuple[str, str], str], episodes: int 
                 "rate_margin": rate_margin, "gate_tol": gate_tol, "seed": seed, "gust": GUST}
     if nodes != 20:  # (kept out of the default settings so results of 2026-12-17 still resume)
         settings["nodes"] = nodes
+    if tracking is not None:  # (likewise: only what differs from the defaults is recorded)
+        settings["tracking"] = dataclasses.asdict(tracking)
+    if l1 is not None:
+        settings["l1"] = dataclasses.asdict(l1)
     path, result = open_study(out, "table1", settings, fresh=fresh)
     out = path.parent
     drone = load_drone("4s")
@@ -100,7 +106,7 @@ def run_table1(out: str | Path, runs: dict[tuple[str, str], str], episodes: int 
             track = "vertical" if setting.startswith("vertical") else "horizontal"
             overrides = {"disturbances": [gust_disturbance()]} if setting == "vertical_wind" else None
             if ctl in ("mpc", "l1mpc"):
-                kw = {"reference": refs[track][0]}
+                kw = {"reference": refs[track][0], "tracking": tracking, "l1": l1 if ctl == "l1mpc" else None}
             else:
                 run = runs.get((ctl, track))
                 if run is None:
@@ -115,6 +121,8 @@ def run_table1(out: str | Path, runs: dict[tuple[str, str], str], episodes: int 
             cell = {k: s[k] for k in ("success_rate", "mean_speed", "lap_time_mean", "gates_passed_mean", "crashes",
                                       "mpc_failures", "controller_ms_per_step", "episodes")}
             cell.update({"source": kw.get("run") or kw.get("reference"), "wall_s": time.perf_counter() - t0})
+            if "mpc_model" in s:
+                cell.update({k: s[k] for k in ("mpc_model", "mpc_lead")})
             result["cells"][key] = cell
             save(path, result)
             log(f"  {key}: success {100 * cell['success_rate']:.2f} %, speed {cell['mean_speed']:.2f} m/s "
@@ -151,4 +159,10 @@ def format_table1(result: dict[str, Any]) -> str:
             f"MPC / L1-MPC track references planned at {s['thrust_margin']:g} thrust and {s['rate_margin']:g} "
             f"rate margin, gate tolerance {s['gate_tol']} m (" + ", ".join(
                 f"{k} {v['lap_time']:.3f} s" for k, v in refs.items()) + ").")
+    if "tracking" in s:
+        t = s["tracking"]
+        note += (f" Tracking MPC: model {t['model']}, collective bound {t['thrust_fraction']:g} of 4 f_max, input "
+                 f"lead {t['thrust_lead']:g} s thrust / {t['rate_lead']:g} s rates.")
+    if "l1" in s:
+        note += f" L1: unmatched feed-forward {'on (mode B)' if s['l1'].get('unmatched_ff') else 'off (mode A)'}."
     return "\n".join([head, *rows, "", note])
