@@ -30,9 +30,11 @@ def check_nproc(nproc: int, cores: int | None = None) -> None:
 
 
 def torchrun_command(nproc: int, max_restarts: int, cli_args: list[str]) -> list[str]:
-    """``torchrun --standalone`` (one machine, a free port) running ``python -m cli CLI_ARGS`` per rank."""
+    """``torchrun --standalone`` (one machine, a free port) running ``python -m cli CLI_ARGS`` per rank. The
+    ``--`` keeps torchrun's parser off CLI_ARGS: it would take ``--run`` (``study table1``) for an abbreviation
+    of its own ``--run-path`` and refuse it as ambiguous."""
     return [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}",
-            f"--max-restarts={max_restarts}", "-m", "cli", *cli_args]
+            f"--max-restarts={max_restarts}", "-m", "cli", "--", *cli_args]
 
 
 def launch_ranks(nproc: int, max_restarts: int, cfg: TrainConfig | None, argv: list[str],

@@ -209,6 +209,20 @@ def test_launcher_refuses_bad_nproc():
         check_nproc(3, cores=2)
 
 
+@pytest.mark.parametrize("cli_args", [["study", "table1", "--run", "acmpc:vertical=runs/x", "--episodes", "3"],
+                                      ["train", "--config", "c.yaml", "--resume"]])
+def test_torchrun_hands_the_ranks_their_arguments_untouched(cli_args):
+    """torchrun's own parser must not read the ranks' arguments (--run was refused as an ambiguous --run-path)."""
+    from torch.distributed.run import get_args_parser
+
+    from acmpc.launch import torchrun_command
+
+    cmd = torchrun_command(2, 0, cli_args)
+    assert cmd[1:3] == ["-m", "torch.distributed.run"]
+    parsed = get_args_parser().parse_args(cmd[3:])
+    assert parsed.module and parsed.training_script == "cli" and parsed.training_script_args == cli_args
+
+
 def test_train_nproc_refuses_what_does_not_split_before_starting(tmp_path):
     from click.testing import CliRunner
 
