@@ -7,7 +7,7 @@ segment linearly detrended; ``scipy.signal.welch``). A plain FFT of a whole epis
 periodic signal: the jump from the last command back to the first (~3 rad/s on a circle lap: the drone starts
 level and ends banked) leaks into every frequency and put a floor of ~0.2 rad/s RMS above 5 Hz under any policy,
 smooth or not. That estimate is kept as ``rate_hf_rms_periodogram`` for comparison with numbers measured before
-2026-12-22 17:00 (docs/training.md).
+2026-12-22 14:00 (docs/training.md).
 """
 
 from __future__ import annotations
@@ -26,14 +26,14 @@ def rate_spectrum(rates: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]
     return signal.welch(rates, fs=1.0 / dt, window="hann", nperseg=nperseg, detrend="linear", axis=0)
 
 
-def _periodogram_above(x: np.ndarray, dt: float, cutoff_hz: float) -> tuple[float, float]:
-    """The whole-episode FFT estimate (leaks the end jump, see the module doc): (power above cutoff, total)."""
+def _periodogram_above(x: np.ndarray, dt: float, cutoff_hz: float) -> float:
+    """The whole-episode FFT estimate (leaks the end jump, see the module doc): variance above the cutoff."""
     n = x.shape[0]
     spec = np.abs(np.fft.rfft(x - x.mean(axis=0), axis=0)) ** 2
     f = np.fft.rfftfreq(n, dt)
     w = np.where((f == 0) | ((n % 2 == 0) & (f == f[-1])), 1.0, 2.0)[:, None]  # one-sided power weights
     power = w * spec / n**2  # sums to the variance
-    return float(power[f > cutoff_hz].sum()), float(power.sum())
+    return float(power[f > cutoff_hz].sum())
 
 
 def command_smoothness(actions: np.ndarray, dt: float, cutoff_hz: float = CUTOFF_HZ) -> dict[str, float]:
@@ -59,7 +59,7 @@ def command_smoothness(actions: np.ndarray, dt: float, cutoff_hz: float = CUTOFF
         hi, total = psd[f > cutoff_hz].sum() * df, psd.sum() * df
         rms.append(np.sqrt(hi / 3.0))
         frac.append(hi / total if total > 1e-12 else 0.0)  # a constant command: no variance
-        old.append(np.sqrt(_periodogram_above(rates[:n], dt, cutoff_hz)[0] / 3.0))
+        old.append(np.sqrt(_periodogram_above(rates[:n], dt, cutoff_hz) / 3.0))
     out["rate_hf_rms"] = float(np.mean(rms)) if rms else float("nan")
     out["rate_hf_fraction"] = float(np.mean(frac)) if frac else float("nan")
     out["rate_hf_rms_periodogram"] = float(np.mean(old)) if old else float("nan")
