@@ -221,6 +221,8 @@ def evaluate_controller(name: str, *, run: str | Path | None = None, reference: 
         summary["reference_lap_time"] = controller.ref.meta.get("lap_time")
         summary["mpc_lead"] = [controller.settings.thrust_lead, controller.settings.rate_lead]
         summary["mpc_model"] = controller.settings.model
+        summary["mpc_clock"] = controller.settings.clock
+        summary["mpc_coast"] = controller.settings.coast
         if controller.l1_settings is not None:
             summary["l1"] = dataclasses.asdict(controller.l1_settings)
     if hasattr(controller, "spec"):  # an exported / shipped policy

@@ -80,8 +80,8 @@ def export_cmd(run: str, out: str, card: bool) -> None:
 @click.option("--yes", is_flag=True, help="skip the interactive pre-flight confirmation")
 @click.option("--out", default="flight", show_default=True, help="folder for flight.npz/.csv/.png, result.json")
 @friendly_errors
-def fly(hil_target: str, policy: str, controller: str | None, reference: str | None, mpc_model: str | None,
-        mpc_lead: str | None, mpc_thrust_fraction: float | None, track_name: str, drone: str,
+def fly(hil_target: str, policy: str, controller: str | None, reference: str | None, tracking,
+        track_name: str, drone: str,
         connect: str, mocap: str | None,
         state_source: str, px4_build: str | None, model: str, laps: int | None, max_tilt: float, dry_run: bool,
         keep_logs: bool, video: str | None, operator: str | None, no_px4_fence: bool, fence_speed: float, yes: bool,
@@ -103,11 +103,9 @@ def fly(hil_target: str, policy: str, controller: str | None, reference: str | N
         raise ConfigError("--controller mpc|l1mpc and --reference go together")
     if controller is not None:
         policy = f"reference:{reference}" + (":l1" if controller == "l1mpc" else "")
-    elif mpc_model is not None or mpc_lead is not None or mpc_thrust_fraction is not None:
-        raise ConfigError("--mpc-model / --mpc-lead / --mpc-thrust-fraction need --controller mpc|l1mpc")
-    from acmpc.baselines.tracking_mpc import settings_from_options
-
-    tracking = settings_from_options(mpc_lead, mpc_model, mpc_thrust_fraction)
+    elif tracking is not None:
+        raise ConfigError("--mpc-model / --mpc-lead / --mpc-thrust-fraction / --mpc-clock / --mpc-coast need "
+                          "--controller mpc|l1mpc")
 
     args = FlyArgs(hil=hil_target, policy=policy, track=track_name, drone=drone, connect=connect, mocap=mocap,
                    state_source=state_source, px4_build=px4_build, model=model, laps=laps, dry_run=dry_run,

@@ -145,6 +145,21 @@ def test_reference_sampling_interpolates_and_holds_the_ends(drone):
     assert ref.sample(np.zeros((5, 7)))["q"].shape == (5, 7, 4)
 
 
+def test_reference_coasts_through_its_end_at_the_last_velocity_only_when_asked(drone):
+    track = load_track("hover")
+    ref = _line_reference(drone, track)
+    ref.v[-1] = [3.0, 0.0, 1.0]  # a finish gate passed at speed
+    after = np.array([ref.t[-1], ref.t[-1] + 0.5])
+    held, coast = ref.sample(after), ref.sample(after, coast=True)
+    np.testing.assert_allclose(held["p"], ref.p[[-1, -1]], atol=1e-12)
+    np.testing.assert_allclose(coast["p"][1], ref.p[-1] + 0.5 * ref.v[-1], atol=1e-12)
+    np.testing.assert_allclose(coast["p"][0], ref.p[-1], atol=1e-12)
+    for k in ("q", "v", "omega", "thrust", "c"):  # only the position moves on
+        np.testing.assert_allclose(coast[k], held[k], atol=1e-12)
+    inside = ref.sample(ref.t[:5], coast=True)
+    np.testing.assert_allclose(inside["p"], ref.p[:5], atol=1e-12)
+
+
 def test_reference_quaternion_signs_are_made_continuous(drone):
     track = load_track("hover")
     ref = _line_reference(drone, track, flip_every_other=True)  # q and -q alternate: the same attitude
@@ -164,6 +179,34 @@ def test_tracking_matches_the_reference_quaternion_sign_to_the_drone(drone):
     state[0, 3], state[1, 3] = 1.0, -1.0  # the same attitude, opposite signs
     tau = mpc.reference_stages(state, np.zeros(2))
     assert np.all(tau[:, 0, 3] > 0) and np.all(tau[:, 1, 3] < 0)
+
+
+def test_progress_clock_waits_for_a_drone_that_falls_behind(drone):
+    from acmpc.baselines.tracking_mpc import TrackingMPC, TrackingSettings
+
+    track = load_track("hover")
+    ref = _line_reference(drone, track)  # z: 2 -> 2.5 m over 2 s
+    state = np.zeros((3, 13))
+    state[:, 3] = 1.0
+    state[:, :3] = ref.sample(np.array([0.5, 0.5, 1.5]))["p"]  # drones 0, 1 at the reference's t = 0.5 s point
+    timed = TrackingMPC(ref, drone, 3, 0.02)
+    np.testing.assert_array_equal(timed.reference_time(state[:, :3], np.full(3, 1.0)), np.full(3, 1.0))
+    mpc = TrackingMPC(ref, drone, 3, 0.02, TrackingSettings(clock="progress", clock_rate=2.0))
+    mpc.tau[:] = [0.4, 0.4, 0.4]
+    mpc._t_last[:] = 0.3
+    tau = mpc.reference_time(state[:, :3], np.full(3, 1.0))  # window [0.4, 0.4 + 2 x 0.7]
+    np.testing.assert_allclose(tau[:2], 0.5, atol=0.7 * 2 / 32 / 2 + 1e-9)  # the nearest of 33 candidates
+    assert tau[2] == pytest.approx(1.5, abs=0.05)  # ahead of the clock (1.0 s), within the window: moves on
+    later = mpc.reference_time(state[:, :3], np.full(3, 1.02))
+    assert np.all(later >= tau) and np.all(later <= tau + 2.0 * 0.02 + 1e-12)  # never back, never faster than x2
+    rows = np.array([False, True, False])
+    before = mpc.tau.copy()
+    mpc.reference_time(state[rows, :3] + 0.1, np.array([1.2]), rows)
+    assert mpc.tau[0] == before[0] and mpc.tau[2] == before[2] and mpc.tau[1] >= before[1]
+    mpc.reset(np.array([1]))
+    assert mpc.tau[1] == 0.0 and mpc._t_last[1] == 0.0
+    with pytest.raises(ConfigError, match="clock must be one of"):
+        TrackingSettings(clock="wall").validate()
 
 
 def test_reference_file_round_trip_and_refusals(drone, tmp_path):
@@ -189,15 +232,16 @@ def test_reference_file_round_trip_and_refusals(drone, tmp_path):
 
 
 # ------------------------------------------------------------------ tracking MPC in the world
-@pytest.mark.parametrize("model", ["rotor", "ctbr", "ctbr_loop"])
-def test_tracking_mpc_follows_a_hover_to_hover_reference(drone, model):
+@pytest.mark.parametrize("model, clock", [("rotor", "time"), ("ctbr", "time"), ("ctbr_loop", "time"),
+                                          ("rotor", "progress")])
+def test_tracking_mpc_follows_a_hover_to_hover_reference(drone, model, clock):
     from acmpc.baselines.tracking_mpc import TrackingSettings
 
     track = load_track("hover")
     ref = _line_reference(drone, track)
     cfg = EnvConfig(start_cube=0.0, hover_tilt_max=0.0, start_speed_max=0.0, time_limit=3.0)
     env = QuadRaceVectorEnv(track, 2, "nominal", drone, cfg, seed=0)
-    batch = fly_episodes(env, TrackingController(ref, TrackingSettings(model=model)), seed=0)
+    batch = fly_episodes(env, TrackingController(ref, TrackingSettings(model=model, clock=clock)), seed=0)
     t = np.arange(batch.traj.shape[0]) * env.sim.control_dt
     err = np.linalg.norm(batch.traj - ref.sample(t)["p"][:, None], axis=-1)
     assert np.nanmax(err) < 0.1, np.nanmax(err)
@@ -383,7 +427,14 @@ def test_cli_plan_and_eval_a_baseline(toy, tmp_path):
                                   "--episodes", "2", "--start-cube", "0", "--mpc-model", "ctbr_loop",
                                   "--mpc-thrust-fraction", "0.95", "--json"])
     assert r.exit_code == 0, r.output
-    assert '"mpc_model": "ctbr_loop"' in r.output
+    assert '"mpc_model": "ctbr_loop"' in r.output and '"mpc_clock": "time"' in r.output
+    r = CliRunner().invoke(main, ["eval", "--controller", "mpc", "--reference", str(out), "--track", str(track_file),
+                                  "--episodes", "2", "--start-cube", "0", "--mpc-clock", "progress", "--mpc-coast",
+                                  "--json"])
+    assert r.exit_code == 0, r.output
+    assert '"mpc_clock": "progress"' in r.output and '"mpc_coast": true' in r.output
+    r = CliRunner().invoke(main, ["eval", "--controller", "mpc", "--reference", str(out), "--mpc-clock", "wall"])
+    assert r.exit_code == 2 and "--mpc-clock" in r.output
     r = CliRunner().invoke(main, ["eval", "--controller", "mpc", "--reference", str(out), "--mpc-thrust-fraction",
                                   "0.1"])
     assert r.exit_code == 2 and "thrust_fraction must be in" in r.output
@@ -396,6 +447,8 @@ def test_cli_plan_and_eval_a_baseline(toy, tmp_path):
     r = CliRunner().invoke(main, ["fly", "--hil", "px4-sitl", "--controller", "mpc", "--dry-run"])
     assert r.exit_code == 2 and "go together" in r.output
     r = CliRunner().invoke(main, ["fly", "--hil", "px4-sitl", "--mpc-model", "ctbr_loop", "--dry-run"])
+    assert r.exit_code == 2 and "need --controller" in r.output
+    r = CliRunner().invoke(main, ["fly", "--hil", "px4-sitl", "--mpc-coast", "--dry-run"])
     assert r.exit_code == 2 and "need --controller" in r.output
 
 

@@ -93,10 +93,13 @@ class Reference:
         return float(self.t[-1] - self.t[0])
 
     # ------------------------------------------------------------------ sampling
-    def sample(self, t: np.ndarray) -> dict[str, np.ndarray]:
+    def sample(self, t: np.ndarray, coast: bool = False) -> dict[str, np.ndarray]:
         """Reference at times ``t`` (any shape S) -> dict of p (S,3), q (S,4), v (S,3), omega (S,3), c (S,),
-        thrust (S,4). Clamped to [t_0, t_end] (the first / last sample is held outside)."""
-        t = np.clip(np.asarray(t, dtype=float), self.t[0], self.t[-1])
+        thrust (S,4). Clamped to [t_0, t_end] (the first / last sample is held outside); with ``coast`` the
+        position after t_end moves on with the last velocity (p_end + v_end (t - t_end): through the finish
+        gate instead of stopping in it), everything else held."""
+        t_raw = np.asarray(t, dtype=float)
+        t = np.clip(t_raw, self.t[0], self.t[-1])
         i = np.clip(np.searchsorted(self.t, t, side="right") - 1, 0, self.t.shape[0] - 2)
         w = ((t - self.t[i]) / (self.t[i + 1] - self.t[i]))[..., None]
         out = {}
@@ -106,6 +109,8 @@ class Reference:
         out["c"] = (1.0 - w[..., 0]) * self.c[i] + w[..., 0] * self.c[i + 1]
         q = (1.0 - w) * self.q[i] + w * self.q[i + 1]  # neighbours have dot >= 0 (make_continuous): nlerp is safe
         out["q"] = q / np.linalg.norm(q, axis=-1, keepdims=True)
+        if coast:
+            out["p"] = out["p"] + np.maximum(t_raw - self.t[-1], 0.0)[..., None] * self.v[-1]
         return out
 
     # ------------------------------------------------------------------ identity checks

@@ -19,7 +19,9 @@ docs/baselines.md)::
 
 which is the solver's 0.5 tau' C tau + c' tau with C = 2 W, c = -C r. The reference quaternion's sign is
 flipped per stage when it points away from the measured one (q and -q are the same attitude). The reference
-advances with time only (the paper's "tracking"): a drone that falls behind is not re-planned. Warm start: the
+advances with time (``clock='time'``, the default: the paper's "tracking"): a drone that falls behind is not
+re-planned. ``clock='progress'`` (an option) moves each drone's reference time to the nearest reference point
+instead (``reference_time``), so a drone that falls behind follows the path rather than the clock. Warm start: the
 previous solution shifted by one control period. A failed solve (non-finite inputs, numerical breakdown)
 returns the solver's clamped warm start and is counted in ``stats``.
 """
@@ -65,6 +67,9 @@ class TrackingWeights:
     r_terminal: float = 1e-3
 
 
+CLOCKS = ("time", "progress")
+
+
 @dataclass(frozen=True)
 class TrackingSettings:
     model: str = "rotor"  # 'rotor' (13 states, rotor thrusts), 'ctbr' (10 states, collective + rates) or
@@ -81,11 +86,24 @@ class TrackingSettings:
     # 95 / 77 % (64 starts, two seeds) and the 80 % one from 100 to 97 % (docs/baselines.md).
     thrust_lead: float = 0.0
     rate_lead: float = 0.0
+    # Reference clock. 'time' (default): the reference time is the episode time, as the paper's tracking MPC.
+    # 'progress': each drone's reference time advances to the reference point nearest the drone (searched over
+    # [tau, tau + clock_rate x elapsed]), so a drone that falls behind is waited for instead of chasing a point
+    # that runs away from it (a time-optimal reference leaves no thrust to catch up with).
+    clock: str = "time"
+    clock_rate: float = 2.0  # progress clock: the reference time advances at most this much faster than time
+    # After the reference's end: False holds its last point (the MPC brakes into the finish gate), True coasts
+    # through it at the last velocity (``Reference.sample(coast=True)``).
+    coast: bool = False
     weights: TrackingWeights = field(default_factory=TrackingWeights)
 
     def validate(self) -> TrackingSettings:
         if self.model not in MODELS:
             raise ConfigError(f"tracking MPC: model must be one of {MODELS}, got {self.model!r}")
+        if self.clock not in CLOCKS:
+            raise ConfigError(f"tracking MPC: clock must be one of {CLOCKS}, got {self.clock!r}")
+        if not 1.0 <= self.clock_rate <= 10.0:
+            raise ConfigError(f"tracking MPC: clock_rate must be in [1, 10], got {self.clock_rate}")
         if not 0.3 <= self.thrust_fraction <= 1.0:
             raise ConfigError(f"tracking MPC: thrust_fraction must be in [0.3, 1], got {self.thrust_fraction}")
         for name in ("thrust_lead", "rate_lead"):
@@ -97,11 +115,12 @@ class TrackingSettings:
         return self
 
 
-def settings_from_options(lead: str | None, model: str | None, thrust_fraction: float | None
-                          ) -> TrackingSettings | None:
-    """The command-line options ``--mpc-lead 'THRUST,RATES'`` (s), ``--mpc-model``, ``--mpc-thrust-fraction`` of
-    ``quadrace eval`` / ``quadrace fly`` -> validated TrackingSettings, or None when none is given (the defaults)."""
-    if lead is None and model is None and thrust_fraction is None:
+def settings_from_options(lead: str | None, model: str | None, thrust_fraction: float | None,
+                          clock: str | None = None, coast: bool = False) -> TrackingSettings | None:
+    """The command-line options ``--mpc-lead 'THRUST,RATES'`` (s), ``--mpc-model``, ``--mpc-thrust-fraction``,
+    ``--mpc-clock``, ``--mpc-coast`` of ``quadrace eval`` / ``fly`` / ``study table1`` -> validated
+    TrackingSettings, or None when none is given (the defaults)."""
+    if lead is None and model is None and thrust_fraction is None and clock is None and not coast:
         return None
     thrust = rates = 0.0
     if lead is not None:
@@ -110,7 +129,8 @@ def settings_from_options(lead: str | None, model: str | None, thrust_fraction: 
         except ValueError:
             raise ConfigError(f"--mpc-lead must be 'THRUST,RATES' in seconds, e.g. 0.033,0.01; got {lead!r}") from None
     return TrackingSettings(model=model or "rotor", thrust_lead=thrust, rate_lead=rates,
-                            thrust_fraction=1.0 if thrust_fraction is None else thrust_fraction).validate()
+                            thrust_fraction=1.0 if thrust_fraction is None else thrust_fraction,
+                            clock=clock or "time", coast=bool(coast)).validate()
 
 
 def stage_weights(s: TrackingSettings) -> np.ndarray:
@@ -156,11 +176,29 @@ class TrackingMPC:
         self._lead = rate_loop_lead(drone, self.control_dt)  # (3,) the P rate loop's one-period inverse
         self._rates = np.asarray(drone.rate_limits, dtype=float)
         self.u = self.model.hover_u.expand(N, self.B, 4).clone()
+        self.tau = np.zeros(self.B)  # s, each drone's reference time (the progress clock's state)
+        self._t_last = np.zeros(self.B)  # s, episode time of each drone's last call
         self.stats = {"steps": 0, "failed": 0, "unconverged": 0}
 
     def reset(self, idx: np.ndarray | None = None) -> None:
         idx = np.arange(self.B) if idx is None else np.asarray(idx)
         self.u[:, torch.as_tensor(idx)] = self.model.hover_u
+        self.tau[idx] = 0.0
+        self._t_last[idx] = 0.0
+
+    def reference_time(self, p: np.ndarray, t: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+        """(B',) s: the reference time each drone tracks from. 'time' clock: ``t`` itself. 'progress' clock: the
+        time in [tau, tau + clock_rate (t - t_last)] whose reference position is nearest the drone's ``p``
+        (B', 3) m (33 candidates), stored as the drones' new tau; ``rows`` (B,) bool as in ``act``."""
+        if self.settings.clock == "time":
+            return t
+        sel = slice(None) if rows is None else np.flatnonzero(rows)
+        tau, elapsed = self.tau[sel], np.maximum(t - self._t_last[sel], 0.0)
+        cand = tau[None, :] + np.linspace(0.0, self.settings.clock_rate, 33)[:, None] * elapsed[None, :]  # (K, B')
+        d2 = np.sum((self.ref.sample(cand)["p"] - p[None]) ** 2, axis=-1)
+        new = cand[np.argmin(d2, axis=0), np.arange(cand.shape[1])]
+        self.tau[sel], self._t_last[sel] = new, t
+        return new
 
     def reference_stages(self, state: np.ndarray, t: np.ndarray, accel: np.ndarray | None = None) -> np.ndarray:
         """(N, B, nt) tau_ref per stage: [p, q (sign-matched to the measured q), v, T, omega] (ctbr),
@@ -173,7 +211,7 @@ class TrackingMPC:
         (tau = time ahead) obeys the undisturbed model exactly, so the reference is shifted by the same amounts."""
         N, dt = self.settings.horizon, self.settings.dt
         tau = dt * np.arange(N)
-        r = self.ref.sample(t[None, :] + tau[:, None])  # (N, B, ...)
+        r = self.ref.sample(t[None, :] + tau[:, None], coast=self.settings.coast)  # (N, B, ...)
         if accel is not None:
             r["p"] = r["p"] - 0.5 * tau[:, None, None] ** 2 * accel[None]
             r["v"] = r["v"] - tau[:, None, None] * accel[None]
@@ -221,7 +259,7 @@ class TrackingMPC:
         return self._act(state, t, accel, None)
 
     def _act(self, state: np.ndarray, t: np.ndarray, accel: np.ndarray | None, rows: np.ndarray | None):
-        sol = self.solve(state, t, accel, rows)
+        sol = self.solve(state, self.reference_time(state[:, :3], t, rows), accel, rows)
         u_thrust, u_rates = self.planned_input(sol.u, self.settings.thrust_lead), self.planned_input(
             sol.u, self.settings.rate_lead)
         if self.settings.model in ("ctbr", "ctbr_loop"):

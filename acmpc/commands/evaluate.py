@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 from pathlib import Path
@@ -13,16 +14,34 @@ from quadrace.command_support import AERO_CHOICE, argv_from_params, friendly_err
 
 
 def tracking_mpc_options(f):
-    """``--mpc-lead / --mpc-model / --mpc-thrust-fraction``: the tracking MPC's settings (``quadrace eval``,
-    ``quadrace fly``, ``quadrace study table1``), read by ``tracking_mpc.settings_from_options``."""
-    f = click.option("--mpc-thrust-fraction", type=float, default=None,
+    """``--mpc-lead / --mpc-model / --mpc-thrust-fraction / --mpc-clock / --mpc-coast``: the tracking MPC's
+    settings (``quadrace eval``, ``quadrace fly``, ``quadrace study table1``). The command receives them as one
+    argument, ``tracking``: a validated ``TrackingSettings``, or None when none was given (the defaults)."""
+
+    @functools.wraps(f)
+    def wrapper(*args, mpc_lead, mpc_model, mpc_thrust_fraction, mpc_clock, mpc_coast, **kwargs):
+        tracking = None
+        if any(v is not None for v in (mpc_lead, mpc_model, mpc_thrust_fraction, mpc_clock)) or mpc_coast:
+            from acmpc.baselines.tracking_mpc import settings_from_options
+
+            tracking = settings_from_options(mpc_lead, mpc_model, mpc_thrust_fraction, mpc_clock, mpc_coast)
+        return f(*args, tracking=tracking, **kwargs)
+
+    w = friendly_errors(wrapper)  # a bad option value is a ConfigError: error line, exit 2
+    w = click.option("--mpc-coast", is_flag=True,
+                     help="mpc/l1mpc: after the reference's end keep its last velocity (fly through the finish gate) "
+                          "instead of holding its last point [hold]")(w)
+    w = click.option("--mpc-clock", type=click.Choice(["time", "progress"]), default=None,
+                     help="mpc/l1mpc: reference clock: time (the episode time, the paper's tracking) or progress "
+                          "(the reference point nearest the drone: a drone that falls behind is waited for) [time]")(w)
+    w = click.option("--mpc-thrust-fraction", type=float, default=None,
                      help="mpc/l1mpc: the MPC's collective thrust bound as a fraction of 4 f_max (room for the rate "
-                          "loop's differential thrust with the ctbr models) [1]")(f)
-    f = click.option("--mpc-model", type=click.Choice(["rotor", "ctbr", "ctbr_loop"]), default=None,
+                          "loop's differential thrust with the ctbr models) [1]")(w)
+    w = click.option("--mpc-model", type=click.Choice(["rotor", "ctbr", "ctbr_loop"]), default=None,
                      help="mpc/l1mpc: the tracking MPC's model (acmpc.dynamics; ctbr_loop = rate commands through "
-                          "the world's rate loop) [rotor]")(f)
+                          "the world's rate loop) [rotor]")(w)
     return click.option("--mpc-lead", default=None, help="mpc/l1mpc: 'THRUST,RATES' (s): send the plan's input this "
-                        "far ahead, a lead for the motor lag the MPC does not model, e.g. 0.033,0.01 [0,0]")(f)
+                        "far ahead, a lead for the motor lag the MPC does not model, e.g. 0.033,0.01 [0,0]")(w)
 
 
 @click.command("eval")
@@ -62,8 +81,7 @@ def tracking_mpc_options(f):
 @friendly_errors
 def eval_cmd(run: str | None, controller: str | None, reference: str | None, policy: str | None,
              start_cube: float | None, chunk: int,
-             out_dir: str | None, gust: str | None, mpc_lead: str | None, mpc_model: str | None,
-             mpc_thrust_fraction: float | None, l1_unmatched_ff: bool, track: str | None,
+             out_dir: str | None, gust: str | None, tracking, l1_unmatched_ff: bool, track: str | None,
              episodes: int,
              aero: str | None, seed: int, video: str | None, video_episodes: int, camera: str, fps: float,
              matrix: bool, profile: str | None,
@@ -91,15 +109,12 @@ def eval_cmd(run: str | None, controller: str | None, reference: str | None, pol
             raise ConfigError("--policy flies an export: drop the run folder / --controller / --reference")
     if distributed or controller is not None or reference is not None or start_cube is not None or gust is not None \
             or policy is not None:
-        from acmpc.baselines.tracking_mpc import settings_from_options
-
         _eval_controller(run, controller, reference, start_cube, chunk, out_dir, gust, track, episodes, aero, seed,
-                         video, matrix, as_json, policy,
-                         settings_from_options(mpc_lead, mpc_model, mpc_thrust_fraction), l1_unmatched_ff)
+                         video, matrix, as_json, policy, tracking, l1_unmatched_ff)
         return
-    if mpc_lead is not None or mpc_model is not None or mpc_thrust_fraction is not None or l1_unmatched_ff:
-        raise ConfigError("--mpc-lead / --mpc-model / --mpc-thrust-fraction / --l1-unmatched-ff are for "
-                          "--controller mpc|l1mpc")
+    if tracking is not None or l1_unmatched_ff:
+        raise ConfigError("--mpc-lead / --mpc-model / --mpc-thrust-fraction / --mpc-clock / --mpc-coast / "
+                          "--l1-unmatched-ff are for --controller mpc|l1mpc")
     if run is None:
         raise ConfigError("give a run folder, or --controller mpc|l1mpc --reference ref.npz")
     if matrix:

@@ -46,8 +46,7 @@ def study() -> None:
 @friendly_errors
 def study_table1(out: str, runs: tuple[str, ...], episodes: int, start_cube: float, thrust_margin: float,
                  rate_margin: float, gate_tol: float, only: str | None, chunk: int, fresh: bool, nproc: int,
-                 mpc_lead: str | None, mpc_model: str | None, mpc_thrust_fraction: float | None,
-                 l1_unmatched_ff: bool) -> None:
+                 tracking, l1_unmatched_ff: bool) -> None:
     """Table I: success rate and speed of AC-MLP, MPC, L1-MPC, AC-MPC on Horizontal, Vertical, Vertical + gust.
 
     The tracking options set both model-based rows (an --out holds one setting: a new one needs its own --out)."""
@@ -76,12 +75,11 @@ def study_table1(out: str, runs: tuple[str, ...], episodes: int, start_cube: flo
             raise ConfigError(f"--run must be AGENT:TRACK=RUN, got {r!r}") from None
         parsed[(agent, track)] = folder
     from acmpc.baselines.l1_adaptive import L1Settings
-    from acmpc.baselines.tracking_mpc import settings_from_options
 
     res = run_table1(out, parsed, episodes=episodes, start_cube=start_cube, thrust_margin=thrust_margin,
                      rate_margin=rate_margin, gate_tol=gate_tol, chunk=chunk,
                      only=only.split(",") if only else None, fresh=fresh, log=click.echo, ctx=ctx,
-                     tracking=settings_from_options(mpc_lead, mpc_model, mpc_thrust_fraction),
+                     tracking=tracking,
                      l1=L1Settings(unmatched_ff=True) if l1_unmatched_ff else None)
     if ctx is not None:
         from acmpc.distributed import shutdown

@@ -162,7 +162,8 @@ def format_table1(result: dict[str, Any]) -> str:
     if "tracking" in s:
         t = s["tracking"]
         note += (f" Tracking MPC: model {t['model']}, collective bound {t['thrust_fraction']:g} of 4 f_max, input "
-                 f"lead {t['thrust_lead']:g} s thrust / {t['rate_lead']:g} s rates.")
+                 f"lead {t['thrust_lead']:g} s thrust / {t['rate_lead']:g} s rates, reference clock "
+                 f"{t.get('clock', 'time')}{', coasting past its end' if t.get('coast') else ''}.")
     if "l1" in s:
         note += f" L1: unmatched feed-forward {'on (mode B)' if s['l1'].get('unmatched_ff') else 'off (mode A)'}."
     return "\n".join([head, *rows, "", note])
