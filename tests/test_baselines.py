@@ -471,8 +471,9 @@ def test_tracking_mpc_solves_only_the_active_drones_and_gives_them_the_same_comm
     assert part_mpc.stats["steps"] == 1
 
 
-@pytest.mark.parametrize("suffix, model", [("", None), (":l1", None), ("", "ctbr_loop"), (":l1", "ctbr_loop")])
-def test_flight_runtime_flies_a_reference_with_the_tracking_controllers(drone, tmp_path, suffix, model):
+@pytest.mark.parametrize("suffix, model, clock", [("", None, None), (":l1", None, None), ("", "ctbr_loop", None),
+                                                 (":l1", "ctbr_loop", None), ("", None, "progress")])
+def test_flight_runtime_flies_a_reference_with_the_tracking_controllers(drone, tmp_path, suffix, model, clock):
     """quadrace fly --controller mpc|l1mpc --reference F [--mpc-model M]: the same controllers behind the HIL
     runtime's act(state)."""
     from acmpc.baselines.tracking_mpc import settings_from_options
@@ -481,7 +482,7 @@ def test_flight_runtime_flies_a_reference_with_the_tracking_controllers(drone, t
 
     track = load_track("hover")
     path = Reference.hover(track, drone).save(tmp_path / "h.npz")
-    tracking = settings_from_options(None, model, None)
+    tracking = settings_from_options(None, model, None, clock)
     runner = PolicyRunner(f"reference:{path}{suffix}", drone, track, tracking=tracking)
     assert runner._tracking.mpc.settings.model == (model or "rotor")
     runner.reset()
