@@ -196,6 +196,18 @@ def test_hessian_study_quick_schema_and_resume(tmp_path, monkeypatch):
     assert again["cells"]["trained"] == res["cells"]["trained"]
     with pytest.raises(ConfigError, match="needs --run acmpc"):
         run_hessian(tmp_path / "x", {"acmlp": str(run)}, **kw)
+    monkeypatch.undo()
+    for norm in (False, True):  # C4: an AC-MLP critic on the same states, which must mean the same to it
+        mlp = tmp_path / f"mlp{norm}"
+        Trainer(TrainConfig(track="circle", agent="acmlp", drones=4, n_steps=10, iterations=1, hidden=[16, 16],
+                            minibatch_size=40, epochs=1, normalize_obs=norm), mlp, quiet=True).train(progress=False)
+        if norm:
+            with pytest.raises(ConfigError, match="needs both runs on raw observations"):
+                run_hessian(tmp_path / "h5", {"acmpc": str(run), "acmlp": str(mlp)}, **kw)
+        else:
+            c4 = run_hessian(tmp_path / "h4", {"acmpc": str(run), "acmlp": str(mlp)}, **kw)
+            assert len(c4["cells"]["acmlp_critic"]["features"]["r2"]) == 6
+            assert "C4: Hessian of the AC-MLP critic" in c4["markdown"]
 
 
 @pytest.mark.parametrize("name", ["cost", "mpve", "exploration"])

@@ -283,7 +283,11 @@ def run_hessian(out: str | Path, runs: dict[str, str], samples: int = 2**16, dro
 
     critic_cell("trained", agent.critic)
     if "acmlp" in runs:
-        _, mlp_agent, _ = load_run(runs["acmlp"])
+        mlp_cfg, mlp_agent, _ = load_run(runs["acmlp"])
+        if mlp_cfg.normalize_obs or cfg.normalize_obs:  # the states are fed as the AC-MPC run's networks see them
+            raise ConfigError(f"--run acmlp={runs['acmlp']}: the AC-MLP critic control reads the AC-MPC run's "
+                              f"observations as they are; it needs both runs on raw observations (normalize_obs: "
+                              f"acmpc {cfg.normalize_obs}, acmlp {mlp_cfg.normalize_obs})")
         critic_cell("acmlp_critic", mlp_agent.critic)
     env = make_env(cfg, num_envs=1, for_eval=True)
     for k in range(random_critics):
