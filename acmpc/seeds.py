@@ -59,8 +59,8 @@ def train_one(cfg: TrainConfig, run: str, progress: bool = False) -> dict[str, A
 
     run_dir = Path(run)
     done = run_dir / EVAL_NAME
-    if done.exists():
-        return json.loads(done.read_text())
+    if done.exists():  # finished: reuse it, naming the folder it is in now (it may have been copied or moved)
+        return {**json.loads(done.read_text()), "run": str(run_dir)}
     resume = (run_dir / CHECKPOINT_NAME).exists()
     t0 = time.perf_counter()
     trainer = Trainer(cfg, run_dir, resume=resume, quiet=not progress)

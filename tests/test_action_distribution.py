@@ -155,6 +155,12 @@ def test_seeds_spread_and_reuse(tmp_path):
     stamp = (out / "s1" / "eval.json").stat().st_mtime_ns
     train_seeds(tiny_cfg(iterations=1), [0, 1], out, progress=False)  # finished seeds are reused
     assert (out / "s1" / "eval.json").stat().st_mtime_ns == stamp
+    import shutil
+
+    moved = tmp_path / "moved"  # a finished study copied elsewhere names the folders it is in now
+    shutil.copytree(out, moved)
+    again = train_seeds(tiny_cfg(iterations=1), [0, 1], moved, progress=False)
+    assert [r["run"] for r in again["rows"]] == [str(moved / "s0"), str(moved / "s1")]
     from quadrace import ConfigError
 
     with pytest.raises(ConfigError, match="hidden"):
