@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 
 SRC = Path(__file__).resolve().parent / "csrc" / "diffmpc.cpp"  # present in a checkout, not in a wheel
-ABI_VERSION = 7
+ABI_VERSION = 8
 
 try:
     from acmpc import _diffmpc as core

@@ -33,8 +33,8 @@ REFERENCE_MS = {(2, 1): (12.3, 16.8), (2, 64): (20.7, 27.6), (2, 1024): (98.0, 1
 
 
 def bench_model(kind: str) -> QuadModel:
-    """``rotor``: the reference problem's constants; ``ctbr`` / ``ctbr_loop``: the 4s drone (no reference for
-    them)."""
+    """``rotor``: the reference problem's constants; ``ctbr`` / ``ctbr_loop`` / ``ctbr_lag``: the 4s drone (no
+    reference for them)."""
     if kind not in MODELS:
         raise ConfigError(f"unknown MPC model '{kind}' (known: {', '.join(MODELS)})")
     if kind == "rotor":
@@ -56,7 +56,7 @@ def make_problem(N: int, B: int, seed: int = 0, dtype: torch.dtype = torch.float
 
     x0: position U(-1,1) m, roll/pitch U(+-15 deg), yaw U(+-30 deg), velocity N(0,1), rates N(0,0.5^2);
     q (N,B,nt) = q_min + q_range sigmoid(z); p = -q tau_ref + p_noise (sigmoid(z') - 0.5) with tau_ref a
-    nearby target at hover input + N(0, u_ref_std^2) (``ctbr``, ``ctbr_loop``: thrust + 4 N(0, u_ref_std^2), rates
+    nearby target at hover input + N(0, u_ref_std^2) (the ctbr models: thrust + 4 N(0, u_ref_std^2), rates
     N(0, u_ref_std^2)).
     Returns dict(x0 (B,nx), q, p (N,B,nt)); C = q (diagonal), c = p.
     """
@@ -70,7 +70,10 @@ def make_problem(N: int, B: int, seed: int = 0, dtype: torch.dtype = torch.float
         [math.radians(15), math.radians(15), math.radians(30)], dtype=f64)
     v0 = torch.randn(B, 3, generator=g, dtype=f64)
     w0 = 0.5 * torch.randn(B, 3, generator=g, dtype=f64)
-    parts = [p0, _quat_from_rpy(ang), v0] + ([w0] if nx == 13 else [])
+    parts = [p0, _quat_from_rpy(ang), v0] + ([w0] if nx >= 13 else [])
+    if model.kind == "ctbr_lag":  # lag states: thrust near hover, small torques (N m)
+        parts += [model.hover_u[:1] + 2.0 * torch.randn(B, 1, generator=g, dtype=f64),
+                  0.05 * torch.randn(B, 3, generator=g, dtype=f64)]
     x0 = torch.cat(parts, -1)
     zq = logit_std * torch.randn(N, B, nt, generator=g, dtype=f64)
     q = q_min + q_range * torch.sigmoid(zq)
@@ -79,7 +82,7 @@ def make_problem(N: int, B: int, seed: int = 0, dtype: torch.dtype = torch.float
     tau_ref[:, :, 3] = 1.0
     tau_ref[:, :, 7:10] = torch.randn(N, B, 3, generator=g, dtype=f64)
     noise = u_ref_std * torch.randn(N, B, nu, generator=g, dtype=f64)
-    if model.kind in ("ctbr", "ctbr_loop"):
+    if model.kind in ("ctbr", "ctbr_loop", "ctbr_lag"):
         noise[..., 0] *= 4.0
     tau_ref[:, :, nx:] = model.hover_u + noise
     zp = logit_std * torch.randn(N, B, nt, generator=g, dtype=f64)

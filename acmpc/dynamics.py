@@ -1,6 +1,7 @@
 """Discrete quadrotor models for the MPC: ``rotor`` (13 states, 4 rotor thrusts), ``ctbr`` (10 states,
-collective thrust + body rates) and ``ctbr_loop`` (13 states, collective thrust + body-rate commands through the
-world's rate loop), explicit RK4 or Euler, with analytic Jacobians.
+collective thrust + body rates), ``ctbr_loop`` (13 states, collective thrust + body-rate commands through the
+world's rate loop) and ``ctbr_lag`` (17 states: ``ctbr_loop`` with the motors' lag), explicit RK4 or Euler, with
+analytic Jacobians.
 
 Conventions (docs/conventions.md): world z-up, body FLU, quaternion w-x-y-z rotating body -> world, v in the
 world frame, omega in the body frame, SI units.
@@ -9,6 +10,13 @@ world frame, omega in the body frame, SI units.
   p' = v, q' = 0.5 q (x) [0, omega], v' = R(q) [0, 0, sum f] / m - g e_z, omega' = J^-1 (tau - omega x J omega),
   [sum f, tau_x, tau_y, tau_z] = allocation @ f.
 - ``ctbr``: x = [p(3), q(4), v(3)], u = [T (N, collective), wx, wy, wz (rad/s)]; the same without omega'.
+- ``ctbr_loop``: x as ``rotor``, u = [T, omega_cmd (3)]; omega' = K (omega_cmd - omega) (the world's P rate loop
+  with its gyroscopic feed-forward, rotors instant).
+- ``ctbr_lag``: x = [p, q, v, omega, T (N), tau (3, N m)] (17), u = [T_cmd, omega_cmd]: the world's command
+  through its rate loop and the rotors' first-order lag tm (``motor_tau``). The mixer is linear and all rotors lag
+  alike, so the wrench lags the loop's commanded wrench: T' = (T_cmd - T) / tm, tau' = (J K (omega_cmd - omega) +
+  omega x J omega - tau) / tm, omega' = J^-1 (tau - omega x J omega). (The world lags rotor speed and thrust =
+  k Omega^2; a first-order thrust lag with the same tm is its linearization. Rotor saturation is not modelled.)
 
 The quaternion is not re-normalized inside a step (f is a plain smooth map; the MPC horizon is short).
 Parameters come from :class:`QuadParams`, built from ``quadrace.drone.DroneParams`` (the one source of truth)
@@ -28,12 +36,12 @@ import torch
 from quadrace import ConfigError
 from quadrace.drone import DroneParams
 
-MODELS = ("rotor", "ctbr", "ctbr_loop")  # the native core's enum order
+MODELS = ("rotor", "ctbr", "ctbr_loop", "ctbr_lag")  # the native core's enum order
 INTEGRATORS = ("rk4", "euler")
 
 
 def rate_is_state(kind: str) -> bool:
-    """Whether the model's state holds the body rates (x[10:13]): rotor and ctbr_loop; ctbr's rates are inputs."""
+    """Whether the model's state holds the body rates (x[10:13]): all but ctbr, whose rates are inputs."""
     return kind != "ctbr"
 
 
@@ -44,7 +52,8 @@ class QuadParams:
     ``rotor_xy`` (4, 2) rotor positions (m) and ``rotor_spin`` (4,) yaw-reaction signs in the model's rotor
     order; ``yaw_coeff`` N m per N of thrust; thrusts per rotor in [thrust_min, thrust_max] N;
     ``rate_limits`` (3,) rad/s bound the ``ctbr`` / ``ctbr_loop`` body-rate inputs; ``rate_gain`` (3,) 1/s is
-    the world's P rate-loop gain (``ctbr_loop``).
+    the world's P rate-loop gain (``ctbr_loop``, ``ctbr_lag``); ``motor_tau`` s the rotors' first-order lag
+    (``ctbr_lag``).
     """
 
     mass: float
@@ -57,6 +66,7 @@ class QuadParams:
     rate_limits: tuple[float, float, float]
     gravity: float = 9.81
     rate_gain: tuple[float, float, float] = (20.0, 20.0, 10.0)
+    motor_tau: float = 0.033
 
     @classmethod
     def from_drone(cls, drone: DroneParams) -> QuadParams:
@@ -72,6 +82,7 @@ class QuadParams:
             rate_limits=tuple(float(v) for v in drone.rate_limits),
             gravity=float(drone.gravity),
             rate_gain=tuple(float(v) for v in drone.rate_gain),
+            motor_tau=float(drone.motor_tau),
         )
 
     @classmethod
@@ -120,7 +131,7 @@ class QuadModel:
             # hover: the allocation's inverse gives zero torque at T = m g (equal thrusts for a symmetric X)
             self.hover_u = torch.linalg.solve(self._alloc, torch.tensor([m * g, 0.0, 0.0, 0.0], dtype=f64))
         else:
-            self.nx, self.nu = (10, 4) if kind == "ctbr" else (13, 4)
+            self.nx, self.nu = {"ctbr": (10, 4), "ctbr_loop": (13, 4), "ctbr_lag": (17, 4)}[kind]
             rl = torch.tensor(params.rate_limits, dtype=f64)
             self.u_lower = torch.cat([torch.tensor([4 * params.thrust_min], dtype=f64), -rl])
             self.u_upper = torch.cat([torch.tensor([4 * params.thrust_max], dtype=f64), rl])
@@ -144,6 +155,7 @@ class QuadModel:
         out[23:27] = self.u_lower.numpy()
         out[27:31] = self.u_upper.numpy()
         out[31:34] = p.rate_gain
+        out[34] = p.motor_tau
         return out
 
     @property
@@ -154,9 +166,11 @@ class QuadModel:
         return _native.model_enum(self.kind)
 
     def hover_state(self, batch: int = 1, dtype: torch.dtype = torch.float64) -> torch.Tensor:
-        """(batch, nx) state at rest at the origin, level."""
+        """(batch, nx) state at rest at the origin, level (``ctbr_lag``: the rotors at hover thrust)."""
         x = torch.zeros(batch, self.nx, dtype=dtype)
         x[:, 3] = 1.0
+        if self.kind == "ctbr_lag":
+            x[:, 13] = self.params.mass * self.params.gravity
         return x
 
     # ------------------------------------------------------------------ continuous dynamics
@@ -186,6 +200,12 @@ class QuadModel:
             vdot = (wrench[..., :1] / m) * self._re3(q) + gvec
             wdot = (wrench[..., 1:] - torch.cross(w, w * J, dim=-1)) / J
             return torch.cat([v, self._qdot(q, w), vdot, wdot], -1)
+        if self.kind == "ctbr_lag":
+            w, thrust, tau = x[..., 10:13], x[..., 13:14], x[..., 14:17]
+            J, K, tm = self._J.to(x), self._K.to(x), self.params.motor_tau
+            gyro = torch.cross(w, w * J, dim=-1)
+            return torch.cat([v, self._qdot(q, w), (thrust / m) * self._re3(q) + gvec, (tau - gyro) / J,
+                              (u[..., :1] - thrust) / tm, (J * K * (u[..., 1:4] - w) + gyro - tau) / tm], -1)
         vdot = (u[..., :1] / m) * self._re3(q) + gvec
         if self.kind == "ctbr_loop":
             w = x[..., 10:13]
@@ -207,6 +227,9 @@ class QuadModel:
         elif self.kind == "ctbr_loop":
             wx, wy, wz = x[..., 10], x[..., 11], x[..., 12]
             thrust = u[..., 0]
+        elif self.kind == "ctbr_lag":
+            wx, wy, wz = x[..., 10], x[..., 11], x[..., 12]
+            thrust = x[..., 13]
         else:
             wx, wy, wz = u[..., 1], u[..., 2], u[..., 3]
             thrust = u[..., 0]
@@ -221,16 +244,28 @@ class QuadModel:
             torch.stack([qy, qz, qw, qx], -1), torch.stack([-qx, -qw, qz, qy], -1),
             torch.stack([qw, -qx, -qy, qz], -1)], -2)
         re3 = self._re3(x[..., 3:7])
-        if self.kind == "rotor":
+        if self.kind in ("rotor", "ctbr_lag"):
             J = self._J.to(x)
             jx, jy, jz = J[0], J[1], J[2]
+            dgyro = torch.stack([  # d (omega x J omega) / d omega (3, 3)
+                torch.stack([z, (jz - jy) * wz, (jz - jy) * wy], -1),
+                torch.stack([(jx - jz) * wz, z, (jx - jz) * wx], -1),
+                torch.stack([(jy - jx) * wy, (jy - jx) * wx, z], -1)], -2)
             A[..., 3:7, 10:13] = xi
-            A[..., 10:13, 10:13] = -torch.stack([
-                torch.stack([z, (jz - jy) * wz, (jz - jy) * wy], -1) / jx,
-                torch.stack([(jx - jz) * wz, z, (jx - jz) * wx], -1) / jy,
-                torch.stack([(jy - jx) * wy, (jy - jx) * wx, z], -1) / jz], -2)
+            A[..., 10:13, 10:13] = -dgyro / J[:, None]
+        if self.kind == "rotor":
             Bm[..., 7:10, :] = (re3 / m)[..., None].expand(*sh, 3, 4)
             Bm[..., 10:13, :] = self._alloc.to(x)[1:] / J[:, None]
+        elif self.kind == "ctbr_lag":
+            K, tm = self._K.to(x), self.params.motor_tau
+            eye3 = torch.eye(3, dtype=x.dtype, device=x.device)
+            A[..., 7:10, 13] = re3 / m
+            A[..., 10:13, 14:17] = torch.diag(1.0 / J)
+            A[..., 13, 13] = -1.0 / tm
+            A[..., 14:17, 10:13] = (dgyro - torch.diag(J * K)) / tm
+            A[..., 14:17, 14:17] = -eye3 / tm
+            Bm[..., 13, 0] = 1.0 / tm
+            Bm[..., 14:17, 1:4] = torch.diag(J * K) / tm
         elif self.kind == "ctbr_loop":
             K = torch.diag(self._K.to(x))
             A[..., 3:7, 10:13] = xi

@@ -145,16 +145,28 @@ def test_reference_sampling_interpolates_and_holds_the_ends(drone):
     assert ref.sample(np.zeros((5, 7)))["q"].shape == (5, 7, 4)
 
 
-def test_reference_coasts_through_its_end_at_the_last_velocity_only_when_asked(drone):
+def test_reference_coasts_through_its_end_under_its_held_inputs_only_when_asked(drone):
+    """After the end, coast flies on under the last thrust and attitude held: v grows by the acceleration those
+    inputs give (c R(q) e_z - g e_z), p integrates v (a path the held inputs really fly; a constant-velocity
+    coast under a tilted, full-thrust attitude was not, and the ctbr models flew into the finish gate's frame)."""
     track = load_track("hover")
     ref = _line_reference(drone, track)
-    ref.v[-1] = [3.0, 0.0, 1.0]  # a finish gate passed at speed
+    ref.v[-1] = [3.0, 0.0, 1.0]  # a finish gate passed at speed, tilted, accelerating
+    ref.q[-1] = quat_from_axis_angle(np.array([0.0, 1.0, 0.0]), 0.6)
+    ref.c[-1] = 30.0
+    acc = 30.0 * np.array([np.sin(0.6), 0.0, np.cos(0.6)]) - np.array([0.0, 0.0, drone.gravity])
+    np.testing.assert_allclose(ref.end_acceleration(), acc, atol=1e-12)
     after = np.array([ref.t[-1], ref.t[-1] + 0.5])
     held, coast = ref.sample(after), ref.sample(after, coast=True)
     np.testing.assert_allclose(held["p"], ref.p[[-1, -1]], atol=1e-12)
-    np.testing.assert_allclose(coast["p"][1], ref.p[-1] + 0.5 * ref.v[-1], atol=1e-12)
+    np.testing.assert_allclose(coast["p"][1], ref.p[-1] + 0.5 * ref.v[-1] + 0.125 * acc, atol=1e-12)
+    np.testing.assert_allclose(coast["v"][1], ref.v[-1] + 0.5 * acc, atol=1e-12)
     np.testing.assert_allclose(coast["p"][0], ref.p[-1], atol=1e-12)
-    for k in ("q", "v", "omega", "thrust", "c"):  # only the position moves on
+    h = 1e-4  # p' = v along the coast
+    t2 = ref.t[-1] + np.array([0.3 - h, 0.3 + h, 0.3])
+    c2 = ref.sample(t2, coast=True)
+    np.testing.assert_allclose((c2["p"][1] - c2["p"][0]) / (2 * h), c2["v"][2], atol=1e-8)
+    for k in ("q", "omega", "thrust", "c"):  # the inputs and attitude are held
         np.testing.assert_allclose(coast[k], held[k], atol=1e-12)
     inside = ref.sample(ref.t[:5], coast=True)
     np.testing.assert_allclose(inside["p"], ref.p[:5], atol=1e-12)
@@ -232,7 +244,7 @@ def test_reference_file_round_trip_and_refusals(drone, tmp_path):
 
 
 # ------------------------------------------------------------------ tracking MPC in the world
-@pytest.mark.parametrize("model, clock", [("rotor", "time"), ("ctbr", "time"), ("ctbr_loop", "time"),
+@pytest.mark.parametrize("model, clock", [("rotor", "time"), ("ctbr", "time"), ("ctbr_loop", "time"), ("ctbr_lag", "time"),
                                           ("rotor", "progress")])
 def test_tracking_mpc_follows_a_hover_to_hover_reference(drone, model, clock):
     from acmpc.baselines.tracking_mpc import TrackingSettings
@@ -523,3 +535,30 @@ def test_periodic_flying_lap_ends_as_it_starts(toy, drone):
         point_mass_bound(toy, drone, s)
     with pytest.raises(ConfigError, match="segments"):
         plan(toy, drone, PlanSettings(nodes=10, periodic=True, mode="cpc"))
+
+
+def test_ctbr_lag_predicts_its_lag_states_from_the_commands_it_sent(drone):
+    """ctbr_lag's thrust and torque states are not measured: the controller moves them one control period on
+    under the command the world really got (the L1 element's thrust correction included), only for the drones
+    it solved, and a reset puts them back at hover."""
+    from acmpc.baselines.tracking_mpc import TrackingMPC, TrackingSettings
+
+    track = load_track("hover")
+    mpc = TrackingMPC(_line_reference(drone, track), drone, 2, 0.02, TrackingSettings(model="ctbr_lag"))
+    hover = np.array([drone.mass * drone.gravity, 0.0, 0.0, 0.0])
+    np.testing.assert_allclose(mpc.lag_state, np.tile(hover, (2, 1)))
+    state = np.zeros((2, 13))
+    state[:, :3] = track.target
+    state[:, 3] = 1.0
+    a = mpc.act(state, np.zeros(2), thrust_map=lambda c: c + 2.0)
+    T_cmd = drone.mass * a[:, 0]  # the command sent (after the map)
+    decay = np.exp(-0.02 / drone.motor_tau)
+    # RK4 over 0.02 s = 0.6 tm: within 1e-3 of the exact first-order response
+    np.testing.assert_allclose(mpc.lag_state[:, 0], T_cmd + (hover[0] - T_cmd) * decay, rtol=1e-3)
+    assert np.all(np.abs(mpc.lag_state[:, 0] - hover[0]) > 0.5)  # the +2 m/s^2 moved it
+    before = mpc.lag_state.copy()
+    mpc.act(state, np.full(2, 0.02), rows=np.array([True, False]))
+    assert not np.allclose(mpc.lag_state[0], before[0]) and np.array_equal(mpc.lag_state[1], before[1])
+    mpc.reset(np.array([0]))
+    np.testing.assert_allclose(mpc.lag_state[0], hover)
+    np.testing.assert_array_equal(mpc.lag_state[1], before[1])

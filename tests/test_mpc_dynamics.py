@@ -23,7 +23,7 @@ def _state(model, B, seed):
 
 
 MODELS = [("rotor", "rk4"), ("rotor", "euler"), ("ctbr", "rk4"), ("ctbr", "euler"), ("ctbr_loop", "rk4"),
-          ("ctbr_loop", "euler")]
+          ("ctbr_loop", "euler"), ("ctbr_lag", "rk4"), ("ctbr_lag", "euler")]
 
 
 @pytest.mark.parametrize("kind,integ", MODELS)
@@ -73,7 +73,7 @@ def test_native_step_jacobian_and_hessian(kind, integ):
 
 def test_hover_is_an_equilibrium_and_params_flow_from_drone():
     d = DroneParams()
-    for kind in ("rotor", "ctbr", "ctbr_loop"):
+    for kind in ("rotor", "ctbr", "ctbr_loop", "ctbr_lag"):
         m = make_model(kind, d)
         x = m.hover_state(2)
         u = m.hover_u.expand(2, -1)
@@ -173,3 +173,30 @@ def test_native_model_table_agrees_and_bad_arrays_raise():
                                np.zeros((2, B, nt), f32), None)
     xn, F, H = dyn(m.native_model, p, x, u, None)  # the same call, well formed, runs
     assert np.isfinite(xn).all() and np.isfinite(F).all() and H is None
+
+
+def test_ctbr_lag_predicts_the_worlds_response_to_a_command_step():
+    """``ctbr_lag`` (rate loop + motor lag) from hover, one command held for 0.16 s, against the nominal world
+    (rate loop at 400 Hz, rotor-speed lag, thrust = k Omega^2): its body rates and velocity stay much closer to
+    the world's than ``ctbr_loop``'s (rotors instant), and its parameters come from the drone."""
+    from quadrace.sim import Simulator
+    from quadrace.track import load_track
+
+    d = DroneParams()
+    sim = Simulator(d, load_track("hover"), 1, "nominal")
+    sim.set_state(np.arange(1), np.array([[0.0, 0.0, 5.0]]), np.array([[1.0, 0, 0, 0]]))
+    a = np.array([[16.0, 4.0, -3.0, 1.5]])  # c (m/s^2), omega_cmd (rad/s)
+    u = torch.tensor([[a[0, 0] * d.mass, *a[0, 1:]]], dtype=f64)
+    models = {k: make_model(k, d, dt=sim.control_dt) for k in ("ctbr_loop", "ctbr_lag")}
+    assert models["ctbr_lag"].params.motor_tau == d.motor_tau and models["ctbr_lag"].nx == 17
+    xs = {k: m.hover_state(1) for k, m in models.items()}
+    err = {k: 0.0 for k in models}
+    for _ in range(8):
+        sim.step(a)
+        s = sim.state()
+        for k, m in models.items():
+            xs[k] = m.step(xs[k], u)
+            err[k] = max(err[k], float(np.abs(xs[k][0, 10:13].numpy() - s.omega[0]).max()),
+                         float(np.abs(xs[k][0, 7:10].numpy() - s.v[0]).max()))
+    assert err["ctbr_lag"] < 0.25 * err["ctbr_loop"], err
+    assert err["ctbr_lag"] < 0.2, err  # rad/s and m/s after a 4 rad/s, 16 m/s^2 step

@@ -63,12 +63,15 @@ def _tiny(model, N, B, seed, u_ref_std):
 
 
 @pytest.mark.parametrize("kind,u_ref_std", [("rotor", 0.3), ("rotor", 8.0), ("ctbr", 0.3), ("ctbr", 8.0),
-                                            ("ctbr_loop", 0.3), ("ctbr_loop", 8.0)])
+                                            ("ctbr_loop", 0.3), ("ctbr_loop", 8.0), ("ctbr_lag", 0.3),
+                                            ("ctbr_lag", 8.0)])
 def test_gradcheck(kind, u_ref_std):
     """Finite differences of the solution map (u and x, w.r.t. x0, q, p) = the exact implicit gradient."""
     model = make_model(kind, QuadParams.reference() if kind == "rotor" else DroneParams())
     N, B = 3, 2
-    x0, q, p = _tiny(model, N, B, seed=11, u_ref_std=u_ref_std)
+    # seed 11 draws a ctbr_lag problem whose thrust bound is active even at u_ref_std 0.3 (its T state starts
+    # off hover): seed 12 keeps the "no active bound" case for it
+    x0, q, p = _tiny(model, N, B, seed=12 if kind == "ctbr_lag" else 11, u_ref_std=u_ref_std)
     mpc = DiffMPC(model, N, MPCSettings.tight(), gradient="exact")
     sol = mpc(x0, q, p)
     n_act = int(sol.active.sum())

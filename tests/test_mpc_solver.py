@@ -133,7 +133,7 @@ def test_converged_flag_is_honest(ref_model):
     assert not bool(short.failed.any())
 
 
-@pytest.mark.parametrize("kind", ["ctbr", "ctbr_loop"])
+@pytest.mark.parametrize("kind", ["ctbr", "ctbr_loop", "ctbr_lag"])
 def test_ctbr_model_tracks_and_respects_bounds(kind):
     m = make_model(kind, DroneParams())
     N, B = 10, 8
@@ -169,7 +169,7 @@ def test_converged_means_close_at_training_settings():
     flagged converged is within u_tol of the tight float64 optimum and its gradient points the same way."""
     from acmpc.bench import accuracy_check
 
-    for model in ("rotor", "ctbr", "ctbr_loop"):
+    for model in ("rotor", "ctbr", "ctbr_loop"):  # the policy's models (ctbr_lag is the tracking MPC's only)
         for r in accuracy_check(model, horizons=(2, 5), batch=96, seed=3):
             assert r["ref_converged_frac"] == 1.0
             assert r["converged_frac"] > 0.9, r

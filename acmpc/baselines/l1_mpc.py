@@ -35,7 +35,5 @@ class L1MPC:
             self.l1.update(state[:, 7:10], quat_to_matrix(state[:, 3:7]))
             accel = self.l1.unmatched_accel()
         before = self.mpc.stats["failed"]
-        a = self.mpc.act(state, t, accel, rows=rows)
-        if self.l1 is not None:
-            a[:, 0] = self.l1.compensate(a[:, 0])
+        a = self.mpc.act(state, t, accel, rows=rows, thrust_map=None if self.l1 is None else self.l1.compensate)
         return a, self.mpc.stats["failed"] - before

@@ -251,7 +251,7 @@ def plan_cpc(track: Track, drone: DroneParams, s: PlanSettings, verbose: bool = 
     thrust = np.hstack([Uv, Uv[:, -1:]]).T
     meta: dict[str, Any] = {
         "planner": "time-optimal (cpc)", "track": track.name, "track_hash": track_hash(track), "drone": drone.name,
-        "drone_hash": drone_hash(drone), "settings": asdict(s), "lap_time": Tv,
+        "drone_hash": drone_hash(drone), "gravity": float(drone.gravity), "settings": asdict(s), "lap_time": Tv,
         "segment_times": np.diff(np.concatenate([[0.0], passes])).tolist(), "solve_time_s": solve_s,
         "ipopt_status": status, "ipopt_iterations": iters, "segments_lap_time": seg.meta["lap_time"],
         "segments_solve_time_s": seg.meta["solve_time_s"],
@@ -299,7 +299,8 @@ def _plan_segments(track: Track, drone: DroneParams, s: PlanSettings, verbose: b
     thrust = np.hstack([Uv, Uv[:, -1:]]).T  # the last node holds the last input
     meta: dict[str, Any] = {
         "planner": "time-optimal", "track": track.name, "track_hash": track_hash(track), "drone": drone.name,
-        "drone_hash": drone_hash(drone), "settings": asdict(s), "lap_time": float(Tv.sum()),
+        "drone_hash": drone_hash(drone), "gravity": float(drone.gravity), "settings": asdict(s),
+        "lap_time": float(Tv.sum()),
         "segment_times": [float(v) for v in Tv], "solve_time_s": solve_s, "ipopt_status": status,
         "ipopt_iterations": iters, "peak_speed": float(np.linalg.norm(Xv[7:10], axis=0).max()),
         "periodic": s.periodic,

@@ -96,8 +96,9 @@ class Reference:
     def sample(self, t: np.ndarray, coast: bool = False) -> dict[str, np.ndarray]:
         """Reference at times ``t`` (any shape S) -> dict of p (S,3), q (S,4), v (S,3), omega (S,3), c (S,),
         thrust (S,4). Clamped to [t_0, t_end] (the first / last sample is held outside); with ``coast`` the
-        position after t_end moves on with the last velocity (p_end + v_end (t - t_end): through the finish
-        gate instead of stopping in it), everything else held."""
+        reference flies on after t_end under its last thrust and attitude held (p, v of the constant
+        acceleration ``end_acceleration``: through the finish gate instead of stopping in it, and consistent
+        with the held inputs; attitude, rates, thrust held)."""
         t_raw = np.asarray(t, dtype=float)
         t = np.clip(t_raw, self.t[0], self.t[-1])
         i = np.clip(np.searchsorted(self.t, t, side="right") - 1, 0, self.t.shape[0] - 2)
@@ -110,8 +111,19 @@ class Reference:
         q = (1.0 - w) * self.q[i] + w * self.q[i + 1]  # neighbours have dot >= 0 (make_continuous): nlerp is safe
         out["q"] = q / np.linalg.norm(q, axis=-1, keepdims=True)
         if coast:
-            out["p"] = out["p"] + np.maximum(t_raw - self.t[-1], 0.0)[..., None] * self.v[-1]
+            dt = np.maximum(t_raw - self.t[-1], 0.0)[..., None]
+            acc = self.end_acceleration()
+            out["p"] = out["p"] + dt * self.v[-1] + 0.5 * dt ** 2 * acc
+            out["v"] = out["v"] + dt * acc
         return out
+
+    def end_acceleration(self) -> np.ndarray:
+        """(3,) m/s^2: the acceleration of the last sample's thrust and attitude held, c R(q) e_z - g e_z (g from
+        the planner's meta; references planned before it recorded g: 9.81, the shipped drone's)."""
+        from quadrace.rotations import quat_to_matrix
+
+        g = float(self.meta.get("gravity", 9.81))
+        return self.c[-1] * quat_to_matrix(self.q[-1])[:, 2] - np.array([0.0, 0.0, g])
 
     # ------------------------------------------------------------------ identity checks
     def check_matches(self, track: Track, drone: DroneParams, source: str = "reference") -> None:

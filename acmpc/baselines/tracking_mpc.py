@@ -3,7 +3,8 @@
 Model (``settings.model``, ``acmpc.dynamics``): 'rotor' (default, as AC-MPC's default MPC): x = [p, q (wxyz),
 v, omega] (13), u = rotor thrusts (4, N); 'ctbr': x = [p, q, v] (10), u = [T (N), wx, wy, wz (rad/s)]; or
 'ctbr_loop': x = [p, q, v, omega] (13), u = [T (N), omega_cmd (rad/s)] through the world's P rate loop (its
-first input is the world's command as it is);
+first input is the world's command as it is); or 'ctbr_lag': 'ctbr_loop' with the motors' lag, x += [T, tau] (17),
+whose lag states are not measured: the controller predicts them from the commands it sent (``lag_state``);
 dt = ``settings.dt``, ``settings.horizon`` cost stages. The same model mismatch as AC-MPC's MPC: no drag, no
 motor lag. The rotor model's first input is handed to the world through its CTBR interface by inverting the
 world's known P rate loop (``rotor_to_ctbr``). Measured on the SplitS reference, nominal world: the 'ctbr'
@@ -73,7 +74,8 @@ CLOCKS = ("time", "progress")
 @dataclass(frozen=True)
 class TrackingSettings:
     model: str = "rotor"  # 'rotor' (13 states, rotor thrusts), 'ctbr' (10 states, collective + rates) or
-    # 'ctbr_loop' (13 states, collective + rate commands through the world's rate loop)
+    # 'ctbr_loop' (13 states, collective + rate commands through the world's rate loop) or 'ctbr_lag' (17:
+    # ctbr_loop + the motors' lag, whose two lag states the controller predicts from its own commands)
     dt: float = 0.05  # s, MPC step
     horizon: int = 20  # cost stages (horizon - 1 steps: 0.95 s)
     iterations: int = 10  # iLQR iterations per control step (warm-started; measured: 3 flies far worse)
@@ -92,8 +94,8 @@ class TrackingSettings:
     # that runs away from it (a time-optimal reference leaves no thrust to catch up with).
     clock: str = "time"
     clock_rate: float = 2.0  # progress clock: the reference time advances at most this much faster than time
-    # After the reference's end: False holds its last point (the MPC brakes into the finish gate), True coasts
-    # through it at the last velocity (``Reference.sample(coast=True)``).
+    # After the reference's end: False holds its last point (the MPC brakes into the finish gate), True flies
+    # on through it under the last thrust and attitude held (``Reference.sample(coast=True)``).
     coast: bool = False
     weights: TrackingWeights = field(default_factory=TrackingWeights)
 
@@ -134,13 +136,16 @@ def settings_from_options(lead: str | None, model: str | None, thrust_fraction: 
 
 
 def stage_weights(s: TrackingSettings) -> np.ndarray:
-    """(N, nt) diagonal of W_t per stage (nt = 14 ctbr, 17 rotor and ctbr_loop)."""
+    """(N, nt) diagonal of W_t per stage (nt = 14 ctbr, 17 rotor and ctbr_loop, 21 ctbr_lag: its lag states
+    [T, tau] carry no weight, they follow the inputs)."""
     w = s.weights
     N = s.horizon
     frac = np.arange(N) / N
     qx = [w.q_pos, np.full(4, w.q_att), np.full(3, w.q_vel)]
     if rate_is_state(s.model):
         qx.append(np.full(3, w.q_rate))
+    if s.model == "ctbr_lag":
+        qx.append(np.zeros(4))
     ru = np.full(4, w.r_thrust) if s.model == "rotor" else np.concatenate([[w.r_thrust], w.r_rate])
     qx = np.concatenate(qx)
     W = np.concatenate([qx[None] * np.exp(-frac * w.scale_x)[:, None], ru[None] * np.exp(-frac * w.scale_u)[:, None]],
@@ -176,6 +181,11 @@ class TrackingMPC:
         self._lead = rate_loop_lead(drone, self.control_dt)  # (3,) the P rate loop's one-period inverse
         self._rates = np.asarray(drone.rate_limits, dtype=float)
         self.u = self.model.hover_u.expand(N, self.B, 4).clone()
+        # ctbr_lag: the predicted lag states [T (N), tau (N m)] (B, 4), and the same model over one control period
+        self._hover_lag = np.array([drone.mass * drone.gravity, 0.0, 0.0, 0.0])
+        self.lag_state = np.tile(self._hover_lag, (self.B, 1))
+        self._lag_model = (make_model("ctbr_lag", params, dt=self.control_dt) if self.settings.model == "ctbr_lag"
+                           else None)
         self.tau = np.zeros(self.B)  # s, each drone's reference time (the progress clock's state)
         self._t_last = np.zeros(self.B)  # s, episode time of each drone's last call
         self.stats = {"steps": 0, "failed": 0, "unconverged": 0}
@@ -183,6 +193,7 @@ class TrackingMPC:
     def reset(self, idx: np.ndarray | None = None) -> None:
         idx = np.arange(self.B) if idx is None else np.asarray(idx)
         self.u[:, torch.as_tensor(idx)] = self.model.hover_u
+        self.lag_state[idx] = self._hover_lag  # the world places drones with the rotors at hover speed
         self.tau[idx] = 0.0
         self._t_last[idx] = 0.0
 
@@ -202,9 +213,10 @@ class TrackingMPC:
 
     def reference_stages(self, state: np.ndarray, t: np.ndarray, accel: np.ndarray | None = None) -> np.ndarray:
         """(N, B, nt) tau_ref per stage: [p, q (sign-matched to the measured q), v, T, omega] (ctbr),
-        [p, q, v, omega, rotor thrusts] (rotor) or [p, q, v, omega, T, omega_cmd] (ctbr_loop: omega_cmd = omega +
+        [p, q, v, omega, rotor thrusts] (rotor), [p, q, v, omega, T, omega_cmd] (ctbr_loop: omega_cmd = omega +
         omega' / K, the command that makes the rate loop follow the reference's rates; omega' by a 10 ms
-        forward difference of the reference).
+        forward difference of the reference) or [p, q, v, omega, T, tau, T, omega_cmd] (ctbr_lag; tau = the
+        reference rotors' torques; the lag states have no weight).
 
         ``accel`` (B, 3) m/s^2: a world-frame disturbance acceleration d held over the horizon. The model has no
         disturbance input, so the MPC plans in the frame that falls with d: p~ = p - d tau^2 / 2, v~ = v - d tau
@@ -220,10 +232,13 @@ class TrackingMPC:
         if self.settings.model == "rotor":
             return np.concatenate([r["p"], q, r["v"], r["omega"], r["thrust"]], axis=-1)
         T = (r["c"] * self.drone.mass)[..., None]
-        if self.settings.model == "ctbr_loop":
+        if self.settings.model in ("ctbr_loop", "ctbr_lag"):
             h = 0.01
             w_next = self.ref.sample(t[None, :] + tau[:, None] + h)["omega"]
             w_cmd = r["omega"] + (w_next - r["omega"]) / (h * np.asarray(self.drone.rate_gain, dtype=float))
+            if self.settings.model == "ctbr_lag":
+                torque = np.einsum("...j,ij->...i", r["thrust"], self._alloc[1:])
+                return np.concatenate([r["p"], q, r["v"], r["omega"], T, torque, T, w_cmd], axis=-1)
             return np.concatenate([r["p"], q, r["v"], r["omega"], T, w_cmd], axis=-1)
         return np.concatenate([r["p"], q, r["v"], T, r["omega"]], axis=-1)
 
@@ -235,7 +250,7 @@ class TrackingMPC:
         u_init = self.u if rows is None else self.u[:, idx].contiguous()
         tau_ref = torch.as_tensor(self.reference_stages(state, t, accel))
         c = -C * tau_ref
-        x0 = torch.as_tensor(state[:, : self.model.nx], dtype=torch.float64)
+        x0 = torch.as_tensor(self.model_state(state, rows))
         with torch.no_grad():
             sol = self.mpc(x0, C, c, u_init=u_init)
         self.stats["steps"] += 1
@@ -247,22 +262,49 @@ class TrackingMPC:
         self.u[:, idx] = torch.cat([(1 - frac) * u[:-1] + frac * u[1:], u[-1:]], 0)
         return sol
 
+    def model_state(self, state: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+        """(B', nx) float64 initial state of the MPC from the measured (B', 13) [p, q, v, omega]; ctbr_lag appends
+        its predicted lag states (the drones ``rows``)."""
+        if self.settings.model != "ctbr_lag":
+            return np.ascontiguousarray(state[:, : self.model.nx], dtype=np.float64)
+        lag = self.lag_state if rows is None else self.lag_state[rows]
+        return np.concatenate([np.asarray(state[:, :13], dtype=np.float64), lag], axis=1)
+
+    def _predict_lag(self, state: np.ndarray, action: np.ndarray, rows: np.ndarray | None) -> None:
+        """ctbr_lag: move the lag states one control period on under the action sent (B', 4) [c, omega_cmd]:
+        an open-loop motor model of the controller's own commands (the same in sim, SITL and real flight; its
+        error decays with tm since every step ends at the command's response)."""
+        x = torch.as_tensor(self.model_state(state, rows))
+        u = torch.as_tensor(np.concatenate([action[:, :1] * self.drone.mass, action[:, 1:]], axis=1))
+        lag = self._lag_model.step(x, u)[:, 13:17].numpy()
+        if rows is None:
+            self.lag_state[:] = lag
+        else:
+            self.lag_state[rows] = lag
+
     def act(self, state: np.ndarray, t: np.ndarray, accel: np.ndarray | None = None,
-            rows: np.ndarray | None = None) -> np.ndarray:
+            rows: np.ndarray | None = None, thrust_map=None) -> np.ndarray:
         """(B, 4) world actions; with ``rows`` (B,) bool only those drones are solved (finished episodes cost
-        nothing) and the others get the hover command."""
+        nothing) and the others get the hover command. ``thrust_map``: (B,) -> (B,) applied to the collective
+        thrust c before the command is sent (the L1 element's compensation), so that ctbr_lag's lag prediction
+        uses the command the world really gets."""
         if rows is not None and not rows.all():
             out = np.tile(np.array([self.drone.gravity, 0.0, 0.0, 0.0]), (self.B, 1))
             if rows.any():
                 out[rows] = self._act(state[rows], t[rows], None if accel is None else accel[rows], rows)
-            return out
-        return self._act(state, t, accel, None)
+        else:
+            out, rows = self._act(state, t, accel, None), None
+        if thrust_map is not None:
+            out[:, 0] = thrust_map(out[:, 0])
+        if self._lag_model is not None and (rows is None or rows.any()):
+            self._predict_lag(state if rows is None else state[rows], out if rows is None else out[rows], rows)
+        return out
 
     def _act(self, state: np.ndarray, t: np.ndarray, accel: np.ndarray | None, rows: np.ndarray | None):
         sol = self.solve(state, self.reference_time(state[:, :3], t, rows), accel, rows)
         u_thrust, u_rates = self.planned_input(sol.u, self.settings.thrust_lead), self.planned_input(
             sol.u, self.settings.rate_lead)
-        if self.settings.model in ("ctbr", "ctbr_loop"):
+        if self.settings.model in ("ctbr", "ctbr_loop", "ctbr_lag"):
             return np.concatenate([u_thrust[:, :1] / self.drone.mass, u_rates[:, 1:]], axis=1)
         out = self.rotor_to_ctbr(u_rates, state[:, 10:13])
         out[:, 0] = u_thrust.sum(-1) / self.drone.mass  # the allocation's thrust row is the rotors' sum

@@ -29,17 +29,17 @@ def tracking_mpc_options(f):
 
     w = friendly_errors(wrapper)  # a bad option value is a ConfigError: error line, exit 2
     w = click.option("--mpc-coast", is_flag=True,
-                     help="mpc/l1mpc: after the reference's end keep its last velocity (fly through the finish gate) "
-                          "instead of holding its last point [hold]")(w)
+                     help="mpc/l1mpc: after the reference's end fly on under its last thrust and attitude (through the "
+                          "finish gate) instead of holding its last point [hold]")(w)
     w = click.option("--mpc-clock", type=click.Choice(["time", "progress"]), default=None,
                      help="mpc/l1mpc: reference clock: time (the episode time, the paper's tracking) or progress "
                           "(the reference point nearest the drone: a drone that falls behind is waited for) [time]")(w)
     w = click.option("--mpc-thrust-fraction", type=float, default=None,
                      help="mpc/l1mpc: the MPC's collective thrust bound as a fraction of 4 f_max (room for the rate "
                           "loop's differential thrust with the ctbr models) [1]")(w)
-    w = click.option("--mpc-model", type=click.Choice(["rotor", "ctbr", "ctbr_loop"]), default=None,
+    w = click.option("--mpc-model", type=click.Choice(["rotor", "ctbr", "ctbr_loop", "ctbr_lag"]), default=None,
                      help="mpc/l1mpc: the tracking MPC's model (acmpc.dynamics; ctbr_loop = rate commands through "
-                          "the world's rate loop) [rotor]")(w)
+                          "the world's rate loop; ctbr_lag = the same and the motors' lag) [rotor]")(w)
     return click.option("--mpc-lead", default=None, help="mpc/l1mpc: 'THRUST,RATES' (s): send the plan's input this "
                         "far ahead, a lead for the motor lag the MPC does not model, e.g. 0.033,0.01 [0,0]")(w)
 

@@ -10,7 +10,7 @@
 //
 // Parameter block (double[36]): 0 mass, 1 g, 2..4 inertia diag, 5..20 allocation (4x4 row-major, rows
 // [T, tau_x, tau_y, tau_z]), 21 dt, 22 integrator (1 rk4, 0 euler), 23..26 u_lower, 27..30 u_upper, 31..33 the
-// body-rate loop's gains K (1/s; ctbr_loop), 34..35 unused.
+// body-rate loop's gains K (1/s; ctbr_loop, ctbr_lag), 34 the motor time constant tm (s; ctbr_lag), 35 unused.
 // Settings block (double[16]): see acmpc/solver.py MPCSettings.native().
 
 #include <algorithm>
@@ -38,7 +38,7 @@ namespace {
 struct Params {
   double m, g, J[3], A[4][4], dt;
   int rk4;
-  double lo[4], hi[4], K[3];
+  double lo[4], hi[4], K[3], tm;
   explicit Params(const double* p) {
     m = p[0]; g = p[1];
     for (int i = 0; i < 3; ++i) J[i] = p[2 + i];
@@ -46,6 +46,7 @@ struct Params {
     dt = p[21]; rk4 = p[22] > 0.5;
     for (int i = 0; i < 4; ++i) { lo[i] = p[23 + i]; hi[i] = p[27 + i]; }
     for (int i = 0; i < 3; ++i) K[i] = p[31 + i];
+    tm = p[34];
   }
 };
 
@@ -386,6 +387,121 @@ struct CtbrLoop {
   }
 };
 constexpr int CtbrLoop::CI[];
+
+// CTBR commands through the world's rate loop AND its motor lag (quadrace.rate_controller.RateController, then
+// the rotors' first-order lag tau_m = P.tm). The mixer is linear and every rotor has the same lag, so the
+// wrench [T, tau] itself lags the loop's commanded wrench (the world lags rotor speed, thrust = k Omega^2: this
+// first-order thrust lag is its linearization; rotor saturation is not modelled):
+//   omega' = J^-1 (tau - omega x J omega),  T' = (T_cmd - T) / tm,
+//   tau'   = (J K (omega_cmd - omega) + omega x J omega - tau) / tm.
+// x = [p, q, v, omega, T (N), tau (3, N m)] (17), u = [T_cmd (N), omega_cmd (3, rad/s)]: the world's command.
+struct CtbrLag {
+  static constexpr int NX = 17, NU = 4, NT = 21, NC = 15;
+  static constexpr int CI[NC] = {3, 4, 5, 6, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20};
+  // gyroscopic term c = omega x J omega and its Jacobian dc/domega
+  static void gyro(const Params& P, const double* w, double* c, double dC[3][3]) {
+    const double jx = P.J[0], jy = P.J[1], jz = P.J[2];
+    c[0] = (jz - jy) * w[1] * w[2]; c[1] = (jx - jz) * w[2] * w[0]; c[2] = (jy - jx) * w[0] * w[1];
+    if (dC) {
+      dC[0][0] = 0; dC[0][1] = (jz - jy) * w[2]; dC[0][2] = (jz - jy) * w[1];
+      dC[1][0] = (jx - jz) * w[2]; dC[1][1] = 0; dC[1][2] = (jx - jz) * w[0];
+      dC[2][0] = (jy - jx) * w[1]; dC[2][1] = (jy - jx) * w[0]; dC[2][2] = 0;
+    }
+  }
+  static void f(const Params& P, const double* x, const double* u, double* o) {
+    const double* q = x + 3; const double* w = x + 10; const double T = x[13]; const double* tau = x + 14;
+    o[0] = x[7]; o[1] = x[8]; o[2] = x[9];
+    qdot(q, w, o + 3);
+    double r[3]; re3(q, r);
+    o[7] = T / P.m * r[0]; o[8] = T / P.m * r[1]; o[9] = T / P.m * r[2] - P.g;
+    double c[3]; gyro(P, w, c, nullptr);
+    for (int i = 0; i < 3; ++i) o[10 + i] = (tau[i] - c[i]) / P.J[i];
+    o[13] = (u[0] - T) / P.tm;
+    for (int i = 0; i < 3; ++i) o[14 + i] = (P.J[i] * P.K[i] * (u[1 + i] - w[i]) + c[i] - tau[i]) / P.tm;
+  }
+  static void jac(const Params& P, const double* x, const double* u, double* G) {
+    std::memset(G, 0, sizeof(double) * NX * NT);
+    const double* q = x + 3; const double* w = x + 10; const double T = x[13];
+    for (int i = 0; i < 3; ++i) G[i * NT + 7 + i] = 1.0;
+    fill_qdot_jac(q, w, G, NT, 3, 3, 10);
+    fill_vdot_q(q, T, P.m, G, NT, 7, 3);
+    double r[3], c[3], dC[3][3];
+    re3(q, r);
+    gyro(P, w, c, dC);
+    for (int i = 0; i < 3; ++i) {
+      G[(7 + i) * NT + 13] = r[i] / P.m;
+      for (int k = 0; k < 3; ++k) {
+        G[(10 + i) * NT + 10 + k] = -dC[i][k] / P.J[i];
+        G[(14 + i) * NT + 10 + k] = (dC[i][k] - (i == k ? P.J[i] * P.K[i] : 0.0)) / P.tm;
+      }
+      G[(10 + i) * NT + 14 + i] = 1.0 / P.J[i];
+      G[(14 + i) * NT + 14 + i] = -1.0 / P.tm;
+      G[(14 + i) * NT + 18 + i] = P.J[i] * P.K[i] / P.tm;
+    }
+    G[13 * NT + 13] = -1.0 / P.tm;
+    G[13 * NT + 17] = 1.0 / P.tm;
+  }
+  static void apply(const Params& P, const double* x, const double* u, const double* D, double* out) {
+    constexpr int C = NC;
+    const double* q = x + 3; const double* w = x + 10; const double T = x[13];
+    double Om[4][4], Xi[4][3], dR[3][4], r[3], c[3], dC[3][3];
+    qdot_mats(q, w, Om, Xi);
+    dre3(q, 2.0 * T / P.m, dR);
+    re3(q, r);
+    gyro(P, w, c, dC);
+    apply_pqv<C>(Om, Xi, dR, D, out);
+    const double *Dw = D + 10 * C, *DT = D + 13 * C, *Dt = D + 14 * C;
+    for (int i = 0; i < 3; ++i)
+      for (int b = 0; b < C; ++b) out[(7 + i) * C + b] += r[i] / P.m * DT[b];
+    for (int i = 0; i < 3; ++i) {
+      const double g0 = -dC[i][0] / P.J[i], g1 = -dC[i][1] / P.J[i], g2 = -dC[i][2] / P.J[i];
+      const double h0 = (dC[i][0] - (i == 0 ? P.J[0] * P.K[0] : 0.0)) / P.tm;
+      const double h1 = (dC[i][1] - (i == 1 ? P.J[1] * P.K[1] : 0.0)) / P.tm;
+      const double h2 = (dC[i][2] - (i == 2 ? P.J[2] * P.K[2] : 0.0)) / P.tm;
+      for (int b = 0; b < C; ++b) {
+        out[(10 + i) * C + b] = g0 * Dw[b] + g1 * Dw[C + b] + g2 * Dw[2 * C + b] + Dt[i * C + b] / P.J[i];
+        out[(14 + i) * C + b] = h0 * Dw[b] + h1 * Dw[C + b] + h2 * Dw[2 * C + b] - Dt[i * C + b] / P.tm;
+      }
+    }
+    for (int b = 0; b < C; ++b) out[13 * C + b] = -DT[b] / P.tm;
+    out[13 * C + 11] += 1.0 / P.tm;  // B_c on the input columns (CI positions 11..14)
+    for (int i = 0; i < 3; ++i) out[(14 + i) * C + 12 + i] += P.J[i] * P.K[i] / P.tm;
+  }
+  static void applyT(const Params& P, const double* x, const double* u, const double* mu, double* out) {
+    const double* q = x + 3; const double* w = x + 10; const double T = x[13];
+    double Om[4][4], Xi[4][3], dR[3][4], r[3], c[3], dC[3][3];
+    qdot_mats(q, w, Om, Xi);
+    dre3(q, 2.0 * T / P.m, dR);
+    re3(q, r);
+    gyro(P, w, c, dC);
+    applyT_pqv(Om, dR, mu, out);
+    for (int k = 0; k < 3; ++k) {
+      double s = 0.0;
+      for (int i = 0; i < 4; ++i) s += Xi[i][k] * mu[3 + i];
+      for (int i = 0; i < 3; ++i)
+        s += -dC[i][k] / P.J[i] * mu[10 + i] + (dC[i][k] - (i == k ? P.J[i] * P.K[i] : 0.0)) / P.tm * mu[14 + i];
+      out[10 + k] = s;
+    }
+    out[13] = (r[0] * mu[7] + r[1] * mu[8] + r[2] * mu[9]) / P.m - mu[13] / P.tm;
+    for (int i = 0; i < 3; ++i) out[14 + i] = mu[10 + i] / P.J[i] - mu[14 + i] / P.tm;
+  }
+  static void hess(const Params& P, const double* x, const double* u, const double* mu, double* H) {
+    const double* q = x + 3;
+    hess_qdot(mu + 3, H, NT, 3, 10);
+    const int it[1] = {13};
+    hess_vdot(q, mu + 7, x[13], P.m, H, NT, 3, it, 1);
+    // omega x J omega enters omega' (- / J) and tau' (+ / tm): its second derivatives are constants
+    double a[3];
+    for (int i = 0; i < 3; ++i) a[i] = -mu[10 + i] / P.J[i] + mu[14 + i] / P.tm;
+    const double jx = P.J[0], jy = P.J[1], jz = P.J[2];
+    const double hyz = a[0] * (jz - jy), hxz = a[1] * (jx - jz), hxy = a[2] * (jy - jx);
+    H[11 * NT + 12] += hyz; H[12 * NT + 11] += hyz;
+    H[10 * NT + 12] += hxz; H[12 * NT + 10] += hxz;
+    H[10 * NT + 11] += hxy; H[11 * NT + 10] += hxy;
+    (void)u;
+  }
+};
+constexpr int CtbrLag::CI[];
 
 // ---------------------------------------------------------------------------------------- discrete map
 template <class M>
@@ -1265,7 +1381,7 @@ void dyn(const double* pp, int B, const double* x, const double* u, const double
 
 namespace {
 
-enum class Model : int { Rotor = 0, Ctbr = 1, CtbrLoop = 2 };  // acmpc.dynamics.MODELS lists the names in this order
+enum class Model : int { Rotor = 0, Ctbr = 1, CtbrLoop = 2, CtbrLag = 3 };  // acmpc.dynamics.MODELS lists the names in this order
 
 template <class T>
 using Arr = py::array_t<T, py::array::c_style>;
@@ -1292,6 +1408,7 @@ Sizes sizes(Model m) {
     case Model::Rotor: return {Rotor::NX, Rotor::NU};
     case Model::Ctbr: return {Ctbr::NX, Ctbr::NU};
     case Model::CtbrLoop: return {CtbrLoop::NX, CtbrLoop::NU};
+    case Model::CtbrLag: return {CtbrLag::NX, CtbrLag::NU};
   }
   throw py::value_error("unknown model id " + std::to_string((int)m));
 }
@@ -1336,9 +1453,12 @@ py::tuple py_solve(Model model, const Arr<double>& pp, const Arr<double>& sp, co
     else if (model == Model::Ctbr)
       solve<Ctbr, T>(pp.data(), sp.data(), n, b, x0.data(), C.data(), dense, c.data(), ui, uo, xo, ao, io, ro, so,
                      co, fo, ko);
-    else
+    else if (model == Model::CtbrLoop)
       solve<CtbrLoop, T>(pp.data(), sp.data(), n, b, x0.data(), C.data(), dense, c.data(), ui, uo, xo, ao, io, ro,
                          so, co, fo, ko);
+    else
+      solve<CtbrLag, T>(pp.data(), sp.data(), n, b, x0.data(), C.data(), dense, c.data(), ui, uo, xo, ao, io, ro,
+                        so, co, fo, ko);
   }
   return py::make_tuple(u, x, conv, failed, iters, resid, cost, active, step);
 }
@@ -1374,9 +1494,12 @@ py::tuple py_backward(Model model, const Arr<double>& pp, const Arr<T>& x, const
     else if (model == Model::Ctbr)
       backward<Ctbr, T>(pp.data(), n, b, x.data(), u.data(), C.data(), dense, c.data(), ac, sk, gxp, gup, ex, dt, dx,
                         fl);
-    else
+    else if (model == Model::CtbrLoop)
       backward<CtbrLoop, T>(pp.data(), n, b, x.data(), u.data(), C.data(), dense, c.data(), ac, sk, gxp, gup, ex, dt,
                             dx, fl);
+    else
+      backward<CtbrLag, T>(pp.data(), n, b, x.data(), u.data(), C.data(), dense, c.data(), ac, sk, gxp, gup, ex, dt,
+                           dx, fl);
   }
   return py::make_tuple(dtau, dx0, flags);
 }
@@ -1406,8 +1529,10 @@ py::tuple py_dynamics(Model model, const Arr<double>& pp, const Arr<double>& x, 
       dyn<Rotor>(pp.data(), (int)B, x.data(), u.data(), lp, xo, Fo, Ho);
     else if (model == Model::Ctbr)
       dyn<Ctbr>(pp.data(), (int)B, x.data(), u.data(), lp, xo, Fo, Ho);
-    else
+    else if (model == Model::CtbrLoop)
       dyn<CtbrLoop>(pp.data(), (int)B, x.data(), u.data(), lp, xo, Fo, Ho);
+    else
+      dyn<CtbrLag>(pp.data(), (int)B, x.data(), u.data(), lp, xo, Fo, Ho);
   }
   return py::make_tuple(xn, F, H);
 }
@@ -1421,10 +1546,10 @@ py::tuple py_dynamics(Model model, const Arr<double>& pp, const Arr<double>& x, 
 PYBIND11_MODULE(_diffmpc, m) {
   using namespace pybind11::literals;
   m.doc() = "quadrace's batched box-constrained iLQR and its implicit-differentiation backward (C++ core)";
-  m.attr("ABI_VERSION") = 7;
+  m.attr("ABI_VERSION") = 8;
   m.attr("SOURCE_SHA") = QUADRACE_SOURCE_SHA;  // sha256 of this file at build time (stale-build check)
   py::enum_<Model>(m, "Model").value("rotor", Model::Rotor).value("ctbr", Model::Ctbr)
-      .value("ctbr_loop", Model::CtbrLoop);
+      .value("ctbr_loop", Model::CtbrLoop).value("ctbr_lag", Model::CtbrLag);
   m.def(
       "model_sizes", [](Model mdl) { auto s = sizes(mdl); return py::make_tuple(s.nx, s.nu); }, "model"_a,
       "(nx, nu) of a model");
