@@ -244,8 +244,8 @@ def test_reference_file_round_trip_and_refusals(drone, tmp_path):
 
 
 # ------------------------------------------------------------------ tracking MPC in the world
-@pytest.mark.parametrize("model, clock", [("rotor", "time"), ("ctbr", "time"), ("ctbr_loop", "time"), ("ctbr_lag", "time"),
-                                          ("rotor", "progress")])
+@pytest.mark.parametrize("model, clock", [("rotor", "time"), ("ctbr", "time"), ("ctbr_loop", "time"),
+                                          ("ctbr_lag", "time"), ("rotor", "progress")])
 def test_tracking_mpc_follows_a_hover_to_hover_reference(drone, model, clock):
     from acmpc.baselines.tracking_mpc import TrackingSettings
 
