@@ -7,6 +7,7 @@ from pathlib import Path
 
 import click
 
+from acmpc.commands.evaluate import tracking_mpc_options
 from quadrace.command_support import argv_from_params, friendly_errors, int_list
 
 
@@ -69,9 +70,10 @@ def bench_mpc_accuracy(model: str, horizons: str, batch: int, max_iter: int | No
 @click.option("--controller", type=click.Choice(["mpc", "l1mpc"]), default="mpc", show_default=True)
 @click.option("--batches", default="1,64,1024", show_default=True, help="drones flown together")
 @click.option("--json", "as_json", is_flag=True)
-@friendly_errors
-def bench_tracking(reference: str | None, controller: str, batches: str, as_json: bool) -> None:
-    """Time per control step of the tracking MPC / L1-MPC, flying B drones in the world (one episode each)."""
+@tracking_mpc_options
+def bench_tracking(reference: str | None, controller: str, batches: str, as_json: bool, tracking=None) -> None:
+    """Time per control step of the tracking MPC / L1-MPC, flying B drones in the world (one episode each);
+    the --mpc-* options as in ``quadrace eval``."""
     from acmpc.baselines.reference import Reference
     from acmpc.evaluate import evaluate_controller
     from quadrace.drone import load_drone
@@ -85,15 +87,15 @@ def bench_tracking(reference: str | None, controller: str, batches: str, as_json
         Reference.hover(load_track("hover"), load_drone("4s"), duration=5.0).save(reference)
     rows = []
     for b in bs:
-        s = evaluate_controller(controller, reference=reference, episodes=b, chunk=b, plots=False)
-        rows.append({"controller": controller, "batch": b, "ms_per_step": s["controller_ms_per_step"],
+        s = evaluate_controller(controller, reference=reference, episodes=b, chunk=b, plots=False, tracking=tracking)
+        rows.append({"controller": controller, "model": (tracking.model if tracking else "rotor"), "batch": b, "ms_per_step": s["controller_ms_per_step"],
                      "us_per_drone_step": 1e3 * s["controller_ms_per_step"] / b, "success_rate": s["success_rate"],
                      "track": s["track"]})
     if as_json:
         click.echo(json.dumps(rows))
         return
     for r in rows:
-        click.echo(f"{r['controller']:>6} on {r['track']}: B = {r['batch']:>5}: {r['ms_per_step']:8.2f} ms per control "
+        click.echo(f"{r['controller']:>6} ({r['model']}) on {r['track']}: B = {r['batch']:>5}: {r['ms_per_step']:8.2f} ms per control "
                    f"step ({r['us_per_drone_step']:.0f} us per drone), success {100 * r['success_rate']:.0f} %")
 
 
