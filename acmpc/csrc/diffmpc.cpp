@@ -419,20 +419,35 @@ struct CtbrLag {
     o[13] = (u[0] - T) / P.tm;
     for (int i = 0; i < 3; ++i) o[14 + i] = (P.J[i] * P.K[i] * (u[1 + i] - w[i]) + c[i] - tau[i]) / P.tm;
   }
+  // the linearization's pieces at x, shared by jac / apply / applyT: Aw = d omega' / d omega, At = d tau' / d omega
+  struct Lin {
+    double Om[4][4], Xi[4][3], dR[3][4], r[3], Aw[3][3], At[3][3];
+    Lin(const Params& P, const double* x) {
+      const double* q = x + 3;
+      qdot_mats(q, x + 10, Om, Xi);
+      dre3(q, 2.0 * x[13] / P.m, dR);
+      re3(q, r);
+      double c[3], dC[3][3];
+      gyro(P, x + 10, c, dC);
+      for (int i = 0; i < 3; ++i)
+        for (int k = 0; k < 3; ++k) {
+          Aw[i][k] = -dC[i][k] / P.J[i];
+          At[i][k] = (dC[i][k] - (i == k ? P.J[i] * P.K[i] : 0.0)) / P.tm;
+        }
+    }
+  };
   static void jac(const Params& P, const double* x, const double* u, double* G) {
     std::memset(G, 0, sizeof(double) * NX * NT);
-    const double* q = x + 3; const double* w = x + 10; const double T = x[13];
+    const double* q = x + 3; const double* w = x + 10;
+    const Lin L(P, x);
     for (int i = 0; i < 3; ++i) G[i * NT + 7 + i] = 1.0;
     fill_qdot_jac(q, w, G, NT, 3, 3, 10);
-    fill_vdot_q(q, T, P.m, G, NT, 7, 3);
-    double r[3], c[3], dC[3][3];
-    re3(q, r);
-    gyro(P, w, c, dC);
+    fill_vdot_q(q, x[13], P.m, G, NT, 7, 3);
     for (int i = 0; i < 3; ++i) {
-      G[(7 + i) * NT + 13] = r[i] / P.m;
+      G[(7 + i) * NT + 13] = L.r[i] / P.m;
       for (int k = 0; k < 3; ++k) {
-        G[(10 + i) * NT + 10 + k] = -dC[i][k] / P.J[i];
-        G[(14 + i) * NT + 10 + k] = (dC[i][k] - (i == k ? P.J[i] * P.K[i] : 0.0)) / P.tm;
+        G[(10 + i) * NT + 10 + k] = L.Aw[i][k];
+        G[(14 + i) * NT + 10 + k] = L.At[i][k];
       }
       G[(10 + i) * NT + 14 + i] = 1.0 / P.J[i];
       G[(14 + i) * NT + 14 + i] = -1.0 / P.tm;
@@ -440,50 +455,39 @@ struct CtbrLag {
     }
     G[13 * NT + 13] = -1.0 / P.tm;
     G[13 * NT + 17] = 1.0 / P.tm;
+    (void)u;
   }
   static void apply(const Params& P, const double* x, const double* u, const double* D, double* out) {
     constexpr int C = NC;
-    const double* q = x + 3; const double* w = x + 10; const double T = x[13];
-    double Om[4][4], Xi[4][3], dR[3][4], r[3], c[3], dC[3][3];
-    qdot_mats(q, w, Om, Xi);
-    dre3(q, 2.0 * T / P.m, dR);
-    re3(q, r);
-    gyro(P, w, c, dC);
-    apply_pqv<C>(Om, Xi, dR, D, out);
+    const Lin L(P, x);
+    apply_pqv<C>(L.Om, L.Xi, L.dR, D, out);
     const double *Dw = D + 10 * C, *DT = D + 13 * C, *Dt = D + 14 * C;
     for (int i = 0; i < 3; ++i)
-      for (int b = 0; b < C; ++b) out[(7 + i) * C + b] += r[i] / P.m * DT[b];
-    for (int i = 0; i < 3; ++i) {
-      const double g0 = -dC[i][0] / P.J[i], g1 = -dC[i][1] / P.J[i], g2 = -dC[i][2] / P.J[i];
-      const double h0 = (dC[i][0] - (i == 0 ? P.J[0] * P.K[0] : 0.0)) / P.tm;
-      const double h1 = (dC[i][1] - (i == 1 ? P.J[1] * P.K[1] : 0.0)) / P.tm;
-      const double h2 = (dC[i][2] - (i == 2 ? P.J[2] * P.K[2] : 0.0)) / P.tm;
+      for (int b = 0; b < C; ++b) out[(7 + i) * C + b] += L.r[i] / P.m * DT[b];
+    for (int i = 0; i < 3; ++i)
       for (int b = 0; b < C; ++b) {
-        out[(10 + i) * C + b] = g0 * Dw[b] + g1 * Dw[C + b] + g2 * Dw[2 * C + b] + Dt[i * C + b] / P.J[i];
-        out[(14 + i) * C + b] = h0 * Dw[b] + h1 * Dw[C + b] + h2 * Dw[2 * C + b] - Dt[i * C + b] / P.tm;
+        out[(10 + i) * C + b] = L.Aw[i][0] * Dw[b] + L.Aw[i][1] * Dw[C + b] + L.Aw[i][2] * Dw[2 * C + b] +
+                                Dt[i * C + b] / P.J[i];
+        out[(14 + i) * C + b] = L.At[i][0] * Dw[b] + L.At[i][1] * Dw[C + b] + L.At[i][2] * Dw[2 * C + b] -
+                                Dt[i * C + b] / P.tm;
       }
-    }
     for (int b = 0; b < C; ++b) out[13 * C + b] = -DT[b] / P.tm;
     out[13 * C + 11] += 1.0 / P.tm;  // B_c on the input columns (CI positions 11..14)
     for (int i = 0; i < 3; ++i) out[(14 + i) * C + 12 + i] += P.J[i] * P.K[i] / P.tm;
+    (void)u;
   }
   static void applyT(const Params& P, const double* x, const double* u, const double* mu, double* out) {
-    const double* q = x + 3; const double* w = x + 10; const double T = x[13];
-    double Om[4][4], Xi[4][3], dR[3][4], r[3], c[3], dC[3][3];
-    qdot_mats(q, w, Om, Xi);
-    dre3(q, 2.0 * T / P.m, dR);
-    re3(q, r);
-    gyro(P, w, c, dC);
-    applyT_pqv(Om, dR, mu, out);
+    const Lin L(P, x);
+    applyT_pqv(L.Om, L.dR, mu, out);
     for (int k = 0; k < 3; ++k) {
       double s = 0.0;
-      for (int i = 0; i < 4; ++i) s += Xi[i][k] * mu[3 + i];
-      for (int i = 0; i < 3; ++i)
-        s += -dC[i][k] / P.J[i] * mu[10 + i] + (dC[i][k] - (i == k ? P.J[i] * P.K[i] : 0.0)) / P.tm * mu[14 + i];
+      for (int i = 0; i < 4; ++i) s += L.Xi[i][k] * mu[3 + i];
+      for (int i = 0; i < 3; ++i) s += L.Aw[i][k] * mu[10 + i] + L.At[i][k] * mu[14 + i];
       out[10 + k] = s;
     }
-    out[13] = (r[0] * mu[7] + r[1] * mu[8] + r[2] * mu[9]) / P.m - mu[13] / P.tm;
+    out[13] = (L.r[0] * mu[7] + L.r[1] * mu[8] + L.r[2] * mu[9]) / P.m - mu[13] / P.tm;
     for (int i = 0; i < 3; ++i) out[14 + i] = mu[10 + i] / P.J[i] - mu[14 + i] / P.tm;
+    (void)u;
   }
   static void hess(const Params& P, const double* x, const double* u, const double* mu, double* H) {
     const double* q = x + 3;
