@@ -7,9 +7,10 @@ first input is the world's command as it is); or 'ctbr_lag': 'ctbr_loop' with th
 whose lag states are not measured: the controller predicts them from the commands it sent (``lag_state``);
 dt = ``settings.dt``, ``settings.horizon`` cost stages. The same model mismatch as AC-MPC's MPC: no drag, no
 motor lag (but 'ctbr_lag', which models the lag; its lag states are predicted, not measured). Measured
-(docs/baselines.md): 'ctbr_lag' with ``coast`` flies the 90 % SplitS reference from 100 % of the 0.5 m cube's starts
-within 0.3 % of its lap; from Table I's 3 m starts see docs/baselines.md before choosing it. The rotor model's first input is handed to the world through its CTBR interface by inverting the
-world's known P rate loop (``rotor_to_ctbr``). Measured on the SplitS reference, nominal world: the 'ctbr'
+(docs/baselines.md): 'ctbr_lag' with ``coast`` flies the 90 % SplitS reference from 100 % of the 0.5 m cube's
+starts within 0.3 % of its lap; from Table I's 3 m starts it recovers worse than 'rotor' (the default). The
+rotor model's first input is handed to the world through its CTBR interface by inverting the world's known P
+rate loop (``rotor_to_ctbr``). Measured on the SplitS reference, nominal world: the 'ctbr'
 model (body rates reached instantly) oscillates against the world's 50 ms rate loop and hits gate 1 with every
 weight set tried; 'rotor' knows omega is a state.
 
