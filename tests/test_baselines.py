@@ -563,3 +563,18 @@ def test_ctbr_lag_predicts_its_lag_states_from_the_commands_it_sent(drone):
     mpc.reset(np.array([0]))
     np.testing.assert_allclose(mpc.lag_state[0], hover)
     np.testing.assert_array_equal(mpc.lag_state[1], before[1])
+
+
+def test_bench_tracking_takes_the_mpc_options():
+    """quadrace bench tracking --mpc-model ctbr_lag: the option reaches the controller (the row names the model)
+    and a bad value is a clear error, exit 2."""
+    import json
+
+    from cli import main
+
+    r = CliRunner().invoke(main, ["bench", "tracking", "--batches", "1", "--mpc-model", "ctbr_lag", "--json"])
+    assert r.exit_code == 0, r.output
+    row = json.loads(r.output.strip().splitlines()[-1])[0]
+    assert row["model"] == "ctbr_lag" and row["batch"] == 1 and row["success_rate"] == 1.0 and row["ms_per_step"] > 0
+    r = CliRunner().invoke(main, ["bench", "tracking", "--batches", "1", "--mpc-lead", "x"])
+    assert r.exit_code == 2 and "--mpc-lead must be" in r.output

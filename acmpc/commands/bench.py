@@ -88,15 +88,17 @@ def bench_tracking(reference: str | None, controller: str, batches: str, as_json
     rows = []
     for b in bs:
         s = evaluate_controller(controller, reference=reference, episodes=b, chunk=b, plots=False, tracking=tracking)
-        rows.append({"controller": controller, "model": (tracking.model if tracking else "rotor"), "batch": b, "ms_per_step": s["controller_ms_per_step"],
+        rows.append({"controller": controller, "model": tracking.model if tracking else "rotor", "batch": b,
+                     "ms_per_step": s["controller_ms_per_step"],
                      "us_per_drone_step": 1e3 * s["controller_ms_per_step"] / b, "success_rate": s["success_rate"],
                      "track": s["track"]})
     if as_json:
         click.echo(json.dumps(rows))
         return
     for r in rows:
-        click.echo(f"{r['controller']:>6} ({r['model']}) on {r['track']}: B = {r['batch']:>5}: {r['ms_per_step']:8.2f} ms per control "
-                   f"step ({r['us_per_drone_step']:.0f} us per drone), success {100 * r['success_rate']:.0f} %")
+        click.echo(f"{r['controller']:>6} ({r['model']}) on {r['track']}: B = {r['batch']:>5}: "
+                   f"{r['ms_per_step']:8.2f} ms per control step ({r['us_per_drone_step']:.0f} us per drone), "
+                   f"success {100 * r['success_rate']:.0f} %")
 
 
 @click.command("train")
