@@ -563,6 +563,10 @@ def test_ctbr_lag_predicts_its_lag_states_from_the_commands_it_sent(drone):
     mpc.reset(np.array([0]))
     np.testing.assert_allclose(mpc.lag_state[0], hover)
     np.testing.assert_array_equal(mpc.lag_state[1], before[1])
+    bad = state.copy()
+    bad[1, 10] = np.nan  # a broken rate measurement: the command stays finite, the lag state does not stick at NaN
+    a = mpc.act(bad, np.full(2, 0.04))
+    assert np.all(np.isfinite(a)) and np.all(np.isfinite(mpc.lag_state)) and mpc.stats["lag_resets"] == 1
 
 
 def test_bench_tracking_takes_the_mpc_options():

@@ -280,6 +280,10 @@ class TrackingMPC:
         x = torch.as_tensor(self.model_state(state, rows))
         u = torch.as_tensor(np.concatenate([action[:, :1] * self.drone.mass, action[:, 1:]], axis=1))
         lag = self._lag_model.step(x, u)[:, 13:17].numpy()
+        bad = ~np.isfinite(lag).all(axis=1)  # a non-finite measurement would stick in the lag states for good
+        if bad.any():
+            lag[bad] = self._hover_lag
+            self.stats["lag_resets"] = self.stats.get("lag_resets", 0) + int(bad.sum())
         if rows is None:
             self.lag_state[:] = lag
         else:
