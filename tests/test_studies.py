@@ -79,23 +79,30 @@ def test_timing_tiny_schema_and_resume(tmp_path):
     assert again["cells"]["inference/acmlp"]["wall_s"] == cells["inference/acmlp"]["wall_s"]  # not re-measured
 
 
+def _tiny_run(folder, seed=0, iterations=1, resume=False):
+    from acmpc.config import TrainConfig
+    from acmpc.ppo import Trainer
+
+    cfg = TrainConfig(track="hover", agent="acmlp", drones=4, n_steps=10, iterations=iterations, hidden=[16, 16],
+                      minibatch_size=40, epochs=1, seed=seed)
+    Trainer(cfg, folder, resume=resume, quiet=True).train(progress=False)
+    return str(folder)
+
+
 def test_parameters_tiny_sweep_applies_each_parameter(tmp_path):
     import numpy as np
 
-    from acmpc.config import TrainConfig
-    from acmpc.ppo import Trainer
     from acmpc.studies.parameters import overrides_for, run_parameters
     from quadrace.drone import load_drone
     from quadrace.env import EnvConfig, QuadRaceVectorEnv
 
-    run = tmp_path / "run"
-    cfg = TrainConfig(track="hover", agent="acmlp", drones=4, n_steps=10, iterations=1, hidden=[16, 16],
-                      minibatch_size=40, epochs=1)
-    Trainer(cfg, run, quiet=True).train(progress=False)
+    run = _tiny_run(tmp_path / "run")
     sweeps = {"mass": [1.0, 1.27], "inertia_xy": [0.2], "rate_limits": [0.6]}
-    res = run_parameters(tmp_path / "p", {"acmlp": str(run)}, episodes=2, sweeps=sweeps, log=lambda *_: None)
-    assert set(res["cells"]) == {"mass/acmlp/1", "mass/acmlp/1.27", "inertia_xy/acmlp/0.2", "rate_limits/acmlp/0.6"}
-    assert all(0 <= c["success_rate"] <= 1 for c in res["cells"].values()) and len(res["png"]) == 3
+    res = run_parameters(tmp_path / "p", {"acmlp": run}, episodes=2, sweeps=sweeps, log=lambda *_: None)
+    assert {(c["param"], c["scale"]) for c in res["cells"].values()} == {
+        ("mass", 1.0), ("mass", 1.27), ("inertia_xy", 0.2), ("rate_limits", 0.6)}
+    assert all(0 <= c["success_rate"] <= 1 and c["samples"] == 40 for c in res["cells"].values())
+    assert len(res["png"]) == 3 and "| acmlp | run | " in res["markdown"]
     # the overrides reach the plant: mass and x/y inertia scaled, rate commands clipped
     drone = load_drone("4s")
     env = QuadRaceVectorEnv("hover", 2, config=EnvConfig(**overrides_for("inertia_xy", 0.2, drone),
@@ -110,18 +117,42 @@ def test_parameters_tiny_sweep_applies_each_parameter(tmp_path):
         run_parameters(tmp_path / "q", {"acmpc": str(tmp_path / "nope")}, episodes=2, log=lambda *_: None)
 
 
-def test_laptimes_tiny_schema(tmp_path):
-    from acmpc.config import TrainConfig
-    from acmpc.ppo import Trainer
+def test_parameters_several_seeds_per_agent_add_only_their_cells_and_remeasure_a_run_trained_on(tmp_path):
+    """A second seed given later flies only its own cells; the table shows the mean and each run's value; a run
+    trained further since is measured again; the same folder twice is refused."""
+    from acmpc.studies.parameters import run_parameters
+
+    a, b = _tiny_run(tmp_path / "a", seed=0), _tiny_run(tmp_path / "b", seed=1)
+    kw = {"episodes": 2, "sweeps": {"mass": [1.0, 1.27]}, "log": lambda *_: None}
+    one = run_parameters(tmp_path / "p", {"acmlp": [a]}, **kw)
+    walls = {k: c["wall_s"] for k, c in one["cells"].items()}
+    two = run_parameters(tmp_path / "p", {"acmlp": [a, b]}, **kw)
+    assert len(two["cells"]) == 4 and {k: two["cells"][k]["wall_s"] for k in walls} == walls  # a's not re-flown
+    assert {c["seed"] for c in two["cells"].values()} == {0, 1}
+    row = next(line for line in two["markdown"].splitlines() if line.startswith("| acmlp |"))
+    assert "| a, b |" in row and row.count(" / ") == 2  # mean (run a / run b) at both points
+    _tiny_run(tmp_path / "b", seed=1, iterations=2, resume=True)  # b resumes and trains on: its cells are stale
+    three = run_parameters(tmp_path / "p", {"acmlp": [a, b]}, **kw)
+    assert {c["samples"] for c in three["cells"].values() if c["label"] == "b"} == {80}
+    assert {k: three["cells"][k]["wall_s"] for k in walls} == walls
+    with pytest.raises(ConfigError, match="the same run folder twice"):
+        run_parameters(tmp_path / "p", {"acmlp": [a, str(tmp_path / "a" / ".")]}, **kw)
+
+
+def test_laptimes_tiny_schema_and_mean_rows_over_seeds(tmp_path):
     from acmpc.studies.laptimes import run_laptimes
 
-    run = tmp_path / "run"
-    cfg = TrainConfig(track="hover", agent="acmlp", drones=4, n_steps=10, iterations=1, hidden=[16, 16],
-                      minibatch_size=40, epochs=1)
-    Trainer(cfg, run, quiet=True).train(progress=False)
-    res = run_laptimes(tmp_path / "l", {"acmlp": str(run)}, episodes=2, reference_lap=False, log=lambda *_: None)
-    assert set(res["cells"]) == {"acmlp/nominal", "acmlp/realistic"}
-    assert "| acmlp | hover | realistic |" in res["markdown"] and "5.179 s" in res["markdown"]
+    a, b = _tiny_run(tmp_path / "a", seed=0), _tiny_run(tmp_path / "b", seed=1)
+    res = run_laptimes(tmp_path / "l", {"acmlp": a}, episodes=2, reference_lap=False, log=lambda *_: None)
+    assert {(c["agent"], c["model"], c["label"]) for c in res["cells"].values()} == {
+        ("acmlp", "nominal", "a"), ("acmlp", "realistic", "a")}
+    assert "| acmlp | a | hover | realistic |" in res["markdown"] and "5.179 s" in res["markdown"]
+    assert "mean of" not in res["markdown"]
+    res = run_laptimes(tmp_path / "l", {"acmlp": [a, b]}, episodes=2, reference_lap=False, log=lambda *_: None)
+    assert len(res["cells"]) == 4
+    assert "| **acmlp, mean of 2 runs** | | hover | nominal |" in res["markdown"]
+    with pytest.raises(ConfigError, match="other settings"):
+        run_laptimes(tmp_path / "l", {"acmlp": a}, episodes=3, reference_lap=False, log=lambda *_: None)
 
 
 def test_hessian_features_of_a_quadratic_critic_are_its_known_hessian():
@@ -248,3 +279,14 @@ def test_learning_curve_studies_quick_schema_and_resume(tmp_path, name, monkeypa
     assert again["arms"][only[0]]["rows"] == res["arms"][only[0]]["rows"]
     with pytest.raises(ConfigError, match="arms are"):
         run_curves(name, tmp_path / "x", TrainConfig(), [0], quick=True, only=["nope"], log=lambda *_: None)
+
+
+def test_run_options_repeat_per_agent_only_where_a_study_takes_seeds():
+    from acmpc.commands.studies import _agent_run_lists, _agent_runs
+
+    assert _agent_run_lists(("acmpc=a", "acmlp=m", "acmpc=b")) == {"acmpc": ["a", "b"], "acmlp": ["m"]}
+    assert _agent_runs(("acmpc=a", "acmlp=m")) == {"acmpc": "a", "acmlp": "m"}
+    with pytest.raises(ConfigError, match="one run per agent"):
+        _agent_runs(("acmpc=a", "acmpc=b"))
+    with pytest.raises(ConfigError, match="AGENT=RUN"):
+        _agent_run_lists(("runs/a",))

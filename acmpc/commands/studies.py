@@ -12,13 +12,22 @@ from quadrace.command_support import argv_from_params, friendly_errors, int_list
 
 
 def _agent_runs(runs: tuple[str, ...]) -> dict[str, str]:
-    """--run AGENT=RUN (repeatable) -> {agent: folder} (the study checks agents and folders)."""
-    parsed = {}
+    """--run AGENT=RUN (repeatable, one per agent) -> {agent: folder} (the study checks agents and folders)."""
+    parsed = _agent_run_lists(runs)
+    twice = {a: f for a, f in parsed.items() if len(f) > 1}
+    if twice:
+        raise ConfigError(f"this study takes one run per agent, got several: {twice}")
+    return {a: f[0] for a, f in parsed.items()}
+
+
+def _agent_run_lists(runs: tuple[str, ...]) -> dict[str, list[str]]:
+    """--run AGENT=RUN, repeatable also per agent (its seeds) -> {agent: [folders]}."""
+    parsed: dict[str, list[str]] = {}
     for r in runs:
         agent, sep, folder = r.partition("=")
         if not sep:
             raise ConfigError(f"--run must be AGENT=RUN (e.g. acmpc=runs/NAME), got {r!r}")
-        parsed[agent] = folder
+        parsed.setdefault(agent, []).append(folder)
     return parsed
 
 
@@ -115,7 +124,8 @@ def study_timing(out: str, horizons: str, train_horizons: str, steps: int, train
 
 @study.command("parameters")
 @click.option("--out", default="runs/study_parameters", show_default=True)
-@click.option("--run", "runs", multiple=True, metavar="AGENT=RUN", help="acmpc=RUN and/or acmlp=RUN (one track)")
+@click.option("--run", "runs", multiple=True, metavar="AGENT=RUN",
+              help="acmpc=RUN and/or acmlp=RUN (one track); repeat an agent for its seeds (mean and spread)")
 @click.option("--episodes", default=64, show_default=True, help="episodes per point (the paper: 64)")
 @click.option("--only", default=None, help="comma-separated parameters (mass,inertia_xy,rate_limits)")
 @friendly_errors
@@ -123,7 +133,7 @@ def study_parameters(out: str, runs: tuple[str, ...], episodes: int, only: str |
     """Success of nominal-trained policies vs mass (to +36 %), XY inertia (+-80 %) and body-rate limits (+-40 %)."""
     from acmpc.studies.parameters import SWEEPS, run_parameters
 
-    parsed = _agent_runs(runs)
+    parsed = _agent_run_lists(runs)
     sweeps = SWEEPS
     if only:
         unknown = [p for p in only.split(",") if p not in SWEEPS]
@@ -137,7 +147,8 @@ def study_parameters(out: str, runs: tuple[str, ...], episodes: int, only: str |
 
 @study.command("laptimes")
 @click.option("--out", default="runs/study_laptimes", show_default=True)
-@click.option("--run", "runs", multiple=True, metavar="AGENT=RUN", help="acmpc=RUN and/or acmlp=RUN")
+@click.option("--run", "runs", multiple=True, metavar="AGENT=RUN",
+              help="acmpc=RUN and/or acmlp=RUN; repeat an agent for its seeds (a mean row per agent)")
 @click.option("--episodes", default=64, show_default=True)
 @click.option("--start-cube", default=0.5, show_default=True, help="m (the paper: 0.5)")
 @friendly_errors
@@ -145,7 +156,7 @@ def study_laptimes(out: str, runs: tuple[str, ...], episodes: int, start_cube: f
     """Lap time and success on the nominal and realistic worlds, next to the paper's SplitS numbers."""
     from acmpc.studies.laptimes import run_laptimes
 
-    parsed = _agent_runs(runs)
+    parsed = _agent_run_lists(runs)
     res = run_laptimes(out, parsed, episodes=episodes, start_cube=start_cube, log=click.echo)
     click.echo(res["markdown"])
     click.echo(f"written: {out}/laptimes.json, {out}/laptimes.md")

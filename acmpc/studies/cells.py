@@ -4,6 +4,7 @@ another study or other settings; run folders checked before anything is flown.""
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -35,10 +36,44 @@ def save(path: Path, res: dict[str, Any]) -> None:
     atomic_write_text(path, json.dumps(res, indent=1, default=str))
 
 
-def check_runs(runs: dict[str, str], agents: tuple[str, ...] = ("acmlp", "acmpc")) -> None:
-    """Every key an agent name, every value an existing run folder."""
-    for agent, folder in runs.items():
+def check_runs(runs: Mapping[str, str | Sequence[str]], agents: tuple[str, ...] = ("acmlp", "acmpc")) -> None:
+    """Every key an agent name, every value an existing run folder (or a list of them: one per seed)."""
+    for agent, folders in run_lists(runs).items():
         if agent not in agents:
             raise ConfigError(f"--run {agent}=...: agents are {' and '.join(agents)}")
-        if not Path(folder).is_dir():
-            raise ConfigError(f"--run {agent}={folder}: no such run folder")
+        for folder in folders:
+            if not Path(folder).is_dir():
+                raise ConfigError(f"--run {agent}={folder}: no such run folder")
+        if len(set(map(_resolved, folders))) < len(folders):
+            raise ConfigError(f"--run {agent}=...: the same run folder twice ({folders})")
+
+
+def run_lists(runs: Mapping[str, str | Sequence[str]]) -> dict[str, list[str]]:
+    """{agent: run folder or [folders]} -> {agent: [folders]} (several runs of one agent: its seeds)."""
+    return {agent: [folders] if isinstance(folders, (str, Path)) else [str(f) for f in folders]
+            for agent, folders in runs.items()}
+
+
+def _resolved(folder: str | Path) -> str:
+    return str(Path(folder).resolve())
+
+
+def run_identity(folder: str | Path) -> dict[str, Any]:
+    """What a cell of a trained run is measured on: the run folder (resolved), its track and how many samples its
+    checkpoint has seen. A cell is reused only while all three match (a run trained on is measured again)."""
+    from acmpc.checkpoint import load_checkpoint
+
+    ckpt = load_checkpoint(folder)
+    return {"run": _resolved(folder), "track": ckpt["config"]["track"], "samples": int(ckpt.get("samples", 0)),
+            "seed": ckpt["config"].get("seed")}
+
+
+def run_label(folder: str | Path) -> str:
+    """A short name of a run folder for tables: its name, or ``NAME/best`` for a run's selected policy."""
+    p = Path(folder).resolve()
+    return f"{p.parent.name}/{p.name}" if p.name == "best" else p.name
+
+
+def reusable(cell: dict[str, Any] | None, ident: dict[str, Any]) -> bool:
+    """True if ``cell`` was measured on this run as it is now (same folder, same samples)."""
+    return cell is not None and cell.get("run") == ident["run"] and cell.get("samples") == ident["samples"]
