@@ -100,12 +100,13 @@ def _cells(res: dict[str, Any], param: str, agent: str, scale: float) -> list[di
 
 
 def format_parameters(res: dict[str, Any]) -> str:
-    """One table per parameter: a row per agent, the mean success over its runs (with each run's in brackets
+    """One table per parameter: a row per agent, the mean success over its runs (each run's in square brackets
     when there are several) and the mean lap of the runs that flew one."""
     lines = []
     for param, values in res["settings"]["sweeps"].items():
         lines += [f"**{param}** (scale of the nominal value; track {res['track']}, {res['settings']['episodes']} "
-                  "episodes per point): success % (lap s); with several runs per agent: mean (each run's)", "",
+                  "episodes per point): success % (lap s); with several runs per agent: mean [each run's] (mean lap of "
+                  "the runs that flew one)", "",
                   "| agent | runs | " + " | ".join(f"x{v:g}" for v in values) + " |",
                   "|---|---|" + "---|" * len(values)]
         for a in sorted(res["runs"]):
@@ -119,7 +120,7 @@ def format_parameters(res: dict[str, Any]) -> str:
                 laps = [c["lap_time_mean"] for c in cs if c["lap_time_mean"]]
                 text = f"{sum(succ) / len(succ):.0f}"
                 if len(cs) > 1:
-                    text += " (" + " / ".join(f"{x:.0f}" for x in succ) + ")"
+                    text += " [" + " / ".join(f"{x:.0f}" for x in succ) + "]"
                 if laps:
                     text += f" ({sum(laps) / len(laps):.2f})"
                 row.append(text)
