@@ -59,13 +59,26 @@ def _resolved(folder: str | Path) -> str:
 
 
 def run_identity(folder: str | Path) -> dict[str, Any]:
-    """What a cell of a trained run is measured on: the run folder (resolved), its track and how many samples its
-    checkpoint has seen. A cell is reused only while all three match (a run trained on is measured again)."""
+    """What a cell of a trained run is measured on: the run folder (resolved), its track, seed and how many samples
+    its checkpoint has seen. A cell is reused only while folder and samples match (``reusable``: a run trained on
+    since is measured again)."""
     from acmpc.checkpoint import load_checkpoint
 
     ckpt = load_checkpoint(folder)
     return {"run": _resolved(folder), "track": ckpt["config"]["track"], "samples": int(ckpt.get("samples", 0)),
             "seed": ckpt["config"].get("seed")}
+
+
+def study_runs(runs: Mapping[str, str | Sequence[str]]) -> tuple[dict[str, list[str]], dict[str, list[dict[str, Any]]]]:
+    """The runs a study flies, checked: ({agent: [folders]}, {agent: [run_identity of each]}); the result file
+    keeps ``{agent: [identity["run"]]}`` as its current runs (what its table is made of)."""
+    check_runs(runs)
+    lists = run_lists(runs)
+    return lists, {agent: [run_identity(f) for f in folders] for agent, folders in lists.items()}
+
+
+def current_runs(idents: dict[str, list[dict[str, Any]]]) -> dict[str, list[str]]:
+    return {agent: [i["run"] for i in ids] for agent, ids in idents.items()}
 
 
 def run_label(folder: str | Path) -> str:

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from acmpc.checkpoint import atomic_write_text
-from acmpc.studies.cells import check_runs, open_study, reusable, run_identity, run_label, run_lists, save
+from acmpc.studies.cells import current_runs, open_study, reusable, run_label, save, study_runs
 from quadrace import ConfigError
 
 PAPER = {("acmlp", "nominal"): "5.09 +- 0.008 s, 100 %", ("acmlp", "realistic"): "5.179 s, 100 %",
@@ -32,12 +32,10 @@ def run_laptimes(out: str | Path, runs: Mapping[str, str | Sequence[str]], episo
 
     if not runs:
         raise ConfigError("give at least one trained run: --run acmpc=RUN --run acmlp=RUN")
-    check_runs(runs)
-    lists = run_lists(runs)
-    idents = {agent: [run_identity(f) for f in folders] for agent, folders in lists.items()}
+    lists, idents = study_runs(runs)
     settings = {"episodes": episodes, "start_cube": start_cube, "seed": seed}
     path, res = open_study(out, "laptimes", settings)
-    res["runs"] = {agent: [i["run"] for i in ids] for agent, ids in idents.items()}
+    res["runs"] = current_runs(idents)
     for agent, folders in sorted(lists.items()):
         for folder, ident in zip(folders, idents[agent], strict=True):
             for model in MODELS:

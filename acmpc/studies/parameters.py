@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from acmpc.checkpoint import atomic_write_text
-from acmpc.studies.cells import check_runs, open_study, reusable, run_identity, run_label, run_lists, save
+from acmpc.studies.cells import current_runs, open_study, reusable, run_label, save, study_runs
 from quadrace import ConfigError
 
 SWEEPS: dict[str, list[float]] = {
@@ -52,16 +52,14 @@ def run_parameters(out: str | Path, runs: Mapping[str, str | Sequence[str]], epi
 
     if not runs:
         raise ConfigError("give at least one trained run: --run acmpc=RUN --run acmlp=RUN")
-    check_runs(runs)
-    lists = run_lists(runs)
-    idents = {agent: [run_identity(f) for f in folders] for agent, folders in lists.items()}
+    lists, idents = study_runs(runs)
     tracks = {i["run"]: i["track"] for ids in idents.values() for i in ids}
     if len(set(tracks.values())) > 1:
         raise ConfigError(f"the runs were trained on different tracks ({tracks}): compare agents on one track")
     sweeps = sweeps or SWEEPS
     settings = {"episodes": episodes, "seed": seed, "sweeps": sweeps}
     path, res = open_study(out, "parameters", settings, track=next(iter(tracks.values())))
-    res["runs"] = {agent: [i["run"] for i in ids] for agent, ids in idents.items()}
+    res["runs"] = current_runs(idents)
     out = path.parent
     drone = load_drone("4s")
     for param, values in sweeps.items():
