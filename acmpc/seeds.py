@@ -59,11 +59,18 @@ def train_one(cfg: TrainConfig, run: str, progress: bool = False) -> dict[str, A
 
     run_dir = Path(run)
     done = run_dir / EVAL_NAME
-    if done.exists():  # finished: reuse it, naming the folder it is in now (it may have been copied or moved)
+    trained = _trained_iterations(cfg, run_dir)
+    if done.exists() and trained in (None, cfg.num_iterations):
+        # finished at this budget: reuse it, naming the folder it is in now (it may have been copied or moved)
         return {**json.loads(done.read_text()), "run": str(run_dir)}
+    if done.exists():  # finished at a shorter budget: keep its eval beside the run, then train it on
+        shorter = json.loads(done.read_text()).get("samples", trained * cfg.samples_per_iteration)
+        done.replace(run_dir / f"eval_{shorter}_samples.json")
+    earlier = sorted(int(f.name.split("_")[1]) for f in run_dir.glob("eval_*_samples.json"))
     resume = (run_dir / CHECKPOINT_NAME).exists()
     t0 = time.perf_counter()
-    trainer = Trainer(cfg, run_dir, resume=resume, quiet=not progress)
+    trainer = Trainer(cfg, run_dir, resume=resume, quiet=not progress,
+                      changes={"iterations": cfg.iterations, "total_samples": cfg.total_samples})
     trainer.train(progress=progress)
     wall = time.perf_counter() - t0
     summary = evaluate(run_dir, episodes=cfg.eval_episodes or 64)
@@ -77,8 +84,34 @@ def train_one(cfg: TrainConfig, run: str, progress: bool = False) -> dict[str, A
         "final_entropy": metrics[-1].get("entropy") if metrics else None,
         "eval": summary,
     }
+    if earlier:  # this run was finished (and evaluated) at these shorter budgets before
+        row["extended_from_samples"] = earlier
     atomic_write_text(done, json.dumps(row, indent=1, default=float))
     return row
+
+
+def _trained_iterations(cfg: TrainConfig, run_dir: Path) -> int | None:
+    """Iterations the checkpoint in ``run_dir`` has completed (None without one), checked against the budget
+    ``cfg`` asks for: a run trained further than that is refused (it cannot be shortened), and so is extending a
+    finished run whose LR was annealed over its own iteration count (``lr_anneal_samples: null``: training it on
+    would not give the run a longer budget gives). A shorter run whose LR follows the sample count is extended:
+    its first samples are the longer run's (``TrainConfig.learning_rate``; the checkpoint holds the RNG state)."""
+    from quadrace import ConfigError
+
+    ck = run_dir / CHECKPOINT_NAME
+    if not ck.exists():
+        return None
+    state = load_checkpoint(ck)
+    done, saved = int(state["iteration"]), TrainConfig.from_checkpoint(state["config"], source=str(ck))
+    if done > cfg.num_iterations:
+        raise ConfigError(f"{run_dir}: trained for {done} iterations ({done * cfg.samples_per_iteration:,} "
+                          f"samples), more than the {cfg.num_iterations} asked for; a run cannot be shortened: "
+                          "ask for its budget or use another --out")
+    if done < cfg.num_iterations and saved.lr_anneal_samples is None and (run_dir / EVAL_NAME).exists():
+        raise ConfigError(f"{run_dir}: finished at {done} iterations with its LR annealed over them "
+                          "(lr_anneal_samples: null), so training it on to "
+                          f"{cfg.num_iterations} would not be a {cfg.num_iterations}-iteration run; use another --out")
+    return done
 
 
 def _spread(values: list[float | None]) -> dict[str, float | None]:

@@ -77,7 +77,7 @@ def run_curves(study: str, out: str | Path, base: TrainConfig, seeds: list[int],
 
 def _row_summary(r: dict[str, Any]) -> dict[str, Any]:
     keep = ("seed", "run", "samples", "eval_success_rate", "eval_lap_time", "eval_gates_passed",
-            "samples_to_train_success_0.9")
+            "samples_to_train_success_0.9", "extended_from_samples")
     return {k: r.get(k) for k in keep}
 
 
@@ -96,7 +96,10 @@ def _mean_std(row: dict[str, Any]) -> float | None:
 
 
 def format_table(res: dict[str, Any]) -> str:
-    lines = [f"**{res['study']}** ({len(res['seeds'])} seeds each: {res['seeds']}); the paper: {res['paper']}", "",
+    budgets = sorted({r["samples"] for a in res["arms"].values() for r in a["rows"] if r.get("samples")})
+    budget = " / ".join(f"{b / 1e6:g} M" for b in budgets) or "-"
+    lines = [f"**{res['study']}** ({len(res['seeds'])} seeds each: {res['seeds']}; {budget} samples per run); "
+             f"the paper: {res['paper']}", "",
              "| arm | change | eval success, mean (min-max) | lap (s) | eval gates | training return, last 5 "
              "iterations | policy std, last iteration | samples to 90 % training success | wall per run (min) |",
              "|---|---|---|---|---|---|---|---|---|"]
