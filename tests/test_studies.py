@@ -279,6 +279,13 @@ def test_learning_curve_studies_quick_schema_and_resume(tmp_path, name, monkeypa
     assert again["arms"][only[0]]["rows"] == res["arms"][only[0]]["rows"]
     with pytest.raises(ConfigError, match="arms are"):
         run_curves(name, tmp_path / "x", TrainConfig(), [0], quick=True, only=["nope"], log=lambda *_: None)
+    other = next(n for n in STUDIES if n != name)  # another study's --out is refused before anything trains
+    with pytest.raises(ConfigError, match=f"holds a {name} study .*give the {other} study another --out"):
+        run_curves(other, tmp_path / name, TrainConfig(), [0], quick=True, log=lambda *_: None)
+    from acmpc.studies.cells import open_study
+
+    with pytest.raises(ConfigError, match=f"holds a {name} study"):
+        open_study(tmp_path / name, "laptimes", {})
 
 
 def test_run_options_repeat_per_agent_only_where_a_study_takes_seeds():

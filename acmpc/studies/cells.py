@@ -17,6 +17,7 @@ def open_study(out: str | Path, name: str, settings: dict[str, Any], fresh: bool
     """(path of ``out/<name>.json``, the result dict): the saved one if it is this study with these settings
     (resume), a new one if there is none or ``fresh``; another study / other settings -> ConfigError."""
     out = Path(out)
+    check_no_other_study(out, name)
     out.mkdir(parents=True, exist_ok=True)
     path = out / f"{name}.json"
     res: dict[str, Any] = {"study": name, "settings": settings, "cells": {}, **extra}
@@ -30,6 +31,20 @@ def open_study(out: str | Path, name: str, settings: dict[str, Any], fresh: bool
                               f"({old.get('settings')}); use another --out, the same settings to resume, or --fresh")
         res = old
     return path, res
+
+
+def check_no_other_study(out: Path, name: str) -> None:
+    """``out`` must not hold another study's result file (``<study>.json`` with a ``study`` key): two studies in
+    one folder would mix their cells, tables and run folders."""
+    if not out.is_dir():
+        return
+    for f in sorted(out.glob("*.json")):
+        try:
+            other = json.loads(f.read_text()).get("study")
+        except (ValueError, AttributeError):
+            continue  # not a study result (any other JSON a user keeps there)
+        if isinstance(other, str) and other != name and f.stem == other:
+            raise ConfigError(f"{out} holds a {other} study ({f.name}); give the {name} study another --out")
 
 
 def save(path: Path, res: dict[str, Any]) -> None:

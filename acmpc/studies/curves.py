@@ -25,6 +25,7 @@ import numpy as np
 from acmpc.checkpoint import atomic_write_text
 from acmpc.config import TrainConfig
 from acmpc.seeds import read_metrics, train_seeds
+from acmpc.studies.cells import check_no_other_study
 
 STUDIES: dict[str, dict[str, dict[str, Any]]] = {
     "cost": {c: {"agent": "acmpc", "cost": c} for c in ("diag", "cholesky", "full")},
@@ -58,6 +59,7 @@ def run_curves(study: str, out: str | Path, base: TrainConfig, seeds: list[int],
     if quick:
         base = dataclasses.replace(base, **QUICK)
     out = Path(out)
+    check_no_other_study(out, study)
     out.mkdir(parents=True, exist_ok=True)
     res: dict[str, Any] = {"study": study, "seeds": seeds, "base": base.to_dict(), "arms": {}, "paper": PAPER[study]}
     for arm, change in arms.items():
