@@ -27,6 +27,9 @@ from acmpc.checkpoint import CHECKPOINT_NAME, atomic_write_text, load_checkpoint
 from acmpc.config import TrainConfig
 
 EVAL_NAME = "eval.json"
+COPIED_NAME = "copied_from.txt"  # a seed folder copied from another study's finished run: the source folder
+#: config fields that may differ between a run and the seed it stands for (the budget is checked by train_one)
+NOT_SHAPING = frozenset({"seed", "threads", "iterations", "total_samples", "eval_episodes", "select_every"})
 
 
 def first_samples_at(metrics: list[dict[str, Any]], key: str, level: float) -> int | None:
@@ -60,9 +63,11 @@ def train_one(cfg: TrainConfig, run: str, progress: bool = False) -> dict[str, A
     run_dir = Path(run)
     done = run_dir / EVAL_NAME
     trained = _trained_iterations(cfg, run_dir)
+    copied = run_dir / COPIED_NAME
+    origin = {"copied_from": copied.read_text().strip()} if copied.exists() else {}
     if done.exists() and trained in (None, cfg.num_iterations):
         # finished at this budget: reuse it, naming the folder it is in now (it may have been copied or moved)
-        return {**json.loads(done.read_text()), "run": str(run_dir)}
+        return {**json.loads(done.read_text()), "run": str(run_dir), **origin}
     if done.exists():  # finished at a shorter budget: keep its eval beside the run, then train it on
         shorter = json.loads(done.read_text()).get("samples", trained * cfg.samples_per_iteration)
         done.replace(run_dir / f"eval_{shorter}_samples.json")
@@ -86,6 +91,7 @@ def train_one(cfg: TrainConfig, run: str, progress: bool = False) -> dict[str, A
     }
     if earlier:  # this run was finished (and evaluated) at these shorter budgets before
         row["extended_from_samples"] = earlier
+    row |= origin
     atomic_write_text(done, json.dumps(row, indent=1, default=float))
     return row
 
@@ -190,11 +196,75 @@ def _sigterm_exits() -> Iterator[None]:
 def _check_same(saved: TrainConfig, cfg: TrainConfig, where: Path) -> None:
     from quadrace import ConfigError
 
-    ignore = {"seed", "threads", "iterations", "total_samples", "eval_episodes", "select_every"}
-    a, b = saved.to_dict(), cfg.to_dict()
-    b["init_log_std"] = cfg.log_std_init  # the Trainer stores the resolved default
-    diff = [k for k in a if k not in ignore and a[k] != b.get(k)]
+    diff = _differing(saved, cfg, NOT_SHAPING)
     if diff:
+        a, b = saved.to_dict(), _resolved_dict(cfg)
         k = diff[0]
         raise ConfigError(f"{where}: this seed folder was trained with {k}={a[k]!r}, not {b.get(k)!r}; "
                           f"use another --out")
+
+
+def _resolved_dict(cfg: TrainConfig) -> dict[str, Any]:
+    d = cfg.to_dict()
+    d["init_log_std"] = cfg.log_std_init  # the Trainer stores the resolved default
+    return d
+
+
+def _differing(saved: TrainConfig, cfg: TrainConfig, ignore: frozenset[str]) -> list[str]:
+    a, b = saved.to_dict(), _resolved_dict(cfg)
+    return [k for k in a if k not in ignore and a[k] != b.get(k)]
+
+
+def copy_finished_runs(cfg: TrainConfig, seeds: list[int], out: str | Path, sources: list[str | Path],
+                       log=print) -> list[tuple[str, str]]:
+    """Fill the seed folders of ``out`` that hold no run yet with copies of finished runs of the same
+    configuration and seed found in ``sources`` (folders of other multi-seed jobs or studies: ``SRC/s<seed>`` or
+    ``SRC/<arm>/s<seed>``), so an arm that equals another study's arm (the cost study's ``diag`` is the MPVE
+    study's ``no_mpve_lambda0.95`` and the exploration study's ``acmpc_logstd-1.2``) is trained once. Same
+    configuration: every field but seed-independent bookkeeping (threads, ``select_every``) and the budget; the
+    eval is reused only with the same ``eval_episodes``. Of several matches the one trained closest to, but not
+    past, this budget is taken (``train_one`` trains a shorter one on). A copy, not a link: training it on leaves
+    the source as it was. The copy names its source in ``copied_from.txt`` (and its rows in ``copied_from``).
+    Returns the (source, copy) pairs made."""
+    out = Path(out)
+    made = []
+    for seed in seeds:
+        dst = out / f"s{seed}"
+        if dst.exists() and any(dst.iterdir()):
+            continue  # the seed has its own run (finished or not): never replaced
+        want = dataclasses.replace(cfg, seed=seed)
+        best: tuple[int, Path] | None = None
+        for src in _candidate_runs(sources, seed):
+            state = load_checkpoint(src / CHECKPOINT_NAME)
+            saved = TrainConfig.from_checkpoint(state["config"], source=str(src))
+            done = int(state["iteration"])
+            if (_differing(saved, want, NOT_SHAPING - {"seed", "eval_episodes"}) or done > want.num_iterations
+                    or (done < want.num_iterations and saved.lr_anneal_samples is None)):
+                continue
+            if best is None or done > best[0]:
+                best = (done, src)
+        if best is None:
+            continue
+        import shutil
+
+        tmp = out / f".s{seed}.copy.tmp"
+        shutil.rmtree(tmp, ignore_errors=True)
+        shutil.copytree(best[1], tmp, ignore=shutil.ignore_patterns(COPIED_NAME))
+        atomic_write_text(tmp / COPIED_NAME, str(best[1].resolve()) + "\n")
+        if dst.exists():
+            dst.rmdir()  # empty (checked above)
+        tmp.rename(dst)  # whole or not at all: a kill mid-copy leaves only the temp folder
+        made.append((str(best[1]), str(dst)))
+        log(f"  s{seed}: copied from {best[1]} (same config and seed, {best[0]} of {want.num_iterations} "
+            "iterations)")
+    return made
+
+
+def _candidate_runs(sources: list[str | Path], seed: int) -> list[Path]:
+    """Finished run folders of ``seed`` under ``sources`` (``SRC/s<seed>``, ``SRC/*/s<seed>``), in a fixed order."""
+    found = []
+    for src in map(Path, sources):
+        for run in [src / f"s{seed}", *sorted(src.glob(f"*/s{seed}"))]:
+            if (run / CHECKPOINT_NAME).exists() and (run / EVAL_NAME).exists() and run not in found:
+                found.append(run)
+    return found

@@ -288,6 +288,28 @@ def test_learning_curve_studies_quick_schema_and_resume(tmp_path, name, monkeypa
         open_study(tmp_path / name, "laptimes", {})
 
 
+def test_an_arm_equal_to_another_studys_arm_is_copied_not_trained(tmp_path, monkeypatch):
+    """The cost study's diag arm is the MPVE study's no-MPVE lambda 0.95 arm: `--reuse` copies its runs in."""
+    from acmpc.config import TrainConfig
+    from acmpc.studies.curves import run_curves
+
+    quiet = dict(quick=True, log=lambda *_: None)
+    run_curves("cost", tmp_path / "cost", TrainConfig(), [0], only=["diag"], **quiet)
+
+    def no_training(*a, **k):
+        raise AssertionError("a run that exists elsewhere was trained again")
+
+    monkeypatch.setattr("acmpc.ppo.Trainer", no_training)
+    res = run_curves("mpve", tmp_path / "mpve", TrainConfig(), [0], only=["no_mpve_lambda0.95"],
+                     reuse=[tmp_path / "cost"], **quiet)
+    row = res["arms"]["no_mpve_lambda0.95"]["rows"][0]
+    assert row["copied_from"] == str((tmp_path / "cost" / "diag" / "s0").resolve())
+    assert "Runs copied from other studies (same config and seed): no_mpve_lambda0.95 s0 <- " in res["markdown"]
+    with pytest.raises(AssertionError, match="trained again"):  # an arm with another config is not matched
+        run_curves("mpve", tmp_path / "mpve", TrainConfig(), [0], only=["mpve_lambda0.95"],
+                   reuse=[tmp_path / "cost"], **quiet)
+
+
 def test_run_options_repeat_per_agent_only_where_a_study_takes_seeds():
     from acmpc.commands.studies import _agent_run_lists, _agent_runs
 

@@ -259,9 +259,12 @@ def _curves_command(name: str):
                   help="training iterations per run [the config's] (a shorter budget for every arm)")
     @click.option("--quick", is_flag=True, help="seconds-scale check of the machinery: hover, tiny networks, "
                   "2 iterations per run (not the science)")
+    @click.option("--reuse", "reuse", multiple=True, type=click.Path(exists=True, file_okay=False),
+                  help="another study's (or multi-seed job's) folder: its finished runs of an arm's exact config "
+                  "and seed are copied in instead of trained again (repeatable; the table names each copy)")
     @friendly_errors
     def command(out: str, config_file: str, seeds: str, jobs: int, only: str | None, iterations: int | None,
-                quick: bool) -> None:
+                quick: bool, reuse: tuple[str, ...]) -> None:
         import dataclasses
 
         from acmpc.config import TrainConfig
@@ -270,8 +273,8 @@ def _curves_command(name: str):
         base = TrainConfig.from_yaml(config_file)
         if iterations is not None:
             base = dataclasses.replace(base, iterations=iterations)
-        res = run_curves(name, out, base, int_list(seeds, "--seeds"), jobs=jobs,
-                         quick=quick, only=only.split(",") if only else None, log=click.echo)
+        res = run_curves(name, out, base, int_list(seeds, "--seeds"), jobs=jobs, quick=quick,
+                         only=only.split(",") if only else None, reuse=list(reuse), log=click.echo)
         click.echo(res["markdown"])
         click.echo(f"written: {out}/{name}.json, {name}.md, {name}.png")
 

@@ -24,7 +24,7 @@ import numpy as np
 
 from acmpc.checkpoint import atomic_write_text
 from acmpc.config import TrainConfig
-from acmpc.seeds import read_metrics, train_seeds
+from acmpc.seeds import copy_finished_runs, read_metrics, train_seeds
 from acmpc.studies.cells import check_no_other_study
 
 STUDIES: dict[str, dict[str, dict[str, Any]]] = {
@@ -45,7 +45,10 @@ QUICK = dict(track="hover", drones=4, n_steps=16, iterations=2, hidden=[16, 16],
 
 
 def run_curves(study: str, out: str | Path, base: TrainConfig, seeds: list[int], jobs: int = 1,
-               quick: bool = False, only: list[str] | None = None, log=print) -> dict[str, Any]:
+               quick: bool = False, only: list[str] | None = None, reuse: list[str | Path] = (),
+               log=print) -> dict[str, Any]:
+    """``reuse``: folders of other studies / multi-seed jobs whose finished runs of an arm's exact configuration
+    and seed are copied in instead of trained again (``acmpc.seeds.copy_finished_runs``)."""
     from quadrace import ConfigError
 
     if study not in STUDIES:
@@ -65,6 +68,8 @@ def run_curves(study: str, out: str | Path, base: TrainConfig, seeds: list[int],
     for arm, change in arms.items():
         cfg = dataclasses.replace(base, **change).validate()
         log(f"{study}/{arm}: {change} x seeds {seeds}")
+        if reuse:
+            copy_finished_runs(cfg, seeds, out / arm, list(reuse), log=log)
         result = train_seeds(cfg, seeds, out / arm, jobs=jobs, progress=False)
         res["arms"][arm] = {"change": change, "spread": result["spread"],
                             "rows": [_row_summary(r) for r in result["rows"]],
@@ -79,7 +84,7 @@ def run_curves(study: str, out: str | Path, base: TrainConfig, seeds: list[int],
 
 def _row_summary(r: dict[str, Any]) -> dict[str, Any]:
     keep = ("seed", "run", "samples", "eval_success_rate", "eval_lap_time", "eval_gates_passed",
-            "samples_to_train_success_0.9", "extended_from_samples")
+            "samples_to_train_success_0.9", "extended_from_samples", "copied_from")
     return {k: r.get(k) for k in keep}
 
 
@@ -118,6 +123,10 @@ def format_table(res: dict[str, Any]) -> str:
                      + ("never" if n90["n"] == 0 else f"{n90['mean'] / 1e6:.2f} M ({n90['n']} of "
                                                       f"{len(a['rows'])} seeds)")
                      + (f" | {np.mean(walls):.1f} |" if walls else " | - |"))
+    copied = [f"{arm} s{r['seed']} <- {r['copied_from']}" for arm, a in res["arms"].items() for r in a["rows"]
+              if r.get("copied_from")]
+    if copied:  # said, so nobody counts one run twice across studies without knowing
+        lines += ["", "Runs copied from other studies (same config and seed): " + "; ".join(copied)]
     return "\n".join(lines)
 
 
