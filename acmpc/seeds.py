@@ -13,6 +13,7 @@ import contextlib
 import dataclasses
 import json
 import math
+import shutil
 import signal
 import sys
 import threading
@@ -245,8 +246,6 @@ def copy_finished_runs(cfg: TrainConfig, seeds: list[int], out: str | Path, sour
                 best = (done, src)
         if best is None:
             continue
-        import shutil
-
         tmp = out / f".s{seed}.copy.tmp"
         shutil.rmtree(tmp, ignore_errors=True)
         shutil.copytree(best[1], tmp, ignore=shutil.ignore_patterns(COPIED_NAME))
