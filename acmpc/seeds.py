@@ -159,26 +159,40 @@ def format_table(result: dict[str, Any]) -> str:
 def train_seeds(cfg: TrainConfig, seeds: list[int], out: str | Path, jobs: int = 1,
                 progress: bool = True) -> dict[str, Any]:
     """Train ``cfg`` once per seed into ``out/s<seed>`` and write ``seeds.json`` / ``seeds.md`` (the spread)."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    for seed in seeds:  # a finished seed folder must belong to this config (except seed/threads/iterations)
-        ck = out / f"s{seed}" / CHECKPOINT_NAME
-        if ck.exists():
-            saved = TrainConfig.from_checkpoint(load_checkpoint(ck)["config"], source=str(ck))
-            _check_same(saved, cfg, ck)
-    cfgs = [dataclasses.replace(cfg, seed=s, threads=1 if jobs > 1 else cfg.threads) for s in seeds]
-    runs = [str(out / f"s{s}") for s in seeds]
+    return train_seed_groups([(cfg, seeds, out)], jobs=jobs, progress=progress)[0]
+
+
+def train_seed_groups(groups: list[tuple[TrainConfig, list[int], str | Path]], jobs: int = 1,
+                      progress: bool = True) -> list[dict[str, Any]]:
+    """``train_seeds`` for several (config, seeds, out) groups at once (a study's arms): all their runs share one
+    pool of ``jobs`` processes, so no core waits for an arm's last seed while the next arm's runs queue. Every
+    seed folder is checked against its config before anything trains. Returns each group's result."""
+    tasks = []
+    for cfg, seeds, out in groups:
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        for seed in seeds:  # a finished seed folder must belong to this config (except seed/threads/iterations)
+            ck = out / f"s{seed}" / CHECKPOINT_NAME
+            if ck.exists():
+                saved = TrainConfig.from_checkpoint(load_checkpoint(ck)["config"], source=str(ck))
+                _check_same(saved, cfg, ck)
+        tasks += [(dataclasses.replace(cfg, seed=s, threads=1 if jobs > 1 else cfg.threads), str(out / f"s{s}"))
+                  for s in seeds]
     if jobs <= 1:
-        rows = [train_one(c, r, progress=progress) for c, r in zip(cfgs, runs, strict=True)]
+        rows = [train_one(c, r, progress=progress) for c, r in tasks]
     else:
         # a Pool, not a ProcessPoolExecutor: leaving its block terminates the workers, and SIGTERM on this process
         # leaves it (a `kill` of a study used to leave its trainings running on as orphans)
         with get_context("spawn").Pool(jobs) as pool, _sigterm_exits():
-            rows = pool.starmap(train_one, zip(cfgs, runs, strict=True), chunksize=1)
-    result = summarize(rows)
-    atomic_write_text(out / "seeds.json", json.dumps(result, indent=1, default=float))
-    atomic_write_text(out / "seeds.md", format_table(result) + "\n")
-    return result
+            rows = pool.starmap(train_one, tasks, chunksize=1)
+    results, start = [], 0
+    for _, seeds, out in groups:
+        result = summarize(rows[start:start + len(seeds)])
+        start += len(seeds)
+        atomic_write_text(Path(out) / "seeds.json", json.dumps(result, indent=1, default=float))
+        atomic_write_text(Path(out) / "seeds.md", format_table(result) + "\n")
+        results.append(result)
+    return results
 
 
 @contextlib.contextmanager

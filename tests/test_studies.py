@@ -288,6 +288,23 @@ def test_learning_curve_studies_quick_schema_and_resume(tmp_path, name, monkeypa
         open_study(tmp_path / name, "laptimes", {})
 
 
+def test_a_studys_arms_share_one_pool_of_jobs(tmp_path):
+    """--jobs 2 over two arms of one seed each: both train at once (one pool for the study, not one per arm), and
+    each arm still gets its own seeds.json."""
+    import json
+
+    from acmpc.config import TrainConfig
+    from acmpc.studies.curves import run_curves
+
+    res = run_curves("cost", tmp_path, TrainConfig(), [0], jobs=2, quick=True, only=["diag", "full"],
+                     log=lambda *_: None)
+    assert [a["rows"][0]["run"] for a in res["arms"].values()] == [str(tmp_path / a / "s0") for a in ("diag", "full")]
+    for arm in ("diag", "full"):
+        assert json.loads((tmp_path / arm / "seeds.json").read_text())["seeds"] == [0]
+        saved = TrainConfig.from_yaml(tmp_path / arm / "s0" / "config.yaml")
+        assert saved.cost == arm and saved.threads == 1
+
+
 def test_an_arm_equal_to_another_studys_arm_is_copied_not_trained(tmp_path, monkeypatch):
     """The cost study's diag arm is the MPVE study's no-MPVE lambda 0.95 arm: `--reuse` copies its runs in."""
     from acmpc.config import TrainConfig

@@ -1,10 +1,10 @@
 """Learning-curve studies: ``quadrace study cost | mpve | exploration``.
 
 Each study is a set of *arms* (named ``TrainConfig`` changes on one base config) trained for several seeds
-each (``acmpc.seeds.train_seeds``: ``OUT/<arm>/s<seed>/`` are ordinary, resumable run folders; a finished seed is
-reused), then compared on the same axes: training success and return against samples (mean and min-max band
-over seeds, one PNG), and a table with the final eval (64 deterministic starts per seed), samples to 90 %
-training success and wall time per run.
+each (``acmpc.seeds.train_seed_groups``, all arms in one pool of ``jobs`` processes; ``OUT/<arm>/s<seed>/`` are
+ordinary, resumable run folders; a finished seed is reused), then compared on the same axes: training success
+and return against samples (mean and min-max band over seeds, one PNG), and a table with the final eval (64
+deterministic starts per seed), samples to 90 % training success and wall time per run.
 
 - ``cost``: AC-MPC with the diagonal, Cholesky and full cost maps (the paper: diagonal learns best);
 - ``mpve``: AC-MPC with and without model-predictive value expansion at GAE lambda 0.5 / 0.8 / 0.95 (the paper:
@@ -24,7 +24,7 @@ import numpy as np
 
 from acmpc.checkpoint import atomic_write_text
 from acmpc.config import TrainConfig
-from acmpc.seeds import copy_finished_runs, read_metrics, train_seeds
+from acmpc.seeds import copy_finished_runs, read_metrics, train_seed_groups
 from acmpc.studies.cells import check_no_other_study
 
 STUDIES: dict[str, dict[str, dict[str, Any]]] = {
@@ -65,12 +65,15 @@ def run_curves(study: str, out: str | Path, base: TrainConfig, seeds: list[int],
     check_no_other_study(out, study)
     out.mkdir(parents=True, exist_ok=True)
     res: dict[str, Any] = {"study": study, "seeds": seeds, "base": base.to_dict(), "arms": {}, "paper": PAPER[study]}
+    groups = []
     for arm, change in arms.items():
         cfg = dataclasses.replace(base, **change).validate()
         log(f"{study}/{arm}: {change} x seeds {seeds}")
         if reuse:
             copy_finished_runs(cfg, seeds, out / arm, list(reuse), log=log)
-        result = train_seeds(cfg, seeds, out / arm, jobs=jobs, progress=False)
+        groups.append((cfg, seeds, out / arm))
+    results = train_seed_groups(groups, jobs=jobs, progress=False)  # every arm's runs in one pool of jobs
+    for (arm, change), result in zip(arms.items(), results, strict=True):
         res["arms"][arm] = {"change": change, "spread": result["spread"],
                             "rows": [_row_summary(r) for r in result["rows"]],
                             "curves": [_curve(Path(r["run"])) for r in result["rows"]]}
