@@ -110,15 +110,22 @@ def _trained_iterations(cfg: TrainConfig, run_dir: Path) -> int | None:
         return None
     state = load_checkpoint(ck)
     done, saved = int(state["iteration"]), TrainConfig.from_checkpoint(state["config"], source=str(ck))
-    if done > cfg.num_iterations:
-        raise ConfigError(f"{run_dir}: trained for {done} iterations ({done * cfg.samples_per_iteration:,} "
-                          f"samples), more than the {cfg.num_iterations} asked for; a run cannot be shortened: "
-                          "ask for its budget or use another --out")
-    if done < cfg.num_iterations and saved.lr_anneal_samples is None and (run_dir / EVAL_NAME).exists():
-        raise ConfigError(f"{run_dir}: finished at {done} iterations with its LR annealed over them "
-                          "(lr_anneal_samples: null), so training it on to "
-                          f"{cfg.num_iterations} would not be a {cfg.num_iterations}-iteration run; use another --out")
+    why = _budget_problem(saved, done, cfg, finished=(run_dir / EVAL_NAME).exists())
+    if why:
+        raise ConfigError(f"{run_dir}: {why}; use another --out")
     return done
+
+
+def _budget_problem(saved: TrainConfig, done: int, cfg: TrainConfig, finished: bool) -> str | None:
+    """Why a run of ``saved``'s config at ``done`` iterations cannot stand for ``cfg``'s budget (None if it can):
+    trained further (a run cannot be shortened), or finished short with its LR annealed over its own iterations."""
+    if done > cfg.num_iterations:
+        return (f"trained for {done} iterations ({done * cfg.samples_per_iteration:,} samples), more than the "
+                f"{cfg.num_iterations} asked for; a run cannot be shortened: ask for its budget")
+    if done < cfg.num_iterations and finished and saved.lr_anneal_samples is None:
+        return (f"finished at {done} iterations with its LR annealed over them (lr_anneal_samples: null), so "
+                f"training it on to {cfg.num_iterations} would not be a {cfg.num_iterations}-iteration run")
+    return None
 
 
 def _spread(values: list[float | None]) -> dict[str, float | None]:
@@ -253,8 +260,8 @@ def copy_finished_runs(cfg: TrainConfig, seeds: list[int], out: str | Path, sour
             state = load_checkpoint(src / CHECKPOINT_NAME)
             saved = TrainConfig.from_checkpoint(state["config"], source=str(src))
             done = int(state["iteration"])
-            if (_differing(saved, want, NOT_SHAPING - {"seed", "eval_episodes"}) or done > want.num_iterations
-                    or (done < want.num_iterations and saved.lr_anneal_samples is None)):
+            if (_differing(saved, want, NOT_SHAPING - {"seed", "eval_episodes"})
+                    or _budget_problem(saved, done, want, finished=True)):
                 continue
             if best is None or done > best[0]:
                 best = (done, src)
