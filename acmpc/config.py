@@ -14,6 +14,10 @@ from quadrace import ConfigError
 AGENTS = ("acmpc", "acmlp")
 COSTS = ("diag", "cholesky", "full")
 MPC_MODELS = ("rotor", "ctbr", "ctbr_loop")
+# the checkout's top-level configs/ (user-facing, as assets/), or the copy an installed wheel carries
+_HERE = Path(__file__).resolve().parent
+CONFIGS_DIR = _HERE.parent / "configs" if (_HERE.parent / "configs" / "circle_quick.yaml").is_file() \
+    else _HERE / "configs"
 
 
 def _typed(name: str, value: Any, annotation: str, source: str) -> Any:
@@ -253,9 +257,12 @@ class TrainConfig:
         return cls.from_dict(data, source=source)
 
     @classmethod
-    def from_yaml(cls, path: str | Path) -> TrainConfig:
-        from quadrace.yaml_files import read_yaml
+    def from_yaml(cls, name_or_path: str | Path) -> TrainConfig:
+        """A YAML file of fields: a ``.yaml`` path, or the name of a built-in config (``configs/<name>.yaml``,
+        shipped in the wheel as ``acmpc/configs``), e.g. ``circle_quick`` or ``ablation/f_new_default``."""
+        from quadrace.yaml_files import read_yaml, resolve
 
+        path = resolve(name_or_path, CONFIGS_DIR, "config")
         data = read_yaml(path, "config") or {}
         if not isinstance(data, dict):
             raise ConfigError(f"{path}: expected a mapping of config fields")

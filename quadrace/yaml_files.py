@@ -44,7 +44,11 @@ def resolve(name_or_path: str | Path, folder: Path, what: str) -> Path:
     path = Path(name_or_path)
     if path.suffix in (".yaml", ".yml"):
         if not path.exists():
-            raise ConfigError(f"{what} file not found: {path}")
+            # e.g. a checkout path (configs/circle_quick.yaml) typed outside the checkout, where the installed
+            # package still has the file under its name
+            hint = (f" (a built-in {what} of that name ships with quadrace: pass '{path.stem}')"
+                    if (folder / f"{path.stem}.yaml").is_file() else "")
+            raise ConfigError(f"{what} file not found: {path}{hint}")
         return path
     path = folder / f"{name_or_path}.yaml"
     if not path.exists():

@@ -1,6 +1,7 @@
 """Bad input: clear errors naming the file/field/value, and a non-zero exit from the CLI."""
 
 import json
+from pathlib import Path
 
 import pytest
 import yaml
@@ -93,6 +94,9 @@ def test_unknown_aero_model():
         (["train", "--resume", "/nonexistent/run"], "run folder not found"),
         (["eval", "/nonexistent/run"], "no checkpoint"),
         (["train", "--config", "/nonexistent/c.yaml"], "config file not found"),
+        (["train", "--config", "/nowhere/circle_quick.yaml"], "ships with quadrace: pass 'circle_quick'"),
+        (["train", "--config", "circle_quik"], "unknown config 'circle_quik' (built-in: circle_curriculum"),
+        (["study", "cost", "--config", "nope", "--quick"], "unknown config 'nope'"),
     ],
 )
 def test_cli_exits_nonzero_with_message(args, needle):
@@ -110,3 +114,12 @@ def test_cli_track_show_and_bench_json(tmp_path):
     row = json.loads(res.output)
     assert {"ctrl_steps_per_s", "physics_steps_per_s", "drones", "model"} <= set(row)
     assert row["drones"] == 4 and row["ctrl_steps_per_s"] > 0
+
+
+def test_a_built_in_config_by_name_is_the_checkout_file():
+    from acmpc.config import CONFIGS_DIR, TrainConfig
+
+    root = Path(__file__).resolve().parents[1]
+    assert TrainConfig.from_yaml("circle_quick") == TrainConfig.from_yaml(root / "configs" / "circle_quick.yaml")
+    assert TrainConfig.from_yaml("ablation/f_new_default") == TrainConfig.from_yaml(CONFIGS_DIR / "ablation" /
+                                                                                     "f_new_default.yaml")

@@ -26,7 +26,8 @@ def test_wheel_has_assets_and_the_built_core_and_runs_from_its_own_files_without
     for need in ("quadrace/assets/drones/4s.xml", "quadrace/assets/drones/4s.yaml",
                  "quadrace/assets/tracks/circle.yaml", "quadrace/assets/randomization/transfer.yaml", "cli.py",
                  "acmpc/baselines/planner.py", "acmpc/controllers.py", "acmpc/commands/train.py", "hil/commands.py",
-                 "quadrace/commands.py"):
+                 "quadrace/commands.py", "acmpc/configs/circle_quick.yaml",
+                 "acmpc/configs/ablation/f_new_default.yaml"):
         assert need in names, need
     site = tmp_path / "site"
     zipfile.ZipFile(wheel).extractall(site)
@@ -34,7 +35,10 @@ def test_wheel_has_assets_and_the_built_core_and_runs_from_its_own_files_without
             f"assert str(quadrace.ASSETS_DIR).startswith({str(site)!r}); "
             "assert load_track('circle').num_gates == 8; "
             f"assert _native.core.__file__.startswith({str(site)!r}) and not _native.SRC.exists(); "
-            "assert _native.model_sizes('rotor') == (13, 4); print('ok')")
+            "assert _native.model_sizes('rotor') == (13, 4); "
+            "from acmpc.config import CONFIGS_DIR, TrainConfig; "
+            f"assert str(CONFIGS_DIR).startswith({str(site)!r}); "
+            "assert TrainConfig.from_yaml('circle_quick').track == 'circle'; print('ok')")
     # no compiler reachable: CXX points nowhere and PATH holds only the interpreter's folder
     env = dict(os.environ, PYTHONPATH=str(site), CXX=str(tmp_path / "no-compiler"),
                PATH=str(Path(sys.executable).parent))

@@ -250,8 +250,9 @@ def _curves_command(name: str):
 
     @study.command(name)
     @click.option("--out", default=f"runs/study_{name}", show_default=True)
-    @click.option("--config", "config_file", default="configs/circle_quick.yaml", show_default=True,
-                  help="base TrainConfig YAML every arm changes")
+    @click.option("--config", "config_file", default="circle_quick", show_default=True,
+                  help="base TrainConfig every arm changes: a built-in config's name (configs/<name>.yaml) or a "
+                  "YAML path")
     @click.option("--seeds", default="0,1,2", show_default=True, help="seeds per arm (>= 3 for a spread)")
     @click.option("--jobs", default=1, show_default=True, help="runs trained in parallel (one torch thread each)")
     @click.option("--only", default=None, help=f"comma-separated arms ({arms})")

@@ -44,7 +44,9 @@ def train_config_options(fn):
 @train_config_options
 @click.option("--out", default=None, help="run folder [runs/<track>_<agent>_s<seed>]")
 @click.option("--resume", default=None, help="continue the run in this folder from its last checkpoint")
-@click.option("--config", "config_file", default=None, help="YAML file of TrainConfig fields")
+@click.option("--config", "config_file", default=None,
+              help="TrainConfig fields: a YAML path, or a built-in config's name (configs/<name>.yaml, "
+              "e.g. circle_quick)")
 @click.option("--seeds", default=None, help="train one run per seed, e.g. 0,1,2, into OUT/s<seed> and report "
               "the spread (OUT/seeds.md); re-run to resume")
 @click.option("--jobs", type=int, default=1, show_default=True, help="with --seeds: seeds trained in parallel "
