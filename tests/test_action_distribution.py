@@ -1,12 +1,14 @@
 """The action distribution (acmpc/distributions.py): log-probs of what the world receives, entropy, actors,
 the rollout's stored samples, the entropy-collapse warning, multi-seed runs."""
 
+import functools
 import json
 import math
 
 import numpy as np
 import pytest
 import torch
+from tiny_configs import tiny_cfg
 from torch.distributions import Normal, TransformedDistribution
 from torch.distributions.transforms import TanhTransform
 
@@ -105,11 +107,7 @@ def test_action_scale_round_trip():
     np.testing.assert_allclose(scale.to_physical(np.zeros((1, 4)))[0], scale.centre)
 
 
-def tiny_cfg(**kw):
-    base = dict(track="hover", agent="acmlp", drones=8, n_steps=20, minibatch_size=80, epochs=2, iterations=2,
-                hidden=[16, 16], checkpoint_every=1, seed=3, eval_episodes=4)
-    base.update(kw)
-    return TrainConfig(**base)
+tiny_cfg = functools.partial(tiny_cfg, iterations=2, eval_episodes=4)
 
 
 @pytest.mark.parametrize("agent", ["acmlp", "acmpc"])

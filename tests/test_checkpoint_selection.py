@@ -2,25 +2,21 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 
 import numpy as np
 import pytest
 import torch
+from tiny_configs import tiny_cfg
 
 from acmpc.checkpoint_selection import BEST_DIR, best_after_resume, is_better, score
-from acmpc.config import TrainConfig
 from acmpc.evaluate import evaluate
 from acmpc.ppo import Trainer
 from quadrace import ConfigError
 
-
-def tiny_cfg(**kw):
-    base = dict(track="hover", agent="acmlp", drones=8, n_steps=20, minibatch_size=80, epochs=2, iterations=3,
-                hidden=[16, 16], checkpoint_every=1, seed=3, eval_episodes=4, select_episodes=6)
-    base.update(kw)
-    return TrainConfig(**base)
+tiny_cfg = functools.partial(tiny_cfg, eval_episodes=4, select_episodes=6)
 
 
 def test_score_orders_success_then_lap_and_keeps_the_older_on_ties():

@@ -9,6 +9,7 @@ import textwrap
 import numpy as np
 import pytest
 import torch
+from tiny_configs import tiny_cfg
 
 from acmpc.checkpoint import load_checkpoint, save_checkpoint
 from acmpc.config import TrainConfig
@@ -90,13 +91,6 @@ def test_mpve_targets_hand_computed():
     y = mpve_targets(r, torch.tensor([10.0]), gamma=0.5)
     np.testing.assert_allclose(y[:, 0].numpy(), [1 + 0.5 * 2 + 0.25 * 3 + 0.125 * 10, 2 + 0.5 * 3 + 0.25 * 10,
                                                  3 + 0.5 * 10])
-
-
-def tiny_cfg(**kw):
-    base = dict(track="hover", agent="acmlp", drones=8, n_steps=20, minibatch_size=80, epochs=2, iterations=3,
-                hidden=[16, 16], checkpoint_every=1, seed=3)
-    base.update(kw)
-    return TrainConfig(**base)
 
 
 def test_save_resume_equals_uninterrupted(tmp_path):

@@ -5,22 +5,19 @@ the same config and seed, into a folder without a run of its own, and the source
 
 from __future__ import annotations
 
+import functools
 import json
 
 import pytest
+from tiny_configs import tiny_cfg
 
-from acmpc.config import TrainConfig
 from acmpc.seeds import COPIED_NAME, copy_finished_runs, train_seeds
 from quadrace import ConfigError
 
 SPI = 8 * 20  # samples per iteration of tiny_cfg
 
 
-def tiny_cfg(**kw) -> TrainConfig:
-    base = dict(track="hover", agent="acmlp", drones=8, n_steps=20, minibatch_size=80, epochs=2, iterations=1,
-                hidden=[16, 16], checkpoint_every=1, seed=3, eval_episodes=2)
-    base.update(kw)
-    return TrainConfig(**base)
+tiny_cfg = functools.partial(tiny_cfg, iterations=1, eval_episodes=2)
 
 
 def _metrics(run) -> list[dict]:
