@@ -192,6 +192,10 @@ def train_seed_groups(groups: list[tuple[TrainConfig, list[int], str | Path]], j
         # leaves it (a `kill` of a study used to leave its trainings running on as orphans)
         with get_context("spawn").Pool(jobs) as pool, _sigterm_exits():
             rows = pool.starmap(train_one, tasks, chunksize=1)
+            # done: let the workers exit on their own (terminating them mid-exit left a semaphore of theirs behind,
+            # "resource_tracker: ... leaked semaphore objects" at shutdown)
+            pool.close()
+            pool.join()
     results, start = [], 0
     for _, seeds, out in groups:
         result = summarize(rows[start:start + len(seeds)])

@@ -1,4 +1,5 @@
-"""Parallel seed jobs (``train_seeds(..., jobs=2)``, also behind every learning-curve study): a kill stops them."""
+"""Parallel seed jobs (``train_seeds(..., jobs=2)``, also behind every learning-curve study): a kill stops them, a
+finished job exits clean."""
 
 from __future__ import annotations
 
@@ -40,3 +41,15 @@ def test_sigterm_on_a_parallel_seed_job_stops_its_workers(tmp_path):
     sizes = [m.stat().st_size for m in metrics]
     time.sleep(2.0)  # an iteration here takes a few ms: a surviving worker would have logged many rows
     assert [m.stat().st_size for m in metrics] == sizes
+
+
+def test_a_finished_parallel_seed_job_exits_clean(tmp_path):
+    """Both runs finish and the process ends with nothing on stderr (the pool's workers used to be terminated on
+    the way out, leaving "resource_tracker: ... leaked semaphore objects" behind)."""
+    script = SCRIPT.replace("iterations=100000", "iterations=1").replace("eval_episodes=0", "eval_episodes=2")
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    res = subprocess.run([sys.executable, "-c", script, str(tmp_path)], cwd=ROOT, env=env, capture_output=True,
+                         text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert all((tmp_path / f"s{s}" / "checkpoint.pt").exists() for s in (0, 1))
+    assert "leaked" not in res.stderr, res.stderr[-2000:]
