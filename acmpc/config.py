@@ -9,15 +9,13 @@ from pathlib import Path
 from typing import Any
 
 from acmpc.distributions import SQUASHES
-from quadrace import ConfigError
+from quadrace import ConfigError, data_dir
 
 AGENTS = ("acmpc", "acmlp")
 COSTS = ("diag", "cholesky", "full")
 MPC_MODELS = ("rotor", "ctbr", "ctbr_loop")
-# the checkout's top-level configs/ (user-facing, as assets/), or the copy an installed wheel carries
-_HERE = Path(__file__).resolve().parent
-CONFIGS_DIR = _HERE.parent / "configs" if (_HERE.parent / "configs" / "circle_quick.yaml").is_file() \
-    else _HERE / "configs"
+#: the checkout's top-level configs/ (user-facing, as assets/), or ``acmpc/configs`` inside an installed wheel
+CONFIGS_DIR = data_dir(Path(__file__).resolve().parent, "configs", "circle_quick.yaml")
 
 
 def _typed(name: str, value: Any, annotation: str, source: str) -> Any:

@@ -7,10 +7,17 @@ from pathlib import Path
 
 __version__ = "0.1.0"
 
+
+def data_dir(package_dir: Path, name: str, probe: str) -> Path:
+    """A user-facing data folder: the checkout's top-level ``name/`` (editable install; ``probe`` is a path in it
+    that proves it is ours), else the copy an installed wheel carries inside ``package_dir``."""
+    top = package_dir.parent / name
+    return top if (top / probe).exists() else package_dir / name
+
+
 #: Folder with the MJCF drone asset, drone configs, track files and randomization profiles: ``assets/`` of the
 #: checkout (editable install), or ``quadrace/assets`` inside an installed wheel.
-_HERE = Path(__file__).resolve().parent
-ASSETS_DIR = _HERE.parent / "assets" if (_HERE.parent / "assets" / "tracks").is_dir() else _HERE / "assets"
+ASSETS_DIR = data_dir(Path(__file__).resolve().parent, "assets", "tracks")
 
 
 class ConfigError(ValueError):
