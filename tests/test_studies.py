@@ -267,8 +267,10 @@ def test_learning_curve_studies_quick_schema_and_resume(tmp_path, name, monkeypa
     data = json.loads((tmp_path / name / f"{name}.json").read_text())
     assert data["study"] == name and (tmp_path / name / f"{name}.png").exists()
     assert f"| {only[0]} |" in res["markdown"]
-    rows = [ln for ln in res["markdown"].splitlines() if ln.startswith("| ") and "---" not in ln]
-    assert len(rows) == 1 + len(only) and all(ln.count("|") == 10 for ln in rows), rows  # header + one per arm
+    means, per_seed = res["markdown"].split("Per seed")
+    for table, pipes in ((means, 10), (per_seed, 9)):  # header + one row per arm, every row complete
+        rows = [ln for ln in table.splitlines() if ln.startswith("| ") and "---" not in ln]
+        assert len(rows) == 1 + len(only) and all(ln.count("|") == pipes for ln in rows), rows
 
     def no_training(*a, **k):
         raise AssertionError("a finished run was trained again")
@@ -286,6 +288,25 @@ def test_learning_curve_studies_quick_schema_and_resume(tmp_path, name, monkeypa
 
     with pytest.raises(ConfigError, match=f"holds a {name} study"):
         open_study(tmp_path / name, "laptimes", {})
+
+
+def test_the_per_seed_table_keeps_each_seed_and_reads_half_the_budget():
+    """Two seeds, one that flies and one that never does: each cell lists both in seed order, and the training
+    success at half the budget is the last iteration at or below it (not the next one)."""
+    from acmpc.studies.curves import format_seed_table
+
+    rows = [{"seed": 0, "samples": 4e6, "eval_success_rate": 1.0, "eval_lap_time": 3.061, "eval_gates_passed": 8.0,
+             "samples_to_train_success_0.9": 1.82e6},
+            {"seed": 1, "samples": 4e6, "eval_success_rate": 0.0, "eval_lap_time": None, "eval_gates_passed": 5.0,
+             "samples_to_train_success_0.9": None}]
+    curves = [{"samples": [1e6, 2e6, 3e6, 4e6], "success_rate": [0.1, 0.75, 0.9, 0.95], "std": [0.3, 0.2],
+               "wall_s": [60.0, 1896.0]},
+              {"samples": [1e6, 2.5e6, 4e6], "success_rate": [0.0, 0.5, 0.6], "std": [0.3, 0.16], "wall_s": [3726.0]}]
+    res = {"seeds": [0, 1], "arms": {"cholesky": {"rows": rows, "curves": curves}}}
+    lines = format_seed_table(res)
+    assert lines[0] == "Per seed (each cell: the arm's seeds in order, s0 / s1):"
+    assert lines[-1] == ("| cholesky | 100 / 0 | 3.06 / - | 8.0 / 5.0 | 1.82 M / never | 0.75 / 0.00 | 0.200 / 0.160 "
+                         "| 31.6 / 62.1 |")
 
 
 def test_a_studys_arms_share_one_pool_of_jobs(tmp_path):

@@ -4,7 +4,8 @@ Each study is a set of *arms* (named ``TrainConfig`` changes on one base config)
 each (``acmpc.seeds.train_seed_groups``, all arms in one pool of ``jobs`` processes; ``OUT/<arm>/s<seed>/`` are
 ordinary, resumable run folders; a finished seed is reused), then compared on the same axes: training success
 and return against samples (mean and min-max band over seeds, one PNG), and a table with the final eval (64
-deterministic starts per seed), samples to 90 % training success and wall time per run.
+deterministic starts per seed), samples to 90 % training success and wall time per run, then the same seed by
+seed.
 
 - ``cost``: AC-MPC with the diagonal, Cholesky and full cost maps (the paper: diagonal learns best);
 - ``mpve``: AC-MPC with and without model-predictive value expansion at GAE lambda 0.5 / 0.8 / 0.95 (the paper:
@@ -126,11 +127,50 @@ def format_table(res: dict[str, Any]) -> str:
                      + ("never" if n90["n"] == 0 else f"{n90['mean'] / 1e6:.2f} M ({n90['n']} of "
                                                       f"{len(a['rows'])} seeds)")
                      + (f" | {np.mean(walls):.1f} |" if walls else " | - |"))
+    lines += ["", *format_seed_table(res)]
     copied = [f"{arm} s{r['seed']} <- {r['copied_from']}" for arm, a in res["arms"].items() for r in a["rows"]
               if r.get("copied_from")]
     if copied:  # said, so nobody counts one run twice across studies without knowing
         lines += ["", "Runs copied from other studies (same config and seed): " + "; ".join(copied)]
     return "\n".join(lines)
+
+
+def format_seed_table(res: dict[str, Any]) -> list[str]:
+    """The same arms seed by seed (values ``a / b / c`` in the order of each arm's seeds): with three seeds a mean
+    hides whether one seed failed or all flew a little worse. "Training success at half the budget" is the last
+    iteration at or below half of the run's samples: whether the result needed the whole budget."""
+    lines = ["Per seed (each cell: the arm's seeds in order, " + " / ".join(f"s{s}" for s in res["seeds"]) + "):", "",
+             "| arm | eval success (%) | lap (s) | eval gates | first 90 % training success | training success at "
+             "half the budget | policy std, last iteration | wall (min) |", "|---|---|---|---|---|---|---|---|"]
+
+    def cell(values, fmt):
+        return " / ".join("-" if v is None else fmt(v) for v in values)
+
+    for arm, a in res["arms"].items():
+        rows, curves = a["rows"], a["curves"]
+        lines.append(" | ".join([
+            f"| {arm}",
+            cell([None if r.get("eval_success_rate") is None else 100 * r["eval_success_rate"] for r in rows],
+                 lambda v: f"{v:.0f}"),
+            cell([r.get("eval_lap_time") for r in rows], lambda v: f"{v:.2f}"),
+            cell([r.get("eval_gates_passed") for r in rows], lambda v: f"{v:.1f}"),
+            " / ".join("-" if r.get("eval_success_rate") is None else "never" if r.get(
+                "samples_to_train_success_0.9") is None else f"{r['samples_to_train_success_0.9'] / 1e6:.2f} M"
+                       for r in rows),
+            cell([_success_at(c, r.get("samples"), 0.5) for r, c in zip(rows, curves, strict=True)],
+                 lambda v: f"{v:.2f}"),
+            cell([c["std"][-1] if c.get("std") else None for c in curves], lambda v: f"{v:.3f}"),
+            cell([c["wall_s"][-1] / 60 if c["wall_s"] else None for c in curves], lambda v: f"{v:.1f}"),
+        ]) + " |")
+    return lines
+
+
+def _success_at(curve: dict[str, list[float]], samples: float | None, fraction: float) -> float | None:
+    """Training success of the last iteration at or below ``fraction`` of ``samples`` (None if there is none)."""
+    if not samples:
+        return None
+    at = [v for n, v in zip(curve["samples"], curve["success_rate"], strict=True) if n <= fraction * samples]
+    return at[-1] if at else None
 
 
 def _final_return(curves: list[dict[str, list[float]]], last: int = 5) -> str:
