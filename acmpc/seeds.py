@@ -224,20 +224,21 @@ def _check_same(saved: TrainConfig, cfg: TrainConfig, where: Path) -> None:
 
     diff = _differing(saved, cfg, NOT_SHAPING)
     if diff:
-        a, b = saved.to_dict(), _resolved_dict(cfg)
+        a, b = saved.to_dict(), resolved_config_dict(cfg)
         k = diff[0]
         raise ConfigError(f"{where}: this seed folder was trained with {k}={a[k]!r}, not {b.get(k)!r}; "
                           f"use another --out")
 
 
-def _resolved_dict(cfg: TrainConfig) -> dict[str, Any]:
+def resolved_config_dict(cfg: TrainConfig) -> dict[str, Any]:
+    """``cfg`` as a dict with the agent-dependent default init_log_std resolved: how two configs are compared."""
     d = cfg.to_dict()
     d["init_log_std"] = cfg.log_std_init  # the Trainer stores the resolved default
     return d
 
 
 def _differing(saved: TrainConfig, cfg: TrainConfig, ignore: frozenset[str]) -> list[str]:
-    a, b = saved.to_dict(), _resolved_dict(cfg)
+    a, b = saved.to_dict(), resolved_config_dict(cfg)
     return [k for k in a if k not in ignore and a[k] != b.get(k)]
 
 

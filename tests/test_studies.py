@@ -357,3 +357,38 @@ def test_run_options_repeat_per_agent_only_where_a_study_takes_seeds():
         _agent_runs(("acmpc=a", "acmpc=b"))
     with pytest.raises(ConfigError, match="AGENT=RUN"):
         _agent_run_lists(("runs/a",))
+
+
+def test_from_json_rebuilds_a_study_from_saved_arms_of_the_same_config(tmp_path, monkeypatch):
+    """`--from-json`: the MPVE study's no-MPVE lambda 0.95 arm is found in a cost study's JSON (its diag arm, the
+    same config) and tabled without training; an arm no source holds is refused, naming how the nearest differs;
+    a file that is no study's JSON is refused by name."""
+    import json
+
+    from acmpc.config import TrainConfig
+    from acmpc.studies.curves import run_curves
+
+    cost = run_curves("cost", tmp_path / "cost", TrainConfig(), [0], quick=True, only=["diag"], log=lambda *_: None)
+
+    def no_training(*a, **k):
+        raise AssertionError("--from-json trained")
+
+    monkeypatch.setattr("acmpc.ppo.Trainer", no_training)
+    src = tmp_path / "cost" / "cost.json"
+    res = run_curves("mpve", tmp_path / "mpve", TrainConfig(), [0], quick=True, only=["no_mpve_lambda0.95"],
+                     from_json=[src], log=lambda *_: None)
+    arm = res["arms"]["no_mpve_lambda0.95"]
+    assert arm["rows"] == cost["arms"]["diag"]["rows"] and arm["from_json_arm"] == "diag"
+    assert "no_mpve_lambda0.95 <- " in res["markdown"] and (tmp_path / "mpve" / "mpve.png").exists()
+    assert json.loads((tmp_path / "mpve" / "mpve.json").read_text())["arms"]["no_mpve_lambda0.95"]["change"] == {
+        "agent": "acmpc", "mpve": False, "gae_lambda": 0.95}
+    with pytest.raises(ConfigError, match=r"mpve_lambda0.5 \(nearest: .*'diag', which differs in .*gae_lambda"):
+        run_curves("mpve", tmp_path / "mpve", TrainConfig(), [0], quick=True, only=["mpve_lambda0.5"],
+                   from_json=[src], log=lambda *_: None)
+    with pytest.raises(ConfigError, match=r"seeds \[0\] \(want \[0, 1\]\)"):
+        run_curves("mpve", tmp_path / "mpve", TrainConfig(), [0, 1], quick=True, only=["no_mpve_lambda0.95"],
+                   from_json=[src], log=lambda *_: None)
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"study": "cost"}')
+    with pytest.raises(ConfigError, match="bad.json: not a study's JSON"):
+        run_curves("mpve", tmp_path / "mpve", TrainConfig(), [0], quick=True, from_json=[bad], log=lambda *_: None)

@@ -263,9 +263,12 @@ def _curves_command(name: str):
     @click.option("--reuse", "reuse", multiple=True, type=click.Path(exists=True, file_okay=False),
                   help="another study's (or multi-seed job's) folder: its finished runs of an arm's exact config "
                   "and seed are copied in instead of trained again (repeatable; the table names each copy)")
+    @click.option("--from-json", "from_json", multiple=True, type=click.Path(exists=True, dir_okay=False),
+                  help="a saved study JSON (docs/results_data/*.json): the table and figure are rebuilt from its "
+                  "arms of the same config and seeds, nothing trains (repeatable; arms of other studies count)")
     @friendly_errors
     def command(out: str, config_file: str, seeds: str, jobs: int, only: str | None, iterations: int | None,
-                quick: bool, reuse: tuple[str, ...]) -> None:
+                quick: bool, reuse: tuple[str, ...], from_json: tuple[str, ...]) -> None:
         import dataclasses
 
         from acmpc.config import TrainConfig
@@ -275,7 +278,8 @@ def _curves_command(name: str):
         if iterations is not None:
             base = dataclasses.replace(base, iterations=iterations)
         res = run_curves(name, out, base, int_list(seeds, "--seeds"), jobs=jobs, quick=quick,
-                         only=only.split(",") if only else None, reuse=list(reuse), log=click.echo)
+                         only=only.split(",") if only else None, reuse=list(reuse), from_json=list(from_json),
+                         log=click.echo)
         click.echo(res["markdown"])
         click.echo(f"written: {out}/{name}.json, {name}.md, {name}.png")
 

@@ -47,9 +47,11 @@ QUICK = dict(track="hover", drones=4, n_steps=16, iterations=2, hidden=[16, 16],
 
 def run_curves(study: str, out: str | Path, base: TrainConfig, seeds: list[int], jobs: int = 1,
                quick: bool = False, only: list[str] | None = None, reuse: list[str | Path] = (),
-               log=print) -> dict[str, Any]:
+               from_json: list[str | Path] = (), log=print) -> dict[str, Any]:
     """``reuse``: folders of other studies / multi-seed jobs whose finished runs of an arm's exact configuration
-    and seed are copied in instead of trained again (``acmpc.seeds.copy_finished_runs``)."""
+    and seed are copied in instead of trained again (``acmpc.seeds.copy_finished_runs``). ``from_json``: saved
+    study JSONs (``docs/results_data/*.json``) whose arms give every arm's rows and curves instead of run folders
+    (``arms_from_json``): nothing trains, the table and figure are rebuilt from the numbers kept."""
     from quadrace import ConfigError
 
     if study not in STUDIES:
@@ -66,6 +68,13 @@ def run_curves(study: str, out: str | Path, base: TrainConfig, seeds: list[int],
     check_no_other_study(out, study)
     out.mkdir(parents=True, exist_ok=True)
     res: dict[str, Any] = {"study": study, "seeds": seeds, "base": base.to_dict(), "arms": {}, "paper": PAPER[study]}
+    if from_json:
+        if reuse:
+            raise ConfigError("--from-json reads saved results and trains nothing: give it without --reuse")
+        res["arms"] = arms_from_json(base, seeds, arms, list(from_json))
+        for arm, a in res["arms"].items():
+            log(f"{study}/{arm}: {a['change']} x seeds {seeds} <- {a['from_json']} ({a['from_json_arm']})")
+        return _write(res, out, study)
     groups = []
     for arm, change in arms.items():
         cfg = dataclasses.replace(base, **change).validate()
@@ -78,6 +87,59 @@ def run_curves(study: str, out: str | Path, base: TrainConfig, seeds: list[int],
         res["arms"][arm] = {"change": change, "spread": result["spread"],
                             "rows": [_row_summary(r) for r in result["rows"]],
                             "curves": [_curve(Path(r["run"])) for r in result["rows"]]}
+    return _write(res, out, study)
+
+
+#: fields that do not make two runs different experiments (the per-run seeds are checked on the rows)
+_NOT_AN_ARM_CHANGE = frozenset({"seed", "threads", "select_every"})
+
+
+def arms_from_json(base: TrainConfig, seeds: list[int], arms: dict[str, dict[str, Any]],
+                   sources: list[str | Path]) -> dict[str, Any]:
+    """Each arm of ``arms`` (name -> TrainConfig change on ``base``) from saved study JSONs: the first arm of a
+    source whose base plus change is the same training config (every field, budget and eval_episodes included,
+    but threads / select_every / the base seed; agent defaults resolved) and whose rows are ``seeds`` in order.
+    The cost study's ``diag`` arm is found for the exploration study's ``acmpc_logstd-1.2`` that way. Raises
+    ConfigError naming every arm not found, with the nearest candidate's differing fields."""
+    from acmpc.seeds import resolved_config_dict
+    from quadrace import ConfigError
+
+    loaded = []
+    for path in sources:
+        try:
+            data = json.loads(Path(path).read_text())
+            loaded.append((str(path), data["base"], data["arms"]))
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise ConfigError(f"--from-json {path}: not a study's JSON ({type(exc).__name__}: {exc})") from None
+    found, missing = {}, []
+    for arm, change in arms.items():
+        want = resolved_config_dict(dataclasses.replace(base, **change).validate())
+        nearest: tuple[int, str] | None = None
+        for path, src_base, src_arms in loaded:
+            for name, a in src_arms.items():
+                got = resolved_config_dict(TrainConfig.from_dict({**src_base, **a["change"]}, source=path))
+                diff = [f"{k}: {got.get(k)!r} (want {v!r})" for k, v in want.items()
+                        if k not in _NOT_AN_ARM_CHANGE and got.get(k) != v]
+                have = [r.get("seed") for r in a["rows"]]
+                if have != seeds:
+                    diff.append(f"seeds {have} (want {seeds})")
+                if not diff:
+                    found[arm] = {**a, "change": change, "from_json": path, "from_json_arm": name}
+                    break
+                if nearest is None or len(diff) < nearest[0]:
+                    nearest = (len(diff), f"nearest: {path}'s {name!r}, which differs in " + "; ".join(diff))
+            if arm in found:
+                break
+        else:
+            missing.append(f"{arm} ({nearest[1] if nearest else 'no arms in the sources'})")
+    if missing:
+        raise ConfigError(f"--from-json {', '.join(map(str, sources))}: no saved arm with the config and seeds "
+                          f"of: " + "; ".join(missing))
+    return found
+
+
+def _write(res: dict[str, Any], out: Path, study: str) -> dict[str, Any]:
+    """The table, figure and JSON of ``res`` under ``out`` (``<study>.md / .png / .json``)."""
     res["markdown"] = format_table(res)
     res["png"] = str(out / f"{study}.png")
     plot(res, res["png"])
@@ -132,6 +194,10 @@ def format_table(res: dict[str, Any]) -> str:
               if r.get("copied_from")]
     if copied:  # said, so nobody counts one run twice across studies without knowing
         lines += ["", "Runs copied from other studies (same config and seed): " + "; ".join(copied)]
+    read = [f"{arm} <- {a['from_json']} ({a['from_json_arm']})" for arm, a in res["arms"].items()
+            if a.get("from_json")]
+    if read:
+        lines += ["", "Arms read from saved study JSONs (`--from-json`, nothing retrained): " + "; ".join(read)]
     return "\n".join(lines)
 
 
