@@ -222,7 +222,7 @@ def _sigterm_exits() -> Iterator[None]:
 def _check_same(saved: TrainConfig, cfg: TrainConfig, where: Path) -> None:
     from quadrace import ConfigError
 
-    diff = _differing(saved, cfg, NOT_SHAPING)
+    diff = differing_fields(saved, cfg, NOT_SHAPING)
     if diff:
         a, b = saved.to_dict(), resolved_config_dict(cfg)
         k = diff[0]
@@ -237,7 +237,9 @@ def resolved_config_dict(cfg: TrainConfig) -> dict[str, Any]:
     return d
 
 
-def _differing(saved: TrainConfig, cfg: TrainConfig, ignore: frozenset[str]) -> list[str]:
+def differing_fields(saved: TrainConfig, cfg: TrainConfig, ignore: frozenset[str]) -> list[str]:
+    """Fields (not in ``ignore``) in which ``saved`` (a run's stored config, init_log_std resolved) differs from
+    ``cfg`` (resolved here)."""
     a, b = saved.to_dict(), resolved_config_dict(cfg)
     return [k for k in a if k not in ignore and a[k] != b.get(k)]
 
@@ -265,7 +267,7 @@ def copy_finished_runs(cfg: TrainConfig, seeds: list[int], out: str | Path, sour
             state = load_checkpoint(src / CHECKPOINT_NAME)
             saved = TrainConfig.from_checkpoint(state["config"], source=str(src))
             done = int(state["iteration"])
-            if (_differing(saved, want, NOT_SHAPING - {"seed", "eval_episodes"})
+            if (differing_fields(saved, want, NOT_SHAPING - {"seed", "eval_episodes"})
                     or _budget_problem(saved, done, want, finished=True)):
                 continue
             if best is None or done > best[0]:

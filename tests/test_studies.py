@@ -392,3 +392,8 @@ def test_from_json_rebuilds_a_study_from_saved_arms_of_the_same_config(tmp_path,
     bad.write_text('{"study": "cost"}')
     with pytest.raises(ConfigError, match="bad.json: not a study's JSON"):
         run_curves("mpve", tmp_path / "mpve", TrainConfig(), [0], quick=True, from_json=[bad], log=lambda *_: None)
+    saved = json.loads(src.read_text())
+    del saved["arms"]["diag"]["curves"]
+    bad.write_text(json.dumps(saved))
+    with pytest.raises(ConfigError, match="bad.json: not a study's JSON .*arm 'diag' has no curves"):
+        run_curves("mpve", tmp_path / "mpve", TrainConfig(), [0], quick=True, from_json=[bad], log=lambda *_: None)

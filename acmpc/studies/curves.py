@@ -90,10 +90,6 @@ def run_curves(study: str, out: str | Path, base: TrainConfig, seeds: list[int],
     return _write(res, out, study)
 
 
-#: fields that do not make two runs different experiments (the per-run seeds are checked on the rows)
-_NOT_AN_ARM_CHANGE = frozenset({"seed", "threads", "select_every"})
-
-
 def arms_from_json(base: TrainConfig, seeds: list[int], arms: dict[str, dict[str, Any]],
                    sources: list[str | Path]) -> dict[str, Any]:
     """Each arm of ``arms`` (name -> TrainConfig change on ``base``) from saved study JSONs: the first arm of a
@@ -101,25 +97,30 @@ def arms_from_json(base: TrainConfig, seeds: list[int], arms: dict[str, dict[str
     but threads / select_every / the base seed; agent defaults resolved) and whose rows are ``seeds`` in order.
     The cost study's ``diag`` arm is found for the exploration study's ``acmpc_logstd-1.2`` that way. Raises
     ConfigError naming every arm not found, with the nearest candidate's differing fields."""
-    from acmpc.seeds import resolved_config_dict
+    from acmpc.seeds import NOT_SHAPING, differing_fields, resolved_config_dict
     from quadrace import ConfigError
 
+    ignore = NOT_SHAPING - {"iterations", "total_samples", "eval_episodes"}  # the budget and the eval count
     loaded = []
     for path in sources:
         try:
             data = json.loads(Path(path).read_text())
+            for name, a in data["arms"].items():  # what the table and figure read of each arm
+                if lacking := [k for k in ("change", "spread", "rows", "curves") if k not in a]:
+                    raise KeyError(f"arm {name!r} has no {', '.join(lacking)}")
             loaded.append((str(path), data["base"], data["arms"]))
-        except (OSError, ValueError, KeyError, TypeError) as exc:
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
             raise ConfigError(f"--from-json {path}: not a study's JSON ({type(exc).__name__}: {exc})") from None
     found, missing = {}, []
     for arm, change in arms.items():
-        want = resolved_config_dict(dataclasses.replace(base, **change).validate())
+        want_cfg = dataclasses.replace(base, **change).validate()
+        want = resolved_config_dict(want_cfg)
         nearest: tuple[int, str] | None = None
         for path, src_base, src_arms in loaded:
             for name, a in src_arms.items():
                 got = resolved_config_dict(TrainConfig.from_dict({**src_base, **a["change"]}, source=path))
-                diff = [f"{k}: {got.get(k)!r} (want {v!r})" for k, v in want.items()
-                        if k not in _NOT_AN_ARM_CHANGE and got.get(k) != v]
+                diff = [f"{k}: {got[k]!r} (want {want.get(k)!r})"
+                        for k in differing_fields(TrainConfig(**got), want_cfg, ignore)]
                 have = [r.get("seed") for r in a["rows"]]
                 if have != seeds:
                     diff.append(f"seeds {have} (want {seeds})")
