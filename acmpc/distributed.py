@@ -77,8 +77,39 @@ def init_from_env(timeout_s: float = 120.0) -> DistContext:
     import torch.distributed as dist
 
     if not dist.is_initialized():
-        dist.init_process_group("gloo", timeout=datetime.timedelta(seconds=timeout_s))
+        join_group(timeout_s=timeout_s)
     return DistContext(rank=dist.get_rank(), world=dist.get_world_size())
+
+
+def join_group(rank: int | None = None, world: int | None = None, timeout_s: float = 120.0) -> None:
+    """Join the Gloo process group: ``rank`` of ``world`` at ``MASTER_ADDR``/``MASTER_PORT`` (None: torchrun's
+    ``RANK`` / ``WORLD_SIZE``). Every process group of quadrace's is made here.
+
+    ``torch._dynamo`` is imported first. Imported after the group exists (the optimizer does it on its first use),
+    it keeps a reference to the group (measured, torch 2.13), so ``destroy_process_group`` leaves Gloo's worker
+    threads running until interpreter exit. A late tensor release of theirs then needs the GIL that a finalizing
+    interpreter no longer gives, and the process aborts: "terminate called without an active exception",
+    SIGABRT, a finished run's rank failing at exit (about 1 in 2 two-rank updates here; pytorch/pytorch PR
+    179291 describes the mechanism). Imported first, ``destroy_process_group`` joins the threads."""
+    import importlib
+
+    import torch.distributed as dist
+
+    importlib.import_module("torch._dynamo")
+    kw = {} if rank is None else {"rank": rank, "world_size": world}
+    dist.init_process_group("gloo", timeout=datetime.timedelta(seconds=timeout_s), **kw)
+
+
+def gloo_threads() -> int:
+    """How many of Gloo's threads this process has (Linux; 0 elsewhere): 0 after ``shutdown``."""
+    tasks = "/proc/self/task"
+    if not os.path.isdir(tasks):
+        return 0
+    names = []
+    for t in os.listdir(tasks):
+        with contextlib.suppress(OSError), open(f"{tasks}/{t}/comm") as f:
+            names.append(f.read().strip())
+    return sum("gloo" in n for n in names)
 
 
 def broadcast_module(module: torch.nn.Module, ctx: DistContext) -> None:
@@ -193,10 +224,14 @@ def global_logs(res: dict[str, float], ret: np.ndarray, values: np.ndarray, ctx:
 
 
 def shutdown(ctx: DistContext) -> None:
+    """Leave the process group after a run every rank finished: a barrier (every rank is done with its
+    collectives), then destroy it, which joins Gloo's threads (see ``join_group``)."""
     if ctx.active:
         import torch.distributed as dist
 
         if dist.is_initialized():
+            with _peers(ctx):
+                dist.barrier()
             dist.destroy_process_group()
 
 

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from acmpc.config import TrainConfig
-from acmpc.distributed import DistContext, combine_moments
+from acmpc.distributed import DistContext, combine_moments, gloo_threads, join_group, shutdown
 from acmpc.ppo import Trainer
 from acmpc.rollout_buffer import Rollout
 
@@ -60,20 +60,22 @@ def _schedules(T: int, bl: int, epochs: int, mb_local: int, seed: int):
 
 def _rank_update(rank: int, port: int, tmp: str, buf: dict, last_value: np.ndarray, schedules,
                  extra: dict | None = None) -> None:
-    import torch.distributed as dist
-
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
-    dist.init_process_group("gloo", rank=rank, world_size=WORLD)
-    try:
-        tr = Trainer(TrainConfig(**CFG, **(extra or {})), f"{tmp}/ranks", quiet=True, ctx=DistContext(rank, WORLD))
-        bl = tr.drones
-        tr._last_value = last_value[rank * bl:(rank + 1) * bl]
-        res = tr.update(_rank_slice(buf, rank, bl), schedule=schedules[rank])
-        assert res["epochs_run"] == (1 if extra else CFG["epochs"])
-        if rank == 0:
-            torch.save({k: v.clone() for k, v in tr.agent.state_dict().items()}, f"{tmp}/ranks.pt")
-    finally:
-        dist.destroy_process_group()
+    join_group(rank, WORLD)
+    ctx = DistContext(rank, WORLD)
+    tr = Trainer(TrainConfig(**CFG, **(extra or {})), f"{tmp}/ranks", quiet=True, ctx=ctx)
+    bl = tr.drones
+    tr._last_value = last_value[rank * bl:(rank + 1) * bl]
+    res = tr.update(_rank_slice(buf, rank, bl), schedule=schedules[rank])
+    assert res["epochs_run"] == (1 if extra else CFG["epochs"])
+    if rank == 0:
+        torch.save({k: v.clone() for k, v in tr.agent.state_dict().items()}, f"{tmp}/ranks.pt")
+    # the product's way out (a failure above ends this process, and spawn ends its peer). Gloo's threads must be
+    # gone before this rank exits right after its last collective: left running, they made about half of these
+    # runs abort at interpreter exit (distributed.join_group)
+    assert gloo_threads() > 0 or not os.path.isdir("/proc/self/task")
+    shutdown(ctx)
+    assert gloo_threads() == 0
 
 
 def _fields(buf: Rollout) -> dict:
@@ -167,12 +169,10 @@ def test_torchrun_two_ranks_checkpoint_and_resume_on_one_and_two(tmp_path):
 
 
 def _dying_rank(rank: int, port: int, tmp: str) -> None:
-    import torch.distributed as dist
-
     from acmpc.distributed import RankLost
 
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
-    dist.init_process_group("gloo", rank=rank, world_size=WORLD)
+    join_group(rank, WORLD)
     cfg = TrainConfig(**(CFG | {"agent": "acmlp", "iterations": 3}))
     tr = Trainer(cfg, f"{tmp}/run", quiet=True, ctx=DistContext(rank, WORLD))
     if rank == 1:
@@ -258,7 +258,7 @@ def _rank_moments(rank: int, port: int, tmp: str) -> None:
     from acmpc.distributed import merged_moments
 
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
-    dist.init_process_group("gloo", rank=rank, world_size=WORLD)
+    join_group(rank, WORLD)
     try:
         x = np.random.default_rng(rank).normal(rank, 1.0 + rank, size=(5 + 3 * rank, 4))
         mean, var, count = merged_moments(x, DistContext(rank, WORLD))
