@@ -63,6 +63,17 @@ def ppo_policy_loss(logp_new: torch.Tensor, logp_old: torch.Tensor, adv: torch.T
     return loss, kl, clipfrac
 
 
+def exploration_collapsed(std: float, init_std: float, success_rate: float, gates_passed: float) -> bool:
+    """Exploration collapsed before anything was learned: the policy std (geometric mean over the axes) is below
+    half its initial value while no episode succeeds and fewer than one gate is passed per episode on average.
+    The gate count keeps it quiet for a policy that is learning the track but has not flown a lap yet: from an
+    initial std of 1.0 the std halves on the way (measured: two seeds at log-std 0.0 crossed half at a return of
+    59-64, several gates, and went on to fly), while the one real collapse seen (no MPVE, lambda 0.5, seed 2)
+    crossed it at 0.2 gates. NaN counts (no episode ended) are read as nothing passed."""
+    learned = success_rate > 0 or gates_passed >= 1.0
+    return std < 0.5 * init_std and not learned
+
+
 def value_loss(v_new: torch.Tensor, returns: torch.Tensor) -> torch.Tensor:
     return 0.5 * ((v_new - returns) ** 2).mean()
 
@@ -295,8 +306,8 @@ class Trainer:
         return float(self.agent.log_std.detach().mean().exp())
 
     def _entropy_collapsed(self, row: dict[str, float]) -> bool:
-        """Policy std (geometric mean over the axes) below half its initial value while nothing succeeds."""
-        return self._std_geomean() < 0.5 * math.exp(self.cfg.log_std_init) and not row["success_rate"] > 0
+        return exploration_collapsed(self._std_geomean(), math.exp(self.cfg.log_std_init), row["success_rate"],
+                                     row["gates_passed"])
 
     def _select(self) -> dict[str, float]:
         """Selection eval on the training world; a better policy than any before becomes RUN/best

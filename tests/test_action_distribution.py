@@ -141,6 +141,19 @@ def test_entropy_collapse_warning(tmp_path):
         assert k in rows[-1]
 
 
+@pytest.mark.parametrize("std, success, gates, collapsed", [
+    (0.15, 0.0, 0.2, True),            # no MPVE, lambda 0.5, seed 2 at 4 M: std halved, 0.2 gates: a real collapse
+    (0.15, 0.0, float("nan"), True),   # no episode ended this iteration: nothing learned either
+    (0.15, 0.0, 3.5, False),           # learning the track, no lap yet (log-std 0.0 seeds that went on to fly)
+    (0.15, 0.02, 0.5, False),          # some laps
+    (0.31, 0.0, 0.0, False),           # std not yet below half its initial 0.6
+])
+def test_exploration_collapse_needs_low_std_and_nothing_learned(std, success, gates, collapsed):
+    from acmpc.ppo import exploration_collapsed
+
+    assert exploration_collapsed(std, 0.6, success, gates) is collapsed
+
+
 def test_seeds_spread_and_reuse(tmp_path):
     from acmpc.seeds import train_seeds
 
