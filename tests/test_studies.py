@@ -155,6 +155,36 @@ def test_laptimes_tiny_schema_and_mean_rows_over_seeds(tmp_path):
         run_laptimes(tmp_path / "l", {"acmlp": a}, episodes=3, reference_lap=False, log=lambda *_: None)
 
 
+@pytest.mark.parametrize("name, args, files", [
+    ("timing", [], ["timing.json", "timing.md"]),
+    ("parameters", ["--run", "acmlp=RUN"], ["parameters.json", "parameters.md"]),
+    ("laptimes", ["--run", "acmlp=RUN"], ["laptimes.json", "laptimes.md"]),
+    ("table1", ["--only", "mpc"], ["table1.json", "table1.md"]),
+])
+def test_every_evaluation_study_has_a_quick_form_on_the_command_line(tmp_path, monkeypatch, name, args, files):
+    """`quadrace study NAME --quick`: a seconds-scale run that writes the study's files, in its own --out folder
+    by default (not over the full study's)."""
+    from click.testing import CliRunner
+
+    from cli import main
+
+    if name == "table1":
+        pytest.importorskip("casadi")
+    run = _tiny_run(tmp_path / "run")
+    monkeypatch.chdir(tmp_path)
+    res = CliRunner().invoke(main, ["study", name, "--quick", *[a.replace("RUN", run) for a in args]])
+    assert res.exit_code == 0, res.output
+    out = tmp_path / "runs" / f"study_{name}_quick"
+    for f in files:
+        assert (out / f).is_file(), f
+    data = json.loads((out / files[0]).read_text())
+    assert data["cells"] and not (tmp_path / "runs" / f"study_{name}").exists()
+    settings = data["settings"]
+    assert settings["steps"] == 5 if name == "timing" else settings["episodes"] == 2
+    if name == "parameters":
+        assert {c["scale"] for c in data["cells"].values() if c["param"] == "mass"} == {1.0, 1.36}
+
+
 def test_hessian_features_of_a_quadratic_critic_are_its_known_hessian():
     """V(o) = 0.5 o'Ao + b'o: the features are J'AJ exactly (float64 HVPs), for any J."""
     import numpy as np

@@ -31,6 +31,14 @@ def _agent_run_lists(runs: tuple[str, ...]) -> dict[str, list[str]]:
     return parsed
 
 
+def _quick_out(out: str, name: str) -> str:
+    """``--quick`` writes beside the full study, not over it (a quick table has other settings)."""
+    return f"runs/study_{name}_quick" if out == f"runs/study_{name}" else out
+
+
+QUICK_HELP = "seconds-scale check of the machinery, not the science: "
+
+
 @click.group()
 def study() -> None:
     """The paper's experiments as commands (tables land in their --out folder; docs/results.md quotes them)."""
@@ -52,10 +60,12 @@ def study() -> None:
               help="ranks on this machine (torchrun): each cell's chunks of starts split over them, same table")
 @tracking_mpc_options
 @click.option("--l1-unmatched-ff", is_flag=True, help="L1-MPC in mode B (docs/baselines.md) [mode A]")
+@click.option("--quick", is_flag=True, help=QUICK_HELP + "2 starts per cell, 8 planner nodes per segment "
+              "[--out runs/study_table1_quick]")
 @friendly_errors
 def study_table1(out: str, runs: tuple[str, ...], episodes: int, start_cube: float, thrust_margin: float,
                  rate_margin: float, gate_tol: float, only: str | None, chunk: int, fresh: bool, nproc: int,
-                 tracking, l1_unmatched_ff: bool) -> None:
+                 tracking, l1_unmatched_ff: bool, quick: bool) -> None:
     """Table I: success rate and speed of AC-MLP, MPC, L1-MPC, AC-MPC on Horizontal, Vertical, Vertical + gust.
 
     The tracking options set both model-based rows (an --out holds one setting: a new one needs its own --out)."""
@@ -85,8 +95,11 @@ def study_table1(out: str, runs: tuple[str, ...], episodes: int, start_cube: flo
         parsed[(agent, track)] = folder
     from acmpc.baselines.l1_adaptive import L1Settings
 
+    nodes = 20
+    if quick:
+        out, episodes, chunk, nodes = _quick_out(out, "table1"), 2, 2, 8
     res = run_table1(out, parsed, episodes=episodes, start_cube=start_cube, thrust_margin=thrust_margin,
-                     rate_margin=rate_margin, gate_tol=gate_tol, chunk=chunk,
+                     rate_margin=rate_margin, gate_tol=gate_tol, chunk=chunk, nodes=nodes,
                      only=only.split(",") if only else None, fresh=fresh, log=click.echo, ctx=ctx,
                      tracking=tracking,
                      l1=L1Settings(unmatched_ff=True) if l1_unmatched_ff else None)
@@ -107,12 +120,16 @@ def study_table1(out: str, runs: tuple[str, ...], episodes: int, start_cube: flo
 @click.option("--steps", default=300, show_default=True, help="inference steps timed per agent")
 @click.option("--train-iterations", default=3, show_default=True)
 @click.option("--run", "runs", multiple=True, metavar="AGENT=RUN", help="also time a trained policy (acmpc=RUN)")
+@click.option("--quick", is_flag=True, help=QUICK_HELP + "N = 2 only, 5 inference steps, AC-MLP's samples/s from "
+              "1 iteration [--out runs/study_timing_quick]")
 @friendly_errors
 def study_timing(out: str, horizons: str, train_horizons: str, steps: int, train_iterations: int,
-                 runs: tuple[str, ...]) -> None:
+                 runs: tuple[str, ...], quick: bool) -> None:
     """Inference step time and training samples/s, AC-MLP vs AC-MPC N = 2, 5, 10, 50, next to the paper's."""
     from acmpc.studies.timing import run_timing
 
+    if quick:
+        out, horizons, steps, train_horizons, train_iterations = _quick_out(out, "timing"), "2", 5, "", 1
     hs = int_list(horizons, "--horizons", allow_empty=True)
     ths = int_list(train_horizons, "--train-horizons", allow_empty=True)
     parsed = _agent_runs(runs)
@@ -128,8 +145,10 @@ def study_timing(out: str, horizons: str, train_horizons: str, steps: int, train
               help="acmpc=RUN and/or acmlp=RUN (one track); repeat an agent for its seeds (mean and spread)")
 @click.option("--episodes", default=64, show_default=True, help="episodes per point (the paper: 64)")
 @click.option("--only", default=None, help="comma-separated parameters (mass,inertia_xy,rate_limits)")
+@click.option("--quick", is_flag=True, help=QUICK_HELP + "2 episodes per point, each parameter's two ends "
+              "[--out runs/study_parameters_quick]")
 @friendly_errors
-def study_parameters(out: str, runs: tuple[str, ...], episodes: int, only: str | None) -> None:
+def study_parameters(out: str, runs: tuple[str, ...], episodes: int, only: str | None, quick: bool) -> None:
     """Success of nominal-trained policies vs mass (to +36 %), XY inertia (+-80 %) and body-rate limits (+-40 %)."""
     from acmpc.studies.parameters import SWEEPS, run_parameters
 
@@ -140,6 +159,9 @@ def study_parameters(out: str, runs: tuple[str, ...], episodes: int, only: str |
         if unknown:
             raise ConfigError(f"unknown parameters {unknown} (known: {', '.join(SWEEPS)})")
         sweeps = {p: SWEEPS[p] for p in only.split(",")}
+    if quick:
+        out, episodes = _quick_out(out, "parameters"), 2
+        sweeps = {p: [v[0], v[-1]] for p, v in sweeps.items()}
     res = run_parameters(out, parsed, episodes=episodes, sweeps=sweeps, log=click.echo)
     click.echo(res["markdown"])
     click.echo(f"written: {out}/parameters.json, parameters.md, " + ", ".join(res["png"]))
@@ -151,13 +173,18 @@ def study_parameters(out: str, runs: tuple[str, ...], episodes: int, only: str |
               help="acmpc=RUN and/or acmlp=RUN; repeat an agent for its seeds (a mean row per agent)")
 @click.option("--episodes", default=64, show_default=True)
 @click.option("--start-cube", default=0.5, show_default=True, help="m (the paper: 0.5)")
+@click.option("--quick", is_flag=True, help=QUICK_HELP + "2 episodes per cell, no planner reference lap "
+              "[--out runs/study_laptimes_quick]")
 @friendly_errors
-def study_laptimes(out: str, runs: tuple[str, ...], episodes: int, start_cube: float) -> None:
+def study_laptimes(out: str, runs: tuple[str, ...], episodes: int, start_cube: float, quick: bool) -> None:
     """Lap time and success on the nominal and realistic worlds, next to the paper's SplitS numbers."""
     from acmpc.studies.laptimes import run_laptimes
 
+    if quick:
+        out, episodes = _quick_out(out, "laptimes"), 2
     parsed = _agent_run_lists(runs)
-    res = run_laptimes(out, parsed, episodes=episodes, start_cube=start_cube, log=click.echo)
+    res = run_laptimes(out, parsed, episodes=episodes, start_cube=start_cube, reference_lap=not quick,
+                       log=click.echo)
     click.echo(res["markdown"])
     click.echo(f"written: {out}/laptimes.json, {out}/laptimes.md")
 
@@ -227,7 +254,7 @@ def plan(track_name: str, out: str | None, thrust_margin: float, rate_margin: fl
 @click.option("--boot", default=1000, show_default=True, help="episode-block bootstrap resamples")
 @click.option("--seed", default=0, show_default=True)
 @click.option("--quick", is_flag=True, help="minutes-scale check: 4,096 steps, 2 untrained critics, 20 shuffles, "
-              "100 bootstrap resamples")
+              "100 bootstrap resamples [--out runs/study_hessian_quick]")
 @click.option("--fresh", is_flag=True, help="start over even if --out holds a Hessian study with other settings")
 @friendly_errors
 def study_hessian(out: str, runs: tuple[str, ...], samples: int, drones: int, random_critics: int, shuffles: int,
@@ -236,7 +263,7 @@ def study_hessian(out: str, runs: tuple[str, ...], samples: int, drones: int, ra
     from acmpc.studies.hessian import run_hessian
 
     if quick:
-        samples, random_critics, shuffles, boot = 4096, 2, 20, 100
+        out, samples, random_critics, shuffles, boot = _quick_out(out, "hessian"), 4096, 2, 20, 100
     res = run_hessian(out, _agent_runs(runs), samples=samples, drones=drones, seed=seed,
                       random_critics=random_critics, shuffles=shuffles, boot=boot, fresh=fresh, log=click.echo)
     click.echo(res["markdown"])
@@ -258,8 +285,8 @@ def _curves_command(name: str):
     @click.option("--only", default=None, help=f"comma-separated arms ({arms})")
     @click.option("--iterations", type=click.IntRange(1, 100_000), default=None,
                   help="training iterations per run [the config's] (a shorter budget for every arm)")
-    @click.option("--quick", is_flag=True, help="seconds-scale check of the machinery: hover, tiny networks, "
-                  "2 iterations per run (not the science)")
+    @click.option("--quick", is_flag=True, help=QUICK_HELP + "hover, tiny networks, 2 iterations per run "
+                  f"[--out runs/study_{name}_quick]")
     @click.option("--reuse", "reuse", multiple=True, type=click.Path(exists=True, file_okay=False),
                   help="another study's (or multi-seed job's) folder: its finished runs of an arm's exact config "
                   "and seed are copied in instead of trained again (repeatable; the table names each copy)")
@@ -274,6 +301,8 @@ def _curves_command(name: str):
         from acmpc.config import TrainConfig
         from acmpc.studies.curves import run_curves
 
+        if quick:
+            out = _quick_out(out, name)
         base = TrainConfig.from_yaml(config_file)
         if iterations is not None:
             base = dataclasses.replace(base, iterations=iterations)
