@@ -79,6 +79,49 @@ def test_timing_tiny_schema_and_resume(tmp_path):
     assert again["cells"]["inference/acmlp"]["wall_s"] == cells["inference/acmlp"]["wall_s"]  # not re-measured
 
 
+def test_timing_time_to_success_reads_the_first_iteration_at_the_level_per_seed(tmp_path):
+    """From a saved learning-curve JSON: the first iteration whose training success reaches the level, its samples
+    and cumulative wall time, per seed; a seed that never gets there says so; bad files and arms are named."""
+    from click.testing import CliRunner
+
+    from acmpc.config import TrainConfig
+    from acmpc.studies.timing import time_to_success
+    from cli import main
+
+    def curve(success):
+        n = len(success)
+        return {"samples": [25_000 * (i + 1) for i in range(n)], "success_rate": success,
+                "return": [0.0] * n, "std": [0.3] * n, "wall_s": [10.0 * (i + 1) for i in range(n)]}
+
+    arms = {"mlp": {"change": {"agent": "acmlp"}, "spread": {}, "rows": [{"seed": 0}, {"seed": 1}],
+                    "curves": [curve([0.0, 0.5, 0.95, 0.2]), curve([0.0, 0.1, 0.2, 0.3])]},
+            "mpc": {"change": {"agent": "acmpc", "horizon": 5}, "spread": {}, "rows": [{"seed": 3}],
+                    "curves": [curve([None, 0.9, 1.0, 1.0])]}}
+    src = tmp_path / "cost.json"
+    src.write_text(json.dumps({"study": "cost", "base": TrainConfig().to_dict(), "arms": arms}))
+    r = time_to_success(src, "mlp")
+    assert (r["agent"], r["horizon"], r["budget"]) == ("acmlp", None, 100_000)
+    assert r["seeds"] == [{"seed": 0, "samples": 75_000, "wall_s": 30.0}, {"seed": 1, "samples": None, "wall_s": None}]
+    assert time_to_success(src, "mlp", level=0.5)["seeds"][0]["samples"] == 50_000
+    m = time_to_success(src, "mpc")
+    assert (m["horizon"], m["seeds"][0]["wall_s"]) == (5, 20.0)
+    with pytest.raises(ConfigError, match=r"no such arm \(it has mlp, mpc\)"):
+        time_to_success(src, "nope")
+    bad = tmp_path / "bad.json"
+    bad.write_text("{}")
+    with pytest.raises(ConfigError, match="bad.json: not a learning-curve study"):
+        time_to_success(bad, "mlp")
+    res = CliRunner().invoke(main, ["study", "timing", "--quick", "--out", str(tmp_path / "t"),
+                                    "--curves", f"{src}:mlp", "--curves", f"{src}:mpc"])
+    assert res.exit_code == 0, res.output
+    md = (tmp_path / "t" / "timing.md").read_text()
+    assert "| AC-MLP | circle | mlp (cost.json) | 0 / 1 | 0.5 / never | 0.07 M / never | 21 min |" in md
+    assert "| AC-MPC N = 5 | circle | mpc (cost.json) | 3 | 0.3 | 0.05 M | 22h06 |" in md
+    assert len(json.loads((tmp_path / "t" / "timing.json").read_text())["time_to_success"]) == 2
+    res = CliRunner().invoke(main, ["study", "timing", "--quick", "--out", str(tmp_path / "t"), "--curves", "x"])
+    assert res.exit_code != 0 and "STUDY_JSON:ARM" in res.output
+
+
 def _tiny_run(folder, seed=0, iterations=1, resume=False):
     from acmpc.config import TrainConfig
     from acmpc.ppo import Trainer

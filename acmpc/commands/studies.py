@@ -120,11 +120,16 @@ def study_table1(out: str, runs: tuple[str, ...], episodes: int, start_cube: flo
 @click.option("--steps", default=300, show_default=True, help="inference steps timed per agent")
 @click.option("--train-iterations", default=3, show_default=True)
 @click.option("--run", "runs", multiple=True, metavar="AGENT=RUN", help="also time a trained policy (acmpc=RUN)")
+@click.option("--curves", "curves", multiple=True, metavar="STUDY_JSON:ARM",
+              help="also the training wall time and samples to --level training success of a saved learning-curve "
+              "arm, per seed (e.g. docs/results_data/cost_3seeds_4M_2026-12-24.json:diag; repeatable)")
+@click.option("--level", type=click.FloatRange(0, 1, min_open=True), default=0.9, show_default=True,
+              help="training success rate for --curves")
 @click.option("--quick", is_flag=True, help=QUICK_HELP + "N = 2 only, 5 inference steps, AC-MLP's samples/s from "
               "1 iteration [--out runs/study_timing_quick]")
 @friendly_errors
 def study_timing(out: str, horizons: str, train_horizons: str, steps: int, train_iterations: int,
-                 runs: tuple[str, ...], quick: bool) -> None:
+                 runs: tuple[str, ...], curves: tuple[str, ...], level: float, quick: bool) -> None:
     """Inference step time and training samples/s, AC-MLP vs AC-MPC N = 2, 5, 10, 50, next to the paper's."""
     from acmpc.studies.timing import run_timing
 
@@ -133,8 +138,15 @@ def study_timing(out: str, horizons: str, train_horizons: str, steps: int, train
     hs = int_list(horizons, "--horizons", allow_empty=True)
     ths = int_list(train_horizons, "--train-horizons", allow_empty=True)
     parsed = _agent_runs(runs)
+    pairs = []
+    for c in curves:
+        src, sep, arm = c.rpartition(":")
+        if not sep or not src or not arm:
+            raise ConfigError(f"--curves must be STUDY_JSON:ARM (e.g. docs/results_data/cost_3seeds_4M_2026-12-24"
+                              f".json:diag), got {c!r}")
+        pairs.append((src, arm))
     res = run_timing(out, hs, steps=steps, train_horizons=ths, train_iterations=train_iterations, runs=parsed,
-                     log=click.echo)
+                     curves=pairs, level=level, log=click.echo)
     click.echo(res["markdown"])
     click.echo(f"written: {out}/timing.json, {out}/timing.md")
 

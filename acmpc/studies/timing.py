@@ -9,7 +9,10 @@ and p99 over ``steps``. Untrained networks [512, 512] as in the paper by default
 iteration does not depend on training, the number of iterations does (an untrained cost map converges in 0-1
 warm-started iterations, so those times are lower bounds); ``runs`` = {agent: run folder} times trained
 policies instead (their own network size), and the table says which.
-Training: ``quadrace bench train`` samples/s (laptop settings, hidden [256, 256]) per agent and horizon.
+Training: ``quadrace bench train`` samples/s (laptop settings, hidden [256, 256]) per agent and horizon, and,
+from saved learning curves (``curves``: the JSONs of ``quadrace study cost|mpve|exploration``), the training wall
+time and samples to a fixed training success rate per seed (``time_to_success``): the wall time the runs logged
+(rollout + update, evaluations excluded), on whatever machine and load they ran.
 Resumable like every study (one JSON written after each cell).
 """
 
@@ -78,8 +81,59 @@ def inference_times(agent: str, horizon: int = 2, steps: int = 300, warmup: int 
             "mpc_iters_mean": float(np.mean(iters)) if iters else None}
 
 
+def time_to_success(source: str | Path, arm: str, level: float = 0.9) -> dict[str, Any]:
+    """The first iteration at which each seed's training success rate reaches ``level``, from one arm of a saved
+    learning-curve study JSON: {"source", "arm", "agent", "horizon", "track", "level", "seeds": [{"seed",
+    "samples", "wall_s"} (both None: never reached)], "budget"} (wall_s: the run's cumulative rollout + update
+    time, s). Raises ConfigError naming the file and, for an unknown arm, the arms it has."""
+    import json
+
+    from acmpc.config import TrainConfig
+    from quadrace import ConfigError
+
+    try:
+        data = json.loads(Path(source).read_text())
+        arms, base = data["arms"], data["base"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ConfigError(f"--curves {source}: not a learning-curve study's JSON "
+                          f"({type(exc).__name__}: {exc})") from None
+    if arm not in arms:
+        raise ConfigError(f"--curves {source}:{arm}: no such arm (it has {', '.join(arms)})")
+    a = arms[arm]
+    cfg = TrainConfig.from_dict({**base, **a["change"]}, source=str(source))
+    seeds = []
+    for row, curve in zip(a["rows"], a["curves"], strict=True):
+        hit = next((i for i, sr in enumerate(curve["success_rate"]) if sr is not None and sr >= level), None)
+        seeds.append({"seed": row.get("seed"), "samples": None if hit is None else curve["samples"][hit],
+                      "wall_s": None if hit is None else curve["wall_s"][hit]})
+    budget = max((c["samples"][-1] for c in a["curves"] if c["samples"]), default=None)
+    return {"source": str(source), "arm": arm, "agent": cfg.agent, "horizon": cfg.horizon if cfg.agent == "acmpc"
+            else None, "track": cfg.track, "level": level, "seeds": seeds, "budget": budget}
+
+
+def format_time_to_success(rows: list[dict[str, Any]]) -> str:
+    """One line per arm: per-seed wall time and samples to the success level, beside the paper's training time."""
+    lines = ["| agent | track | arm (source) | seeds | wall to the level (min) | samples to the level | "
+             "paper: SplitS training |", "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        name = "AC-MLP" if r["agent"] == "acmlp" else f"AC-MPC N = {r['horizon']}"
+        walls = " / ".join("never" if s["wall_s"] is None else f"{s['wall_s'] / 60:.1f}" for s in r["seeds"])
+        samples = " / ".join("never" if s["samples"] is None else f"{s['samples'] / 1e6:.2f} M" for s in r["seeds"])
+        seeds = " / ".join(str(s["seed"]) for s in r["seeds"])
+        paper = PAPER_TRAINING.get("acmlp" if r["agent"] == "acmlp" else r["horizon"], "-")
+        lines.append(f"| {name} | {r['track']} | {r['arm']} ({Path(r['source']).name}) | {seeds} | {walls} | "
+                     f"{samples} | {paper} |")
+    level = {r["level"] for r in rows}
+    return (f"Training time to {' / '.join(f'{v * 100:g} %' for v in sorted(level))} training success, from saved "
+            "learning curves (wall: rollout + update as the runs logged it, evaluations excluded; never = not "
+            "within the budget):\n\n" + "\n".join(lines))
+
+
 def run_timing(out: str | Path, horizons: list[int] = (2, 5, 10, 50), steps: int = 300, train_horizons=(2, 5, 10),
-               train_iterations: int = 3, runs: dict[str, str] | None = None, log=print) -> dict[str, Any]:
+               train_iterations: int = 3, runs: dict[str, str] | None = None,
+               curves: list[tuple[str | Path, str]] = (), level: float = 0.9, log=print) -> dict[str, Any]:
+    """``curves``: (study JSON, arm) pairs whose time to ``level`` training success is tabulated too; read each
+    time (not a cell: nothing to measure), so adding one does not change the study's settings."""
     from acmpc.bench_train import bench_train
 
     torch.set_num_threads(1)
@@ -107,7 +161,12 @@ def run_timing(out: str | Path, horizons: list[int] = (2, 5, 10, 50), steps: int
         save(path, res)
         log(f"  {key}: " + (f"{cell['samples_per_s']:.0f} samples/s" if kind == "training"
                             else f"{cell['mean_ms']:.2f} ms mean, {cell['p99_ms']:.2f} ms p99"))
+    to_success = [time_to_success(src, arm, level) for src, arm in curves]
+    res["time_to_success"] = to_success  # this call's (none: none), never an earlier call's
+    save(path, res)
     md = format_timing(res)
+    if to_success:
+        md += "\n\n" + format_time_to_success(to_success)
     atomic_write_text(path.with_suffix(".md"), md)
     res["markdown"] = md
     return res
