@@ -13,6 +13,7 @@ from quadrace import ConfigError, data_dir
 
 AGENTS = ("acmpc", "acmlp")
 COSTS = ("diag", "cholesky", "full")
+KL_STOPS = ("epoch", "minibatch")
 MPC_MODELS = ("rotor", "ctbr", "ctbr_loop")
 #: the checkout's top-level configs/ (user-facing, as assets/), or ``acmpc/configs`` inside an installed wheel
 CONFIGS_DIR = data_dir(Path(__file__).resolve().parent, "configs", "circle_quick.yaml")
@@ -115,6 +116,9 @@ class TrainConfig:
     target_kl: float | None = _opt(None, "stop an iteration's epochs once one epoch's mean approximate KL (over all "
                                          "ranks) exceeds this, as CleanRL / SB3's target_kl (unset: all epochs, the "
                                          "paper's PPO; measured without it: late collapses with KL 1-10 on SplitS)")
+    kl_stop: str = _opt("epoch", "where target_kl is checked: 'epoch' (after each epoch, its mean KL; CleanRL) or "
+                                 "'minibatch' (before each gradient step, that minibatch's KL of the current policy; "
+                                 "SB3, without its 1.5x factor)", choices=KL_STOPS)
     smooth_coef: float = _opt(0.0, "temporal action smoothness in the actor loss (CAPS, Mysore et al. 2021): loss "
                                    "+= w * mean |mu(o_t) - mu(o_t+1)|^2 over consecutive steps of one episode, on the "
                                    "deterministic normalized action (0 = off; acmpc/action_smoothness.py)")
@@ -175,6 +179,8 @@ class TrainConfig:
             raise bad("cost", self.cost, f"must be one of {', '.join(COSTS)}")
         if self.squash not in SQUASHES:
             raise bad("squash", self.squash, f"must be one of {', '.join(SQUASHES)}")
+        if self.kl_stop not in KL_STOPS:
+            raise bad("kl_stop", self.kl_stop, f"must be one of {', '.join(KL_STOPS)}")
         if self.mpc_model not in MPC_MODELS:
             raise bad("mpc_model", self.mpc_model, f"must be one of {', '.join(MPC_MODELS)}")
         if self.rate_loop not in ("quadrace", "px4"):

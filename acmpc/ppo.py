@@ -244,7 +244,9 @@ class Trainer:
         nxt = torch.as_tensor(next_step_index(buf.dones)) if cfg.smooth_coef else None
         logs: dict[str, list[float]] = {k: [] for k in ("pg_loss", "v_loss", "entropy", "kl", "clipfrac", "mpve_loss",
                                                         "smooth_loss")}
-        epochs_run = 0
+        epochs_run = 0.0
+        kl_each_step = cfg.target_kl is not None and cfg.kl_stop == "minibatch"
+        stopped = False
         for epoch in range(cfg.epochs):
             if schedule is None:
                 perm = torch.randperm(n)
@@ -258,6 +260,14 @@ class Trainer:
                 a = flat["adv"][idx]
                 a = distributed.normalize_advantages(a, self.ctx)  # over the whole minibatch (all ranks)
                 pg, kl, cf = ppo_policy_loss(logp, flat["logp"][idx], a, cfg.clip)
+                # SB3's early stop: this minibatch's KL is the current policy's (after the steps taken so far) against
+                # the rollout policy, so the update ends before a step from a policy already too far away; the first
+                # step always runs (its KL is rounding only). Every rank reads the global mean: they stop together.
+                if kl_each_step and logs["kl"]:
+                    kl_now = distributed.mean_over_ranks(float(kl), self.ctx)
+                    if kl_now > cfg.target_kl:
+                        stopped = True
+                        break
                 v_loss = value_loss(self.agent.value(flat["obs"][idx]), flat["ret"][idx])
                 ent = dist.entropy().mean()
                 loss = pg + cfg.vf_coef * v_loss - cfg.ent_coef * ent
@@ -286,14 +296,19 @@ class Trainer:
                 self.opt.step()
                 for k, v in (("pg_loss", pg), ("v_loss", v_loss), ("entropy", ent), ("kl", kl), ("clipfrac", cf)):
                     logs[k].append(float(v.detach()))
-            epochs_run += 1
-            if cfg.target_kl is not None and batches:  # every rank sees the same global mean: they stop together
+                epochs_run += 1.0 / len(batches)  # fractional where a minibatch stop cut an epoch short
+            if stopped:
+                break
+            epochs_run = float(round(epochs_run))  # a whole epoch: no rounding error carried on
+            if cfg.target_kl is not None and cfg.kl_stop == "epoch" and batches:  # the global mean: all ranks stop
                 epoch_kl = distributed.mean_over_ranks(float(np.mean(logs["kl"][-len(batches):])), self.ctx)
                 if epoch_kl > cfg.target_kl:
                     break
         res = {k: float(np.mean(v)) for k, v in logs.items() if v}
         res["lr"] = lr
-        res["epochs_run"] = float(epochs_run)
+        res["epochs_run"] = epochs_run
+        if stopped:
+            res["kl_at_stop"] = kl_now  # how far the policy had gone when the update ended (not in "kl": no step)
         if self.ctx.active:
             res = distributed.global_logs(res, ret, buf.values, self.ctx)
         else:

@@ -58,6 +58,14 @@ def _schedules(T: int, bl: int, epochs: int, mb_local: int, seed: int):
     return local, glob
 
 
+def _epochs_run(extra: dict | None) -> float:
+    """The update's length for the test's settings: every epoch without a target, else one epoch, or one step of
+    the two minibatches per epoch when the KL is checked per minibatch."""
+    if not extra:
+        return CFG["epochs"]
+    return 0.5 if extra.get("kl_stop") == "minibatch" else 1
+
+
 def _rank_update(rank: int, port: int, tmp: str, buf: dict, last_value: np.ndarray, schedules,
                  extra: dict | None = None) -> None:
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
@@ -67,7 +75,7 @@ def _rank_update(rank: int, port: int, tmp: str, buf: dict, last_value: np.ndarr
     bl = tr.drones
     tr._last_value = last_value[rank * bl:(rank + 1) * bl]
     res = tr.update(_rank_slice(buf, rank, bl), schedule=schedules[rank])
-    assert res["epochs_run"] == (1 if extra else CFG["epochs"])
+    assert res["epochs_run"] == _epochs_run(extra)
     if rank == 0:
         torch.save({k: v.clone() for k, v in tr.agent.state_dict().items()}, f"{tmp}/ranks.pt")
     # the product's way out (a failure above ends this process, and spawn ends its peer). Gloo's threads must be
@@ -82,19 +90,19 @@ def _fields(buf: Rollout) -> dict:
     return {k: getattr(buf, k) for k in Rollout.__dataclass_fields__}
 
 
-@pytest.mark.parametrize("extra", [None, {"target_kl": 1e-12}])
+@pytest.mark.parametrize("extra", [None, {"target_kl": 1e-12}, {"target_kl": 1e-12, "kl_stop": "minibatch"}])
 def test_two_ranks_take_the_same_step_as_one_process(tmp_path, extra):
     """One update: 2 ranks x 4 drones == 1 process x 8 drones on the same samples and minibatches (AC-MPC, so the
     gradients pass through the MPC); a different minibatch schedule moves the parameters measurably. With a
     target_kl that the first epoch exceeds, both ranks stop after it together (the KL is the global mean), as one
-    process does."""
+    process does; checked per minibatch, both stop after the first step."""
     ref = Trainer(TrainConfig(**CFG, **(extra or {})), tmp_path / "one", quiet=True)
     init = {k: v.clone() for k, v in ref.agent.state_dict().items()}
     buf = ref.rollout()[0]
     last_value = ref._last_value.copy()
     local, glob = _schedules(CFG["n_steps"], CFG["drones"] // WORLD, CFG["epochs"],
                              CFG["minibatch_size"] // WORLD, seed=0)
-    ref.update(buf, schedule=glob)
+    assert ref.update(buf, schedule=glob)["epochs_run"] == _epochs_run(extra)
     one = ref.agent.state_dict()
     torch.multiprocessing.spawn(_rank_update, args=(_free_port(), str(tmp_path), _fields(buf), last_value, local,
                                                     extra), nprocs=WORLD, join=True)

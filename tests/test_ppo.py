@@ -243,3 +243,30 @@ def test_target_kl_stops_the_epochs_and_off_changes_nothing(tmp_path, agent):
     assert any(not torch.equal(a, b) for a, b in zip(off.agent.parameters(), tight.agent.parameters(), strict=True))
     with pytest.raises(ConfigError, match="target_kl"):
         tiny_cfg(target_kl=-1.0).validate()
+
+
+@pytest.mark.parametrize("agent", ["acmlp", "acmpc"])
+def test_minibatch_kl_stop_ends_the_update_mid_epoch(tmp_path, agent):
+    """kl_stop 'minibatch' (SB3): the KL is checked before every gradient step after the first, so a target the
+    first step already exceeds stops the update after one step (1 of 2 minibatches: half an epoch) and logs the KL it
+    stopped at; a target no step reaches runs every epoch and equals the run without a target, bit for bit."""
+    import json
+
+    def run(name, target):
+        t = Trainer(tiny_cfg(agent=agent, epochs=3, iterations=2, target_kl=target, kl_stop="minibatch"),
+                    tmp_path / name, quiet=True)
+        t.train(progress=False)
+        return t, [json.loads(line) for line in (tmp_path / name / "metrics.jsonl").read_text().splitlines()]
+
+    off = Trainer(tiny_cfg(agent=agent, epochs=3, iterations=2), tmp_path / "off", quiet=True)
+    off.train(progress=False)
+    loose, rows_loose = run("loose", 1e9)
+    tight, rows_tight = run("tight", 1e-12)
+    assert [r["epochs_run"] for r in rows_loose] == [3, 3]
+    assert all("kl_at_stop" not in r for r in rows_loose)
+    assert [r["epochs_run"] for r in rows_tight] == [0.5, 0.5]  # 160 samples, minibatch 80: one step of two
+    assert all(r["kl_at_stop"] > 1e-12 for r in rows_tight)
+    for a, b in zip(off.agent.parameters(), loose.agent.parameters(), strict=True):
+        assert torch.equal(a, b)
+    with pytest.raises(ConfigError, match="kl_stop"):
+        tiny_cfg(kl_stop="iteration").validate()
