@@ -37,13 +37,12 @@ def bench_train_ranks(nproc: int, argv: list[str]) -> list[dict]:
     """``quadrace bench train ARGV --json`` as ``nproc`` torchrun ranks (one thread each); rank 0's rows."""
     import json
     import os
-    import subprocess
 
-    from acmpc.launch import check_nproc, torchrun_command
+    from acmpc.launch import check_nproc, run_torchrun
 
     check_nproc(nproc)
-    res = subprocess.run(torchrun_command(nproc, 0, ["bench", "train", *argv]),
-                         env=dict(os.environ, OMP_NUM_THREADS="1"), capture_output=True, text=True)
+    res = run_torchrun(nproc, 0, ["bench", "train", *argv], env=dict(os.environ, OMP_NUM_THREADS="1"),
+                       capture_output=True, text=True)
     lines = [line for line in res.stdout.splitlines() if line.startswith("[")]
     if res.returncode != 0 or not lines:
         raise RuntimeError(f"bench train with {nproc} ranks failed:\n{res.stderr[-3000:]}")

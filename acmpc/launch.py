@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import tempfile
 import warnings
 
 from acmpc.config import TrainConfig
@@ -29,12 +30,12 @@ def check_nproc(nproc: int, cores: int | None = None) -> None:
                       stacklevel=2)
 
 
-def torchrun_command(nproc: int, max_restarts: int, cli_args: list[str]) -> list[str]:
-    """``torchrun --standalone`` (one machine, a free port) running ``python -m cli CLI_ARGS`` per rank. The
-    ``--`` keeps torchrun's parser off CLI_ARGS: it would take ``--run`` (``study table1``) for an abbreviation
-    of its own ``--run-path`` and refuse it as ambiguous."""
+def torchrun_command(nproc: int, max_restarts: int, cli_args: list[str], log_dir: str) -> list[str]:
+    """``torchrun --standalone`` (one machine, a free port) running ``python -m cli CLI_ARGS`` per rank, its
+    per-attempt folders under ``log_dir``. The ``--`` keeps torchrun's parser off CLI_ARGS: it would take ``--run``
+    (``study table1``) for an abbreviation of its own ``--run-path`` and refuse it as ambiguous."""
     return [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}",
-            f"--max-restarts={max_restarts}", "-m", "cli", "--", *cli_args]
+            f"--max-restarts={max_restarts}", f"--log-dir={log_dir}", "-m", "cli", "--", *cli_args]
 
 
 def launch_ranks(nproc: int, max_restarts: int, cfg: TrainConfig | None, argv: list[str],
@@ -53,4 +54,12 @@ def launch_ranks(nproc: int, max_restarts: int, cfg: TrainConfig | None, argv: l
                 raise ConfigError(f"{name} = {total} does not split over --nproc {nproc}: use a multiple of {nproc}")
     env = dict(os.environ)
     env.setdefault("OMP_NUM_THREADS", "1")  # one intra-op thread per rank (docs/training.md, "Threads")
-    return subprocess.run(torchrun_command(nproc, max_restarts, [command, *argv]), env=env).returncode
+    return run_torchrun(nproc, max_restarts, [command, *argv], env=env).returncode
+
+
+def run_torchrun(nproc: int, max_restarts: int, cli_args: list[str], **run_kw) -> subprocess.CompletedProcess:
+    """``torchrun_command`` run to its end (``run_kw``: ``subprocess.run``'s). torchrun's own folders (attempt
+    dirs, a failed rank's error file) go to a folder removed afterwards: left to itself torchrun leaves a
+    /tmp/torchelastic_* folder per launch. A failed rank's error has been printed by then."""
+    with tempfile.TemporaryDirectory(prefix="quadrace_torchrun_") as log_dir:
+        return subprocess.run(torchrun_command(nproc, max_restarts, cli_args, log_dir), **run_kw)

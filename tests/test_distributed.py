@@ -225,10 +225,26 @@ def test_torchrun_hands_the_ranks_their_arguments_untouched(cli_args):
 
     from acmpc.launch import torchrun_command
 
-    cmd = torchrun_command(2, 0, cli_args)
+    cmd = torchrun_command(2, 0, cli_args, "/some/dir")
     assert cmd[1:3] == ["-m", "torch.distributed.run"]
     parsed = get_args_parser().parse_args(cmd[3:])
     assert parsed.module and parsed.training_script == "cli" and parsed.training_script_args == cli_args
+    assert parsed.log_dir == "/some/dir"
+
+
+def test_a_launch_leaves_no_torchrun_folders_behind(tmp_path, monkeypatch):
+    """torchrun keeps attempt folders in a /tmp/torchelastic_* folder of its own that it never removes; launched
+    here its folders go to one that is removed when it ends (the ranks run ``train --help``: 2 s)."""
+    import tempfile
+
+    from acmpc.launch import launch_ranks
+
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    monkeypatch.setenv("TMPDIR", str(tmp))  # the launcher's and the ranks' temporary folders
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp))
+    assert launch_ranks(2, 0, None, ["--help"]) == 0
+    assert sorted(p.name for p in tmp.iterdir()) == []
 
 
 def test_train_nproc_refuses_what_does_not_split_before_starting(tmp_path):

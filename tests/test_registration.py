@@ -102,11 +102,12 @@ def test_single_env_refuses_to_step_after_the_episode_ended():
     env.step(a)  # fine again
 
 
-def test_sb3_ppo_runs_a_few_updates_on_the_batched_world():
+def test_sb3_ppo_runs_a_few_updates_on_the_batched_world(tmp_path):
     """Stable-Baselines3's PPO accepts the adapter as a VecEnv (no per-drone Python envs) and learns from it."""
     pytest.importorskip("stable_baselines3")
     import torch
     from stable_baselines3 import PPO
+    from stable_baselines3.common.logger import configure
     from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
     from quadrace.sb3_vec_env import QuadRaceSB3VecEnv
@@ -116,6 +117,7 @@ def test_sb3_ppo_runs_a_few_updates_on_the_batched_world():
     assert isinstance(venv, VecEnv) and venv.num_envs == 8
     model = PPO("MlpPolicy", VecNormalize(venv), n_steps=32, batch_size=64, n_epochs=2, seed=0, device="cpu",
                 policy_kwargs={"net_arch": [32, 32]})
+    model.set_logger(configure(str(tmp_path / "sb3"), []))  # not SB3's default folder in /tmp, left behind
     before = [p.detach().clone() for p in model.policy.parameters()]
     model.learn(total_timesteps=3 * 8 * 32)
     assert model.num_timesteps == 3 * 8 * 32

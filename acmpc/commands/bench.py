@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import tempfile
 from pathlib import Path
 
 import click
@@ -80,18 +81,18 @@ def bench_tracking(reference: str | None, controller: str, batches: str, as_json
     from quadrace.track import load_track
 
     bs = int_list(batches, "--batches")
-    if reference is None:
-        import tempfile
-
-        reference = str(Path(tempfile.mkdtemp()) / "hover.npz")
-        Reference.hover(load_track("hover"), load_drone("4s"), duration=5.0).save(reference)
     rows = []
-    for b in bs:
-        s = evaluate_controller(controller, reference=reference, episodes=b, chunk=b, plots=False, tracking=tracking)
-        rows.append({"controller": controller, "model": tracking.model if tracking else "rotor", "batch": b,
-                     "ms_per_step": s["controller_ms_per_step"],
-                     "us_per_drone_step": 1e3 * s["controller_ms_per_step"] / b, "success_rate": s["success_rate"],
-                     "track": s["track"]})
+    with tempfile.TemporaryDirectory(prefix="quadrace_bench_") as tmp:  # the default reference, removed after
+        if reference is None:
+            reference = str(Path(tmp) / "hover.npz")
+            Reference.hover(load_track("hover"), load_drone("4s"), duration=5.0).save(reference)
+        for b in bs:
+            s = evaluate_controller(controller, reference=reference, episodes=b, chunk=b, plots=False,
+                                    tracking=tracking)
+            rows.append({"controller": controller, "model": tracking.model if tracking else "rotor", "batch": b,
+                         "ms_per_step": s["controller_ms_per_step"],
+                         "us_per_drone_step": 1e3 * s["controller_ms_per_step"] / b,
+                         "success_rate": s["success_rate"], "track": s["track"]})
     if as_json:
         click.echo(json.dumps(rows))
         return
