@@ -14,6 +14,7 @@ from quadrace import ConfigError, data_dir
 AGENTS = ("acmpc", "acmlp")
 COSTS = ("diag", "cholesky", "full")
 KL_STOPS = ("epoch", "minibatch")
+LR_SCHEDULES = ("linear", "adaptive")
 MPC_MODELS = ("rotor", "ctbr", "ctbr_loop")
 #: the checkout's top-level configs/ (user-facing, as assets/), or ``acmpc/configs`` inside an installed wheel
 CONFIGS_DIR = data_dir(Path(__file__).resolve().parent, "configs", "circle_quick.yaml")
@@ -110,6 +111,11 @@ class TrainConfig:
     lr_final: float = _opt(1e-5, "final learning rate ...")
     lr_anneal_samples: int | None = _opt(20_000_000, "... over this many samples (unset in YAML as null: over the "
                                                      "configured run)")
+    lr_schedule: str = _opt("linear", "'linear' (the paper's: lr to lr_final over lr_anneal_samples) or 'adaptive' "
+                                      "(rsl_rl's KL-adaptive LR: before each gradient step after an update's first, "
+                                      "LR / 1.5 when the minibatch's KL > 2 desired_kl, x 1.5 when < desired_kl / 2, "
+                                      "within [1e-5, 1e-2], carried over iterations from lr)", choices=LR_SCHEDULES)
+    desired_kl: float = _opt(0.01, "the KL per step the adaptive LR holds (rsl_rl's default 0.01)")
     ent_coef: float = _opt(0.001, "entropy bonus coefficient")
     vf_coef: float = _opt(0.5, "value-loss coefficient")
     max_grad_norm: float = _opt(0.5, "gradient-norm clip")
@@ -179,6 +185,10 @@ class TrainConfig:
             raise bad("cost", self.cost, f"must be one of {', '.join(COSTS)}")
         if self.squash not in SQUASHES:
             raise bad("squash", self.squash, f"must be one of {', '.join(SQUASHES)}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise bad("lr_schedule", self.lr_schedule, f"must be one of {', '.join(LR_SCHEDULES)}")
+        if not (math.isfinite(self.desired_kl) and self.desired_kl > 0):
+            raise bad("desired_kl", self.desired_kl, "must be a finite number > 0")
         if self.kl_stop not in KL_STOPS:
             raise bad("kl_stop", self.kl_stop, f"must be one of {', '.join(KL_STOPS)}")
         if self.mpc_model not in MPC_MODELS:

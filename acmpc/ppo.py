@@ -74,6 +74,20 @@ def exploration_collapsed(std: float, init_std: float, success_rate: float, gate
     return std < 0.5 * init_std and not learned
 
 
+ADAPTIVE_LR_MIN, ADAPTIVE_LR_MAX = 1e-5, 1e-2  # rsl_rl's bounds
+
+
+def adapt_lr(lr: float, kl: float, desired_kl: float) -> float:
+    """rsl_rl's KL-adaptive LR: / 1.5 when the step's KL is above twice the desired one, x 1.5 when below half of
+    it, kept in [ADAPTIVE_LR_MIN, ADAPTIVE_LR_MAX]. A PPO step of fixed LR moves the policy by a KL that grows as
+    its std shrinks ((d mu / sigma)^2); this keeps the step's KL near ``desired_kl`` instead."""
+    if kl > 2.0 * desired_kl:
+        return max(ADAPTIVE_LR_MIN, lr / 1.5)
+    if kl < 0.5 * desired_kl:
+        return min(ADAPTIVE_LR_MAX, lr * 1.5)
+    return lr
+
+
 def value_loss(v_new: torch.Tensor, returns: torch.Tensor) -> torch.Tensor:
     return 0.5 * ((v_new - returns) ** 2).mean()
 
@@ -237,15 +251,16 @@ class Trainer:
         if self.is_mpc and cfg.mpve:
             mpve = rollout_predictions(self.env.task, buf.x_pred, buf.x0, buf.u_init, buf.omega0, buf.gate_idx,
                                        buf.obs, cfg.mpc_model, self._normalize)
-        lr = cfg.learning_rate(self.samples, self.iteration)
-        for g in self.opt.param_groups:
-            g["lr"] = lr
+        adaptive = cfg.lr_schedule == "adaptive"
+        # adaptive: the LR the last update ended with (the optimizer's, checkpointed with it; cfg.lr at first)
+        lr = float(self.opt.param_groups[0]["lr"]) if adaptive else cfg.learning_rate(self.samples, self.iteration)
+        self._set_lr(lr)
         mb = self.ctx.shard(min(cfg.minibatch_size, n * self.ctx.world), "minibatch_size")  # per rank
         nxt = torch.as_tensor(next_step_index(buf.dones)) if cfg.smooth_coef else None
         logs: dict[str, list[float]] = {k: [] for k in ("pg_loss", "v_loss", "entropy", "kl", "clipfrac", "mpve_loss",
                                                         "smooth_loss")}
         epochs_run = 0.0
-        kl_each_step = cfg.target_kl is not None and cfg.kl_stop == "minibatch"
+        kl_stop_each_step = cfg.target_kl is not None and cfg.kl_stop == "minibatch"
         stopped = False
         for epoch in range(cfg.epochs):
             if schedule is None:
@@ -263,11 +278,14 @@ class Trainer:
                 # SB3's early stop: this minibatch's KL is the current policy's (after the steps taken so far) against
                 # the rollout policy, so the update ends before a step from a policy already too far away; the first
                 # step always runs (its KL is rounding only). Every rank reads the global mean: they stop together.
-                if kl_each_step and logs["kl"]:
+                if (kl_stop_each_step or adaptive) and logs["kl"]:
                     kl_now = distributed.mean_over_ranks(float(kl), self.ctx)
-                    if kl_now > cfg.target_kl:
+                    if kl_stop_each_step and kl_now > cfg.target_kl:
                         stopped = True
                         break
+                    if adaptive:  # rsl_rl's rule (PPO.update, schedule "adaptive"), on this step's LR
+                        lr = adapt_lr(lr, kl_now, cfg.desired_kl)
+                        self._set_lr(lr)
                 v_loss = value_loss(self.agent.value(flat["obs"][idx]), flat["ret"][idx])
                 ent = dist.entropy().mean()
                 loss = pg + cfg.vf_coef * v_loss - cfg.ent_coef * ent
@@ -305,7 +323,7 @@ class Trainer:
                 if epoch_kl > cfg.target_kl:
                     break
         res = {k: float(np.mean(v)) for k, v in logs.items() if v}
-        res["lr"] = lr
+        res["lr"] = lr  # linear: this update's; adaptive: the last step's
         res["epochs_run"] = epochs_run
         if stopped:
             res["kl_at_stop"] = kl_now  # how far the policy had gone when the update ended (not in "kl": no step)
@@ -315,6 +333,10 @@ class Trainer:
             var = np.var(ret)
             res["explained_variance"] = float(1 - np.var(ret - buf.values) / var) if var > 0 else float("nan")
         return res
+
+    def _set_lr(self, lr: float) -> None:
+        for g in self.opt.param_groups:
+            g["lr"] = lr
 
     # ---------------- diagnostics
     def _std_geomean(self) -> float:

@@ -270,3 +270,45 @@ def test_minibatch_kl_stop_ends_the_update_mid_epoch(tmp_path, agent):
         assert torch.equal(a, b)
     with pytest.raises(ConfigError, match="kl_stop"):
         tiny_cfg(kl_stop="iteration").validate()
+
+
+@pytest.mark.parametrize(("kl", "expected"), [(0.05, 2e-4), (0.021, 2e-4), (0.02, 3e-4), (0.01, 3e-4),
+                                              (0.005, 3e-4), (0.0049, 4.5e-4), (0.0, 4.5e-4)])
+def test_adaptive_lr_follows_the_step_kl(kl, expected):
+    """rsl_rl's rule at desired KL 0.01: / 1.5 above 0.02, x 1.5 below 0.005, unchanged between."""
+    from acmpc.ppo import adapt_lr
+
+    assert adapt_lr(3e-4, kl, 0.01) == pytest.approx(expected)
+
+
+def test_adaptive_lr_stays_in_its_bounds():
+    from acmpc.ppo import ADAPTIVE_LR_MAX, ADAPTIVE_LR_MIN, adapt_lr
+
+    assert adapt_lr(ADAPTIVE_LR_MIN, 1.0, 0.01) == ADAPTIVE_LR_MIN
+    assert adapt_lr(ADAPTIVE_LR_MAX, 0.0, 0.01) == ADAPTIVE_LR_MAX
+
+
+def test_adaptive_lr_moves_within_an_update_and_resumes_where_it_stopped(tmp_path):
+    """lr_schedule 'adaptive': a desired KL far above any step's raises the LR by 1.5 per step after each update's
+    first (2 epochs x 2 minibatches = 3 per update) up to its 1e-2 bound, carried to the next update, saved with the
+    optimizer: a resumed run goes on from it and equals the uninterrupted one."""
+    import json
+
+    cfg = dict(iterations=3, lr_schedule="adaptive", desired_kl=1e6)
+    full = Trainer(tiny_cfg(**cfg), tmp_path / "full", quiet=True)
+    full.train(progress=False)
+    rows = [json.loads(line) for line in (tmp_path / "full" / "metrics.jsonl").read_text().splitlines()]
+    lr0 = tiny_cfg().lr
+    assert [r["lr"] for r in rows] == pytest.approx([lr0 * 1.5 ** 3, lr0 * 1.5 ** 6, 1e-2])  # then the bound
+    part = Trainer(tiny_cfg(**cfg), tmp_path / "part", quiet=True)
+    part.train(progress=False, stop_after=2)
+    del part
+    resumed = Trainer(tiny_cfg(**cfg), tmp_path / "part", resume=True, quiet=True)
+    assert resumed.opt.param_groups[0]["lr"] == pytest.approx(lr0 * 1.5 ** 6)
+    resumed.train(progress=False)
+    for a, b in zip(full.agent.state_dict().values(), resumed.agent.state_dict().values(), strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    with pytest.raises(ConfigError, match="desired_kl"):
+        tiny_cfg(desired_kl=0.0).validate()
+    with pytest.raises(ConfigError, match="lr_schedule"):
+        tiny_cfg(lr_schedule="cosine").validate()
