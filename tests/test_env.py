@@ -236,3 +236,29 @@ def test_reset_randomization_ranges_apply_per_drone():
     assert np.all((m >= 0.8) & (m <= 1.2)) and np.unique(m).size == 16
     assert np.all((env.sim.aero.tau >= 0.02) & (env.sim.aero.tau <= 0.04))
     assert np.all(env.sim.delay_steps <= 16) and np.unique(env.sim.delay_steps).size > 1
+
+
+@pytest.mark.parametrize("side", [3.0, 0.5])
+def test_start_positions_are_uniform_in_the_start_cube(side):
+    """Table I's starts: uniform in a cube of ``side`` m around the track's start centre, independently per axis.
+    4,096 starts (16 resets x 256 drones): inside the cube, mean and variance of U(-side/2, side/2) (side^2 / 12)
+    within 4 standard errors, a Kolmogorov-Smirnov distance below the 1 % critical value 1.63 / sqrt(n), the axes
+    uncorrelated."""
+    env = QuadRaceVectorEnv("horizontal", 256, config=EnvConfig(start_cube=side), seed=0)
+    centre = env.task.start_centre()
+    starts = []
+    for k in range(16):
+        env.reset(seed=k)
+        starts.append(env.sim.state().p - centre)
+    d = np.concatenate(starts)  # (4096, 3) m
+    n = len(d)
+    assert np.all(np.abs(d) <= side / 2 + 1e-9)
+    var_u = side ** 2 / 12
+    assert np.all(np.abs(d.mean(0)) < 4 * np.sqrt(var_u / n))
+    assert np.all(np.abs(d.var(0) - var_u) < 4 * var_u * np.sqrt(0.8 / n))  # var of (x - mu)^2 is 0.8 var_u^2
+    u = np.sort(d / side + 0.5, axis=0)  # on [0, 1]
+    grid = np.arange(1, n + 1)[:, None] / n
+    ks = np.maximum(np.abs(grid - u), np.abs(grid - 1 / n - u)).max(0)
+    assert np.all(ks < 1.63 / np.sqrt(n)), ks
+    c = np.corrcoef(d.T)
+    assert np.all(np.abs(c[np.triu_indices(3, 1)]) < 4 / np.sqrt(n))
