@@ -16,7 +16,10 @@ from __future__ import annotations
 
 import contextlib
 import datetime
+import gc
 import os
+import time
+import warnings
 from dataclasses import dataclass
 from typing import Any
 
@@ -223,16 +226,33 @@ def global_logs(res: dict[str, float], ret: np.ndarray, values: np.ndarray, ctx:
     return out
 
 
-def shutdown(ctx: DistContext) -> None:
-    """Leave the process group after a run every rank finished: a barrier (every rank is done with its
-    collectives), then destroy it, which joins Gloo's threads (see ``join_group``)."""
-    if ctx.active:
-        import torch.distributed as dist
+GLOO_EXIT_WAIT_S = 5.0  # how long shutdown waits for Gloo's threads to end
 
-        if dist.is_initialized():
-            with _peers(ctx):
-                dist.barrier()
-            dist.destroy_process_group()
+
+def shutdown(ctx: DistContext) -> int:
+    """Leave the process group after a run every rank finished: a barrier (every rank is done with its
+    collectives), then destroy it, which ends Gloo's threads (see ``join_group``), and wait up to
+    ``GLOO_EXIT_WAIT_S`` until they are gone (a collection of cycles after 0.5 s, in case one still holds the
+    group). Once in a full test run here a thread was still listed right after the destroy. Returns the Gloo
+    threads left (0 unless the wait timed out; then a warning says the exit may abort)."""
+    if not ctx.active:
+        return 0
+    import torch.distributed as dist
+
+    if dist.is_initialized():
+        with _peers(ctx):
+            dist.barrier()
+        dist.destroy_process_group()
+    t0, collected = time.monotonic(), False
+    while (left := gloo_threads()) and time.monotonic() - t0 < GLOO_EXIT_WAIT_S:
+        if not collected and time.monotonic() - t0 > 0.5:
+            gc.collect()
+            collected = True
+        time.sleep(0.01)
+    if left:
+        warnings.warn(f"rank {ctx.rank}: {left} Gloo thread(s) still running {GLOO_EXIT_WAIT_S:.0f} s after "
+                      "leaving the process group; the process may abort at exit", RuntimeWarning, stacklevel=2)
+    return left
 
 
 def restarted_by_launcher() -> bool:

@@ -82,8 +82,7 @@ def _rank_update(rank: int, port: int, tmp: str, buf: dict, last_value: np.ndarr
     # gone before this rank exits right after its last collective: left running, they made about half of these
     # runs abort at interpreter exit (distributed.join_group)
     assert gloo_threads() > 0 or not os.path.isdir("/proc/self/task")
-    shutdown(ctx)
-    assert gloo_threads() == 0
+    assert shutdown(ctx) == 0 and gloo_threads() == 0
 
 
 def _fields(buf: Rollout) -> dict:
