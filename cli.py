@@ -14,7 +14,7 @@ from acmpc.commands.bench import bench_mpc, bench_mpc_accuracy, bench_tracking, 
 from acmpc.commands.evaluate import eval_cmd, replay, view
 from acmpc.commands.studies import plan, study
 from acmpc.commands.train import checkpoint, train
-from hil.commands import bench_policy_cmd, export_cmd, fly
+from hil.commands import bench_policy_cmd, export_cmd, fly, fly_check_cmd
 from quadrace.commands import aero, bench_env, track
 
 
@@ -32,7 +32,7 @@ def bench() -> None:
 for name, command in {"env": bench_env, "mpc": bench_mpc, "mpc-accuracy": bench_mpc_accuracy,
                       "tracking": bench_tracking, "train": bench_train, "policy": bench_policy_cmd}.items():
     bench.add_command(command, name)
-for command in (train, eval_cmd, replay, plan, study, checkpoint, track, view, export_cmd, fly, aero):
+for command in (train, eval_cmd, replay, plan, study, checkpoint, track, view, export_cmd, fly, fly_check_cmd, aero):
     main.add_command(command)
 
 

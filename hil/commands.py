@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import sys
+from pathlib import Path
 
 import click
 
@@ -66,8 +67,16 @@ def export_cmd(run: str, out: str, card: bool) -> None:
 @click.option("--model", default="realistic", show_default=True, help="px4-sitl aero model: nominal|realistic")
 @click.option("--laps", default=None, type=int,
               help="laps to fly (default: the track's); hover: hold for N x the track's time_limit")
-@click.option("--max-tilt", "max_tilt", type=float, default=80.0, show_default=True,
-              help="safety envelope: tilt (deg) above which the flight lands; racing policies launch at ~88")
+@click.option("--max-tilt", "max_tilt", type=float, default=None,
+              help="race tilt limit (deg) above which the flight brakes and lands; default: the policy's envelope "
+                   "(its card) + 25 deg, 80 for built-in controllers")
+@click.option("--max-speed", "max_speed", type=float, default=None,
+              help="race speed limit (m/s); default: the policy's envelope x 1.25 + 2 m/s")
+@click.option("--force-ending", default=None, metavar="KIND@SECONDS",
+              help="SITL test of an ending: tilt|fence|abort|link forced at this race time (s)")
+@click.option("--other-track", is_flag=True, help="fly a policy on a track other than the one it was trained for")
+@click.option("--restore", is_flag=True, help="only put back the PX4 parameters a killed flight left changed "
+              "(its restore file), then exit")
 @click.option("--dry-run", is_flag=True, help="everything but arming")
 @click.option("--keep-logs", is_flag=True, help="keep PX4's work folder (default: its log and ULog go to --out)")
 @click.option("--video", default=None, help="after landing, render the flight log to this .mp4/.gif (MUJOCO_GL=egl)")
@@ -83,7 +92,8 @@ def export_cmd(run: str, out: str, card: bool) -> None:
 def fly(hil_target: str, policy: str, controller: str | None, reference: str | None, tracking,
         track_name: str, drone: str,
         connect: str, mocap: str | None,
-        state_source: str, px4_build: str | None, model: str, laps: int | None, max_tilt: float, dry_run: bool,
+        state_source: str, px4_build: str | None, model: str, laps: int | None, max_tilt: float | None,
+        max_speed: float | None, force_ending: str | None, other_track: bool, restore: bool, dry_run: bool,
         keep_logs: bool, video: str | None, operator: str | None, no_px4_fence: bool, fence_speed: float, yes: bool,
         out: str) -> None:
     """Fly a policy through PX4 offboard (body rates + collective thrust). See docs/hil.md.
@@ -109,8 +119,18 @@ def fly(hil_target: str, policy: str, controller: str | None, reference: str | N
 
     args = FlyArgs(hil=hil_target, policy=policy, track=track_name, drone=drone, connect=connect, mocap=mocap,
                    state_source=state_source, px4_build=px4_build, model=model, laps=laps, dry_run=dry_run,
-                   yes=yes or hil_target != "real", out=out, max_tilt_deg=max_tilt, keep_logs=keep_logs, video=video,
+                   yes=yes or hil_target != "real", out=out, max_tilt_deg=max_tilt, max_speed=max_speed,
+                   other_track=other_track, force_ending=force_ending, keep_logs=keep_logs, video=video,
                    operator=operator, no_px4_fence=no_px4_fence, fence_speed=fence_speed, tracking=tracking)
+    if restore:
+        from hil.fly import restore_params
+
+        try:
+            restore_params(args, echo=click.echo)
+        except (OffboardError, LinkError) as exc:
+            click.echo(f"error: {exc}", err=True)
+            sys.exit(2)
+        return
     try:
         r = run_flight(args, echo=click.echo)
     except (OffboardError, LinkError) as exc:
@@ -119,6 +139,9 @@ def fly(hil_target: str, policy: str, controller: str | None, reference: str | N
     laps_txt = ", ".join(f"{t:.2f} s" for t in r.lap_times) or "-"
     click.echo(f"gates passed {r.gates_passed}/{r.gates_total}, laps {laps_txt}, crash {'YES' if r.crashed else 'no'}"
                f", trigger {r.trigger or '-'}, landed {r.landed}")
+    if r.gate_clearance:
+        click.echo(f"gate clearance (true crossings, m to the opening's edge): min {r.gate_clearance['min']:.2f}, "
+                   f"mean {r.gate_clearance['mean']:.2f}; max tilt {r.max_tilt_deg} deg; limits {r.limits}")
     click.echo(f"hover thrust {r.hover_thrust} (theory {r.hover_thrust_theory:.4f}); files: {r.files}")
     if r.loop_period_ms:
         click.echo("control loop period mean {mean:.2f} ms, p99 {p99:.2f} ms, max {max:.2f} ms".format(
@@ -135,3 +158,35 @@ def fly(hil_target: str, policy: str, controller: str | None, reference: str | N
                    "second half mean {second_half_mean:.3f} m / max {second_half_max:.3f} m".format(**r.hold_error_m))
     sys.exit(0 if r.ok or dry_run else 1)
 
+
+
+@click.command("fly-check")
+@click.option("--px4-build", required=True, envvar="QUADRACE_PX4_BUILD", help="PX4 SITL build folder (bin/px4, etc/)")
+@click.option("--policy", "policies", multiple=True, help="shipped name or .qpol (repeatable); default: every shipped")
+@click.option("--state", "states", multiple=True, type=click.Choice(["mocap", "px4"]),
+              help="state source(s) to fly each policy on (repeatable); default: both")
+@click.option("--repeats", default=1, show_default=True, type=click.IntRange(1, 20))
+@click.option("--endings", default="", show_default=True, metavar="KIND,...",
+              help="also force these endings (tilt, fence, abort, link) in the race, one flight each per track")
+@click.option("--ending-at", default=2.0, show_default=True, type=click.FloatRange(0.0, 60.0),
+              help="race time (s) of the forced endings")
+@click.option("--out", required=True, help="folder: one sub-folder per flight, table.md, flights.json")
+@friendly_errors
+def fly_check_cmd(px4_build: str, policies: tuple[str, ...], states: tuple[str, ...], repeats: int, endings: str,
+                  ending_at: float, out: str) -> None:
+    """Fly policies on PX4 SITL with the default `fly` command, one at a time, and tabulate every flight:
+    gates, lap (simulation clock) against the card's, gate clearance, tilt, ending, landing, PX4 failsafes."""
+    from hil.fly_check import STATES, fly_check, plan_flights
+    from hil.shipped import resolve, shipped
+
+    names = list(policies) or list(shipped())
+    for p in names:
+        resolve(p)  # an unknown name is refused before anything flies
+    kinds = tuple(k for k in endings.split(",") if k)
+    try:
+        flights = plan_flights(names, tuple(states) or STATES, repeats, kinds, ending_at)
+    except ValueError as exc:
+        raise ConfigError(f"--endings: {exc}") from None
+    rows = fly_check(flights, px4_build, out, echo=click.echo)
+    click.echo(Path(out, "table.md").read_text())
+    sys.exit(0 if all(r["pass"] for r in rows) else 1)

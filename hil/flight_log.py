@@ -14,19 +14,38 @@ from quadrace.track import Track
 
 
 class FlightLog:
-    """Per-tick arrays; saved as npz + CSV + PNG plots."""
+    """Per-tick arrays; saved as npz + CSV + PNG plots. With ``stream`` every row is also appended to that CSV
+    as it is logged (flushed every ``FLUSH_ROWS``), so a killed flight leaves a readable partial log; ``save``
+    removes it once the full record is written."""
 
     COLS = ("t", "phase", "px", "py", "pz", "vx", "vy", "vz", "qw", "qx", "qy", "qz", "wx", "wy", "wz",
             "c", "cmd_wx", "cmd_wy", "cmd_wz", "thrust", "gate")
+    FLUSH_ROWS = 25  # 0.5 s at 50 Hz
 
-    def __init__(self) -> None:
+    def __init__(self, stream: Path | None = None) -> None:
         self.rows: list[list[float]] = []
+        self.stream = stream
+        self._fh = None
 
     def add(self, t: float, phase: int, s: VehicleState, action: np.ndarray, thrust: float, gate: int) -> None:
-        self.rows.append([t, phase, *s.p, *s.v, *s.q, *s.omega, *action, thrust, gate])
+        row = [t, phase, *s.p, *s.v, *s.q, *s.omega, *action, thrust, gate]
+        self.rows.append(row)
+        if self.stream is not None:
+            if self._fh is None:
+                self._fh = open(self.stream, "w")  # noqa: SIM115 - open for the whole flight
+                self._fh.write(",".join(self.COLS) + "\n")
+            self._fh.write(",".join(repr(float(x)) for x in row) + "\n")
+            if len(self.rows) % self.FLUSH_ROWS == 0:
+                self._fh.flush()
+
+    def close_stream(self) -> None:
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
 
     def save(self, out: Path, track: Track, truth: list[np.ndarray] | None = None) -> dict[str, str]:
         out.mkdir(parents=True, exist_ok=True)
+        self.close_stream()
         a = np.array(self.rows) if self.rows else np.zeros((0, len(self.COLS)))
         files = {"npz": str(out / "flight.npz"), "csv": str(out / "flight.csv")}
         extra = {"truth_p": np.array(truth)} if truth else {}
@@ -34,6 +53,8 @@ class FlightLog:
         np.savetxt(files["csv"], a, delimiter=",", header=",".join(self.COLS), comments="")
         if len(a):
             files["png"] = str(self._plot(a, out / "flight.png", track, np.array(truth) if truth else None))
+        if self.stream is not None and self.stream.exists():
+            self.stream.unlink()  # the full record is written
         return files
 
     def _plot(self, a: np.ndarray, path: Path, track: Track, truth: np.ndarray | None) -> Path:

@@ -6,11 +6,13 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from hil.flight_log import render_flight_video
+from hil.frames import tilt_angle
 from hil.mavlink_io import LinkError, MavLink
 from hil.offboard import OffboardError
 from hil.px4_bridge import BridgeConfig, Px4Bridge, SimWorld
@@ -41,8 +43,11 @@ class FlyArgs:
     yes: bool = False  # skip the interactive checklist confirmation (SITL default)
     realtime_factor: float = 1.0
     seed: int = 0
-    max_tilt_deg: float = 80.0  # safety envelope tilt limit (racing policies launch at ~88 deg: docs/hil.md)
-    keep_logs: bool = False  # keep PX4's temp work folder (else its console log and ULog are copied to out/)
+    max_tilt_deg: float | None = None  # race tilt limit, deg; None: from the policy's envelope (hil.flight_envelope)
+    max_speed: float | None = None  # race speed limit, m/s; None: from the policy's envelope
+    other_track: bool = False  # fly a policy on a track other than the one it was trained for
+    force_ending: str | None = None  # SITL tests: KIND@SECONDS, KIND in FORCED_ENDINGS (hil.runtime Flight._force)
+    keep_logs: bool = False  # keep PX4's whole work folder in out/ (its console log and ULog are always copied)
     video: str | None = None  # render the flight log to this .mp4 / .gif after landing
     operator: str | None = None  # MAVSDK link to PX4 for its own geofence and the ULog (hil.px4_operator)
     no_px4_fence: bool = False  # real: fly without PX4's own geofence (must be asked for explicitly)
@@ -51,8 +56,15 @@ class FlyArgs:
 
     def validate(self) -> None:
         """Refuse flight arguments that would silently disable a check or never end (ConfigError -> exit 2)."""
-        if not (math.isfinite(self.max_tilt_deg) and 0.0 < self.max_tilt_deg <= 180.0):
+        tilt = self.max_tilt_deg
+        if tilt is not None and not (math.isfinite(tilt) and 0.0 < tilt <= 180.0):
             raise ConfigError(f"--max-tilt must be a number in (0, 180] degrees, got {self.max_tilt_deg}")
+        if self.max_speed is not None and not (math.isfinite(self.max_speed) and 0.0 < self.max_speed <= 100.0):
+            raise ConfigError(f"--max-speed must be a number in (0, 100] m/s, got {self.max_speed}")
+        if self.force_ending is not None:
+            parse_force_ending(self.force_ending)
+            if self.hil == "real":
+                raise ConfigError("--force-ending is a test of SITL's endings; refused on a real vehicle")
         if self.laps is not None and not (1 <= self.laps <= 1000):
             raise ConfigError(f"--laps must be an integer in [1, 1000], got {self.laps}")
         if not (math.isfinite(self.realtime_factor) and self.realtime_factor > 0):
@@ -82,31 +94,42 @@ def fly(args: FlyArgs, echo: Callable[[str], None] = print,
         import torch
 
         torch.set_num_threads(1)
-    envelope = replace(Envelope.for_track(track.box_min, track.box_max), max_tilt_deg=args.max_tilt_deg)
+    check_policy_track(policy, track, args.other_track)
+    limits = race_limits(args, policy, echo)
+    echo(f"race limits: {limits.describe()}")
+    envelope = replace(Envelope.for_track(track.box_min, track.box_max), max_tilt_deg=limits.max_tilt_deg,
+                       max_speed=limits.max_speed)
+    Path(args.out).mkdir(parents=True, exist_ok=True)  # before anything flies: the log streams into it
     cfg = FlightConfig(hil=args.hil, connect=args.connect, dry_run=args.dry_run, laps=args.laps, out=args.out,
                        state_source=args.state_source, envelope=envelope, operator=args.operator,
-                       fence_speed=args.fence_speed)
+                       fence_speed=args.fence_speed,
+                       restore_params=not (args.hil == "px4-sitl" and args.px4_build),  # that PX4 dies with us
+                       force_ending=parse_force_ending(args.force_ending) if args.force_ending else None)
     if args.hil == "real":
         return _fly_real(args, cfg, drone, track, policy, echo, confirm)
-    px4 = Px4Process(args.px4_build, args.hil, speed_factor=args.realtime_factor, keep=args.keep_logs) \
-        if args.px4_build else None
+    # PX4's work folder lives in --out: a killed `fly` leaves its ULog there, and no later flight deletes it
+    px4 = Px4Process(args.px4_build, args.hil, speed_factor=args.realtime_factor, keep=args.keep_logs,
+                     parent=args.out) if args.px4_build else None
     bridge = truth = None
     state_fn = on_tick = None
     if args.hil == "px4-sitl":
         from quadrace.sim import Simulator
 
-        sim = Simulator(drone, track, 1, args.model, seed=args.seed) if _takes_seed() else \
-            Simulator(drone, track, 1, args.model)
+        sim = Simulator(drone, track, 1, args.model)
         start = task.start_centre()
         sim.set_state(np.array([0]), np.array([[start[0], start[1], float(drone.collision_half_size[2])]]),
                       quat_from_yaw(track.start_yaw)[None], rotor_speed=np.zeros((1, 4)))
         bridge = Px4Bridge(SimWorld(sim), BridgeConfig(realtime_factor=args.realtime_factor, seed=args.seed))
-        truth, gate = [], {"idx": 0}
+        truth, gate = [], {"idx": 0, "clearance": [], "max_tilt": 0.0}
 
         def observe(prev: VehicleState, s: VehicleState, motors: np.ndarray) -> None:
             if len(truth) == 0 or s.t - truth[-1][3] >= 0.02:
                 truth.append(np.array([*s.p, s.t]))
+            gate["max_tilt"] = max(gate["max_tilt"], float(np.degrees(tilt_angle(s.q))))
             if bool(task.advance(np.array([gate["idx"]]), prev.p[None], s.p[None])[0]):
+                if track.num_gates:  # how close to the frame the true path passed (m, to the opening's edge)
+                    c = track.crossing_clearance(np.array([gate["idx"]]), prev.p[None], s.p[None])[0]
+                    gate["clearance"].append(round(float(c), 3))
                 gate["idx"] += 1
 
         bridge.add_observer(observe)
@@ -133,9 +156,11 @@ def fly(args: FlyArgs, echo: Callable[[str], None] = print,
     try:
         flight = Flight(cfg, drone, track, policy, state_fn=state_fn, on_tick=on_tick,
                         thrust_drone=None, echo=echo)
+        flight.result.limits = limits.describe()
         if bridge is not None:  # PX4's local origin is its first GPS fix; place it in our world through home
             flight.origin_from_lla = lambda lat, lon, alt: bridge.sensors.local(lat, lon, alt)
             flight.lla_from_world = bridge.sensors.geodetic
+            flight.sim_clock = lambda: bridge.time_usec * 1e-6  # lockstep: PX4's clock is the world's
         else:  # SIH: the virtual track is laid out so that PX4's boot point is the track's start (x, y)
             start = task.start_centre()
             flight.origin_offset = np.array([start[0], start[1], 0.0])
@@ -146,12 +171,16 @@ def fly(args: FlyArgs, echo: Callable[[str], None] = print,
             result.gates_passed = gate["idx"]
             result.crashed = bool(bridge.stats.crash)
             result.bridge = bridge.stats.summary() | {"rtf": _rtf(bridge)}
+            result.max_tilt_deg = round(gate["max_tilt"], 1)
+            result.gate_clearance = clearance_summary(gate["clearance"])
         else:
             result.gates_passed = policy.gate_idx
-        if px4 is not None:  # the flight is over: stop PX4 so that its ULog is complete, then keep or copy it
+        if px4 is not None:  # the flight is over: stop PX4 so that its ULog is complete, then copy it to --out
             px4.stop(remove=False)
-            result.files |= {"ulog": str(px4.ulog()), "px4_log": str(px4.log_path)} if args.keep_logs else \
-                px4.save_logs(args.out)
+            result.files |= px4.save_logs(args.out)
+            if args.keep_logs:
+                result.files["px4_workdir"] = str(px4.workdir)
+            result.px4_failsafes = px4_failsafes(px4.log_path)
         result = save_result(result, flight.log, args.out, track, truth)
         if args.video:
             render_flight_video(result, args.video, args.track, args.drone)
@@ -164,12 +193,72 @@ def fly(args: FlyArgs, echo: Callable[[str], None] = print,
             px4.stop()
 
 
-def _takes_seed() -> bool:
-    import inspect
+FORCED_ENDINGS = ("tilt", "fence", "abort", "link")
 
-    from quadrace.sim import Simulator
 
-    return "seed" in inspect.signature(Simulator.__init__).parameters
+def parse_force_ending(text: str) -> tuple[str, float]:
+    """``KIND@SECONDS`` (race time) -> (kind, seconds); ConfigError naming the value otherwise."""
+    kind, _, at = text.partition("@")
+    try:
+        t = float(at)
+    except ValueError:
+        t = float("nan")
+    if kind not in FORCED_ENDINGS or not (math.isfinite(t) and 0.0 <= t <= 600.0):
+        raise ConfigError(f"--force-ending must be KIND@SECONDS with KIND one of {', '.join(FORCED_ENDINGS)} and "
+                          f"SECONDS in [0, 600], got {text!r}")
+    return kind, t
+
+
+def check_policy_track(policy: PolicyRunner, track, allow_other: bool) -> None:
+    """A policy flies the track it was trained for (its manifest's): another one of the same kind is refused
+    unless asked for (--other-track), since the observation names gates the policy has never seen."""
+    if policy.exported is None:
+        return
+    trained = policy.exported.manifest.get("track", {}).get("name")
+    if trained is not None and trained != track.name:
+        if not allow_other:
+            raise ConfigError(f"{policy.spec}: the policy was trained on track {trained!r}, not {track.name!r} "
+                              f"(--track {trained}, or --other-track to fly it anyway)")
+
+
+def race_limits(args: FlyArgs, policy: PolicyRunner, echo: Callable[[str], None]):
+    """The race-phase tilt / speed limits: from the policy's flight envelope (its card, else measured now in our
+    world) with a margin; builtin and model-based controllers keep 80 deg and no speed limit; --max-tilt and
+    --max-speed override."""
+    from hil.flight_envelope import SafetyLimits, envelope_for_policy, limits_from_envelope
+
+    if policy.exported is not None:
+        env, where = envelope_for_policy(policy.spec, echo=echo)
+        limits = limits_from_envelope(env, where)
+    else:
+        limits = SafetyLimits(max_tilt_deg=80.0, max_speed=None, source="default for built-in controllers")
+    if args.max_tilt_deg is not None or args.max_speed is not None:
+        limits = SafetyLimits(max_tilt_deg=limits.max_tilt_deg if args.max_tilt_deg is None else args.max_tilt_deg,
+                              max_speed=limits.max_speed if args.max_speed is None else args.max_speed,
+                              source=f"--max-tilt / --max-speed over {limits.source}")
+    return limits
+
+
+def clearance_summary(values: list[float]) -> dict[str, Any]:
+    """Gate clearance of a flight's true crossings (m to the opening's edge): min, mean and each."""
+    if not values:
+        return {}
+    return {"min": min(values), "mean": round(float(np.mean(values)), 3), "each": values}
+
+
+def px4_failsafes(log_path) -> list[str]:
+    """PX4's failsafe messages from its console log ("Failsafe: ..." lines), in order, de-duplicated."""
+    out: list[str] = []
+    try:
+        text = Path(log_path).read_text(errors="replace")
+    except OSError:
+        return out
+    for line in text.splitlines():
+        if "ailsafe" in line:
+            msg = line.split("]", 1)[-1].strip() if "]" in line else line.strip()
+            if msg not in out:
+                out.append(msg)
+    return out
 
 
 def _rtf(bridge: Px4Bridge) -> float:
@@ -237,3 +326,26 @@ def _ask(text: str, echo: Callable[[str], None], yes: bool) -> bool:
     import click
 
     return click.confirm("All items checked?", default=False)
+
+
+def restore_params(args: FlyArgs, echo: Callable[[str], None] = print) -> list[str]:
+    """``quadrace fly --restore``: connect, put back the parameters a killed flight journaled for this vehicle
+    (hil.param_journal), exit. Returns the names restored."""
+    from hil.offboard import Offboard
+    from hil.param_journal import ParamJournal, restore
+
+    link = MavLink(args.connect)
+    try:
+        off = Offboard(link)
+        off.connect(30.0)
+        journal = ParamJournal.load(args.hil, off.target_system)
+        if journal is None:
+            echo(f"nothing to restore for {args.hil} system {off.target_system}")
+            return []
+        failed = restore(journal, off.set_param, off.read_param_value)
+        if failed:
+            raise OffboardError(f"could not restore {', '.join(failed)} (kept in {journal.path})")
+        echo(f"PX4 parameters put back: {', '.join(sorted(journal.params))}")
+        return sorted(journal.params)
+    finally:
+        link.close()

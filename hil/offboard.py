@@ -224,6 +224,13 @@ class Offboard:
             raise OffboardError(f"PX4 has no parameter {name} (no PARAM_VALUE within {timeout:.1f} s)")
         return self.tel.params[name]
 
+    def read_param_value(self, name: str, timeout: float = 2.0) -> float:
+        """The parameter's value (PX4 sends int parameters byte-wise in the float field: decoded here)."""
+        wire, ptype = self.read_param(name, timeout)
+        if ptype == MAV.MAV_PARAM_TYPE_REAL32:
+            return float(wire)
+        return float(struct.unpack("<i", struct.pack("<f", wire))[0])
+
     def set_param(self, name: str, value: float, timeout: float = 2.0) -> None:
         """PARAM_SET with PX4's byte-wise int encoding; confirmed by the PARAM_VALUE echo."""
         if not math.isfinite(float(value)):

@@ -36,6 +36,7 @@ from quadrace import ConfigError
 
 # PX4's GF_ACTION values as PX4's parameter reference lists them (not PX4's MAVLink FENCE_ACTION enum, which
 # numbers differently); not checked against a PX4 build here (none could be fetched): verify on the vehicle
+GF_PARAM_NAMES = ("GF_ACTION", "GF_MAX_VER_DIST", "GF_PREDICT")  # what install_fence sets (FenceSpec.params)
 GF_ACTIONS = {"none": 0, "warning": 1, "hold": 2, "return": 3, "terminate": 4, "land": 5}
 LATLON_STEP = 1e-7  # deg: PX4 stores fence vertices as int32 1e7 deg
 

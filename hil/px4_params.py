@@ -26,19 +26,24 @@ def hover_thrust(drone: DroneParams) -> float:
     return float(drone.mass * drone.gravity / drone.collective_thrust_max)
 
 
-def px4_params_for(drone: DroneParams, sitl: bool) -> dict[str, float | int]:
+def px4_params_for(drone: DroneParams, sitl: bool, real: bool = False) -> dict[str, float | int]:
     """PX4 parameters for flying ``drone`` in body-rate offboard (names/values explained in docs/hil.md).
 
-    Safety ones always; the airframe geometry, thrust and rate-loop gains only for our SITL world (on a real
-    vehicle they come from its own tuning). The rate loop is set to the training inner loop
-    (``quadrace.rate_controller``: torque = J rate_gain (omega_cmd - omega), no integrator, no filtering):
-    P = J rate_gain / px4_torque_units, I = D = FF = 0 and PX4's 2 Hz yaw-torque low-pass off.
+    On a real vehicle only what the flight needs: Land on offboard loss, after 0.5 s (its RC, data-link and
+    hover-thrust settings stay the owner's). In simulation (SIH, our SITL world) also no RC required and no
+    data-link action; for our SITL world the airframe geometry, thrust and the rate loop set to the training
+    inner loop (``quadrace.rate_controller``: torque = J rate_gain (omega_cmd - omega), no integrator, no
+    filtering): P = J rate_gain / px4_torque_units, I = D = FF = 0 and PX4's 2 Hz yaw-torque low-pass off.
     """
     params: dict[str, float | int] = {
         "COM_OBL_RC_ACT": 4,  # offboard loss -> Land (PX4's default with no RC falls back to Return = climb)
         "COM_OF_LOSS_T": 0.5,
+    }
+    if real:
+        return params
+    params |= {
         "MPC_THR_HOVER": round(hover_thrust(drone), 4),  # land detector + hover-thrust estimator init
-        "COM_RC_IN_MODE": 4,  # no RC required (SITL / mocap lab)
+        "COM_RC_IN_MODE": 4,  # no RC in simulation (never on a real vehicle: the safety pilot's RC stays on)
         "NAV_DLL_ACT": 0,
     }
     if not sitl:

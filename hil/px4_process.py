@@ -2,9 +2,10 @@
 test. This does not build PX4; point it at a build folder (the one holding ``bin/px4`` and ``etc/``).
 
 PX4 never outlives us: on Linux the child gets ``PR_SET_PDEATHSIG = SIGKILL`` (the kernel kills it when the
-process that started it dies, ``kill -9`` included), and ``stop`` ends it. Its work folder (a temp folder,
-~8 MB per flight) is removed by ``stop`` unless ``keep`` is set; folders left by a killed run are removed by the
-next start (each holds ``owner.pid``; one whose owner is gone is stale).
+process that started it dies, ``kill -9`` included), and ``stop`` ends it. Its work folder (~8 MB per flight;
+``fly`` puts it in the flight's --out) is removed by ``stop`` unless ``keep`` is set; temp-folder ones left by a
+killed run are removed by the next start (each holds ``owner.pid``; one whose owner is gone is stale), folders in
+a flight's --out never.
 """
 
 from __future__ import annotations
@@ -60,7 +61,10 @@ class Px4Process:
     """PX4 SITL as a child process: stdout/stderr to ``<workdir>/px4.log``; ULogs under ``<workdir>/rootfs/log``."""
 
     def __init__(self, build_dir: str | Path, target: str, workdir: str | Path | None = None,
-                 speed_factor: float = 1.0, keep: bool = False):
+                 speed_factor: float = 1.0, keep: bool = False, parent: str | Path | None = None):
+        """``workdir``: a folder of the caller's (kept); else a new ``quadrace_px4_*`` folder in ``parent`` (a
+        flight's --out: never swept, so a killed flight's ULog stays) or in the temp folder (swept when stale);
+        removed by ``stop`` unless ``keep``."""
         self.build = Path(build_dir)
         self.binary = self.build / "bin" / "px4"
         if not self.binary.exists() or not (self.build / "etc").is_dir():
@@ -71,9 +75,11 @@ class Px4Process:
         self.target, self.speed_factor = target, speed_factor
         self.own_workdir = workdir is None
         self.keep = keep or workdir is not None  # a folder the caller named is the caller's
-        if self.own_workdir:
+        if self.own_workdir and parent is None:
             remove_stale_workdirs()
-        self.workdir = Path(workdir or tempfile.mkdtemp(prefix=WORKDIR_PREFIX))
+        if workdir is None and parent is not None:
+            Path(parent).mkdir(parents=True, exist_ok=True)
+        self.workdir = Path(workdir or tempfile.mkdtemp(prefix=WORKDIR_PREFIX, dir=parent))
         (self.workdir / "owner.pid").write_text(str(os.getpid()))
         self.proc: subprocess.Popen | None = None
 

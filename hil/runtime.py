@@ -3,7 +3,10 @@
 Phases (50 Hz, deadline-monitored, safety-checked every tick):
     connect -> parameters -> wait for a state -> stream idle >= 1 s -> arm -> OFFBOARD -> take off to the track
     start (hand-written position controller) -> race (the policy) -> descend -> PX4 Land -> disarmed.
-Any envelope trigger sends PX4 Land or Hold and ends the flight with that cause. Ctrl-C once: land; twice: disarm.
+Any trigger in the air (tilt, speed, geofence, crash, policy failure, lost mocap, Ctrl-C) is recorded and the
+vehicle is stopped by our own brake in OFFBOARD (on PX4's estimate if our source is gone), then descends and lands;
+PX4's Land / Hold only when quadrace has no state or no link. quadrace disarms only on the ground, or on a second
+Ctrl-C (a kill the operator asked for).
 ``--hil px4-sitl`` runs our MuJoCo world as PX4's lockstep simulator in a thread (``hil.px4_bridge``).
 """
 
@@ -12,6 +15,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 
@@ -29,13 +33,18 @@ from hil.flight_config import (
 from hil.flight_log import FlightLog, link_summary, race_summary, save_result, stats_ms
 from hil.mavlink_io import MAV, LinkError, MavLink
 from hil.offboard import Offboard, OffboardError
+from hil.param_journal import ParamChange, ParamJournal, apply_changes, plan_changes, restore
 from hil.policy_runner import PolicyRunner
 from hil.px4_params import hover_thrust, normalized_thrust, px4_params_for
-from hil.safety import DISARM, HOLD, Envelope, SafetyMonitor, Trigger
+from hil.safety import DISARM, HOLD, LAND, PX4, Envelope, SafetyMonitor, Trigger
 from hil.state import VehicleState
 from quadrace import ConfigError
 from quadrace.drone import DroneParams
 from quadrace.track import Track
+
+PARTIAL_LOG = "flight_partial.csv"  # the streamed log; replaced by flight.npz / flight.csv when the flight ends
+LAND_PATIENCE_S = 60.0  # s more to wait for PX4's Land before handing the vehicle over to it
+LINK_CUT_S = 2.0  # a forced link cut: longer than COM_OF_LOSS_T (0.5 s) + PX4's detection
 
 __all__ = ["HIL_TARGETS", "PHASE_BRAKE", "PHASE_IDLE", "PHASE_LAND", "PHASE_RACE", "PHASE_TAKEOFF", "Flight",
            "FlightConfig", "FlightLog", "FlightResult", "PolicyRunner", "save_result"]
@@ -61,7 +70,8 @@ class Flight:
         self.env = cfg.envelope or Envelope.for_track(track.box_min, track.box_max)
         self.safety = SafetyMonitor(self.env)
         self.brake = BrakeController(drone)
-        self.log = FlightLog()
+        out = Path(cfg.out)  # fly creates it before the flight: the log streams into it (a kill leaves it)
+        self.log = FlightLog(stream=out / PARTIAL_LOG if out.is_dir() else None)
         self.result = FlightResult(target=cfg.hil, gates_total=track.num_gates * (cfg.laps or track.laps),
                                    hover_thrust_theory=hover_thrust(self.thrust_drone))
         self.off: Offboard | None = None
@@ -71,13 +81,21 @@ class Flight:
         # world ENU (3,) -> (lat, lon, alt): the SITL bridge's home; None = PX4's GPS_GLOBAL_ORIGIN (real, SIH)
         self.lla_from_world: Callable[[np.ndarray], tuple[float, float, float]] | None = None
         self.operator = None  # hil.px4_operator.Px4Operator while cfg.operator is set
+        self.param_changes: list[ParamChange] = []
+        self.journal: ParamJournal | None = None  # old values of what this flight changed (put back at the end)
+        self.sim_clock: Callable[[], float] | None = None  # lockstep SITL: the simulation's clock (s)
         self._interrupts = 0
+        self._forced = False
         self._periods: list[float] = []
         self._policy_s: list[float] = []
 
     # ------------------------------------------------------------------ helpers
     def _state(self) -> VehicleState | None:
         if self.state_fn is not None:
+            if self.result.px4_origin_world is None and self.origin_from_lla is not None \
+                    and self.off.tel.origin_lla is not None:  # PX4's estimate (ULog, fallback) in our world
+                self.origin_offset = self.origin_from_lla(*self.off.tel.origin_lla)
+                self.result.px4_origin_world = [float(x) for x in self.origin_offset]
             return self.state_fn()
         est = self.off.tel.estimate
         if est is None or (self.origin_from_lla is not None and self.off.tel.origin_lla is None):
@@ -98,7 +116,9 @@ class Flight:
         self.result.trigger = self.result.trigger or str(trigger)
         self.echo(f"SAFETY: {trigger}")
         try:
-            if trigger.action == DISARM:
+            if trigger.action == PX4:
+                pass  # PX4 (its failsafe) or the safety pilot has the vehicle: quadrace stops commanding
+            elif trigger.action == DISARM:
                 self._force_disarm()
             elif trigger.action == HOLD:
                 self.off.hold()
@@ -168,8 +188,57 @@ class Flight:
         try:
             return self._run(link)
         finally:
-            if self.operator is not None:
-                self.operator.close()
+            try:
+                self._restore_params()
+            finally:
+                if self.operator is not None:
+                    self.operator.close()
+
+    # ------------------------------------------------------------------ parameters (hil.param_journal)
+    def _plan_params(self) -> None:
+        """Read what this flight's parameters are now; put back first what a killed flight left changed."""
+        cfg, off = self.cfg, self.off
+        if cfg.restore_params:
+            left = ParamJournal.load(cfg.hil, off.target_system)
+            if left is not None:
+                self.echo(f"restoring {len(left.params)} PX4 parameters a previous flight left changed "
+                          f"({left.path})")
+                failed = restore(left, off.set_param, off.read_param_value)
+                if failed:
+                    raise OffboardError(f"could not restore {', '.join(failed)} from {left.path}")
+        params = px4_params_for(self.drone, sitl=cfg.hil == "px4-sitl", real=cfg.hil == "real")
+        if "MPC_THR_HOVER" in params:
+            params["MPC_THR_HOVER"] = round(hover_thrust(self.thrust_drone), 4)  # SIH: its own airframe
+        self.param_changes = plan_changes(params, off.read_param_value)
+        if cfg.restore_params and not cfg.dry_run:
+            self.journal = ParamJournal(cfg.hil, off.target_system)
+
+    def _journal_fence_params(self) -> None:
+        """The operator link sets PX4's geofence parameters: their old values go into the journal first."""
+        from hil.px4_operator import GF_PARAM_NAMES
+
+        if self.journal is None:
+            return
+        for name in GF_PARAM_NAMES:
+            if name not in self.journal.params:
+                self.journal.params[name] = self.off.read_param_value(name)
+        self.journal.write()
+
+    def _restore_params(self) -> None:
+        if self.journal is None or not self.journal.params or self.off is None:
+            return
+        try:
+            failed = restore(self.journal, self.off.set_param, self.off.read_param_value)
+        except (OffboardError, LinkError) as exc:
+            failed = [str(exc)]
+        if failed:
+            msg = (f"PX4 parameters not restored: {', '.join(failed)}; the next `quadrace fly` (or `quadrace fly "
+                   f"--restore`) on this vehicle puts them back from {self.journal.path}")
+            self.result.notes.append(msg)
+            self.echo(f"WARNING: {msg}")
+        else:
+            self.result.params_restored = sorted(self.journal.params)
+            self.echo(f"PX4 parameters put back: {', '.join(sorted(self.journal.params))}")
 
     def _run(self, link: MavLink) -> FlightResult:
         cfg = self.cfg
@@ -180,10 +249,9 @@ class Flight:
         off.request_interval(MAV.MAVLINK_MSG_ID_ODOMETRY, 100.0)
         off.request_interval(MAV.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 5.0)
         if cfg.set_params:
-            params = px4_params_for(self.drone, sitl=cfg.hil == "px4-sitl")
-            params["MPC_THR_HOVER"] = round(hover_thrust(self.thrust_drone), 4)  # SIH: its own airframe
-            for name, value in params.items():
-                off.set_param(name, value)
+            self._plan_params()
+            if not cfg.dry_run:  # a dry run changes nothing on the vehicle: the checklist shows what would change
+                apply_changes(self.param_changes, self.journal, off.set_param)
         t_wait = time.monotonic()
         while self._state() is None:
             if self.origin_from_lla is not None and off.tel.origin_lla is None:
@@ -192,7 +260,13 @@ class Flight:
             if time.monotonic() - t_wait > cfg.state_timeout:
                 raise OffboardError(f"no state estimate within {cfg.state_timeout:.0f} s "
                                     f"({'ODOMETRY from PX4' if self.state_fn is None else 'mocap'})")
-        if cfg.operator:
+        t_origin = time.monotonic()  # with mocap as the state PX4's origin is still needed (fallback, ULog)
+        while self.origin_from_lla is not None and off.tel.origin_lla is None and time.monotonic() - t_origin < 5.0:
+            off.command(MAV.MAV_CMD_REQUEST_MESSAGE, (MAV.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,), wait_ack=False)
+            off.pump(0.2)
+        self._state()
+        if cfg.operator and not cfg.dry_run:
+            self._journal_fence_params()
             self._install_px4_fence()
         if mode.offboard or mode.name == "AUTO_LAND":  # PX4 refuses to arm there without a stream (px4_notes §2)
             off.stream_idle(1.0)
@@ -211,12 +285,16 @@ class Flight:
         self.echo("armed, OFFBOARD")
         try:
             self._fly_phases()
-        except KeyboardInterrupt:
-            self._end(Trigger("operator", "Ctrl-C", "land"))
-            try:
-                self._wait_disarmed(20.0)
-            except KeyboardInterrupt:
+        except KeyboardInterrupt:  # outside the loop's braking (take-off, landing) or the second Ctrl-C: kill
+            self._interrupts += 1
+            if self._interrupts > 1:
                 self._end(Trigger("operator", "second Ctrl-C", DISARM))
+            else:
+                self._end(Trigger("operator", "Ctrl-C", LAND))
+                try:
+                    self.result.landed = self._wait_disarmed(20.0)
+                except KeyboardInterrupt:
+                    self._end(Trigger("operator", "second Ctrl-C", DISARM))
         p = np.array(self._periods[1:]) * 1e3 if len(self._periods) > 1 else np.zeros(1)
         self.result.loop_period_ms = stats_ms(p)
         self._policy_summary()
@@ -259,7 +337,9 @@ class Flight:
                  f"  geofence {self.env.box_min} .. {self.env.box_max} m, max tilt {self.env.max_tilt_deg} deg",
                  "  PX4's own geofence: " + ("installed and read back through " + str(self.cfg.operator)
                                              if self.operator is not None else "NONE (no --operator link)"),
-                 "  COM_OBL_RC_ACT = 4 (Land) on offboard loss; kill switch in reach; area clear",
+                 "  PX4 parameters this flight changes (put back when it ends): "
+                 + (", ".join(str(c) for c in self.param_changes) or "none"),
+                 "  offboard loss -> Land (COM_OBL_RC_ACT 4); kill switch in reach; area clear",
                  f"  hover thrust assumed {hover_thrust(self.thrust_drone):.3f} (THR_MDL_FAC matched?)"]
         return "\n".join(lines)
 
@@ -282,6 +362,26 @@ class Flight:
                 return
             self.off.pump(min(remaining, 0.005))
 
+    def _clock(self) -> float:
+        """Seconds on the flight's clock: the simulation's in lockstep SITL (``sim_clock``), else wall time."""
+        return self.sim_clock() if self.sim_clock is not None else time.monotonic()
+
+    def _fallback_state(self, now: float) -> VehicleState | None:
+        """PX4's own estimate, for braking when our state source (mocap) is gone; None if it is stale too."""
+        est = self.off.tel.estimate if self.off is not None else None
+        if est is None or not est.finite() or now - est.t > self.env.max_state_age:
+            return None
+        return VehicleState(t=est.t, p=est.p + self.origin_offset, q=est.q, v=est.v, omega=est.omega)
+
+    def _recover(self, trig: Trigger, s: VehicleState | None, now: float) -> VehicleState | None:
+        """A trigger in the air: the state to brake on (ours, else PX4's estimate), or None when quadrace cannot
+        stop the vehicle itself (no state, PX4 silent, the simulator gone): then PX4's failsafe takes over."""
+        if trig.action in (DISARM, PX4) or trig.cause == "link_lost":
+            return None
+        if s is not None and s.finite() and now - s.t <= self.env.max_state_age:
+            return s
+        return self._fallback_state(now)
+
     def _fly_phases(self) -> None:
         cfg, trk = self.cfg, self.track
         hold = PositionController(self.drone)
@@ -292,25 +392,44 @@ class Flight:
         phase, t_phase, near_since, hover_thr = PHASE_TAKEOFF, time.monotonic(), None, []
         t_next = time.monotonic()
         last_tick = t_next
-        race_t0 = None
+        race_t0 = race_clock0 = None
         race_limit = trk.time_limit * (cfg.laps or trk.laps) * 2.0
+        abort: Trigger | None = None  # an operator abort (Ctrl-C) waiting for the next tick
+        silent_until = 0.0  # a forced link cut: no setpoints until then
         while True:
-            self._tick_wait(t_next)
+            try:
+                self._tick_wait(t_next)
+            except KeyboardInterrupt:
+                self._interrupts += 1
+                if self._interrupts > 1 or phase == PHASE_TAKEOFF:
+                    raise
+                abort = Trigger("operator", "Ctrl-C (again: motors off)", LAND)
             now = time.monotonic()
             lateness = now - t_next
             t_next += self.period
             self._periods.append(now - last_tick)
             last_tick = now
             s = self._state()
-            trig = self.on_tick() if self.on_tick else None
+            recovering = phase in (PHASE_BRAKE, PHASE_LAND)
+            trig = abort or (self.on_tick() if self.on_tick else None)
+            abort = None
+            if trig is not None and recovering and trig.action != DISARM:
+                trig = None  # a crash flag seen again while already stopping: the stop goes on
+            trig = trig or self._px4_took_over()
+            if phase == PHASE_RACE and cfg.force_ending is not None and trig is None:
+                trig, silent_until = self._force(cfg.force_ending, now - race_t0, s, now, silent_until)
             trig = trig or self.safety.check(now, s, phase == PHASE_RACE, lateness, self.period,
                                              self.off.tel.last_rx)
-            if trig is not None and phase == PHASE_RACE and self.brake_instead(trig, s):
-                phase, t_phase, z_brake = PHASE_BRAKE, now, max(float(s.p[2]), 1.0)
-                trig = None
+            if trig is not None and phase != PHASE_TAKEOFF:
+                s_brake = self._recover(trig, s, now)
+                if s_brake is not None and not recovering:
+                    self._begin_brake(trig, s_brake)
+                    phase, t_phase, z_brake, trig, s = PHASE_BRAKE, now, max(float(s_brake.p[2]), 1.0), None, s_brake
+                elif s_brake is not None and trig.cause in ("no_state", "nan", "stale_state"):
+                    trig, s = None, s_brake  # our source dropped out while stopping: go on with PX4's estimate
             if trig is not None:
                 self._end(trig)
-                self._wait_disarmed(20.0)
+                self.result.landed = self._wait_disarmed(30.0)
                 return
             if phase == PHASE_TAKEOFF:
                 action = hold.act(s, start, yaw_ref=trk.start_yaw)
@@ -320,37 +439,39 @@ class Flight:
                     hover_thr.append(float(normalized_thrust(action[0], self.thrust_drone)))
                 if near_since is not None and now - near_since > 2.0:
                     self.result.hover_thrust = float(np.mean(hover_thr[-50:]))
-                    phase, race_t0 = PHASE_RACE, now
+                    phase, race_t0, race_clock0 = PHASE_RACE, now, self._clock()
                     self.policy.reset()
                     self.echo(f"at start: hover thrust {self.result.hover_thrust:.3f} "
                               f"(theory {self.result.hover_thrust_theory:.3f}); racing")
                 elif now - t_phase > cfg.takeoff_timeout:
                     self._end(Trigger("takeoff", f"did not reach the start point in {cfg.takeoff_timeout:.0f} s"))
-                    self._wait_disarmed(20.0)
+                    self.result.landed = self._wait_disarmed(30.0)
                     return
             elif phase == PHASE_RACE:
                 before = self.policy.gate_idx
                 action, trig = self.race_tick(s)
-                if trig is not None:
+                if trig is not None:  # the policy failed (NaN, MPC): our brake takes over from this tick
                     self.log.add(now, phase, s, action, float("nan"), self.policy.gate_idx)
-                    self._end(trig)
-                    self._wait_disarmed(20.0)
-                    return
-                if self.policy.gate_idx > before and self.policy.gate_idx % max(trk.num_gates, 1) == 0:
-                    self.result.lap_times.append(now - race_t0 - sum(self.result.lap_times))
-                if self.policy.task.ends_by_time:  # hover: --laps N holds N x the time limit
-                    done = now - race_t0 > trk.time_limit * (cfg.laps or trk.laps)
-                else:
-                    done = self.policy.gate_idx >= self.result.gates_total
-                if done or now - race_t0 > race_limit:
+                    self._begin_brake(trig, s)
                     phase, t_phase, z_brake = PHASE_BRAKE, now, max(float(s.p[2]), 1.0)
-                    self.widen_fence_for_braking(s)
-                    self.echo(f"race phase over after {now - race_t0:.1f} s at {np.linalg.norm(s.v):.1f} m/s; "
-                              "braking, then landing")
+                    action = self.brake.act(s, z_brake)
+                else:
+                    if self.policy.gate_idx > before and self.policy.gate_idx % max(trk.num_gates, 1) == 0:
+                        self.result.lap_times.append(self._clock() - race_clock0 - sum(self.result.lap_times))
+                    if self.policy.task.ends_by_time:  # hover: --laps N holds N x the time limit
+                        done = now - race_t0 > trk.time_limit * (cfg.laps or trk.laps)
+                    else:
+                        done = self.policy.gate_idx >= self.result.gates_total
+                    if done or now - race_t0 > race_limit:
+                        phase, t_phase, z_brake = PHASE_BRAKE, now, max(float(s.p[2]), 1.0)
+                        self.widen_fence_for_braking(s)
+                        self.echo(f"race phase over after {now - race_t0:.1f} s at {np.linalg.norm(s.v):.1f} m/s; "
+                                  "braking, then landing")
             elif phase == PHASE_BRAKE:
                 action = self.brake.act(s, z_brake)
-                if np.linalg.norm(s.v) < 0.5 or now - t_phase > 5.0:
+                if np.linalg.norm(s.v) < 0.5 or now - t_phase > 8.0:
                     phase, t_phase = PHASE_LAND, now
+                    self.result.stopped_at = [round(float(x), 2) for x in s.p]
             else:  # descend over the current x/y, then PX4 Land finishes (its land detector disarms)
                 target = np.array([s.p[0], s.p[1], 0.4])
                 action = hold.act(s, target, v_ref=np.array([0, 0, -0.5]))
@@ -358,8 +479,51 @@ class Flight:
                     self.off.land()
                     self.result.landed = self._wait_disarmed(30.0)
                     return
-            thrust = self._send(action)
+            thrust = self._send(action) if now >= silent_until else float("nan")
             self.log.add(now, phase, s, action, thrust, self.policy.gate_idx)
+
+    def _px4_took_over(self) -> Trigger | None:
+        """PX4 left OFFBOARD while armed (its failsafe, or the safety pilot's switch): it has the vehicle now."""
+        m = self.off.tel.mode
+        if m is not None and m.armed and not m.offboard:
+            return Trigger("px4_mode", f"PX4 left OFFBOARD (now {m.name}): PX4 / the pilot has the vehicle", PX4)
+        return None
+
+    def _force(self, spec: tuple[str, float], t_race: float, s: VehicleState, now: float,
+               silent_until: float) -> tuple[Trigger | None, float]:
+        """A forced ending for tests on SITL (``FlightConfig.force_ending`` = (kind, race time s)): the real
+        check is made to fire (tilt limit 1 deg; the fence moved just behind the vehicle), or an operator abort,
+        or the setpoint stream cut for ``LINK_CUT_S`` (PX4's offboard-loss failsafe). Fires once."""
+        kind, at = spec
+        if t_race < at or self._forced:
+            return None, silent_until
+        self._forced = True
+        self.result.notes.append(f"forced ending '{kind}' at race time {t_race:.2f} s, {np.linalg.norm(s.v):.1f} m/s")
+        e = self.safety.env
+        if kind == "tilt":
+            self.safety = SafetyMonitor(replace(e, max_tilt_deg=1.0))
+        elif kind == "fence":
+            ax = int(np.argmax(np.abs(s.v[:2])))  # the fence edge the vehicle is flying towards, just behind it
+            lo, hi = np.array(e.box_min), np.array(e.box_max)
+            if s.v[ax] > 0:
+                hi[ax] = s.p[ax] - 0.05
+            else:
+                lo[ax] = s.p[ax] + 0.05
+            self.safety = SafetyMonitor(replace(e, box_min=tuple(lo), box_max=tuple(hi)))
+        elif kind == "abort":
+            return Trigger("operator", "forced abort", LAND), silent_until
+        elif kind == "link":
+            return None, now + LINK_CUT_S
+        return None, silent_until
+
+    def _begin_brake(self, trig: Trigger, s: VehicleState) -> None:
+        """A race-phase trigger with a usable state: record it (the flight is not clean), stop in OFFBOARD with our
+        brake at constant height (not PX4's Land/Hold, which flew on at speed on SITL), then descend and land.
+        The geofence and tilt limit give the brake room: box + stopping distance, no tilt limit."""
+        speed = float(np.linalg.norm(s.v))
+        self.result.trigger = self.result.trigger or f"{trig.cause}: {trig.detail} -> brake"
+        self.echo(f"SAFETY: {trig.cause}: {trig.detail} at {speed:.1f} m/s -> brake, then land")
+        self.widen_fence_for_braking(s)
 
     def widen_fence_for_braking(self, s: VehicleState) -> float:
         """Let the geofence leave room to stop: the box grows (x, y) by the stopping distance at the current
@@ -370,29 +534,34 @@ class Flight:
         lo, hi = np.array(e.box_min), np.array(e.box_max)
         lo[:2] -= margin
         hi[:2] += margin
-        self.safety = SafetyMonitor(replace(e, box_min=tuple(lo), box_max=tuple(hi)))
+        # stopping: the brake may pass any tilt on the way round from racing attitude; no speed limit
+        self.safety = SafetyMonitor(replace(e, box_min=tuple(lo), box_max=tuple(hi), max_tilt_deg=180.0,
+                                            max_speed=None))
         self.result.notes.append(f"braking from {speed:.1f} m/s: stopping distance <= {margin:.1f} m, geofence "
                                  f"widened to {np.round(lo, 1).tolist()} .. {np.round(hi, 1).tolist()}")
         return margin
 
-    def brake_instead(self, trig: Trigger, s: VehicleState | None) -> bool:
-        """A geofence breach at speed in the race phase: brake ourselves (still in OFFBOARD) instead of handing a
-        fast vehicle to PX4's Hold, which flew ~75 m on from 20 m/s on SITL. The trigger is recorded (the flight
-        is not clean), the fence widened by the stopping distance; a breach of the widened fence is final."""
-        if trig.cause != "geofence" or s is None or float(np.linalg.norm(s.v)) < self.cfg.hold_speed:
-            return False
-        self.result.trigger = self.result.trigger or f"{trig.cause}: {trig.detail} -> brake"
-        self.echo(f"SAFETY: {trig.cause}: {trig.detail} at {np.linalg.norm(s.v):.1f} m/s -> brake, then land")
-        self.widen_fence_for_braking(s)
-        return True
-
     def _wait_disarmed(self, timeout: float) -> bool:
-        ok = self.off.wait_mode(lambda m: not m.armed, timeout)
-        if not ok:
-            self.result.notes.append(f"still armed {timeout:.0f} s after landing; forcing disarm")
+        """Wait for PX4's land detector to disarm. Never disarms in the air: past ``timeout`` quadrace disarms only
+        if PX4 reports the vehicle on the ground (EXTENDED_SYS_STATE), else it asks for Land again and waits
+        (up to ``LAND_PATIENCE_S`` more), then leaves the vehicle to PX4's Land. Returns True once disarmed."""
+        if self.off.wait_mode(lambda m: not m.armed, timeout):
+            return True
+        deadline = time.monotonic() + LAND_PATIENCE_S
+        while time.monotonic() < deadline:
+            if self.off.tel.landed_state == MAV.MAV_LANDED_STATE_ON_GROUND:
+                self.result.notes.append(f"on the ground but still armed {timeout:.0f} s after Land: disarmed")
+                try:
+                    self.off.disarm(force=False)
+                except (OffboardError, LinkError):
+                    pass
+                return self.off.wait_mode(lambda m: not m.armed, 5.0)
             try:
-                self.off.disarm(force=True)
+                self.off.land()
             except (OffboardError, LinkError):
                 pass
-        return ok
-
+            if self.off.wait_mode(lambda m: not m.armed, 5.0):
+                return True
+        self.result.notes.append(f"still armed and not on the ground {timeout + LAND_PATIENCE_S:.0f} s after Land: "
+                                 "left to PX4's Land (never disarmed in the air)")
+        return False

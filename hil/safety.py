@@ -1,8 +1,10 @@
 """The flight envelope: pure checks that turn a state + loop health into "keep flying" or a reason to stop.
 
-Each trigger names its cause and the response (LAND: PX4 lands on its own estimate; HOLD: PX4 holds position;
-DISARM: only for the operator's second Ctrl-C). The envelope never commands PX4 itself: the runtime does, so the
-same checks run in tests, in SITL and on a vehicle.
+Each trigger names its cause and the response PX4 is asked for when quadrace cannot stop the vehicle itself
+(LAND: PX4 lands on its own estimate; HOLD: PX4 holds position; DISARM: only for the operator's second Ctrl-C or a
+simulator that is gone). In the race phase the runtime first brakes in OFFBOARD on any trigger it still has a
+state for (hil.runtime ``Flight``), so these responses are the fallback. The envelope never commands PX4 itself:
+the runtime does, so the same checks run in tests, in SITL and on a vehicle.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from hil.frames import tilt_angle
 from hil.state import VehicleState
 
 LAND, HOLD, DISARM = "land", "hold", "disarm"
+PX4 = "px4"  # PX4 (its failsafe) or the safety pilot already has the vehicle: command nothing
 
 
 @dataclass(frozen=True)
@@ -33,7 +36,8 @@ class Envelope:
 
     box_min: tuple[float, float, float] = (-12.0, -12.0, -0.5)
     box_max: tuple[float, float, float] = (12.0, 12.0, 6.0)
-    max_tilt_deg: float = 80.0
+    max_tilt_deg: float = 80.0  # fly derives it from the policy's envelope (hil.flight_envelope)
+    max_speed: float | None = None  # m/s in the race phase; None: unchecked
     min_altitude: float = 0.3  # m, while airborne in the race phase
     max_state_age: float = 0.1  # s: mocap/estimate older than this -> stale (mocap dropout > 100 ms)
     max_overruns: int = 5  # consecutive control ticks more than half a period late
@@ -77,6 +81,9 @@ class SafetyMonitor:
         tilt = float(np.degrees(tilt_angle(state.q)))
         if tilt > e.max_tilt_deg:
             return Trigger("tilt", f"tilt {tilt:.0f} deg > {e.max_tilt_deg:.0f} deg", LAND)
+        speed = float(np.linalg.norm(state.v))
+        if airborne and e.max_speed is not None and speed > e.max_speed:
+            return Trigger("overspeed", f"speed {speed:.1f} m/s > {e.max_speed:.1f} m/s", LAND)
         if airborne and p[2] < e.min_altitude:
             return Trigger("min_altitude", f"altitude {p[2]:.2f} m < {e.min_altitude:.2f} m", HOLD)
         out = self.check_output(action, solver_ok)

@@ -26,6 +26,16 @@ def card(name: str) -> dict[str, Any]:
     return json.loads(path.read_text())
 
 
+def policy_track(spec: str) -> str:
+    """The track a policy (shipped name or ``.qpol``) was trained on: its card's, else its manifest's."""
+    name = Path(spec).stem
+    if (POLICY_DIR / f"{name}.json").exists():
+        return card(name)["track"]
+    from hil.export import load_policy
+
+    return load_policy(resolve(spec)).manifest["track"]["name"]
+
+
 def card_matrix(run: str | Path) -> Path:
     """The run's ``eval_matrix.json`` a card needs (checked before anything is exported)."""
     matrix = Path(run) / "eval_matrix.json"
@@ -37,12 +47,14 @@ def card_matrix(run: str | Path) -> Path:
 def write_card(policy_file: str | Path, run: str | Path) -> Path:
     """``NAME.json`` beside an exported ``NAME.qpol``: the run it came from, what it was trained on (world,
     randomization profile and ranges), samples and training wall time (from ``metrics.jsonl``), and the run's
-    ``eval_matrix.json`` (``quadrace eval RUN --matrix``, required: a shipped policy says what it flies)."""
+    ``eval_matrix.json`` (``quadrace eval RUN --matrix``, required: a shipped policy says what it flies), and its
+    flight envelope (hil.flight_envelope: 16 realistic episodes; ``fly`` sets its race limits from it)."""
     import datetime
 
     from acmpc.checkpoint import atomic_write_text
     from acmpc.config import TrainConfig
     from acmpc.seeds import read_metrics
+    from hil.flight_envelope import measure_envelope
     from quadrace.drone import load_drone
     from quadrace.randomization import load_profile
 
@@ -58,7 +70,7 @@ def write_card(policy_file: str | Path, run: str | Path) -> Path:
             "track": cfg.track, "drone": cfg.drone, "samples": rows[-1]["samples"] if rows else 0,
             "train_wall_min": round(sum(r.get("rollout_s", 0) + r.get("update_s", 0) for r in rows) / 60, 1),
             "trained": trained.strftime("%Y-%m-%d"), "eval": json.loads(matrix.read_text()),
-            "config": cfg.to_dict()}
+            "config": cfg.to_dict(), "envelope": measure_envelope(str(policy_file)).to_dict()}
     path = policy_file.with_suffix(".json")
     atomic_write_text(path, json.dumps(info, indent=1, default=float) + "\n")
     return path

@@ -73,20 +73,33 @@ class Track:
         local = np.array([[0, 1, 1], [0, -1, 1], [0, -1, -1], [0, 1, -1]], dtype=float)[None] * h[..., None]
         return self.gate_pos[:, None, :] + np.einsum("gij,gkj->gki", self.gate_rot, local)
 
-    def crossed(self, gate_idx: np.ndarray, p_prev: np.ndarray, p: np.ndarray) -> np.ndarray:
-        """Did the segment p_prev -> p (B, 3) pass gate ``gate_idx % G`` (B,) inside its opening, forward?
-
-        Batched over drones; also works on (T, B, 3) predicted trajectories with (B,) or (T, B) indices.
-        """
+    def _plane_hit(self, gate_idx: np.ndarray, p_prev: np.ndarray, p: np.ndarray):
+        """(forward (B,), hit point in gate axes (B, 3), half opening (B,)) of the segment p_prev -> p."""
         g = np.asarray(gate_idx) % max(self.num_gates, 1)
         c, R, half = self.gate_pos[g], self.gate_rot[g], 0.5 * self.gate_size[g]
         a = np.einsum("...ji,...j->...i", R, p_prev - c)  # previous position in gate axes
         b = np.einsum("...ji,...j->...i", R, p - c)
         forward = (a[..., 0] < 0.0) & (b[..., 0] >= 0.0)
         s = np.where(forward, -a[..., 0] / np.where(forward, b[..., 0] - a[..., 0], 1.0), 0.0)
-        hit = a + s[..., None] * (b - a)
+        return forward, a + s[..., None] * (b - a), half
+
+    def crossed(self, gate_idx: np.ndarray, p_prev: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """Did the segment p_prev -> p (B, 3) pass gate ``gate_idx % G`` (B,) inside its opening, forward?
+
+        Batched over drones; also works on (T, B, 3) predicted trajectories with (B,) or (T, B) indices.
+        """
+        forward, hit, half = self._plane_hit(gate_idx, p_prev, p)
         inside = (np.abs(hit[..., 1]) <= half) & (np.abs(hit[..., 2]) <= half)
         return forward & inside
+
+    def crossing_clearance(self, gate_idx: np.ndarray, p_prev: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """(B,) m: for a segment p_prev -> p (B, 3) that crosses gate ``gate_idx % G``'s plane forward, the distance
+        of the crossing point to the nearest edge of the free opening (half side - max(|y|, |z|) in gate axes;
+        negative outside it); NaN where it does not cross forward. The drone's centre needs more than its own half
+        size (0.14 m for the 4s) of it to clear the frame."""
+        forward, hit, half = self._plane_hit(gate_idx, p_prev, p)
+        clear = half - np.maximum(np.abs(hit[..., 1]), np.abs(hit[..., 2]))
+        return np.where(forward, clear, np.nan)
 
 
 def _vec(src: str, fieldname: str, value: Any, n: int) -> np.ndarray:

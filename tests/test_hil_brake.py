@@ -62,25 +62,37 @@ def _flight():
                   echo=lambda _: None)
 
 
-def test_geofence_breach_at_speed_brakes_and_widens_the_fence_instead_of_hold():
+def test_geofence_breach_at_speed_brakes_and_widens_the_fence():
     f = _flight()
     hi_x = f.safety.env.box_max[0]
     s = VehicleState(t=0.0, p=np.array([hi_x + 0.1, 0.0, 2.0]), q=np.array([1.0, 0, 0, 0]),
                      v=np.array([20.0, 0.0, 0.0]))
     trig = f.safety.check(0.0, s, True, 0.0, 0.02, 0.0)
     assert trig is not None and trig.cause == "geofence"
-    assert f.brake_instead(trig, s)
+    assert f._recover(trig, s, 0.0) is s  # our state is fresh: quadrace brakes on it
+    f._begin_brake(trig, s)
     assert f.safety.env.box_max[0] == pytest.approx(hi_x + float(f.brake.stopping_distance(20.0)))
     assert f.safety.check(0.0, s, True, 0.0, 0.02, 0.0) is None  # braking room: no second trigger
-    assert "brake" in f.result.trigger
+    assert f.safety.env.max_tilt_deg == 180.0 and f.safety.env.max_speed is None
+    assert f.result.trigger.startswith("geofence") and "brake" in f.result.trigger
 
 
-def test_slow_geofence_breach_and_other_triggers_still_go_to_px4():
+def test_tilt_trigger_brakes_too_but_link_loss_and_px4_takeover_go_to_px4():
+    from hil.safety import DISARM, LAND, PX4
+
     f = _flight()
-    slow = VehicleState(t=0.0, p=np.zeros(3), q=np.array([1.0, 0, 0, 0]), v=np.array([1.0, 0.0, 0.0]))
-    assert not f.brake_instead(Trigger("geofence", "out", "hold"), slow)
     fast = VehicleState(t=0.0, p=np.zeros(3), q=np.array([1.0, 0, 0, 0]), v=np.array([20.0, 0.0, 0.0]))
-    assert not f.brake_instead(Trigger("tilt", "too far", "land"), fast)
+    assert f._recover(Trigger("tilt", "too far", LAND), fast, 0.0) is fast
+    assert f._recover(Trigger("link_lost", "PX4 silent", LAND), fast, 0.0) is None
+    assert f._recover(Trigger("px4_mode", "PX4 left OFFBOARD", PX4), fast, 0.0) is None
+    assert f._recover(Trigger("operator", "kill", DISARM), fast, 0.0) is None
+
+
+def test_stale_own_state_falls_back_to_px4s_estimate_or_to_px4():
+    f = _flight()
+    stale = VehicleState(t=-10.0, p=np.zeros(3), q=np.array([1.0, 0, 0, 0]), v=np.array([20.0, 0.0, 0.0]))
+    # not connected, so no estimate from PX4 either: quadrace cannot stop the vehicle itself
+    assert f._recover(Trigger("stale_state", "mocap silent", "land"), stale, 0.0) is None
 
 
 def test_flight_summary_reports_the_race_phase_command_smoothness():

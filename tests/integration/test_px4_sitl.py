@@ -50,3 +50,34 @@ def test_exported_hover_policy_through_px4(tmp_path: Path):
     assert r.mpc_failures == 0
     assert r.hold_error_m["second_half_max"] < 0.3
     assert r.policy_ms["p99"] < 20.0 and r.loop_period_ms["p99"] < 30.0
+
+
+@pytest.mark.parametrize("policy,track", [("circle_acmpc_transfer", "circle"), ("splits_acmpc_transfer", "splits")])
+def test_shipped_policy_flies_its_lap_with_the_default_command(tmp_path: Path, policy: str, track: str):
+    """The README's command, limits from the card's envelope: the lap on mocap state, a safe landing."""
+    from hil.fly import FlyArgs, fly
+
+    r = fly(FlyArgs(hil="px4-sitl", px4_build=BUILD, policy=policy, track=track, state_source="mocap",
+                    out=str(tmp_path), yes=True), echo=print)
+    print(r)
+    assert not r.crashed and r.trigger is None and r.landed
+    assert r.gates_passed == r.gates_total and len(r.lap_times) == 1
+    assert r.gate_clearance["min"] > 0.14  # the drone's half size: the true path cleared every frame
+    assert r.px4_origin_world is not None and r.ulog_compare.get("position_diff_mean_m", 1.0) < 0.5
+
+
+@pytest.mark.parametrize("ending", ["tilt@1.5", "link@1.5"])
+def test_a_forced_ending_at_speed_stops_inside_the_braking_room_and_lands(tmp_path: Path, ending: str):
+    from hil.fly import FlyArgs, fly
+    from hil.fly_check import box_excursion
+    from quadrace.track import load_track
+
+    r = fly(FlyArgs(hil="px4-sitl", px4_build=BUILD, policy="circle_acmpc_transfer", track="circle",
+                    state_source="mocap", out=str(tmp_path), yes=True, force_ending=ending), echo=print)
+    print(r)
+    assert r.trigger is not None and not r.crashed and r.landed
+    import numpy as np
+
+    track = load_track("circle")
+    with np.load(tmp_path / "flight.npz") as z:
+        assert box_excursion(z["truth_p"], track.box_min, track.box_max) < 20.0
