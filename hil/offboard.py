@@ -10,6 +10,7 @@ The thrust mapping and PX4 parameters of our airframe: ``hil.px4_params``.
 from __future__ import annotations
 
 import math
+import socket
 import struct
 import time
 from collections import deque
@@ -23,6 +24,7 @@ from hil import frames, px4_msgs
 from hil.mavlink_io import MAV, MavLink
 from hil.px4_msgs import Px4Mode
 from hil.state import VehicleState
+from quadrace import ConfigError
 
 FORCE_DISARM_MAGIC = 21196.0  # MAV_CMD_COMPONENT_ARM_DISARM param2: disarm even in flight
 
@@ -37,6 +39,38 @@ class NoAutopilot(OffboardError):
 
 class ArmRefused(OffboardError):
     pass
+
+
+class SecondAutopilot(OffboardError):
+    """More than one autopilot answered at connect: refusing to guess which one is PX4 (a takeover risk)."""
+
+
+class UnsafeCommand(OffboardError):
+    """A setpoint that is not finite: refused by the sender itself (defence in depth behind the envelope)."""
+
+
+DISCOVERY_WINDOW_S = 1.2  # connect listens this long after the first autopilot heartbeat (PX4 beats at 1 Hz)
+MAX_RATE_RAD_S = 35.0  # default |rate| bound of a setpoint (PX4's MC_ACRO_*_MAX tops out at 1800 deg/s)
+MAX_HEARD = 16  # autopilots / ignored senders kept for the report
+
+
+def parse_peer(text: str) -> tuple[str, int]:
+    """``HOST:PORT`` (e.g. --px4-address 127.0.0.1:14580) -> (ip, port), the form UDP source addresses take."""
+    host, sep, port_s = str(text).rpartition(":")
+    try:
+        port = int(port_s)
+    except ValueError:
+        port = -1
+    if not sep or not host or not 1 <= port <= 65535:
+        raise ConfigError(f"bad autopilot address {text!r}: expected HOST:PORT with PORT in 1..65535")
+    try:
+        return socket.gethostbyname(host), port
+    except OSError as exc:
+        raise ConfigError(f"bad autopilot address {text!r}: cannot resolve {host!r} ({exc})") from None
+
+
+def _name(addr: tuple[str, int] | None, sysid: int) -> str:
+    return f"system {sysid}" + ("" if addr is None else f" at {addr[0]}:{addr[1]}")
 
 
 @dataclass
@@ -70,8 +104,24 @@ MAX_STATUSTEXT, MAX_ECHO = 64, 100_000  # the echo holds ~30 min of 50 Hz setpoi
 class Offboard:
     """Client side of PX4 offboard. Call ``pump()`` often (the flight loop does, every tick)."""
 
-    def __init__(self, link: MavLink, clock: Callable[[], float] = time.monotonic):
+    def __init__(self, link: MavLink, clock: Callable[[], float] = time.monotonic,
+                 expected_peer: tuple[str, int] | str | None = None, expected_sysid: int | None = None,
+                 discovery_window: float = DISCOVERY_WINDOW_S):
+        """``expected_peer`` (UDP source address of PX4, e.g. SITL's 127.0.0.1:14580) and ``expected_sysid``
+        (MAV_SYS_ID) restrict which autopilot ``connect`` may adopt; heartbeats from others are ignored and
+        listed. Without ``expected_peer``, connect listens ``discovery_window`` s and refuses if two answer."""
         self.link, self.clock = link, clock
+        self.expected_peer = parse_peer(expected_peer) if isinstance(expected_peer, str) else expected_peer
+        if expected_sysid is not None and not 1 <= int(expected_sysid) <= 255:
+            raise ConfigError(f"autopilot system id must be 1..255, got {expected_sysid!r}")
+        self.expected_sysid = None if expected_sysid is None else int(expected_sysid)
+        self.discovery_window = float(discovery_window)
+        self.rate_bounds = np.full(3, MAX_RATE_RAD_S)  # rad/s per axis; the runtime may set the drone's limits
+        self.autopilots_heard: list[str] = []  # at connect: every autopilot that matched (exactly one if locked)
+        self.ignored_autopilots: list[str] = []  # at connect: autopilots that did not match expected_peer/sysid
+        self.foreign_system_msgs = 0  # messages on the link from another system id than ours (dropped)
+        self.setpoints_refused = 0  # non-finite setpoints the sender refused
+        self.setpoints_clipped = 0  # setpoints clipped to rate_bounds / thrust 0..1
         self.tel = Telemetry()
         self.target_system, self.target_component = 1, 1
         self._t0 = clock()
@@ -94,6 +144,8 @@ class Offboard:
         """One message from the link. Only the autopilot we connected to is heard (system id; component id for
         heartbeats, which carry the mode); a malformed field drops that message, never the flight loop."""
         if msg.get_srcSystem() != self.target_system:
+            if self._connected:
+                self.foreign_system_msgs += 1
             return
         if msg.get_type() == "HEARTBEAT" and self._connected and msg.get_srcComponent() != self.target_component:
             return
@@ -140,22 +192,92 @@ class Offboard:
         return True
 
     # ------------------------------------------------------------------ connection
+    @staticmethod
+    def _is_autopilot_heartbeat(msg: Any) -> bool:
+        return (msg.get_type() == "HEARTBEAT" and msg.autopilot != MAV.MAV_AUTOPILOT_INVALID
+                and msg.type != MAV.MAV_TYPE_GCS)
+
+    def _expected(self, addr: tuple[str, int] | None, sysid: int) -> bool:
+        if self.expected_sysid is not None and sysid != self.expected_sysid:
+            return False
+        return self.expected_peer is None or addr == tuple(self.expected_peer)
+
     def connect(self, timeout: float = 10.0) -> Px4Mode:
-        """Wait for an autopilot HEARTBEAT; adopt its system/component id and (UDP) lock the link onto the
-        address it came from, so no other sender can take the setpoint stream or the command channel."""
+        """Find the autopilot, adopt its system/component id and (UDP) lock the link onto its address, so no
+        other sender can take the setpoint stream or the command channel.
+
+        An attacker's heartbeat that arrives before PX4's must not win: heartbeats not matching
+        ``expected_peer`` / ``expected_sysid`` are ignored (and listed), and without an expected address connect
+        keeps listening ``discovery_window`` s after the first autopilot: if a second one (another address or
+        system id) answers, it raises SecondAutopilot naming both instead of picking one."""
         deadline = self.clock() + timeout
-        while self.clock() < deadline:
-            for msg in self.link.poll(0.05):
-                if (msg.get_type() == "HEARTBEAT" and msg.autopilot != MAV.MAV_AUTOPILOT_INVALID
-                        and msg.type != MAV.MAV_TYPE_GCS):
-                    self.target_system, self.target_component = msg.get_srcSystem(), msg.get_srcComponent()
-                    if getattr(msg, "src_addr", None) is not None:
-                        self.link.lock_peer(msg.src_addr)
-                    self._connected = True
-                    self._handle(msg)
-                    return self.tel.mode
-        raise NoAutopilot(f"no autopilot heartbeat on {self.link.url} within {timeout:.0f} s "
-                          "(is PX4 running, and is this the port it sends to?)")
+        heard: dict[tuple[Any, int], Any] = {}  # (address, system id) -> its latest heartbeat
+        window_end: float | None = None
+        while True:
+            now = self.clock()
+            if window_end is not None and now >= window_end:
+                break
+            if window_end is None and now >= deadline:
+                ignored = f"; ignored: {', '.join(self.ignored_autopilots)}" if self.ignored_autopilots else ""
+                raise NoAutopilot(f"no autopilot heartbeat{self._expectation()} on {self.link.url} within "
+                                  f"{timeout:.0f} s (is PX4 running, and is this the port it sends to?){ignored}")
+            end = window_end if window_end is not None else deadline
+            for msg in self.link.poll(min(0.05, max(0.0, end - now))):
+                if not self._is_autopilot_heartbeat(msg):
+                    continue
+                addr, sysid = getattr(msg, "src_addr", None), msg.get_srcSystem()
+                if not self._expected(addr, sysid):
+                    name = _name(addr, sysid)
+                    if name not in self.ignored_autopilots and len(self.ignored_autopilots) < MAX_HEARD:
+                        self.ignored_autopilots.append(name)
+                    continue
+                if (addr, sysid) not in heard and len(heard) < MAX_HEARD:
+                    self.autopilots_heard.append(_name(addr, sysid))
+                heard[(addr, sysid)] = msg
+                if window_end is None:
+                    exact = self.expected_peer is not None  # a named address: nobody else can match
+                    window_end = self.clock() + (0.0 if exact else self.discovery_window)
+        if len(heard) > 1:
+            raise SecondAutopilot(
+                f"{len(heard)} autopilots answered on {self.link.url}: {', '.join(self.autopilots_heard)} "
+                f"(first heard: {self.autopilots_heard[0]}); refusing to pick one, since one of them may be a "
+                "forged sender. Stop the other sender, or name PX4 (expected_peer HOST:PORT of its MAVLink "
+                "instance, expected_sysid its MAV_SYS_ID)")
+        (addr, sysid), msg = next(iter(heard.items()))
+        self.target_system, self.target_component = sysid, msg.get_srcComponent()
+        if addr is not None:
+            self.link.lock_peer(addr)
+        self._connected = True
+        self._handle(msg)
+        return self.tel.mode
+
+    def _expectation(self) -> str:
+        parts = ([] if self.expected_sysid is None else [f"system {self.expected_sysid}"]) + \
+            ([] if self.expected_peer is None else [f"from {self.expected_peer[0]}:{self.expected_peer[1]}"])
+        return f" ({', '.join(parts)})" if parts else ""
+
+    def peer_summary(self) -> dict[str, Any]:
+        """Who holds the link, for the pre-flight checklist and result.json: the locked autopilot and everything
+        foreign that was heard (datagrams from other addresses, messages from other system ids, autopilots
+        ignored at connect) and the sender's own refusals."""
+        st, locked = self.link.stats, self.link.locked_peer
+        return {
+            "url": self.link.url,
+            "connected": self._connected,
+            "system": self.target_system if self._connected else None,
+            "component": self.target_component if self._connected else None,
+            "locked_peer": None if locked is None else f"{locked[0]}:{locked[1]}",
+            "expected_peer": None if self.expected_peer is None else
+            f"{self.expected_peer[0]}:{self.expected_peer[1]}",
+            "expected_sysid": self.expected_sysid,
+            "autopilots_heard": list(self.autopilots_heard),
+            "ignored_autopilots": list(self.ignored_autopilots),
+            "foreign_datagrams": st.foreign_datagrams,
+            "foreign_senders": list(st.foreign_senders),
+            "foreign_system_msgs": self.foreign_system_msgs,
+            "setpoints_refused": self.setpoints_refused,
+            "setpoints_clipped": self.setpoints_clipped,
+        }
 
     def request_interval(self, msg_id: int, rate_hz: float) -> None:
         self.command(MAV.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, 1e6 / rate_hz), wait_ack=False)
@@ -248,8 +370,20 @@ class Offboard:
 
     # ------------------------------------------------------------------ setpoints
     def send_rates(self, rates_flu: np.ndarray, thrust: float) -> None:
+        """One body-rate setpoint. Its own guard (whatever was checked upstream): a non-finite value raises
+        UnsafeCommand and nothing is sent; rates beyond ``rate_bounds`` and thrust outside 0..1 are clipped."""
+        rates = np.asarray(rates_flu, dtype=float).reshape(-1)
+        thrust = float(thrust)
+        if rates.shape != (3,) or not np.all(np.isfinite(rates)) or not math.isfinite(thrust):
+            self.setpoints_refused += 1
+            raise UnsafeCommand(f"refusing setpoint rates {rates.tolist()} rad/s, thrust {thrust}: "
+                                "expected 3 finite rates and a finite thrust")
+        clipped_rates = np.clip(rates, -self.rate_bounds, self.rate_bounds)
+        clipped_thrust = min(max(thrust, 0.0), 1.0)
+        if clipped_thrust != thrust or np.any(clipped_rates != rates):
+            self.setpoints_clipped += 1
         t_ms = int((self.clock() - self._t0) * 1000)
-        self.link.send(px4_msgs.set_attitude_target_rates(t_ms, rates_flu, thrust, self.target_system,
+        self.link.send(px4_msgs.set_attitude_target_rates(t_ms, clipped_rates, clipped_thrust, self.target_system,
                                                           self.target_component))
         self.setpoints_sent += 1
 

@@ -25,6 +25,11 @@ from hil.sensors import SensorConfig, SensorModel
 from hil.state import VehicleState
 
 
+def is_px4_heartbeat(msg: Any) -> bool:
+    """PX4's simulator_mavlink greeting: a HEARTBEAT with autopilot MAV_AUTOPILOT_PX4 (its first message)."""
+    return msg.get_type() == "HEARTBEAT" and int(getattr(msg, "autopilot", -1)) == MAV.MAV_AUTOPILOT_PX4
+
+
 class World(Protocol):
     """What the bridge needs from a world (``SimWorld`` adapts ``quadrace.sim.Simulator``; tests use fakes)."""
 
@@ -65,6 +70,7 @@ class BridgeConfig:
     actuator_timeout: float = 2.0  # s wall; PX4 silent this long after lockstep started -> LinkError
     first_reply_timeout: float = 0.0  # s to wait for the very first reply (0: PX4 boots meanwhile, don't block)
     connect_timeout: float = 60.0  # s to wait for PX4 to connect
+    loopback_only: bool = True  # accept the simulator client only from 127.0.0.0/8 (SITL runs on this machine)
     ground_crash_speed: float = 1.5  # m/s: ground contact faster than this (or upside down) is a crash
     sensors: SensorConfig = field(default_factory=SensorConfig)
     seed: int = 0
@@ -127,19 +133,33 @@ class Px4Bridge:
         self._observers.append(fn)
 
     def listen(self) -> MavLink:
-        self.link = MavLink(f"tcpin://{self.cfg.host}:{self.cfg.port}", SIM_SYSTEM_ID, SIM_COMPONENT_ID)
+        """Open the simulator port. The one slot goes to the first client that says it is PX4 (its
+        simulator_mavlink sends a HEARTBEAT with autopilot PX4 right after connecting), not to the first client:
+        a local process that connects first and stays silent or speaks anything else is refused, and so is any
+        client from off this machine unless ``loopback_only`` is off."""
+        self.link = MavLink(f"tcpin://{self.cfg.host}:{self.cfg.port}", SIM_SYSTEM_ID, SIM_COMPONENT_ID,
+                            accept=is_px4_heartbeat, loopback_only=self.cfg.loopback_only)
         return self.link
 
     def stop(self) -> None:
         self._stop.set()
+
+    def peer_summary(self) -> dict[str, Any]:
+        """For the checklist / result.json: the accepted simulator client and the clients refused before it."""
+        link = self.link
+        peer = None if link is None or link.peer is None else f"{link.peer[0]}:{link.peer[1]}"
+        return {"peer": peer, "rejected_total": 0 if link is None else link.rejected_total,
+                "rejected_clients": [] if link is None else list(link.rejected_clients)}
 
     def run(self) -> None:
         """Accept PX4, then step in lockstep until stopped. Errors are stored in ``self.error`` and re-raised."""
         try:
             link = self.link or self.listen()
             if not link.wait_connected(self.cfg.connect_timeout):
+                refused = f"; refused: {', '.join(link.rejected_clients)}" if link.rejected_clients else ""
                 raise LinkError(f"PX4 did not connect to tcp {self.cfg.host}:{self.cfg.port} within "
-                                f"{self.cfg.connect_timeout:.0f} s (is PX4 SITL running with a non-SIH airframe?)")
+                                f"{self.cfg.connect_timeout:.0f} s (is PX4 SITL running with a non-SIH "
+                                f"airframe?){refused}")
             wall0 = self.wall_start = time.monotonic()
             v_prev = self.world.truth().v
             while not self._stop.is_set():

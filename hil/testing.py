@@ -35,6 +35,7 @@ class ScriptedPx4Simulator(threading.Thread):
         if link is None:
             self.error = LinkError("scripted PX4 could not connect")
             return
+        link.send(MAV.MAVLink_heartbeat_message(0, MAV.MAV_AUTOPILOT_PX4, 0, 0, 0, 3))  # PX4's first message
         if self.ask_gt:
             link.send(MAV.MAVLink_command_long_message(0, 0, MAV.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
                                                        MAV.MAVLINK_MSG_ID_HIL_STATE_QUATERNION, self.ask_gt,
