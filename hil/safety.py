@@ -44,6 +44,8 @@ class Envelope:
     max_overrun_factor: float = 3.0  # a single tick later than this many periods
     link_timeout: float = 0.5  # s without any message from PX4
     on_stale: str = LAND  # with mocap gone PX4 cannot hold position; Land uses its own descent logic
+    max_speed: float = 60.0  # m/s: a finite state faster than this is a broken estimate, not a fast drone
+    max_omega: tuple[float, float, float] = (20.0, 20.0, 8.0)  # rad/s body: 2 x the 4s drone's rate limits
 
     @staticmethod
     def for_track(box_min: np.ndarray, box_max: np.ndarray, margin: float = 1.0) -> Envelope:
@@ -75,6 +77,9 @@ class SafetyMonitor:
         if now - last_rx > e.link_timeout:
             return Trigger("link_lost", f"nothing from PX4 for {now - last_rx:.2f} s (PX4 runs its own "
                                         "offboard-loss failsafe, COM_OBL_RC_ACT)", LAND)
+        implausible = self.check_plausible(state)
+        if implausible is not None:
+            return implausible
         p = state.p
         if np.any(p < e.box_min) or np.any(p > e.box_max):
             return Trigger("geofence", f"position {np.round(p, 2).tolist()} outside box {e.box_min}..{e.box_max}", HOLD)
@@ -96,6 +101,22 @@ class SafetyMonitor:
         if self.overruns >= e.max_overruns:
             return Trigger("overrun", f"{self.overruns} consecutive ticks over the {1e3 * period:.0f} ms deadline",
                            LAND)
+        return None
+
+    def check_plausible(self, state: VehicleState) -> Trigger | None:
+        """A finite state no vehicle of ours can be in (a broken or forged estimate): speed above ``max_speed``,
+        body rates beyond ``max_omega``, or a quaternion far from unit length."""
+        e = self.env
+        speed = float(np.linalg.norm(state.v))
+        if speed > e.max_speed:
+            return Trigger("implausible_state", f"speed {speed:.3g} m/s > {e.max_speed:.0f} m/s", LAND)
+        omega = np.abs(np.asarray(state.omega, dtype=float))
+        if np.any(omega > np.asarray(e.max_omega)):
+            return Trigger("implausible_state", f"body rates {np.round(state.omega, 1).tolist()} rad/s beyond "
+                                                f"{list(e.max_omega)} rad/s", LAND)
+        qn = float(np.linalg.norm(state.q))
+        if not 0.9 < qn < 1.1:
+            return Trigger("implausible_state", f"attitude quaternion norm {qn:.3g} (expected 1)", LAND)
         return None
 
     @staticmethod
