@@ -48,10 +48,13 @@ class Envelope:
     max_omega: tuple[float, float, float] = (20.0, 20.0, 8.0)  # rad/s body: 2 x the 4s drone's rate limits
 
     @staticmethod
-    def for_track(box_min: np.ndarray, box_max: np.ndarray, margin: float = 1.0) -> Envelope:
+    def for_track(box_min: np.ndarray, box_max: np.ndarray, margin: float = 1.0,
+                  rate_limits: np.ndarray | None = None) -> Envelope:
+        """The track's box plus ``margin``; with the drone's ``rate_limits`` the plausible rates are 2x those."""
         lo = np.asarray(box_min, dtype=float) - margin
         hi = np.asarray(box_max, dtype=float) + margin
-        return Envelope(box_min=(lo[0], lo[1], min(lo[2], -0.5)), box_max=tuple(hi))
+        extra = {} if rate_limits is None else {"max_omega": tuple(2.0 * np.asarray(rate_limits, dtype=float))}
+        return Envelope(box_min=(lo[0], lo[1], min(lo[2], -0.5)), box_max=tuple(hi), **extra)
 
 
 class SafetyMonitor:

@@ -139,3 +139,9 @@ def test_finite_but_implausible_state_is_flagged(v, omega, q, what):
     fast_ok = VehicleState(t=10.0, p=np.array([0, 0, 2.0]), q=Q1, v=np.array([30.0, 0, 0]),
                            omega=np.array([15.0, -15.0, 6.0]))
     assert SafetyMonitor(Envelope()).check(10.0, fast_ok, True, 0.0, 0.02, 10.0) is None
+
+
+def test_envelope_rates_follow_the_drone():
+    e = Envelope.for_track(np.zeros(3), np.ones(3), rate_limits=np.array([15.0, 15.0, 5.0]))
+    assert e.max_omega == (30.0, 30.0, 10.0)
+    assert Envelope.for_track(np.zeros(3), np.ones(3)).max_omega == Envelope().max_omega
