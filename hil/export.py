@@ -52,6 +52,9 @@ NETWORK_KEYS = {"mlp_actor": ("obs_dim", "hidden", "squash"),
                 "costmap": ("obs_dim", "n_tau", "horizon", "cost", "hidden", "q_min", "q_max", "p_max")}
 
 
+MAX_WIDTH, MAX_DEPTH, MAX_PARAMS = 4096, 16, 2**25  # a network file cannot ask for more (build time, memory)
+
+
 def network_spec(actor: Any) -> dict[str, Any]:
     """The manifest's ``network`` block of a trained actor (MLPActor, or MPCActor's cost map)."""
     if hasattr(actor, "costmap"):
@@ -76,8 +79,14 @@ def build_network(spec: Any, manifest: dict[str, Any], source: str) -> Any:
                           f"got {spec!r}")
     hidden = spec["hidden"]
     if not isinstance(hidden, list) or not hidden or any(isinstance(h, bool) or not isinstance(h, int)
-                                                         or not 1 <= h <= 4096 for h in hidden):
-        raise ConfigError(f"{source}: network.hidden must be 1-4096 units per layer, got {hidden!r}")
+                                                         or not 1 <= h <= MAX_WIDTH for h in hidden):
+        raise ConfigError(f"{source}: network.hidden must be 1-{MAX_WIDTH} units per layer, got {hidden!r}")
+    if len(hidden) > MAX_DEPTH:
+        raise ConfigError(f"{source}: network.hidden has {len(hidden)} layers (at most {MAX_DEPTH})")
+    params = sum(a * b for a, b in zip(hidden[:-1], hidden[1:]))
+    if params > MAX_PARAMS:
+        raise ConfigError(f"{source}: network.hidden {hidden} has {params / 1e6:.0f} M weights between hidden "
+                          f"layers (at most {MAX_PARAMS / 1e6:.0f} M)")
     if spec["obs_dim"] != manifest["obs_dim"]:
         raise ConfigError(f"{source}: network.obs_dim {spec['obs_dim']} != obs_dim {manifest['obs_dim']}")
     if kind == "mlp_actor":

@@ -97,7 +97,8 @@ def fly(args: FlyArgs, echo: Callable[[str], None] = print,
     check_policy_track(policy, track, args.other_track)
     limits = race_limits(args, policy, echo)
     echo(f"race limits: {limits.describe()}")
-    envelope = replace(Envelope.for_track(track.box_min, track.box_max), max_tilt_deg=limits.max_tilt_deg,
+    envelope = replace(Envelope.for_track(track.box_min, track.box_max, rate_limits=drone.rate_limits),
+                       max_tilt_deg=limits.max_tilt_deg,
                        max_speed=limits.max_speed)
     Path(args.out).mkdir(parents=True, exist_ok=True)  # before anything flies: the log streams into it
     cfg = FlightConfig(hil=args.hil, connect=args.connect, dry_run=args.dry_run, laps=args.laps, out=args.out,

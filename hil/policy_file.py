@@ -30,6 +30,8 @@ SCHEMA_VERSION = 3
 MANIFEST_NAME = "manifest.json"
 WEIGHTS_DIR = "weights/"
 MAX_ARRAYS, MAX_ARRAY_BYTES, MAX_MANIFEST_BYTES = 256, 64 * 2**20, 4 * 2**20
+MAX_TOTAL_BYTES = 256 * 2**20  # all weight arrays together, decompressed (a 4096-wide layer is 64 MiB in float32)
+MAX_JSON_DEPTH = 64  # nesting of the manifest (deeper JSON would end in a RecursionError)
 _DTYPES = ("<f4", "<f8")
 
 
@@ -95,9 +97,12 @@ def _manifest(zf: zipfile.ZipFile, path: Path) -> dict[str, Any]:
     if info.file_size > MAX_MANIFEST_BYTES:
         raise ConfigError(f"{path}: manifest of {info.file_size} bytes is too large")
     try:
-        manifest = json.loads(zf.read(MANIFEST_NAME))
-    except (json.JSONDecodeError, UnicodeDecodeError, zipfile.BadZipFile, OSError) as exc:
-        raise ConfigError(f"{path}: corrupt manifest ({exc})") from None
+        raw = zf.read(MANIFEST_NAME)
+        if _json_depth(raw) > MAX_JSON_DEPTH:
+            raise ConfigError(f"{path}: manifest nested deeper than {MAX_JSON_DEPTH} levels (not written by quadrace)")
+        manifest = json.loads(raw)
+    except (json.JSONDecodeError, UnicodeDecodeError, zipfile.BadZipFile, OSError, RecursionError) as exc:
+        raise ConfigError(f"{path}: corrupt manifest ({type(exc).__name__}: {exc})") from None
     if not isinstance(manifest, dict) or manifest.get("schema") != SCHEMA_VERSION:
         got = manifest.get("schema") if isinstance(manifest, dict) else manifest
         raise ConfigError(f"{path}: export schema {got!r} is not supported (this quadrace reads schema "
@@ -105,22 +110,81 @@ def _manifest(zf: zipfile.ZipFile, path: Path) -> dict[str, Any]:
     return manifest
 
 
+def _json_depth(raw: bytes) -> int:
+    """Deepest bracket nesting of a JSON text (brackets inside strings do not count); linear, never recursive."""
+    depth = deepest = 0
+    in_str = escaped = False
+    for ch in raw:
+        if in_str:
+            if escaped:
+                escaped = False
+            elif ch == 0x5C:  # backslash
+                escaped = True
+            elif ch == 0x22:  # quote
+                in_str = False
+        elif ch == 0x22:
+            in_str = True
+        elif ch in (0x5B, 0x7B):  # [ {
+            depth += 1
+            deepest = max(deepest, depth)
+        elif ch in (0x5D, 0x7D):
+            depth -= 1
+    return deepest
+
+
+def _check_npy_header(zf: zipfile.ZipFile, info: zipfile.ZipInfo, path: Path, name: str) -> None:
+    """Before an array is unpacked: its header parses, names a float dtype, and its shape accounts for exactly
+    the member's declared size (a huge shape or a size that lies is refused without allocating anything)."""
+    from numpy.lib import format as npy
+
+    try:
+        with zf.open(info) as fp:
+            version = npy.read_magic(fp)
+            if version == (1, 0):
+                shape, _, dtype = npy.read_array_header_1_0(fp)
+            elif version in ((2, 0), (3, 0)):
+                shape, _, dtype = npy.read_array_header_2_0(fp)
+            else:
+                raise ValueError(f"npy format version {version}")
+            header_len = fp.tell()
+    except (ValueError, OverflowError, SyntaxError, TypeError, OSError, EOFError, zipfile.BadZipFile) as exc:
+        raise ConfigError(f"{path}: corrupt weight array {name} (bad npy header: {exc})") from None
+    if dtype.str not in _DTYPES:
+        raise ConfigError(f"{path}: weight {name} has dtype {dtype} (float32/float64 only)")
+    count = 1
+    for n in shape:
+        count *= int(n)
+    if count * dtype.itemsize != info.file_size - header_len:
+        raise ConfigError(f"{path}: weight {name}: header shape {shape} does not match its "
+                          f"{info.file_size - header_len} data bytes")
+
+
 def read_policy_file(path: str | Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
-    """Manifest and arrays, after the seal is verified. Arrays are float32/float64, never objects."""
+    """Manifest and arrays, after the seal is verified. Arrays are float32/float64, never objects.
+
+    Nothing is unpacked before the zip's declared sizes pass: each array at most MAX_ARRAY_BYTES, all of them
+    at most MAX_TOTAL_BYTES (a zip bomb is refused from its directory), and each npy header agrees with its size."""
     path = Path(path)
     with _open(path) as zf:
         manifest = _manifest(zf, path)
         members = [i for i in zf.infolist() if i.filename.startswith(WEIGHTS_DIR)]
         if len(members) > MAX_ARRAYS:
             raise ConfigError(f"{path}: {len(members)} weight arrays (at most {MAX_ARRAYS})")
+        for info in members:
+            if not info.filename.endswith(".npy") or info.file_size > MAX_ARRAY_BYTES:
+                raise ConfigError(f"{path}: unexpected member {info.filename} ({info.file_size} bytes; weight arrays "
+                                  f"are .npy files of at most {MAX_ARRAY_BYTES // 2**20} MiB)")
+        total = sum(i.file_size for i in members)
+        if total > MAX_TOTAL_BYTES:
+            raise ConfigError(f"{path}: weight arrays of {total / 2**20:.0f} MiB in all when unpacked (at most "
+                              f"{MAX_TOTAL_BYTES // 2**20} MiB)")
         weights = {}
         for info in members:
             name = info.filename[len(WEIGHTS_DIR):]
-            if not name.endswith(".npy") or info.file_size > MAX_ARRAY_BYTES:
-                raise ConfigError(f"{path}: unexpected member {info.filename} ({info.file_size} bytes)")
+            _check_npy_header(zf, info, path, name)
             try:
                 a = np.load(io.BytesIO(zf.read(info)), allow_pickle=False)
-            except (ValueError, OSError, zipfile.BadZipFile, EOFError) as exc:
+            except (ValueError, OverflowError, OSError, zipfile.BadZipFile, EOFError) as exc:
                 raise ConfigError(f"{path}: corrupt weight array {name} ({exc})") from None
             if a.dtype.str not in _DTYPES:
                 raise ConfigError(f"{path}: weight {name} has dtype {a.dtype} (float32/float64 only)")

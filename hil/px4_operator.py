@@ -82,6 +82,7 @@ class OperatorReport:
     fence_vertices: list[list[float]] = field(default_factory=list)
     fence_params: dict[str, float] = field(default_factory=dict)
     fence_verified: bool = False
+    fence_cleared: bool = False  # removed again after the flight (the vehicle keeps no fence of ours)
     ulog: str | None = None
     ulog_bytes: int | None = None
     notes: list[str] = field(default_factory=list)
@@ -178,6 +179,14 @@ class Px4Operator:
         for name, value in fence.params().items():
             self.report.fence_params[name] = self.set_param(name, value)
         self.report.fence_verified = True
+
+    def clear_fence(self) -> None:
+        """Remove the geofence this flight uploaded (PX4 keeps it across reboots otherwise)."""
+        try:
+            self._plugin("geofence").clear_geofence()
+        except Exception as exc:
+            raise OperatorError(f"PX4's geofence could not be cleared: {_result_of(exc)}") from None
+        self.report.fence_cleared = True
 
     def set_param(self, name: str, value: float | int) -> float:
         """Set one PX4 parameter (int or float, as PX4 declares it) and read it back; the value PX4 holds."""

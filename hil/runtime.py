@@ -67,7 +67,7 @@ class Flight:
         if mpc is not None and abs(mpc.dt - self.period) > 1e-9:
             raise ConfigError(f"{policy.spec}: the policy's MPC was trained with a {mpc.dt} s step, this flight's "
                               f"control loop runs at {cfg.rate_hz:g} Hz ({self.period} s)")
-        self.env = cfg.envelope or Envelope.for_track(track.box_min, track.box_max)
+        self.env = cfg.envelope or Envelope.for_track(track.box_min, track.box_max, rate_limits=drone.rate_limits)
         self.safety = SafetyMonitor(self.env)
         self.brake = BrakeController(drone)
         out = Path(cfg.out)  # fly creates it before the flight: the log streams into it (a kill leaves it)
@@ -81,6 +81,8 @@ class Flight:
         # world ENU (3,) -> (lat, lon, alt): the SITL bridge's home; None = PX4's GPS_GLOBAL_ORIGIN (real, SIH)
         self.lla_from_world: Callable[[np.ndarray], tuple[float, float, float]] | None = None
         self.operator = None  # hil.px4_operator.Px4Operator while cfg.operator is set
+        self.fence = None  # hil.px4_operator.FenceSpec planned for this flight (uploaded unless a dry run)
+        self.fence_margin = 0.0  # m beyond the envelope's box: stopping distance from cfg.fence_speed + 1 m
         self.param_changes: list[ParamChange] = []
         self.journal: ParamJournal | None = None  # old values of what this flight changed (put back at the end)
         self.sim_clock: Callable[[], float] | None = None  # lockstep SITL: the simulation's clock (s)
@@ -154,21 +156,26 @@ class Flight:
         plane = SensorModel(SensorConfig(home_lat=lat, home_lon=lon, home_alt=alt))
         return lambda p: plane.geodetic(np.asarray(p, dtype=float) - self.origin_offset)
 
-    def _install_px4_fence(self) -> None:
-        """Connect the operator link and install PX4's own geofence (uploaded, read back, compared)."""
+    def _plan_px4_fence(self) -> None:
+        """Connect the operator link and work out PX4's geofence for this flight (nothing is uploaded yet)."""
         from hil.px4_operator import Px4Operator, fence_for_envelope
 
         cfg = self.cfg
         self.operator = Px4Operator(cfg.operator, timeout=cfg.connect_timeout, log=self.echo)
-        margin = float(self.brake.stopping_distance(cfg.fence_speed)) + 1.0
-        fence = fence_for_envelope(self.env.box_min, self.env.box_max, margin, self._world_to_lla(),
-                                   action=cfg.fence_action)
+        self.fence_margin = float(self.brake.stopping_distance(cfg.fence_speed)) + 1.0
+        self.fence = fence_for_envelope(self.env.box_min, self.env.box_max, self.fence_margin,
+                                        self._world_to_lla(), action=cfg.fence_action)
+        self.result.operator = vars(self.operator.report).copy()
+        self.result.operator["fence_planned"] = [list(v) for v in self.fence.vertices]
+
+    def _install_px4_fence(self) -> None:
+        """Upload the planned geofence to PX4, read it back and compare (``_plan_px4_fence`` first)."""
         try:
-            self.operator.install_fence(fence)
+            self.operator.install_fence(self.fence)
         finally:
             self.result.operator = vars(self.operator.report).copy()
-        self.echo(f"PX4 geofence installed and read back: envelope + {margin:.1f} m (stopping from "
-                  f"{cfg.fence_speed:g} m/s), ceiling {fence.max_height:.1f} m, action {fence.action}")
+        self.echo(f"PX4 geofence installed and read back: envelope + {self.fence_margin:.1f} m (stopping from "
+                  f"{self.cfg.fence_speed:g} m/s), ceiling {self.fence.max_height:.1f} m, action {self.fence.action}")
 
     def _download_ulog(self) -> None:
         from pathlib import Path
@@ -189,10 +196,24 @@ class Flight:
             return self._run(link)
         finally:
             try:
+                self._clear_px4_fence()
                 self._restore_params()
             finally:
                 if self.operator is not None:
                     self.operator.close()
+
+    def _clear_px4_fence(self) -> None:
+        """The fence this flight uploaded is removed again (its GF_ parameters are journaled and put back)."""
+        from hil.px4_operator import OperatorError
+
+        if self.operator is None or not self.operator.report.fence_vertices:
+            return
+        try:
+            self.operator.clear_fence()
+        except OperatorError as exc:
+            self.result.notes.append(f"{exc}: remove it by hand (QGroundControl, Plan -> Geofence)")
+            self.echo(f"WARNING: {exc}")
+        self.result.operator = vars(self.operator.report).copy()
 
     # ------------------------------------------------------------------ parameters (hil.param_journal)
     def _plan_params(self) -> None:
@@ -265,9 +286,11 @@ class Flight:
             off.command(MAV.MAV_CMD_REQUEST_MESSAGE, (MAV.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,), wait_ack=False)
             off.pump(0.2)
         self._state()
-        if cfg.operator and not cfg.dry_run:
-            self._journal_fence_params()
-            self._install_px4_fence()
+        if cfg.operator:
+            self._plan_px4_fence()
+            if not cfg.dry_run:  # a dry run uploads nothing: the checklist shows the fence a flight would install
+                self._journal_fence_params()
+                self._install_px4_fence()
         if mode.offboard or mode.name == "AUTO_LAND":  # PX4 refuses to arm there without a stream (px4_notes §2)
             off.stream_idle(1.0)
             off.hold()
@@ -335,13 +358,19 @@ class Flight:
         lines = ["Pre-flight checklist:",
                  f"  target {self.cfg.hil}, link {self.cfg.connect}, state {self.cfg.state_source}",
                  f"  geofence {self.env.box_min} .. {self.env.box_max} m, max tilt {self.env.max_tilt_deg} deg",
-                 "  PX4's own geofence: " + ("installed and read back through " + str(self.cfg.operator)
-                                             if self.operator is not None else "NONE (no --operator link)"),
+                 "  PX4's own geofence: " + self._fence_line(),
                  "  PX4 parameters this flight changes (put back when it ends): "
                  + (", ".join(str(c) for c in self.param_changes) or "none"),
                  "  offboard loss -> Land (COM_OBL_RC_ACT 4); kill switch in reach; area clear",
                  f"  hover thrust assumed {hover_thrust(self.thrust_drone):.3f} (THR_MDL_FAC matched?)"]
         return "\n".join(lines)
+
+    def _fence_line(self) -> str:
+        if self.operator is None:
+            return "NONE (no --operator link)"
+        done = "installed and read back" if self.operator.report.fence_verified else "a flight would install"
+        return (f"{done} through {self.cfg.operator}: envelope + {self.fence_margin:.1f} m, ceiling "
+                f"{self.fence.max_height:.1f} m, action {self.fence.action}")
 
     def _dry_run(self) -> FlightResult:
         """Everything but arming: run the policy on the live state for 2 s and stream idle setpoints."""

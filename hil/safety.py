@@ -44,7 +44,7 @@ class Envelope:
     max_overrun_factor: float = 3.0  # a single tick later than this many periods
     link_timeout: float = 0.5  # s without any message from PX4
     on_stale: str = LAND  # with mocap gone PX4 cannot hold position; Land uses its own descent logic
-    max_speed: float = 60.0  # m/s: a finite state faster than this is a broken estimate, not a fast drone
+    plausible_speed: float = 60.0  # m/s: a finite state faster than this is a broken estimate, not a fast drone
     max_omega: tuple[float, float, float] = (20.0, 20.0, 8.0)  # rad/s body: 2 x the 4s drone's rate limits
 
     @staticmethod
@@ -107,12 +107,12 @@ class SafetyMonitor:
         return None
 
     def check_plausible(self, state: VehicleState) -> Trigger | None:
-        """A finite state no vehicle of ours can be in (a broken or forged estimate): speed above ``max_speed``,
+        """A finite state no vehicle of ours can be in (a broken or forged estimate): speed above ``plausible_speed``,
         body rates beyond ``max_omega``, or a quaternion far from unit length."""
         e = self.env
         speed = float(np.linalg.norm(state.v))
-        if speed > e.max_speed:
-            return Trigger("implausible_state", f"speed {speed:.3g} m/s > {e.max_speed:.0f} m/s", LAND)
+        if speed > e.plausible_speed:
+            return Trigger("implausible_state", f"speed {speed:.3g} m/s > {e.plausible_speed:.0f} m/s", LAND)
         omega = np.abs(np.asarray(state.omega, dtype=float))
         if np.any(omega > np.asarray(e.max_omega)):
             return Trigger("implausible_state", f"body rates {np.round(state.omega, 1).tolist()} rad/s beyond "

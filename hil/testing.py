@@ -222,6 +222,9 @@ class ScriptedPx4Operator(threading.Thread):
                 self.fence, self._incoming = self._incoming, None
                 self._send(MAV.MAVLink_mission_ack_message(*self._reply_to(m), MAV.MAV_MISSION_ACCEPTED,
                                                           m.mission_type))
+        elif kind == "MISSION_CLEAR_ALL" and fence:
+            self.fence = []
+            self._send(MAV.MAVLink_mission_ack_message(*self._reply_to(m), MAV.MAV_MISSION_ACCEPTED, m.mission_type))
         elif kind == "MISSION_REQUEST_LIST" and fence:
             self._send(MAV.MAVLink_mission_count_message(*self._reply_to(m), len(self.fence), m.mission_type))
         elif kind in ("MISSION_REQUEST_INT", "MISSION_REQUEST") and fence and m.seq < len(self.fence):

@@ -106,7 +106,7 @@ def test_a_policy_file_is_data_and_sealed(tmp_path):
         buf = io.BytesIO()
         np.save(buf, np.array([object()], dtype=object), allow_pickle=True)
         zout.writestr("weights/evil.npy", buf.getvalue())
-    with pytest.raises(ConfigError, match="corrupt weight array evil"):
+    with pytest.raises(ConfigError, match=r"evil(.npy has dtype object| \()"):
         load_policy(tmp_path / "obj.pt")
 
 

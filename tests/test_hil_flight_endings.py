@@ -2,6 +2,7 @@
 disarm in the air, limits from the policy's flight envelope, the track check, gate clearance, forced endings."""
 
 import json
+import struct
 
 import numpy as np
 import pytest
@@ -110,16 +111,16 @@ def test_flight_puts_back_what_it_changed(tmp_path, px4):
     flight.off.connect(5.0)
     flight._plan_params()
     apply_changes(flight.param_changes, flight.journal, flight.off.set_param)
-    assert peer.params["COM_OBL_RC_ACT"][0] == 4.0 and flight.journal.path.exists()
+    read = flight.off.read_param_value
+    assert read("COM_OBL_RC_ACT") == 4 and flight.journal.path.exists()
     flight._restore_params()
-    assert peer.params["COM_OBL_RC_ACT"][0] == 0.0
-    assert peer.params["MPC_THR_HOVER"][0] == pytest.approx(0.5)
+    assert read("COM_OBL_RC_ACT") == 0 and read("MPC_THR_HOVER") == pytest.approx(0.5)
     assert not flight.journal.path.exists() and "COM_OBL_RC_ACT" in flight.result.params_restored
 
 
 def test_a_killed_flights_journal_is_applied_by_the_next_flight(tmp_path, px4):
     link, peer = px4
-    peer.params["COM_OBL_RC_ACT"] = (4.0, 6)  # what the killed flight had set
+    peer.params["COM_OBL_RC_ACT"] = (struct.unpack("<f", struct.pack("<i", 4))[0], 6)  # the killed flight's value
     ParamJournal("px4-sitl", 1, {"COM_OBL_RC_ACT": 0.0}).write()
     flight = _hover_flight(tmp_path)
     from hil.offboard import Offboard
@@ -127,7 +128,7 @@ def test_a_killed_flights_journal_is_applied_by_the_next_flight(tmp_path, px4):
     flight.off = Offboard(link)
     flight.off.connect(5.0)
     flight._plan_params()
-    assert peer.params["COM_OBL_RC_ACT"][0] == 0.0  # put back before this flight read anything
+    assert flight.off.read_param_value("COM_OBL_RC_ACT") == 0  # put back before this flight read anything
     assert [c for c in flight.param_changes if c.name == "COM_OBL_RC_ACT"][0].old == 0.0
     assert not ParamJournal("px4-sitl", 1).path.exists()
 

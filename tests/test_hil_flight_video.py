@@ -64,4 +64,5 @@ def test_video_argument_is_checked():
 
     with pytest.raises(ConfigError, match="--video must name a .mp4 or .gif"):
         FlyArgs(hil="px4-sitl", video="lap.avi").validate()
-    assert np.isfinite(FlyArgs(hil="px4-sitl", video="lap.gif").max_tilt_deg)
+    for ok in ("lap.gif", "lap.mp4"):
+        FlyArgs(hil="px4-sitl", video=ok).validate()  # raises on a refused name

@@ -129,26 +129,73 @@ def _real_dry_run(tmp_path, **operator_kw):
     return r, off, op
 
 
-def test_real_vehicle_dry_run_installs_px4s_fence_through_the_cli(tmp_path):
-    """`fly --hil real --dry-run` with an operator link: PX4's fence placed through PX4's GPS_GLOBAL_ORIGIN
-    (the mocap-frame origin), uploaded, read back and its parameters set before the checklist; nothing armed."""
+def test_real_vehicle_dry_run_uploads_no_fence_and_shows_the_one_a_flight_would_install(tmp_path):
+    """`fly --hil real --dry-run` with an operator link changes nothing on the vehicle: no fence, no GF_ parameter;
+    the checklist and result.json show the fence, placed through PX4's GPS_GLOBAL_ORIGIN, that a flight installs."""
     r, off, op = _real_dry_run(tmp_path)
     assert r.exit_code == 0, r.output
-    assert "PX4 geofence installed and read back" in r.output and not off.armed
-    assert len(op.fence) == 4 and op.params["GF_ACTION"][1] == 6 and "GF_MAX_VER_DIST" in op.params
+    assert "a flight would install" in r.output and not off.armed
+    assert op.fence == [] and not any(name.startswith("GF_") for name in op.params)
+    assert not any(name.startswith("GF_") for name in off.params)
     import json
 
     result = json.loads((tmp_path / "f" / "result.json").read_text())
-    assert result["operator"]["fence_verified"] and len(result["operator"]["fence_vertices"]) == 4
+    assert not result["operator"]["fence_verified"] and len(result["operator"]["fence_planned"]) == 4
     lat0, lon0 = 47.397742, 8.545594  # the scripted PX4's GPS_GLOBAL_ORIGIN
-    lats = [v[0] for v in result["operator"]["fence_vertices"]]
-    assert min(lats) < lat0 < max(lats) and all(abs(v[1] - lon0) < 0.01 for v in result["operator"]["fence_vertices"])
+    lats = [v[0] for v in result["operator"]["fence_planned"]]
+    assert min(lats) < lat0 < max(lats) and all(abs(v[1] - lon0) < 0.01 for v in result["operator"]["fence_planned"])
+
+
+def _flight_with_operator(tmp_path, op_port):
+    """A Flight (not run) whose operator link goes to a scripted PX4 on ``op_port``."""
+    from hil.flight_config import FlightConfig
+    from hil.policy_runner import PolicyRunner
+    from hil.runtime import Flight
+    from quadrace.drone import load_drone
+    from quadrace.track import load_track
+
+    track = load_track("hover")
+    flight = Flight(FlightConfig(hil="real", out=str(tmp_path / "f"), operator=f"udpin://127.0.0.1:{op_port}"),
+                    load_drone("4s"), track, PolicyRunner("builtin:hover", load_drone("4s"), track),
+                    echo=lambda _: None)
+    return flight
 
 
 def test_refused_fence_refuses_the_flight_with_px4s_reason(tmp_path):
-    r, off, _ = _real_dry_run(tmp_path, deny_fence="vertices outside the allowed area")
-    assert r.exit_code == 2 and not off.armed
-    assert "PX4 refused the geofence upload" in r.output and "vertices outside the allowed area" in r.output
+    from hil.px4_operator import FenceSpec
+
+    port = _free_port()
+    peer = ScriptedPx4Operator(port, deny_fence="vertices outside the allowed area")
+    peer.start()
+    try:
+        flight = _flight_with_operator(tmp_path, port)
+        flight.operator = Px4Operator(flight.cfg.operator, timeout=5.0)
+        flight.fence = FenceSpec(((47.3, 8.5), (47.3, 8.6), (47.4, 8.6), (47.4, 8.5)), 12.0)
+        with pytest.raises(OperatorError, match="PX4 refused the geofence upload.*vertices outside the allowed area"):
+            flight._install_px4_fence()
+        flight.operator.close()
+    finally:
+        _stop(peer)
+    assert peer.fence == [] and not flight.result.operator["fence_verified"]
+
+
+def test_the_fence_a_flight_installed_is_cleared_when_it_ends(tmp_path):
+    from hil.px4_operator import FenceSpec
+
+    port = _free_port()
+    peer = ScriptedPx4Operator(port)
+    peer.start()
+    try:
+        flight = _flight_with_operator(tmp_path, port)
+        flight.operator = Px4Operator(flight.cfg.operator, timeout=5.0)
+        flight.fence = FenceSpec(((47.3, 8.5), (47.3, 8.6), (47.4, 8.6), (47.4, 8.5)), 12.0)
+        flight._install_px4_fence()
+        assert len(peer.fence) == 4
+        flight._clear_px4_fence()
+        flight.operator.close()
+    finally:
+        _stop(peer)
+    assert peer.fence == [] and flight.result.operator["fence_cleared"]
 
 
 @pytest.mark.parametrize("extra,needle", [
