@@ -1,9 +1,9 @@
 """``quadrace bench mpc``: forward and forward+backward time of the MPC layer vs mpc.pytorch.
 
-Same problem generator (:func:`make_problem`, a copy of ``make_problem`` in shared/diffmpc/diffmpc_ref.py)
-and settings (AC-MPC's: 5 iterations, eps 0.1, line search 5 x 0.2 = :meth:`MPCSettings.acmpc`) as the
-reference harness; float32, 1 thread, mean over whole cycles of 3 problem instances; forward+backward is
-``u[0].sum().backward()`` w.r.t. the diagonal cost q and the linear term p, solver built inside the timed call.
+Same problem generator (:func:`make_problem`, the one the recorded mpc.pytorch table was timed on) and settings
+(AC-MPC's: 5 iterations, eps 0.1, line search 5 x 0.2 = :meth:`MPCSettings.acmpc`) as the reference harness;
+float32, 1 thread, mean over whole cycles of 3 problem instances; forward+backward is ``u[0].sum().backward()``
+w.r.t. the diagonal cost q and the linear term p, solver built inside the timed call.
 """
 
 from __future__ import annotations
@@ -24,9 +24,9 @@ from quadrace import ConfigError
 from quadrace.drone import DroneParams
 
 #: Recorded mpc.pytorch 0.0.6 times (float32, RK4, AC-MPC settings, 1 thread), mean ms: (fwd, fwd+bwd), measured
-#: 2026-12-14 on the project's 2-core CPU machine with the harness of shared/diffmpc. Used only when mpc.pytorch
-#: is not installed, and labelled so: a ratio against another day's number is not a measurement.
-REFERENCE_SOURCE = "recorded 2026-12-14, project 2-core CPU"
+#: on the project's 2-core CPU machine on :func:`make_problem`'s problems. Used only when mpc.pytorch is not
+#: installed, and labelled so: a ratio against a number timed on another machine state is not a measurement.
+REFERENCE_SOURCE = "recorded, project 2-core CPU"
 REFERENCE_MS = {(2, 1): (12.3, 16.8), (2, 64): (20.7, 27.6), (2, 1024): (98.0, 150.0), (5, 1): (23.3, 28.7),
                 (5, 1024): (469.0, 534.0), (10, 1): (46.0, 55.0), (10, 64): (121.0, 140.0),
                 (10, 1024): (1197.0, 1357.0)}

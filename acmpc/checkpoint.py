@@ -2,7 +2,7 @@
 
 A kill at any moment leaves either the old file or the new one, never a torn one.
 
-Checkpoints are data, never code. Schema 2 (since 2026-12-16): ``torch.save`` of
+Checkpoints are data, never code. Schema 2: ``torch.save`` of
 ``{"schema": 2, "sha256": hex, "payload": uint8 tensor}`` where ``payload`` is itself a ``torch.save`` of the
 training state with every numpy array stored as ``{"__ndarray__": its bytes as a uint8 tensor, "dtype",
 "shape"}``; both levels are read with
@@ -119,7 +119,7 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
         outer = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError:  # it needs pickled code to load: schema 1, or a crafted file
         raise ConfigError(f"{path}: refusing to load: the file holds pickled objects that would run code on "
-                          "load. A checkpoint written before 2026-12-16 (schema 1) is like that; if it is your own "
+                          "load. An old schema-1 checkpoint is like that; if it is your own "
                           f"run, convert it with `quadrace checkpoint upgrade {path.parent} --trust`") from None
     except Exception as exc:
         raise ConfigError(f"{path}: corrupt checkpoint ({type(exc).__name__}: {exc})") from None

@@ -1,5 +1,5 @@
 """``quadrace eval RUN --matrix``: the same starts on nominal, realistic (20 ms latency), realistic at 40 ms latency,
-realistic with PX4's rate loop and plants drawn from a randomization profile, one table + JSON + PNG (issue 8's
+realistic with PX4's rate loop and plants drawn from a randomization profile, one table + JSON + PNG (the
 transfer check)."""
 
 from __future__ import annotations

@@ -388,7 +388,7 @@ class Offboard:
         self.setpoints_sent += 1
 
     def stream_idle(self, seconds: float, rate_hz: float = 50.0, thrust: float = 0.0) -> None:
-        """Proof of life before arming/switching (PX4 wants >= ~1 s of setpoints first, px4_notes §5c)."""
+        """Proof of life before arming/switching (PX4 wants >= ~1 s of setpoints first)."""
         end = self.clock() + seconds
         while self.clock() < end:
             self.send_rates(np.zeros(3), thrust)

@@ -1,6 +1,6 @@
 """The policy file: data only (a zip of a JSON manifest and ``.npy`` weight arrays), sealed by a sha256.
 
-Layout (schema 3, since 2026-12-16)::
+Layout (schema 3)::
 
     manifest.json          the manifest (hil/export.py documents its fields); ``sha256`` seals everything
     weights/<name>.npy     one array per state-dict entry of the network, read with ``allow_pickle=False``

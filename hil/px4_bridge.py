@@ -1,6 +1,6 @@
 """Our MuJoCo world as PX4's lockstep simulator (PX4 ``simulator_mavlink``, TCP 4560, PX4 is the client).
 
-Lockstep step k (px4_notes §5a): send HIL_SENSOR(t_k) (+ HIL_GPS at 10 Hz, HIL_STATE_QUATERNION at the interval
+Lockstep step k: send HIL_SENSOR(t_k) (+ HIL_GPS at 10 Hz, HIL_STATE_QUATERNION at the interval
 PX4 asked for, emulated-mocap ODOMETRY); PX4 advances its clock to t_k, runs estimator + rate loop + mixer and
 answers one HIL_ACTUATOR_CONTROLS; we apply those motor commands for [t_k, t_k + dt] through the same rotor /
 motor-lag / aero model as training (``Simulator.step_rotor_commands``) and send HIL_SENSOR(t_k + dt).

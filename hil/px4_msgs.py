@@ -3,7 +3,7 @@
 Sim -> PX4: HIL_SENSOR, HIL_GPS, HIL_STATE_QUATERNION, ODOMETRY (emulated or real mocap).
 Offboard -> PX4: SET_ATTITUDE_TARGET (body rates), COMMAND_LONG, HEARTBEAT, PARAM_SET.
 PX4 -> us: HIL_ACTUATOR_CONTROLS, HEARTBEAT (mode/armed), ODOMETRY, COMMAND_ACK, STATUSTEXT.
-Units/scales follow px4_notes §5 (accel m/s^2, gyro rad/s, mag gauss, pressure hPa, GPS degE7/mm/cm/s).
+Units/scales are PX4's (accel m/s^2, gyro rad/s, mag gauss, pressure hPa, GPS degE7/mm/cm/s).
 """
 
 from __future__ import annotations
@@ -72,7 +72,7 @@ def hil_state_quaternion(time_usec: int, s: VehicleState, accel_world: np.ndarra
 def odometry(time_usec: int, s: VehicleState, pos_var: float = 1e-4, ang_var: float = 1e-4,
              vel_var: float = 1e-3, reset_counter: int = 0) -> Any:
     """Mocap pose + velocity for EKF2: LOCAL_NED pose, velocity in LOCAL_NED, estimator_type VISION (EKF2 fuses
-    VISION; it ignores MOCAP and ATT_POS_MOCAP, px4_notes §5b)."""
+    VISION; it ignores MOCAP and ATT_POS_MOCAP)."""
     p = frames.enu_to_ned(s.p)
     q = frames.quat_enu_flu_to_ned_frd(s.q)
     v = frames.enu_to_ned(s.v)

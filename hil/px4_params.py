@@ -1,7 +1,7 @@
 """Our drone in PX4's units: collective thrust -> PX4's normalized thrust, PX4's torque units, and the parameter
 set that makes PX4 fly our airframe with the training inner loop (``quadrace.rate_controller``).
 
-Thrust model (px4_notes §5d): PX4 passes the normalized thrust t in [0, 1] through the rate controller and the
+Thrust model: PX4 passes the normalized thrust t in [0, 1] through the rate controller and the
 allocator; with THR_MDL_FAC matched to the motors the total thrust is t * N * T_max, so
     t = c * m / (N * T_max),  hover t = m g / (N T_max)     (c = mass-normalized collective thrust, m/s^2).
 On our PX4 SITL bridge the motors are linear in thrust (THR_MDL_FAC = 0). On a real vehicle identify THR_MDL_FAC

@@ -291,7 +291,7 @@ class Flight:
             if not cfg.dry_run:  # a dry run uploads nothing: the checklist shows the fence a flight would install
                 self._journal_fence_params()
                 self._install_px4_fence()
-        if mode.offboard or mode.name == "AUTO_LAND":  # PX4 refuses to arm there without a stream (px4_notes §2)
+        if mode.offboard or mode.name == "AUTO_LAND":  # PX4 refuses to arm there without a stream
             off.stream_idle(1.0)
             off.hold()
         if self.confirm is not None and not self.confirm(self._checklist()):

@@ -20,7 +20,7 @@ EARTH_RADIUS = 6_378_137.0  # m (WGS-84 equatorial; tangent-plane approximation)
 
 @dataclass(frozen=True)
 class SensorConfig:
-    """Noise standard deviations and the site. Defaults are the values measured healthy in PX4 (px4_notes §5a)."""
+    """Noise standard deviations and the site. Defaults are the values measured healthy in PX4."""
 
     accel_noise: float = 0.02  # m/s^2
     gyro_noise: float = 0.002  # rad/s

@@ -67,7 +67,7 @@ class ScriptedPx4Simulator(threading.Thread):
 
 class ScriptedPx4Offboard(threading.Thread):
     """Plays PX4's offboard side on UDP: heartbeats with mode/armed, ACKs for arm / set mode / land, params,
-    ODOMETRY at 50 Hz. Rules mirror px4_notes §5c: OFFBOARD needs >= ``stream_needed`` s of setpoints; arming is
+    ODOMETRY at 50 Hz. Rules mirror PX4's: OFFBOARD needs >= ``stream_needed`` s of setpoints; arming is
     denied while ``deny_arm`` (with a STATUSTEXT reason); Land disarms after ``land_s``; setpoints stopping for
     ``loss_s`` while in OFFBOARD -> AUTO_LAND (COM_OBL_RC_ACT = 4)."""
 

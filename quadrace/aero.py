@@ -159,8 +159,7 @@ class RotorAero:
     def speed_for_thrust(self, thrust: np.ndarray) -> np.ndarray:
         """Static inverse of the *nominal* thrust map (B, 4) N -> (B, 4) rad/s, clipped to the motor's range: what
         an ESC is asked for. The plant's (possibly randomized) ``k`` is not known to the inner loop, as on a real
-        vehicle, so ``thrust_coeff_scale`` x0.8 gives 20 % less thrust at the same command (before 2026-12-16 the
-        randomized k was inverted here and the scale had no effect)."""
+        vehicle, so ``thrust_coeff_scale`` x0.8 gives 20 % less thrust at the same command."""
         omega = np.sqrt(np.maximum(thrust, 0.0) / self.k_nominal)
         return np.minimum(omega, self.omega_max[:, None])
 

@@ -132,8 +132,8 @@ class TrackRenderer:
         m.vis.headlight.ambient[:] = 0.45
         m.vis.headlight.diffuse[:] = 0.6
         m.vis.map.znear = 0.005
-        # no MSAA: on software (Mesa llvmpipe) GL 2x MSAA cost 3x the frame time (11.7 vs 32.3 frames/s at 640x480,
-        # 2026-12-17) for edges that look the same at this size; mjr_readPixels is where that time goes
+        # no MSAA: on software (Mesa llvmpipe) GL 2x MSAA costs 3x the frame time (11.7 vs 32.3 frames/s at 640x480)
+        # for edges that look the same at this size; mjr_readPixels is where that time goes
         m.vis.quality.offsamples = 0
         m.vis.rgba.haze[:] = (0.55, 0.7, 0.9, 1.0)
         for gid in range(m.ngeom):

@@ -6,8 +6,7 @@ The content above the cutoff is read from a Welch spectrum (Hann window, 1 s seg
 segment linearly detrended; ``scipy.signal.welch``). A plain FFT of a whole episode treats it as one period of a
 periodic signal: the jump from the last command back to the first (~3 rad/s on a circle lap: the drone starts
 level and ends banked) leaks into every frequency and put a floor of ~0.2 rad/s RMS above 5 Hz under any policy,
-smooth or not. That estimate is kept as ``rate_hf_rms_periodogram`` for comparison with numbers measured before
-2026-12-22 14:00 (docs/training.md).
+smooth or not. That estimate is kept as ``rate_hf_rms_periodogram`` for comparison with older numbers.
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ x = [p (3), q (4, wxyz), v (3), omega (3)], u = rotor thrusts f (4, N) in the wo
 p' = v, q' = 0.5 q (x) [0, omega], v' = R(q) [0, 0, sum f] / m - g e_z, omega' = J^-1 (tau - omega x J omega),
 [sum f, tau] = allocation @ f; one RK4 step per node.
 
-Formulation ``segments`` (default; design notes: ``docs/baselines.md``): one segment per gate to pass, ``nodes``
+Formulation ``segments`` (default; ``docs/baselines.md``): one segment per gate to pass, ``nodes``
 nodes each, a free duration T_s per segment (dt_s = T_s / nodes); minimize sum T_s subject to
     x_0 = the track's start at rest (level, start yaw), the dynamics at every node,
     0 <= f <= thrust_margin * f_max, |omega| <= the drone's rate limits, z >= z_min, inside the world box,

@@ -18,7 +18,7 @@ from quadrace.command_support import argv_from_params, friendly_errors, int_list
 @click.option("--batches", default="1,64,1024", show_default=True)
 @click.option("--live/--recorded", default=True, show_default=True,
               help="time mpc.pytorch on the same problems in the same run when it is installed (pip install "
-                   "--no-deps mpc==0.0.6); --recorded: the table recorded on 2026-12-14")
+                   "--no-deps mpc==0.0.6); --recorded: the table recorded on the project's CPU")
 @click.option("--json", "as_json", is_flag=True)
 @friendly_errors
 def bench_mpc(model: str, horizons: str, batches: str, live: bool, as_json: bool) -> None:

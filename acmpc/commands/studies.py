@@ -122,7 +122,7 @@ def study_table1(out: str, runs: tuple[str, ...], episodes: int, start_cube: flo
 @click.option("--run", "runs", multiple=True, metavar="AGENT=RUN", help="also time a trained policy (acmpc=RUN)")
 @click.option("--curves", "curves", multiple=True, metavar="STUDY_JSON:ARM",
               help="also the training wall time and samples to --level training success of a saved learning-curve "
-              "arm, per seed (e.g. docs/results_data/cost_3seeds_4M_2026-12-24.json:diag; repeatable)")
+              "arm, per seed (e.g. docs/results_data/cost_3seeds_4M.json:diag; repeatable)")
 @click.option("--level", type=click.FloatRange(0, 1, min_open=True), default=0.9, show_default=True,
               help="training success rate for --curves")
 @click.option("--quick", is_flag=True, help=QUICK_HELP + "N = 2 only, 5 inference steps, AC-MLP's samples/s from "
@@ -142,8 +142,8 @@ def study_timing(out: str, horizons: str, train_horizons: str, steps: int, train
     for c in curves:
         src, sep, arm = c.rpartition(":")
         if not sep or not src or not arm:
-            raise ConfigError(f"--curves must be STUDY_JSON:ARM (e.g. docs/results_data/cost_3seeds_4M_2026-12-24"
-                              f".json:diag), got {c!r}")
+            raise ConfigError(f"--curves must be STUDY_JSON:ARM (e.g. docs/results_data/cost_3seeds_4M.json:diag)"
+                              f", got {c!r}")
         pairs.append((src, arm))
     res = run_timing(out, hs, steps=steps, train_horizons=ths, train_iterations=train_iterations, runs=parsed,
                      curves=pairs, level=level, log=click.echo)

@@ -146,7 +146,7 @@ def _track_stem(track: str) -> str:
 
 @click.group()
 def checkpoint() -> None:
-    """Checkpoint files (data only since 2026-12-16: see acmpc/checkpoint.py)."""
+    """Checkpoint files (data only: see acmpc/checkpoint.py)."""
 
 
 @checkpoint.command("upgrade")
@@ -154,7 +154,7 @@ def checkpoint() -> None:
 @click.option("--trust", is_flag=True, help="I trust this file: unpickling an old checkpoint can run code from it")
 @friendly_errors
 def checkpoint_upgrade(run: str, trust: bool) -> None:
-    """Convert a schema-1 checkpoint (written before 2026-12-16) to the data-only schema 2 (old file kept .v1)."""
+    """Convert an old schema-1 checkpoint to the data-only schema 2 (old file kept .v1)."""
     from acmpc.checkpoint import upgrade_checkpoint
 
     backup = upgrade_checkpoint(run, trust)

@@ -1,7 +1,7 @@
 """``quadrace study hessian``: does the critic's curvature predict the learned MPC cost weights?
 
 The claim (AC-MPC paper): the cost map makes the last MPC stage approximate the negative value-to-go, so locally
-Q_N ~ -alpha(s) * Hessian(V). Protocol (shared/design/baselines.md section 4, our choices stated):
+Q_N ~ -alpha(s) * Hessian(V). Protocol (our choices stated):
 
 1. **Data**: the AC-MPC run flies its training start distribution (deterministic mean action, nominal world, its
    start cube); per control step: observation as the networks see it (normalization frozen at the checkpoint),

@@ -76,7 +76,7 @@ def run_table1(out: str | Path, runs: dict[tuple[str, str], str], episodes: int 
 
     settings = {"episodes": episodes, "start_cube": start_cube, "thrust_margin": thrust_margin,
                 "rate_margin": rate_margin, "gate_tol": gate_tol, "seed": seed, "gust": GUST}
-    if nodes != 20:  # (kept out of the default settings so results of 2026-12-17 still resume)
+    if nodes != 20:  # (kept out of the default settings so older result folders still resume)
         settings["nodes"] = nodes
     if tracking is not None:  # (likewise: only what differs from the defaults is recorded)
         settings["tracking"] = dataclasses.asdict(tracking)

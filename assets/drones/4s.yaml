@@ -44,6 +44,6 @@ aero:
   air_density: 1.204                      # kg/m^3 (20 C, sea level; agilib's BEM default)
   # Command latency of `realistic` (state measured -> rotors commanded), an estimate of an offboard mocap stack:
   # mocap ~5-10 ms + companion -> PX4 MAVLink ~2.5 ms (median SET_ATTITUDE_TARGET echo measured on PX4 SITL
-  # loopback, shared/hil/px4_notes.md) + PX4 rate loop / ESC update ~5 ms, rounded up. Not measured on a vehicle.
+  # loopback) + PX4 rate loop / ESC update ~5 ms, rounded up. Not measured on a vehicle.
   # The eval matrix also tests 40 ms (the paper's test; Song et al. 2023 simulate a 40 ms system delay).
   latency: 0.02                           # s
