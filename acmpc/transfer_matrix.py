@@ -1,6 +1,6 @@
 """``quadrace eval RUN --matrix``: the same starts on nominal, realistic (20 ms latency), realistic at 40 ms latency,
-realistic with PX4's rate loop and plants drawn from a randomization profile, one table + JSON + PNG (the
-transfer check)."""
+realistic with PX4's rate loop, realistic seen through PX4's estimator error, and plants drawn from a
+randomization profile, one table + JSON + PNG (the transfer check)."""
 
 from __future__ import annotations
 
@@ -12,17 +12,23 @@ import numpy as np
 
 from acmpc.evaluate import evaluate_agent, load_policy
 
+# EKF2's position error on PX4 SITL flights at race speed (ULog estimate vs the world's truth, docs/hil.md):
+# per-axis std 0.04-0.12 m, correlation time 0.2-0.5 s; the cell flies 0.1 m, 0.3 s (quadrace.env pos_drift)
+PX4_ESTIMATE = {"pos_drift_range": (0.1, 0.1), "pos_drift_tau": 0.3}
+
 
 def matrix_cells(profile: Any) -> list[tuple[str, str, dict[str, Any]]]:
     """(name, aero model, EnvConfig overrides) of the transfer matrix: the same starts on nominal, realistic
     (its default 20 ms command latency), realistic with 40 ms latency (the paper's test), realistic with PX4's
     rate loop as our SITL bridge sets it (40 Hz gyro low-pass, no gyroscopic feed-forward: the loop a PX4 flight
-    runs), and plants drawn from ``profile`` (one per episode)."""
+    runs), realistic seen through an estimator's correlated position error (``PX4_ESTIMATE``: what a flight on
+    PX4's own estimate adds) and plants drawn from ``profile`` (one per episode)."""
     from quadrace.rate_controller import PX4RateLoop
 
     return [("nominal", "nominal", {}), ("realistic", "realistic", {}),
             ("realistic+40ms", "realistic", {"latency_range": (0.04, 0.04)}),
             ("realistic+px4_rate_loop", "realistic", {"rate_loop": PX4RateLoop()}),
+            ("realistic+px4_estimate", "realistic", dict(PX4_ESTIMATE)),
             (f"randomized:{profile.name}", profile.model, profile.env_overrides())]
 
 

@@ -85,7 +85,8 @@ class SafetyMonitor:
             return implausible
         p = state.p
         if np.any(p < e.box_min) or np.any(p > e.box_max):
-            return Trigger("geofence", f"position {np.round(p, 2).tolist()} outside box {e.box_min}..{e.box_max}", HOLD)
+            lo, hi = (np.round(np.asarray(b, dtype=float), 2).tolist() for b in (e.box_min, e.box_max))
+            return Trigger("geofence", f"position {np.round(p, 2).tolist()} outside box {lo}..{hi}", HOLD)
         tilt = float(np.degrees(tilt_angle(state.q)))
         if tilt > e.max_tilt_deg:
             return Trigger("tilt", f"tilt {tilt:.0f} deg > {e.max_tilt_deg:.0f} deg", LAND)

@@ -69,6 +69,11 @@ class EnvConfig:
     vel_noise_range: tuple[float, float] | None = None
     att_noise_range: tuple[float, float] | None = None
     rate_noise_range: tuple[float, float] | None = None
+    # Estimator error (what an EKF such as PX4's EKF2 adds, which white noise does not model: it does not average
+    # out over a gate passage): per drone a stationary std (m, per axis) drawn from the range at reset, then a
+    # first-order Gauss-Markov position error with correlation time ``pos_drift_tau`` s on what the policy sees.
+    pos_drift_range: tuple[float, float] | None = None
+    pos_drift_tau: float = 0.3
     rate_limits: tuple[float, float, float] | None = None  # rad/s; None = the drone's (rate-limit studies)
     inertia_scale: tuple[float, float, float] | None = None  # plant inertia x this per body axis (parameter studies)
     # Training curriculum (racing): this fraction of resets starts 1-3 m before a random gate, flying at 0-5 m/s
@@ -163,7 +168,9 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         self.rng = np.random.default_rng(seed)
         self._seeded = seed is not None
         self._pending_reset = np.zeros(B, dtype=bool)  # NEXT_STEP: drones to reset at the next step
-        self.noise_std = np.zeros((B, 4))  # (B, 4) observation noise std: position m, velocity m/s, attitude rad, rate
+        # (B, 5) observation noise std: position m, velocity m/s, attitude rad, rate rad/s, position drift m
+        self.noise_std = np.zeros((B, 5))
+        self.pos_drift = np.zeros((B, 3))  # (B, 3) m, the estimator's current position error (pos_drift_range)
         self._measured: np.ndarray | None = None  # (B, 13) the noisy state of the last observation (noise on)
 
     # ------------------------------------------------------------------ resets
@@ -203,9 +210,11 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
                           rate_gain_scale=draw(cfg.rate_gain_scale_range))
         self.sim.randomize(idx, r)
         for j, rng_range in enumerate((cfg.pos_noise_range, cfg.vel_noise_range, cfg.att_noise_range,
-                                       cfg.rate_noise_range)):
+                                       cfg.rate_noise_range, cfg.pos_drift_range)):
             if rng_range is not None:
                 self.noise_std[idx, j] = draw(rng_range)
+        if cfg.pos_drift_range is not None:  # stationary start (no draw otherwise: the RNG stream stays as it was)
+            self.pos_drift[idx] = self.rng.normal(size=(k, 3)) * self.noise_std[idx, 4:5]
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         if seed is not None:
@@ -233,6 +242,7 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
             "start_gate": self.start_gate.copy(),
             "rng": self.rng.bit_generator.state, "stats": dict(self.stats), "prev_action": self.prev_action.copy(),
             "pending_reset": self._pending_reset.copy(), "noise_std": self.noise_std.copy(),
+            "pos_drift": self.pos_drift.copy(),
             "measured": None if self._measured is None else self._measured.copy(),
         }
 
@@ -246,7 +256,10 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
             self.prev_action[:] = st["prev_action"]
         self._pending_reset[:] = st.get("pending_reset", False)  # NEXT_STEP only; older states: none pending
         if "noise_std" in st:  # states saved before observation noise existed had none
-            self.noise_std[:] = st["noise_std"]
+            std = np.asarray(st["noise_std"])
+            self.noise_std[:] = 0.0
+            self.noise_std[:, :std.shape[1]] = std  # states saved before the estimator drift had 4 columns
+            self.pos_drift[:] = st.get("pos_drift", 0.0)
             self._measured = None if st["measured"] is None else np.array(st["measured"])
 
     def place(self, states: np.ndarray) -> np.ndarray:
@@ -267,8 +280,9 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
 
     # ------------------------------------------------------------------ observation
     def _measure(self, idx: np.ndarray | None) -> np.ndarray:
-        """(B, 13) measured state: the truth plus fresh white noise for drones ``idx`` (None = all); other rows
-        keep the noise of their last measurement (drones reset within a step are measured again)."""
+        """(B, 13) measured state: the truth plus fresh white noise and the estimator drift for drones ``idx``
+        (None = all, one control step: the drift advances); other rows keep their last measurement (drones reset
+        within a step are measured again, their drift freshly drawn)."""
         s = self.sim
         truth = np.concatenate([s.qpos, s.qvel], axis=1)
         if self._measured is None:
@@ -276,7 +290,10 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         rows = np.arange(self.num_envs) if idx is None else np.asarray(idx)
         std, k, rng = self.noise_std[rows], rows.shape[0], self.rng
         m = truth[rows].copy()
-        m[:, :3] += rng.normal(size=(k, 3)) * std[:, :1]
+        if idx is None and np.any(std[:, 4]):
+            a = np.exp(-s.control_dt / self.cfg.pos_drift_tau)
+            self.pos_drift = a * self.pos_drift + np.sqrt(1.0 - a * a) * std[:, 4:5] * rng.normal(size=(k, 3))
+        m[:, :3] += rng.normal(size=(k, 3)) * std[:, :1] + self.pos_drift[rows]
         m[:, 7:10] += rng.normal(size=(k, 3)) * std[:, 1:2]
         m[:, 10:13] += rng.normal(size=(k, 3)) * std[:, 3:4]
         rotvec = rng.normal(size=(k, 3)) * std[:, 2:3]  # body-frame rotation-vector error

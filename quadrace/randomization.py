@@ -8,8 +8,9 @@ three on the realistic model only; ``drag_scale`` and ``inflow_scale`` both reac
 inside the profile; ``inertia_scale`` (all axes), ``rate_gain_scale`` (the body-rate loop's P gain: another
 autopilot's tuning), and observation noise ``pos_noise`` (m), ``vel_noise`` (m/s), ``att_noise`` (rad),
 ``rate_noise`` (rad/s): per drone a standard deviation drawn from the range, then white noise on what the policy
-sees every step (quadrace.env.EnvConfig). Fields left out stay nominal. Checked: known fields, numbers,
-low <= high, positive scales, and that the weakest, heaviest plant still lifts itself with margin
+sees every step, and ``pos_drift`` (m): an estimator's correlated position error (quadrace.env.EnvConfig).
+Fields left out stay nominal. Checked: known fields, numbers, low <= high, positive scales, and that the weakest,
+heaviest plant still lifts itself with margin
 (thrust-to-weight >= 1.5).
 """
 
@@ -27,7 +28,8 @@ PROFILES_DIR = ASSETS_DIR / "randomization"
 FIELDS = {"mass_scale": (0.2, 5.0), "thrust_coeff_scale": (0.2, 5.0), "motor_tau": (0.001, 0.5),
           "latency": (0.0, 0.2), "drag_scale": (0.0, 3.0), "inflow_scale": (0.0, 2.0),
           "inertia_scale": (0.2, 5.0), "rate_gain_scale": (0.2, 5.0),
-          "pos_noise": (0.0, 1.0), "vel_noise": (0.0, 2.0), "att_noise": (0.0, 0.3), "rate_noise": (0.0, 2.0)}
+          "pos_noise": (0.0, 1.0), "vel_noise": (0.0, 2.0), "att_noise": (0.0, 0.3), "rate_noise": (0.0, 2.0),
+          "pos_drift": (0.0, 1.0)}
 REALISTIC_ONLY = ("latency", "drag_scale", "inflow_scale")
 MIN_THRUST_TO_WEIGHT = 1.5
 

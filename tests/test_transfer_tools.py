@@ -120,7 +120,7 @@ def test_eval_matrix_on_a_tiny_policy(tmp_path):
     Trainer(cfg, tmp_path / "r", quiet=True).train(progress=False)
     r = evaluate_matrix(tmp_path / "r", episodes=4)
     assert [c["cell"] for c in r["cells"]] == ["nominal", "realistic", "realistic+40ms", "realistic+px4_rate_loop",
-                                            "randomized:transfer"]
+                                            "realistic+px4_estimate", "randomized:transfer"]
     assert all(0.0 <= c["success_rate"] <= 1.0 and np.isfinite(c["rate_delta_mean"]) for c in r["cells"])
     assert json.loads((tmp_path / "r" / "eval_matrix.json").read_text())["profile"] == "transfer"
     assert (tmp_path / "r" / "eval_matrix.png").stat().st_size > 5000
@@ -180,3 +180,29 @@ def test_observation_noise_has_the_drawn_statistics_and_leaves_the_reward_alone(
     p = profile_from_dict({"model": "nominal", "pos_noise": [0.0, 0.01], "rate_gain_scale": [0.7, 1.3]}, DRONE,
                           "n.yaml")
     assert p.env_overrides() == {"pos_noise_range": (0.0, 0.01), "rate_gain_scale_range": (0.7, 1.3)}
+
+
+def test_estimator_drift_is_a_correlated_position_error_of_the_drawn_std_and_time_constant():
+    """pos_drift: a Gauss-Markov position error (std 0.1 m, tau 0.3 s at 50 Hz: step correlation exp(-0.02/0.3));
+    white noise of the same std would have a step correlation of 0. Resume keeps it exactly."""
+    cfg = EnvConfig(pos_drift_range=(0.1, 0.1), pos_drift_tau=0.3)
+    env = QuadRaceVectorEnv("hover", 256, "nominal", config=cfg, seed=3)
+    env.reset(seed=3)
+    a = np.tile(env.hover_action, (256, 1))
+    errs, twin = [], None
+    for k in range(40):
+        env.step(a)
+        if twin is not None:
+            twin.step(a)
+            np.testing.assert_array_equal(twin.mpc_state(), env.mpc_state())  # the drift resumes exactly
+        if k == 20:
+            twin = QuadRaceVectorEnv("hover", 256, "nominal", config=cfg, seed=99)
+            twin.reset(seed=99)
+            twin.set_state(env.get_state())
+        errs.append(env.mpc_state()[:, :3] - env.sim.qpos[:, :3])
+    e = np.stack(errs)  # (40, 256, 3); no episode of hover ends within 40 steps
+    np.testing.assert_allclose(e.std(), 0.1, rtol=0.08)
+    rho = np.mean(e[1:] * e[:-1]) / np.mean(e * e)
+    np.testing.assert_allclose(rho, np.exp(-0.02 / 0.3), atol=0.02)
+    p = profile_from_dict({"model": "nominal", "pos_drift": [0.0, 0.15]}, DRONE, "d.yaml")
+    assert p.env_overrides() == {"pos_drift_range": (0.0, 0.15)}

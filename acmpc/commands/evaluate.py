@@ -70,7 +70,8 @@ def tracking_mpc_options(f):
 @click.option("--camera", type=click.Choice(["chase", "top", "fpv", "gate"]), default="chase", show_default=True)
 @click.option("--fps", type=float, default=50.0, show_default=True, help="video frame rate")
 @click.option("--matrix", is_flag=True, help="transfer matrix: the same starts on nominal, realistic, realistic + "
-              "40 ms latency and plants drawn from --profile; writes eval_matrix.json / .png")
+              "40 ms latency, + PX4's rate loop, + PX4's estimator error, and plants drawn from --profile; writes "
+              "eval_matrix.json / .png")
 @click.option("--profile", default=None,
               help="randomization profile of the matrix (assets/randomization/<name>.yaml or a path) "
                    "[default: the run's training profile, else transfer]")
