@@ -58,12 +58,17 @@ class BrakeController:
     maximum; no floor beyond 75 deg, where no thrust can hold altitude): the plain geometric law commands
     ``c = a . z_body = 0`` while a vehicle pitched forward at racing attitude turns round to brake, and it fell
     0.9 m in 3 ticks on PX4 SITL (in the world at 20 m/s, realistic model, 60 deg nose-down: 1.5 m lost without
-    the floor, 0.2 m with it; tests/test_hil_brake.py).
+    the floor, 0.2 m with it; tests/test_hil_brake.py). At any tilt the collective stays >= ``min_collective_g``
+    g: a PX4 without airmode (MC_AIRMODE 0) has no torque at zero thrust and cannot turn a vehicle round that
+    the brake meets banked beyond 75 deg (PX4 SITL, SplitS: the commanded rates were not flown and the tilt grew
+    from 84 to 140 deg until ground contact).
     """
 
     def __init__(self, drone: DroneParams, kd: float = 2.0, kz: float = 4.0, max_tilt_deg: float = 60.0,
-                 reaction_s: float = 0.3, decel_efficiency: float = 0.8, margin: float = 1.15):
+                 reaction_s: float = 0.3, decel_efficiency: float = 0.8, margin: float = 1.15,
+                 min_collective_g: float = 0.5):
         self.drone, self.kd, self.kz = drone, kd, kz
+        self.min_collective = min_collective_g * drone.gravity  # m/s^2
         self.reaction_s, self.margin = reaction_s, margin
         self.ctrl = PositionController(drone, kp=0.0, kd=kd, max_tilt_deg=max_tilt_deg)
         # m/s^2: the tilt cap's g tan(60 deg) = 17, less what the height hold and the turn-round take
@@ -92,7 +97,7 @@ class BrakeController:
         a_des[2] += self.kz * (z_hold - s.p[2])
         action = self.ctrl.accel_to_action(s, a_des, yaw_ref=float(np.arctan2(R[1, 0], R[0, 0])))
         a_z = max(a_des[2] + self.drone.gravity, 0.3 * self.drone.gravity)  # as accel_to_action limits it
-        action[0] = max(action[0], self.thrust_floor(s, a_z))
+        action[0] = max(action[0], self.thrust_floor(s, a_z), self.min_collective)
         return action
 
 

@@ -31,9 +31,12 @@ def px4_params_for(drone: DroneParams, sitl: bool, real: bool = False) -> dict[s
 
     On a real vehicle only what the flight needs: Land on offboard loss, after 0.5 s (its RC, data-link and
     hover-thrust settings stay the owner's). In simulation (SIH, our SITL world) also no RC required and no
-    data-link action; for our SITL world the airframe geometry, thrust and the rate loop set to the training
-    inner loop (``quadrace.rate_controller``: torque = J rate_gain (omega_cmd - omega), no integrator, no
-    filtering): P = J rate_gain / px4_torque_units, I = D = FF = 0 and PX4's 2 Hz yaw-torque low-pass off.
+    data-link action, and offboard loss after 0.1 s (lockstep has no link jitter; the last rate setpoint
+    flown for 0.5 s at racing rates flips the vehicle before PX4 takes over); for our SITL world the airframe
+    geometry, thrust, roll/pitch airmode (torque at zero collective, as the world's allocation gives it) and
+    the rate loop set to the training inner loop (``quadrace.rate_controller``: torque = J rate_gain
+    (omega_cmd - omega), no integrator, no filtering): P = J rate_gain / px4_torque_units, I = D = FF = 0 and
+    PX4's 2 Hz yaw-torque low-pass off.
     """
     params: dict[str, float | int] = {
         "COM_OBL_RC_ACT": 4,  # offboard loss -> Land (PX4's default with no RC falls back to Return = climb)
@@ -45,11 +48,12 @@ def px4_params_for(drone: DroneParams, sitl: bool, real: bool = False) -> dict[s
         "MPC_THR_HOVER": round(hover_thrust(drone), 4),  # land detector + hover-thrust estimator init
         "COM_RC_IN_MODE": 4,  # no RC in simulation (never on a real vehicle: the safety pilot's RC stays on)
         "NAV_DLL_ACT": 0,
+        "COM_OF_LOSS_T": 0.1,
     }
     if not sitl:
         return params
     P = drone.inertia * drone.rate_gain / px4_torque_units(drone)
-    params |= {"THR_MDL_FAC": 0.0, "CA_ROTOR_COUNT": 4, "MC_YAW_TQ_CUTOFF": 0.0}
+    params |= {"THR_MDL_FAC": 0.0, "CA_ROTOR_COUNT": 4, "MC_YAW_TQ_CUTOFF": 0.0, "MC_AIRMODE": 1}
     for ax, name in enumerate(("ROLL", "PITCH", "YAW")):
         params |= {f"MC_{name}RATE_P": round(float(P[ax]), 5), f"MC_{name}RATE_I": 0.0,
                    f"MC_{name}RATE_D": 0.0, f"MC_{name}RATE_FF": 0.0, f"MC_{name}RATE_K": 1.0}

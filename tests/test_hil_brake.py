@@ -48,6 +48,37 @@ def test_brake_stops_within_the_computed_distance_without_losing_height(v0, mode
     assert floor_ok
 
 
+# [p, q wxyz, v, omega] where our brake took over from a SplitS policy on PX4 SITL at 2 s into the race (operator
+# abort, tilt and fence endings): banked 83 deg, 8 m/s, 1.7-1.8 m up
+SPLITS_BRAKE_STARTS = {
+    "abort": [11.5, 5.412, 1.793, 0.678, 0.657, -0.085, -0.319, 5.317, -6.204, 1.083, 1.178, -0.978, 1.1],
+    "tilt": [11.492, 5.467, 1.742, 0.685, 0.649, -0.083, -0.321, 5.816, -5.921, 1.157, 1.223, -0.994, 1.152],
+    "fence": [11.383, 5.541, 1.725, 0.688, 0.646, -0.065, -0.325, 5.929, -5.466, 1.087, 0.741, -0.616, 1.188]}
+
+
+@pytest.mark.parametrize("start", sorted(SPLITS_BRAKE_STARTS))
+def test_brake_from_a_steep_bank_turns_round_with_thrust_and_keeps_its_height(start):
+    """Banked beyond 75 deg the height-hold floor is off; the collective still stays >= 0.5 g (a PX4 without
+    airmode has no torque at zero thrust: there the brake at c = 0 rolled on to 140 deg and hit the ground)."""
+    x = np.array(SPLITS_BRAKE_STARTS[start])
+    x[3:7] /= np.linalg.norm(x[3:7])
+    sim = Simulator(DRONE, load_track("hover"), 1, "realistic")
+    sim.set_state(np.array([0]), x[None, :3], x[None, 3:7], v=x[None, 7:10], omega=x[None, 10:13])
+    brake, z_min, c_min, tilt_max = BrakeController(DRONE), float(x[2]), np.inf, 0.0
+    for _ in range(int(6.0 / sim.control_dt)):
+        s = VehicleState(t=0.0, p=sim.qpos[0, :3].copy(), q=sim.qpos[0, 3:7].copy(), v=sim.qvel[0, :3].copy(),
+                         omega=sim.qvel[0, 3:6].copy())
+        if np.linalg.norm(s.v) < 0.5:
+            break
+        action = brake.act(s, float(x[2]))
+        c_min = min(c_min, float(action[0]))
+        tilt_max = max(tilt_max, float(np.degrees(np.arccos(np.clip(quat_to_matrix(s.q)[2, 2], -1, 1)))))
+        sim.step(action[None])
+        z_min = min(z_min, float(sim.qpos[0, 2]))
+    assert np.linalg.norm(s.v) < 0.5 and z_min > x[2] - 0.3
+    assert c_min >= 0.5 * DRONE.gravity - 1e-9 and tilt_max < 90.0
+
+
 def test_stopping_distance_is_monotone_and_known_values():
     b = BrakeController(DRONE)
     d = b.stopping_distance(np.array([0.0, 5.0, 10.0, 20.0]))
