@@ -145,6 +145,8 @@ def link_summary(stats: Any, bad_fields: int) -> tuple[dict[str, Any], str | Non
     """What the offboard link dropped (``hil.mavlink_codec.LinkStats``): garbage, foreign senders (the link is
     locked to PX4), bad fields. Returns the counters and a warning when anyone but PX4 sent datagrams."""
     counters = {"rx_msgs": stats.rx_msgs, "bad_msgs": stats.bad_msgs, "bad_bytes": stats.bad_bytes,
+                "unknown_msgs": stats.unknown_msgs,
+                "unknown_ids": {str(k): v for k, v in sorted(stats.unknown_ids.items())},
                 "foreign_datagrams": stats.foreign_datagrams, "foreign_senders": list(stats.foreign_senders),
                 "bad_fields": bad_fields}
     note = None

@@ -19,8 +19,12 @@ class LinkStats:
     rx_msgs: int = 0
     tx_msgs: int = 0
     rx_bytes: int = 0
-    bad_msgs: int = 0  # frames rejected: bad CRC, unknown id, bad flags, truncated (counted once per resync)
+    bad_msgs: int = 0  # frames rejected: bad CRC, bad flags, truncated, noise (counted once per resync)
     bad_bytes: int = 0  # bytes skipped while resynchronizing
+    # well-formed frames of message ids our dialect does not know (a newer autopilot's messages): skipped whole,
+    # counted by id, not as bad; their CRC cannot be checked (no crc_extra), so a frame hiding a valid one is noise
+    unknown_msgs: int = 0
+    unknown_ids: dict[int, int] = field(default_factory=dict)
     foreign_datagrams: int = 0  # UDP datagrams from a sender other than the locked peer (dropped)
     foreign_senders: list[str] = field(default_factory=list)  # first MAX_FOREIGN of them, "host:port"
 
@@ -75,6 +79,23 @@ class MavCodec:
             return None  # an unknown id has no CRC we can check: treat it as noise, not as a frame
         return msg
 
+    def _unknown_frame(self, start: int, length: int) -> int | None:
+        """The message id of a well-formed frame at ``start`` whose id the dialect lacks: it ends at the buffer's
+        end or right before another magic byte, and hides no valid frame; None otherwise."""
+        buf, end = self._buf, start + length
+        if end > len(buf) or (end < len(buf) and buf[end] not in (MAGIC_V1, MAGIC_V2)):
+            return None
+        if buf[start] == MAGIC_V2:
+            if buf[start + 2] & ~0x01:
+                return None
+            msgid = buf[start + 7] | buf[start + 8] << 8 | buf[start + 9] << 16
+        else:
+            msgid = buf[start + 5]
+        if msgid in mavlink2.mavlink_map:
+            return None
+        hidden = self._hidden_frame(start)
+        return msgid if hidden is None or hidden[0] >= end else None
+
     def _hidden_frame(self, start: int) -> tuple[int, int, Any] | None:
         """A complete, valid frame that starts after ``start`` (inside an incomplete frame's claimed span)."""
         buf = self._buf
@@ -113,6 +134,12 @@ class MavCodec:
                 pos = hpos + length
                 continue
             msg = self._try(pos, length)
+            unknown = None if msg is not None else self._unknown_frame(pos, length)
+            if unknown is not None:
+                self.stats.unknown_msgs += 1
+                self.stats.unknown_ids[unknown] = self.stats.unknown_ids.get(unknown, 0) + 1
+                pos += length
+                continue
             if msg is None:  # not a frame after all: drop only the magic byte and rescan
                 self.stats.bad_msgs += 1
                 self.stats.bad_bytes += 1

@@ -150,3 +150,18 @@ def test_frames_used_by_messages_are_consistent():
     m = _roundtrip(px4_msgs.hil_state_quaternion(1, s, np.zeros(3), 47.0, 8.0, 500.0))
     np.testing.assert_allclose(m.attitude_quaternion, frames.quat_enu_flu_to_ned_frd(s.q), atol=1e-6)
     np.testing.assert_allclose([m.rollspeed, m.pitchspeed, m.yawspeed], frames.flu_to_frd(s.omega), rtol=1e-6)
+
+
+def test_a_newer_autopilots_unknown_message_is_counted_by_id_not_as_bad():
+    """A well-formed frame whose id our dialect lacks (PX4 main sends some) is skipped whole and counted by id;
+    the frames around it decode, nothing counts as bad."""
+    tx, rx = MavCodec(1, 1), MavCodec(255, 190)
+    hb = tx.encode(px4_msgs.gcs_heartbeat())
+    unknown = bytearray(tx.encode(px4_msgs.gcs_heartbeat()))
+    unknown[7:10] = (60001).to_bytes(3, "little")  # no such message in the common dialect
+    out = rx.decode(hb + bytes(unknown) + hb)
+    assert len(out) == 2 and rx.stats.bad_msgs == 0
+    assert rx.stats.unknown_msgs == 1 and rx.stats.unknown_ids == {60001: 1}
+    noisy = bytes(unknown) + b"\x11"  # not followed by a frame boundary: noise, as before
+    rx.decode(noisy + hb)
+    assert rx.stats.unknown_msgs == 1 and rx.stats.bad_msgs > 0
