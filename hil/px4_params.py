@@ -26,11 +26,15 @@ def hover_thrust(drone: DroneParams) -> float:
     return float(drone.mass * drone.gravity / drone.collective_thrust_max)
 
 
+PX4_STOPPING_LIMITS = {"MPC_JERK_AUTO": 80.0, "MPC_ACC_HOR": 15.0, "MPC_JERK_MAX": 80.0, "MPC_ACC_HOR_MAX": 15.0}
+
+
 def px4_params_for(drone: DroneParams, sitl: bool, real: bool = False) -> dict[str, float | int]:
     """PX4 parameters for flying ``drone`` in body-rate offboard (names/values explained in docs/hil.md).
 
-    On a real vehicle only what the flight needs: Land on offboard loss, after 0.5 s (its RC, data-link and
-    hover-thrust settings stay the owner's). In simulation (SIH, our SITL world) also no RC required and no
+    On a real vehicle only what the flight needs: Land on offboard loss, after 0.5 s, and auto-mode jerk and
+    acceleration limits that let PX4's Land stop the vehicle from racing speed (its RC, data-link and
+    hover-thrust settings stay the owner's; every value is put back after the flight). In simulation (SIH, our SITL world) also no RC required and no
     data-link action, and offboard loss after 0.1 s (lockstep has no link jitter; the last rate setpoint
     flown for 0.5 s at racing rates flips the vehicle before PX4 takes over); for our SITL world the airframe
     geometry, thrust, roll/pitch airmode (torque at zero collective, as the world's allocation gives it) and
@@ -41,6 +45,10 @@ def px4_params_for(drone: DroneParams, sitl: bool, real: bool = False) -> dict[s
     params: dict[str, float | int] = {
         "COM_OBL_RC_ACT": 4,  # offboard loss -> Land (PX4's default with no RC falls back to Return = climb)
         "COM_OF_LOSS_T": 0.5,
+        # PX4's auto modes (Land, Hold) start their jerk-limited trajectory from the vehicle's acceleration: from a
+        # racing turn (20-40 m/s^2) PX4's defaults (jerk 4 m/s^3, 3 m/s^2) take seconds to cancel it, and the
+        # setpoint ran to 45 m/s (SITL: 61 m and 209 m outside the track); at these limits PX4 stops in ~20 m
+        **PX4_STOPPING_LIMITS,
     }
     if real:
         return params

@@ -68,7 +68,8 @@ def test_a_malformed_restore_file_is_refused_naming_it(state_dir, text):
 
 def test_a_real_vehicle_gets_only_the_offboard_loss_failsafe():
     real = px4_params_for(DRONE, sitl=False, real=True)
-    assert real == {"COM_OBL_RC_ACT": 4, "COM_OF_LOSS_T": 0.5}  # RC, data-link loss and hover thrust untouched
+    assert real == {"COM_OBL_RC_ACT": 4, "COM_OF_LOSS_T": 0.5, "MPC_JERK_AUTO": 80.0, "MPC_ACC_HOR": 15.0,
+                    "MPC_JERK_MAX": 80.0, "MPC_ACC_HOR_MAX": 15.0}  # RC, data-link loss and hover thrust untouched
     sitl = px4_params_for(DRONE, sitl=True)
     assert sitl["COM_RC_IN_MODE"] == 4 and sitl["COM_OF_LOSS_T"] == 0.1  # lockstep: PX4 takes over in 0.1 s
     assert sitl["MC_AIRMODE"] == 1  # torque at zero collective, as the world's allocation gives it
