@@ -18,7 +18,7 @@ from typing import Any, ClassVar, Protocol
 
 import numpy as np
 
-from quadrace.track import Track
+from quadrace.track_geometry import Track
 
 
 @dataclass

@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from quadrace.tasks.base import StepResult
-from quadrace.track import Track
+from quadrace.track_geometry import Track
 
 OBS_DIM = 36
 GATE_REWARD = 10.0
