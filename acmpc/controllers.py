@@ -111,9 +111,9 @@ def make_controller(name: str, *, run=None, reference: str | Reference | None = 
         return TrackingController(ref, settings, (l1 or L1Settings()) if name == "l1mpc" else None), None
     if run is None:
         raise ConfigError(f"controller '{name}' is a trained policy: give its run folder")
-    from acmpc.evaluate import load_policy
+    from acmpc.build import load_run
 
-    cfg, agent, norm = load_policy(run)
+    cfg, agent, norm = load_run(run)
     if cfg.agent != name:
         raise ConfigError(f"{run}: the run is an {cfg.agent} policy, not {name}")
     return PolicyController(cfg, agent, norm), cfg

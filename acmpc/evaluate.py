@@ -22,14 +22,12 @@ from quadrace.env import CRASH_NAMES
 from quadrace.smoothness import command_smoothness
 from quadrace.tasks import TASKS
 
-load_policy = load_run  # (config, agent in eval mode, normalizer) of a run folder
-
 
 def evaluate(run: str | Path, track: str | None = None, episodes: int = 64, aero: str | None = None,
              seed: int = 12345, plots: bool = True, record: int = 0) -> dict[str, Any]:
     """Load a run's checkpoint and evaluate it; plots go into the run folder. ``record``: see ``evaluate_agent``
     (the replays, when asked for, are in ``summary["replays"]``: pop them before writing JSON)."""
-    cfg, agent, norm = load_policy(run)
+    cfg, agent, norm = load_run(run)
     summary, traj, actions, env = evaluate_agent(cfg, agent, norm, track, episodes, aero, seed, record=record)
     summary["run"] = str(run)
     if plots:

@@ -10,7 +10,8 @@ from typing import Any
 
 import numpy as np
 
-from acmpc.evaluate import evaluate_agent, load_policy
+from acmpc.build import load_run
+from acmpc.evaluate import evaluate_agent
 
 # EKF2's position error on PX4 SITL flights at race speed (ULog estimate vs the world's truth, docs/hil.md):
 # per-axis std 0.04-0.12 m, correlation time 0.2-0.5 s; the cell flies 0.1 m, 0.3 s (quadrace.env pos_drift)
@@ -40,7 +41,7 @@ def evaluate_matrix(run: str | Path, profile_name: str | None = None, episodes: 
     from quadrace.drone import load_drone
     from quadrace.randomization import load_profile
 
-    cfg, agent, norm = load_policy(run)
+    cfg, agent, norm = load_run(run)
     profile = load_profile(profile_name or cfg.randomize or "transfer", load_drone(cfg.drone))
     rows = []
     for name, model, overrides in matrix_cells(profile):

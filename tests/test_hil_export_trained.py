@@ -1,6 +1,6 @@
 """Export of real trainer checkpoints (AC-MPC: cost map + rebuilt MPC; AC-MLP: traced actor) and the flight loader.
 
-The exported policy must give the training stack's deterministic action (``evaluate.load_policy`` + actor mean
+The exported policy must give the training stack's deterministic action (``acmpc.build.load_run`` + actor mean
 through ``ActionScale``, with the rollout's warm start) on the same obs/state; MPC failures must reach the flight
 runtime's safety trigger; the loader refuses tampered MPC blocks.
 """
@@ -54,7 +54,7 @@ def _states(nx, steps, seed=0):
 
 @pytest.mark.parametrize("name", list(VARIANTS))
 def test_exported_action_equals_training_stack(runs, name):
-    from acmpc.evaluate import load_policy as load_run
+    from acmpc.build import load_run
     from acmpc.policy import ActionScale
     from acmpc.ppo import make_env
     from quadrace.rotations import quat_to_matrix

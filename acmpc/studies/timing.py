@@ -43,9 +43,9 @@ def inference_times(agent: str, horizon: int = 2, steps: int = 300, warmup: int 
     torch.manual_seed(seed)
     norm = None
     if run is not None:
-        from acmpc.evaluate import load_policy
+        from acmpc.build import load_run
 
-        cfg, ag, norm = load_policy(run)
+        cfg, ag, norm = load_run(run)
         if cfg.agent != agent:
             from quadrace import ConfigError
 
