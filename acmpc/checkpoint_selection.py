@@ -20,14 +20,12 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import torch
 
 from acmpc.checkpoint import CHECKPOINT_NAME, atomic_write_text, save_checkpoint, save_config
-
-if TYPE_CHECKING:
-    from acmpc.ppo import Trainer
+from acmpc.trainer_parts import TrainerParts
 
 SELECT_SEED = 777  # starts and plants of the selection eval; never 12345 (the final eval's and the matrix's)
 BEST_DIR = "best"
@@ -55,7 +53,7 @@ def training_world_overrides(cfg) -> dict[str, Any]:
     return load_profile(cfg.randomize, load_drone(cfg.drone)).env_overrides()
 
 
-def selection_eval(tr: Trainer) -> dict[str, Any]:
+def selection_eval(tr: TrainerParts) -> dict[str, Any]:
     """Fly ``tr``'s policy mean from the fixed selection starts: {"iteration", "samples", "success", "lap",
     "gates", "return"}. Leaves the trainer's torch RNG as it found it (selection does not change training)."""
     from acmpc.evaluate import evaluate_agent
@@ -73,7 +71,7 @@ def selection_eval(tr: Trainer) -> dict[str, Any]:
             "return": float(s["return_mean"])}
 
 
-def write_best(tr: Trainer, result: dict[str, Any]) -> Path:
+def write_best(tr: TrainerParts, result: dict[str, Any]) -> Path:
     """``RUN/best/``: the policy of ``tr`` now (checkpoint.pt, atomically), config.yaml and best.json."""
     folder = tr.out / BEST_DIR
     folder.mkdir(parents=True, exist_ok=True)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import torch
 
@@ -10,19 +10,17 @@ from acmpc import distributed
 from acmpc.checkpoint import CHECKPOINT_NAME
 from acmpc.checkpoint_selection import best_after_resume
 from acmpc.run_folder import truncate_metrics
+from acmpc.trainer_parts import TrainerParts
 from quadrace import ConfigError
 
-if TYPE_CHECKING:
-    from acmpc.ppo import Trainer
 
-
-def rank_state(tr: Trainer) -> dict[str, Any]:
+def rank_state(tr: TrainerParts) -> dict[str, Any]:
     """What only this rank knows: its drones, their warm starts, its sampling RNG."""
     return {"env_state": tr.env.get_state(), "obs": tr.obs, "u_prev": tr.u_prev,
             "torch_rng": torch.get_rng_state()}
 
 
-def checkpoint_payload(tr: Trainer) -> dict[str, Any]:
+def checkpoint_payload(tr: TrainerParts) -> dict[str, Any]:
     """The checkpoint of ``tr``: rank 0's drones at the top level (as one process writes it), the other ranks'
     in ``other_ranks`` (collective: every rank calls it)."""
     ranks = distributed.gather_objects(rank_state(tr), tr.ctx)
@@ -38,7 +36,7 @@ def checkpoint_payload(tr: Trainer) -> dict[str, Any]:
     return payload
 
 
-def restore_trainer(tr: Trainer, ckpt: dict[str, Any]) -> None:
+def restore_trainer(tr: TrainerParts, ckpt: dict[str, Any]) -> None:
     """Load a checkpoint into a freshly built ``tr``. Same rank count: every rank continues its own drones
     exactly; another one: networks, optimizer, normalizer and counters are kept, the episodes start afresh."""
     src = tr.out / CHECKPOINT_NAME
