@@ -1,21 +1,22 @@
 """quadrace command line: the root group and where each command lives.
 
-Each layer owns its commands (parse, call one library function, print): ``quadrace/commands.py`` (world),
-``acmpc/commands/`` (training, evaluation, studies, planning, solver benchmarks), ``hil/commands.py``
-(export and flight). Every command turns a ``quadrace.ConfigError`` (bad file/field/value) into a clear
-message and exit code 2 (``quadrace.command_support.friendly_errors``).
+The commands (parse, call library functions, print) live in ``commands/``, on top of the layers (world
+``quadrace`` -> learning ``acmpc`` -> flight ``hil``): ``world.py`` (track, bench env, aero), ``train.py``,
+``evaluate.py`` (eval, replay, view), ``studies.py`` (study, plan), ``bench.py`` (solver and training benchmarks),
+``flight.py`` (export, fly, fly-check, bench policy). Every command turns a ``quadrace.ConfigError`` (bad
+file/field/value) into a clear message and exit code 2 (``quadrace.command_support.friendly_errors``).
 """
 
 from __future__ import annotations
 
 import click
 
-from acmpc.commands.bench import bench_mpc, bench_mpc_accuracy, bench_tracking, bench_train
-from acmpc.commands.evaluate import eval_cmd, replay, view
-from acmpc.commands.studies import plan, study
-from acmpc.commands.train import checkpoint, train
-from hil.commands import bench_policy_cmd, export_cmd, fly, fly_check_cmd
-from quadrace.commands import aero, bench_env, track
+from commands.bench import bench_mpc, bench_mpc_accuracy, bench_tracking, bench_train
+from commands.evaluate import eval_cmd, replay, view
+from commands.flight import bench_policy_cmd, export_cmd, fly, fly_check_cmd
+from commands.studies import plan, study
+from commands.train import checkpoint, train
+from commands.world import aero, bench_env, track
 
 
 @click.group()

@@ -124,16 +124,44 @@ def render_flight_video(result: Any, path: str | Path, track_name: str, drone: s
     renderer (``quadrace.render``). A rendering failure (no GL context, no encoder) becomes a note and never the
     flight's error; ``result.json`` is rewritten with the video or the note."""
     from quadrace import ConfigError
-    from quadrace.render import load_replays, render_video
+    from quadrace.render import render_video
 
     try:
-        n, wall = render_video(load_replays(result.files["npz"]), track_name, path, fps=fps, drone=drone)
+        n, wall = render_video(load_recorded(result.files["npz"]), track_name, path, fps=fps, drone=drone)
         result.files["video"] = str(path)
         result.notes.append(f"video {path}: {n} frames rendered at {n / max(wall, 1e-9):.1f} frames/s")
     except (ConfigError, RuntimeError, OSError, ImportError) as exc:
         result.notes.append(f"video not rendered ({str(exc).splitlines()[0]}); render it later: MUJOCO_GL=egl "
                             f"quadrace replay {result.files['npz']} --track {track_name} --out {path}")
     _write_json(result)
+
+
+def load_recorded(path: str | Path) -> list:
+    """Recorded episodes as ``quadrace.render.Replay``: a replay file (``quadrace.render.save_replays``), a flight
+    log (``flight.npz`` of ``quadrace fly``) or PX4's ULog of a flight (``px4.ulg``, placed in our world by the
+    ``result.json`` beside it)."""
+    from quadrace import ConfigError
+    from quadrace.render import Replay, load_replays
+
+    path = Path(path)
+    if path.suffix == ".ulg":  # PX4's own log of a flight (hil.ulog): its estimate, placed in our world
+        from hil.ulog import ulog_replay
+
+        return [ulog_replay(path)]
+    try:
+        z = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"{path}: not a replay or flight file ({exc})") from None
+    if "count" in z:
+        return load_replays(path)
+    if {"px", "qw", "vx", "t"} <= set(z.files):  # a flight log
+        col = {k: z[k] for k in z.files}
+        return [Replay(col["t"] - col["t"][0], np.stack([col["px"], col["py"], col["pz"]], 1),
+                       np.stack([col["qw"], col["qx"], col["qy"], col["qz"]], 1),
+                       np.stack([col["vx"], col["vy"], col["vz"]], 1),
+                       np.stack([col["c"], col["cmd_wx"], col["cmd_wy"], col["cmd_wz"]], 1),
+                       col["gate"].astype(np.int64), label=path.parent.name)]
+    raise ConfigError(f"{path}: neither a replay file (quadrace eval --video) nor a flight log (flight.npz)")
 
 
 def stats_ms(ms: np.ndarray) -> dict[str, float]:

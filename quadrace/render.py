@@ -69,34 +69,22 @@ def replay_track(path: str | Path) -> str | None:
 
 
 def load_replays(path: str | Path) -> list[Replay]:
-    """Episodes from ``save_replays``, a flight log (``flight.npz`` of ``quadrace fly``) or PX4's ULog of a
-    flight (``px4.ulg``, placed in our world by the ``result.json`` beside it)."""
+    """Episodes from ``save_replays`` (flight logs and PX4's ULogs: ``hil.flight_log.load_recorded``)."""
     path = Path(path)
-    if path.suffix == ".ulg":  # PX4's own log of a flight (hil.ulog): its estimate, placed in our world
-        from hil.ulog import ulog_replay
-
-        return [ulog_replay(path)]
     try:
         z = np.load(path, allow_pickle=False)
     except (OSError, ValueError) as exc:
         raise ConfigError(f"{path}: not a replay or flight file ({exc})") from None
-    if "count" in z:
-        out = []
-        for i in range(int(z["count"])):
-            label, crash, lap = (str(x) for x in z[f"e{i}_meta"])
-            out.append(Replay(z[f"e{i}_t"], z[f"e{i}_p"], z[f"e{i}_q"], z[f"e{i}_v"],
-                              z[f"e{i}_action"] if f"e{i}_action" in z else None,
-                              z[f"e{i}_gate"] if f"e{i}_gate" in z else None,
-                              label, crash or None, float(lap) if lap else None))
-        return out
-    if {"px", "qw", "vx", "t"} <= set(z.files):  # a flight log
-        col = {k: z[k] for k in z.files}
-        return [Replay(col["t"] - col["t"][0], np.stack([col["px"], col["py"], col["pz"]], 1),
-                       np.stack([col["qw"], col["qx"], col["qy"], col["qz"]], 1),
-                       np.stack([col["vx"], col["vy"], col["vz"]], 1),
-                       np.stack([col["c"], col["cmd_wx"], col["cmd_wy"], col["cmd_wz"]], 1),
-                       col["gate"].astype(np.int64), label=path.parent.name)]
-    raise ConfigError(f"{path}: neither a replay file (quadrace eval --video) nor a flight log (flight.npz)")
+    if "count" not in z:
+        raise ConfigError(f"{path}: not a replay file (quadrace eval --video)")
+    out = []
+    for i in range(int(z["count"])):
+        label, crash, lap = (str(x) for x in z[f"e{i}_meta"])
+        out.append(Replay(z[f"e{i}_t"], z[f"e{i}_p"], z[f"e{i}_q"], z[f"e{i}_v"],
+                          z[f"e{i}_action"] if f"e{i}_action" in z else None,
+                          z[f"e{i}_gate"] if f"e{i}_gate" in z else None,
+                          label, crash or None, float(lap) if lap else None))
+    return out
 
 
 def _renderer(model: mujoco.MjModel, width: int, height: int) -> mujoco.Renderer:

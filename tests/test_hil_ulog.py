@@ -55,11 +55,11 @@ def test_ulog_in_our_frames_and_world(tmp_path):
 
 
 def test_replay_of_a_ulog_equals_its_states(tmp_path):
-    from quadrace.render import load_replays
+    from hil.flight_log import load_recorded
 
     t, p, v, q, w = _trajectory(100)
     _write(tmp_path / "px4.ulg", t, p, v, q, w, np.zeros(3))
-    (rep,) = load_replays(tmp_path / "px4.ulg")
+    (rep,) = load_recorded(tmp_path / "px4.ulg")
     np.testing.assert_allclose(rep.p, p, atol=1e-5)
     np.testing.assert_allclose(rep.t, t, atol=1e-6)
 

@@ -25,8 +25,8 @@ def test_wheel_has_assets_and_the_built_core_and_runs_from_its_own_files_without
     assert not any(n.endswith(".cpp") for n in names)  # the source is for building (sdist), not for running
     for need in ("quadrace/assets/drones/4s.xml", "quadrace/assets/drones/4s.yaml",
                  "quadrace/assets/tracks/circle.yaml", "quadrace/assets/randomization/transfer.yaml", "cli.py",
-                 "acmpc/baselines/planner.py", "acmpc/controllers.py", "acmpc/commands/train.py", "hil/commands.py",
-                 "quadrace/commands.py", "acmpc/configs/circle_quick.yaml",
+                 "acmpc/baselines/planner.py", "acmpc/controllers.py", "commands/train.py", "commands/flight.py",
+                 "commands/world.py", "acmpc/configs/circle_quick.yaml",
                  "acmpc/configs/ablation/f_new_default.yaml"):
         assert need in names, need
     site = tmp_path / "site"
@@ -52,15 +52,15 @@ def test_wheel_has_assets_and_the_built_core_and_runs_from_its_own_files_without
 
 
 def test_every_declared_dependency_is_imported_by_the_package():
-    """pyproject's run-time dependencies each appear as an import in quadrace/, acmpc/, hil/ or cli.py (a declared
-    package nothing imports is dead weight for every user; docs/dependencies.md says where each is used)."""
+    """pyproject's run-time dependencies each appear as an import in quadrace/, acmpc/, hil/, commands/ or cli.py (a
+    declared package nothing imports is dead weight for every user; docs/dependencies.md says where each is used)."""
     import re
     import tomllib
 
     root = Path(__file__).resolve().parents[1]
     deps = tomllib.loads((root / "pyproject.toml").read_text())["project"]["dependencies"]
     import_name = {"dm-env": "dm_env", "pyyaml": "yaml", "tensorboard": "torch.utils.tensorboard"}
-    source = "\n".join(p.read_text() for folder in ("quadrace", "acmpc", "hil")
+    source = "\n".join(p.read_text() for folder in ("quadrace", "acmpc", "hil", "commands")
                        for p in (root / folder).rglob("*.py")) + (root / "cli.py").read_text()
     for dep in deps:
         name = re.split(r"[<>=!~ \[;]", dep, maxsplit=1)[0].strip().lower()

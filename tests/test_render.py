@@ -83,7 +83,7 @@ def test_replay_files_round_trip_the_recorded_states(tmp_path):
 
 
 def test_flight_logs_replay_and_bad_sources(tmp_path):
-    from hil.flight_log import FlightLog
+    from hil.flight_log import FlightLog, load_recorded
     from hil.state import VehicleState
     from quadrace.track import load_track
 
@@ -92,7 +92,7 @@ def test_flight_logs_replay_and_bad_sources(tmp_path):
         log.add(0.02 * k, 2, VehicleState(t=0, p=np.array([k * 0.1, 0, 1]), q=np.array([1.0, 0, 0, 0]),
                                           v=np.array([5.0, 0, 0])), np.array([9.8, 0, 0, 0]), 0.2, 1)
     log.save(tmp_path, load_track("circle"))
-    reps = load_replays(tmp_path / "flight.npz")
+    reps = load_recorded(tmp_path / "flight.npz")
     assert len(reps) == 1 and reps[0].p[3, 0] == pytest.approx(0.3) and reps[0].gate[0] == 1
     res = CliRunner().invoke(main, ["replay", str(tmp_path / "flight.npz"), "--out", str(tmp_path / "x.gif")])
     assert res.exit_code == 2 and "pass --track" in res.output

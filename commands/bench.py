@@ -8,7 +8,7 @@ from pathlib import Path
 
 import click
 
-from acmpc.commands.evaluate import tracking_mpc_options
+from commands.evaluate import tracking_mpc_options
 from quadrace.command_support import argv_from_params, friendly_errors, int_list
 
 

@@ -1,4 +1,4 @@
-"""``quadrace fly``, ``quadrace export`` and ``quadrace bench policy``: the flight layer's commands."""
+"""``quadrace fly``, ``quadrace export`` and ``quadrace bench policy``: flight and policy export commands."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from pathlib import Path
 
 import click
 
-from acmpc.commands.evaluate import tracking_mpc_options
+from commands.evaluate import tracking_mpc_options
 from quadrace import ConfigError
 from quadrace.command_support import friendly_errors
 
@@ -35,7 +35,7 @@ def bench_policy_cmd(policy_file: str, steps: int, as_json: bool) -> None:
 def export_cmd(run: str, out: str, card: bool) -> None:
     """Export a trained run (runs/NAME) to one file for flight (weights, normalization, drone, track, scaling)."""
     from hil.export import export_run
-    from hil.shipped import card_matrix, write_card
+    from hil.policy_card import card_matrix, write_card
 
     if card:
         card_matrix(run)  # refused before anything is written

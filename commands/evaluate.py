@@ -1,4 +1,5 @@
-"""``quadrace eval`` (a run, a transfer matrix, or any controller through one harness) and ``quadrace replay``."""
+"""``quadrace eval`` (a run, a transfer matrix, or any controller through one harness), ``quadrace replay`` and
+``quadrace view``."""
 
 from __future__ import annotations
 
@@ -233,7 +234,8 @@ def replay(source: str, out: str, camera: str, fps: float, episodes: int, aero: 
     through the flight runtime's PolicyRunner; --model, default realistic), a replay file (eval --video
     --save-states), a flight log (flight.npz) or PX4's ULog of a flight (px4.ulg, its own estimate): recorded
     states only, no physics drift. Needs MUJOCO_GL=egl on a headless machine."""
-    from quadrace.render import load_replays, replay_track, save_replays
+    from hil.flight_log import load_recorded
+    from quadrace.render import replay_track, save_replays
 
     try:
         width, height = (int(x) for x in size.lower().split("x"))
@@ -255,7 +257,7 @@ def replay(source: str, out: str, camera: str, fps: float, episodes: int, aero: 
         click.echo(f"flew {source} in our world ({aero or 'realistic'}): {ok}/{episodes} episode(s) finished",
                    err=True)
     elif src.suffix in (".npz", ".ulg") and src.exists():
-        replays = load_replays(src)
+        replays = load_recorded(src)
         track_name = track_name or (replay_track(src) if src.suffix == ".npz" else None)
         if track_name is None:
             raise ConfigError(f"{src} is a flight log and does not name its track: pass --track")

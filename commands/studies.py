@@ -6,7 +6,7 @@ import json
 
 import click
 
-from acmpc.commands.evaluate import tracking_mpc_options
+from commands.evaluate import tracking_mpc_options
 from quadrace import ConfigError
 from quadrace.command_support import argv_from_params, friendly_errors, int_list
 

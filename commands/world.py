@@ -1,4 +1,4 @@
-"""``quadrace`` commands of the world layer: ``track show``, ``bench env`` (registered in ``cli.py``)."""
+"""``quadrace track show``, ``quadrace bench env`` and ``quadrace aero``: the world's commands."""
 
 from __future__ import annotations
 
