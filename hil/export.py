@@ -83,7 +83,7 @@ def build_network(spec: Any, manifest: dict[str, Any], source: str) -> Any:
         raise ConfigError(f"{source}: network.hidden must be 1-{MAX_WIDTH} units per layer, got {hidden!r}")
     if len(hidden) > MAX_DEPTH:
         raise ConfigError(f"{source}: network.hidden has {len(hidden)} layers (at most {MAX_DEPTH})")
-    params = sum(a * b for a, b in zip(hidden[:-1], hidden[1:], strict=False))
+    params = sum(a * b for a, b in zip(hidden[:-1], hidden[1:], strict=True))
     if params > MAX_PARAMS:
         raise ConfigError(f"{source}: network.hidden {hidden} has {params / 1e6:.0f} M weights between hidden "
                           f"layers (at most {MAX_PARAMS / 1e6:.0f} M)")
