@@ -424,9 +424,9 @@ class QuadRaceEnv(gym.Env):
             raise gym.error.ResetNeeded("QuadRaceEnv.step() after the episode ended (or before reset()): "
                                         "call reset() first")
         v = self.venv
-        a, bad, clipped = v.sanitize_action(np.asarray(action)[None])
-        # Reuse the batched step but keep the final state (no autoreset): step, then undo the reset if done.
-        obs, r, term, trunc, info = v.step(a)
+        # Reuse the batched step (it sanitizes the action and flags it in info) but keep the final state (no
+        # autoreset): step, then undo the reset if done.
+        obs, r, term, trunc, info = v.step(np.asarray(action)[None])
         if term[0] or trunc[0]:
             obs = info["final_obs"]
             self._needs_reset = True

@@ -174,6 +174,18 @@ def test_nan_and_out_of_range_actions_never_reach_mujoco():
     assert np.all(clean <= env.action_high) and np.all(clean >= env.action_low)
 
 
+def test_the_single_env_flags_a_nan_and_an_out_of_range_action_in_its_info():
+    env = QuadRaceEnv("hover")
+    env.reset(seed=0)
+    *_, info = env.step(np.array([G, 0, 0, 0]))
+    assert not info["action_nonfinite"] and not info["action_clipped"]
+    *_, info = env.step(np.array([np.nan, 0, 0, 0]))
+    assert info["action_nonfinite"] and not info["action_clipped"]
+    *_, info = env.step(np.array([G, 50.0, 0, 0]))
+    assert info["action_clipped"] and not info["action_nonfinite"]
+    assert env.venv.stats == {"action_nonfinite": 1, "action_clipped": 1}
+
+
 def test_autoreset_same_step_returns_final_obs():
     env = QuadRaceVectorEnv("hover", 2, "nominal", config=EnvConfig(time_limit=0.1), seed=0)
     env.reset(seed=0)
