@@ -11,7 +11,7 @@ omega (B,3) body FLU rad/s (= MuJoCo free-joint qvel[3:6]); rotor_speed (B,4) ra
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import mujoco
 import numpy as np
@@ -61,7 +61,6 @@ class Randomization:
     rate_gain_scale: float | None = None  # the body-rate loop's P gain x this (quadrace's loop; not PX4's model)
     motor_tau: float | None = None
     latency: float | None = None  # s
-    extra: dict = field(default_factory=dict)
 
 
 class Simulator:

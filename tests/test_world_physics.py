@@ -150,6 +150,36 @@ def test_mass_randomization_changes_plant_only():
     assert p[1, 2] < 4.9  # 20 % heavier with nominal-mass inner loop sinks
 
 
+def test_every_randomization_field_changes_the_randomized_drones_plant_and_no_other():
+    """Each field of ``Randomization`` is read by ``Simulator.randomize``: set alone on drone 1, it changes that
+    drone's plant (``snapshot``) and leaves drone 0's nominal. A field added without this is caught here."""
+    import dataclasses
+
+    from quadrace.sim import Randomization
+
+    values = {"mass_scale": 1.2, "inertia_scale": 1.2, "thrust_coeff_scale": 1.2, "drag_scale": 0.5,
+              "inflow_scale": 0.5, "rate_gain_scale": 1.2, "motor_tau": 0.05, "latency": 0.04}
+    assert set(values) == {f.name for f in dataclasses.fields(Randomization)}
+
+    def per_drone(sim) -> dict[str, np.ndarray]:
+        st = sim.snapshot()
+        ids = sim.world.body_ids
+        return {"mass": st["body_mass"][ids], "inertia": st["body_inertia"][ids], "k": st["aero_k"],
+                "drag_lin": st["aero_drag_lin"], "drag_quad": st["aero_drag_quad"],
+                "inflow": st["aero_inflow_scale"], "tau": st["aero_tau"], "delay": st["delay_steps"],
+                "rate_gain": st["rate_loop"]["gain"]}
+
+    nominal = per_drone(make_sim("realistic", n=2))
+    for name, value in values.items():
+        sim = make_sim("realistic", n=2)
+        sim.randomize(np.array([1]), Randomization(**{name: value}))
+        now = per_drone(sim)
+        changed = [key for key in now if not np.array_equal(np.asarray(now[key])[1], np.asarray(nominal[key])[1])]
+        assert changed, f"Randomization.{name} changed nothing"
+        for key in now:
+            np.testing.assert_array_equal(np.asarray(now[key])[0], np.asarray(nominal[key])[0], err_msg=name)
+
+
 def test_per_drone_randomization_arrays_equal_one_at_a_time():
     from quadrace.sim import Randomization
 
