@@ -355,17 +355,52 @@ def test_l1_estimate_converges_to_the_predicted_value(tilted):
     np.testing.assert_allclose(l1.sigma[0], np.exp(-s.a * 0.02) * sigma, atol=1e-6)  # the Euler predictor's bias
 
 
-def test_l1_compensation_cancels_extra_mass_with_the_right_signs():
-    # +50 % mass at a nominal-mass thrust command: the drone feels (c + u) / 1.5, i.e. sigma_m = -(c + u) / 3
-    T, l1 = 0.02, L1Adaptive(1, 0.02, 45.0, 9.81)
-    v, R = np.zeros((1, 3)), np.eye(3)[None]
-    for _ in range(600):
-        l1.update(v, R)
-        c_cmd = l1.compensate(np.array([9.81]))
-        v = v + T * np.array([[0.0, 0.0, c_cmd[0] / 1.5 - 9.81]])
-    assert l1.sigma[0, 2] < 0 and l1.u[0] > 0  # less lift than commanded -> more thrust
-    assert l1.c_prev[0] == pytest.approx(1.5 * 9.81, rel=1e-4)  # the hover thrust of the heavier drone
-    assert abs(l1.c_prev[0] / 1.5 - 9.81) < 1e-3  # no vertical acceleration left
+def _hover_under_a_push(drone, force, l1, seconds=3.0):
+    """The L1-MPC (``l1``: its settings; None: the plain tracking MPC) holding the hover target in the world (one
+    drone, nominal model) while a constant world-frame force ``force`` (N) pushes it. Returns (controller, state)."""
+    from acmpc.baselines.l1_mpc import L1MPC
+    from quadrace.rotations import quat_from_yaw
+    from quadrace.sim import RegionForce, Simulator
+
+    track = load_track("hover")
+    sim = Simulator(drone, track, 1, "nominal")
+    sim.disturbances = [RegionForce(force=tuple(force))]
+    sim.set_state(np.array([0]), track.target[None], quat_from_yaw(track.start_yaw)[None])
+    ctl = L1MPC(Reference.hover(track, drone, duration=10.0), drone, 1, sim.control_dt, None, l1)
+    for k in range(int(round(seconds / sim.control_dt))):
+        st = sim.state()
+        a, failed = ctl.act(np.concatenate([st.p, st.q, st.v, st.omega], 1), np.array([k * sim.control_dt]))
+        assert failed == 0
+        sim.step(a)
+    return ctl, sim.state()
+
+
+@pytest.mark.parametrize("push", [(0, 0, -0.25), (0.15, 0, 0), (0.1, -0.1, -0.2), (0, 0, 0.2)])
+def test_l1_estimate_converges_to_a_constant_push_on_the_drone_in_the_world(drone, push):
+    """push: the force as a fraction of the drone's weight, world frame. The de-biased estimate, turned into the
+    world frame by the drone's attitude, is the push per unit mass (the matched and the unmatched parts)."""
+    force = np.array(push) * drone.mass * drone.gravity
+    ctl, st = _hover_under_a_push(drone, force, L1Settings(unmatched_ff=True))
+    estimate = quat_to_matrix(st.q)[0] @ (ctl.l1.sigma[0] / ctl.l1.bias)
+    np.testing.assert_allclose(estimate, force / drone.mass, atol=0.01 * np.linalg.norm(force / drone.mass))
+
+
+def test_l1_removes_the_offset_a_constant_push_leaves_the_plain_tracking_mpc(drone):
+    """Down by a quarter of the weight: the plain MPC (no integral action) sags, L1 on the thrust (mode A) holds
+    the altitude; sideways: thrust cannot cancel it (mode A keeps the plain MPC's offset), mode B's estimate fed
+    into the MPC's prediction removes most of it."""
+    target = load_track("hover").target
+    w = drone.mass * drone.gravity
+
+    def offset(force, l1) -> float:
+        return float(np.linalg.norm(_hover_under_a_push(drone, force, l1)[1].p[0] - target))
+
+    down = (0.0, 0.0, -0.25 * w)
+    assert offset(down, None) > 0.1 and offset(down, L1Settings()) < 0.005
+    side = (0.15 * w, 0.0, 0.0)
+    plain = offset(side, None)
+    assert plain > 0.1 and offset(side, L1Settings()) > 0.5 * plain
+    assert offset(side, L1Settings(unmatched_ff=True)) < plain / 3
 
 
 def test_l1_purely_unmatched_force_is_estimated_not_compensated():
