@@ -11,7 +11,10 @@ of ``a.b`` too, except from inside ``a.b`` itself (a package's own modules run w
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 LAYERS = ("quadrace", "acmpc", "hil", "commands", "cli")  # bottom to top
@@ -175,13 +178,18 @@ def test_no_import_circles():
     assert not report, "import circles:\n" + "\n".join(report)
 
 
-def test_the_walker_sees_imports_inside_functions_and_relative_imports(tmp_path, monkeypatch):
-    """The checks above see what they claim to: a function-local upward import and a circle of relative imports."""
+def test_the_checks_see_imports_inside_functions_relative_imports_and_package_inits(tmp_path, monkeypatch):
+    """The checks above see what they claim to, on a throwaway tree: a function-local upward import, a circle of
+    relative imports, and a circle closed through a package's ``__init__``."""
     for rel, text in {
         "quadrace/__init__.py": "",
         "quadrace/a.py": "def f():\n    from hil.x import y\n",
         "quadrace/b.py": "from . import c\n",
         "quadrace/c.py": "from .b import thing\n",
+        "quadrace/pkg/__init__.py": "from quadrace.pkg.inner import thing\n",
+        "quadrace/pkg/inner.py": "from quadrace.d import thing\n",
+        "quadrace/d.py": "from quadrace.pkg.other import thing\n",  # runs quadrace/pkg/__init__.py first
+        "quadrace/pkg/other.py": "",
         "hil/__init__.py": "",
         "hil/x.py": "y = 1\n",
     }.items():
@@ -189,14 +197,12 @@ def test_the_walker_sees_imports_inside_functions_and_relative_imports(tmp_path,
         (tmp_path / rel).write_text(text)
     monkeypatch.setitem(globals(), "ROOT", tmp_path)
     modules = module_files()
-    assert ("quadrace.a" in modules) and ("hil.x" in modules)
     assert [(line, target) for line, _, target in imports_of("quadrace.a", modules["quadrace.a"], modules)] \
         == [(2, "hil.x")]
     graph, _ = import_graph()
-    assert strongly_connected(graph) == [["quadrace.b", "quadrace.c"]]
-    try:
+    assert strongly_connected(graph) == [["quadrace.b", "quadrace.c"],
+                                         ["quadrace.d", "quadrace.pkg", "quadrace.pkg.inner"]]
+    with pytest.raises(AssertionError, match=re.escape("quadrace/a.py:2: from hil.x import y  (quadrace -> hil)")):
         test_no_module_imports_a_layer_above_its_own()
-    except AssertionError as e:
-        assert "quadrace/a.py:2: from hil.x import y" in str(e)
-    else:
-        raise AssertionError("the upward import was not reported")
+    with pytest.raises(AssertionError, match=re.escape("quadrace.b -> quadrace.c -> quadrace.b")):
+        test_no_import_circles()
