@@ -5,12 +5,15 @@ from __future__ import annotations
 import json
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from hil.state import VehicleState
 from quadrace.track import Track
+
+if TYPE_CHECKING:
+    from quadrace.render import Replay
 
 
 class FlightLog:
@@ -136,7 +139,7 @@ def render_flight_video(result: Any, path: str | Path, track_name: str, drone: s
     _write_json(result)
 
 
-def load_recorded(path: str | Path) -> list:
+def load_recorded(path: str | Path) -> list[Replay]:
     """Recorded episodes as ``quadrace.render.Replay``: a replay file (``quadrace.render.save_replays``), a flight
     log (``flight.npz`` of ``quadrace fly``) or PX4's ULog of a flight (``px4.ulg``, placed in our world by the
     ``result.json`` beside it)."""

@@ -74,7 +74,7 @@ def load_replays(path: str | Path) -> list[Replay]:
     try:
         z = np.load(path, allow_pickle=False)
     except (OSError, ValueError) as exc:
-        raise ConfigError(f"{path}: not a replay or flight file ({exc})") from None
+        raise ConfigError(f"{path}: not a replay file ({exc})") from None
     if "count" not in z:
         raise ConfigError(f"{path}: not a replay file (quadrace eval --video)")
     out = []
