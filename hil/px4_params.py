@@ -34,9 +34,10 @@ def px4_params_for(drone: DroneParams, sitl: bool, real: bool = False) -> dict[s
 
     On a real vehicle only what the flight needs: Land on offboard loss, after 0.5 s, and auto-mode jerk and
     acceleration limits that let PX4's Land stop the vehicle from racing speed (its RC, data-link and
-    hover-thrust settings stay the owner's; every value is put back after the flight). In simulation (SIH, our SITL world) also no RC required and no
-    data-link action, and offboard loss after 0.1 s (lockstep has no link jitter; the last rate setpoint
-    flown for 0.5 s at racing rates flips the vehicle before PX4 takes over); for our SITL world the airframe
+    hover-thrust settings stay the owner's; every value is put back after the flight). In simulation (SIH, our
+    SITL world) also no RC required and no data-link action, and offboard loss after 0.1 s (lockstep has no link
+    jitter; the last rate setpoint flown for 0.5 s at racing rates flips the vehicle before PX4 takes over); for
+    our SITL world the airframe
     geometry, thrust, roll/pitch airmode (torque at zero collective, as the world's allocation gives it) and
     the rate loop set to the training inner loop (``quadrace.rate_controller``: torque = J rate_gain
     (omega_cmd - omega), no integrator, no filtering): P = J rate_gain / px4_torque_units, I = D = FF = 0 and
