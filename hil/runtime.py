@@ -357,6 +357,7 @@ class Flight:
     def _checklist(self) -> str:
         lines = ["Pre-flight checklist:",
                  f"  target {self.cfg.hil}, link {self.cfg.connect}, state {self.cfg.state_source}",
+                 "  offboard link: " + self._peer_line(),
                  f"  geofence {self.env.box_min} .. {self.env.box_max} m, max tilt {self.env.max_tilt_deg} deg",
                  "  PX4's own geofence: " + self._fence_line(),
                  "  PX4 parameters this flight changes (put back when it ends): "
@@ -364,6 +365,12 @@ class Flight:
                  "  offboard loss -> Land (COM_OBL_RC_ACT 4); kill switch in reach; area clear",
                  f"  hover thrust assumed {hover_thrust(self.thrust_drone):.3f} (THR_MDL_FAC matched?)"]
         return "\n".join(lines)
+
+    def _peer_line(self) -> str:
+        peer = self.off.peer_summary()
+        heard = peer["autopilots_heard"] + peer["ignored_autopilots"]
+        return (f"system {peer['system']} locked to {peer['locked_peer'] or 'its first sender'}; autopilots heard: "
+                f"{', '.join(heard) or 'none'}; foreign datagrams {peer['foreign_datagrams']}")
 
     def _fence_line(self) -> str:
         if self.operator is None:

@@ -135,6 +135,7 @@ def test_real_vehicle_dry_run_uploads_no_fence_and_shows_the_one_a_flight_would_
     r, off, op = _real_dry_run(tmp_path)
     assert r.exit_code == 0, r.output
     assert "a flight would install" in r.output and not off.armed
+    assert "offboard link: system 1 locked to 127.0.0.1:" in r.output  # the checklist names who holds the link
     assert op.fence == [] and not any(name.startswith("GF_") for name in op.params)
     assert not any(name.startswith("GF_") for name in off.params)
     import json
