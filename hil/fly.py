@@ -15,7 +15,7 @@ from hil.flight_log import render_flight_video
 from hil.frames import tilt_angle
 from hil.mavlink_io import LinkError, MavLink
 from hil.offboard import OffboardError
-from hil.px4_bridge import BridgeConfig, Px4Bridge, SimWorld
+from hil.px4_bridge import BridgeConfig, LockstepClock, Px4Bridge, SimWorld
 from hil.px4_process import Px4Process
 from hil.runtime import HIL_TARGETS, Flight, FlightConfig, FlightResult, PolicyRunner, save_result
 from hil.safety import DISARM, Envelope, Trigger
@@ -121,6 +121,7 @@ def fly(args: FlyArgs, echo: Callable[[str], None] = print,
         sim.set_state(np.array([0]), np.array([[start[0], start[1], float(drone.collision_half_size[2])]]),
                       quat_from_yaw(track.start_yaw)[None], rotor_speed=np.zeros((1, 4)))
         bridge = Px4Bridge(SimWorld(sim), BridgeConfig(realtime_factor=args.realtime_factor, seed=args.seed))
+        clock = LockstepClock(bridge)
         truth, gate = [], {"idx": 0, "clearance": [], "max_tilt": 0.0}
 
         def observe(prev: VehicleState, s: VehicleState, motors: np.ndarray) -> None:
@@ -148,8 +149,8 @@ def fly(args: FlyArgs, echo: Callable[[str], None] = print,
         on_tick = on_tick_sitl
         if args.state_source == "mocap":  # emulated mocap: the world's pose (also sent to EKF2 by the bridge)
             def state_fn() -> VehicleState:
-                s = bridge.latest
-                return VehicleState(t=bridge.latest_wall, p=s.p, q=s.q, v=s.v, omega=s.omega)
+                s, t = bridge.latest, clock.sim_now()
+                return VehicleState(t=clock() if t is None else t, p=s.p, q=s.q, v=s.v, omega=s.omega)
     if px4 is not None:
         px4.start()
         echo(f"PX4 SITL started ({px4.target}), log {px4.log_path}")
@@ -162,6 +163,7 @@ def fly(args: FlyArgs, echo: Callable[[str], None] = print,
             flight.origin_from_lla = lambda lat, lon, alt: bridge.sensors.local(lat, lon, alt)
             flight.lla_from_world = bridge.sensors.geodetic
             flight.sim_clock = lambda: bridge.time_usec * 1e-6  # lockstep: PX4's clock is the world's
+            flight.clock = clock  # the loop ticks on the simulation: a loaded machine slows it, not late
         else:  # SIH: the virtual track is laid out so that PX4's boot point is the track's start (x, y)
             start = task.start_centre()
             flight.origin_offset = np.array([start[0], start[1], 0.0])

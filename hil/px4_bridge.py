@@ -76,6 +76,29 @@ class BridgeConfig:
     seed: int = 0
 
 
+class LockstepClock:
+    """The clock (s, monotonic) of a flight on a lockstep SITL bridge: wall time until PX4 connects, then the wall
+    time lockstep began plus the simulation's time, so a loaded machine slows PX4, the world and the flight loop
+    together instead of making the loop late against a world that waits for it. If the world stops stepping for
+    ``stall_s`` of wall time (PX4 or the bridge gone) the clock goes on with wall time, so timeouts still fire."""
+
+    def __init__(self, bridge: Any, stall_s: float = 0.5):
+        self.bridge, self.stall_s = bridge, stall_s
+        self._last = -float("inf")
+
+    def sim_now(self) -> float | None:
+        """The world's time on this clock (the latest lockstep step), None before lockstep began."""
+        b = self.bridge
+        return None if b.wall_start is None else b.wall_start + b.time_usec * 1e-6
+
+    def __call__(self) -> float:
+        b, now = self.bridge, time.monotonic()
+        t = self.sim_now()
+        t = now if t is None else t + max(0.0, now - max(b.latest_wall, b.wall_start) - self.stall_s)
+        self._last = max(self._last, t)  # never backwards (a stall, then steps again)
+        return self._last
+
+
 @dataclass
 class BridgeStats:
     steps: int = 0

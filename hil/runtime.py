@@ -86,6 +86,9 @@ class Flight:
         self.param_changes: list[ParamChange] = []
         self.journal: ParamJournal | None = None  # old values of what this flight changed (put back at the end)
         self.sim_clock: Callable[[], float] | None = None  # lockstep SITL: the simulation's clock (s)
+        # the flight loop's clock (s): its ticks, state ages, link timeouts; lockstep SITL sets
+        # hil.px4_bridge.LockstepClock (simulation time), everything else flies on wall time
+        self.clock: Callable[[], float] = time.monotonic
         self._interrupts = 0
         self._forced = False
         self._periods: list[float] = []
@@ -263,7 +266,7 @@ class Flight:
 
     def _run(self, link: MavLink) -> FlightResult:
         cfg = self.cfg
-        self.off = off = Offboard(link)
+        self.off = off = Offboard(link, clock=self.clock)
         self.result.hover_thrust_theory = hover_thrust(self.thrust_drone)  # thrust_drone may be set after init
         mode = off.connect(cfg.connect_timeout)
         self.echo(f"autopilot found: system {off.target_system}, mode {mode.name}, armed {mode.armed}")
@@ -393,7 +396,7 @@ class Flight:
 
     def _tick_wait(self, t_next: float) -> None:
         while True:
-            remaining = t_next - time.monotonic()
+            remaining = t_next - self.clock()
             if remaining <= 0:
                 return
             self.off.pump(min(remaining, 0.005))
@@ -425,8 +428,8 @@ class Flight:
         # thrust never below altitude hold) before descending; braking and descending at once overturned it
         z_brake = 1.0
         start = self.policy.task.start_centre()
-        phase, t_phase, near_since, hover_thr = PHASE_TAKEOFF, time.monotonic(), None, []
-        t_next = time.monotonic()
+        phase, t_phase, near_since, hover_thr = PHASE_TAKEOFF, self.clock(), None, []
+        t_next = self.clock()
         last_tick = t_next
         race_t0 = race_clock0 = None
         race_limit = trk.time_limit * (cfg.laps or trk.laps) * 2.0
@@ -440,7 +443,7 @@ class Flight:
                 if self._interrupts > 1 or phase == PHASE_TAKEOFF:
                     raise
                 abort = Trigger("operator", "Ctrl-C (again: motors off)", LAND)
-            now = time.monotonic()
+            now = self.clock()
             lateness = now - t_next
             t_next += self.period
             self._periods.append(now - last_tick)

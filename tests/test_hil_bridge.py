@@ -120,3 +120,31 @@ def test_sensor_model_geodetic_roundtrip():
     np.testing.assert_allclose(m.local(*m.geodetic(p)), p, atol=1e-6)
     s = VehicleState(t=0, p=p, q=np.array([1.0, 0, 0, 0]), v=np.zeros(3))
     assert m.gps(s).alt_m == pytest.approx(492.0)
+
+
+def test_lockstep_clock_runs_on_the_simulation_and_falls_back_to_wall_time_in_a_stall(monkeypatch):
+    """A SITL flight's clock: wall time before lockstep, then its start + simulation time (a machine that runs
+    the world at half speed gives the loop half-speed seconds, not late ticks); a world that stops stepping for
+    more than 0.5 s of wall time lets the clock go on with wall time (timeouts fire); never backwards."""
+    from types import SimpleNamespace
+
+    from hil import px4_bridge
+    from hil.px4_bridge import LockstepClock
+
+    wall = [100.0]
+    monkeypatch.setattr(px4_bridge.time, "monotonic", lambda: wall[0])
+    b = SimpleNamespace(wall_start=None, time_usec=0, latest_wall=100.0)
+    clock = LockstepClock(b)
+    assert clock() == 100.0 and clock.sim_now() is None
+    b.wall_start, wall[0] = 101.0, 101.0  # PX4 connects 1 s after the bridge's last step time: no jump
+    assert clock() == 101.0
+    for _ in range(10):  # 10 steps of 5 ms of simulation take 10 ms of wall time each: half speed
+        wall[0] += 0.010
+        b.time_usec += 5000
+        b.latest_wall = wall[0]
+    assert clock() == pytest.approx(101.05) and clock.sim_now() == pytest.approx(101.05)
+    wall[0] += 2.0  # the world stops stepping for 2 s
+    assert clock() == pytest.approx(101.05 + 1.5)
+    b.time_usec += 5000  # it steps again: the clock holds instead of jumping back
+    b.latest_wall = wall[0]
+    assert clock() == pytest.approx(101.05 + 1.5)
