@@ -1,5 +1,4 @@
-# The quick start before issue 15 (measured 2026-12-14: 100 % success, 3.13 s laps in 12 min on an idle
-# machine, 2 threads): the previous defaults pinned, plus the gate-start curriculum.
+# The earlier quick start (100 % success, 3.13 s laps): its defaults pinned, plus the gate-start curriculum.
 track: circle
 agent: acmpc
 horizon: 2

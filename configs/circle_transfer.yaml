@@ -1,4 +1,4 @@
-# Transfer recipe v1 (issue 8): the quick-start circle config (configs/circle_quick.yaml) trained on the realistic
+# Transfer recipe v1: the quick-start circle config (configs/circle_quick.yaml) trained on the realistic
 # world with per-drone plant randomization `transfer_span` (assets/randomization/transfer_span.yaml: mass and
 # thrust map +-10 %, motor time constant 25-45 ms, command latency 0-40 ms, drag x0-1.3, rotor inflow x0-1.2), so
 # the nominal world, the realistic one and plants around them are all in the training distribution (check:

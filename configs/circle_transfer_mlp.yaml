@@ -1,4 +1,4 @@
-# Transfer recipe v1 for AC-MLP (issue 8: the paper's comparison needs both agents trained the same way): the
+# Transfer recipe v1 for AC-MLP (the paper's comparison needs both agents trained the same way): the
 # AC-MLP circle config (configs/ablation/h_f_raw_obs.yaml) with configs/circle_transfer.yaml's world and
 # randomization (realistic model + profile transfer_span) and its budget (160 iterations x 25,000 = 4 M samples).
 track: circle

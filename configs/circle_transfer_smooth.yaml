@@ -1,4 +1,4 @@
-# Transfer recipe v1 + the temporal smoothness loss (issue 8): configs/circle_transfer.yaml with smooth_coef 2
+# Transfer recipe v1 + the temporal smoothness loss: configs/circle_transfer.yaml with smooth_coef 2
 # (CAPS' temporal term on the policy's mean action, acmpc/action_smoothness.py). The shipped
 # circle_acmpc_smooth is this config, seed 1 (`quadrace train --config configs/circle_transfer_smooth.yaml
 # --seed 1`; 4 M samples, 76 min with two other trainings on the two cores). Not the reward's action-rate

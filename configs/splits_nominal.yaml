@@ -1,4 +1,4 @@
-# The parameter study's AC-MPC policy (issue 10, the paper's setting): SplitS trained on the nominal world, no
+# The parameter study's AC-MPC policy (the paper's setting): SplitS trained on the nominal world, no
 # randomization, with the gate-start curriculum (the one SplitS setting that learned the whole lap here).
 # configs/splits_transfer.yaml minus the realistic world and the randomization; 320 iterations x 25,000 = 8 M
 # samples (an earlier nominal SplitS AC-MPC run of these settings: 100 % at 6.1 M, lap 5.81 s at 8.6 M).

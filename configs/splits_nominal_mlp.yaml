@@ -1,4 +1,4 @@
-# The parameter study's AC-MLP policy (issue 10): configs/splits_transfer_mlp.yaml's agent settings on the nominal
+# The parameter study's AC-MLP policy: configs/splits_transfer_mlp.yaml's agent settings on the nominal
 # world, no randomization (400 iterations x 25,000 = 10 M samples; the transfer-trained AC-MLP reached its first
 # 90 % training success at 6.0 M).
 track: splits

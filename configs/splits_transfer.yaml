@@ -1,8 +1,7 @@
-# Transfer recipe v1 on SplitS (issue 8): configs/circle_transfer.yaml's world and randomization (realistic model +
+# Transfer recipe v1 on SplitS: configs/circle_transfer.yaml's world and randomization (realistic model +
 # profile transfer_span, whose drag / inflow ranges reach the nominal world) on the SplitS track, with the
 # gate-start curriculum (half the resets start before a random gate): the one SplitS setting that has learned
-# the whole lap here (docs/training.md, 2026-12-14: 100 % at 2 M samples, nominal world); SplitS without it was
-# not retried after issue 15. Budget: 400 iterations x 25,000 = 10 M samples (the shipped splits_acmpc_transfer;
+# the whole lap here (docs/training.md: 100 % at 2 M samples, nominal world). Budget: 400 iterations x 25,000 = 10 M samples (the shipped splits_acmpc_transfer;
 # the paper trained 11 h 30 on a GPU).
 # Check: quadrace eval RUN --matrix --profile transfer_span.
 track: splits

@@ -1,4 +1,4 @@
-# Transfer recipe v1 on SplitS for AC-MLP (issue 8, the paper's comparison): configs/circle_transfer_mlp.yaml's
+# Transfer recipe v1 on SplitS for AC-MLP (the paper's comparison): configs/circle_transfer_mlp.yaml's
 # agent settings with configs/splits_transfer.yaml's track, world, randomization, curriculum and budget
 # (400 iterations x 25,000 = 10 M samples: the shipped splits_acmlp_transfer).
 track: splits

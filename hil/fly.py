@@ -164,6 +164,7 @@ def fly(args: FlyArgs, echo: Callable[[str], None] = print,
             flight.lla_from_world = bridge.sensors.geodetic
             flight.sim_clock = lambda: bridge.time_usec * 1e-6  # lockstep: PX4's clock is the world's
             flight.clock = clock  # the loop ticks on the simulation: a loaded machine slows it, not late
+            flight.hold_world_at = clock.hold_at
         else:  # SIH: the virtual track is laid out so that PX4's boot point is the track's start (x, y)
             start = task.start_centre()
             flight.origin_offset = np.array([start[0], start[1], 0.0])

@@ -79,12 +79,18 @@ class BridgeConfig:
 class LockstepClock:
     """The clock (s, monotonic) of a flight on a lockstep SITL bridge: wall time until PX4 connects, then the wall
     time lockstep began plus the simulation's time, so a loaded machine slows PX4, the world and the flight loop
-    together instead of making the loop late against a world that waits for it. If the world stops stepping for
+    together; ``hold_at`` keeps the world from running ahead of the loop. If the world stops stepping for
     ``stall_s`` of wall time (PX4 or the bridge gone) the clock goes on with wall time, so timeouts still fire."""
 
     def __init__(self, bridge: Any, stall_s: float = 0.5):
         self.bridge, self.stall_s = bridge, stall_s
         self._last = -float("inf")
+
+    def hold_at(self, t: float | None) -> None:
+        """Let the world step up to flight-clock time ``t`` and wait there for the flight loop (None: run free).
+        In lockstep PX4 waits with it, so a flight loop that a loaded machine starves is never late against them."""
+        b = self.bridge
+        b.hold_at_usec = None if t is None or b.wall_start is None else int(round((t - b.wall_start) * 1e6))
 
     def sim_now(self) -> float | None:
         """The world's time on this clock (the latest lockstep step), None before lockstep began."""
@@ -137,6 +143,8 @@ class Px4Bridge:
         self._latest = world.truth()
         self.latest_wall = time.monotonic()
         self.wall_start: float | None = None
+        # the flight loop's gate (simulation us): the world steps up to here and waits for the loop (None: free)
+        self.hold_at_usec: int | None = None
         self._gt_interval_us = 0  # HIL_STATE_QUATERNION interval PX4 asked for (0 = not asked)
         self._next_gt = 0
         self._next_gps = 0
@@ -186,6 +194,7 @@ class Px4Bridge:
             wall0 = self.wall_start = time.monotonic()
             v_prev = self.world.truth().v
             while not self._stop.is_set():
+                self._wait_for_flight()
                 v_prev = self.step(v_prev)
                 self._pace(wall0)
         except BaseException as exc:  # noqa: B036 - stored for the main thread, then re-raised
@@ -295,6 +304,12 @@ class Px4Bridge:
         if crash == 2 or fast or flipped:  # touching the ground gently (take-off, landing) is not a crash
             self.stats.crash = crash
             self.stats.crash_time = s.t
+
+    def _wait_for_flight(self) -> None:
+        """Hold the world (and PX4, which waits for its sensors) at the flight loop's gate."""
+        while (self.hold_at_usec is not None and self.time_usec >= self.hold_at_usec
+               and not self._stop.is_set()):
+            time.sleep(0.0002)
 
     def _pace(self, wall0: float) -> None:
         rtf = self.cfg.realtime_factor

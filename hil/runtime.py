@@ -44,6 +44,7 @@ from quadrace.track import Track
 
 PARTIAL_LOG = "flight_partial.csv"  # the streamed log; replaced by flight.npz / flight.csv when the flight ends
 LAND_PATIENCE_S = 60.0  # s more to wait for PX4's Land before handing the vehicle over to it
+HOLD_SLACK = 0.2  # periods the lockstep world may run ahead of the loop (+ one 5 ms step: < half a period late)
 LINK_CUT_S = 2.0  # a forced link cut: longer than COM_OF_LOSS_T (0.5 s) + PX4's detection
 
 __all__ = ["HIL_TARGETS", "PHASE_BRAKE", "PHASE_IDLE", "PHASE_LAND", "PHASE_RACE", "PHASE_TAKEOFF", "Flight",
@@ -89,6 +90,8 @@ class Flight:
         # the flight loop's clock (s): its ticks, state ages, link timeouts; lockstep SITL sets
         # hil.px4_bridge.LockstepClock (simulation time), everything else flies on wall time
         self.clock: Callable[[], float] = time.monotonic
+        # lockstep SITL: hold the world at this flight-clock time until the loop catches up (None: run free)
+        self.hold_world_at: Callable[[float | None], None] | None = None
         self._interrupts = 0
         self._forced = False
         self._periods: list[float] = []
@@ -118,6 +121,7 @@ class Flight:
 
     def _end(self, trigger: Trigger) -> None:
         """Hand the vehicle to PX4 (Land/Hold) or disarm; record the cause."""
+        self._hold_world(None)  # PX4 answers and flies on from here: the world runs free
         self.result.trigger = self.result.trigger or str(trigger)
         self.echo(f"SAFETY: {trigger}")
         try:
@@ -310,7 +314,10 @@ class Flight:
             raise OffboardError(f"PX4 did not enter armed OFFBOARD (mode {off.tel.mode.name if off.tel.mode else '?'})")
         self.echo("armed, OFFBOARD")
         try:
-            self._fly_phases()
+            try:
+                self._fly_phases()
+            finally:
+                self._hold_world(None)  # landing waits and PX4's own modes run on a free world
         except KeyboardInterrupt:  # outside the loop's braking (take-off, landing) or the second Ctrl-C: kill
             self._interrupts += 1
             if self._interrupts > 1:
@@ -446,6 +453,7 @@ class Flight:
             now = self.clock()
             lateness = now - t_next
             t_next += self.period
+            self._hold_world(now + HOLD_SLACK * self.period)  # the world waits while this tick is computed
             self._periods.append(now - last_tick)
             last_tick = now
             s = self._state()
@@ -515,11 +523,17 @@ class Flight:
                 target = np.array([s.p[0], s.p[1], 0.4])
                 action = hold.act(s, target, v_ref=np.array([0, 0, -0.5]))
                 if s.p[2] < 0.6 or now - t_phase > 15.0:
+                    self._hold_world(None)
                     self.off.land()
                     self.result.landed = self._wait_disarmed(30.0)
                     return
             thrust = self._send(action) if now >= silent_until else float("nan")
             self.log.add(now, phase, s, action, thrust, self.policy.gate_idx)
+            self._hold_world(t_next + HOLD_SLACK * self.period)
+
+    def _hold_world(self, t: float | None) -> None:
+        if self.hold_world_at is not None:
+            self.hold_world_at(t)
 
     def _px4_took_over(self) -> Trigger | None:
         """PX4 left OFFBOARD while armed (its failsafe, or the safety pilot's switch): it has the vehicle now."""
@@ -584,6 +598,7 @@ class Flight:
         """Wait for PX4's land detector to disarm. Never disarms in the air: past ``timeout`` quadrace disarms only
         if PX4 reports the vehicle on the ground (EXTENDED_SYS_STATE), else it asks for Land again and waits
         (up to ``LAND_PATIENCE_S`` more), then leaves the vehicle to PX4's Land. Returns True once disarmed."""
+        self._hold_world(None)
         if self.off.wait_mode(lambda m: not m.armed, timeout):
             return True
         deadline = time.monotonic() + LAND_PATIENCE_S

@@ -5,8 +5,9 @@ creep into the code or the reference docs.
   unknown option, subcommand or choice fails); every ``make TARGET`` names a Makefile target;
 - every relative link (and its ``#anchor``) in README.md and docs/ resolves;
 - README.md is at most 1,500 words;
-- no text file under quadrace/, acmpc/, hil/, commands/, cli.py or docs/ holds a calendar date (YYYY-MM-DD), except the
-  "Measured on" lines of docs/results.md (and CHANGELOG.md, which is outside those folders).
+- no text file under quadrace/, acmpc/, hil/, commands/, cli.py, configs/, assets/ or docs/ holds a calendar date
+  (YYYY-MM-DD): results name their commit and machine, git keeps the history (raw records in docs/results_data/
+  keep theirs as data).
 """
 
 from __future__ import annotations
@@ -25,14 +26,12 @@ DOCS = ROOT / "docs"
 README_MAX_WORDS = 1500
 SHELL_LANGS = {"bash", "sh", "shell", "console", "zsh"}
 DATE = re.compile(r"\b(19|20)\d\d-(0[1-9]|1[0-2])-(0[1-9]|[12]\d|3[01])\b")
-DATED_TREES = ("quadrace", "acmpc", "hil", "commands", "cli.py", "docs")
+DATED_TREES = ("quadrace", "acmpc", "hil", "commands", "cli.py", "docs", "configs", "assets")
 TEXT_SUFFIXES = {".py", ".md", ".yaml", ".yml", ".txt", ".toml", ".cfg", ".cpp", ".h", ".hpp", ".sh", ""}
 # Raw result records: the date a measurement was taken is one of their data fields (docs/results.md cites them).
 RAW_RECORDS = "docs/results_data/"
 # Files another maintainer owns; the date check skips them until they are brought in line.
-OWNED_ELSEWHERE = {"docs/hil.md"}
-# docs/results.md states where and when each result was measured on one line per result.
-MEASURED_ON = re.compile(r"^\s*[-*]?\s*\**(measured on|commit)\b", re.IGNORECASE)
+OWNED_ELSEWHERE: set[str] = set()
 
 
 def _markdown_files() -> list[Path]:
@@ -191,7 +190,7 @@ def test_no_calendar_dates_in_code_help_or_docs():
     bad = []
     for rel, f in _dated_tree_files():
         for no, line in enumerate(f.read_text(errors="replace").splitlines(), 1):
-            if DATE.search(line) and not (rel == "docs/results.md" and MEASURED_ON.match(line)):
+            if DATE.search(line):
                 bad.append(f"{rel}:{no}: {line.strip()[:120]}")
     assert not bad, "calendar dates (put history in git or CHANGELOG.md):\n" + "\n".join(bad)
 

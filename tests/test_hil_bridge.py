@@ -1,5 +1,7 @@
 """PX4 lockstep bridge (hil.px4_bridge) + sensor model against a scripted PX4 and the real MuJoCo world."""
 
+import threading
+
 import numpy as np
 import pytest
 
@@ -148,3 +150,37 @@ def test_lockstep_clock_runs_on_the_simulation_and_falls_back_to_wall_time_in_a_
     b.time_usec += 5000  # it steps again: the clock holds instead of jumping back
     b.latest_wall = wall[0]
     assert clock() == pytest.approx(101.05 + 1.5)
+
+
+def test_the_world_waits_at_the_flight_loops_gate_and_runs_on_when_released():
+    """LockstepClock.hold_at: the bridge thread steps the world (and so PX4) up to the gate and no further, so a
+    flight loop that the machine starves is never late against them; None lets it run free again."""
+    import time
+
+    from hil.px4_bridge import LockstepClock
+
+    world = _world()
+    bridge = Px4Bridge(world, BridgeConfig(port=0, realtime_factor=0.0, connect_timeout=5.0, first_reply_timeout=5.0))
+    clock = LockstepClock(bridge)
+    bridge.listen()
+    peer = ScriptedPx4Simulator(bridge.link.port, lambda m: (np.zeros(4), False))
+    peer.start()
+    th = threading.Thread(target=bridge._run_quiet, daemon=True)
+    th.start()
+    try:
+        deadline = time.monotonic() + 5.0
+        while bridge.wall_start is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        clock.hold_at(bridge.wall_start + 0.1)  # 100 ms of simulation: 20 lockstep steps
+        time.sleep(0.5)
+        held = bridge.time_usec
+        time.sleep(0.3)
+        assert held == bridge.time_usec and 100_000 <= held <= 105_000
+        clock.hold_at(None)
+        time.sleep(0.3)
+        assert bridge.time_usec > held + 50_000
+    finally:
+        bridge.stop()
+        peer.stop_flag.set()
+        peer.join(2.0)
+        th.join(2.0)

@@ -1,4 +1,4 @@
-# Plant randomization spanning the nominal and the realistic world (issue 8, recipe v1). Per drone, redrawn at
+# Plant randomization spanning the nominal and the realistic world (recipe v1). Per drone, redrawn at
 # every reset. On top of `transfer.yaml` (mass and thrust map +-10 %, motor time constant 25-45 ms around the
 # identified 33 ms, command latency 0-40 ms: the paper tests 40 ms) the two terms that separate the worlds are
 # scaled: drag (linear + quadratic) x0-1.3 and the rotor inflow model's departure from the static thrust map
