@@ -1,7 +1,8 @@
 """Implicit-differentiation backward of the MPC layer (an ``autograd.Function``; never unrolled).
 
 At the solution tau* = (x*, u*) with costates lam (lam_{N-1} = (C tau + c)_x, lam_t = (C tau + c)_x +
-A_t' lam_{t+1}) and the active set fixed (inputs at a bound whose gradient pushes into it), the KKT
+A_t' lam_{t+1}) and the active set fixed (``MPCSolution.active``: inputs held at a bound by their multiplier's sign,
+:mod:`acmpc.solver`), the KKT
 conditions are differentiated (Amos et al. 2018). For a loss L with incoming gradients (dL/dx, dL/du) =: g,
 one LQR with the same dynamics Jacobians F_t = [A_t B_t], zero initial state, linear term g and stage
 Hessians

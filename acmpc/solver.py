@@ -20,9 +20,15 @@ Converged (absolute units, documented in docs/training.md "MPC convergence") mea
   by more than ``u_tol`` (input units: N for rotor thrusts, N and rad/s for ctbr) -- the estimate of the
   distance to the optimum that bounds |u - u*| where the gradient test cannot (ill-conditioned costs).
 
-In float32 the rounding of the returned u is added to ``step`` (so the flag describes what is handed out, not
-the internal float64 iterate). The active set uses the same tolerances: an input within ``u_tol`` of a bound
-whose gradient does not point inward by more than ``tol`` is held at it.
+In float32 every iterate is kept representable in float32 (computed in float64, its inputs rounded to the
+nearest float32 inside the bounds), so the residual, the active set, the cost and x describe the returned tensor
+itself; the rounding of its inputs is added to ``step``.
+
+Active set (the inputs the implicit gradient holds at a bound): an input at a bound is held iff its multiplier,
+dJ/du there, pushes it outward; an input strictly inside but within ``u_tol`` of a bound is held iff the stage
+box QP of a backward pass at the returned iterate moves it onto the bound with the QP's gradient there (its
+multiplier estimate) pushing outward. An input near a bound whose multiplier has the wrong sign moves into the
+interior at the optimum: it is free, and holding it would drop its whole response from the gradient.
 
 The hot loop is C++ (``acmpc/csrc/diffmpc.cpp``, float64 inside whatever the tensor dtype); gradients come
 from :mod:`acmpc.implicit` (implicit differentiation, never unrolled).
@@ -91,10 +97,11 @@ class MPCSolution:
     u (N, B, nu) optimal inputs and x (N, B, nx) predicted states (x[0] = x0), both differentiable w.r.t.
     x0, C, c; converged (B,) bool; failed (B,) bool (bad inputs or numerical breakdown: u is then the clamped
     warm start or hover, x its rollout, gradients zero); iters (B,) int32 iLQR iterations; residual (B,)
-    absolute projected gradient (inf for failed); step (B,) distance estimate to the optimum in input units
-    (last full Newton step + float32 rounding; inf when the last step was damped or none was taken);
-    cost (B,) objective (nan for failed); active (N, B, nu) bool
-    inputs held at a bound (the active set the gradient keeps fixed).
+    absolute projected gradient max |dJ/du| over the inputs not held, at the returned u (cost per input unit;
+    inf for failed); step (B,) distance estimate to the optimum in input units (last full Newton step +
+    float32 rounding; inf when the last step was damped or none was taken); cost (B,) objective at the
+    returned u (nan for failed); active (N, B, nu) bool inputs held at a bound (the active set the gradient
+    keeps fixed; the module doc says which).
     """
 
     u: torch.Tensor

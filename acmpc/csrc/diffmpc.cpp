@@ -918,9 +918,22 @@ struct Problem {
   int N;
   mutable double Jabs = 0.0;
   bool diag = false;
-  std::vector<double> C, c, x, u, F, g, K, k, xt, ut, lam;
+  // round32: the iterates are kept representable in float32 (the returned dtype), so that the residual, active
+  // set, cost and x describe the returned tensor itself; last_rnd: max |rounding| of forward()'s inputs
+  bool round32 = false;
+  double last_rnd = 0.0;
+  double lo_at[M::NU], hi_at[M::NU];  // the bounds as the iterate holds them (representable())
+
+  void set_rounding(const Params& P, bool r32) {
+    round32 = r32;
+    for (int i = 0; i < NU; ++i) {
+      lo_at[i] = representable(P.lo[i], P.lo[i], P.hi[i]);
+      hi_at[i] = representable(P.hi[i], P.lo[i], P.hi[i]);
+    }
+  }
+  std::vector<double> C, c, x, u, F, g, K, k, xt, ut, lam, gu;
   explicit Problem(int n) : N(n), C(n * NT * NT), c(n * NT), x(n * NX), u(n * NU), F(n * NX * NT), g(n * NT),
-                            K(n * NU * NX), k(n * NU), xt(n * NX), ut(n * NU), lam(n * NX) {}
+                            K(n * NU * NX), k(n * NU), xt(n * NX), ut(n * NU), lam(n * NX), gu(n * NU) {}
 
   template <class T>
   bool load_cost(const T* Cin, int dense, const T* cin, int B, int b) {
@@ -945,6 +958,15 @@ struct Problem {
       ok = ok && all_finite(cs, NT);
     }
     return ok;
+  }
+
+  // v as the iterate keeps it: itself, or (round32) the nearest float32 value inside [lo, hi]
+  double representable(double v, double lo, double hi) const {
+    if (!round32) return v;
+    float r = (float)v;
+    if ((double)r > hi) r = std::nextafter(r, -INFINITY);
+    if ((double)r < lo) r = std::nextafter(r, INFINITY);
+    return (double)r;
   }
 
   double stage_cost(int t, const double* xx, const double* uu) const {
@@ -997,15 +1019,12 @@ struct Problem {
     }
   }
 
-  // costates and the absolute projected-gradient residual max |dJ/du| over free inputs (cost units per input
-  // unit; needs linearize()). active[t*NU+i] filled: an input within u_tol of a bound whose gradient does not
-  // point inward by more than g_tol is held there (the same tolerances that define convergence)
-  double residual(const Params& P, uint8_t* active, double u_tol = 0.0, double g_tol = 0.0) {
-    double res = 0.0;
+  // costates lam_t and the input gradients gu_t = dJ/du_t at (x, u) (needs linearize())
+  void costates() {
     double lnext[NX];
     for (int t = N - 1; t >= 0; --t) {
-      double gu[NU];
-      for (int i = 0; i < NU; ++i) gu[i] = g[t * NT + NX + i];
+      double* gut = &gu[t * NU];
+      for (int i = 0; i < NU; ++i) gut[i] = g[t * NT + NX + i];
       double* lt = &lam[t * NX];
       for (int i = 0; i < NX; ++i) lt[i] = g[t * NT + i];
       if (t < N - 1) {
@@ -1013,22 +1032,44 @@ struct Problem {
         for (int j = 0; j < NX; ++j) {
           const double lj = lnext[j];
           for (int i = 0; i < NX; ++i) lt[i] += Ft[j * NT + i] * lj;
-          for (int i = 0; i < NU; ++i) gu[i] += Ft[j * NT + NX + i] * lj;
+          for (int i = 0; i < NU; ++i) gut[i] += Ft[j * NT + NX + i] * lj;
         }
-      }
-      for (int i = 0; i < NU; ++i) {
-        const double ui = u[t * NU + i];
-        const bool act = (ui <= P.lo[i] + u_tol && gu[i] > -g_tol) || (ui >= P.hi[i] - u_tol && gu[i] < g_tol);
-        if (active) active[t * NU + i] = act;
-        if (!act) res = std::max(res, std::fabs(gu[i]));
       }
       std::memcpy(lnext, lt, sizeof lnext);
     }
+  }
+
+  // near[t*NU+i]: where the input is: -2 at its lower bound, -1 above it by at most u_tol, +2 at its upper bound,
+  // +1 below it by at most u_tol, 0 farther from both; returns whether any is at -1 or +1 (strictly inside)
+  bool near_bounds(const Params& P, double u_tol, int8_t* near) const {
+    bool inside = false;
+    for (int t = 0; t < N; ++t)
+      for (int i = 0; i < NU; ++i) {
+        const double ui = u[t * NU + i];
+        int8_t nb = 0;
+        if (ui <= lo_at[i]) nb = -2;
+        else if (ui >= hi_at[i]) nb = 2;
+        else if (ui <= P.lo[i] + u_tol) nb = -1;
+        else if (ui >= P.hi[i] - u_tol) nb = 1;
+        near[t * NU + i] = nb;
+        inside = inside || nb == -1 || nb == 1;
+      }
+    return inside;
+  }
+
+  // the absolute projected-gradient residual max |dJ/du| over the inputs not held (cost units per input unit;
+  // needs costates())
+  double residual(const uint8_t* held) const {
+    double res = 0.0;
+    for (int j = 0; j < N * NU; ++j)
+      if (!held[j]) res = std::max(res, std::fabs(gu[j]));
     return res;
   }
 
-  // Riccati backward pass with box-QP per stage; false if a stage Hessian is not PD. dV: expected reduction
-  bool backward(const Params& P, const Settings& S, double mu, double* dV) {
+  // Riccati backward pass with box-QP per stage; false if a stage Hessian is not PD. dV: expected reduction.
+  // clamped (optional): clamped[t*NU+i] = the stage QP holds input i at a bound (its step ends there and the
+  // QP's gradient, the local multiplier estimate, pushes it outward)
+  bool backward(const Params& P, const Settings& S, double mu, double* dV, uint8_t* clamped = nullptr) {
     double V[NX * NX], v[NX];
     dV[0] = dV[1] = 0.0;
     for (int t = N - 1; t >= 0; --t) {
@@ -1050,6 +1091,8 @@ struct Problem {
       bool freev[NU];
       int fidx[NU], nf;
       if (!boxqp(Huu, qu, lo, hi, NU, S.qp_max, kt, freev, L, fidx, &nf)) return false;
+      if (clamped)
+        for (int i = 0; i < NU; ++i) clamped[t * NU + i] = !freev[i];
       // K_free = -Huu_ff^-1 Qux_f, clamped rows 0
       if (t > 0) gain_rows<NX, NT>(L, nf, fidx, Q, Kt);
       else std::memset(Kt, 0, sizeof(double) * NU * NX);
@@ -1096,7 +1139,7 @@ struct Problem {
   // rollout of the feedback policy with step alpha into (xt, ut); returns cost
   double forward(const Params& P, const double* x0, double alpha) {
     std::memcpy(&xt[0], x0, sizeof(double) * NX);
-    double J = 0.0;
+    double J = 0.0, rnd = 0.0;
     Jabs = 0.0;
     for (int t = 0; t < N; ++t) {
       const double* xb = &x[t * NX];
@@ -1107,11 +1150,14 @@ struct Problem {
       for (int i = 0; i < NU; ++i) {
         double s = u[t * NU + i] + alpha * k[t * NU + i];
         for (int j = 0; j < NX; ++j) s += K[(t * NU + i) * NX + j] * dx[j];
-        uu[i] = std::min(std::max(s, P.lo[i]), P.hi[i]);
+        const double cl = std::min(std::max(s, P.lo[i]), P.hi[i]);
+        uu[i] = representable(cl, P.lo[i], P.hi[i]);
+        rnd = std::max(rnd, std::fabs(uu[i] - cl));
       }
       J += stage_cost(t, xx, uu);
       if (t < N - 1) step<M>(P, xx, uu, xx + NX);
     }
+    last_rnd = rnd;
     return J;
   }
 };
@@ -1130,11 +1176,40 @@ void solve(const double* pp, const double* sp, int N, int B, const T* x0in, cons
   const Params P(pp);
   const Settings S(sp);
   Problem<M> pr(N);
+  pr.set_rounding(P, sizeof(T) < sizeof(double));
   std::vector<uint8_t> act(N * NU);
   double hover[NU];
   {  // hover input: allocation^-1 [m g, 0, 0, 0] for rotor, [m g, 0, 0, 0] for ctbr; from settings block
     for (int i = 0; i < NU; ++i) hover[i] = sp[10 + i];
   }
+  std::vector<int8_t> near(N * NU);
+  std::vector<uint8_t> clamped(N * NU);
+  // backward pass from regularization mu on, raised until every stage QP is convex; false if none is by reg_max
+  auto backward_reg = [&](double& mu, double* dV, uint8_t* cl) {
+    while (mu <= S.reg_max) {
+      if (pr.backward(P, S, mu, dV, cl)) return true;
+      mu = std::max(mu * S.reg_factor, 1e-8);
+    }
+    return false;
+  };
+  // The active set at the current (linearized) iterate, into act (the inputs the gradient keeps fixed). An input
+  // at a bound is held iff its multiplier, dJ/du there, pushes it outward: with the wrong sign it moves into the
+  // interior at the optimum. An input strictly inside but within u_tol of a bound (an iterate that has not
+  // reached the bound, or one that is free near it) is held iff the stage QP of a backward pass at the iterate
+  // moves it onto the bound with the QP's gradient (the multiplier estimate there) pushing outward; where no
+  // backward pass is convex, the sign of dJ/du decides for it too. tried: a backward pass was run (returned: it
+  // succeeded; its gains are then the next step's).
+  auto hold_set = [&](double& mu, double* dV, bool& tried) {
+    pr.costates();
+    tried = pr.near_bounds(P, S.u_tol, &near[0]);
+    const bool bw = tried && backward_reg(mu, dV, &clamped[0]);
+    for (int j = 0; j < N * NU; ++j) {
+      const int8_t nb = near[j];
+      const bool outward = nb < 0 ? pr.gu[j] > 0.0 : pr.gu[j] < 0.0;
+      act[j] = nb != 0 && ((nb == -1 || nb == 1) && bw ? clamped[j] != 0 : outward);
+    }
+    return bw;
+  };
   for (int b = 0; b < B; ++b) {
     double x0[NX];
     bool ok_in = all_finite(x0in + (long)b * NX, NX);
@@ -1143,15 +1218,18 @@ void solve(const double* pp, const double* sp, int N, int B, const T* x0in, cons
       x0[3] = 1.0; x0[4] = x0[5] = x0[6] = 0.0;
     }
     ok_in = pr.load_cost(Cin, dense, cin, B, b) && ok_in;
-    // initial guess: warm start if finite (clamped), else hover
-    bool warm_ok = uinit != nullptr;
+    // initial guess: warm start if finite (clamped), else hover; rnd: max |rounding| of the current iterate
+    double rnd = 0.0;
+    auto start_at = [&](int t, int i, double v) {
+      const double cl = std::min(std::max(v, P.lo[i]), P.hi[i]);
+      pr.u[t * NU + i] = pr.representable(cl, P.lo[i], P.hi[i]);
+      rnd = std::max(rnd, std::fabs(pr.u[t * NU + i] - cl));
+    };
     for (int t = 0; t < N; ++t)
       for (int i = 0; i < NU; ++i) {
-        double v = uinit ? (double)uinit[((long)t * B + b) * NU + i] : hover[i];
-        if (!std::isfinite(v)) { v = hover[i]; warm_ok = false; }
-        pr.u[t * NU + i] = std::min(std::max(v, P.lo[i]), P.hi[i]);
+        const double v = uinit ? (double)uinit[((long)t * B + b) * NU + i] : hover[i];
+        start_at(t, i, std::isfinite(v) ? v : hover[i]);
       }
-    (void)warm_ok;
     int it = 0;
     double res = INFINITY, J = INFINITY, dist = INFINITY;  // dist: max |du| of the last full Newton step
     bool fail = !ok_in, converged = false;
@@ -1159,8 +1237,9 @@ void solve(const double* pp, const double* sp, int N, int B, const T* x0in, cons
     if (!fail) {
       J = pr.rollout(P, x0, &pr.u[0], &pr.x[0]);
       if (!std::isfinite(J) || !all_finite(&pr.x[0], N * NX)) {
+        rnd = 0.0;
         for (int t = 0; t < N; ++t)  // warm start diverged: hover
-          for (int i = 0; i < NU; ++i) pr.u[t * NU + i] = std::min(std::max(hover[i], P.lo[i]), P.hi[i]);
+          for (int i = 0; i < NU; ++i) start_at(t, i, hover[i]);
         J = pr.rollout(P, x0, &pr.u[0], &pr.x[0]);
         if (!std::isfinite(J) || !all_finite(&pr.x[0], N * NX)) fail = true;
       }
@@ -1171,20 +1250,18 @@ void solve(const double* pp, const double* sp, int N, int B, const T* x0in, cons
       bool small_step = false;
       for (;;) {
         pr.linearize(P);
-        res = pr.residual(P, &act[0], S.u_tol, S.tol);
+        double dV[2];
+        bool tried = false;
+        bool bw = hold_set(mu, dV, tried);
+        res = pr.residual(&act[0]);
         if (!std::isfinite(res)) { fail = it == 0; break; }
         // converged: stationary (absolute projected gradient), or the last step was a full (alpha = 1) Newton
         // step no input of which moved more than u_tol (input units): the distance estimate to the optimum
         if (res <= S.tol) { converged = true; dist = 0.0; break; }
-        if (dist <= S.u_tol) { converged = true; break; }
+        if (dist + rnd <= S.u_tol) { converged = true; break; }
         if (it >= S.max_iter || small_step) break;
-        // backward pass, increasing the regularization until every stage QP is convex
-        double dV[2];
-        bool bw = false;
-        while (mu <= S.reg_max) {
-          if (pr.backward(P, S, mu, dV)) { bw = true; break; }
-          mu = std::max(mu * S.reg_factor, 1e-8);
-        }
+        // backward pass (hold_set's where it ran one), increasing the regularization until every stage QP is convex
+        if (!tried) bw = backward_reg(mu, dV, nullptr);
         if (!bw) break;
         // line search: alpha = 1, decay, ... until the cost decreases
         double alpha = 1.0, Jn = INFINITY;
@@ -1214,6 +1291,7 @@ void solve(const double* pp, const double* sp, int N, int B, const T* x0in, cons
         dist = full && mu <= std::max(S.reg_init, 1e-6) ? dmax : INFINITY;
         pr.x.swap(pr.xt);
         pr.u.swap(pr.ut);
+        rnd = pr.last_rnd;
         J = Jn;
         mu = mu / S.reg_factor < 1e-8 ? S.reg_init : std::max(S.reg_init, mu / S.reg_factor);
         if (std::sqrt(du2) < S.step_tol) small_step = true;
@@ -1235,10 +1313,8 @@ void solve(const double* pp, const double* sp, int N, int B, const T* x0in, cons
       J = NAN;
       dist = INFINITY;
     }
-    // the flag describes the returned tensor: in float32 the rounding of u adds to the distance estimate
-    double rnd = 0.0;
-    for (int i = 0; i < N * NU; ++i) rnd = std::max(rnd, std::fabs(pr.u[i] - (double)(T)pr.u[i]));
-    if (converged && dist + rnd > S.u_tol) converged = false;
+    // in float32 the iterate is the returned tensor (round32): the residual, active set and cost are its own;
+    // the rounding of its inputs adds to the distance estimate (step)
     for (int t = 0; t < N; ++t) {
       store(uout + ((long)t * B + b) * NU, &pr.u[t * NU], NU);
       store(xout + ((long)t * B + b) * NX, &pr.x[t * NX], NX);
@@ -1246,7 +1322,7 @@ void solve(const double* pp, const double* sp, int N, int B, const T* x0in, cons
     }
     iters[b] = it;
     resid[b] = fail ? INFINITY : res;
-    stepout[b] = dist + rnd;
+    stepout[b] = dist + rnd;  // inf for failed
     conv[b] = converged;
     failed[b] = fail;
     cost[b] = J;
@@ -1282,7 +1358,7 @@ void backward(const double* pp, int N, int B, const T* xin, const T* uin, const 
       for (int i = 0; i < NU; ++i) lin[t * NT + NX + i] = gu ? (double)gu[((long)t * B + b) * NU + i] : 0.0;
     }
     pr.linearize(P, exact ? &stages[0] : nullptr);
-    pr.residual(P, nullptr);  // costates lam_t
+    pr.costates();  // costates lam_t
     int flag = 0;
     for (int attempt = 0; attempt < 2; ++attempt) {
       const bool use_exact = exact && attempt == 0;
