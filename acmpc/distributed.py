@@ -157,6 +157,17 @@ def global_sums(values: list[float] | np.ndarray, ctx: DistContext) -> np.ndarra
     return v.numpy()
 
 
+def global_max(values: list[float] | np.ndarray, ctx: DistContext) -> np.ndarray:
+    """Element-wise maximum over ranks (float64)."""
+    v = torch.as_tensor(np.asarray(values, dtype=np.float64))
+    if ctx.active:
+        import torch.distributed as dist
+
+        with _peers(ctx):
+            dist.all_reduce(v, op=dist.ReduceOp.MAX)
+    return v.numpy()
+
+
 def normalize_advantages(a: torch.Tensor, ctx: DistContext) -> torch.Tensor:
     """(a - mean) / (std + 1e-8) over the minibatch of all ranks (std unbiased, as ``torch.std``)."""
     if not ctx.active:

@@ -64,6 +64,7 @@ class ActorOutput:
     failed: torch.Tensor | None = None  # (B,) MPC failure flags
     iters: torch.Tensor | None = None
     converged: torch.Tensor | None = None  # (B,) the solver's convergence test held at the returned iterate
+    active: torch.Tensor | None = None  # (N, B, nu) bool MPC inputs held at a bound (the gradient's active set)
 
 
 def centre_state(x0: torch.Tensor) -> torch.Tensor:
@@ -170,7 +171,7 @@ class MPCActor(nn.Module):
         mean, sol = mpc_mean(self.mpc, self.kind, self.mass, self.scale, C, c, self.centred(x0), u_init,
                              self.rate_lead)
         return ActorOutput(mean=mean, loc=loc_from_action(self.squash, mean), u=sol.u, x=sol.x, failed=sol.failed,
-                           iters=sol.iters, converged=sol.converged)
+                           iters=sol.iters, converged=sol.converged, active=sol.active)
 
 
 def state_size(actor: nn.Module) -> int:

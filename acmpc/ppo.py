@@ -42,6 +42,7 @@ from acmpc.run_folder import (
 )
 from acmpc.train_log import TrainingLog
 from acmpc.trainer_state import checkpoint_payload, restore_trainer
+from acmpc.update_diagnostics import UpdateDiagnostics, grad_norm
 
 ACTION_AXES = ("c", "wx", "wy", "wz")  # names of the 4 normalized action axes in logs
 
@@ -175,7 +176,7 @@ class Trainer:
         buf = Rollout.allocate(T, B, env.obs_dim, nx, mpc=mpc, mpve=self.is_mpc and cfg.mpve)
         stats = EpisodeStats()
         mpc_time = 0.0
-        failures = unconverged = 0
+        failures = unconverged = active_u0 = 0
         for t in range(T):
             if cfg.normalize_obs:
                 if self.ctx.active:  # every rank folds in the same merged batch: identical normalizers
@@ -198,6 +199,7 @@ class Trainer:
                 buf.u_init[t] = self.u_prev.numpy()
                 failures += int(out.failed.sum())
                 unconverged += int((~out.converged & ~out.failed).sum())
+                active_u0 += int(out.active[0].sum())
                 if cfg.mpve:
                     buf.x_pred[t] = out.x.numpy()
                     buf.gate_idx[t] = env.gate_idx
@@ -222,10 +224,13 @@ class Trainer:
         last_value = self.agent.value(torch.as_tensor(obs_n)).numpy()
         self._last_value = last_value
         if self.ctx.active:  # the logged counts and episode statistics are the whole world batch's
-            failures, unconverged = (int(v) for v in distributed.global_sums([failures, unconverged], self.ctx))
+            sums = distributed.global_sums([failures, unconverged, active_u0], self.ctx)
+            failures, unconverged, active_u0 = (int(v) for v in sums)
             stats = EpisodeStats.merged(distributed.gather_objects(stats, self.ctx))
         self.mpc_failures += failures
         self.mpc_unconverged += unconverged
+        # share of the first-stage MPC inputs (samples x nu) held at a bound
+        self._active_u0 = active_u0 / (T * cfg.drones * self.agent.actor.model.nu) if self.is_mpc else float("nan")
         return buf, stats, mpc_time
 
     def agent_action_to_env(self, a_norm: np.ndarray) -> np.ndarray:
@@ -235,7 +240,16 @@ class Trainer:
     def update(self, buf: Rollout, schedule: list[list[torch.Tensor]] | None = None) -> dict[str, float]:
         """``epochs`` passes of minibatch steps over ``buf``. ``schedule`` (epochs x minibatches of indices into
         the flattened (T * B) samples): the minibatches to use instead of a fresh permutation per epoch (the
-        distributed-equivalence test gives each rank its part of one global schedule)."""
+        distributed-equivalence test gives each rank its part of one global schedule). Returns the row's loss
+        and diagnostic keys (``acmpc.update_diagnostics``)."""
+        diag = UpdateDiagnostics(self.agent.actor)  # extremes, gradient norms, MPC and cost-map statistics
+        try:
+            return self._update(buf, schedule, diag)
+        finally:
+            diag.close()
+
+    def _update(self, buf: Rollout, schedule: list[list[torch.Tensor]] | None, diag: UpdateDiagnostics
+                ) -> dict[str, float]:
         cfg = self.cfg
         T, B = buf.rewards.shape
         adv, ret = compute_gae(buf.rewards, buf.values, buf.dones, self._last_value, cfg.gamma, cfg.gae_lambda)
@@ -286,6 +300,7 @@ class Trainer:
                     if adaptive:  # rsl_rl's rule (PPO.update, schedule "adaptive"), on this step's LR
                         lr = adapt_lr(lr, kl_now, cfg.desired_kl)
                         self._set_lr(lr)
+                diag.step(logp.detach() - flat["logp"][idx], float(kl), out)
                 v_loss = value_loss(self.agent.value(flat["obs"][idx]), flat["ret"][idx])
                 ent = dist.entropy().mean()
                 loss = pg + cfg.vf_coef * v_loss - cfg.ent_coef * ent
@@ -307,7 +322,10 @@ class Trainer:
                 self.opt.zero_grad(set_to_none=True)
                 loss.backward()
                 distributed.average_gradients(list(self.agent.parameters()), self.ctx)  # mean over ranks
+                g_actor = grad_norm(self.agent.actor.parameters())  # AC-MPC: the cost map (the MPC has none)
+                g_critic = grad_norm(self.agent.critic.parameters())
                 gnorm = nn.utils.clip_grad_norm_(self.agent.parameters(), cfg.max_grad_norm)
+                diag.gradients(float(gnorm), g_actor, g_critic)
                 if not torch.isfinite(gnorm):
                     raise TrainingDiverged(f"gradient norm became {float(gnorm)} at iteration {self.iteration}; "
                                            + last_good_message(self.out))
@@ -332,7 +350,7 @@ class Trainer:
         else:
             var = np.var(ret)
             res["explained_variance"] = float(1 - np.var(ret - buf.values) / var) if var > 0 else float("nan")
-        return res
+        return res | diag.summary(self.ctx)  # after global_logs: extremes over ranks, not their mean
 
     def _set_lr(self, lr: float) -> None:
         for g in self.opt.param_groups:
@@ -389,6 +407,7 @@ class Trainer:
                    # nonconvergence = finite answer, but the convergence test not met within mpc_max_iter
                    "mpc_failure_rate": (self.mpc_failures - failures_before) / cfg.samples_per_iteration,
                    "mpc_nonconvergence_rate": (self.mpc_unconverged - unconverged_before) / cfg.samples_per_iteration,
+                   "mpc_active_u0": self._active_u0,
                    "reward_mean": distributed.mean_over_ranks(float(buf.rewards.mean()), self.ctx),
                    **stats.summary(), **losses,
                    "sim_warnings": float(sum(self.env.sim.warnings.values())),
