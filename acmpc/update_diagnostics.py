@@ -8,6 +8,9 @@ minibatch steps the update took:
 - ``grad_norm``, ``grad_norm_max``: 2-norm of the whole gradient before clipping (mean, max over steps);
   ``grad_norm_actor(_max)``: the actor's part (AC-MPC: the cost map's network, the MPC has no parameters;
   AC-MLP: the MLP), ``grad_norm_critic(_max)``: the critic's. Loss units per parameter unit.
+- ``action_mean_saturated``: share of the recomputed action means (samples x 4 axes) at the squash's edge,
+  |mean| >= ``acmpc.distributions.LOC_EDGE`` (tanh: loc = atanh(mean) is steepest there, d loc / d mean up to
+  1 / (1 - LOC_EDGE^2) = 500, so a small move of the mean moves loc by many sigma).
 - AC-MPC only: ``update_mpc_nonconvergence`` (share of the update's solves that are finite but missed the
   convergence test), ``update_mpc_active_u0`` (share of first-stage MPC inputs u_0, over samples x nu, held at a
   bound), ``costmap_z_min``, ``costmap_z_max`` (range of the cost map's raw outputs z, before the sigmoids that
@@ -26,6 +29,7 @@ import torch
 
 from acmpc import distributed
 from acmpc.distributed import DistContext
+from acmpc.distributions import LOC_EDGE
 
 Z_SATURATED = 5.0  # |z| above which sigmoid(z) is within 0.7 % of 0 or 1
 
@@ -45,7 +49,7 @@ class UpdateDiagnostics:
         self.ratio_min, self.ratio_max = math.inf, -math.inf
         self.kl: list[float] = []
         self.grads: dict[str, list[float]] = {"grad_norm": [], "grad_norm_actor": [], "grad_norm_critic": []}
-        self.solves = self.unconverged = self.u0 = self.u0_active = 0
+        self.solves = self.unconverged = self.u0 = self.u0_active = self.means = self.means_edge = 0
         self.z_min, self.z_max, self.z_n, self.z_sat = math.inf, -math.inf, 0, 0
         costmap = getattr(actor, "costmap", None)
         self._hook = None if costmap is None else costmap.net.register_forward_hook(self._costmap_output)
@@ -62,6 +66,8 @@ class UpdateDiagnostics:
         r = log_ratio.detach().exp()
         self.ratio_min, self.ratio_max = min(self.ratio_min, float(r.min())), max(self.ratio_max, float(r.max()))
         self.kl.append(float(kl))
+        self.means += int(out.mean.numel())
+        self.means_edge += int((out.mean.detach().abs() >= LOC_EDGE).sum())
         if out.converged is not None:
             self.solves += int(out.converged.numel())
             self.unconverged += int((~out.converged & ~out.failed).sum())
@@ -81,12 +87,13 @@ class UpdateDiagnostics:
         hi = distributed.global_max([max(self.kl), self.ratio_max, -self.ratio_min, self.z_max, -self.z_min,
                                      *(max(v) for v in self.grads.values())], ctx)
         counts = distributed.global_sums([self.solves, self.unconverged, self.u0, self.u0_active, self.z_n,
-                                          self.z_sat], ctx)
+                                          self.z_sat, self.means, self.means_edge], ctx)
         out = {"kl_max": float(hi[0]), "ratio_max": float(hi[1]), "ratio_min": float(-hi[2])}
         for i, (k, v) in enumerate(self.grads.items()):
             out[k] = float(sum(v) / len(v))
             out[k + "_max"] = float(hi[5 + i])
-        solves, unconverged, u0, u0_active, z_n, z_sat = counts
+        solves, unconverged, u0, u0_active, z_n, z_sat, means, means_edge = counts
+        out["action_mean_saturated"] = float(means_edge / means) if means else nan
         if solves:
             out["update_mpc_nonconvergence"] = float(unconverged / solves)
             out["update_mpc_active_u0"] = float(u0_active / u0) if u0 else nan

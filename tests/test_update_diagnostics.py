@@ -13,7 +13,7 @@ from acmpc.ppo import Trainer
 from acmpc.update_diagnostics import UpdateDiagnostics, grad_norm
 
 UPDATE_KEYS = ("kl_max", "ratio_min", "ratio_max", "grad_norm", "grad_norm_max", "grad_norm_actor",
-               "grad_norm_actor_max", "grad_norm_critic", "grad_norm_critic_max")
+               "grad_norm_actor_max", "grad_norm_critic", "grad_norm_critic_max", "action_mean_saturated")
 MPC_KEYS = ("update_mpc_nonconvergence", "update_mpc_active_u0", "costmap_z_min", "costmap_z_max",
             "costmap_z_saturated", "mpc_active_u0", "mpc_nonconvergence_rate")
 
@@ -32,7 +32,9 @@ def test_hand_computed_values():
     active = torch.zeros(N, B, nu, dtype=torch.bool)
     active[0, 0, :3] = True  # 3 of the 8 first-stage inputs
     active[1] = True  # later stages do not count
-    out = SimpleNamespace(converged=torch.tensor([True, False]), failed=torch.tensor([False, False]), active=active)
+    mean = torch.tensor([[0.5, 1.0, -0.9995, 0.0], [0.0, 0.998, 0.0, -1.0]])  # 3 of 8 at |mean| >= 0.999
+    out = SimpleNamespace(converged=torch.tensor([True, False]), failed=torch.tensor([False, False]), active=active,
+                          mean=mean)
     diag.step(torch.log(torch.tensor([0.5, 1.0, 2.0])), 0.1, out)
     diag.step(torch.log(torch.tensor([1.5, 0.8])), 0.3, out)
     diag.gradients(3.0, 2.0, 1.0)
@@ -46,6 +48,7 @@ def test_hand_computed_values():
     assert s["grad_norm_actor"] == 3.0 and s["grad_norm_actor_max"] == 4.0
     assert s["grad_norm_critic"] == 0.75 and s["grad_norm_critic_max"] == 1.0
     assert s["update_mpc_nonconvergence"] == 0.5 and s["update_mpc_active_u0"] == 3 / 8
+    assert s["action_mean_saturated"] == 3 / 8
     assert s["costmap_z_max"] == 2.5 and s["costmap_z_min"] == -7.0
     assert s["costmap_z_saturated"] == 3 / 4  # 3 of the 4 outputs at -7 (|z| > 5), none of the 100s
 
