@@ -57,6 +57,9 @@ def tracking_mpc_options(f):
 @click.option("--chunk", type=click.IntRange(1, 100_000), default=1024, show_default=True,
               help="--controller: drones flown together (10,000 episodes run as ceil(10,000 / chunk) batches)")
 @click.option("--out", "out_dir", default=None, help="--controller: folder for plots and eval.json [the run's]")
+@click.option("--pos-drift", "pos_drift", type=click.FloatRange(0.0, 1.0), default=None,
+              help="--controller / --policy: an estimator's correlated position error on what the policy sees (std "
+                   "per axis, m; 0.3 s correlation), e.g. 0.1 for PX4's EKF2 at race speed (docs/hil.md)")
 @click.option("--gust", default=None, help="--controller: a world-frame force region 'FX,FY,FZ@ZMIN:ZMAX' (N, m) on "
               "every drone, e.g. the paper's vertical-track gust '11.5,0,0@8:10'")
 @tracking_mpc_options
@@ -83,7 +86,8 @@ def tracking_mpc_options(f):
 @friendly_errors
 def eval_cmd(run: str | None, controller: str | None, reference: str | None, policy: str | None,
              start_cube: float | None, chunk: int,
-             out_dir: str | None, gust: str | None, tracking, l1_unmatched_ff: bool, track: str | None,
+             out_dir: str | None, pos_drift: float | None, gust: str | None, tracking, l1_unmatched_ff: bool,
+             track: str | None,
              episodes: int,
              aero: str | None, seed: int, video: str | None, video_episodes: int, camera: str, fps: float,
              matrix: bool, profile: str | None,
@@ -110,9 +114,10 @@ def eval_cmd(run: str | None, controller: str | None, reference: str | None, pol
         if run is not None or controller is not None or reference is not None:
             raise ConfigError("--policy flies an export: drop the run folder / --controller / --reference")
     if distributed or controller is not None or reference is not None or start_cube is not None or gust is not None \
+            or pos_drift is not None \
             or policy is not None:
         _eval_controller(run, controller, reference, start_cube, chunk, out_dir, gust, track, episodes, aero, seed,
-                         video, matrix, as_json, policy, tracking, l1_unmatched_ff)
+                         video, matrix, as_json, policy, tracking, l1_unmatched_ff, pos_drift)
         return
     if tracking is not None or l1_unmatched_ff:
         raise ConfigError("--mpc-lead / --mpc-model / --mpc-thrust-fraction / --mpc-clock / --mpc-coast / "
@@ -150,7 +155,8 @@ def parse_gust(text: str):
 
 
 def _eval_controller(run, controller, reference, start_cube, chunk, out_dir, gust, track, episodes, aero, seed,
-                     video, matrix, as_json, policy=None, tracking=None, l1_unmatched_ff=False) -> None:
+                     video, matrix, as_json, policy=None, tracking=None, l1_unmatched_ff=False,
+                     pos_drift=None) -> None:
     from acmpc.checkpoint import atomic_write_text
     from acmpc.evaluate import evaluate_controller, format_summary
 
@@ -158,6 +164,8 @@ def _eval_controller(run, controller, reference, start_cube, chunk, out_dir, gus
         raise ConfigError("--video and --matrix work on a run folder alone (without --controller/--reference/"
                           "--start-cube)")
     overrides = {"disturbances": [parse_gust(gust)]} if gust else None
+    if pos_drift is not None:
+        overrides = (overrides or {}) | {"pos_drift_range": (pos_drift, pos_drift)}
     setup = None
     if policy is not None:
         from hil.policy_rollout import exported_setup

@@ -206,3 +206,21 @@ def test_estimator_drift_is_a_correlated_position_error_of_the_drawn_std_and_tim
     np.testing.assert_allclose(rho, np.exp(-0.02 / 0.3), atol=0.02)
     p = profile_from_dict({"model": "nominal", "pos_drift": [0.0, 0.15]}, DRONE, "d.yaml")
     assert p.env_overrides() == {"pos_drift_range": (0.0, 0.15)}
+
+
+def test_eval_pos_drift_reaches_the_world_of_an_exported_policy(monkeypatch):
+    """`quadrace eval --policy NAME --pos-drift 0.1`: the estimator drift goes into the world's overrides."""
+    import acmpc.evaluate
+
+    seen = {}
+
+    def fake(name, **kw):
+        seen.update(kw["setup"].overrides or {})
+        return None
+
+    monkeypatch.setattr(acmpc.evaluate, "evaluate_controller", fake)
+    r = CliRunner().invoke(main, ["eval", "--policy", "circle_acmlp_transfer", "--pos-drift", "0.1", "--episodes", "2"])
+    assert r.exit_code == 0, r.output
+    assert seen["pos_drift_range"] == (0.1, 0.1)
+    bad = CliRunner().invoke(main, ["eval", "--policy", "circle_acmlp_transfer", "--pos-drift", "-1"])
+    assert bad.exit_code == 2 and "--pos-drift" in bad.output
