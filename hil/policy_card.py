@@ -8,6 +8,8 @@ from pathlib import Path
 
 from quadrace import ConfigError
 
+LICENSE = "MIT"  # the project's (LICENSE, pyproject's ``license``): a card says the shipped weights are under it too
+
 
 def card_matrix(run: str | Path) -> Path:
     """The run's ``eval_matrix.json`` a card needs (checked before anything is exported)."""
@@ -20,8 +22,9 @@ def card_matrix(run: str | Path) -> Path:
 def write_card(policy_file: str | Path, run: str | Path) -> Path:
     """``NAME.json`` beside an exported ``NAME.qpol``: the run it came from, what it was trained on (world,
     randomization profile and ranges), samples and training wall time (from ``metrics.jsonl``), and the run's
-    ``eval_matrix.json`` (``quadrace eval RUN --matrix``, required: a shipped policy says what it flies), and its
-    flight envelope (hil.flight_envelope: 16 realistic episodes; ``fly`` sets its race limits from it)."""
+    ``eval_matrix.json`` (``quadrace eval RUN --matrix``, required: a shipped policy says what it flies), its
+    flight envelope (hil.flight_envelope: 16 realistic episodes; ``fly`` sets its race limits from it) and the
+    license the exported weights are under (``LICENSE``)."""
     import datetime
 
     from acmpc.checkpoint import atomic_write_text
@@ -39,8 +42,8 @@ def write_card(policy_file: str | Path, run: str | Path) -> Path:
     world = f"{cfg.aero_model} world" + (f" + plant randomization profile '{profile.name}' {profile.ranges}"
                                          if profile else "")
     trained = datetime.datetime.fromtimestamp((run / "checkpoint.pt").stat().st_mtime, datetime.UTC)
-    info = {"name": policy_file.stem, "run": f"{run} (seed {cfg.seed})", "trained_on": world, "agent": cfg.agent,
-            "track": cfg.track, "drone": cfg.drone, "samples": rows[-1]["samples"] if rows else 0,
+    info = {"name": policy_file.stem, "license": LICENSE, "run": f"{run} (seed {cfg.seed})", "trained_on": world,
+            "agent": cfg.agent, "track": cfg.track, "drone": cfg.drone, "samples": rows[-1]["samples"] if rows else 0,
             "train_wall_min": round(sum(r.get("rollout_s", 0) + r.get("update_s", 0) for r in rows) / 60, 1),
             "trained": trained.strftime("%Y-%m-%d"), "eval": json.loads(matrix.read_text()),
             "config": cfg.to_dict(), "envelope": measure_envelope(str(policy_file)).to_dict()}

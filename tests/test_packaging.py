@@ -23,6 +23,9 @@ def test_wheel_has_assets_and_the_built_core_and_runs_from_its_own_files_without
     names = zipfile.ZipFile(wheel).namelist()
     assert any(n.startswith("acmpc/_diffmpc") and n.endswith(".so") for n in names), names
     assert not any(n.endswith(".cpp") for n in names)  # the source is for building (sdist), not for running
+    meta = zipfile.ZipFile(wheel).read(next(n for n in names if n.endswith(".dist-info/METADATA"))).decode()
+    assert "License-Expression: MIT" in meta.splitlines(), meta[:800]
+    assert any(n.endswith(".dist-info/licenses/LICENSE") for n in names), names
     for need in ("quadrace/assets/drones/4s.xml", "quadrace/assets/drones/4s.yaml",
                  "quadrace/assets/tracks/circle.yaml", "quadrace/assets/randomization/transfer.yaml", "cli.py",
                  "acmpc/baselines/planner.py", "acmpc/controllers.py", "commands/train.py", "commands/flight.py",
@@ -66,3 +69,17 @@ def test_every_declared_dependency_is_imported_by_the_package():
         name = re.split(r"[<>=!~ \[;]", dep, maxsplit=1)[0].strip().lower()
         mod = import_name.get(name, name.replace("-", "_"))
         assert re.search(rf"^\s*(import|from) {re.escape(mod)}\b", source, re.M), f"{name}: declared, never imported"
+
+
+def test_the_license_is_stated_in_one_voice_by_the_file_the_metadata_the_card_writer_and_every_shipped_card():
+    import json
+    import tomllib
+
+    from hil.policy_card import LICENSE
+
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    assert project["license"] == LICENSE == "MIT" and project["license-files"] == ["LICENSE"]
+    text = (ROOT / "LICENSE").read_text()
+    assert text.startswith("MIT License") and "Permission is hereby granted, free of charge" in text
+    cards = sorted((ROOT / "assets" / "policies").glob("*.json"))
+    assert cards and all(json.loads(p.read_text()).get("license") == LICENSE for p in cards), cards

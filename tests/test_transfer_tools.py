@@ -132,6 +132,7 @@ def test_eval_matrix_on_a_tiny_policy(tmp_path):
     assert res.exit_code == 0, res.output
     info = json.loads((tmp_path / "p.json").read_text())
     assert info["trained_on"] == "nominal world" and info["agent"] == "acmlp" and info["samples"] == 40
+    assert info["license"] == "MIT"
     assert [c["cell"] for c in info["eval"]["cells"]][0] == "nominal" and info["config"]["track"] == "hover"
     (tmp_path / "r" / "eval_matrix.json").unlink()
     res = CliRunner().invoke(main, ["export", str(tmp_path / "r"), "--out", str(tmp_path / "q.qpol"), "--card"])
