@@ -35,7 +35,7 @@ wheel-smoke:
 	PY=$(PY) TORCH="$(TORCH)" TORCH_PIP_ARGS="$(TORCH_PIP_ARGS)" .ci/wheel_smoke
 
 lint: $(STAMP)
-	$(BIN)/ruff check quadrace acmpc hil commands cli.py tests
+	$(BIN)/ruff check quadrace acmpc hil quadrace_cli cli.py tests
 
 bench: $(STAMP)
 	$(BIN)/quadrace bench env --drones 256 --seconds 10 --model realistic

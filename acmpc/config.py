@@ -55,7 +55,7 @@ def _typed(name: str, value: Any, annotation: str, source: str) -> Any:
 
 
 def _opt(default: Any, help: str, flag: str | None = None, choices: tuple[str, ...] | None = None) -> Any:
-    """A field with the metadata ``quadrace train`` builds its option from (``commands.train``): one source for
+    """A field with the metadata ``quadrace train`` builds its option from (``quadrace_cli.train``): one source for
     name, type, default and help."""
     meta = {"help": help, "flag": flag, "choices": choices}
     if isinstance(default, list):

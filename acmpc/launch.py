@@ -1,6 +1,6 @@
 """``quadrace train|eval --nproc N``: start N ranks on this machine through torchrun's elastic launcher.
 
-The ranks run ``python -m cli train ARGS`` (the same arguments without ``--nproc``) with torchrun's environment
+The ranks run ``python -m quadrace train ARGS`` (the same arguments without ``--nproc``) with torchrun's environment
 (``WORLD_SIZE``, ``RANK``, ``MASTER_ADDR``/``PORT``); ``acmpc.ppo.Trainer`` joins the process group from it
 (``acmpc.distributed``). Several machines: run torchrun yourself (docs/distributed.md).
 """
@@ -31,11 +31,11 @@ def check_nproc(nproc: int, cores: int | None = None) -> None:
 
 
 def torchrun_command(nproc: int, max_restarts: int, cli_args: list[str], log_dir: str) -> list[str]:
-    """``torchrun --standalone`` (one machine, a free port) running ``python -m cli CLI_ARGS`` per rank, its
+    """``torchrun --standalone`` (one machine, a free port) running ``python -m quadrace CLI_ARGS`` per rank, its
     per-attempt folders under ``log_dir``. The ``--`` keeps torchrun's parser off CLI_ARGS: it would take ``--run``
     (``study table1``) for an abbreviation of its own ``--run-path`` and refuse it as ambiguous."""
     return [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}",
-            f"--max-restarts={max_restarts}", f"--log-dir={log_dir}", "-m", "cli", "--", *cli_args]
+            f"--max-restarts={max_restarts}", f"--log-dir={log_dir}", "-m", "quadrace", "--", *cli_args]
 
 
 def launch_ranks(nproc: int, max_restarts: int, cfg: TrainConfig | None, argv: list[str],

@@ -73,7 +73,7 @@ def plan_flights(policies: list[str], states: tuple[str, ...] = STATES, repeats:
 
 def fly_command(f: CheckFlight, px4_build: str, out: Path) -> list[str]:
     """The ``quadrace fly`` command line of one flight (the README's, plus --out and a forced ending)."""
-    cmd = [sys.executable, "-c", "from cli import main; main()", "fly", "--hil", "px4-sitl", "--px4-build",
+    cmd = [sys.executable, "-m", "quadrace", "fly", "--hil", "px4-sitl", "--px4-build",
            str(px4_build), "--policy", f.policy, "--track", f.track, "--state", f.state, "--yes", "--out", str(out)]
     return cmd + (["--force-ending", f.ending] if f.ending else [])
 

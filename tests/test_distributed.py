@@ -141,7 +141,7 @@ def test_context_shards_and_refuses_uneven_splits():
 def _torchrun(args: list[str], cwd, timeout=240):
     env = dict(os.environ, OMP_NUM_THREADS="1")
     return subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
-                           "-m", "cli", "train", *args], cwd=cwd, env=env, capture_output=True, text=True,
+                           "-m", "quadrace", "train", *args], cwd=cwd, env=env, capture_output=True, text=True,
                           timeout=timeout)
 
 
@@ -166,8 +166,8 @@ def test_torchrun_two_ranks_checkpoint_and_resume_on_one_and_two(tmp_path):
     res = _torchrun(["--resume", str(run), "--iterations", "3"], cwd=root)
     assert res.returncode == 0, res.stderr[-3000:]
     assert load_checkpoint(run)["iteration"] == 3
-    res = subprocess.run([sys.executable, "-m", "cli", "train", "--resume", str(run), "--iterations", "4"], cwd=root,
-                         capture_output=True, text=True, timeout=240)
+    res = subprocess.run([sys.executable, "-m", "quadrace", "train", "--resume", str(run), "--iterations", "4"],
+                         cwd=root, capture_output=True, text=True, timeout=240)
     assert res.returncode == 0, res.stderr[-3000:]
     ck = load_checkpoint(run)
     assert ck["iteration"] == 4 and ck["samples"] == 4 * 80 and "world_size" not in ck
@@ -227,7 +227,7 @@ def test_torchrun_hands_the_ranks_their_arguments_untouched(cli_args):
     cmd = torchrun_command(2, 0, cli_args, "/some/dir")
     assert cmd[1:3] == ["-m", "torch.distributed.run"]
     parsed = get_args_parser().parse_args(cmd[3:])
-    assert parsed.module and parsed.training_script == "cli" and parsed.training_script_args == cli_args
+    assert parsed.module and parsed.training_script == "quadrace" and parsed.training_script_args == cli_args
     assert parsed.log_dir == "/some/dir"
 
 
@@ -306,10 +306,10 @@ def test_eval_nproc_two_gives_the_one_process_summary(tmp_path):
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     run = tmp_path / "run"
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    res = subprocess.run([sys.executable, "-m", "cli", "train", *TINY, "--iterations", "1", "--out", str(run)],
+    res = subprocess.run([sys.executable, "-m", "quadrace", "train", *TINY, "--iterations", "1", "--out", str(run)],
                          cwd=root, env=env, capture_output=True, text=True, timeout=240)
     assert res.returncode == 0, res.stderr[-3000:]
-    common = [sys.executable, "-m", "cli", "eval", str(run), "--episodes", "7", "--chunk", "2", "--json"]
+    common = [sys.executable, "-m", "quadrace", "eval", str(run), "--episodes", "7", "--chunk", "2", "--json"]
     one = subprocess.run([*common, "--controller", "acmlp"], cwd=root, env=env, capture_output=True, text=True,
                          timeout=240)
     two = subprocess.run([*common, "--nproc", "2"], cwd=root, env=env, capture_output=True, text=True, timeout=240)
@@ -329,7 +329,7 @@ def test_study_table1_nproc_two_gives_the_one_process_table(tmp_path):
     pytest.importorskip("casadi")
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    common = [sys.executable, "-m", "cli", "study", "table1", "--only", "mpc", "--episodes", "3", "--chunk", "1",
+    common = [sys.executable, "-m", "quadrace", "study", "table1", "--only", "mpc", "--episodes", "3", "--chunk", "1",
               "--start-cube", "0.5"]
     one = subprocess.run([*common, "--out", str(tmp_path / "one")], cwd=root, env=env, capture_output=True,
                          text=True, timeout=300)

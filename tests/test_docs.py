@@ -5,7 +5,7 @@ creep into the code or the reference docs.
   unknown option, subcommand or choice fails); every ``make TARGET`` names a Makefile target;
 - every relative link (and its ``#anchor``) in README.md and docs/ resolves;
 - README.md is at most 1,500 words;
-- no text file under quadrace/, acmpc/, hil/, commands/, cli.py, configs/, assets/ or docs/ holds a calendar date
+- no text file under quadrace/, acmpc/, hil/, quadrace_cli/, cli.py, configs/, assets/ or docs/ holds a calendar date
   (YYYY-MM-DD): results name their commit and machine, git keeps the history (raw records in docs/results_data/
   keep theirs as data).
 """
@@ -26,7 +26,7 @@ DOCS = ROOT / "docs"
 README_MAX_WORDS = 1500
 SHELL_LANGS = {"bash", "sh", "shell", "console", "zsh"}
 DATE = re.compile(r"\b(19|20)\d\d-(0[1-9]|1[0-2])-(0[1-9]|[12]\d|3[01])\b")
-DATED_TREES = ("quadrace", "acmpc", "hil", "commands", "cli.py", "docs", "configs", "assets")
+DATED_TREES = ("quadrace", "acmpc", "hil", "quadrace_cli", "cli.py", "docs", "configs", "assets")
 TEXT_SUFFIXES = {".py", ".md", ".yaml", ".yml", ".txt", ".toml", ".cfg", ".cpp", ".h", ".hpp", ".sh", ""}
 # Raw result records: the date a measurement was taken is one of their data fields (docs/results.md cites them).
 RAW_RECORDS = "docs/results_data/"

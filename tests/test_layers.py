@@ -1,9 +1,11 @@
 """The package layers, read from the source with ``ast``: every import (module level and inside functions, under
-``if TYPE_CHECKING`` too) of every ``.py`` file under ``quadrace/``, ``acmpc/``, ``hil/``, ``commands/`` and of
-``cli.py``.
+``if TYPE_CHECKING`` too) of every ``.py`` file under ``quadrace/``, ``acmpc/``, ``hil/``, ``quadrace_cli/`` and
+of ``cli.py``.
 
-Layers, bottom to top: ``quadrace`` (the world) -> ``acmpc`` (learning) -> ``hil`` (flight) -> ``commands`` (the
-CLI wiring) -> ``cli``. A module may import its own layer and those below it, never one above. No import circle
+Layers, bottom to top: ``quadrace`` (the world) -> ``acmpc`` (learning) -> ``hil`` (flight) -> ``quadrace_cli``
+(the CLI wiring) -> ``cli`` (the checkout's shim). A module may import its own layer and those below it, never one
+above. Entry points (``quadrace/__main__.py``: ``python -m quadrace``) rank at the top wherever they sit, and no
+module imports them. No import circle
 among modules: importing ``a.b.c`` also runs the package ``a.b`` (its ``__init__``), so that counts as an import
 of ``a.b`` too, except from inside ``a.b`` itself (a package's own modules run with it already set up).
 """
@@ -17,8 +19,9 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-LAYERS = ("quadrace", "acmpc", "hil", "commands", "cli")  # bottom to top
+LAYERS = ("quadrace", "acmpc", "hil", "quadrace_cli", "cli")  # bottom to top
 RANK = {name: i for i, name in enumerate(LAYERS)}
+ENTRY_POINTS = ("quadrace.__main__",)  # run by Python (``-m``), imported by nothing: they may import the CLI
 
 
 def module_files() -> dict[str, Path]:
@@ -97,7 +100,7 @@ def import_graph() -> tuple[dict[str, set[str]], dict[tuple[str, str], tuple[int
 
 
 def layer(module: str) -> str:
-    return module.split(".")[0]
+    return LAYERS[-1] if module in ENTRY_POINTS else module.split(".")[0]
 
 
 def test_no_module_imports_a_layer_above_its_own():
@@ -108,6 +111,14 @@ def test_no_module_imports_a_layer_above_its_own():
             if RANK[layer(target)] > RANK[layer(module)]:
                 upward.append(f"{path.relative_to(ROOT)}:{line}: {written}  ({layer(module)} -> {layer(target)})")
     assert not upward, "imports of a layer above the importer's own:\n" + "\n".join(upward)
+
+
+def test_entry_points_exist_and_nothing_imports_them():
+    modules = module_files()
+    assert all(m in modules for m in ENTRY_POINTS), ENTRY_POINTS
+    importers = [f"{path.relative_to(ROOT)}:{line}: {written}" for module, path in modules.items()
+                 for line, written, target in imports_of(module, path, modules) if target in ENTRY_POINTS]
+    assert not importers, "imports of an entry point:\n" + "\n".join(importers)
 
 
 def strongly_connected(graph: dict[str, set[str]]) -> list[list[str]]:

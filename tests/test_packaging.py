@@ -27,11 +27,15 @@ def test_wheel_has_assets_and_the_built_core_and_runs_from_its_own_files_without
     assert "License-Expression: MIT" in meta.splitlines(), meta[:800]
     assert any(n.endswith(".dist-info/licenses/LICENSE") for n in names), names
     for need in ("quadrace/assets/drones/4s.xml", "quadrace/assets/drones/4s.yaml",
-                 "quadrace/assets/tracks/circle.yaml", "quadrace/assets/randomization/transfer.yaml", "cli.py",
-                 "acmpc/baselines/planner.py", "acmpc/controllers.py", "commands/train.py", "commands/flight.py",
-                 "commands/world.py", "acmpc/configs/circle_quick.yaml",
+                 "quadrace/assets/tracks/circle.yaml", "quadrace/assets/randomization/transfer.yaml",
+                 "acmpc/baselines/planner.py", "acmpc/controllers.py", "quadrace_cli/train.py",
+                 "quadrace_cli/flight.py", "quadrace_cli/world.py", "quadrace_cli/main.py", "quadrace/__main__.py",
+                 "acmpc/configs/circle_quick.yaml",
                  "acmpc/configs/ablation/f_new_default.yaml"):
         assert need in names, need
+    assert not any("/" not in n and n.endswith(".py") for n in names), names  # no top-level module (cli.py)
+    entry = zipfile.ZipFile(wheel).read(next(n for n in names if n.endswith(".dist-info/entry_points.txt")))
+    assert "quadrace = quadrace_cli.main:main" in entry.decode().splitlines(), entry
     site = tmp_path / "site"
     zipfile.ZipFile(wheel).extractall(site)
     code = ("import quadrace; from quadrace.track import load_track; from acmpc import _native; "
@@ -48,14 +52,15 @@ def test_wheel_has_assets_and_the_built_core_and_runs_from_its_own_files_without
     out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True,
                          timeout=300)
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
-    # the command line from the wheel's own files: every command module is packaged
-    cli = subprocess.run([sys.executable, "-c", "import cli; cli.main(['bench', '--help'])"], cwd=tmp_path, env=env,
+    # the command line from the wheel's own files (`python -m quadrace`): every command module is packaged
+    cli = subprocess.run([sys.executable, "-m", "quadrace", "bench", "--help"], cwd=tmp_path, env=env,
                          capture_output=True, text=True, timeout=300)
     assert cli.returncode == 0 and "mpc-accuracy" in cli.stdout, cli.stderr
+    assert cli.stdout.startswith("Usage: quadrace bench "), cli.stdout
 
 
 def test_every_declared_dependency_is_imported_by_the_package():
-    """pyproject's run-time dependencies each appear as an import in quadrace/, acmpc/, hil/, commands/ or cli.py (a
+    """pyproject's run-time dependencies each appear as an import in quadrace/, acmpc/, hil/ or quadrace_cli/ (a
     declared package nothing imports is dead weight for every user; docs/dependencies.md says where each is used)."""
     import re
     import tomllib
@@ -63,8 +68,8 @@ def test_every_declared_dependency_is_imported_by_the_package():
     root = Path(__file__).resolve().parents[1]
     deps = tomllib.loads((root / "pyproject.toml").read_text())["project"]["dependencies"]
     import_name = {"dm-env": "dm_env", "pyyaml": "yaml", "tensorboard": "torch.utils.tensorboard"}
-    source = "\n".join(p.read_text() for folder in ("quadrace", "acmpc", "hil", "commands")
-                       for p in (root / folder).rglob("*.py")) + (root / "cli.py").read_text()
+    source = "\n".join(p.read_text() for folder in ("quadrace", "acmpc", "hil", "quadrace_cli")
+                       for p in (root / folder).rglob("*.py"))
     for dep in deps:
         name = re.split(r"[<>=!~ \[;]", dep, maxsplit=1)[0].strip().lower()
         mod = import_name.get(name, name.replace("-", "_"))
@@ -83,3 +88,16 @@ def test_the_license_is_stated_in_one_voice_by_the_file_the_metadata_the_card_wr
     assert text.startswith("MIT License") and "Permission is hereby granted, free of charge" in text
     cards = sorted((ROOT / "assets" / "policies").glob("*.json"))
     assert cards and all(json.loads(p.read_text()).get("license") == LICENSE for p in cards), cards
+
+
+
+def test_python_dash_m_quadrace_runs_the_console_scripts_command_line():
+    script = Path(sys.executable).parent / "quadrace"  # the installed console script (make setup: editable)
+    if not script.exists():
+        pytest.skip(f"no console script at {script}")
+    for words in (["--help"], ["bench", "mpc", "--help"], ["train", "--help"]):
+        runs = [subprocess.run(cmd + words, cwd=ROOT, capture_output=True, text=True, timeout=120,
+                               env=dict(os.environ, COLUMNS="100")) for cmd in ([sys.executable, "-m", "quadrace"],
+                                                                                [str(script)])]
+        assert [r.returncode for r in runs] == [0, 0], runs[0].stderr + runs[1].stderr
+        assert runs[0].stdout == runs[1].stdout and runs[0].stdout.startswith("Usage: quadrace "), words

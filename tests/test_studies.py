@@ -422,7 +422,7 @@ def test_an_arm_equal_to_another_studys_arm_is_copied_not_trained(tmp_path, monk
 
 
 def test_run_options_repeat_per_agent_only_where_a_study_takes_seeds():
-    from commands.studies import _agent_run_lists, _agent_runs
+    from quadrace_cli.studies import _agent_run_lists, _agent_runs
 
     assert _agent_run_lists(("acmpc=a", "acmlp=m", "acmpc=b")) == {"acmpc": ["a", "b"], "acmlp": ["m"]}
     assert _agent_runs(("acmpc=a", "acmlp=m")) == {"acmpc": "a", "acmlp": "m"}

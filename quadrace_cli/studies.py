@@ -6,9 +6,9 @@ import json
 
 import click
 
-from commands.evaluate import tracking_mpc_options
 from quadrace import ConfigError
 from quadrace.command_support import argv_from_params, friendly_errors, int_list
+from quadrace_cli.evaluate import tracking_mpc_options
 
 
 def _agent_runs(runs: tuple[str, ...]) -> dict[str, str]:

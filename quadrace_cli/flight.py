@@ -8,9 +8,9 @@ from pathlib import Path
 
 import click
 
-from commands.evaluate import tracking_mpc_options
 from quadrace import ConfigError
 from quadrace.command_support import friendly_errors
+from quadrace_cli.evaluate import tracking_mpc_options
 
 
 @click.command("policy")

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import click
 
-from commands.evaluate import tracking_mpc_options
 from quadrace.command_support import argv_from_params, friendly_errors, int_list
+from quadrace_cli.evaluate import tracking_mpc_options
 
 
 @click.command("mpc")

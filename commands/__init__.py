@@ -1,2 +1,0 @@
-"""The command line's click commands (registered on the root group in ``cli.py``): the top of the layers, so a
-command may import the world (``quadrace``), learning (``acmpc``) and flight (``hil``)."""
