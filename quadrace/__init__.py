@@ -22,3 +22,6 @@ ASSETS_DIR = data_dir(Path(__file__).resolve().parent, "assets", "tracks")
 
 class ConfigError(ValueError):
     """Bad user input (a file, a field or a value). The CLI prints it and exits non-zero."""
+
+
+from quadrace import registration  # noqa: E402, F401  (registers the gymnasium ids; imports nothing of ours)

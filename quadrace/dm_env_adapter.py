@@ -26,7 +26,8 @@ class QuadRaceDmEnv(dm_env.Environment):
         self._need_reset = True
         v = self._env.venv
         self._obs_spec = specs.Array((v.obs_dim,), np.float32, name="observation")
-        self._act_spec = specs.BoundedArray((4,), np.float64, v.action_low, v.action_high, name="action")
+        self._act_spec = specs.BoundedArray((4,), np.float32, v.action_low.astype(np.float32),
+                                            v.action_high.astype(np.float32), name="action")  # gymnasium's dtype
 
     @property
     def gym_env(self) -> QuadRaceEnv:

@@ -112,6 +112,7 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         seed: int | None = None,
         autoreset_mode: AutoresetMode | str = AutoresetMode.SAME_STEP,
         render_mode: str | None = None,
+        max_episode_steps: int | None = None,
     ):
         try:
             mode = AutoresetMode(autoreset_mode) if isinstance(autoreset_mode, str) else autoreset_mode
@@ -157,6 +158,10 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         self.action_space = gym.vector.utils.batch_space(self.single_action_space, self.num_envs)
         self.time_limit = self.cfg.time_limit or self.track.time_limit
         self.max_steps = int(round(self.time_limit / self.sim.control_dt))
+        if max_episode_steps is not None and max_episode_steps != -1:  # gymnasium's cap (make_vec passes the spec's)
+            if int(max_episode_steps) != max_episode_steps or max_episode_steps < 1:
+                raise ConfigError(f"max_episode_steps must be a positive integer or -1, got {max_episode_steps!r}")
+            self.max_steps = min(self.max_steps, int(max_episode_steps))
         B = self.num_envs
         self.gate_idx = np.zeros(B, dtype=np.int64)
         self.start_gate = np.zeros(B, dtype=np.int64)  # > 0: a curriculum start, not a real lap

@@ -5,7 +5,8 @@ worlds stepped in a Python loop). Here one batched ``QuadRaceVectorEnv`` (SAME_S
 convention) runs every drone, and the adapter only translates: ``dones = terminated | truncated``,
 ``infos[i]["terminal_observation"]`` and ``infos[i]["TimeLimit.truncated"]`` for drones that ended, and
 ``infos[i]["episode"] = {"r", "l", "t"}`` as ``VecMonitor`` would write it (so SB3's ``ep_rew_mean`` logging
-works without another wrapper), plus our ``success``, ``gates_passed`` and ``lap_time``.
+works without another wrapper), ``infos[i]["is_success"]`` (SB3's success rate), plus our ``success`` (the same
+flag), ``gates_passed`` and ``lap_time``.
 SB3's API needs one info dict per drone: building the list is the only per-drone Python work (empty dicts,
 filled for the drones that ended).
 
@@ -68,6 +69,7 @@ class QuadRaceSB3VecEnv(VecEnv):
                     "TimeLimit.truncated": bool(truncated[i]),
                     "episode": {"r": float(info["episode_return"][i]), "l": int(info["episode_length"][i]),
                                 "t": t},
+                    "is_success": bool(info["success"][i]),
                     "success": bool(info["success"][i]), "gates_passed": int(info["gates_passed"][i]),
                     "lap_time": float(info["lap_time"][i]),
                 }

@@ -20,6 +20,14 @@ class QuadRaceDmEnvConformance(test_utils.EnvironmentTestMixin, unittest.TestCas
             yield rng.uniform(spec.minimum, spec.maximum).astype(spec.dtype)
 
 
+def test_the_action_spec_is_float32_with_the_gymnasium_action_spaces_bounds():
+    env = QuadRaceDmEnv(track="hover", seed=0)
+    spec, space = env.action_spec(), env.gym_env.action_space
+    assert spec.dtype == space.dtype == np.float32 and spec.shape == space.shape
+    np.testing.assert_array_equal(spec.minimum, space.low)
+    np.testing.assert_array_equal(spec.maximum, space.high)
+
+
 def test_crash_terminates_with_zero_discount_and_timeout_truncates_with_one():
     env = QuadRaceDmEnv(track="hover", seed=1, config=EnvConfig(time_limit=0.2))
     env.reset()

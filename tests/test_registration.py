@@ -19,6 +19,33 @@ def test_make_builds_the_single_drone_env_and_it_passes_the_checker():
     assert obs.shape == (36,) and np.isfinite(r)
 
 
+def test_import_quadrace_registers_the_ids_and_import_quadrace_registration_still_works():
+    import subprocess
+    import sys
+
+    for stmt in ("import quadrace", "import quadrace.registration", "from quadrace.env import QuadRaceEnv"):
+        code = f"import gymnasium; {stmt}; print(sorted(i for i in gymnasium.registry if i.startswith('quadrace/')))"
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+        assert out.returncode == 0 and out.stdout.split("\n")[0] == "['quadrace/Hover-v0', 'quadrace/Racing-v0']", \
+            (stmt, out.stdout, out.stderr)
+
+
+@pytest.mark.parametrize("env_id", ["quadrace/Racing-v0", "quadrace/Hover-v0"])
+def test_max_episode_steps_is_the_tracks_time_limit_in_control_steps(env_id):
+    from gymnasium.wrappers import TimeLimit
+
+    spec = gym.spec(env_id)
+    own = QuadRaceVectorEnv(spec.kwargs["track"], 1)
+    assert spec.max_episode_steps == own.max_steps == round(own.track.time_limit / own.sim.control_dt)
+    env = gym.make(env_id)
+    assert isinstance(env, TimeLimit) and env.spec.max_episode_steps == own.max_steps
+    venv = gym.make_vec(env_id, num_envs=2, vectorization_mode="vector_entry_point")
+    assert venv.max_steps == own.max_steps
+    assert gym.make_vec(env_id, num_envs=2, vectorization_mode="vector_entry_point", max_episode_steps=7).max_steps == 7
+    with pytest.raises(ConfigError, match="max_episode_steps"):
+        QuadRaceVectorEnv("hover", 1, max_episode_steps=0)
+
+
 def test_make_vec_builds_the_batched_world_and_hover_has_its_own_id():
     venv = gym.make_vec("quadrace/Racing-v0", num_envs=8, vectorization_mode="vector_entry_point")
     assert isinstance(venv, QuadRaceVectorEnv) and venv.num_envs == 8
@@ -123,6 +150,7 @@ def test_sb3_ppo_runs_a_few_updates_on_the_batched_world(tmp_path):
     assert model.num_timesteps == 3 * 8 * 32
     assert any(not torch.equal(a, b) for a, b in zip(before, model.policy.parameters(), strict=True))
     assert len(model.ep_info_buffer) > 0  # episode infos reached SB3's logger (hover episodes end by crashing)
+    assert len(model.ep_success_buffer) > 0  # SB3's success rate: it reads infos[i]["is_success"] at episode ends
     obs = venv.reset()
     obs, r, dones, infos = venv.step(np.tile(venv.env.hover_action, (8, 1)).astype(np.float32))
     assert obs.dtype == np.float32 and obs.shape == (8, venv.env.obs_dim) and len(infos) == 8
