@@ -1,8 +1,10 @@
 """Builds the native MPC core ``acmpc/csrc/diffmpc.cpp`` as the extension module ``acmpc._diffmpc`` (pybind11);
 everything else about the package is in pyproject.toml.
 
-``QUADRACE_PORTABLE=1`` drops ``-march=native`` (a wheel for other machines; results may then differ from a
-native build in the last bits, FMA); ``CXX`` picks the compiler.
+The default build is portable (the compiler's baseline instruction set: a wheel built here runs on any x86-64 /
+aarch64 machine). ``QUADRACE_NATIVE=1`` adds ``-march=native`` (this CPU's instructions: faster here, may crash
+elsewhere, and results may differ from the portable build in the last bits, FMA; docs/mpc.md has the speed);
+``CXX`` picks the compiler.
 """
 
 import hashlib
@@ -19,7 +21,7 @@ SRC = "acmpc/csrc/diffmpc.cpp"
 # -fno-wrapv undoes Python's -fwrapv: signed-overflow wrapping blocks loop optimizations, and with it the results
 # differed from the earlier g++ -O3 build in the last bit; without it they are bit-identical
 FLAGS = ["-O3", "-fno-math-errno", "-fno-wrapv"]
-if os.environ.get("QUADRACE_PORTABLE", "0") in ("", "0"):
+if os.environ.get("QUADRACE_NATIVE", "0") not in ("", "0"):
     FLAGS.append("-march=native")
 SHA = hashlib.sha256((HERE / SRC).read_bytes()).hexdigest()
 

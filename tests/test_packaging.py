@@ -101,3 +101,22 @@ def test_python_dash_m_quadrace_runs_the_console_scripts_command_line():
                                                                                 [str(script)])]
         assert [r.returncode for r in runs] == [0, 0], runs[0].stderr + runs[1].stderr
         assert runs[0].stdout == runs[1].stdout and runs[0].stdout.startswith("Usage: quadrace "), words
+
+
+@pytest.mark.parametrize("native, march", [(None, False), ("0", False), ("", False), ("1", True)])
+def test_the_core_is_built_portable_unless_quadrace_native_asks_for_this_cpu(monkeypatch, native, march):
+    """``-march=native`` (a wheel that may crash on another CPU) only with ``QUADRACE_NATIVE=1`` (setup.py)."""
+    import runpy
+
+    import setuptools
+
+    seen = {}
+    monkeypatch.setattr(setuptools, "setup", lambda **kw: seen.update(kw))
+    if native is None:
+        monkeypatch.delenv("QUADRACE_NATIVE", raising=False)
+    else:
+        monkeypatch.setenv("QUADRACE_NATIVE", native)
+    runpy.run_path(str(ROOT / "setup.py"))
+    flags = seen["ext_modules"][0].extra_compile_args
+    assert "-O3" in flags and ("-march=native" in flags) == march, flags
+    assert not any(f.startswith(("-march", "-mtune", "-mcpu")) for f in flags if f != "-march=native"), flags
