@@ -206,7 +206,7 @@ def _eval_controller(run, controller, reference, start_cube, chunk, out_dir, gus
     if as_json:
         click.echo(json.dumps(s, default=str))
         return
-    s["run"] = run or reference
+    s["run"] = run or reference or policy
     click.echo(format_summary(s))
     click.echo(f"  controller     {controller}: {s['controller_ms_per_step']:.2f} ms per control step for "
                f"{s['batch_size']} drones; {s['wall_s']:.1f} s in all (start cube {s['start_cube']} m)")

@@ -107,5 +107,8 @@ def test_eval_policy_flies_the_export_batched_as_its_run_evaluated(tmp_path):
     for key in ("success_rate", "gates_passed_mean", "crashes", "mpc_failures"):
         assert theirs[key] == ours[key], key
     assert theirs["mean_speed"] == pytest.approx(ours["mean_speed"], rel=1e-4)
+    text = CliRunner().invoke(main, ["eval", "--policy", str(tmp_path / "p.qpol"), "--episodes", "2", "--model",
+                                     "nominal"])
+    assert text.exit_code == 0 and f"eval of {tmp_path / 'p.qpol'} (export) on 'hover'" in text.output, text.output
     bad = CliRunner().invoke(main, ["eval", str(tmp_path / "run"), "--policy", str(tmp_path / "p.qpol")])
     assert bad.exit_code == 2 and "--policy flies an export" in bad.output
