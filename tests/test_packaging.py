@@ -14,11 +14,13 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_wheel_has_assets_and_the_built_core_and_runs_from_its_own_files_without_a_compiler(tmp_path):
-    res = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", str(ROOT),
+    res = subprocess.run([sys.executable, "-m", "pip", "wheel", "-v", "--no-deps", "--no-build-isolation", str(ROOT),
                           "-w", str(tmp_path / "wh")], capture_output=True, text=True, timeout=300)
     if res.returncode != 0 and "No module named" in res.stderr:
         pytest.skip(f"no build backend in this environment: {res.stderr.strip().splitlines()[-1]}")
     assert res.returncode == 0, res.stderr
+    # every data folder is packaged on purpose: setuptools warns of none it would ignore
+    assert "would be ignored" not in res.stdout + res.stderr, res.stdout[-3000:]
     wheel = glob.glob(str(tmp_path / "wh" / "*.whl"))[0]
     names = zipfile.ZipFile(wheel).namelist()
     assert any(n.startswith("acmpc/_diffmpc") and n.endswith(".so") for n in names), names
@@ -34,6 +36,10 @@ def test_wheel_has_assets_and_the_built_core_and_runs_from_its_own_files_without
                  "acmpc/configs/ablation/f_new_default.yaml"):
         assert need in names, need
     assert not any("/" not in n and n.endswith(".py") for n in names), names  # no top-level module (cli.py)
+    data = subprocess.run(["git", "ls-files", "assets", "configs"], cwd=ROOT, capture_output=True, text=True).stdout
+    for f in data.split():  # every tracked data file, where the wheel installs it
+        need = f.replace("assets/", "quadrace/assets/", 1).replace("configs/", "acmpc/configs/", 1)
+        assert need in names, need
     entry = zipfile.ZipFile(wheel).read(next(n for n in names if n.endswith(".dist-info/entry_points.txt")))
     assert "quadrace = quadrace_cli.main:main" in entry.decode().splitlines(), entry
     site = tmp_path / "site"
