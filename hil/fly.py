@@ -229,11 +229,14 @@ def race_limits(args: FlyArgs, policy: PolicyRunner, echo: Callable[[str], None]
     """The race-phase tilt / speed limits: from the policy's flight envelope (its card, else measured now in our
     world) with a margin; builtin and model-based controllers keep 80 deg and no speed limit; --max-tilt and
     --max-speed override."""
-    from hil.flight_envelope import SafetyLimits, envelope_for_policy, limits_from_envelope
+    from hil.flight_envelope import MIN_TRANSFER_CLEARANCE, SafetyLimits, envelope_for_policy, limits_from_envelope
 
     if policy.exported is not None:
         env, where = envelope_for_policy(policy.spec, echo=echo)
         limits = limits_from_envelope(env, where)
+        if env.min_clearance < MIN_TRANSFER_CLEARANCE:  # NaN (no crossing) is not flagged
+            echo(f"WARNING: this policy passes gates {env.min_clearance:.2f} m from the frame in our world "
+                 f"(< {MIN_TRANSFER_CLEARANCE} m): a state estimate error of that size hits the frame ({where})")
     else:
         limits = SafetyLimits(max_tilt_deg=80.0, max_speed=None, source="default for built-in controllers")
     if args.max_tilt_deg is not None or args.max_speed is not None:

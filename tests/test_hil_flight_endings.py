@@ -238,3 +238,17 @@ def test_forced_ending_spec(text, ok):
 
 def test_param_change_reads_as_old_to_new():
     assert str(ParamChange("COM_OBL_RC_ACT", 0.0, 4.0)) == "COM_OBL_RC_ACT 0 -> 4"
+
+
+@pytest.mark.parametrize("name,warned", [("circle_acmpc_transfer", True), ("circle_acmpc_estimate", False)])
+def test_fly_warns_about_a_policy_that_passes_gates_closer_than_0_3_m(name, warned):
+    """circle_acmpc_transfer's card: 0.22 m to the frame (EKF2's error hits it on PX4); circle_acmpc_estimate's:
+    0.30 m (trained through an estimator drift)."""
+    from hil.fly import FlyArgs, race_limits
+    from hil.policy_runner import PolicyRunner
+    from quadrace.drone import load_drone
+    from quadrace.track import load_track
+
+    said = []
+    race_limits(FlyArgs(hil="px4-sitl"), PolicyRunner(name, load_drone("4s"), load_track("circle")), said.append)
+    assert any("closer" in m or "m from the frame" in m for m in said) == warned
