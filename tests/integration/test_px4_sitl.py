@@ -66,7 +66,9 @@ def test_shipped_policy_flies_its_lap_with_the_default_command(tmp_path: Path, p
     assert r.px4_origin_world is not None and r.ulog_compare.get("position_diff_mean_m", 1.0) < 0.5
 
 
-@pytest.mark.parametrize("ending", ["tilt@1.5", "link@1.5"])
+@pytest.mark.parametrize("ending", ["tilt@1.5", pytest.param("link@1.5", marks=pytest.mark.xfail(
+    strict=True, reason="an offboard link cut at race speed is PX4's Land to fly: it stops in ~20 m but knows no "
+                        "gates and touched down moving (docs/results.md#px4-sitl)"))])
 def test_a_forced_ending_at_speed_stops_inside_the_braking_room_and_lands(tmp_path: Path, ending: str):
     from hil.fly import FlyArgs, fly
     from hil.fly_check import box_excursion
