@@ -222,6 +222,13 @@ class TrainConfig:
         for name in ("seed", "threads", "eval_episodes", "select_every"):
             if getattr(self, name) < 0:
                 raise bad(name, getattr(self, name), "must be >= 0")
+        # sizes a 2-core laptop to a large server can hold: beyond them a typo, not a run (memory, BLAS aborts)
+        for name, most in (("drones", 65536), ("n_steps", 100_000), ("threads", 1024), ("seed", 2**32 - 1),
+                           ("eval_episodes", 1_000_000), ("epochs", 10_000)):
+            if getattr(self, name) > most:
+                raise bad(name, getattr(self, name), f"must be <= {most}")
+        if self.drones * self.n_steps > 50_000_000:
+            raise bad("drones x n_steps", self.drones * self.n_steps, "samples per iteration must be <= 50,000,000")
         for name in ("lr", "clip", "mpc_tol", "mpc_u_tol", "q_max", "p_max"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
@@ -239,8 +246,8 @@ class TrainConfig:
             raise bad("target_kl", self.target_kl, "must be a finite number > 0 or null")
         if self.init_log_std is not None and not (math.isfinite(self.init_log_std) and -10 <= self.init_log_std <= 3):
             raise bad("init_log_std", self.init_log_std, "must be in [-10, 3] or null")
-        if not self.hidden or any(h < 1 or h > 65536 for h in self.hidden):
-            raise bad("hidden", self.hidden, "must be a non-empty list of layer sizes in [1, 65536]")
+        if not self.hidden or len(self.hidden) > 16 or any(h < 1 or h > 4096 for h in self.hidden):
+            raise bad("hidden", self.hidden, "must be 1-16 layer sizes in [1, 4096] (what an export can carry)")
         return self
 
     def to_dict(self) -> dict[str, Any]:

@@ -58,13 +58,16 @@ class _Candidate:
 def _parse_url(url: str) -> tuple[str, str, int]:
     try:
         scheme, rest = url.split("://", 1)
-        host, port = rest.rsplit(":", 1)
-        return scheme, host or "0.0.0.0", int(port)
+        host, port_text = rest.rsplit(":", 1)
+        port = int(port_text)
     except ValueError:
         raise ConfigError(
             f"bad MAVLink URL {url!r}: expected tcpin://host:port, tcp://host:port, udpin://host:port, "
             "udpout://host:port or serial:///dev/ttyX:baud"
         ) from None
+    if not 0 <= port <= 65535:
+        raise ConfigError(f"bad MAVLink URL {url!r}: port {port} is outside 0-65535")
+    return scheme, host or "0.0.0.0", port
 
 
 class MavLink:

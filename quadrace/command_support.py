@@ -4,6 +4,7 @@ small option parsers."""
 from __future__ import annotations
 
 import functools
+import math
 import sys
 from collections.abc import Callable
 from typing import Any
@@ -78,3 +79,13 @@ def argv_from_params(ctx: click.Context, skip: tuple[str, ...] = ()) -> list[str
         else:
             argv += [p.opts[0], str(value)]
     return argv
+
+
+class FiniteFloatRange(click.FloatRange):
+    """``click.FloatRange`` that also refuses nan and inf (a range lets nan through: every comparison is False)."""
+
+    def convert(self, value, param, ctx):
+        v = super().convert(value, param, ctx)
+        if not math.isfinite(v):
+            self.fail(f"{value!r} is not a finite number", param, ctx)
+        return v

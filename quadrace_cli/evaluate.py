@@ -68,7 +68,7 @@ def tracking_mpc_options(f):
 @click.option("--track", default=None, help="evaluate on another track (same task type)")
 @click.option("--episodes", default=64, show_default=True)
 @click.option("--model", "aero", type=AERO_CHOICE, default=None, help="simulator [the run's]")
-@click.option("--seed", default=12345, show_default=True)
+@click.option("--seed", type=click.IntRange(0, 2**32 - 1), default=12345, show_default=True)
 @click.option("--video", default=None, help="also render the first --video-episodes episodes to this .mp4/.gif")
 @click.option("--video-episodes", type=click.IntRange(1, 64), default=2, show_default=True)
 @click.option("--camera", type=click.Choice(["chase", "top", "fpv", "gate"]), default="chase", show_default=True)
@@ -285,7 +285,8 @@ def replay(source: str, out: str, camera: str, fps: float, episodes: int, aero: 
               help="which controller flies (default: the run's; mpc/l1mpc need --reference)")
 @click.option("--reference", default=None, help="mpc/l1mpc: the reference to track (quadrace plan TRACK --out F)")
 @click.option("--model", "aero", type=AERO_CHOICE, default=None, help="simulator [the run's / nominal]")
-@click.option("--seed", default=0, show_default=True, help="start of episode k: seed + k")
+@click.option("--seed", type=click.IntRange(0, 2**32 - 1), default=0, show_default=True,
+              help="start of episode k: seed + k")
 @friendly_errors
 def view(track_name: str | None, run: str | None, controller: str | None, reference: str | None, aero: str | None,
          seed: int) -> None:

@@ -15,7 +15,7 @@ from quadrace_cli.evaluate import tracking_mpc_options
 
 @click.command("policy")
 @click.argument("policy_file")
-@click.option("--steps", default=500, show_default=True)
+@click.option("--steps", type=click.IntRange(1, 10_000_000), default=500, show_default=True)
 @click.option("--json", "as_json", is_flag=True)
 @friendly_errors
 def bench_policy_cmd(policy_file: str, steps: int, as_json: bool) -> None:

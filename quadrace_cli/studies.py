@@ -117,7 +117,8 @@ def study_table1(out: str, runs: tuple[str, ...], episodes: int, start_cube: flo
 @click.option("--out", default="runs/study_timing", show_default=True)
 @click.option("--horizons", default="2,5,10,50", show_default=True, help="AC-MPC horizons for the inference times")
 @click.option("--train-horizons", default="2,5,10", show_default=True, help="AC-MPC horizons for samples/s")
-@click.option("--steps", default=300, show_default=True, help="inference steps timed per agent")
+@click.option("--steps", type=click.IntRange(1, 10_000_000), default=300, show_default=True,
+              help="inference steps timed per agent")
 @click.option("--train-iterations", default=3, show_default=True)
 @click.option("--run", "runs", multiple=True, metavar="AGENT=RUN", help="also time a trained policy (acmpc=RUN)")
 @click.option("--curves", "curves", multiple=True, metavar="STUDY_JSON:ARM",

@@ -6,12 +6,13 @@ import json
 
 import click
 
-from quadrace.command_support import friendly_errors
+from quadrace.command_support import FiniteFloatRange, friendly_errors
 
 
 @click.command("env")
-@click.option("--drones", default=256, show_default=True, help="drones stepped together")
-@click.option("--seconds", default=10.0, show_default=True, help="wall time to run")
+@click.option("--drones", type=click.IntRange(1, 65536), default=256, show_default=True, help="drones stepped together")
+@click.option("--seconds", type=FiniteFloatRange(0.0, 86400.0, min_open=True), default=10.0, show_default=True,
+              help="wall time to run")
 @click.option("--model", default="realistic", show_default=True, help="aero model: nominal|realistic")
 @click.option("--track", default="circle", show_default=True)
 @click.option("--json", "as_json", is_flag=True, help="print one JSON object")

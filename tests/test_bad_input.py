@@ -123,3 +123,32 @@ def test_a_built_in_config_by_name_is_the_checkout_file():
     assert TrainConfig.from_yaml("circle_quick") == TrainConfig.from_yaml(root / "configs" / "circle_quick.yaml")
     assert TrainConfig.from_yaml("ablation/f_new_default") == TrainConfig.from_yaml(CONFIGS_DIR / "ablation" /
                                                                                      "f_new_default.yaml")
+
+
+@pytest.mark.parametrize("field,value", [("drones", 10**9), ("n_steps", 10**9), ("hidden", [65536, 65536]),
+                                         ("threads", 100000), ("seed", 2**70), ("hidden", [8] * 40)])
+def test_a_size_no_machine_can_hold_is_refused_naming_the_field(field, value):
+    from acmpc.config import TrainConfig
+
+    with pytest.raises(ConfigError, match=field):
+        TrainConfig.from_dict({field: value}, "c.yaml")
+
+
+@pytest.mark.parametrize("argv,needle", [(["bench", "env", "--seconds", "nan"], "--seconds"),
+                                         (["bench", "env", "--seconds", "inf"], "--seconds"),
+                                         (["eval", "runs/x", "--seed", "-1"], "--seed"),
+                                         (["bench", "policy", "circle_acmlp_transfer", "--steps", "0"], "--steps")])
+def test_cli_numbers_out_of_range_are_refused_before_anything_runs(argv, needle):
+    from click.testing import CliRunner
+
+    from cli import main
+
+    r = CliRunner().invoke(main, argv)
+    assert r.exit_code == 2 and needle in r.output
+
+
+def test_a_udp_port_beyond_65535_is_a_clear_error():
+    from hil.mavlink_io import MavLink
+
+    with pytest.raises(ConfigError, match="port 99999 is outside 0-65535"):
+        MavLink("udpin://127.0.0.1:99999")
