@@ -8,7 +8,7 @@ from pathlib import Path
 
 import click
 
-from quadrace.command_support import argv_from_params, friendly_errors, int_list
+from quadrace.command_support import FiniteFloatRange, argv_from_params, friendly_errors, int_list
 from quadrace_cli.evaluate import tracking_mpc_options
 
 
@@ -34,8 +34,8 @@ def bench_mpc(model: str, horizons: str, batches: str, live: bool, as_json: bool
 @click.option("--horizons", default="2,5,10", show_default=True)
 @click.option("--batch", default=1024, show_default=True, type=click.IntRange(1, 100_000))
 @click.option("--max-iter", default=None, type=click.IntRange(1, 1000), help="[the trainer's mpc_max_iter]")
-@click.option("--tol", default=None, type=click.FloatRange(0.0, 1e6), help="[the trainer's mpc_tol]")
-@click.option("--u-tol", default=None, type=click.FloatRange(0.0, 1e6), help="[the trainer's mpc_u_tol]")
+@click.option("--tol", default=None, type=FiniteFloatRange(0.0, 1e6), help="[the trainer's mpc_tol]")
+@click.option("--u-tol", default=None, type=FiniteFloatRange(0.0, 1e6), help="[the trainer's mpc_u_tol]")
 @click.option("--json", "as_json", is_flag=True)
 @friendly_errors
 def bench_mpc_accuracy(model: str, horizons: str, batch: int, max_iter: int | None, tol: float | None,

@@ -11,7 +11,7 @@ from pathlib import Path
 import click
 
 from quadrace import ConfigError
-from quadrace.command_support import AERO_CHOICE, argv_from_params, friendly_errors
+from quadrace.command_support import AERO_CHOICE, FiniteFloatRange, argv_from_params, friendly_errors
 
 
 def tracking_mpc_options(f):
@@ -57,7 +57,7 @@ def tracking_mpc_options(f):
 @click.option("--chunk", type=click.IntRange(1, 100_000), default=1024, show_default=True,
               help="--controller: drones flown together (10,000 episodes run as ceil(10,000 / chunk) batches)")
 @click.option("--out", "out_dir", default=None, help="--controller: folder for plots and eval.json [the run's]")
-@click.option("--pos-drift", "pos_drift", type=click.FloatRange(0.0, 1.0), default=None,
+@click.option("--pos-drift", "pos_drift", type=FiniteFloatRange(0.0, 1.0), default=None,
               help="--controller / --policy: an estimator's correlated position error on what the policy sees (std "
                    "per axis, m; 0.3 s correlation), e.g. 0.1 for PX4's EKF2 at race speed (docs/hil.md)")
 @click.option("--gust", default=None, help="--controller: a world-frame force region 'FX,FY,FZ@ZMIN:ZMAX' (N, m) on "

@@ -9,7 +9,7 @@ from pathlib import Path
 import click
 
 from quadrace import ConfigError
-from quadrace.command_support import friendly_errors
+from quadrace.command_support import FiniteFloatRange, friendly_errors
 from quadrace_cli.evaluate import tracking_mpc_options
 
 
@@ -168,7 +168,7 @@ def fly(hil_target: str, policy: str, controller: str | None, reference: str | N
 @click.option("--repeats", default=1, show_default=True, type=click.IntRange(1, 20))
 @click.option("--endings", default="", show_default=True, metavar="KIND,...",
               help="also force these endings (tilt, fence, abort, link) in the race, one flight each per track")
-@click.option("--ending-at", default=2.0, show_default=True, type=click.FloatRange(0.0, 60.0),
+@click.option("--ending-at", default=2.0, show_default=True, type=FiniteFloatRange(0.0, 60.0),
               help="race time (s) of the forced endings")
 @click.option("--out", required=True, help="folder: one sub-folder per flight, table.md, flights.json")
 @friendly_errors

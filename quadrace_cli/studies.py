@@ -7,7 +7,7 @@ import json
 import click
 
 from quadrace import ConfigError
-from quadrace.command_support import argv_from_params, friendly_errors, int_list
+from quadrace.command_support import FiniteFloatRange, argv_from_params, friendly_errors, int_list
 from quadrace_cli.evaluate import tracking_mpc_options
 
 
@@ -124,7 +124,7 @@ def study_table1(out: str, runs: tuple[str, ...], episodes: int, start_cube: flo
 @click.option("--curves", "curves", multiple=True, metavar="STUDY_JSON:ARM",
               help="also the training wall time and samples to --level training success of a saved learning-curve "
               "arm, per seed (e.g. docs/results_data/cost_3seeds_4M.json:diag; repeatable)")
-@click.option("--level", type=click.FloatRange(0, 1, min_open=True), default=0.9, show_default=True,
+@click.option("--level", type=FiniteFloatRange(0, 1, min_open=True), default=0.9, show_default=True,
               help="training success rate for --curves")
 @click.option("--quick", is_flag=True, help=QUICK_HELP + "N = 2 only, 5 inference steps, AC-MLP's samples/s from "
               "1 iteration [--out runs/study_timing_quick]")

@@ -137,7 +137,11 @@ def test_a_size_no_machine_can_hold_is_refused_naming_the_field(field, value):
 @pytest.mark.parametrize("argv,needle", [(["bench", "env", "--seconds", "nan"], "--seconds"),
                                          (["bench", "env", "--seconds", "inf"], "--seconds"),
                                          (["eval", "runs/x", "--seed", "-1"], "--seed"),
-                                         (["bench", "policy", "circle_acmlp_transfer", "--steps", "0"], "--steps")])
+                                         (["bench", "policy", "circle_acmlp_transfer", "--steps", "0"], "--steps"),
+                                         (["eval", "--policy", "circle_acmlp_transfer", "--pos-drift", "nan"],
+                                          "--pos-drift"),
+                                         (["fly-check", "--px4-build", "x", "--out", "y", "--ending-at", "nan"],
+                                          "--ending-at")])
 def test_cli_numbers_out_of_range_are_refused_before_anything_runs(argv, needle):
     from click.testing import CliRunner
 
