@@ -13,8 +13,8 @@ import numpy as np
 from acmpc.build import load_run
 from acmpc.evaluate import evaluate_agent
 
-# EKF2's position error on PX4 SITL flights at race speed (ULog estimate vs the world's truth, docs/hil.md):
-# per-axis std 0.04-0.12 m, correlation time 0.2-0.5 s; the cell flies 0.1 m, 0.3 s (quadrace.env pos_drift)
+# an estimator's correlated position error of the size EKF2 has on PX4 SITL at race speed (docs/results.md,
+# PX4 SITL), through quadrace.env's pos_drift
 PX4_ESTIMATE = {"pos_drift_range": (0.1, 0.1), "pos_drift_tau": 0.3}
 
 

@@ -56,12 +56,10 @@ class BrakeController:
     hold vertically, through the geometric controller. The thrust never drops below what holds altitude at the
     current tilt, ``a_z / cos(tilt)`` with ``a_z`` the height hold's vertical demand (~g; capped at the drone's
     maximum; no floor beyond 75 deg, where no thrust can hold altitude): the plain geometric law commands
-    ``c = a . z_body = 0`` while a vehicle pitched forward at racing attitude turns round to brake, and it fell
-    0.9 m in 3 ticks on PX4 SITL (in the world at 20 m/s, realistic model, 60 deg nose-down: 1.5 m lost without
-    the floor, 0.2 m with it; tests/test_hil_brake.py). At any tilt the collective stays >= ``min_collective_g``
-    g: a PX4 without airmode (MC_AIRMODE 0) has no torque at zero thrust and cannot turn a vehicle round that
-    the brake meets banked beyond 75 deg (PX4 SITL, SplitS: the commanded rates were not flown and the tilt grew
-    from 84 to 140 deg until ground contact).
+    ``c = a . z_body = 0`` while a vehicle pitched forward at racing attitude turns round to brake, and it drops
+    (tests/test_hil_brake.py). At any tilt the collective stays >= ``min_collective_g``
+    g: a PX4 without airmode (MC_AIRMODE 0) has no torque at zero thrust and cannot turn round a vehicle that
+    the brake meets banked beyond 75 deg (docs/results.md, PX4 SITL).
     """
 
     def __init__(self, drone: DroneParams, kd: float = 2.0, kz: float = 4.0, max_tilt_deg: float = 60.0,

@@ -47,8 +47,8 @@ def px4_params_for(drone: DroneParams, sitl: bool, real: bool = False) -> dict[s
         "COM_OBL_RC_ACT": 4,  # offboard loss -> Land (PX4's default with no RC falls back to Return = climb)
         "COM_OF_LOSS_T": 0.5,
         # PX4's auto modes (Land, Hold) start their jerk-limited trajectory from the vehicle's acceleration: from a
-        # racing turn (20-40 m/s^2) PX4's defaults (jerk 4 m/s^3, 3 m/s^2) take seconds to cancel it, and the
-        # setpoint ran to 45 m/s (SITL: 61 m and 209 m outside the track); at these limits PX4 stops in ~20 m
+        # racing turn PX4's default jerk and acceleration limits take seconds to cancel it and the vehicle flies
+        # far out of the track (docs/results.md, PX4 SITL)
         **PX4_STOPPING_LIMITS,
     }
     if real:

@@ -1,6 +1,6 @@
 # transfer_span (the nominal and the realistic world and plants around them) seen through an estimator's
 # correlated position error: per drone a std of 0-0.15 m per axis, correlation time 0.3 s (quadrace.env
-# pos_drift). PX4's EKF2 on SITL flights at race speed: 0.04-0.12 m per axis, 0.2-0.5 s (docs/hil.md).
+# pos_drift), the size of PX4's EKF2 error at race speed (docs/results.md, PX4 SITL).
 name: transfer_estimate
 model: realistic
 mass_scale: [0.9, 1.1]
