@@ -43,10 +43,10 @@ def make_env(cfg: TrainConfig, num_envs: int | None = None, track: str | None = 
 def make_agent(cfg: TrainConfig, env: QuadRaceVectorEnv) -> ActorCritic:
     scale = ActionScale.for_env(env)
     if cfg.agent == "acmlp":
-        actor: nn.Module = MLPActor(env.obs_dim, cfg.hidden, cfg.squash)
+        actor: nn.Module = MLPActor(env.obs_dim, cfg.hidden, cfg.action_squash)
     else:
         actor = MPCActor(env.obs_dim, env.drone, scale, cfg.horizon, cfg.mpc_model, cfg.cost, cfg.hidden,
-                         cfg.q_min, cfg.q_max, cfg.p_max, cfg.mpc_max_iter, cfg.mpc_tol, cfg.squash,
+                         cfg.q_min, cfg.q_max, cfg.p_max, cfg.mpc_max_iter, cfg.mpc_tol, cfg.action_squash,
                          dt=env.sim.control_dt, u_tol=cfg.mpc_u_tol, rate_map=cfg.mpc_rate_map)
     return ActorCritic(actor, env.obs_dim, cfg.hidden, cfg.log_std_init)
 

@@ -86,6 +86,16 @@ def write_best(tr: TrainerParts, result: dict[str, Any]) -> Path:
     return folder
 
 
+def shipped_policy(run: str | Path, cfg) -> Path:
+    """The folder a finished run's final eval flies and a user should fly: ``RUN/best`` when the run selects
+    (``select_every`` > 0 and a selection was written), else ``RUN`` (its last iterate). A late collapse of PPO
+    therefore cannot become the run's result."""
+    best = Path(run) / BEST_DIR
+    if cfg.select_every and (best / CHECKPOINT_NAME).exists():
+        return best
+    return Path(run)
+
+
 def selection_world(cfg) -> str:
     """Which world the selection flies, in words (for best.json and the train command's last line)."""
     plants = f" + {cfg.select_episodes} plants of profile '{cfg.randomize}'" if cfg.randomize else ""

@@ -99,7 +99,8 @@ class TrainConfig:
     hidden: list[int] = _opt([512, 512], "hidden layer sizes of actor and critic, e.g. 512,512")
     init_log_std: float | None = _opt(None, "initial log-std per axis of the pre-squash Gaussian (unset: -1.2 "
                                             "for acmpc, 0.0 for acmlp)")
-    squash: str = _opt("tanh", "action distribution (acmpc/distributions.py)", choices=SQUASHES)
+    squash: str | None = _opt(None, "action distribution (acmpc/distributions.py; unset: clip for acmpc, a Gaussian "
+                                    "around the MPC's action; tanh for acmlp, a squashed Gaussian)", choices=SQUASHES)
     # --- PPO (paper values)
     gamma: float = _opt(0.98, "discount")
     gae_lambda: float = _opt(0.95, "GAE lambda")
@@ -155,6 +156,16 @@ class TrainConfig:
         return -1.2 if self.agent == "acmpc" else 0.0
 
     @property
+    def action_squash(self) -> str:
+        """The action distribution used (``squash``, or the agent's default when unset). AC-MPC: ``clip``, a
+        Gaussian around the MPC's action in the normalized space: with ``tanh`` its location is atanh of that
+        action, and an MPC input moving onto its box bound (0.85 -> 1.0, ~1 sigma) moved it by ~11 sigma and
+        blew the PPO ratio up (docs/training.md, "The action distribution")."""
+        if self.squash is not None:
+            return self.squash
+        return "clip" if self.agent == "acmpc" else "tanh"
+
+    @property
     def samples_per_iteration(self) -> int:
         return self.n_steps * self.drones
 
@@ -183,7 +194,7 @@ class TrainConfig:
             raise bad("agent", self.agent, f"must be one of {', '.join(AGENTS)}")
         if self.cost not in COSTS:
             raise bad("cost", self.cost, f"must be one of {', '.join(COSTS)}")
-        if self.squash not in SQUASHES:
+        if self.squash is not None and self.squash not in SQUASHES:
             raise bad("squash", self.squash, f"must be one of {', '.join(SQUASHES)}")
         if self.lr_schedule not in LR_SCHEDULES:
             raise bad("lr_schedule", self.lr_schedule, f"must be one of {', '.join(LR_SCHEDULES)}")

@@ -114,7 +114,7 @@ def mpc_mean(mpc, kind: str, mass: float, scale: ActionScale, C: torch.Tensor, c
 
 class MLPActor(nn.Module):
     """``squash`` (see ``acmpc.distributions``): tanh -> loc = MLP output, mean = tanh(loc); clip -> mean =
-    clip(loc); tanh_mean -> loc = mean = tanh(MLP output)."""
+    clip(loc); tanh_clip -> mean = clip(1.1 tanh(loc)); tanh_mean -> loc = mean = tanh(MLP output)."""
 
     def __init__(self, obs_dim: int, hidden: list[int], squash: str = "tanh"):
         super().__init__()

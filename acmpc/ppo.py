@@ -119,8 +119,8 @@ class Trainer:
             if changes is None:
                 changes = {"iterations": cfg.iterations} if cfg.iterations else {}
             cfg = resumed_config(saved, changes, int(ckpt["iteration"]), source)
-        if cfg.init_log_std is None:  # store the agent's default explicitly, so the checkpoint says what was used
-            cfg = dataclasses.replace(cfg, init_log_std=cfg.log_std_init)
+        # store the agent's defaults explicitly, so the checkpoint says what was used
+        cfg = dataclasses.replace(cfg, init_log_std=cfg.log_std_init, squash=cfg.action_squash)
         self.cfg = cfg.validate()
         if cfg.threads:
             torch.set_num_threads(cfg.threads)

@@ -58,6 +58,7 @@ def train_one(cfg: TrainConfig, run: str, progress: bool = False) -> dict[str, A
     """Train (or resume, or reuse) one seed's run folder and evaluate it; returns its row."""
     import time
 
+    from acmpc.checkpoint_selection import shipped_policy
     from acmpc.evaluate import evaluate
     from acmpc.ppo import Trainer
 
@@ -79,7 +80,7 @@ def train_one(cfg: TrainConfig, run: str, progress: bool = False) -> dict[str, A
                       changes={"iterations": cfg.iterations, "total_samples": cfg.total_samples})
     trainer.train(progress=progress)
     wall = time.perf_counter() - t0
-    summary = evaluate(run_dir, episodes=cfg.eval_episodes or 64)
+    summary = evaluate(shipped_policy(run_dir, trainer.cfg), episodes=cfg.eval_episodes or 64)
     metrics = read_metrics(run_dir)
     row = {
         "seed": cfg.seed, "run": str(run_dir), "samples": trainer.samples,
@@ -231,9 +232,11 @@ def _check_same(saved: TrainConfig, cfg: TrainConfig, where: Path) -> None:
 
 
 def resolved_config_dict(cfg: TrainConfig) -> dict[str, Any]:
-    """``cfg`` as a dict with the agent-dependent default init_log_std resolved: how two configs are compared."""
+    """``cfg`` as a dict with the agent-dependent defaults (init_log_std, squash) resolved: how two configs are
+    compared."""
     d = cfg.to_dict()
-    d["init_log_std"] = cfg.log_std_init  # the Trainer stores the resolved default
+    d["init_log_std"] = cfg.log_std_init  # the Trainer stores the resolved defaults
+    d["squash"] = cfg.action_squash
     return d
 
 

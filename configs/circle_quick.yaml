@@ -7,6 +7,9 @@
 #    minibatch gives one gradient step per epoch; ten per epoch learn ~10x faster per sample here;
 #  - threads 1: one torch thread per process (small MLPs do not scale over threads, and two threads on a busy
 #    2-core machine ran many times slower); the measured runs used one thread.
+#  - select_every 10: every 10 iterations the policy is flown from 64 fixed starts and the best one so far is kept
+#    as RUN/best; the final eval flies RUN/best, so a late PPO collapse cannot become the run's result.
+# The action distribution is AC-MPC's default (clip: a Gaussian around the MPC's action; docs/training.md).
 # The previous quick start (normalized observations + gate_start_prob 0.5) is configs/circle_curriculum.yaml.
 track: circle
 agent: acmpc
@@ -22,3 +25,4 @@ iterations: 160
 seed: 0
 threads: 1
 eval_episodes: 64
+select_every: 10

@@ -117,8 +117,10 @@ def train(out, resume, config_file, seeds, jobs, nproc, max_restarts, **flags) -
         click.echo(f"the run was already complete; its eval is {run_dir}/eval.json (re-run it with `quadrace eval`)")
     elif cfg.eval_episodes:
         from acmpc.checkpoint import atomic_write_text
+        from acmpc.checkpoint_selection import shipped_policy
 
-        summary = evaluate(run_dir, episodes=cfg.eval_episodes)
+        policy = shipped_policy(run_dir, trainer.cfg)  # RUN/best when the run selects: never a late collapse
+        summary = evaluate(policy, episodes=cfg.eval_episodes)
         atomic_write_text(f"{run_dir}/eval.json", json.dumps(summary, indent=1))
         click.echo(format_summary(summary))
 

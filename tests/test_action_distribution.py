@@ -10,10 +10,17 @@ import pytest
 import torch
 from tiny_configs import tiny_cfg
 from torch.distributions import Normal, TransformedDistribution
-from torch.distributions.transforms import TanhTransform
+from torch.distributions.transforms import AffineTransform, TanhTransform
 
 from acmpc.config import TrainConfig
-from acmpc.distributions import SQUASHES, ActionDistribution, gaussian_entropy_per_axis, loc_from_action
+from acmpc.distributions import (
+    HEADROOM,
+    SQUASHES,
+    ActionDistribution,
+    gaussian_entropy_per_axis,
+    loc_from_action,
+    squash_action,
+)
 from acmpc.policy import ActionScale, MLPActor
 from acmpc.ppo import Trainer
 
@@ -87,6 +94,8 @@ def test_mlp_actor_deterministic_action_is_the_squashed_location():
             assert out.loc.abs().max() > 1.5  # unbounded location: full thrust does not need a small sigma
         elif squash == "clip":
             np.testing.assert_allclose(out.mean.detach(), out.loc.clamp(-1, 1).detach())
+        elif squash == "tanh_clip":
+            np.testing.assert_allclose(out.mean.detach(), (HEADROOM * torch.tanh(out.loc)).clamp(-1, 1).detach())
         else:
             assert out.loc.abs().max() <= 1.0
 
@@ -97,6 +106,21 @@ def test_mpc_location_round_trips_to_the_mpc_action():
     assert torch.isfinite(loc).all()
     np.testing.assert_allclose(torch.tanh(loc), a, atol=1e-3)
     assert torch.equal(loc_from_action("clip", a), a)
+    loc = loc_from_action("tanh_clip", a)  # every action, the bounds included, is a finite location
+    assert torch.isfinite(loc).all()
+    np.testing.assert_allclose(squash_action("tanh_clip", loc), a, atol=1e-6)
+
+
+def test_tanh_clip_log_prob_is_the_density_of_interior_world_actions():
+    g = torch.Generator().manual_seed(1)
+    loc = torch.randn(256, 4, generator=g, dtype=torch.float64)
+    d = _dist("tanh_clip", loc)
+    z = d.sample()
+    a = d.to_world(z)
+    ref = TransformedDistribution(Normal(loc, LOG_STD.exp()), [TanhTransform(), AffineTransform(0.0, HEADROOM)])
+    keep = a.abs().max(-1).values < 1 - 1e-6  # the clipped samples are point masses at the bounds
+    assert keep.sum() > 50
+    np.testing.assert_allclose(d.world_log_prob(z)[keep], ref.log_prob(a).sum(-1)[keep], rtol=1e-6, atol=1e-6)
 
 
 def test_action_scale_round_trip():
@@ -125,8 +149,41 @@ def test_rollout_stores_presquash_samples_and_their_log_probs(tmp_path, agent):
 def test_checkpoint_without_squash_field_loads_as_the_previous_distribution():
     cfg = TrainConfig.from_checkpoint({"track": "hover", "agent": "acmlp"}, source="old.pt")
     assert cfg.squash == "tanh_mean"
-    assert TrainConfig().squash == "tanh"
     assert TrainConfig.from_checkpoint({"squash": "clip"}, source="x").squash == "clip"
+    assert TrainConfig.from_checkpoint({"squash": "tanh", "agent": "acmpc"}, source="x").action_squash == "tanh"
+
+
+def test_default_distribution_per_agent_is_stored_resolved(tmp_path):
+    """Unset squash: clip (a Gaussian around the MPC's action) for AC-MPC, tanh for AC-MLP; the checkpoint's
+    config names the one used, so a later change of default cannot change what a run resumes with."""
+    assert TrainConfig().squash is None
+    assert TrainConfig(agent="acmpc").action_squash == "clip"
+    assert TrainConfig(agent="acmlp").action_squash == "tanh"
+    assert TrainConfig(agent="acmpc", squash="tanh").action_squash == "tanh"
+    for agent, squash in (("acmpc", "clip"), ("acmlp", "tanh")):
+        tr = Trainer(tiny_cfg(agent=agent), tmp_path / agent, quiet=True)
+        assert tr.cfg.squash == squash and tr.agent.actor.squash == squash
+
+
+def test_mpc_action_onto_its_bound_moves_the_clip_distribution_little_and_the_tanh_one_far():
+    """The measured AC-MPC blow-up (docs/training.md): within one update an MPC input moved from 0.85 onto its
+    bound 1.0, ~0.5 sigma in the action space. The PPO log-ratio of the rollout's samples then stays small for
+    the clip distribution (location = the action) and explodes for tanh (location = atanh of the action)."""
+    log_std = torch.full((4,), -1.2)  # the AC-MPC default: sigma 0.30
+    old = torch.tensor([[0.15, 0.1, 0.85, -0.03]]).expand(20000, 4)
+    new = torch.tensor([[0.15, 0.1, 1.0, -0.03]]).expand(20000, 4)
+    kl = {}
+    for squash in ("clip", "tanh_clip", "tanh"):
+        d_old = ActionDistribution(squash, loc_from_action(squash, old), log_std)
+        d_new = ActionDistribution(squash, loc_from_action(squash, new), log_std)
+        torch.manual_seed(0)
+        z = d_old.sample()
+        log_ratio = d_new.log_prob(z) - d_old.log_prob(z)
+        kl[squash] = float(((log_ratio.exp() - 1) - log_ratio).mean())  # PPO's approx KL
+    print(kl)
+    assert kl["clip"] < 0.2
+    assert kl["tanh"] > 100 * kl["clip"]
+    assert kl["tanh_clip"] < kl["tanh"] / 10
 
 
 def test_entropy_collapse_warning(tmp_path):

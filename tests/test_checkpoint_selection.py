@@ -108,5 +108,8 @@ def test_train_command_names_the_selected_policy_and_refuses_to_resume_it(tmp_pa
     res = CliRunner().invoke(main, args)
     assert res.exit_code == 0, res.output
     assert f"-> {run}/best (quadrace eval {run}/best --matrix)" in res.output
+    # the run's final eval flies the selected policy, not the last iterate (a late collapse cannot ship)
+    assert json.loads((run / "eval.json").read_text())["run"] == str(run / BEST_DIR)
+    assert f"eval of {run / BEST_DIR} " in res.output
     res = CliRunner().invoke(main, ["train", "--resume", str(run / BEST_DIR), "--iterations", "3"])
     assert res.exit_code == 2 and "does not resume" in res.output

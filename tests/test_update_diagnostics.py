@@ -92,3 +92,25 @@ def test_diagnostics_reach_tensorboard(tmp_path, agent):
             assert row["costmap_z_min"] <= row["costmap_z_max"] and 0.0 <= row["costmap_z_saturated"] <= 1.0
         else:
             assert "costmap_z_min" not in row and math.isnan(row["mpc_active_u0"])
+
+
+def test_kl_sources_records_every_minibatch_of_the_update_it_replays(tmp_path, capsys):
+    """``acmpc.studies.kl_sources`` (the tool behind docs/training.md's blow-up analysis): one record per
+    minibatch, and its recorded update is the one the trainer would have run (same KL as a plain resumed run)."""
+    import json
+    import shutil
+
+    from acmpc.studies.kl_sources import main
+
+    cfg = tiny_cfg(agent="acmpc", iterations=3, checkpoint_every=1)
+    tr = Trainer(cfg, tmp_path / "run", quiet=True)
+    tr.train(progress=False, stop_after=1)
+    shutil.copytree(tmp_path / "run", tmp_path / "plain")
+    plain = Trainer(cfg, tmp_path / "plain", resume=True, quiet=True).train(progress=False, stop_after=1)[-1]
+    main([str(tmp_path / "run"), str(tmp_path / "copy")])
+    lines = [json.loads(s) for s in capsys.readouterr().out.splitlines()]
+    head, records = lines[0], lines[1:]
+    mb = min(cfg.minibatch_size, cfg.drones * cfg.n_steps)
+    assert len(records) == cfg.epochs * ((cfg.drones * cfg.n_steps) // mb)
+    assert head["kl"] == pytest.approx(plain["kl"], rel=1e-6, abs=1e-9)
+    assert {"kl", "ratio_min", "edge_share", "loc_shift_sigma_max", "most_moved_old_mean"} <= set(records[0])
