@@ -25,7 +25,7 @@ $(STAMP): pyproject.toml setup.py acmpc/csrc/diffmpc.cpp
 setup: $(STAMP)
 
 train: $(STAMP)
-	$(BIN)/quadrace train --config configs/circle_quick.yaml --out runs/quickstart_$$(date +%Y%m%d_%H%M%S)
+	$(BIN)/quadrace train --config configs/quickstart.yaml --out runs/quickstart_$$(date +%Y%m%d_%H%M%S)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -x tests

@@ -99,8 +99,8 @@ class TrainConfig:
     hidden: list[int] = _opt([512, 512], "hidden layer sizes of actor and critic, e.g. 512,512")
     init_log_std: float | None = _opt(None, "initial log-std per axis of the pre-squash Gaussian (unset: -1.2 "
                                             "for acmpc, 0.0 for acmlp)")
-    squash: str | None = _opt(None, "action distribution (acmpc/distributions.py; unset: clip for acmpc, a Gaussian "
-                                    "around the MPC's action; tanh for acmlp, a squashed Gaussian)", choices=SQUASHES)
+    squash: str | None = _opt(None, "action distribution (acmpc/distributions.py; unset: tanh_clip for acmpc, a "
+                                    "Gaussian squashed to +-1.1 and clipped; tanh for acmlp, a squashed Gaussian)", choices=SQUASHES)
     # --- PPO (paper values)
     gamma: float = _opt(0.98, "discount")
     gae_lambda: float = _opt(0.95, "GAE lambda")
@@ -157,13 +157,13 @@ class TrainConfig:
 
     @property
     def action_squash(self) -> str:
-        """The action distribution used (``squash``, or the agent's default when unset). AC-MPC: ``clip``, a
-        Gaussian around the MPC's action in the normalized space: with ``tanh`` its location is atanh of that
-        action, and an MPC input moving onto its box bound (0.85 -> 1.0, ~1 sigma) moved it by ~11 sigma and
-        blew the PPO ratio up (docs/training.md, "The action distribution")."""
+        """The action distribution used (``squash``, or the agent's default when unset). AC-MPC: ``tanh_clip``,
+        whose location for an MPC action on its box bound is finite: with ``tanh`` (atanh of that action) an MPC
+        input moving onto its bound (0.85 -> 1.0, ~1 sigma of the action) moved the location by ~11 sigma and blew
+        the PPO ratio up (docs/training.md, "The action distribution")."""
         if self.squash is not None:
             return self.squash
-        return "clip" if self.agent == "acmpc" else "tanh"
+        return "tanh_clip" if self.agent == "acmpc" else "tanh"
 
     @property
     def samples_per_iteration(self) -> int:

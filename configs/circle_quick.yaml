@@ -1,5 +1,6 @@
-# The README's main job: a short AC-MPC training on the circle track that fits a 2-core laptop, without the
-# gate-start curriculum (160 iterations x 25,000 samples = 4 M; then a 64-episode eval).
+# The base of the circle studies (docs/results.md, "Training studies"): AC-MPC on the circle track on a 2-core
+# laptop, without the gate-start curriculum (160 iterations x 25,000 samples = 4 M; then a 64-episode eval).
+# `make train` runs configs/quickstart.yaml (this one with AC-MPC's current distribution, RUN/best, 2.5 M).
 # It is configs/ablation/mpc_raw_obs.yaml (docs/training.md, "Why the trainer stalled") with seed 0.
 # Differences from the paper's defaults (acmpc/config.py), and why:
 #  - hidden [256, 256] instead of [512, 512]: 4x cheaper PPO updates on a CPU;
@@ -7,12 +8,10 @@
 #    minibatch gives one gradient step per epoch; ten per epoch learn ~10x faster per sample here;
 #  - threads 1: one torch thread per process (small MLPs do not scale over threads, and two threads on a busy
 #    2-core machine ran many times slower); the measured runs used one thread.
-#  - select_every 10: every 10 iterations the policy is flown from 64 fixed starts and the best one so far is kept
-#    as RUN/best; the final eval flies RUN/best, so a late PPO collapse cannot become the run's result.
-# The action distribution is AC-MPC's default (clip: a Gaussian around the MPC's action; docs/training.md).
 # The previous quick start (normalized observations + gate_start_prob 0.5) is configs/circle_curriculum.yaml.
 track: circle
 agent: acmpc
+squash: tanh  # the squashed Gaussian the studies ran with (AC-MPC's default now: tanh_clip, docs/training.md)
 horizon: 2
 mpc_model: rotor
 cost: diag
@@ -25,4 +24,3 @@ iterations: 160
 seed: 0
 threads: 1
 eval_episodes: 64
-select_every: 10

@@ -154,13 +154,13 @@ def test_checkpoint_without_squash_field_loads_as_the_previous_distribution():
 
 
 def test_default_distribution_per_agent_is_stored_resolved(tmp_path):
-    """Unset squash: clip (a Gaussian around the MPC's action) for AC-MPC, tanh for AC-MLP; the checkpoint's
+    """Unset squash: tanh_clip for AC-MPC, tanh for AC-MLP; the checkpoint's
     config names the one used, so a later change of default cannot change what a run resumes with."""
     assert TrainConfig().squash is None
-    assert TrainConfig(agent="acmpc").action_squash == "clip"
+    assert TrainConfig(agent="acmpc").action_squash == "tanh_clip"
     assert TrainConfig(agent="acmlp").action_squash == "tanh"
     assert TrainConfig(agent="acmpc", squash="tanh").action_squash == "tanh"
-    for agent, squash in (("acmpc", "clip"), ("acmlp", "tanh")):
+    for agent, squash in (("acmpc", "tanh_clip"), ("acmlp", "tanh")):
         tr = Trainer(tiny_cfg(agent=agent), tmp_path / agent, quiet=True)
         assert tr.cfg.squash == squash and tr.agent.actor.squash == squash
 
@@ -180,7 +180,6 @@ def test_mpc_action_onto_its_bound_moves_the_clip_distribution_little_and_the_ta
         z = d_old.sample()
         log_ratio = d_new.log_prob(z) - d_old.log_prob(z)
         kl[squash] = float(((log_ratio.exp() - 1) - log_ratio).mean())  # PPO's approx KL
-    print(kl)
     assert kl["clip"] < 0.2
     assert kl["tanh"] > 100 * kl["clip"]
     assert kl["tanh_clip"] < kl["tanh"] / 10
