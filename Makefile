@@ -13,7 +13,7 @@ STAMP := $(VENV)/.installed
 .PHONY: setup train test wheel-smoke lint bench clean
 
 # setup.py / the C++ core: a changed core is rebuilt (acmpc._native refuses a stale build)
-$(STAMP): pyproject.toml setup.py acmpc/csrc/diffmpc.cpp
+$(STAMP): pyproject.toml setup.py acmpc/csrc/diffmpc.cpp quadrace/csrc/substep.cpp
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install -q $(TORCH_PIP_ARGS) "$(TORCH)"
 	$(BIN)/pip install -q -e ".[dev]"

@@ -1,5 +1,6 @@
-"""Builds the native MPC core ``acmpc/csrc/diffmpc.cpp`` as the extension module ``acmpc._diffmpc`` (pybind11);
-everything else about the package is in pyproject.toml.
+"""Builds the native MPC core ``acmpc/csrc/diffmpc.cpp`` as the extension module ``acmpc._diffmpc`` and the world's
+physics substep ``quadrace/csrc/substep.cpp`` as ``quadrace._substep`` (pybind11; the world runs without it, on its
+numpy step, slower); everything else about the package is in pyproject.toml.
 
 The default build is portable (the compiler's baseline instruction set: a wheel built here runs on any x86-64 /
 aarch64 machine). ``QUADRACE_NATIVE=1`` adds ``-march=native`` (this CPU's instructions: faster here, may crash
@@ -24,6 +25,8 @@ FLAGS = ["-O3", "-fno-math-errno", "-fno-wrapv"]
 if os.environ.get("QUADRACE_NATIVE", "0") not in ("", "0"):
     FLAGS.append("-march=native")
 SHA = hashlib.sha256((HERE / SRC).read_bytes()).hexdigest()
+WORLD_SRC = "quadrace/csrc/substep.cpp"
+WORLD_SHA = hashlib.sha256((HERE / WORLD_SRC).read_bytes()).hexdigest()
 
 
 class BuildExt(build_ext):
@@ -40,6 +43,10 @@ class BuildExt(build_ext):
 
 setup(
     ext_modules=[Pybind11Extension("acmpc._diffmpc", [SRC], cxx_std=17, extra_compile_args=FLAGS,
-                                   define_macros=[("QUADRACE_SOURCE_SHA", f'"{SHA}"')])],
+                                   define_macros=[("QUADRACE_SOURCE_SHA", f'"{SHA}"')]),
+                 # -ffp-contract=off: no fused multiply-adds, every operation rounds as in the numpy step
+                 Pybind11Extension("quadrace._substep", [WORLD_SRC], cxx_std=17,
+                                   extra_compile_args=FLAGS + ["-ffp-contract=off"],
+                                   define_macros=[("QUADRACE_SOURCE_SHA", f'"{WORLD_SHA}"')])],
     cmdclass={"build_ext": BuildExt},
 )

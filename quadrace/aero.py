@@ -133,9 +133,22 @@ class RotorAero:
         # (B,) blend of the inflow model's thrust with the static map, T = k W^2 + s (T_inflow - k W^2): 1 = the
         # rotor model, 0 = the static map (the nominal world's rotor); randomized to span both worlds
         self.inflow_scale = np.ones(B)
-        self.v_induced: np.ndarray | None = None  # (B, 4) m/s, the inflow model's warm start (Simulator state)
+        # the inflow model's warm start (Simulator state), rotor-major for the fused step (quadrace.substep);
+        # ``v_induced`` is its (B, 4) m/s view, None until the first physics step
+        self._vi, self._vi_on = np.zeros((4, B)), False
         self._consts_for: np.ndarray | None = None  # the k the cached inflow constants belong to
         self._lag_for: tuple[np.ndarray, float] | None = None  # the (tau, dt) of the cached lag factors
+
+    @property
+    def v_induced(self) -> np.ndarray | None:
+        """(B, 4) m/s induced velocities of the last physics step (a view: writes go to the state), or None."""
+        return self._vi.T if self._vi_on else None
+
+    @v_induced.setter
+    def v_induced(self, value: np.ndarray | None) -> None:
+        self._vi_on = value is not None
+        if value is not None:
+            np.copyto(self._vi, np.asarray(value, dtype=float).T)
 
     def _inflow_constants(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(B0, C1, vh) (B, 1) for the current (possibly randomized) k, recomputed only when k changed."""

@@ -2,7 +2,8 @@
 
 One control step (50 Hz) = ``substeps`` physics steps (2.5 ms). Each physics step, for all drones at once:
     command (through the latency delay line) -> RateController -> rotor thrust commands -> ESC speed command
-    -> motor lag -> RotorAero wrench (+ disturbances) -> MuJoCo xfrc_applied -> mj_step -> contacts.
+    -> motor lag -> RotorAero wrench (+ disturbances) -> MuJoCo xfrc_applied -> mj_step -> contacts,
+in one call per substep (``quadrace.substep``: a C++ kernel, or the same step in numpy where it is not built).
 No Python loop over drones anywhere in the hot path.
 
 State conventions (docs/conventions.md): p (B,3) world m; q (B,4) wxyz body->world; v (B,3) world m/s;
@@ -20,7 +21,7 @@ from quadrace import ConfigError
 from quadrace.aero import AeroTerms, RotorAero
 from quadrace.drone import DroneParams
 from quadrace.rate_controller import RateController
-from quadrace.rotations import quat_to_matrix
+from quadrace.substep import Substeps
 from quadrace.track import Track
 from quadrace.world import World, build_world
 
@@ -93,9 +94,11 @@ class Simulator:
         ids = self.world.body_ids
         assert np.all(np.diff(ids) == 1), "drone bodies must be contiguous"
         self.xfrc = self.d.xfrc_applied[ids[0] : ids[-1] + 1]  # (B, 6) view: world force, world torque
+        self._xmat = self.d.xmat[ids[0] : ids[-1] + 1]  # (B, 9) view: body -> world rotations (row-major)
         self.ctrl: RateController = RateController(drone, B)
         self.aero = RotorAero(drone, B, self.terms)
-        self.rotor_speed = np.zeros((B, 4))
+        # the physics step (C++ when built, else numpy): its buffers hold the rotor speeds
+        self._sub = Substeps(B, self.substeps, self.qvel, self._xmat, self.xfrc, self.aero._vi)
         self.specific_force = np.zeros((B, 3))  # last body-frame non-gravitational acceleration, m/s^2
         self.disturbances: list[RegionForce] = []
         # Latency delay line (physics-rate ring buffer of commands), per-drone delay in physics steps.
@@ -114,6 +117,15 @@ class Simulator:
         mujoco.mj_forward(self.m, self.d)
 
     # ------------------------------------------------------------------ state
+    @property
+    def rotor_speed(self) -> np.ndarray:
+        """(B, 4) rad/s rotor speeds (a view: writes go to the state)."""
+        return self._sub.W.T
+
+    @rotor_speed.setter
+    def rotor_speed(self, value: np.ndarray) -> None:
+        np.copyto(self._sub.W, np.asarray(value, dtype=float).T)
+
     def state(self) -> SimState:
         return SimState(
             p=self.qpos[:, :3].copy(),
@@ -258,10 +270,28 @@ class Simulator:
         Returns crash kind (B,) int (0 none, 1 ground, 2 gate) of any contact during the step.
         """
         crash = np.zeros(self.B, dtype=np.int64)
-        for _ in range(self.substeps):
-            cmd = self._delayed(action)
-            f_cmd = self.ctrl.rotor_thrusts(cmd[:, 0], cmd[:, 1:], self.qvel[:, 3:6])
-            self._physics_step(self.aero.speed_for_thrust(f_cmd), crash)
+        sub, ctrl = self._sub, self.ctrl
+        fuse = type(ctrl) is RateController  # our P loop runs inside the fused step; PX4's as it is
+        sub.prepare(self, fuse)
+        cmds = self._commands(np.asarray(action, dtype=float), sub.CMD)  # (S, 4, B)
+        native = sub.native and sub.native_now
+        if fuse and not native:
+            sub.mass_c(cmds)
+        for s in range(self.substeps):
+            if s == 0:  # (later substeps find mj_step1 run at the end of the one before: _physics_step)
+                mujoco.mj_step1(self.m, self.d)
+            if not fuse:
+                sub.speed_command(ctrl.rotor_thrusts(cmds[s, 0], cmds[s, 1:].T, self.qvel[:, 3:6]))
+            if native:
+                sub.native_step(s, self.aero)
+            else:
+                sub.read_state(self.qvel, self._xmat)
+                if fuse:
+                    sub.rate_loop(s, cmds[s])
+                sub.wrench(self.aero)
+                np.copyto(self.xfrc, sub.FW.reshape(6, self.B).T)
+            self._physics_step(crash, last=s == self.substeps - 1)
+        self._note_specific_force()
         self._check_warnings()
         return crash
 
@@ -279,40 +309,64 @@ class Simulator:
         """Drive the rotors directly with ESC speed commands (B, 4) rad/s for ``substeps`` physics steps
         (the PX4 lockstep path: PX4 runs the rate loop). Returns crash kinds (B,)."""
         crash = np.zeros(self.B, dtype=np.int64)
-        omega_cmd = np.clip(omega_cmd, 0.0, self.aero.omega_max[:, None])
-        for _ in range(substeps):
-            self._physics_step(omega_cmd, crash)
+        sub = self._sub
+        sub.prepare(self, False)
+        native = sub.native and sub.native_now
+        wc = np.clip(omega_cmd, 0.0, self.aero.omega_max[:, None]).T
+        for s in range(substeps):
+            if s == 0:
+                mujoco.mj_step1(self.m, self.d)
+            np.copyto(sub.WC, wc)
+            if native:
+                sub.native_step(0, self.aero)
+            else:
+                sub.read_state(self.qvel, self._xmat)
+                sub.wrench(self.aero)
+                np.copyto(self.xfrc, sub.FW.reshape(6, self.B).T)
+            self._physics_step(crash, last=s == substeps - 1)
+        self._note_specific_force()
         return crash
 
-    def _delayed(self, action: np.ndarray) -> np.ndarray:
+    def _commands(self, action: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """``out`` (S, 4, B) := the command each substep of this control step sees through the delay line (one
+        gather for all substeps, the ring buffer then written S rows ahead, as S single-row steps would)."""
+        S, L = self.substeps, self._delay_len
         if not self.terms.latency or self._uniform_delay == 0:
-            return action
-        self._buf_head = (self._buf_head + 1) % self._delay_len
-        self._cmd_buf[self._buf_head] = action
+            np.copyto(out, action.T)
+            return out
+        s = np.arange(S)
+        heads = self._buf_head + 1 + s  # the row substep s writes
         if self._uniform_delay is not None:  # the same latency for all (no randomization)
-            return self._cmd_buf[(self._buf_head - self._uniform_delay) % self._delay_len]
-        rows = (self._buf_head - self.delay_steps) % self._delay_len
-        return self._cmd_buf[rows, self._drone_index]
+            d = self._uniform_delay
+            seen = self._cmd_buf[(heads - d) % L]  # (S, B, 4); rows from this step (s >= d) are set below
+            seen[d:] = action
+        else:
+            seen = self._cmd_buf[(heads[:, None] - self.delay_steps) % L, self._drone_index]
+            np.copyto(seen, action, where=(s[:, None] >= self.delay_steps)[:, :, None])
+        self._cmd_buf[heads % L] = action
+        self._buf_head = int(heads[-1] % L)
+        np.copyto(out, seen.transpose(0, 2, 1))
+        return out
 
-    def _physics_step(self, omega_cmd: np.ndarray, crash: np.ndarray) -> None:
-        dt = self.physics_dt
-        self.rotor_speed, omega_mean = self.aero.motor_step(self.rotor_speed, omega_cmd, dt)
-        q = self.qpos[:, 3:7]
-        R = quat_to_matrix(q)  # (B, 3, 3) body -> world
-        v_world = self.qvel[:, :3]
-        v_body = np.matmul(v_world[:, None, :], R)[:, 0]  # R^T v
-        force_b, torque_b, _ = self.aero.wrench(omega_mean, v_body, self.qvel[:, 3:6], advance=True)
-        self.specific_force = force_b / self.m.body_mass[self.world.body_ids][:, None]
-        force_w = np.matmul(R, force_b[:, :, None])[:, :, 0]
-        extra = self._disturbance_force(self.qpos[:, :3])
-        if extra is not None:
-            force_w += extra
-        self.xfrc[:, :3] = force_w
-        self.xfrc[:, 3:] = np.matmul(R, torque_b[:, :, None])[:, :, 0]
-        mujoco.mj_step(self.m, self.d)
-        self.time += dt
-        if self.d.ncon:
+    def _physics_step(self, crash: np.ndarray, last: bool) -> None:
+        """MuJoCo's step with the wrench in ``xfrc_applied`` (+ disturbances), then its contacts.
+
+        ``mj_step1`` then ``mj_step2`` is ``mj_step`` (Euler); between them MuJoCo's ``xmat`` holds every drone's
+        rotation of the current qpos, which the substep reads instead of computing it. The next substep's
+        ``mj_step1`` runs here (``last``: not after the control step's last one: the state may be set before the
+        next step, which runs its own)."""
+        if self.disturbances:
+            self.xfrc[:, :3] += self._disturbance_force(self.qpos[:, :3])
+        mujoco.mj_step2(self.m, self.d)
+        self.time += self.physics_dt
+        if self.d.ncon:  # the contacts of the state just stepped from (mj_step1's)
             self._record_contacts(crash)
+        if not last:
+            mujoco.mj_step1(self.m, self.d)
+
+    def _note_specific_force(self) -> None:
+        """``specific_force`` (B, 3) m/s^2: the last physics step's body force over the plant's mass."""
+        self.specific_force = self._sub.FT[0].T / self.m.body_mass[self.world.body_ids][:, None]
 
     def _record_contacts(self, crash: np.ndarray) -> None:
         geoms = self.d.contact.geom[: self.d.ncon]  # (ncon, 2)

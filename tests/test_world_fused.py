@@ -1,9 +1,11 @@
 """The fused physics step flies the world it replaced: recorded trajectories within 1e-12.
 
 ``tests/data/world_reference.npz`` was written by the per-substep implementation (one numpy call per term and
-drone-major arrays) that ``quadrace.substep`` replaced, with ``python tests/test_world_fused.py --write``. Each
+drone-major arrays) that ``quadrace.substep`` replaced (its C++ kernel and its numpy step), with
+``python tests/test_world_fused.py --write`` at that commit. Each
 case flies a few drones on the circle track with seeded random actions hard enough to crash into gates and the
 ground (drones reset), randomized plants, the delay line, a gust region, PX4's rate loop and direct rotor commands.
+The new steps sum a few products in another order (rounding, ~1e-16 a step); the flights stay within 1e-12.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from quadrace import substep
 from quadrace.env import EnvConfig, QuadRaceVectorEnv
 from quadrace.rate_controller import PX4RateLoop
 from quadrace.sim import RegionForce
@@ -89,17 +92,26 @@ def reference():
         return {k: z[k] for k in z.files}
 
 
+@pytest.mark.parametrize("step", ["native", "numpy"])
 @pytest.mark.parametrize("name", [*CASES, "rotor_commands"])
-def test_fused_step_reproduces_recorded_world(reference, name):
+def test_fused_step_reproduces_recorded_world(reference, name, step, monkeypatch):
+    """Both implementations of the substep (the C++ kernel where built, and numpy) fly the recorded world."""
+    if step == "numpy":
+        monkeypatch.setattr(substep, "core", None)
+    elif substep.core is None:
+        pytest.skip("the C++ substep (quadrace._substep) is not built here")
     got = record_rotor_commands() if name == "rotor_commands" else record(name)
     for key, value in got.items():
         ref = reference[f"{name}/{key}"]
         assert value.shape == ref.shape, key
         if key == "crashes":
             assert np.array_equal(value, ref), key
-        else:
-            err = np.max(np.abs(value - ref))
-            assert err <= TOL, f"{name}/{key}: max |new - recorded| = {err:.3g}"
+            continue
+        # relative to the size where that exceeds 1: rotor speeds are ~1e3 rad/s, where 1e-12 is a few ulps
+        err = np.max(np.abs(value - ref) / np.maximum(np.abs(ref), 1.0))
+        assert err <= TOL, f"{name}/{key}: max |new - recorded| / max(|recorded|, 1) = {err:.3g}"
+        if key == "states":  # positions, attitudes, velocities and body rates: within 1e-12 absolute
+            assert np.max(np.abs(value - ref)[..., :13]) <= TOL, key
 
 
 def test_reference_flies_through_crashes_and_resets(reference):
