@@ -308,8 +308,9 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         self._measured[rows] = m
         return self._measured
 
-    def _observe(self, idx: np.ndarray | None = None) -> np.ndarray:
-        """Observations (B, obs_dim) of what the policy measures; ``idx``: only those drones were re-measured."""
+    def _observe(self, idx: np.ndarray | None = None, R: np.ndarray | None = None) -> np.ndarray:
+        """Observations (B, obs_dim) of what the policy measures; ``idx``: only those drones were re-measured;
+        ``R`` (B, 3, 3): the true attitude's rotation matrices when already computed (used without noise)."""
         if not np.any(self.noise_std):
             self._measured = None
             s = self.sim
@@ -317,7 +318,8 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         else:
             m = self._measure(idx)
             p, q, v, w = m[:, :3], m[:, 3:7], m[:, 7:10], m[:, 10:13]
-        return self.task.observation(self.gate_idx, p, quat_to_matrix(q), v, w)
+            R = None
+        return self.task.observation(self.gate_idx, p, quat_to_matrix(q) if R is None else R, v, w)
 
     def sanitize_action(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(B, 4) any -> (clean action (B, 4) float64, non-finite mask (B,), clipped mask (B,))."""
@@ -343,7 +345,8 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         pending = self._pending_reset.copy()  # NEXT_STEP: these drones ended last step; reset below, not scored
         crash = np.where(pending, 0, crash)
         crashed = crash > 0
-        res = self.task.step(self.gate_idx, self.start_gate, p_prev, p, quat_to_matrix(q), v, w, crashed)
+        R = quat_to_matrix(q)
+        res = self.task.step(self.gate_idx, self.start_gate, p_prev, p, R, v, w, crashed)
         reward, finished = res.reward, res.finished & ~pending
         if self.cfg.action_rate_penalty:
             jump = (a - self.prev_action) / self._half_range
@@ -365,7 +368,7 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
             "action_nonfinite": bad,
             "action_clipped": clipped,
         }
-        obs = self._observe()
+        obs = self._observe(R=R)
         if np.any(done):
             info.update({
                 "episode_end": done.copy(), "episode_return": self.ep_return.copy(),
