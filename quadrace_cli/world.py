@@ -18,7 +18,8 @@ from quadrace.command_support import FiniteFloatRange, friendly_errors
 @click.option("--json", "as_json", is_flag=True, help="print one JSON object")
 @friendly_errors
 def bench_env(drones: int, seconds: float, model: str, track: str, as_json: bool) -> None:
-    """Control steps/s and physics steps/s of the batched env (random actions)."""
+    """Control steps/s and physics steps/s of the batched env (random actions), beside mj_step alone on the same
+    model in the same run (ratio_to_mujoco: the env's world steps/s over MuJoCo's; the two take turns)."""
     from quadrace.bench import bench_env as run
 
     result = run(num_drones=drones, seconds=seconds, model=model, track=track)
@@ -26,7 +27,8 @@ def bench_env(drones: int, seconds: float, model: str, track: str, as_json: bool
         click.echo(json.dumps(result))
     else:
         for k, v in result.items():
-            click.echo(f"{k:>22}: {v:,.1f}" if isinstance(v, float) else f"{k:>22}: {v}")
+            text = f"{v:.3f}" if k == "ratio_to_mujoco" else f"{v:,.1f}" if isinstance(v, float) else v
+            click.echo(f"{k:>30}: {text}")
 
 
 @click.group()

@@ -112,8 +112,9 @@ def test_cli_track_show_and_bench_json(tmp_path):
     res = CliRunner().invoke(main, ["bench", "env", "--drones", "4", "--seconds", "0.2", "--json"])
     assert res.exit_code == 0
     row = json.loads(res.output)
-    assert {"ctrl_steps_per_s", "physics_steps_per_s", "drones", "model"} <= set(row)
-    assert row["drones"] == 4 and row["ctrl_steps_per_s"] > 0
+    assert {"ctrl_steps_per_s", "physics_steps_per_s", "drones", "model", "ratio_to_mujoco"} <= set(row)
+    assert row["drones"] == 4 and row["ctrl_steps_per_s"] > 0 and row["mujoco_alone_world_steps_per_s"] > 0
+    assert row["ratio_to_mujoco"] == pytest.approx(row["world_steps_per_s"] / row["mujoco_alone_world_steps_per_s"])
 
 
 def test_a_built_in_config_by_name_is_the_checkout_file():
