@@ -55,7 +55,7 @@ def bench_env(num_drones: int = 256, seconds: float = 10.0, model: str = "realis
         "drones": num_drones,
         "model": model,
         "track": track,
-        "substep": "C++" if sim._sub.native else "numpy",
+        "substep": _substep_kind(sim),
         "seconds": round(env_s, 3),
         "ctrl_steps_per_s": ctrl,
         "physics_steps_per_s": ctrl * sim.substeps,
@@ -65,3 +65,10 @@ def bench_env(num_drones: int = 256, seconds: float = 10.0, model: str = "realis
         "episodes_reset": resets,
         "substeps": sim.substeps,
     }
+
+
+def _substep_kind(sim) -> str:
+    """Which physics substep ran: the C++ kernel, the numpy step, or (a world from before quadrace.substep) the
+    per-substep numpy calls."""
+    sub = getattr(sim, "_sub", None)
+    return "per-substep numpy" if sub is None else "C++" if sub.native else "numpy"

@@ -15,13 +15,17 @@ from quadrace.command_support import FiniteFloatRange, friendly_errors
               help="wall time to run")
 @click.option("--model", default="realistic", show_default=True, help="aero model: nominal|realistic")
 @click.option("--track", default="circle", show_default=True)
+@click.option("--numpy-step", is_flag=True, help="the world's numpy substep even where its C++ one is built")
 @click.option("--json", "as_json", is_flag=True, help="print one JSON object")
 @friendly_errors
-def bench_env(drones: int, seconds: float, model: str, track: str, as_json: bool) -> None:
+def bench_env(drones: int, seconds: float, model: str, track: str, numpy_step: bool, as_json: bool) -> None:
     """Control steps/s and physics steps/s of the batched env (random actions), beside mj_step alone on the same
     model in the same run (ratio_to_mujoco: the env's world steps/s over MuJoCo's; the two take turns)."""
+    from quadrace import substep
     from quadrace.bench import bench_env as run
 
+    if numpy_step:
+        substep.core = None  # every Substeps made from here on (this process) runs numpy
     result = run(num_drones=drones, seconds=seconds, model=model, track=track)
     if as_json:
         click.echo(json.dumps(result))

@@ -105,7 +105,7 @@ def test_cli_exits_nonzero_with_message(args, needle):
     assert needle in res.output
 
 
-def test_cli_track_show_and_bench_json(tmp_path):
+def test_cli_track_show_and_bench_json(tmp_path, monkeypatch):
     out = tmp_path / "t.png"
     res = CliRunner().invoke(main, ["track", "show", "splits", "--out", str(out)])
     assert res.exit_code == 0 and out.stat().st_size > 10_000
@@ -115,6 +115,11 @@ def test_cli_track_show_and_bench_json(tmp_path):
     assert {"ctrl_steps_per_s", "physics_steps_per_s", "drones", "model", "ratio_to_mujoco"} <= set(row)
     assert row["drones"] == 4 and row["ctrl_steps_per_s"] > 0 and row["mujoco_alone_world_steps_per_s"] > 0
     assert row["ratio_to_mujoco"] == pytest.approx(row["world_steps_per_s"] / row["mujoco_alone_world_steps_per_s"])
+    from quadrace import substep
+
+    monkeypatch.setattr(substep, "core", substep.core)  # --numpy-step switches it off for the process
+    res = CliRunner().invoke(main, ["bench", "env", "--drones", "2", "--seconds", "0.1", "--numpy-step", "--json"])
+    assert res.exit_code == 0 and json.loads(res.output)["substep"] == "numpy"
 
 
 def test_a_built_in_config_by_name_is_the_checkout_file():
