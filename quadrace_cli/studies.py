@@ -31,6 +31,19 @@ def _agent_run_lists(runs: tuple[str, ...]) -> dict[str, list[str]]:
     return parsed
 
 
+def _cell_runs(runs: tuple[str, ...]) -> dict[tuple[str, str], list[str]]:
+    """--run AGENT:TRACK=RUN, repeatable per cell (its seeds) -> {(agent, track): [folders]}."""
+    parsed: dict[tuple[str, str], list[str]] = {}
+    for r in runs:
+        try:
+            left, folder = r.split("=", 1)
+            agent, track = left.split(":")
+        except ValueError:
+            raise ConfigError(f"--run must be AGENT:TRACK=RUN, got {r!r}") from None
+        parsed.setdefault((agent, track), []).append(folder)
+    return parsed
+
+
 def _quick_out(out: str, name: str) -> str:
     """``--quick`` writes beside the full study, not over it (a quick table has other settings)."""
     return f"runs/study_{name}_quick" if out == f"runs/study_{name}" else out
@@ -46,8 +59,16 @@ def study() -> None:
 
 @study.command("table1")
 @click.option("--out", default="runs/study_table1", show_default=True)
+@click.option("--protocol", type=click.Choice(["paper", "nominal"]), default="paper", show_default=True,
+              help="paper: realistic world, several seeds per learned cell, gust in +x, -x, +y, -y, AC-MPC - AC-MLP "
+              "difference with its 95 % interval; nominal: nominal world, one run per cell, gust +x")
 @click.option("--run", "runs", multiple=True, metavar="AGENT:TRACK=RUN",
-              help="a learned controller's run folder, e.g. acmpc:horizontal=runs/h_mpc (repeat per cell)")
+              help="a learned controller's run folder, e.g. acmpc:horizontal=runs/h_mpc (repeat per cell; paper "
+              "protocol: repeat per seed, runs trained on the nominal world from a 1 m start cube)")
+@click.option("--gust-directions", default=None, help="paper protocol: comma-separated gust directions "
+              "[+x,-x,+y,-y]")
+@click.option("--allow-off-protocol-runs", is_flag=True, help="paper protocol: fly learned runs trained on another "
+              "world, start cube or track too (the table names them)")
 @click.option("--episodes", default=10_000, show_default=True, help="starts per cell (the paper: 10,000)")
 @click.option("--start-cube", default=3.0, show_default=True, help="m, side of the start cube (the paper: 3 m)")
 @click.option("--thrust-margin", default=0.8, show_default=True, help="of the MPC baselines' reference")
@@ -63,12 +84,15 @@ def study() -> None:
 @click.option("--quick", is_flag=True, help=QUICK_HELP + "2 starts per cell, 8 planner nodes per segment "
               "[--out runs/study_table1_quick]")
 @friendly_errors
-def study_table1(out: str, runs: tuple[str, ...], episodes: int, start_cube: float, thrust_margin: float,
+def study_table1(out: str, protocol: str, runs: tuple[str, ...], gust_directions: str | None,
+                 allow_off_protocol_runs: bool, episodes: int, start_cube: float, thrust_margin: float,
                  rate_margin: float, gate_tol: float, only: str | None, chunk: int, fresh: bool, nproc: int,
                  tracking, l1_unmatched_ff: bool, quick: bool) -> None:
     """Table I: success rate and speed of AC-MLP, MPC, L1-MPC, AC-MPC on Horizontal, Vertical, Vertical + gust.
 
-    The tracking options set both model-based rows (an --out holds one setting: a new one needs its own --out)."""
+    The tracking options set both model-based rows (an --out holds one setting: a new one needs its own --out).
+    An --out holds one protocol (its settings); a killed study resumes with the same command, and a seed added
+    later (one more --run) flies only its own cells."""
     import os
     import sys
 
@@ -85,14 +109,18 @@ def study_table1(out: str, runs: tuple[str, ...], episodes: int, start_cube: flo
 
         ctx = init_from_env()
 
-    parsed = {}
-    for r in runs:
-        try:
-            left, folder = r.split("=", 1)
-            agent, track = left.split(":")
-        except ValueError:
-            raise ConfigError(f"--run must be AGENT:TRACK=RUN, got {r!r}") from None
-        parsed[(agent, track)] = folder
+    parsed = _cell_runs(runs)
+    if protocol == "nominal":
+        if allow_off_protocol_runs:
+            raise ConfigError("--allow-off-protocol-runs is a --protocol paper option")
+        several = {f"{a}:{t}": f for (a, t), f in parsed.items() if len(f) > 1}
+        if several:
+            raise ConfigError(f"--protocol nominal takes one --run per cell, got several: {several}")
+    directions = None
+    if gust_directions is not None:
+        directions = [d.strip() for d in gust_directions.split(",") if d.strip()]
+        if protocol == "nominal":
+            raise ConfigError("--gust-directions is a --protocol paper option (the nominal protocol: +x)")
     from acmpc.baselines.l1_adaptive import L1Settings
 
     nodes = 20
@@ -101,8 +129,8 @@ def study_table1(out: str, runs: tuple[str, ...], episodes: int, start_cube: flo
     res = run_table1(out, parsed, episodes=episodes, start_cube=start_cube, thrust_margin=thrust_margin,
                      rate_margin=rate_margin, gate_tol=gate_tol, chunk=chunk, nodes=nodes,
                      only=only.split(",") if only else None, fresh=fresh, log=click.echo, ctx=ctx,
-                     tracking=tracking,
-                     l1=L1Settings(unmatched_ff=True) if l1_unmatched_ff else None)
+                     tracking=tracking, l1=L1Settings(unmatched_ff=True) if l1_unmatched_ff else None,
+                     protocol=protocol, gust_directions=directions, allow_off_protocol=allow_off_protocol_runs)
     if ctx is not None:
         from acmpc.distributed import shutdown
 

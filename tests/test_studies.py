@@ -13,7 +13,8 @@ def test_table1_tiny_writes_its_table_and_resumes_without_recomputing(tmp_path):
     from acmpc.studies.table1 import CONTROLLERS, SETTINGS, run_table1
 
     out = tmp_path / "t1"
-    kw = {"episodes": 2, "start_cube": 0.5, "chunk": 2, "only": ["mpc"], "nodes": 8, "log": lambda *_: None}
+    kw = {"episodes": 2, "start_cube": 0.5, "chunk": 2, "only": ["mpc"], "nodes": 8, "log": lambda *_: None,
+          "protocol": "nominal"}
     res = run_table1(out, {}, **kw)
     cells = json.loads((out / "table1.json").read_text())["cells"]
     assert set(cells) == {f"mpc/{s}" for s in SETTINGS}
@@ -36,7 +37,8 @@ def test_table1_tracking_settings_reach_the_model_based_cells_and_are_part_of_th
     from acmpc.baselines.tracking_mpc import TrackingSettings
     from acmpc.studies.table1 import run_table1
 
-    kw = {"episodes": 1, "start_cube": 0.5, "chunk": 1, "only": ["mpc"], "nodes": 8, "log": lambda *_: None}
+    kw = {"episodes": 1, "start_cube": 0.5, "chunk": 1, "only": ["mpc"], "nodes": 8, "log": lambda *_: None,
+          "protocol": "nominal"}
     loop = TrackingSettings(model="ctbr_loop", thrust_fraction=0.95, thrust_lead=0.033)
     res = run_table1(tmp_path / "loop", {}, tracking=loop, **kw)
     assert {c["mpc_model"] for c in res["cells"].values()} == {"ctbr_loop"}
@@ -62,6 +64,223 @@ def test_gust_acts_only_inside_its_band():
         sim.step(np.tile([9.81, 0, 0, 0], (2, 1)))
     v = sim.qvel[:, :3]
     assert v[0, 0] > 0.2 * 11.5 / 0.752 * 0.5 and abs(v[1, 0]) < 1e-6  # +x push in the band, none above it
+
+
+def _spy_evaluations(monkeypatch, fake=None):
+    """Record every evaluate_controller call of a study (and fly it, or return ``fake(name, **kw)``)."""
+    import acmpc.evaluate as ev
+
+    calls, real = [], ev.evaluate_controller
+
+    def spy(name, **kw):
+        calls.append({"name": name, **kw})
+        return fake(name, **kw) if fake else real(name, **kw)
+
+    monkeypatch.setattr(ev, "evaluate_controller", spy)
+    return calls
+
+
+def _fake_summary(name, **kw):
+    return {"success_rate": 0.5, "mean_speed": 1.0, "lap_time_mean": None, "gates_passed_mean": 1.0, "crashes": {},
+            "mpc_failures": 0, "controller_ms_per_step": 0.1, "episodes": kw["episodes"],
+            "aero_model": kw["aero"] or "nominal", "start_cube": kw["start_cube"]}
+
+
+def test_table1_paper_protocol_settings_reach_every_cell_and_seeds_resume(tmp_path, monkeypatch):
+    """The default protocol: every cell (model-based and each seed's) flown on the realistic world from the 3 m
+    cube, the gust along each of +x, -x, +y, -y; each cell records them; a rerun flies nothing, one more seed
+    flies only its own cells, and the table gives each seed's value and their mean +- std. (The learned cells
+    are flown for real; the model-based ones' evaluations are recorded and answered, their planner left out.)"""
+    import numpy as np
+
+    import acmpc.evaluate as ev
+    import acmpc.studies.table1 as t1
+    from acmpc.studies.table1 import GUST_DIRECTIONS, run_table1
+
+    tmp_path = tmp_path.resolve()  # (the cells name their runs resolved)
+    h0, h1, v0 = (_tiny_run(tmp_path / n, seed=i, track=t)
+                  for n, i, t in (("h0", 0, "horizontal"), ("h1", 1, "horizontal"), ("v0", 0, "vertical")))
+    real = ev.evaluate_controller
+    calls = _spy_evaluations(monkeypatch, lambda name, **kw: (
+        _fake_summary(name, **kw) if name in ("mpc", "l1mpc") else real(name, **kw)))
+    monkeypatch.setattr(t1, "_references", lambda *a: {"horizontal": ("h.npz", 3.0), "vertical": ("v.npz", 4.0)})
+    kw = {"episodes": 2, "chunk": 2, "log": lambda *_: None}
+    runs = {("acmlp", "horizontal"): [h0], ("acmlp", "vertical"): [v0]}
+    res = run_table1(tmp_path / "t", runs, **kw)
+    s = res["settings"]
+    assert s["protocol"] == "paper" and s["world"] == "realistic" and s["start_cube"] == 3.0
+    assert s["gust"] == {"force_n": 11.5, "z": [8.0, 10.0], "directions": ["+x", "-x", "+y", "-y"]}
+    assert s["training"] == {"aero_model": "nominal", "start_cube": 1.0, "randomize": None}
+    gusts = [f"vertical_gust{d}" for d in GUST_DIRECTIONS]
+    want = {f"{c}/{g}" for c in ("mpc", "l1mpc") for g in ("horizontal", "vertical", *gusts)}
+    want |= {f"acmlp/horizontal/{h0}"} | {f"acmlp/{g}/{v0}" for g in ("vertical", *gusts)}
+    assert set(res["cells"]) == want and len(calls) == len(want)  # no acmpc run given: its cells left out
+    for call in calls:  # what evaluate_controller was asked for
+        assert call["aero"] == "realistic" and call["start_cube"] == 3.0 and call["episodes"] == 2
+    forces = sorted(tuple(c["env_overrides"]["disturbances"][0].force) for c in calls if c["env_overrides"])
+    assert forces == sorted(3 * [tuple(11.5 * x for x in d) for d in GUST_DIRECTIONS.values()])
+    for key, c in res["cells"].items():  # what each cell was flown on (the summary's world) and records
+        assert c["protocol"] == "paper" and c["aero_model"] == "realistic" and c["start_cube"] == 3.0, key
+        assert f"/{c['setting']}" in key
+        if c["gust"]:
+            assert c["gust_force"] == [11.5 * x for x in GUST_DIRECTIONS[c["gust"]]]
+            assert c["setting"] == f"vertical_gust{c['gust']}"
+        else:
+            assert c["setting"] in ("horizontal", "vertical")
+        if key.startswith("acmlp"):
+            assert c["train_aero_model"] == "nominal" and c["train_start_cube"] == 1.0 and c["seed"] == 0
+            assert c["off_protocol"] == [] and c["samples"] == 40
+    # resume: nothing flown again; a seed given later flies only its own cells
+    calls.clear()
+    run_table1(tmp_path / "t", runs, **kw)
+    assert calls == []
+    res = run_table1(tmp_path / "t", {**runs, ("acmlp", "horizontal"): [h0, h1]}, **kw)
+    assert [(c["name"], c["run"]) for c in calls] == [("acmlp", h1)] and len(res["cells"]) == len(want) + 1
+    sr = [100 * res["cells"][f"acmlp/horizontal/{r}"]["success_rate"] for r in (h0, h1)]
+    row = next(line for line in res["markdown"].splitlines() if line.startswith("| Horizontal | AC-MLP |"))
+    assert f"| {sr[0]:.2f} (s0) / {sr[1]:.2f} (s1) | {np.mean(sr):.2f} +- {np.std(sr, ddof=1):.2f} |" in row
+    assert "| 74.78 | 7.74 |" in row
+    note = res["markdown"].splitlines()[-1]
+    assert "realistic world" in note and "3.0 m cube" in note and "2 starts" in note and "+x, -x, +y, -y" in note
+    assert "AC-MLP horizontal 2" in note and "AC-MLP vertical 1" in note
+    assert "| Vertical + gust, mean of +x, -x, +y, -y | MPC |  | 50.00 |  | 1.00 | 0 | 6.44 |" in res["markdown"]
+    with pytest.raises(ConfigError, match="other settings"):
+        run_table1(tmp_path / "t", {}, **{**kw, "protocol": "nominal"})
+
+
+def test_table1_paper_protocol_refuses_runs_trained_off_protocol(tmp_path, monkeypatch):
+    """A learned run trained on the realistic world, from a 3 m cube, on another track or of another agent is
+    refused by name (run, field, value) before anything is flown, through the CLI with exit 2; with
+    --allow-off-protocol-runs it is flown and the table names it."""
+    from click.testing import CliRunner
+
+    import acmpc.studies.table1 as t1
+    from cli import main
+
+    tmp_path = tmp_path.resolve()  # (the cells name their runs resolved)
+    ok = _tiny_run(tmp_path / "ok", track="horizontal")
+    real = _tiny_run(tmp_path / "real", track="horizontal", aero_model="realistic")
+    cube = _tiny_run(tmp_path / "cube", track="horizontal", start_cube=3.0)
+    hover = _tiny_run(tmp_path / "hover")
+    calls = _spy_evaluations(monkeypatch, _fake_summary)
+    monkeypatch.setattr(t1, "_references", lambda *a: {"horizontal": ("h.npz", 1.0), "vertical": ("v.npz", 1.0)})
+    kw = {"episodes": 2, "only": ["acmlp"], "log": lambda *_: None}
+    for run, what in ((real, "aero_model = 'realistic'"), (cube, "start_cube = 3.0"), (hover, "track = 'hover'")):
+        with pytest.raises(ConfigError, match=what) as err:
+            t1.run_table1(tmp_path / "t", {("acmlp", "horizontal"): [ok, run]}, **kw)
+        assert run in str(err.value) and "checkpoint.pt" in str(err.value) and "--allow-off-protocol-runs" in str(
+            err.value)
+    with pytest.raises(ConfigError, match="agent is acmlp, not acmpc"):
+        t1.run_table1(tmp_path / "t", {("acmpc", "horizontal"): [ok]}, **kw)
+    assert calls == [] and not (tmp_path / "t").exists()
+    res = CliRunner().invoke(main, ["study", "table1", "--out", str(tmp_path / "t"), "--episodes", "2", "--only",
+                                    "acmlp", "--run", f"acmlp:horizontal={cube}"])
+    assert res.exit_code == 2 and "start_cube = 3.0" in res.output and cube in res.output
+    res = t1.run_table1(tmp_path / "t", {("acmlp", "horizontal"): [ok, cube]}, allow_off_protocol=True, **kw)
+    assert len(calls) == 2 and res["cells"][f"acmlp/horizontal/{cube}"]["off_protocol"] == [["start_cube", 3.0, 1.0]]
+    assert "Runs trained off the protocol (--allow-off-protocol-runs): cube: start_cube 3.0 (protocol 1.0)" in res[
+        "markdown"]
+    assert "Runs trained off" not in t1.run_table1(tmp_path / "t", {("acmlp", "horizontal"): [ok]}, **kw)["markdown"]
+
+
+def test_table1_difference_interval_on_given_numbers():
+    """Welch's t interval over seeds (checked against scipy's t-test and by hand), Newcombe's score interval over
+    starts (his published example), and which one difference_interval takes."""
+    import numpy as np
+    from scipy import stats
+
+    from acmpc.studies.table1 import difference_interval, newcombe_interval, welch_interval, wilson_interval
+
+    a, b = [0.90, 0.85, 0.95], [0.70, 0.80, 0.74]
+    d, lo, hi = welch_interval(a, b)
+    ref = stats.ttest_ind(a, b, equal_var=False).confidence_interval(0.95)
+    assert d == pytest.approx(0.9 - 0.7466666666666667) and (lo, hi) == pytest.approx((ref.low, ref.high))
+    va, vb = np.var(a, ddof=1) / 3, np.var(b, ddof=1) / 3  # by hand: Welch-Satterthwaite df, t quantile
+    df = (va + vb) ** 2 / (va**2 / 2 + vb**2 / 2)
+    assert hi - d == pytest.approx(stats.t.ppf(0.975, df) * np.sqrt(va + vb))
+    assert welch_interval([0.5, 0.5], [0.25, 0.25]) == (0.25, 0.25, 0.25)
+    # Newcombe (1998), Stat. Med. 17: 56/70 - 48/80, method 10: 0.0524 to 0.3339; Wilson 0/10: 0 to 0.2775
+    d, lo, hi = newcombe_interval(56, 70, 48, 80)
+    assert (round(d, 4), round(lo, 4), round(hi, 4)) == (0.2, 0.0524, 0.3339)
+    assert wilson_interval(0, 10)[0] == pytest.approx(0.0, abs=1e-12)
+    assert round(wilson_interval(0, 10)[1], 4) == 0.2775
+    two = difference_interval(a, b, [100] * 3, [100] * 3)
+    assert two["method"] == "welch" and (two["lower"], two["upper"]) == pytest.approx((ref.low, ref.high))
+    one = difference_interval([0.8], [0.6], [70], [80])  # one seed per agent: over the starts
+    assert one["method"] == "wilson" and (one["lower"], one["upper"]) == newcombe_interval(56, 70, 48, 80)[1:]
+    mixed = difference_interval([0.8], [0.6, 0.6], [70], [40, 40])
+    assert mixed["method"] == "wilson" and mixed["difference"] == pytest.approx(0.2)
+
+
+def test_table1_paper_table_shows_each_seed_its_mean_and_std_and_the_difference():
+    """format_table1 on given numbers: each seed's value, mean +- sample std over seeds, the paper's beside, the
+    AC-MPC - AC-MLP row with its Welch interval, the gust mean per seed, a note naming how it was flown."""
+    import numpy as np
+
+    from acmpc.studies.table1 import GUST_DIRECTIONS, format_table1, welch_interval
+
+    dirs = list(GUST_DIRECTIONS)
+    settings = {"protocol": "paper", "world": "realistic", "episodes": 100, "start_cube": 3.0, "thrust_margin": 0.8,
+                "rate_margin": 0.8, "gate_tol": 0.05, "seed": 12345,
+                "gust": {"force_n": 11.5, "z": [8.0, 10.0], "directions": dirs},
+                "training": {"aero_model": "nominal", "start_cube": 1.0, "randomize": None}}
+    sr = {"acmpc": [0.9, 0.8, 0.85], "acmlp": [0.7, 0.75, 0.6]}
+    cells, runs = {}, {}
+    for agent, rates in sr.items():
+        runs[f"{agent}:horizontal"] = [f"/r/{agent}{i}" for i in range(3)]
+        runs[f"{agent}:vertical"] = [f"/r/{agent}v{i}" for i in range(2)]
+        for i, r in enumerate(rates):
+            cells[f"{agent}/horizontal//r/{agent}{i}"] = {"success_rate": r, "mean_speed": 5.0 + i, "episodes": 100,
+                                                          "seed": i, "run": f"/r/{agent}{i}"}
+        for i in range(2):
+            for k, d in enumerate(dirs):
+                cells[f"{agent}/vertical_gust{d}//r/{agent}v{i}"] = {
+                    "success_rate": 0.1 * k + 0.05 * i, "mean_speed": 1.0, "episodes": 100, "seed": i}
+    md = format_table1({"settings": settings, "cells": cells, "runs": runs, "references": {}})
+    lines = md.splitlines()
+    row = next(line for line in lines if line.startswith("| Horizontal | AC-MPC |"))
+    assert "| 90.00 (s0) / 80.00 (s1) / 85.00 (s2) | 85.00 +- 5.00 | 5.00 (s0) / 6.00 (s1) / 7.00 (s2) |" in row
+    assert "| 6.00 +- 1.00 | 90.37 | 6.51 |" in row
+    d, lo, hi = welch_interval(sr["acmpc"], sr["acmlp"])
+    diff = next(line for line in lines if line.startswith("| Horizontal | **AC-MPC - AC-MLP**"))
+    assert f"{100 * d:+.2f} [{100 * lo:+.2f}, {100 * hi:+.2f}] (Welch t, 3 vs 3 seeds)" in diff
+    assert "| +15.59 |" in diff
+    mean = next(line for line in lines if line.startswith("| Vertical + gust, mean of +x, -x, +y, -y | AC-MLP |"))
+    per_seed = [np.mean([0.1 * k + 0.05 * i for k in range(4)]) for i in range(2)]
+    assert f"{100 * per_seed[0]:.2f} (s0) / {100 * per_seed[1]:.2f} (s1)" in mean and "| 6.5 | 10.67 |" in mean
+    assert next(line for line in lines if line.startswith("| Vertical | **AC-MPC")).count("| - |") == 1  # none flown
+    assert "Welch t over the seeds' values" in lines[-1] and "realistic world" in lines[-1]
+
+
+def test_table1_nominal_protocol_is_todays_study_and_resumes_its_result_folders(tmp_path, monkeypatch):
+    """--protocol nominal: today's settings (no protocol key: the shipped docs/results_data/table1.json resumes
+    without flying a cell) and today's table; the paper-only options are refused there."""
+    from pathlib import Path
+
+    from click.testing import CliRunner
+
+    import acmpc.studies.table1 as t1
+    from cli import main
+
+    shipped = Path(__file__).resolve().parents[1] / "docs" / "results_data" / "table1.json"
+    (tmp_path / "old").mkdir()
+    (tmp_path / "old" / "table1.json").write_text(shipped.read_text())
+    calls = _spy_evaluations(monkeypatch, _fake_summary)
+    monkeypatch.setattr(t1, "_references", lambda *a: {"horizontal": ("h.npz", 3.0), "vertical": ("v.npz", 4.0)})
+    res = t1.run_table1(tmp_path / "old", {}, protocol="nominal", only=["mpc", "l1mpc"], log=lambda *_: None)
+    assert calls == [] and set(res["settings"]) == {"episodes", "start_cube", "thrust_margin", "rate_margin",
+                                                   "gate_tol", "seed", "gust"}
+    assert res["markdown"].startswith("| controller | Horizontal SR % | v m/s | Vertical SR % |")
+    assert "| MPC (ours) | 73.91 | 9.25 | 71.31 |" in res["markdown"] and "nominal world" in res["markdown"]
+    with pytest.raises(ConfigError, match="other settings"):  # the paper protocol is another table
+        t1.run_table1(tmp_path / "old", {}, only=["mpc"], log=lambda *_: None)
+    for args, msg in ((["--gust-directions", "+y"], "--gust-directions is a --protocol paper option"),
+                      (["--allow-off-protocol-runs"], "--allow-off-protocol-runs is a --protocol paper option"),
+                      (["--run", "acmlp:horizontal=a", "--run", "acmlp:horizontal=b"], "one --run per cell")):
+        out = CliRunner().invoke(main, ["study", "table1", "--protocol", "nominal", *args])
+        assert out.exit_code == 2 and msg in out.output, out.output
+    out = CliRunner().invoke(main, ["study", "table1", "--gust-directions", "+z", "--out", str(tmp_path / "z")])
+    assert out.exit_code == 2 and "gust direction '+z'" in out.output
 
 
 def test_timing_tiny_schema_and_resume(tmp_path):
@@ -122,12 +341,12 @@ def test_timing_time_to_success_reads_the_first_iteration_at_the_level_per_seed(
     assert res.exit_code != 0 and "STUDY_JSON:ARM" in res.output
 
 
-def _tiny_run(folder, seed=0, iterations=1, resume=False):
+def _tiny_run(folder, seed=0, iterations=1, resume=False, **kw):
     from acmpc.config import TrainConfig
     from acmpc.ppo import Trainer
 
-    cfg = TrainConfig(track="hover", agent="acmlp", drones=4, n_steps=10, iterations=iterations, hidden=[16, 16],
-                      minibatch_size=40, epochs=1, seed=seed)
+    cfg = TrainConfig(**{"track": "hover", "agent": "acmlp", "drones": 4, "n_steps": 10, "iterations": iterations,
+                         "hidden": [16, 16], "minibatch_size": 40, "epochs": 1, "seed": seed, **kw})
     Trainer(cfg, folder, resume=resume, quiet=True).train(progress=False)
     return str(folder)
 
