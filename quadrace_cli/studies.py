@@ -58,7 +58,7 @@ def study() -> None:
 
 
 @study.command("table1")
-@click.option("--out", default="runs/study_table1", show_default=True)
+@click.option("--out", default=None, help="[runs/study_table1_paper; --protocol nominal: runs/study_table1]")
 @click.option("--protocol", type=click.Choice(["paper", "nominal"]), default="paper", show_default=True,
               help="paper: realistic world, several seeds per learned cell, gust in +x, -x, +y, -y, AC-MPC - AC-MLP "
               "difference with its 95 % interval; nominal: nominal world, one run per cell, gust +x")
@@ -82,9 +82,9 @@ def study() -> None:
 @tracking_mpc_options
 @click.option("--l1-unmatched-ff", is_flag=True, help="L1-MPC in mode B (docs/baselines.md) [mode A]")
 @click.option("--quick", is_flag=True, help=QUICK_HELP + "2 starts per cell, 8 planner nodes per segment "
-              "[--out runs/study_table1_quick]")
+              "[--out runs/study_table1_paper_quick; --protocol nominal: runs/study_table1_quick]")
 @friendly_errors
-def study_table1(out: str, protocol: str, runs: tuple[str, ...], gust_directions: str | None,
+def study_table1(out: str | None, protocol: str, runs: tuple[str, ...], gust_directions: str | None,
                  allow_off_protocol_runs: bool, episodes: int, start_cube: float, thrust_margin: float,
                  rate_margin: float, gate_tol: float, only: str | None, chunk: int, fresh: bool, nproc: int,
                  tracking, l1_unmatched_ff: bool, quick: bool) -> None:
@@ -109,6 +109,8 @@ def study_table1(out: str, protocol: str, runs: tuple[str, ...], gust_directions
 
         ctx = init_from_env()
 
+    name = "table1" if protocol == "nominal" else "table1_paper"  # (the nominal protocol's folder as it was)
+    out = out or f"runs/study_{name}"
     parsed = _cell_runs(runs)
     if protocol == "nominal":
         if allow_off_protocol_runs:
@@ -125,7 +127,7 @@ def study_table1(out: str, protocol: str, runs: tuple[str, ...], gust_directions
 
     nodes = 20
     if quick:
-        out, episodes, chunk, nodes = _quick_out(out, "table1"), 2, 2, 8
+        out, episodes, chunk, nodes = _quick_out(out, name), 2, 2, 8
     res = run_table1(out, parsed, episodes=episodes, start_cube=start_cube, thrust_margin=thrust_margin,
                      rate_margin=rate_margin, gate_tol=gate_tol, chunk=chunk, nodes=nodes,
                      only=only.split(",") if only else None, fresh=fresh, log=click.echo, ctx=ctx,

@@ -148,6 +148,20 @@ def test_table1_paper_protocol_settings_reach_every_cell_and_seeds_resume(tmp_pa
         run_table1(tmp_path / "t", {}, **{**kw, "protocol": "nominal"})
 
 
+def _trained_as(run, folder, **config):
+    """A copy of the run folder ``run`` whose checkpoint says it was trained with ``config`` (a run trained so,
+    without the training)."""
+    import shutil
+
+    from acmpc.checkpoint import load_checkpoint, save_checkpoint
+
+    shutil.copytree(run, folder)
+    ckpt = load_checkpoint(folder)
+    ckpt["config"] = {**ckpt["config"], **config}
+    save_checkpoint(folder / "checkpoint.pt", ckpt)
+    return str(folder)
+
+
 def test_table1_paper_protocol_refuses_runs_trained_off_protocol(tmp_path, monkeypatch):
     """A learned run trained on the realistic world, from a 3 m cube, on another track or of another agent is
     refused by name (run, field, value) before anything is flown, through the CLI with exit 2; with
@@ -159,9 +173,9 @@ def test_table1_paper_protocol_refuses_runs_trained_off_protocol(tmp_path, monke
 
     tmp_path = tmp_path.resolve()  # (the cells name their runs resolved)
     ok = _tiny_run(tmp_path / "ok", track="horizontal")
-    real = _tiny_run(tmp_path / "real", track="horizontal", aero_model="realistic")
-    cube = _tiny_run(tmp_path / "cube", track="horizontal", start_cube=3.0)
-    hover = _tiny_run(tmp_path / "hover")
+    real = _trained_as(ok, tmp_path / "real", aero_model="realistic")
+    cube = _trained_as(ok, tmp_path / "cube", start_cube=3.0)
+    hover = _trained_as(ok, tmp_path / "hover", track="hover")
     calls = _spy_evaluations(monkeypatch, _fake_summary)
     monkeypatch.setattr(t1, "_references", lambda *a: {"horizontal": ("h.npz", 1.0), "vertical": ("v.npz", 1.0)})
     kw = {"episodes": 2, "only": ["acmlp"], "log": lambda *_: None}
@@ -263,17 +277,22 @@ def test_table1_nominal_protocol_is_todays_study_and_resumes_its_result_folders(
     from cli import main
 
     shipped = Path(__file__).resolve().parents[1] / "docs" / "results_data" / "table1.json"
-    (tmp_path / "old").mkdir()
-    (tmp_path / "old" / "table1.json").write_text(shipped.read_text())
+    old = tmp_path / "runs" / "study_table1"  # the study's folder as it always was
+    old.mkdir(parents=True)
+    (old / "table1.json").write_text(shipped.read_text())
     calls = _spy_evaluations(monkeypatch, _fake_summary)
     monkeypatch.setattr(t1, "_references", lambda *a: {"horizontal": ("h.npz", 3.0), "vertical": ("v.npz", 4.0)})
-    res = t1.run_table1(tmp_path / "old", {}, protocol="nominal", only=["mpc", "l1mpc"], log=lambda *_: None)
+    monkeypatch.chdir(tmp_path)
+    out = CliRunner().invoke(main, ["study", "table1", "--protocol", "nominal", "--only", "mpc,l1mpc"])
+    assert out.exit_code == 0, out.output
+    res = json.loads((old / "table1.json").read_text())
     assert calls == [] and set(res["settings"]) == {"episodes", "start_cube", "thrust_margin", "rate_margin",
                                                    "gate_tol", "seed", "gust"}
-    assert res["markdown"].startswith("| controller | Horizontal SR % | v m/s | Vertical SR % |")
-    assert "| MPC (ours) | 73.91 | 9.25 | 71.31 |" in res["markdown"] and "nominal world" in res["markdown"]
+    md = (old / "table1.md").read_text()
+    assert md.startswith("| controller | Horizontal SR % | v m/s | Vertical SR % |") and md in out.output
+    assert "| MPC (ours) | 73.91 | 9.25 | 71.31 |" in md and "nominal world" in md and "along world +x" in md
     with pytest.raises(ConfigError, match="other settings"):  # the paper protocol is another table
-        t1.run_table1(tmp_path / "old", {}, only=["mpc"], log=lambda *_: None)
+        t1.run_table1(old, {}, only=["mpc"], log=lambda *_: None)
     for args, msg in ((["--gust-directions", "+y"], "--gust-directions is a --protocol paper option"),
                       (["--allow-off-protocol-runs"], "--allow-off-protocol-runs is a --protocol paper option"),
                       (["--run", "acmlp:horizontal=a", "--run", "acmlp:horizontal=b"], "one --run per cell")):
@@ -436,11 +455,12 @@ def test_every_evaluation_study_has_a_quick_form_on_the_command_line(tmp_path, m
     monkeypatch.chdir(tmp_path)
     res = CliRunner().invoke(main, ["study", name, "--quick", *[a.replace("RUN", run) for a in args]])
     assert res.exit_code == 0, res.output
-    out = tmp_path / "runs" / f"study_{name}_quick"
+    folder = "table1_paper" if name == "table1" else name  # (table1's default protocol: the paper's)
+    out = tmp_path / "runs" / f"study_{folder}_quick"
     for f in files:
         assert (out / f).is_file(), f
     data = json.loads((out / files[0]).read_text())
-    assert data["cells"] and not (tmp_path / "runs" / f"study_{name}").exists()
+    assert data["cells"] and not (tmp_path / "runs" / f"study_{folder}").exists()
     settings = data["settings"]
     assert settings["steps"] == 5 if name == "timing" else settings["episodes"] == 2
     if name == "parameters":
