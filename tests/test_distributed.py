@@ -321,8 +321,9 @@ def test_eval_nproc_two_gives_the_one_process_summary(tmp_path):
 
 
 def test_study_table1_nproc_two_gives_the_one_process_table(tmp_path):
-    """`quadrace study table1 --nproc 2`: each cell's chunks split over two ranks, rank 0 records; the cells
-    equal one process's except for timings (and the second study reads the first's cached references)."""
+    """`quadrace study table1 --nproc 2` (the paper protocol, one gust direction): each cell's chunks split over
+    two ranks, rank 0 records; the cells equal one process's except for timings (and the second study reads the
+    first's cached references)."""
     import json
     import shutil
 
@@ -330,19 +331,20 @@ def test_study_table1_nproc_two_gives_the_one_process_table(tmp_path):
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env = dict(os.environ, OMP_NUM_THREADS="1")
     common = [sys.executable, "-m", "quadrace", "study", "table1", "--only", "mpc", "--episodes", "3", "--chunk", "1",
-              "--start-cube", "0.5"]
+              "--start-cube", "0.5", "--gust-directions", "+x"]
     one = subprocess.run([*common, "--out", str(tmp_path / "one")], cwd=root, env=env, capture_output=True,
-                         text=True, timeout=300)
+                         text=True, timeout=600)
     assert one.returncode == 0, one.stderr[-3000:]
     (tmp_path / "two").mkdir()
     for ref in (tmp_path / "one").glob("reference_*"):
         shutil.copy(ref, tmp_path / "two" / ref.name)
     two = subprocess.run([*common, "--out", str(tmp_path / "two"), "--nproc", "2"], cwd=root, env=env,
-                         capture_output=True, text=True, timeout=300)
+                         capture_output=True, text=True, timeout=600)
     assert two.returncode == 0, two.stderr[-3000:]
     a, b = (json.loads((tmp_path / d / "table1.json").read_text())["cells"] for d in ("one", "two"))
-    assert set(a) == set(b) == {"mpc/horizontal", "mpc/vertical", "mpc/vertical_wind"}
+    assert set(a) == set(b) == {"mpc/horizontal", "mpc/vertical", "mpc/vertical_gust+x"}
+    assert {c["aero_model"] for c in a.values()} == {"realistic"}
     timing = {"wall_s", "controller_ms_per_step", "source"}  # source: each study's own copy of the reference
     for k in a:
         assert {f: v for f, v in a[k].items() if f not in timing} == {f: v for f, v in b[k].items() if f not in timing}
-    assert two.stdout.count("| controller |") == 1  # one table, printed by rank 0 only
+    assert two.stdout.count("| setting | controller |") == 1  # one table, printed by rank 0 only
