@@ -15,8 +15,9 @@ replaced by the hover command and out-of-range ones are clipped before they reac
 Info per step (arrays (B,)): ``gate_index`` (absolute, laps included), ``crash_reason`` (0 none, 1 ground,
 2 gate, 3 out of world box), ``lap_time`` (s, 0 unless finished this step), ``success``, ``episode_return``,
 ``episode_length``, ``gates_passed`` (valid where ``episode_end`` is True; gymnasium reserves ``episode`` /
-``_episode`` for its ``RecordEpisodeStatistics`` wrapper). ``render_mode="rgb_array"``: ``render()`` is drone 0's
-chase-camera frame (``quadrace.render``).
+``_episode`` for its ``RecordEpisodeStatistics`` wrapper). ``info["reward_terms"]``: {term: float}, each named
+reward term's mean over the B drones this step (the task's ``reward_terms`` then ``action_rate``; they sum to the
+reward's mean). ``render_mode="rgb_array"``: ``render()`` is drone 0's chase-camera frame (``quadrace.render``).
 """
 
 from __future__ import annotations
@@ -84,6 +85,9 @@ class EnvConfig:
     # Smoothness: reward -= w * sum_k ((a_t,k - a_t-1,k) / half_range_k)^2 (normalized action change per step;
     # the first step after a reset compares with hover). 0 = off, the reward of the paper.
     action_rate_penalty: float = 0.0
+    # The task's reward weights by name, e.g. {"gate": 5.0} (quadrace.tasks.racing.RacingReward /
+    # quadrace.tasks.hover.HoverReward: names, meaning, defaults); None = the task's defaults
+    reward_weights: dict[str, float] | None = None
     # The body-rate loop: None = ours (quadrace.rate_controller.RateController, what policies are trained with);
     # a quadrace.rate_controller.PX4RateLoop = PX4's (gyro low-pass, PID in PX4's units, its loop rate)
     rate_loop: Any = None
@@ -137,7 +141,7 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         self.sim.disturbances = list(self.cfg.disturbances)
         if self.cfg.rate_loop is not None:
             self.sim.use_rate_loop(self.cfg.rate_loop)
-        self.task = make_task(self.track)
+        self.task = make_task(self.track, self.cfg.reward_weights)
         self.obs_dim = self.task.obs_dim
         d = self.drone
         rates = np.asarray(self.cfg.rate_limits if self.cfg.rate_limits is not None else d.rate_limits, dtype=float)
@@ -344,11 +348,14 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         crash = np.where(pending, 0, crash)
         crashed = crash > 0
         res = self.task.step(self.gate_idx, self.start_gate, p_prev, p, quat_to_matrix(q), v, w, crashed)
-        reward, finished = res.reward, res.finished & ~pending
+        reward, finished, terms = res.reward, res.finished & ~pending, dict(res.terms)
         if self.cfg.action_rate_penalty:
             jump = (a - self.prev_action) / self._half_range
-            reward = reward - self.cfg.action_rate_penalty * np.sum(jump**2, axis=1)
+            terms["action_rate"] = -self.cfg.action_rate_penalty * np.sum(jump**2, axis=1)
+            reward = reward + terms["action_rate"]
         reward = np.where(pending, 0.0, reward)
+        if np.any(pending):  # not scored: neither are its terms
+            terms = {k: np.where(pending, 0.0, t) for k, t in terms.items()}
         self.prev_action[:] = a
         self.gate_idx[:] = res.stage
         gates_passed = self.task.progress(self.gate_idx, self.start_gate)
@@ -358,12 +365,16 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         done = terminated | truncated
         t_now = self.steps * s.control_dt
         success = self.task.success(done, crashed, finished, self.start_gate, p, v)
+        # batch means only (cheap; what a training log plots). action_rate is there when off too: the same keys
+        term_means = {k: float(t.mean()) for k, t in terms.items()}
+        term_means.setdefault("action_rate", 0.0)
         info = {
             "gate_index": self.gate_idx.copy(),
             "crash_reason": crash,
             "lap_time": np.where(success, t_now, 0.0),
             "action_nonfinite": bad,
             "action_clipped": clipped,
+            "reward_terms": term_means,
         }
         obs = self._observe()
         if np.any(done):

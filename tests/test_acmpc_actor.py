@@ -70,7 +70,7 @@ def test_mpve_rewards_and_obs_on_a_straight_line_through_a_gate():
     g1 = track.gate_pos[1]
     w = 0.01 * np.linalg.norm([0.1, -0.2, 0.3])
     exp0 = np.linalg.norm(g - p[0, 0]) - np.linalg.norm(g - p[1, 0]) - w
-    exp1 = np.linalg.norm(g - p[1, 0]) - np.linalg.norm(g - p[2, 0]) - w + racing.GATE_REWARD
+    exp1 = np.linalg.norm(g - p[1, 0]) - np.linalg.norm(g - p[2, 0]) - w + 10.0
     exp2 = np.linalg.norm(g1 - p[2, 0]) - np.linalg.norm(g1 - p[3, 0]) - w
     np.testing.assert_allclose(rew[:, 0], [exp0, exp1, exp2], atol=1e-12)
     corners = track.gate_corners()

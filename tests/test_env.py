@@ -50,7 +50,7 @@ def test_straight_flight_through_gate_counts_one_gate():
         total += r[0]
         if info["gate_index"][0] == 1 and passed_at is None:
             passed_at = k
-            assert r[0] > racing.GATE_REWARD - 1.0
+            assert r[0] > 10.0 - 1.0  # the gate term (the paper's +10)
         assert not term[0]
     assert passed_at is not None and 8 <= passed_at <= 10
     assert env.gate_idx[0] == 1
@@ -78,7 +78,7 @@ def test_crash_on_gate_bar_terminates_with_minus_10():
             break
     assert term[0]
     assert info["crash_reason"][0] == CRASH_GATE
-    assert r[0] == racing.CRASH_REWARD
+    assert r[0] == -10.0
 
 
 def test_ground_crash_and_out_of_box():

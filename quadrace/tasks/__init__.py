@@ -6,16 +6,18 @@ builds the task of a track. Adding a task: one module here and one line in ``TAS
 
 from __future__ import annotations
 
-from quadrace.tasks.base import StepResult, Task
-from quadrace.tasks.hover import HoverTask
-from quadrace.tasks.racing import RacingTask
+from quadrace.tasks.base import RewardWeights, StepResult, Task
+from quadrace.tasks.hover import HoverReward, HoverTask
+from quadrace.tasks.racing import RacingReward, RacingTask
 
 TASKS: dict[str, type] = {"racing": RacingTask, "hover": HoverTask}
 
 
-def make_task(track) -> Task:
-    """The ``Task`` of a ``Track`` (by ``track.task``)."""
-    return TASKS[track.task](track)
+def make_task(track, weights: RewardWeights | dict[str, float] | None = None) -> Task:
+    """The ``Task`` of a ``Track`` (by ``track.task``); ``weights``: its reward weights (None: the task's defaults;
+    a mapping {name: value} changes some of them, ``RewardWeights.build``)."""
+    return TASKS[track.task](track, weights)
 
 
-__all__ = ["TASKS", "StepResult", "Task", "make_task", "HoverTask", "RacingTask"]
+__all__ = ["TASKS", "RewardWeights", "StepResult", "Task", "make_task", "HoverReward", "HoverTask", "RacingReward",
+           "RacingTask"]

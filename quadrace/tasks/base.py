@@ -9,16 +9,55 @@ evaluation (``acmpc.evaluate``) and the flight runtime (``hil.runtime``).
 Shapes: B drones; positions p, velocities v, body rates omega (B, 3) in world / body FLU (docs/conventions.md);
 R (B, 3, 3) body->world. A new task is one module with a class implementing this protocol plus one line in
 ``quadrace.tasks.TASKS``; ``tests/test_tasks.py`` builds, steps and evaluates every registered task.
+
+Rewards are tables of named terms: ``step`` returns each term's (B,) array next to their sum, and the weights are
+a frozen ``RewardWeights`` dataclass the task holds (its defaults are the task's reward; ``EnvConfig.reward_weights``
+changes some of them by name). A crash step's reward is the crash term alone: the other terms are 0 there.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar, Protocol
 
 import numpy as np
 
+from quadrace import ConfigError
 from quadrace.track_geometry import Track
+
+
+@dataclass(frozen=True)
+class RewardWeights:
+    """Base of a task's reward weights: every field a finite float, named after what it weighs."""
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ConfigError(f"reward weight '{f.name}' ({type(self).__name__}) must be a finite number, "
+                                  f"got {v!r}")
+            object.__setattr__(self, f.name, float(v))  # ints from YAML: one type for the arithmetic
+
+    @classmethod
+    def build(cls, weights: RewardWeights | Mapping[str, float] | None, task: str) -> RewardWeights:
+        """``weights``: None (the defaults), an instance of ``cls``, or a mapping {name: value} that changes some
+        defaults. ConfigError names an unknown weight (with the known ones) or a wrong type of object."""
+        if weights is None:
+            return cls()
+        if isinstance(weights, cls):
+            return weights
+        if not isinstance(weights, Mapping):
+            raise ConfigError(f"reward_weights of the {task} task must be a mapping {{name: number}} or a "
+                              f"{cls.__name__}, got {type(weights).__name__}")
+        names = [f.name for f in dataclasses.fields(cls)]
+        unknown = sorted(set(weights) - set(names), key=str)
+        if unknown:
+            raise ConfigError(f"reward_weights: unknown weight {unknown[0]!r} for the {task} task "
+                              f"(known: {', '.join(names)})")
+        return cls(**weights)
 
 
 @dataclass
@@ -26,12 +65,15 @@ class StepResult:
     reward: np.ndarray  # (B,) reward of this step (crash reward already applied)
     stage: np.ndarray  # (B,) int64, the stage after this step
     finished: np.ndarray  # (B,) bool, the task is complete (terminates the episode)
+    terms: dict[str, np.ndarray]  # name -> (B,) float64, one entry per ``Task.reward_terms``; they sum to ``reward``
 
 
 class Task(Protocol):
     name: ClassVar[str]
     obs_dim: ClassVar[int]
-    crash_reward: ClassVar[float]
+    reward_terms: ClassVar[tuple[str, ...]]  # names of the terms ``step`` returns, in summation order
+    weights: RewardWeights  # this task's reward weights
+    crash_reward: float  # = weights.crash: a crash step's reward
     shows_lap_time: ClassVar[bool]  # eval prints lap times (racing) or not (hover)
     default_track: ClassVar[str]  # a shipped track of this task (tests, examples)
     ends_by_time: ClassVar[bool]  # True: a flight's policy phase lasts the time limit (hover); False: until done
@@ -56,7 +98,7 @@ class Task(Protocol):
 
     def step(self, stage: np.ndarray, start_stage: np.ndarray, p_prev: np.ndarray, p: np.ndarray, R: np.ndarray,
              v: np.ndarray, omega: np.ndarray, crashed: np.ndarray) -> StepResult:
-        """Reward, next stage and completion of one control step."""
+        """Reward (with its terms), next stage and completion of one control step."""
 
     def success(self, done: np.ndarray, crashed: np.ndarray, finished: np.ndarray, start_stage: np.ndarray,
                 p: np.ndarray, v: np.ndarray) -> np.ndarray:

@@ -1,8 +1,12 @@
 """Gate racing task (pure, batched numpy functions of states and a track).
 
-Reward per control step (Song et al. 2023 / AC-MPC paper):
-    r = ||g - p_prev|| - ||g - p|| - 0.01 ||omega||,  +10 per gate passed, +10 on finishing, -10 on a crash,
-with g the centre of the current target gate; the target switches to the next gate once passed.
+Reward per control step (Song et al. 2023 / AC-MPC paper), a sum of named terms r = sum_k w_k f_k with the
+weights of ``RacingReward`` (defaults: the paper's):
+    progress  1.0  x (||g - p_prev|| - ||g - p||), m gained toward g, the centre of the current target gate
+    rate     -0.01 x ||omega|| (rad/s)
+    gate     10.0  x 1 when the step passes the target gate (the target then switches to the next gate)
+    finish   10.0  x 1 on the step that passes the last gate
+    crash   -10.0  on a crash, the whole step's reward (the other terms are 0 on that step)
 
 Observation (36, float32): v (3, world), R (9, row-major body->world), corners of the next gate relative to the
 drone (12, world), corner differences between the next two gates (12, world). Gate indices wrap around laps.
@@ -13,16 +17,29 @@ finished after ``track.total_gates`` gates, success = finished from a real start
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
-from quadrace.tasks.base import StepResult
+from quadrace.tasks.base import RewardWeights, StepResult
 from quadrace.track_geometry import Track
 
 OBS_DIM = 36
-GATE_REWARD = 10.0
-FINISH_REWARD = 10.0
-CRASH_REWARD = -10.0
-OMEGA_PENALTY = 0.01
+TERMS = ("progress", "rate", "gate", "finish", "crash")  # the reward's terms, in summation order
+
+
+@dataclass(frozen=True)
+class RacingReward(RewardWeights):
+    """Weights of the racing reward's terms (module docstring); each multiplies its feature as written there."""
+
+    progress: float = 1.0  # per m gained toward the target gate's centre
+    rate: float = -0.01  # per rad/s of body rate norm
+    gate: float = 10.0  # per gate passed
+    finish: float = 10.0  # once, on the step that completes the race
+    crash: float = -10.0  # a crash step's reward
+
+
+DEFAULT_REWARD = RacingReward()
 
 
 def observation(track: Track, corners: np.ndarray, gate_idx: np.ndarray, p: np.ndarray, R: np.ndarray,
@@ -40,21 +57,31 @@ def observation(track: Track, corners: np.ndarray, gate_idx: np.ndarray, p: np.n
                           axis=-1).astype(np.float32)
 
 
-def step_reward(track: Track, gate_idx: np.ndarray, p_prev: np.ndarray, p: np.ndarray,
-                omega: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Progress reward + gate bonus for one step, batched over leading dims.
+def step_terms(track: Track, gate_idx: np.ndarray, p_prev: np.ndarray, p: np.ndarray, omega: np.ndarray,
+               weights: RacingReward = DEFAULT_REWARD) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """The progress, rate and gate terms of one step, batched over leading dims.
 
-    gate_idx (...,) absolute target index; p_prev, p, omega (..., 3). Returns (reward (...), passed (...) bool).
-    Finishing and crash terms are added by the caller (they need episode state).
+    gate_idx (...,) absolute target index; p_prev, p (..., 3) m; omega (..., 3) rad/s. Returns ({"progress",
+    "rate", "gate"} -> (...) float64, passed (...) bool). Finishing and crash terms need episode state
+    (``RacingTask.step``).
     """
     g = track.gate_pos[np.asarray(gate_idx) % track.num_gates]
     progress = np.linalg.norm(g - p_prev, axis=-1) - np.linalg.norm(g - p, axis=-1)
     passed = track.crossed(gate_idx, p_prev, p)
-    r = progress - OMEGA_PENALTY * np.linalg.norm(omega, axis=-1) + GATE_REWARD * passed
-    return r, passed
+    terms = {"progress": weights.progress * progress, "rate": weights.rate * np.linalg.norm(omega, axis=-1),
+             "gate": weights.gate * passed}
+    return terms, passed
 
 
-def trajectory_rewards(track: Track, gate_idx: np.ndarray, p_seq: np.ndarray, omega_seq: np.ndarray) -> np.ndarray:
+def step_reward(track: Track, gate_idx: np.ndarray, p_prev: np.ndarray, p: np.ndarray, omega: np.ndarray,
+                weights: RacingReward = DEFAULT_REWARD) -> tuple[np.ndarray, np.ndarray]:
+    """Progress + rate + gate terms of one step summed (shapes as ``step_terms``): (reward (...), passed (...))."""
+    t, passed = step_terms(track, gate_idx, p_prev, p, omega, weights)
+    return t["progress"] + t["rate"] + t["gate"], passed
+
+
+def trajectory_rewards(track: Track, gate_idx: np.ndarray, p_seq: np.ndarray, omega_seq: np.ndarray,
+                       weights: RacingReward = DEFAULT_REWARD) -> np.ndarray:
     """Rewards along predicted trajectories (for MPVE), no loop over time.
 
     gate_idx (B,) target at t = 0; p_seq (T+1, B, 3) positions p_0..p_T; omega_seq (T, B, 3) rates at t = 1..T.
@@ -64,8 +91,8 @@ def trajectory_rewards(track: Track, gate_idx: np.ndarray, p_seq: np.ndarray, om
     """
     T = omega_seq.shape[0]
     idx0 = np.broadcast_to(gate_idx, (T,) + gate_idx.shape)
-    r0, passed0 = step_reward(track, idx0, p_seq[:-1], p_seq[1:], omega_seq)
-    r1, _ = step_reward(track, idx0 + 1, p_seq[:-1], p_seq[1:], omega_seq)
+    r0, passed0 = step_reward(track, idx0, p_seq[:-1], p_seq[1:], omega_seq, weights)
+    r1, _ = step_reward(track, idx0 + 1, p_seq[:-1], p_seq[1:], omega_seq, weights)
     passed_before = (np.cumsum(passed0, axis=0) - passed0) > 0  # target already switched at this step
     return np.where(passed_before, r1, r0)
 
@@ -75,14 +102,20 @@ class RacingTask:
 
     name = "racing"
     obs_dim = OBS_DIM
-    crash_reward = CRASH_REWARD
+    reward_terms = TERMS
     shows_lap_time = True
     ends_by_time = False  # an episode/flight ends when the last gate is passed
     default_track = "circle"  # the shipped track this task is tested and demonstrated on
 
-    def __init__(self, track: Track):
+    def __init__(self, track: Track, weights: RacingReward | dict[str, float] | None = None):
+        """``weights``: None (the paper's), a ``RacingReward`` or {term: weight} changing some of them."""
         self.track = track
         self.corners = track.gate_corners()  # (G, 4, 3)
+        self.weights = RacingReward.build(weights, self.name)
+
+    @property
+    def crash_reward(self) -> float:
+        return self.weights.crash
 
     def start_centre(self) -> np.ndarray:
         return self.track.start_pos
@@ -115,11 +148,16 @@ class RacingTask:
         return self.track.crossed(stage, p_prev, p)
 
     def step(self, stage, start_stage, p_prev, p, R, v, omega, crashed) -> StepResult:
-        reward, passed = step_reward(self.track, stage, p_prev, p, omega)
+        w = self.weights
+        terms, passed = step_terms(self.track, stage, p_prev, p, omega, w)
         stage = stage + (passed & ~crashed)
         finished = stage >= self.track.total_gates
-        reward = reward + FINISH_REWARD * finished
-        return StepResult(np.where(crashed, CRASH_REWARD, reward), stage, finished)
+        terms["finish"] = w.finish * finished
+        # summed in TERMS order, as step_reward / trajectory_rewards do: MPVE's predicted rewards are these
+        reward = terms["progress"] + terms["rate"] + terms["gate"] + terms["finish"]
+        terms = {k: np.where(crashed, 0.0, t) for k, t in terms.items()}  # a crash replaces the step's reward
+        terms["crash"] = np.where(crashed, w.crash, 0.0)
+        return StepResult(np.where(crashed, w.crash, reward), stage, finished, terms)
 
     def success(self, done, crashed, finished, start_stage, p, v) -> np.ndarray:
         return finished & (start_stage == 0)
@@ -129,7 +167,7 @@ class RacingTask:
 
     def predicted(self, stage, p, R, v, omega) -> tuple[np.ndarray, np.ndarray]:
         H, B = p.shape[0] - 1, p.shape[1]
-        rewards = trajectory_rewards(self.track, stage, p, omega[1:])
+        rewards = trajectory_rewards(self.track, stage, p, omega[1:], self.weights)
         passed = self.track.crossed(np.broadcast_to(stage, (H, B)), p[:-1], p[1:])
         idx = stage[None] + np.concatenate([np.zeros((1, B), dtype=np.int64), np.cumsum(passed, axis=0)], axis=0)
         return observation(self.track, self.corners, idx, p, R, v), rewards
