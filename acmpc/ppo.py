@@ -169,6 +169,9 @@ class Trainer:
 
     @torch.no_grad()
     def rollout(self) -> tuple[Rollout, EpisodeStats, float]:
+        """``n_steps`` steps of every drone -> (buffer, episode statistics, s spent in the policy). Also sets the
+        iteration's rollout diagnostics: ``_active_u0`` and ``_reward_terms`` ({"reward_<term>": mean per step and
+        drone over the whole world batch}, from the env's ``info["reward_terms"]``)."""
         cfg, env = self.cfg, self.env
         T, B = cfg.n_steps, self.drones
         nx = state_size(self.agent.actor)
@@ -177,6 +180,7 @@ class Trainer:
         stats = EpisodeStats()
         mpc_time = 0.0
         failures = unconverged = active_u0 = 0
+        term_sums: dict[str, float] = {}  # per term: the sum over steps of the env's batch means
         for t in range(T):
             if cfg.normalize_obs:
                 if self.ctx.active:  # every rank folds in the same merged batch: identical normalizers
@@ -206,6 +210,8 @@ class Trainer:
                     buf.omega0[t] = env.sim.qvel[:, 3:6]
             obs, reward, term, trunc, info = env.step(self.agent_action_to_env(dist.to_world(a).numpy()))
             done = term | trunc
+            for k, v in info["reward_terms"].items():
+                term_sums[k] = term_sums.get(k, 0.0) + v
             if np.any(trunc):  # bootstrap truncated episodes with V(final obs)
                 fin = self._normalize(info["final_obs"])
                 v_fin = self.agent.value(torch.as_tensor(fin)).numpy()
@@ -223,10 +229,14 @@ class Trainer:
         obs_n = self._normalize(self.obs)
         last_value = self.agent.value(torch.as_tensor(obs_n)).numpy()
         self._last_value = last_value
+        terms = np.array(list(term_sums.values())) / T
         if self.ctx.active:  # the logged counts and episode statistics are the whole world batch's
-            sums = distributed.global_sums([failures, unconverged, active_u0], self.ctx)
-            failures, unconverged, active_u0 = (int(v) for v in sums)
+            # one all-reduce; every rank has the same terms in the same order (one task, one config)
+            sums = distributed.global_sums([failures, unconverged, active_u0, *terms], self.ctx)
+            failures, unconverged, active_u0 = (int(v) for v in sums[:3])
+            terms = sums[3:] / self.ctx.world  # equal shards: the mean of the ranks' means is the batch's
             stats = EpisodeStats.merged(distributed.gather_objects(stats, self.ctx))
+        self._reward_terms = {f"reward_{k}": float(v) for k, v in zip(term_sums, terms, strict=True)}
         self.mpc_failures += failures
         self.mpc_unconverged += unconverged
         # share of the first-stage MPC inputs (samples x nu) held at a bound
@@ -409,6 +419,7 @@ class Trainer:
                    "mpc_nonconvergence_rate": (self.mpc_unconverged - unconverged_before) / cfg.samples_per_iteration,
                    "mpc_active_u0": self._active_u0,
                    "reward_mean": distributed.mean_over_ranks(float(buf.rewards.mean()), self.ctx),
+                   **self._reward_terms,  # reward_<term>: what reward_mean is made of (docs/training.md)
                    **stats.summary(), **losses,
                    "sim_warnings": float(sum(self.env.sim.warnings.values())),
                    **{f"std_{k}": float(v)

@@ -155,3 +155,33 @@ def test_mpve_predictions_follow_the_weights():
     np.testing.assert_allclose(r_pred, np.array(rews), rtol=1e-10, atol=1e-12)
     default = RacingTask(env.track).predicted(stage0, p, R, v, w)[1]
     assert not np.allclose(r_pred, default)
+
+
+@pytest.mark.parametrize("track", ["hover", "circle"])
+def test_trainer_logs_each_terms_mean_to_metrics_and_tensorboard(tmp_path, track):
+    """Two tiny iterations (no episode reaches its time limit, so no bootstrap is added to the rewards): the
+    reward_<term> of a row sum to its reward_mean, in metrics.jsonl and TensorBoard."""
+    from tiny_configs import tiny_cfg
+
+    from acmpc.ppo import Trainer
+
+    tr = Trainer(tiny_cfg(track=track, iterations=2, action_rate_penalty=0.05), tmp_path / "r", quiet=True)
+    tr.train(progress=False)
+    names = [f"reward_{k}" for k in (*tr.env.task.reward_terms, "action_rate")]
+    rows = [json.loads(line) for line in (tmp_path / "r" / "metrics.jsonl").read_text().splitlines()]
+    tb = _tb_scalars(tmp_path / "r" / "tb")
+    for i, row in enumerate(rows):
+        # reward_mean is the float32 buffer's mean
+        assert sum(row[k] for k in names) == pytest.approx(row["reward_mean"], rel=1e-6, abs=1e-9)
+        assert row["reward_action_rate"] < 0
+        for k in names:
+            assert tb[k][i] == pytest.approx(row[k], rel=1e-6, abs=1e-9), k  # TensorBoard stores float32
+    assert len(rows) == 2
+
+
+def _tb_scalars(folder):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(folder))
+    acc.Reload()
+    return {tag: [e.value for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
