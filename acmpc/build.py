@@ -52,18 +52,24 @@ def make_agent(cfg: TrainConfig, env: QuadRaceVectorEnv) -> ActorCritic:
 
 
 def load_run(run: str | Path):
-    """(TrainConfig, ActorCritic in eval mode, RunningMeanStd) of a run folder's checkpoint (data-only load)."""
-    from acmpc.checkpoint import load_checkpoint
+    """(TrainConfig, ActorCritic in eval mode, RunningMeanStd) of a run folder's checkpoint (data-only load; wrong
+    contents or NaN/inf weights are a ConfigError naming the file and the key)."""
+    from acmpc.checkpoint import checkpoint_path, load_checkpoint
+    from acmpc.checkpoint_contents import check_like, check_normalizer, check_policy
     from acmpc.normalizer import RunningMeanStd
 
     ckpt = load_checkpoint(run)
+    src = str(checkpoint_path(run))
+    check_policy(ckpt, src)
     cfg = TrainConfig.from_checkpoint(ckpt["config"], source=str(run))
     env = make_env(cfg, num_envs=1)
     agent = make_agent(cfg, env)
+    check_like(ckpt["agent"], agent.state_dict(), "agent", src)  # the first missing or misshapen tensor named
     try:
         agent.load_state_dict(ckpt["agent"])
-    except RuntimeError as exc:
-        raise ConfigError(f"{run}: checkpoint does not match its own config ({exc})") from None
+    except (RuntimeError, TypeError, ValueError, KeyError) as exc:
+        raise ConfigError(f"{src}: checkpoint key 'agent' does not match its own config ({exc})") from None
+    check_normalizer(ckpt["normalizer"], src, env.obs_dim)
     norm = RunningMeanStd((env.obs_dim,))
     norm.load_state_dict(ckpt["normalizer"])
     return cfg, agent.eval(), norm

@@ -101,7 +101,8 @@ def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> None:
                                            "payload": _bytes_tensor(inner)}))
 
 
-def _resolve(path: str | Path) -> Path:
+def checkpoint_path(path: str | Path) -> Path:
+    """The checkpoint file of ``path`` (a run folder or the file itself); a missing one is a ConfigError."""
     path = Path(path)
     if path.is_dir():
         path = path / CHECKPOINT_NAME
@@ -112,7 +113,7 @@ def _resolve(path: str | Path) -> Path:
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
     """Read a schema-2 checkpoint as data (no code runs), verify its digest, return the training state."""
-    path = _resolve(path)
+    path = checkpoint_path(path)
     if not zipfile.is_zipfile(path):  # torch.save writes a zip archive; anything else is torn or foreign
         raise ConfigError(f"{path}: corrupt or truncated checkpoint (not a torch archive)")
     try:
@@ -136,13 +137,16 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
         raise ConfigError(f"{path}: corrupt checkpoint payload ({type(exc).__name__}: {exc})") from None
     if not isinstance(ckpt, dict) or "config" not in ckpt:
         raise ConfigError(f"{path}: checkpoint has no training config")
+    if not isinstance(ckpt["config"], dict):
+        raise ConfigError(f"{path}: checkpoint key 'config' must be a mapping of config fields, got "
+                          f"{type(ckpt['config']).__name__}")
     return ckpt
 
 
 def upgrade_checkpoint(path: str | Path, trust: bool) -> Path:
     """Rewrite a schema-1 checkpoint (pickled numpy objects) as schema 2. Unpickling runs code from the file:
     only with ``trust`` (the user vouches for where the file came from). The old file is kept as ``.v1``."""
-    path = _resolve(path)
+    path = checkpoint_path(path)
     if not trust:
         raise ConfigError(f"{path}: upgrading unpickles the old file, which can run code from it; "
                           "pass --trust if it is your own run")

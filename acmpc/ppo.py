@@ -27,6 +27,7 @@ from acmpc import distributed
 from acmpc.action_smoothness import next_step_index, temporal_loss
 from acmpc.build import make_agent, make_env
 from acmpc.checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint, save_config
+from acmpc.checkpoint_contents import check_resume
 from acmpc.checkpoint_selection import is_better, selection_eval, write_best
 from acmpc.config import TrainConfig
 from acmpc.distributed import DistContext, RankLost
@@ -115,6 +116,7 @@ class Trainer:
         if resume:
             ckpt = load_checkpoint(self.out)
             source = str(self.out / CHECKPOINT_NAME)
+            check_resume(ckpt, source)
             saved = TrainConfig.from_checkpoint(ckpt["config"], source=source)
             if changes is None:
                 changes = {"iterations": cfg.iterations} if cfg.iterations else {}

@@ -8,6 +8,7 @@ import torch
 
 from acmpc import distributed
 from acmpc.checkpoint import CHECKPOINT_NAME
+from acmpc.checkpoint_contents import check_like, check_normalizer
 from acmpc.checkpoint_selection import best_after_resume
 from acmpc.run_folder import truncate_metrics
 from acmpc.trainer_parts import TrainerParts
@@ -46,16 +47,30 @@ def restore_trainer(tr: TrainerParts, ckpt: dict[str, Any]) -> None:
     if ckpt.get("track") != tr.cfg.track or ckpt.get("agent_kind") != tr.cfg.agent:
         raise ConfigError(f"{src}: checkpoint is for track {ckpt.get('track')!r} / agent "
                           f"{ckpt.get('agent_kind')!r}, not {tr.cfg.track!r} / {tr.cfg.agent!r}")
+    check_normalizer(ckpt["normalizer"], str(src), tr.env.obs_dim)
+    check_like(ckpt["agent"], tr.agent.state_dict(), "agent", str(src))
+    same_ranks = int(ckpt.get("world_size", 1)) == tr.ctx.world
+    st = None
+    if same_ranks:  # each rank continues its own drones exactly: its state must fit this trainer's
+        st = ckpt if tr.ctx.rank == 0 else ckpt["other_ranks"][tr.ctx.rank - 1]
+        where = "" if tr.ctx.rank == 0 else f"other_ranks.{tr.ctx.rank - 1}."
+        for key, template in rank_state(tr).items():
+            if key not in st:
+                raise ConfigError(f"{src}: checkpoint key '{where}{key}' is missing")
+            check_like(st[key], template, where + key, str(src))
     try:
         tr.agent.load_state_dict(ckpt["agent"])
         tr.opt.load_state_dict(ckpt["optimizer"])
-    except (RuntimeError, KeyError, ValueError) as exc:
+    except (RuntimeError, KeyError, ValueError, TypeError, IndexError) as exc:
         raise ConfigError(f"{src}: checkpoint does not match this agent ({exc})") from None
     tr.norm.load_state_dict(ckpt["normalizer"])
     tr.iteration, tr.samples = ckpt["iteration"], ckpt["samples"]
-    if int(ckpt.get("world_size", 1)) == tr.ctx.world:  # each rank continues its own drones exactly
-        st = ckpt if tr.ctx.rank == 0 else ckpt["other_ranks"][tr.ctx.rank - 1]
-        tr.env.set_state(st["env_state"])
+    if st is not None:
+        try:
+            tr.env.set_state(st["env_state"])
+        except (KeyError, TypeError, ValueError, IndexError, AttributeError) as exc:
+            raise ConfigError(f"{src}: checkpoint key 'env_state' does not fit this run's drones "
+                              f"({type(exc).__name__}: {exc})") from None
         tr.obs, tr.u_prev = st["obs"], st["u_prev"]
         torch.set_rng_state(st["torch_rng"])
     else:  # another rank count: networks, optimizer, normalizer and counters kept; fresh episodes
