@@ -143,14 +143,16 @@ def write_policy(path: str | Path, network: dict[str, Any], state: dict[str, Any
     weights = {k: np.asarray(v.detach().cpu().numpy() if hasattr(v, "detach") else v, dtype=np.float32)
                for k, v in state.items()}
     path = Path(path)
+    if path.is_dir():
+        raise ConfigError(f"export path {str(path)!r} is a folder; name the file, e.g. {(path / 'policy.qpol')}")
     tmp = path.with_name(f"{path.stem}.check{path.suffix}")
-    write_policy_file(tmp, manifest, weights)
     try:
+        write_policy_file(tmp, manifest, weights)
         load_policy(tmp)
-    except ConfigError:
-        tmp.unlink(missing_ok=True)
+        tmp.replace(path)  # atomic: a crash mid-write never leaves a half file under the real name
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # no stray check file beside a refused or failed export
         raise
-    tmp.replace(path)  # atomic: a crash mid-write never leaves a half file under the real name
     return path
 
 

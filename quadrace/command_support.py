@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import functools
 import math
+import os
 import sys
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import click
@@ -89,3 +91,68 @@ class FiniteFloatRange(click.FloatRange):
         if not math.isfinite(v):
             self.fail(f"{value!r} is not a finite number", param, ctx)
         return v
+
+
+def _named(option: str, value: str) -> str:
+    return f"{option} {value!r}" if option else repr(value)
+
+
+def _writable_place(path: Path, option: str, value: str) -> None:
+    """The nearest existing folder above ``path`` is a folder we may write in (the rest is created)."""
+    for above in path.absolute().parents:
+        if above.exists():
+            if not above.is_dir():
+                raise ConfigError(f"{_named(option, value)}: {above} is a file, not a folder")
+            if not os.access(above, os.W_OK | os.X_OK):
+                raise ConfigError(f"{_named(option, value)}: cannot write in {above} (permission denied)")
+            return
+
+
+def check_out_folder(value: str, option: str = "--out") -> str:
+    """An output folder: not an existing file, somewhere writable (ConfigError naming the option and value)."""
+    path = Path(value)
+    if path.exists() and not path.is_dir():
+        raise ConfigError(f"{_named(option, value)} is an existing file; it must name a folder")
+    if path.is_dir():
+        if not os.access(path, os.W_OK | os.X_OK):
+            raise ConfigError(f"{_named(option, value)}: cannot write in this folder (permission denied)")
+    else:
+        _writable_place(path, option, value)
+    return value
+
+
+def check_out_file(value: str, option: str = "--out", example: str = "out.png") -> str:
+    """An output file: not an existing folder, somewhere writable (ConfigError naming the option and value)."""
+    path = Path(value)
+    if path.is_dir():
+        raise ConfigError(f"{_named(option, value)} is a folder; it must name a file, e.g. "
+                          f"{(path / example).as_posix()}")
+    _writable_place(path, option, value)
+    return value
+
+
+class OutFolder(click.ParamType):
+    """An ``--out`` folder (``check_out_folder``): refused before anything runs."""
+
+    name = "DIR"
+
+    def convert(self, value, param, ctx):
+        try:
+            return check_out_folder(value, "")  # click names the option itself
+        except ConfigError as exc:
+            self.fail(str(exc), param, ctx)
+
+
+class OutFile(click.ParamType):
+    """An ``--out`` file (``check_out_file``; ``example``: the file name the error suggests)."""
+
+    name = "FILE"
+
+    def __init__(self, example: str = "out.png"):
+        self.example = example
+
+    def convert(self, value, param, ctx):
+        try:
+            return check_out_file(value, "", self.example)
+        except ConfigError as exc:
+            self.fail(str(exc), param, ctx)

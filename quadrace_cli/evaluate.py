@@ -11,7 +11,14 @@ from pathlib import Path
 import click
 
 from quadrace import ConfigError
-from quadrace.command_support import AERO_CHOICE, FiniteFloatRange, argv_from_params, friendly_errors
+from quadrace.command_support import (
+    AERO_CHOICE,
+    FiniteFloatRange,
+    OutFile,
+    OutFolder,
+    argv_from_params,
+    friendly_errors,
+)
 
 
 def tracking_mpc_options(f):
@@ -56,7 +63,8 @@ def tracking_mpc_options(f):
 @click.option("--start-cube", type=float, default=None, help="side (m) of the start-position cube [the run's / 1]")
 @click.option("--chunk", type=click.IntRange(1, 100_000), default=1024, show_default=True,
               help="--controller: drones flown together (10,000 episodes run as ceil(10,000 / chunk) batches)")
-@click.option("--out", "out_dir", default=None, help="--controller: folder for plots and eval.json [the run's]")
+@click.option("--out", "out_dir", type=OutFolder(), default=None,
+              help="--controller: folder for plots and eval.json [the run's]")
 @click.option("--pos-drift", "pos_drift", type=FiniteFloatRange(0.0, 1.0), default=None,
               help="--controller / --policy: an estimator's correlated position error on what the policy sees (std "
                    "per axis, m; 0.3 s correlation), e.g. 0.1 for PX4's EKF2 at race speed (docs/hil.md)")
@@ -69,7 +77,8 @@ def tracking_mpc_options(f):
 @click.option("--episodes", default=64, show_default=True)
 @click.option("--model", "aero", type=AERO_CHOICE, default=None, help="simulator [the run's]")
 @click.option("--seed", type=click.IntRange(0, 2**32 - 1), default=12345, show_default=True)
-@click.option("--video", default=None, help="also render the first --video-episodes episodes to this .mp4/.gif")
+@click.option("--video", type=OutFile("eval.mp4"), default=None,
+              help="also render the first --video-episodes episodes to this .mp4/.gif")
 @click.option("--video-episodes", type=click.IntRange(1, 64), default=2, show_default=True)
 @click.option("--camera", type=click.Choice(["chase", "top", "fpv", "gate"]), default="chase", show_default=True)
 @click.option("--fps", type=float, default=50.0, show_default=True, help="video frame rate")
@@ -176,7 +185,7 @@ def _eval_controller(run, controller, reference, start_cube, chunk, out_dir, gus
             raise ConfigError("--reference needs --controller mpc or l1mpc")
         from acmpc.checkpoint import load_checkpoint
 
-        controller = load_checkpoint(run)["config"]["agent"]
+        controller = load_checkpoint(run)["config"].get("agent", "acmpc")  # TrainConfig.agent default
     if tracking is not None and controller not in ("mpc", "l1mpc"):
         raise ConfigError(f"--mpc-lead / --mpc-model / --mpc-thrust-fraction are for --controller mpc|l1mpc, not "
                           f"{controller}")
@@ -225,7 +234,7 @@ def _render_replays(replays, track_name: str, out: str, camera: str, fps: float,
 
 @click.command()
 @click.argument("source")
-@click.option("--out", required=True, help="video file: .mp4 (imageio-ffmpeg) or .gif")
+@click.option("--out", type=OutFile("replay.mp4"), required=True, help="video file: .mp4 (imageio-ffmpeg) or .gif")
 @click.option("--camera", type=click.Choice(["chase", "top", "fpv", "gate"]), default="chase", show_default=True)
 @click.option("--fps", type=float, default=50.0, show_default=True)
 @click.option("--episodes", type=click.IntRange(1, 64), default=1, show_default=True,
@@ -314,7 +323,7 @@ def view(track_name: str | None, run: str | None, controller: str | None, refere
                 raise ConfigError("--reference needs --controller mpc or l1mpc")
             from acmpc.checkpoint import load_checkpoint
 
-            controller = load_checkpoint(run)["config"]["agent"]
+            controller = load_checkpoint(run)["config"].get("agent", "acmpc")  # TrainConfig.agent default
         setup = controller_setup(controller, run=run, reference=reference, track=track_name, aero=aero)
     session = LiveSession(setup.env(1, seed), setup.controller, seed=seed, echo=click.echo)
     click.echo(f"{controller} on '{setup.track}' ({setup.model}); space pause, backspace new episode, +/- speed")

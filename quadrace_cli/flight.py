@@ -9,7 +9,7 @@ from pathlib import Path
 import click
 
 from quadrace import ConfigError
-from quadrace.command_support import FiniteFloatRange, friendly_errors
+from quadrace.command_support import FiniteFloatRange, OutFile, OutFolder, friendly_errors
 from quadrace_cli.evaluate import tracking_mpc_options
 
 
@@ -28,7 +28,8 @@ def bench_policy_cmd(policy_file: str, steps: int, as_json: bool) -> None:
 
 @click.command("export")
 @click.argument("run")
-@click.option("--out", required=True, help="output file, e.g. policy.qpol (data only: manifest + weights, docs/hil.md)")
+@click.option("--out", type=OutFile("policy.qpol"), required=True,
+              help="output file, e.g. policy.qpol (data only: manifest + weights, docs/hil.md)")
 @click.option("--card", is_flag=True, help="also write OUT's .json card (what it was trained on, the run's "
               "eval_matrix.json): a shipped policy in assets/policies/ has one")
 @friendly_errors
@@ -79,7 +80,8 @@ def export_cmd(run: str, out: str, card: bool) -> None:
               "(its restore file), then exit")
 @click.option("--dry-run", is_flag=True, help="everything but arming")
 @click.option("--keep-logs", is_flag=True, help="keep PX4's work folder (default: its log and ULog go to --out)")
-@click.option("--video", default=None, help="after landing, render the flight log to this .mp4/.gif (MUJOCO_GL=egl)")
+@click.option("--video", type=OutFile("flight.mp4"), default=None,
+              help="after landing, render the flight log to this .mp4/.gif (MUJOCO_GL=egl)")
 @click.option("--operator", default=None,
               help="second MAVLink link to PX4 for MAVSDK: PX4's own geofence is uploaded and read back before "
                    "arming, the ULog downloaded after landing (SITL: udpin://127.0.0.1:14550); needed on real")
@@ -87,7 +89,8 @@ def export_cmd(run: str, out: str, card: bool) -> None:
 @click.option("--fence-speed", type=float, default=25.0, show_default=True,
               help="m/s: PX4's geofence = our envelope + the stopping distance from this speed + 1 m")
 @click.option("--yes", is_flag=True, help="skip the interactive pre-flight confirmation")
-@click.option("--out", default="flight", show_default=True, help="folder for flight.npz/.csv/.png, result.json")
+@click.option("--out", type=OutFolder(), default="flight", show_default=True,
+              help="folder for flight.npz/.csv/.png, result.json")
 @friendly_errors
 def fly(hil_target: str, policy: str, controller: str | None, reference: str | None, tracking,
         track_name: str, drone: str,
@@ -170,7 +173,8 @@ def fly(hil_target: str, policy: str, controller: str | None, reference: str | N
               help="also force these endings (tilt, fence, abort, link) in the race, one flight each per track")
 @click.option("--ending-at", default=2.0, show_default=True, type=FiniteFloatRange(0.0, 60.0),
               help="race time (s) of the forced endings")
-@click.option("--out", required=True, help="folder: one sub-folder per flight, table.md, flights.json")
+@click.option("--out", type=OutFolder(), required=True,
+              help="folder: one sub-folder per flight, table.md, flights.json")
 @friendly_errors
 def fly_check_cmd(px4_build: str, policies: tuple[str, ...], states: tuple[str, ...], repeats: int, endings: str,
                   ending_at: float, out: str) -> None:

@@ -7,7 +7,7 @@ import json
 import click
 
 from quadrace import ConfigError
-from quadrace.command_support import FiniteFloatRange, argv_from_params, friendly_errors, int_list
+from quadrace.command_support import FiniteFloatRange, OutFile, OutFolder, argv_from_params, friendly_errors, int_list
 from quadrace_cli.evaluate import tracking_mpc_options
 
 
@@ -45,7 +45,7 @@ def study() -> None:
 
 
 @study.command("table1")
-@click.option("--out", default="runs/study_table1", show_default=True)
+@click.option("--out", type=OutFolder(), default="runs/study_table1", show_default=True)
 @click.option("--run", "runs", multiple=True, metavar="AGENT:TRACK=RUN",
               help="a learned controller's run folder, e.g. acmpc:horizontal=runs/h_mpc (repeat per cell)")
 @click.option("--episodes", default=10_000, show_default=True, help="starts per cell (the paper: 10,000)")
@@ -114,7 +114,7 @@ def study_table1(out: str, runs: tuple[str, ...], episodes: int, start_cube: flo
 
 
 @study.command("timing")
-@click.option("--out", default="runs/study_timing", show_default=True)
+@click.option("--out", type=OutFolder(), default="runs/study_timing", show_default=True)
 @click.option("--horizons", default="2,5,10,50", show_default=True, help="AC-MPC horizons for the inference times")
 @click.option("--train-horizons", default="2,5,10", show_default=True, help="AC-MPC horizons for samples/s")
 @click.option("--steps", type=click.IntRange(1, 10_000_000), default=300, show_default=True,
@@ -153,7 +153,7 @@ def study_timing(out: str, horizons: str, train_horizons: str, steps: int, train
 
 
 @study.command("parameters")
-@click.option("--out", default="runs/study_parameters", show_default=True)
+@click.option("--out", type=OutFolder(), default="runs/study_parameters", show_default=True)
 @click.option("--run", "runs", multiple=True, metavar="AGENT=RUN",
               help="acmpc=RUN and/or acmlp=RUN (one track); repeat an agent for its seeds (mean and spread)")
 @click.option("--episodes", default=64, show_default=True, help="episodes per point (the paper: 64)")
@@ -181,7 +181,7 @@ def study_parameters(out: str, runs: tuple[str, ...], episodes: int, only: str |
 
 
 @study.command("laptimes")
-@click.option("--out", default="runs/study_laptimes", show_default=True)
+@click.option("--out", type=OutFolder(), default="runs/study_laptimes", show_default=True)
 @click.option("--run", "runs", multiple=True, metavar="AGENT=RUN",
               help="acmpc=RUN and/or acmlp=RUN; repeat an agent for its seeds (a mean row per agent)")
 @click.option("--episodes", default=64, show_default=True)
@@ -204,7 +204,8 @@ def study_laptimes(out: str, runs: tuple[str, ...], episodes: int, start_cube: f
 
 @click.command()
 @click.argument("track_name", metavar="TRACK")
-@click.option("--out", default=None, help="reference file (.npz) [runs/references/<track>_<settings>.npz]")
+@click.option("--out", type=OutFile("reference.npz"), default=None,
+              help="reference file (.npz) [runs/references/<track>_<settings>.npz]")
 @click.option("--thrust-margin", type=float, default=1.0, show_default=True,
               help="fraction of the rotor thrust limit the plan may use")
 @click.option("--rate-margin", type=float, default=1.0, show_default=True,
@@ -218,7 +219,8 @@ def study_laptimes(out: str, runs: tuple[str, ...], episodes: int, start_cube: f
 @click.option("--periodic", is_flag=True, help="a flying lap: from the last gate through every gate back to it, "
               "ending in the state it started in (segments mode)")
 @click.option("--force", is_flag=True, help="plan again even if --out holds a plan with the same settings")
-@click.option("--show", "show_png", default=None, help="also plot the plan (top/side view, speed, thrust, rates)")
+@click.option("--show", "show_png", type=OutFile("plan.png"), default=None,
+              help="also plot the plan (top/side view, speed, thrust, rates)")
 @click.option("--bound", is_flag=True, help="also solve the point-mass lower bound and print it")
 @click.option("--json", "as_json", is_flag=True)
 @friendly_errors
@@ -257,7 +259,7 @@ def plan(track_name: str, out: str | None, thrust_margin: float, rate_margin: fl
 
 
 @study.command("hessian")
-@click.option("--out", default="runs/study_hessian", show_default=True)
+@click.option("--out", type=OutFolder(), default="runs/study_hessian", show_default=True)
 @click.option("--run", "runs", multiple=True, metavar="AGENT=RUN",
               help="acmpc=RUN (required: its cost map is the target), acmlp=RUN (adds the AC-MLP critic control)")
 @click.option("--samples", default=2**16, show_default=True, help="control steps recorded (the design: 2^19)")
@@ -289,7 +291,7 @@ def _curves_command(name: str):
     arms = ", ".join(STUDIES[name])
 
     @study.command(name)
-    @click.option("--out", default=f"runs/study_{name}", show_default=True)
+    @click.option("--out", type=OutFolder(), default=f"runs/study_{name}", show_default=True)
     @click.option("--config", "config_file", default="circle_quick", show_default=True,
                   help="base TrainConfig every arm changes: a built-in config's name (configs/<name>.yaml) or a "
                   "YAML path")

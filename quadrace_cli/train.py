@@ -10,7 +10,7 @@ from pathlib import Path
 import click
 
 from quadrace import ConfigError
-from quadrace.command_support import IntList, argv_from_params, friendly_errors, int_list
+from quadrace.command_support import IntList, OutFolder, argv_from_params, friendly_errors, int_list
 
 
 def _default_text(value) -> str:
@@ -42,7 +42,7 @@ def train_config_options(fn):
 
 @click.command()
 @train_config_options
-@click.option("--out", default=None, help="run folder [runs/<track>_<agent>_s<seed>]")
+@click.option("--out", type=OutFolder(), default=None, help="run folder [runs/<track>_<agent>_s<seed>]")
 @click.option("--resume", default=None, help="continue the run in this folder from its last checkpoint")
 @click.option("--config", "config_file", default=None,
               help="TrainConfig fields: a YAML path, or a built-in config's name (configs/<name>.yaml, "

@@ -6,7 +6,7 @@ import json
 
 import click
 
-from quadrace.command_support import FiniteFloatRange, friendly_errors
+from quadrace.command_support import FiniteFloatRange, OutFile, friendly_errors
 
 
 @click.command("env")
@@ -36,7 +36,7 @@ def track() -> None:
 
 @track.command("show")
 @click.argument("name")
-@click.option("--out", default=None, help="PNG path (default: <name>.png)")
+@click.option("--out", type=OutFile("track.png"), default=None, help="PNG path (default: <name>.png)")
 @friendly_errors
 def track_show(name: str, out: str | None) -> None:
     """Top and side view of a track."""

@@ -156,3 +156,22 @@ def test_a_udp_port_beyond_65535_is_a_clear_error():
 
     with pytest.raises(ConfigError, match="port 99999 is outside 0-65535"):
         MavLink("udpin://127.0.0.1:99999")
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["train", "--out", "{file}"], "is an existing file; it must name a folder"),
+    (["train", "--out", "{file}/run"], "is a file, not a folder"),
+    (["eval", "runs/x", "--controller", "mpc", "--out", "{file}"], "is an existing file; it must name a folder"),
+    (["study", "table1", "--out", "{file}"], "is an existing file"),
+    (["export", "runs/x", "--out", "{dir}"], "is a folder; it must name a file, e.g. {dir}/policy.qpol"),
+    (["replay", "runs/x", "--out", "{dir}"], "is a folder; it must name a file"),
+    (["eval", "runs/x", "--video", "{dir}"], "is a folder; it must name a file"),
+    (["track", "show", "circle", "--out", "{dir}"], "is a folder; it must name a file"),
+    (["plan", "circle", "--out", "{file}/ref.npz"], "is a file, not a folder"),
+])
+def test_an_out_path_of_the_wrong_kind_is_refused_before_anything_runs(tmp_path, argv, needle):
+    (tmp_path / "f.txt").write_text("keep")
+    names = {"file": str(tmp_path / "f.txt"), "dir": str(tmp_path)}
+    r = CliRunner().invoke(main, [a.format(**names) for a in argv])
+    assert r.exit_code == 2 and needle.format(**names) in r.output, r.output
+    assert (tmp_path / "f.txt").read_text() == "keep" and sorted(p.name for p in tmp_path.iterdir()) == ["f.txt"]

@@ -137,3 +137,11 @@ def test_runner_builds_racing_observation_and_bench(tmp_path):
         PolicyRunner(str(path), DRONE, load_track("hover"))
     r = bench_policy(str(path), steps=50)
     assert 0 < r["mean_ms"] <= r["p99_ms"]  # no timing bound: `quadrace bench policy` reports the numbers
+
+
+def test_an_export_to_a_folder_is_refused_and_leaves_no_stray_file(tmp_path):
+    folder = tmp_path / "exports"
+    folder.mkdir()
+    with pytest.raises(ConfigError, match="is a folder; name the file"):
+        _export(folder)
+    assert list(tmp_path.iterdir()) == [folder] and not list(folder.iterdir())
