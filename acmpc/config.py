@@ -42,7 +42,10 @@ def _typed(name: str, value: Any, annotation: str, source: str) -> Any:
     elif kind == "float":
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise bad("a number")
-        value = float(value)
+        try:
+            value = float(value)
+        except OverflowError:  # an integer too large for a float
+            raise bad("a finite number") from None
         if not math.isfinite(value):
             raise bad("a finite number")
     elif kind == "str":
@@ -224,9 +227,22 @@ class TrainConfig:
                 raise bad(name, getattr(self, name), "must be >= 0")
         # sizes a 2-core laptop to a large server can hold: beyond them a typo, not a run (memory, BLAS aborts)
         for name, most in (("drones", 65536), ("n_steps", 100_000), ("threads", 1024), ("seed", 2**32 - 1),
-                           ("eval_episodes", 1_000_000), ("epochs", 10_000)):
-            if getattr(self, name) > most:
-                raise bad(name, getattr(self, name), f"must be <= {most}")
+                           ("eval_episodes", 1_000_000), ("epochs", 10_000), ("horizon", 1000),
+                           ("minibatch_size", 50_000_000), ("mpc_max_iter", 10_000), ("iterations", 10**7),
+                           ("total_samples", 10**13), ("lr_anneal_samples", 10**13), ("checkpoint_every", 10**7),
+                           ("select_every", 10**7), ("select_episodes", 1_000_000)):
+            v = getattr(self, name)
+            if v is not None and v > most:
+                raise bad(name, v, f"must be <= {most:,}")
+        # numbers beyond these are a typo (a 60-digit integer, a unit slip), never a setting
+        for name, most in (("start_cube", 1000.0), ("lr", 1.0), ("lr_final", 1.0), ("clip", 100.0),
+                           ("q_max", 1e12), ("p_max", 1e12), ("mpc_tol", 1e6), ("mpc_u_tol", 1e6),
+                           ("ent_coef", 1e6), ("vf_coef", 1e6), ("max_grad_norm", 1e12), ("mpve_weight", 1e6),
+                           ("action_rate_penalty", 1e6), ("smooth_coef", 1e6), ("desired_kl", 1e3),
+                           ("target_kl", 1e3)):
+            v = getattr(self, name)
+            if v is not None and v > most:
+                raise bad(name, v, f"must be <= {most:g}")
         if self.drones * self.n_steps > 50_000_000:
             raise bad("drones x n_steps", self.drones * self.n_steps, "samples per iteration must be <= 50,000,000")
         for name in ("lr", "clip", "mpc_tol", "mpc_u_tol", "q_max", "p_max"):

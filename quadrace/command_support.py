@@ -32,15 +32,20 @@ def friendly_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
     return wrapper
 
 
-def int_list(text: str, option: str, allow_empty: bool = False) -> list[int]:
-    """'2,5,10' -> [2, 5, 10] (empty items skipped); anything else, or nothing unless ``allow_empty``, ->
-    ConfigError naming the option and the value."""
+def int_list(text: str, option: str, allow_empty: bool = False, lo: int = -(2**31), hi: int = 2**31 - 1) -> list[int]:
+    """'2,5,10' -> [2, 5, 10] (empty items skipped); anything else, nothing unless ``allow_empty``, or a value
+    outside [lo, hi] (the default: what a C int holds; a 60-digit number is a typo, not a size) -> ConfigError
+    naming the option and the value."""
     try:
         values = [int(v) for v in text.split(",") if v.strip()]
     except ValueError:
         raise ConfigError(f"{option} must be comma-separated integers, got {text!r}") from None
     if not values and not allow_empty:
         raise ConfigError(f"{option} must name at least one integer, got {text!r}")
+    for v in values:
+        if not lo <= v <= hi:
+            shown = str(v) if len(str(v)) <= 24 else f"an integer of {len(str(abs(v)))} digits"
+            raise ConfigError(f"{option} values must be in [{lo}, {hi}], got {shown}")
     return values
 
 

@@ -126,7 +126,7 @@ def _check_field(src: str, name: str, value: Any, default: Any) -> Any:
     if isinstance(default, np.ndarray):
         try:
             arr = np.asarray(value, dtype=float)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):  # OverflowError: an integer too large for a float
             raise ConfigError(f"{where}: expected numbers, got {value!r}") from None
         if arr.shape != _VECTOR_SHAPES[name]:
             raise ConfigError(f"{where}: expected shape {_VECTOR_SHAPES[name]}, got {arr.shape} ({value!r})")
@@ -134,7 +134,10 @@ def _check_field(src: str, name: str, value: Any, default: Any) -> Any:
     elif isinstance(default, float):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{where}: expected a number, got {value!r}")
-        out = float(value)
+        try:
+            out = float(value)
+        except OverflowError:
+            raise ConfigError(f"{where}: must be finite, got {value!r}") from None
         arr = np.asarray(out)
     else:
         return str(value)

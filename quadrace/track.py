@@ -17,6 +17,7 @@ YAML schema (angles in degrees, lengths in m)::
 
 from __future__ import annotations
 
+import math
 import re
 from pathlib import Path
 from typing import Any
@@ -38,7 +39,7 @@ GATE_DEPTH = 0.1  # m, thickness of the frame along the pass direction
 def _vec(src: str, fieldname: str, value: Any, n: int) -> np.ndarray:
     try:
         arr = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):  # OverflowError: an integer too large for a float
         raise ConfigError(f"{src}: field '{fieldname}' must be {n} numbers, got {value!r}") from None
     if arr.shape != (n,) or not np.all(np.isfinite(arr)):
         raise ConfigError(f"{src}: field '{fieldname}' must be {n} finite numbers, got {value!r}")
@@ -48,11 +49,18 @@ def _vec(src: str, fieldname: str, value: Any, n: int) -> np.ndarray:
 
 
 def _num(src: str, fieldname: str, value: Any, positive: bool = True) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
-        raise ConfigError(f"{src}: field '{fieldname}' must be a finite number, got {value!r}")
-    if positive and value <= 0:
+    """A finite number (an integer of any size is a number: one too large for a float is refused here, not later
+    as an overflow), > 0 when ``positive``, within +-MAX_COORD."""
+    try:
+        number = float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else math.nan
+    except OverflowError:
+        number = math.inf
+    if not math.isfinite(number) or abs(number) > MAX_COORD:
+        raise ConfigError(f"{src}: field '{fieldname}' must be a finite number within +-{MAX_COORD:g}, "
+                          f"got {value!r}")
+    if positive and number <= 0:
         raise ConfigError(f"{src}: field '{fieldname}' must be > 0, got {value!r}")
-    return float(value)
+    return number
 
 
 def _gate_rotation(src: str, where: str, gate: dict[str, Any]) -> np.ndarray:

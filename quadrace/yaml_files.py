@@ -2,7 +2,8 @@
 
 Files are read by ``SafeLoader`` with three changes: anchors/aliases are refused (a ~400-byte "billion laughs"
 alias bomb otherwise expands for minutes), numbers like ``3e-4`` / ``1e0`` are floats as in YAML 1.2 (PyYAML's
-YAML 1.1 reads them as strings), and a file over ``MAX_BYTES`` is refused before parsing.
+YAML 1.1 reads them as strings), and a file over ``MAX_BYTES`` is refused before parsing. An integer beyond
+``MAX_INT`` is refused naming its field.
 """
 
 from __future__ import annotations
@@ -32,11 +33,36 @@ _Loader.add_implicit_resolver(  # YAML 1.2 floats: 1e0, 3e-4, -2.5E+3 (the 1.1 r
     re.compile(r"^[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"), list("-+0123456789"))
 
 
+MAX_INT = 2**63 - 1  # no field holds more (a seed is < 2**32); beyond it a float conversion may overflow
+
+
+def _field_name(path: tuple[Any, ...]) -> str:
+    return "".join(f"[{k}]" if isinstance(k, int) else (f".{k}" if i else str(k)) for i, k in enumerate(path))
+
+
+def check_integers(data: Any, source: str) -> Any:
+    """Refuse an integer no field can hold (a 60-digit number: a typo) naming the field, before any field's own
+    check converts it (where it would be an OverflowError, not a message)."""
+    stack: list[tuple[tuple[Any, ...], Any]] = [((), data)]
+    while stack:  # iterative: a deeply nested file is not a RecursionError here
+        path, node = stack.pop()
+        if isinstance(node, dict):
+            stack.extend((path + (k,), v) for k, v in node.items())
+        elif isinstance(node, list):
+            stack.extend((path + (i,), v) for i, v in enumerate(node))
+        elif isinstance(node, int) and not isinstance(node, bool) and abs(node) > MAX_INT:
+            digits = len(str(abs(node)))
+            raise ConfigError(f"{source}: field '{_field_name(path) or '(top level)'}' is an integer of {digits} "
+                              f"digits, beyond +-{MAX_INT} (no field holds such a number), got {str(node)[:24]}...")
+    return data
+
+
 def loads(text: str, source: str = "<string>") -> Any:
     try:
-        return yaml.load(text, Loader=_Loader)  # noqa: S506 - _Loader is SafeLoader without aliases
+        data = yaml.load(text, Loader=_Loader)  # noqa: S506 - _Loader is SafeLoader without aliases
     except yaml.YAMLError as exc:
         raise ConfigError(f"{source}: malformed YAML: {exc}") from None
+    return check_integers(data, source)
 
 
 def resolve(name_or_path: str | Path, folder: Path, what: str) -> Path:

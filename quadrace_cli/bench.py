@@ -25,7 +25,7 @@ def bench_mpc(model: str, horizons: str, batches: str, live: bool, as_json: bool
     """Forward and forward+backward time of the differentiable MPC vs mpc.pytorch (live, side by side)."""
     from acmpc.bench import mpc_bench
 
-    hs, bs = int_list(horizons, "--horizons"), int_list(batches, "--batches")
+    hs, bs = int_list(horizons, "--horizons", lo=2, hi=1000), int_list(batches, "--batches", lo=1, hi=65536)
     mpc_bench(model=model, horizons=hs, batches=bs, as_json=as_json, live=live)
 
 
@@ -45,7 +45,7 @@ def bench_mpc_accuracy(model: str, horizons: str, batch: int, max_iter: int | No
     from acmpc.config import TrainConfig
     from acmpc.solver import MPCSettings
 
-    hs = int_list(horizons, "--horizons")
+    hs = int_list(horizons, "--horizons", lo=2, hi=1000)
     cfg = TrainConfig()
     s = MPCSettings(max_iter=max_iter or cfg.mpc_max_iter, tol=cfg.mpc_tol if tol is None else tol,
                     u_tol=cfg.mpc_u_tol if u_tol is None else u_tol)
@@ -80,7 +80,7 @@ def bench_tracking(reference: str | None, controller: str, batches: str, as_json
     from quadrace.drone import load_drone
     from quadrace.track import load_track
 
-    bs = int_list(batches, "--batches")
+    bs = int_list(batches, "--batches", lo=1, hi=65536)
     rows = []
     with tempfile.TemporaryDirectory(prefix="quadrace_bench_") as tmp:  # the default reference, removed after
         if reference is None:
@@ -105,9 +105,9 @@ def bench_tracking(reference: str | None, controller: str, batches: str, as_json
 @click.command("train")
 @click.option("--agent", type=click.Choice(["acmpc", "acmlp", "both"]), default="both", show_default=True)
 @click.option("--track", default="circle", show_default=True)
-@click.option("--drones", default=100, show_default=True)
-@click.option("--iterations", default=2, show_default=True)
-@click.option("--n-steps", default=50, show_default=True)
+@click.option("--drones", type=click.IntRange(1, 65536), default=100, show_default=True)
+@click.option("--iterations", type=click.IntRange(1, 100_000), default=2, show_default=True)
+@click.option("--n-steps", type=click.IntRange(1, 100_000), default=50, show_default=True)
 @click.option("--hidden", default="512,512", show_default=True, help="network sizes (the paper's by default)")
 @click.option("--threads", default=1, show_default=True, type=click.IntRange(0, 256),
               help="torch threads per process (0 = torch's default: all cores)")
@@ -123,7 +123,7 @@ def bench_train(agent: str, track: str, drones: int, iterations: int, n_steps: i
     from acmpc.bench_train import bench_train as run
     from acmpc.bench_train import bench_train_ranks
 
-    sizes, ranks = int_list(hidden, "--hidden"), int_list(nproc, "--nproc")
+    sizes, ranks = int_list(hidden, "--hidden", lo=1, hi=4096), int_list(nproc, "--nproc", lo=1, hi=1024)
     agents = ["acmpc", "acmlp"] if agent == "both" else [agent]
     if ranks != [1]:  # each rank count in its own torchrun job
         rows = [r | {"nproc": n} for n in ranks for r in bench_train_ranks(

@@ -60,7 +60,8 @@ def tracking_mpc_options(f):
 @click.option("--reference", default=None, help="mpc/l1mpc: the reference to track (quadrace plan TRACK --out F)")
 @click.option("--policy", default=None, help="a shipped policy's name or an export (.qpol) instead of a run: the "
               "file a flight loads, flown batched in our world (--model default realistic)")
-@click.option("--start-cube", type=float, default=None, help="side (m) of the start-position cube [the run's / 1]")
+@click.option("--start-cube", type=FiniteFloatRange(0.0, 1000.0), default=None,
+              help="side (m) of the start-position cube [the run's / 1]")
 @click.option("--chunk", type=click.IntRange(1, 100_000), default=1024, show_default=True,
               help="--controller: drones flown together (10,000 episodes run as ceil(10,000 / chunk) batches)")
 @click.option("--out", "out_dir", type=OutFolder(), default=None,
@@ -74,7 +75,7 @@ def tracking_mpc_options(f):
 @click.option("--l1-unmatched-ff", is_flag=True, help="l1mpc: mode B, also feed the L1 element's unmatched (sideways) "
               "disturbance estimate into the MPC's prediction (docs/baselines.md) [mode A: thrust channel only]")
 @click.option("--track", default=None, help="evaluate on another track (same task type)")
-@click.option("--episodes", default=64, show_default=True)
+@click.option("--episodes", type=click.IntRange(1, 1_000_000), default=64, show_default=True)
 @click.option("--model", "aero", type=AERO_CHOICE, default=None, help="simulator [the run's]")
 @click.option("--seed", type=click.IntRange(0, 2**32 - 1), default=12345, show_default=True)
 @click.option("--video", type=OutFile("eval.mp4"), default=None,
@@ -236,7 +237,7 @@ def _render_replays(replays, track_name: str, out: str, camera: str, fps: float,
 @click.argument("source")
 @click.option("--out", type=OutFile("replay.mp4"), required=True, help="video file: .mp4 (imageio-ffmpeg) or .gif")
 @click.option("--camera", type=click.Choice(["chase", "top", "fpv", "gate"]), default="chase", show_default=True)
-@click.option("--fps", type=float, default=50.0, show_default=True)
+@click.option("--fps", type=FiniteFloatRange(0.0, 1000.0, min_open=True), default=50.0, show_default=True)
 @click.option("--episodes", type=click.IntRange(1, 64), default=1, show_default=True,
               help="run folders: deterministic episodes to roll out and show one after another")
 @click.option("--model", "aero", type=AERO_CHOICE, default=None, help="run folders: simulator [the run's]")

@@ -48,13 +48,15 @@ def study() -> None:
 @click.option("--out", type=OutFolder(), default="runs/study_table1", show_default=True)
 @click.option("--run", "runs", multiple=True, metavar="AGENT:TRACK=RUN",
               help="a learned controller's run folder, e.g. acmpc:horizontal=runs/h_mpc (repeat per cell)")
-@click.option("--episodes", default=10_000, show_default=True, help="starts per cell (the paper: 10,000)")
-@click.option("--start-cube", default=3.0, show_default=True, help="m, side of the start cube (the paper: 3 m)")
+@click.option("--episodes", type=click.IntRange(1, 10_000_000), default=10_000, show_default=True,
+              help="starts per cell (the paper: 10,000)")
+@click.option("--start-cube", type=FiniteFloatRange(0.0, 1000.0), default=3.0, show_default=True,
+              help="m, side of the start cube (the paper: 3 m)")
 @click.option("--thrust-margin", default=0.8, show_default=True, help="of the MPC baselines' reference")
 @click.option("--rate-margin", default=0.8, show_default=True)
 @click.option("--gate-tol", default=0.05, show_default=True)
 @click.option("--only", default=None, help="comma-separated controllers to run (acmlp,mpc,l1mpc,acmpc)")
-@click.option("--chunk", default=1024, show_default=True)
+@click.option("--chunk", type=click.IntRange(1, 100_000), default=1024, show_default=True)
 @click.option("--fresh", is_flag=True, help="start over even if --out holds a Table I with other settings")
 @click.option("--nproc", type=int, default=1, show_default=True,
               help="ranks on this machine (torchrun): each cell's chunks of starts split over them, same table")
@@ -119,7 +121,7 @@ def study_table1(out: str, runs: tuple[str, ...], episodes: int, start_cube: flo
 @click.option("--train-horizons", default="2,5,10", show_default=True, help="AC-MPC horizons for samples/s")
 @click.option("--steps", type=click.IntRange(1, 10_000_000), default=300, show_default=True,
               help="inference steps timed per agent")
-@click.option("--train-iterations", default=3, show_default=True)
+@click.option("--train-iterations", type=click.IntRange(1, 100_000), default=3, show_default=True)
 @click.option("--run", "runs", multiple=True, metavar="AGENT=RUN", help="also time a trained policy (acmpc=RUN)")
 @click.option("--curves", "curves", multiple=True, metavar="STUDY_JSON:ARM",
               help="also the training wall time and samples to --level training success of a saved learning-curve "
@@ -136,8 +138,8 @@ def study_timing(out: str, horizons: str, train_horizons: str, steps: int, train
 
     if quick:
         out, horizons, steps, train_horizons, train_iterations = _quick_out(out, "timing"), "2", 5, "", 1
-    hs = int_list(horizons, "--horizons", allow_empty=True)
-    ths = int_list(train_horizons, "--train-horizons", allow_empty=True)
+    hs = int_list(horizons, "--horizons", allow_empty=True, lo=2, hi=1000)
+    ths = int_list(train_horizons, "--train-horizons", allow_empty=True, lo=2, hi=1000)
     parsed = _agent_runs(runs)
     pairs = []
     for c in curves:
@@ -156,7 +158,8 @@ def study_timing(out: str, horizons: str, train_horizons: str, steps: int, train
 @click.option("--out", type=OutFolder(), default="runs/study_parameters", show_default=True)
 @click.option("--run", "runs", multiple=True, metavar="AGENT=RUN",
               help="acmpc=RUN and/or acmlp=RUN (one track); repeat an agent for its seeds (mean and spread)")
-@click.option("--episodes", default=64, show_default=True, help="episodes per point (the paper: 64)")
+@click.option("--episodes", type=click.IntRange(1, 1_000_000), default=64, show_default=True,
+              help="episodes per point (the paper: 64)")
 @click.option("--only", default=None, help="comma-separated parameters (mass,inertia_xy,rate_limits)")
 @click.option("--quick", is_flag=True, help=QUICK_HELP + "2 episodes per point, each parameter's two ends "
               "[--out runs/study_parameters_quick]")
@@ -184,8 +187,9 @@ def study_parameters(out: str, runs: tuple[str, ...], episodes: int, only: str |
 @click.option("--out", type=OutFolder(), default="runs/study_laptimes", show_default=True)
 @click.option("--run", "runs", multiple=True, metavar="AGENT=RUN",
               help="acmpc=RUN and/or acmlp=RUN; repeat an agent for its seeds (a mean row per agent)")
-@click.option("--episodes", default=64, show_default=True)
-@click.option("--start-cube", default=0.5, show_default=True, help="m (the paper: 0.5)")
+@click.option("--episodes", type=click.IntRange(1, 1_000_000), default=64, show_default=True)
+@click.option("--start-cube", type=FiniteFloatRange(0.0, 1000.0), default=0.5, show_default=True,
+              help="m (the paper: 0.5)")
 @click.option("--quick", is_flag=True, help=QUICK_HELP + "2 episodes per cell, no planner reference lap "
               "[--out runs/study_laptimes_quick]")
 @friendly_errors
@@ -210,7 +214,8 @@ def study_laptimes(out: str, runs: tuple[str, ...], episodes: int, start_cube: f
               help="fraction of the rotor thrust limit the plan may use")
 @click.option("--rate-margin", type=float, default=1.0, show_default=True,
               help="fraction of the body-rate limits the plan may use")
-@click.option("--nodes", type=int, default=20, show_default=True, help="nodes per segment (one segment per gate)")
+@click.option("--nodes", type=click.IntRange(2, 200), default=20, show_default=True,
+              help="nodes per segment (one segment per gate)")
 @click.option("--gate-tol", type=float, default=0.3, show_default=True,
               help="m: each segment ends within this distance of its gate's centre")
 @click.option("--mode", type=click.Choice(["segments", "cpc"]), default="segments", show_default=True,
@@ -262,12 +267,16 @@ def plan(track_name: str, out: str | None, thrust_margin: float, rate_margin: fl
 @click.option("--out", type=OutFolder(), default="runs/study_hessian", show_default=True)
 @click.option("--run", "runs", multiple=True, metavar="AGENT=RUN",
               help="acmpc=RUN (required: its cost map is the target), acmlp=RUN (adds the AC-MLP critic control)")
-@click.option("--samples", default=2**16, show_default=True, help="control steps recorded (the design: 2^19)")
-@click.option("--drones", default=64, show_default=True)
-@click.option("--random-critics", default=5, show_default=True, help="untrained-critic controls")
-@click.option("--shuffles", default=200, show_default=True, help="shuffled-label permutations")
-@click.option("--boot", default=1000, show_default=True, help="episode-block bootstrap resamples")
-@click.option("--seed", default=0, show_default=True)
+@click.option("--samples", type=click.IntRange(1, 10**8), default=2**16, show_default=True,
+              help="control steps recorded (the design: 2^19)")
+@click.option("--drones", type=click.IntRange(1, 65536), default=64, show_default=True)
+@click.option("--random-critics", type=click.IntRange(0, 10_000), default=5, show_default=True,
+              help="untrained-critic controls")
+@click.option("--shuffles", type=click.IntRange(0, 10**6), default=200, show_default=True,
+              help="shuffled-label permutations")
+@click.option("--boot", type=click.IntRange(1, 10**6), default=1000, show_default=True,
+              help="episode-block bootstrap resamples")
+@click.option("--seed", type=click.IntRange(0, 2**32 - 1), default=0, show_default=True)
 @click.option("--quick", is_flag=True, help="minutes-scale check: 4,096 steps, 2 untrained critics, 20 shuffles, "
               "100 bootstrap resamples [--out runs/study_hessian_quick]")
 @click.option("--fresh", is_flag=True, help="start over even if --out holds a Hessian study with other settings")
@@ -296,7 +305,8 @@ def _curves_command(name: str):
                   help="base TrainConfig every arm changes: a built-in config's name (configs/<name>.yaml) or a "
                   "YAML path")
     @click.option("--seeds", default="0,1,2", show_default=True, help="seeds per arm (>= 3 for a spread)")
-    @click.option("--jobs", default=1, show_default=True, help="runs trained in parallel (one torch thread each)")
+    @click.option("--jobs", type=click.IntRange(1, 1024), default=1, show_default=True,
+                  help="runs trained in parallel (one torch thread each)")
     @click.option("--only", default=None, help=f"comma-separated arms ({arms})")
     @click.option("--iterations", type=click.IntRange(1, 100_000), default=None,
                   help="training iterations per run [the config's] (a shorter budget for every arm)")
@@ -321,7 +331,7 @@ def _curves_command(name: str):
         base = TrainConfig.from_yaml(config_file)
         if iterations is not None:
             base = dataclasses.replace(base, iterations=iterations)
-        res = run_curves(name, out, base, int_list(seeds, "--seeds"), jobs=jobs, quick=quick,
+        res = run_curves(name, out, base, int_list(seeds, "--seeds", lo=0, hi=2**32 - 1), jobs=jobs, quick=quick,
                          only=only.split(",") if only else None, reuse=list(reuse), from_json=list(from_json),
                          log=click.echo)
         click.echo(res["markdown"])

@@ -49,7 +49,8 @@ def train_config_options(fn):
               "e.g. circle_quick)")
 @click.option("--seeds", default=None, help="train one run per seed, e.g. 0,1,2, into OUT/s<seed> and report "
               "the spread (OUT/seeds.md); re-run to resume")
-@click.option("--jobs", type=int, default=1, show_default=True, help="with --seeds: seeds trained in parallel "
+@click.option("--jobs", type=click.IntRange(1, 1024), default=1, show_default=True,
+              help="with --seeds: seeds trained in parallel "
               "processes (one torch thread each)")
 @click.option("--nproc", type=int, default=1, show_default=True,
               help="data-parallel ranks on this machine (torchrun, Gloo; --drones and --minibatch are the totals "
@@ -126,7 +127,7 @@ def train(out, resume, config_file, seeds, jobs, nproc, max_restarts, **flags) -
 def _train_seeds(cfg, seeds: str, out: str | None, resume: str | None, jobs: int) -> None:
     from acmpc.seeds import format_table, train_seeds
 
-    seed_list = int_list(seeds, "--seeds")
+    seed_list = int_list(seeds, "--seeds", lo=0, hi=2**32 - 1)
     if len(set(seed_list)) != len(seed_list) or min(seed_list) < 0:
         raise ConfigError(f"--seeds must be distinct non-negative integers, got {seeds!r}")
     if jobs < 1:

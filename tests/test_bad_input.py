@@ -175,3 +175,62 @@ def test_an_out_path_of_the_wrong_kind_is_refused_before_anything_runs(tmp_path,
     r = CliRunner().invoke(main, [a.format(**names) for a in argv])
     assert r.exit_code == 2 and needle.format(**names) in r.output, r.output
     assert (tmp_path / "f.txt").read_text() == "keep" and sorted(p.name for p in tmp_path.iterdir()) == ["f.txt"]
+
+
+BIG = 10**60  # a 60-digit integer: any field refuses it by name (no OverflowError from a float conversion)
+
+
+@pytest.mark.parametrize("kind,text,needle", [
+    ("track", f"name: t\ngates:\n- pos: [2, 0, {BIG}]\n- pos: [6, 0, 2]\nstart: {{pos: [0, 0, 2]}}\n",
+     "field 'gates[0].pos[2]' is an integer of 61 digits"),
+    ("track", f"name: t\ngates:\n- pos: [2, 0, 2]\n  size: {BIG}\n- pos: [6, 0, 2]\nstart: {{pos: [0, 0, 2]}}\n",
+     "field 'gates[0].size' is an integer of 61 digits"),
+    ("config", f"horizon: {BIG}\n", "field 'horizon' is an integer of 61 digits"),
+    ("drone", f"mass: {BIG}\n", "field 'mass' is an integer of 61 digits"),
+    ("profile", f"name: p\nmass_scale: [0.9, {BIG}]\n", "field 'mass_scale[1]' is an integer of 61 digits"),
+])
+def test_a_60_digit_integer_in_a_yaml_file_is_refused_naming_the_field(tmp_path, kind, text, needle):
+    from acmpc.config import TrainConfig
+    from quadrace.randomization import load_profile
+
+    path = write(tmp_path, f"{kind}.yaml", text)
+    load = {"track": lambda: load_track(str(path)), "config": lambda: TrainConfig.from_yaml(path),
+            "drone": lambda: load_drone(str(path)), "profile": lambda: load_profile(str(path), load_drone("4s"))}
+    with pytest.raises(ConfigError, match=str(path)) as err:
+        load[kind]()
+    assert needle in str(err.value)
+
+
+@pytest.mark.parametrize("data,needle", [
+    ({"lr": 10**400}, "'lr' must be a finite number"), ({"horizon": BIG}, "'horizon': must be <= 1,000"),
+    ({"mpc_max_iter": BIG}, "'mpc_max_iter'"), ({"iterations": BIG}, "'iterations'"),
+    ({"total_samples": BIG}, "'total_samples'"), ({"start_cube": BIG}, "'start_cube': must be <= 1000"),
+])
+def test_huge_numbers_given_to_a_config_by_code_are_refused_naming_the_field(data, needle):
+    from acmpc.config import TrainConfig
+
+    with pytest.raises(ConfigError, match=needle):
+        TrainConfig.from_dict(data, "c.yaml")
+
+
+def test_huge_numbers_in_a_track_given_by_code_are_refused():
+    from quadrace.track import track_from_dict
+
+    for mutate in (lambda t: t["gates"][0].update(yaw_deg=10**400), lambda t: t.update(time_limit=BIG)):
+        track = json.loads(json.dumps(GOOD_TRACK))
+        mutate(track)
+        with pytest.raises(ConfigError, match="must be a finite number within"):
+            track_from_dict(track, "t.yaml")
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["train", "--horizon", str(BIG)], "'horizon'"), (["train", "--seeds", f"{BIG},1"], "--seeds values"),
+    (["train", "--hidden", f"{BIG},4"], "--hidden"), (["eval", "runs/x", "--episodes", str(BIG)], "--episodes"),
+    (["bench", "mpc", "--horizons", str(BIG)], "--horizons values must be in [2, 1000]"),
+    (["bench", "mpc", "--batches", str(BIG)], "--batches"), (["study", "timing", "--horizons", str(BIG)], "--horizons"),
+    (["bench", "train", "--drones", str(BIG)], "--drones"), (["plan", "circle", "--nodes", str(BIG)], "--nodes"),
+    (["eval", "--policy", "circle_acmlp_transfer", "--start-cube", str(BIG)], "--start-cube"),
+])
+def test_a_60_digit_cli_number_is_refused_naming_the_option(argv, needle):
+    r = CliRunner().invoke(main, argv)
+    assert r.exit_code == 2 and needle in r.output, r.output
