@@ -87,14 +87,30 @@ def load_replays(path: str | Path) -> list[Replay]:
     return out
 
 
+#: per MUJOCO_GL backend, why this process has no OpenGL context (MuJoCo may abort if it is asked twice)
+_gl_failures: dict[str, str] = {}
+
+
+def _gl_error(reason: str) -> ConfigError:
+    gl = os.environ.get("MUJOCO_GL", "<unset>")
+    return ConfigError(f"offscreen rendering needs an OpenGL context; MUJOCO_GL={gl} gave: {reason}. On a headless "
+                       "machine set MUJOCO_GL=egl (GPU or Mesa EGL) or MUJOCO_GL=osmesa (software)")
+
+
 def _renderer(model: mujoco.MjModel, width: int, height: int) -> mujoco.Renderer:
+    """A MuJoCo offscreen renderer, or a ConfigError saying how to get an OpenGL context. A failed context is
+    remembered: a second attempt in the same process (GLFW half initialised) would abort Python, not raise."""
+    backend = os.environ.get("MUJOCO_GL", "glfw").lower()
+    if (backend == "glfw" and os.name == "posix" and os.uname().sysname == "Linux"
+            and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))):
+        _gl_failures.setdefault(backend, "no display for MuJoCo's default GLFW context (DISPLAY is unset)")
+    if backend in _gl_failures:
+        raise _gl_error(_gl_failures[backend])
     try:
         return mujoco.Renderer(model, height, width)
     except Exception as exc:  # no display / no EGL: MuJoCo raises a RuntimeError or a GL-specific error
-        gl = os.environ.get("MUJOCO_GL", "<unset>")
-        raise ConfigError(f"offscreen rendering needs an OpenGL context; MUJOCO_GL={gl} gave: "
-                          f"{str(exc).splitlines()[0] if str(exc) else type(exc).__name__}. On a headless machine "
-                          "set MUJOCO_GL=egl (GPU or Mesa EGL) or MUJOCO_GL=osmesa (software)") from None
+        _gl_failures[backend] = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise _gl_error(_gl_failures[backend]) from None
 
 
 class TrackRenderer:

@@ -114,6 +114,27 @@ def test_no_gl_context_is_a_clear_error(tmp_path):
     assert res.exit_code == 2
 
 
+def test_rendering_again_without_a_display_raises_again_instead_of_aborting_python():
+    """No DISPLAY and no MUJOCO_GL (a headless machine as a user finds it): every render() is the same clear
+    error; a second GLFW attempt in the process used to abort Python (exit 134)."""
+    script = r"""
+from quadrace import ConfigError
+from quadrace.env import QuadRaceEnv
+env = QuadRaceEnv("circle", render_mode="rgb_array")
+env.reset(seed=0)
+for _ in range(3):
+    try:
+        env.render()
+    except ConfigError as exc:
+        print("refused", "MUJOCO_GL=egl" in str(exc))
+"""
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY", "MUJOCO_GL")}
+    res = subprocess.run([sys.executable, "-c", script], cwd=ROOT, env=dict(env, PYTHONPATH=str(ROOT)),
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert res.stdout.split() == ["refused", "True"] * 3, res.stdout
+
+
 def test_video_encoding_and_its_errors(tmp_path):
     imgs = [np.full((32, 48, 3), i * 20, dtype=np.uint8) for i in range(5)]
     with pytest.raises(ConfigError, match=r"\.mp4 or \.gif"):
