@@ -16,6 +16,7 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml setup.py acmpc/csrc/diffmpc.cpp
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install -q $(TORCH_PIP_ARGS) "$(TORCH)"
+	# dev = every extra ([all]: fly, real, video, baselines, sb3) + the test tools: what the tests and README need
 	$(BIN)/pip install -q -e ".[dev]"
 	# mpc.pytorch, the live reference of `quadrace bench mpc` and its test: its metadata pins numpy<2, its code
 	# runs on numpy 2 (measured), so it is installed without its dependencies

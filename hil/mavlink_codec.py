@@ -6,7 +6,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-from pymavlink.dialects.v20 import common as mavlink2
+from quadrace.extras import import_extra
+
+mavlink2 = import_extra("pymavlink.dialects.v20.common", "flight on PX4 (MAVLink, hil/mavlink_codec.py)")
 
 MAGIC_V1, MAGIC_V2 = 0xFE, 0xFD
 HEADER_V1, HEADER_V2, CRC_LEN, SIGNATURE_LEN = 6, 10, 2, 13

@@ -24,10 +24,9 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from pymavlink.dialects.v20 import common as mavlink2
-
-from hil.mavlink_codec import MAX_FOREIGN, LinkStats, MavCodec
+from hil.mavlink_codec import MAX_FOREIGN, LinkStats, MavCodec, mavlink2
 from quadrace import ConfigError
+from quadrace.extras import import_extra
 
 MAV = mavlink2  # the dialect module: enums (MAV_CMD_*, MAV_FRAME_*) and message classes
 GCS_SYSTEM_ID, GCS_COMPONENT_ID = 255, 190  # MAV_COMP_ID_MISSIONPLANNER; PX4 treats it as a GCS
@@ -220,10 +219,7 @@ class MavLink:
 
     def _open_serial(self, url: str) -> None:
         path, _, baud = url[len("serial://"):].rpartition(":")
-        try:
-            import serial  # pyserial: only needed for a real flight controller on USB/UART
-        except ImportError:
-            raise ConfigError("serial links need pyserial: pip install pyserial") from None
+        serial = import_extra("serial", "a serial link to a flight controller (pyserial)")
         try:
             self._serial = serial.Serial(path, int(baud), timeout=0)
         except (OSError, ValueError) as exc:

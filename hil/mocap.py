@@ -27,6 +27,7 @@ import numpy as np
 
 from hil.state import VehicleState
 from quadrace import ConfigError
+from quadrace.extras import import_extra
 
 BACKENDS = ("vicon", "optitrack", "qualisys", "vrpn", "optitrack_closed_source", "nokov", "fzmotion", "motionanalysis")
 
@@ -56,7 +57,7 @@ class MocapFilter:
     """6-state constant-velocity KF per vehicle: x = [p (3), v (3)] world ENU; measurement = p."""
 
     def __init__(self, cfg: MocapConfig):
-        from filterpy.kalman import KalmanFilter
+        KalmanFilter = import_extra("filterpy.kalman", "the motion-capture filter (--mocap)").KalmanFilter
 
         self.cfg = cfg
         self.kf = KalmanFilter(dim_x=6, dim_z=3)
@@ -148,10 +149,7 @@ class MocapClient:
 
     def __init__(self, cfg: MocapConfig, connect_timeout: float = 5.0):
         backend, host = parse_mocap_url(cfg.url)
-        try:
-            import motioncapture
-        except ImportError:
-            raise ConfigError("--mocap needs the optional 'motioncapture' package: pip install motioncapture") from None
+        motioncapture = import_extra("motioncapture", "--mocap (Vicon / OptiTrack / Qualisys / VRPN)")
         try:
             self.mc = motioncapture.connect(backend, {"hostname": host})
         except Exception as exc:  # the bindings raise plain RuntimeError on an unreachable host

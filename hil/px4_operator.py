@@ -33,6 +33,7 @@ import numpy as np
 
 from hil.offboard import OffboardError
 from quadrace import ConfigError
+from quadrace.extras import import_extra, install_hint
 
 # PX4's GF_ACTION values as PX4's parameter reference lists them (not PX4's MAVLink FENCE_ACTION enum, which
 # numbers differently); not checked against a PX4 build here (none could be fetched): verify on the vehicle
@@ -95,12 +96,11 @@ class Px4Operator:
     flight's output)."""
 
     def __init__(self, url: str, timeout: float = 10.0, log: Callable[[str], None] | None = None):
+        mavsdk = import_extra("mavsdk", "fly --operator (PX4's geofence, parameters and logs through MAVSDK)")
         try:
-            import mavsdk
             from mavsdk import ComponentType, Configuration, Mavsdk
-        except ImportError as exc:  # a declared dependency: only a broken install gets here
-            raise OperatorError(f"the MAVSDK package is missing or broken ({exc}): pip install 'mavsdk>=4.1,<5'") \
-                from None
+        except ImportError as exc:  # installed but broken
+            raise OperatorError(f"the MAVSDK package is broken ({exc}): {install_hint('mavsdk')}") from None
         self.report = OperatorReport(url)
         self._log = log
         mavsdk.log_subscribe(self._on_log)

@@ -18,6 +18,7 @@ import numpy as np
 
 from hil import frames
 from quadrace import ConfigError
+from quadrace.extras import import_extra
 
 TOPICS = ("vehicle_local_position", "vehicle_attitude", "vehicle_angular_velocity", "vehicle_rates_setpoint")
 
@@ -52,7 +53,7 @@ def _resample(t_src: np.ndarray, values: np.ndarray, t: np.ndarray) -> np.ndarra
 def read_ulog(path: str | Path, world_offset: np.ndarray | None = None) -> UlogFlight:
     """PX4's ULog ``path`` -> ``UlogFlight``. ``world_offset`` (3,) m: default the ``px4_origin_world`` of a
     ``result.json`` beside the file, else zeros."""
-    from pyulog import ULog
+    ULog = import_extra("pyulog", "reading PX4's ULog").ULog
 
     path = Path(path)
     try:

@@ -73,7 +73,7 @@ def test_every_declared_dependency_is_imported_by_the_package():
 
     root = Path(__file__).resolve().parents[1]
     deps = tomllib.loads((root / "pyproject.toml").read_text())["project"]["dependencies"]
-    import_name = {"dm-env": "dm_env", "pyyaml": "yaml", "tensorboard": "torch.utils.tensorboard"}
+    import_name = {"dm-env": "dm_env", "pyyaml": "yaml", "tensorboard": "torch.utils.tensorboard", "pillow": "PIL"}
     source = "\n".join(p.read_text() for folder in ("quadrace", "acmpc", "hil", "quadrace_cli")
                        for p in (root / folder).rglob("*.py"))
     for dep in deps:
@@ -126,3 +126,64 @@ def test_the_core_is_built_portable_unless_quadrace_native_asks_for_this_cpu(mon
     flags = seen["ext_modules"][0].extra_compile_args
     assert "-O3" in flags and ("-march=native" in flags) == march, flags
     assert not any(f.startswith(("-march", "-mtune", "-mcpu")) for f in flags if f != "-march=native"), flags
+
+
+def _extras():
+    import tomllib
+
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    return project["dependencies"], project["optional-dependencies"]
+
+
+def _names(reqs):
+    import re
+
+    return {re.split(r"[<>=!~ \[;]", r, maxsplit=1)[0].strip().lower() for r in reqs}
+
+
+def test_the_base_install_carries_no_flight_stack_and_each_optional_package_is_in_the_extra_its_hint_names():
+    from quadrace.extras import EXTRAS
+
+    base, extras = _extras()
+    assert not _names(base) & {"pymavlink", "mavsdk", "pyulog", "filterpy", "pyserial", "motioncapture"}, base
+    for module, (extra, package) in EXTRAS.items():
+        assert package in _names(extras[extra]), (module, extra, extras[extra])
+    assert "quadrace[fly]" in extras["real"]  # a real vehicle flies through the same MAVLink stack
+    features = sorted(set(extras) - {"all", "dev", "mpc-pytorch"})
+    assert extras["all"] == [f"quadrace[{','.join(['fly', 'real', 'video', 'baselines', 'sb3'])}]"]
+    assert sorted(["fly", "real", "video", "baselines", "sb3"]) == features
+    assert "quadrace[all]" in extras["dev"]  # make setup (pip install -e '.[dev]') installs what every test needs
+    assert '-e ".[dev]"' in (ROOT / "Makefile").read_text()
+
+
+BLOCKER = """
+import importlib.abc, sys
+class Blocker(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path, target=None):
+        if name.split(".")[0] in {"pymavlink", "mavsdk", "pyulog", "filterpy", "serial", "motioncapture"}:
+            raise ModuleNotFoundError(f"No module named {name!r}", name=name)
+sys.meta_path.insert(0, Blocker())
+"""
+
+
+@pytest.mark.parametrize("code,needle", [
+    ("import hil.fly", "pip install 'quadrace[fly]' (or pip install pymavlink)"),
+    ("import hil.mavlink_io", "pip install 'quadrace[fly]'"),
+    ("from hil.ulog import read_ulog; read_ulog('x.ulg')", "pip install 'quadrace[fly]' (or pip install pyulog)"),
+    ("from hil.mocap import MocapConfig, MocapFilter; MocapFilter(MocapConfig(url='vicon://h'))",
+     "pip install 'quadrace[real]' (or pip install filterpy)"),
+    ("from cli import main; main(['fly', '--hil', 'px4-sitl', '--dry-run'])", "pip install 'quadrace[fly]'"),
+])
+def test_a_flight_module_without_its_extra_is_a_one_line_error_naming_the_extra(code, needle):
+    """Without the flight packages (hidden from import): the world, training, eval and export still import, and
+    a flight feature says which extra to install, as one line (the CLI: exit 2, no traceback)."""
+    prelude = BLOCKER + "import quadrace.env, acmpc.ppo, hil.export, hil.policy_rollout, quadrace_cli.main\n"
+    wrapped = (prelude + "from quadrace.extras import MissingExtra\ntry:\n    " + code +
+               "\nexcept MissingExtra as exc:\n    assert isinstance(exc, ImportError); print('MISSING', exc)\n")
+    r = subprocess.run([sys.executable, "-c", wrapped], cwd=ROOT, capture_output=True, text=True, timeout=300,
+                       env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    out = r.stdout + r.stderr
+    assert "Traceback" not in out, out
+    assert needle in out, out
+    if "main([" in code:
+        assert r.returncode == 2 and out.strip().splitlines()[-1].startswith("error: "), out
