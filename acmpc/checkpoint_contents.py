@@ -20,7 +20,10 @@ from quadrace import ConfigError
 
 #: env / simulator state keys that states written before they existed lack (restored with their defaults)
 OPTIONAL_STATE_KEYS = frozenset({"prev_action", "pending_reset", "noise_std", "pos_drift", "measured", "sim_time",
-                                 "v_induced", "rate_loop", "aero_drag_lin", "aero_drag_quad", "aero_inflow_scale"})
+                                 "v_induced", "rate_loop", "aero_drag_lin", "aero_drag_quad", "aero_inflow_scale",
+                                 "gain"})
+#: mappings whose contents the restoring code takes as they come (counters: any it knows, missing ones at 0)
+FREE_MAPPINGS = frozenset({"stats"})
 
 
 def _fail(src: str, key: str, what: str, got: Any) -> ConfigError:
@@ -143,6 +146,8 @@ def check_like(value: Any, template: Any, key: str, src: str) -> None:
     if isinstance(template, dict):
         if not isinstance(value, dict):
             raise _fail(src, key, "must be a mapping", _describe(value))
+        if key.rsplit(".", 1)[-1] in FREE_MAPPINGS:
+            return
         for k, t in template.items():
             if k not in value:
                 if k in OPTIONAL_STATE_KEYS:
