@@ -116,7 +116,7 @@ def test_no_gl_context_is_a_clear_error(tmp_path):
 
 def test_rendering_again_without_a_display_raises_again_instead_of_aborting_python():
     """No DISPLAY and no MUJOCO_GL (a headless machine as a user finds it): every render() is the same clear
-    error; a second GLFW attempt in the process used to abort Python (exit 134)."""
+    error; a second GLFW attempt in one process would abort Python (exit 134)."""
     script = r"""
 from quadrace import ConfigError
 from quadrace.env import QuadRaceEnv
