@@ -235,7 +235,7 @@ def test_target_kl_stops_the_epochs_and_off_changes_nothing(tmp_path, agent):
 
     off, rows_off = run("off", None)
     tight, rows_tight = run("tight", 1e-12)
-    loose, rows_loose = run("loose", 1e9)
+    loose, rows_loose = run("loose", 1e3)  # the largest target_kl allowed; no epoch reaches it
     assert [r["epochs_run"] for r in rows_off] == [4, 4] == [r["epochs_run"] for r in rows_loose]
     assert [r["epochs_run"] for r in rows_tight] == [1, 1]  # the first epoch already moves the policy
     for a, b in zip(off.agent.parameters(), loose.agent.parameters(), strict=True):
@@ -260,7 +260,7 @@ def test_minibatch_kl_stop_ends_the_update_mid_epoch(tmp_path, agent):
 
     off = Trainer(tiny_cfg(agent=agent, epochs=3, iterations=2), tmp_path / "off", quiet=True)
     off.train(progress=False)
-    loose, rows_loose = run("loose", 1e9)
+    loose, rows_loose = run("loose", 1e3)  # the largest target_kl allowed; no epoch reaches it
     tight, rows_tight = run("tight", 1e-12)
     assert [r["epochs_run"] for r in rows_loose] == [3, 3]
     assert all("kl_at_stop" not in r for r in rows_loose)
@@ -294,7 +294,7 @@ def test_adaptive_lr_moves_within_an_update_and_resumes_where_it_stopped(tmp_pat
     optimizer: a resumed run goes on from it and equals the uninterrupted one."""
     import json
 
-    cfg = dict(iterations=3, lr_schedule="adaptive", desired_kl=1e6)
+    cfg = dict(iterations=3, lr_schedule="adaptive", desired_kl=1e3)  # the largest allowed: above every step's KL
     full = Trainer(tiny_cfg(**cfg), tmp_path / "full", quiet=True)
     full.train(progress=False)
     rows = [json.loads(line) for line in (tmp_path / "full" / "metrics.jsonl").read_text().splitlines()]

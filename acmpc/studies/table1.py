@@ -225,17 +225,17 @@ def training_identity(agent: str, track: str, folder: str | Path) -> dict[str, A
     """What a learned cell of the paper protocol is measured on (``cells.run_identity``'s fields: run, track,
     samples, seed) and how the run was trained (``train_aero_model``, ``train_start_cube``, ``train_randomize``),
     from its checkpoint; the run's agent must be ``agent``."""
-    from acmpc.checkpoint import _resolve, load_checkpoint
+    from acmpc.checkpoint import checkpoint_path, load_checkpoint
     from acmpc.config import TrainConfig
 
     ckpt = load_checkpoint(folder)
     cfg = TrainConfig.from_checkpoint(ckpt["config"], source=str(folder))
-    where = f"--run {agent}:{track}={folder} ({_resolve(folder)}, checkpoint config)"
+    where = f"--run {agent}:{track}={folder} ({checkpoint_path(folder)}, checkpoint config)"
     if cfg.agent != agent:
         raise ConfigError(f"{where}: agent is {cfg.agent}, not {agent}")
     return {"run": str(Path(folder).resolve()), "track": cfg.track, "samples": int(ckpt.get("samples", 0)),
             "seed": cfg.seed, "train_aero_model": cfg.aero_model, "train_start_cube": cfg.start_cube,
-            "train_randomize": cfg.randomize, "checkpoint": str(_resolve(folder))}
+            "train_randomize": cfg.randomize, "checkpoint": str(checkpoint_path(folder))}
 
 
 def off_protocol(ident: dict[str, Any], track: str) -> list[tuple[str, Any, Any]]:
