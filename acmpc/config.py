@@ -162,9 +162,9 @@ class TrainConfig:
     @property
     def action_squash(self) -> str:
         """The action distribution used (``squash``, or the agent's default when unset). AC-MPC: ``tanh_clip``,
-        whose location for an MPC action on its box bound is finite: with ``tanh`` (atanh of that action) an MPC
-        input moving onto its bound (0.85 -> 1.0, ~1 sigma of the action) moved the location by ~11 sigma and blew
-        the PPO ratio up (docs/training.md, "The action distribution")."""
+        whose location for an MPC action on its box bound is finite: with ``tanh`` (atanh of that action) a small
+        move of an MPC input onto its bound is a move of many sigma of the location, which blows the PPO ratio up
+        (docs/training.md, "The action distribution")."""
         if self.squash is not None:
             return self.squash
         return "tanh_clip" if self.agent == "acmpc" else "tanh"

@@ -16,7 +16,7 @@ state-independent log-std per action axis:
   Like ``tanh``, the noise shrinks towards a bound (the world receives the bound for about half of the samples
   around a location at it, the rest within ~0.1), but a bound is the finite location atanh(1 / 1.1), so the
   location moves at most 5.2 times as fast as the action (tanh: up to ~500 times).
-- ``tanh_mean``: the previous default: a Gaussian around tanh(MLP output) (or the MPC action), clipped by the
+- ``tanh_mean``: a Gaussian around tanh(MLP output) (or the MPC action), clipped by the
   world. Reaching a bound reliably needs a small sigma, so exploration collapses on racing tasks
   (docs/training.md, "The action distribution").
 

@@ -1,6 +1,6 @@
 # The base of the circle studies (docs/results.md, "Training studies"): AC-MPC on the circle track on a 2-core
 # laptop, without the gate-start curriculum (160 iterations x 25,000 samples = 4 M; then a 64-episode eval).
-# `make train` runs configs/quickstart.yaml (this one with AC-MPC's current distribution, RUN/best, 2.5 M).
+# `make train` runs configs/quickstart.yaml (this run with AC-MPC's default distribution, RUN/best, 2.5 M).
 # It is configs/ablation/mpc_raw_obs.yaml (docs/training.md, "Why the trainer stalled") with seed 0.
 # Differences from the paper's defaults (acmpc/config.py), and why:
 #  - hidden [256, 256] instead of [512, 512]: 4x cheaper PPO updates on a CPU;
@@ -11,7 +11,7 @@
 # The previous quick start (normalized observations + gate_start_prob 0.5) is configs/circle_curriculum.yaml.
 track: circle
 agent: acmpc
-squash: tanh  # the squashed Gaussian the studies ran with (AC-MPC's default now: tanh_clip, docs/training.md)
+squash: tanh  # the squashed Gaussian the studies ran with (AC-MPC's default: tanh_clip, docs/training.md)
 horizon: 2
 mpc_model: rotor
 cost: diag

@@ -3,7 +3,7 @@
 # PX4's own estimate keeps its distance from the gate frames. Selection every 8 iterations keeps the best policy.
 track: circle
 agent: acmpc
-squash: tanh  # the squashed Gaussian this config's results were trained with (AC-MPC default now: clip)
+squash: tanh  # the squashed Gaussian this config's results were trained with (AC-MPC's default: tanh_clip)
 horizon: 2
 mpc_model: rotor
 cost: diag

@@ -5,7 +5,7 @@
 # penalty: that one trained away exploration instead (docs/training.md).
 track: circle
 agent: acmpc
-squash: tanh  # the squashed Gaussian this config's results were trained with (AC-MPC default now: clip)
+squash: tanh  # the squashed Gaussian this config's results were trained with (AC-MPC's default: tanh_clip)
 horizon: 2
 mpc_model: rotor
 cost: diag

@@ -9,7 +9,7 @@
 #  - select_every 10: every 10 iterations the policy mean is flown from 64 fixed starts and the best so far is
 #    kept as RUN/best; the final eval flies RUN/best, so a late PPO collapse cannot become the run's result.
 # The action distribution is AC-MPC's default (tanh_clip; docs/training.md, "The action distribution").
-# configs/circle_quick.yaml is the same run with the previous distribution (tanh), 4 M samples: the studies' base.
+# configs/circle_quick.yaml is the same run with the tanh distribution, 4 M samples: the studies' base.
 track: circle
 agent: acmpc
 horizon: 2

@@ -4,7 +4,7 @@
 # samples (an earlier nominal SplitS AC-MPC run of these settings: 100 % at 6.1 M, lap 5.81 s at 8.6 M).
 track: splits
 agent: acmpc
-squash: tanh  # the squashed Gaussian this config's results were trained with (AC-MPC default now: clip)
+squash: tanh  # the squashed Gaussian this config's results were trained with (AC-MPC's default: tanh_clip)
 horizon: 2
 mpc_model: rotor
 cost: diag

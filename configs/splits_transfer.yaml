@@ -6,7 +6,7 @@
 # Check: quadrace eval RUN --matrix --profile transfer_span.
 track: splits
 agent: acmpc
-squash: tanh  # the squashed Gaussian this config's results were trained with (AC-MPC default now: clip)
+squash: tanh  # the squashed Gaussian this config's results were trained with (AC-MPC's default: tanh_clip)
 horizon: 2
 mpc_model: rotor
 cost: diag

@@ -2,7 +2,7 @@
 # 36 iterations x 25,000 = 0.9 M samples.
 track: hover
 agent: acmpc
-squash: tanh  # the squashed Gaussian this config's results were trained with (AC-MPC default now: clip)
+squash: tanh  # the squashed Gaussian this config's results were trained with (AC-MPC's default: tanh_clip)
 drones: 100
 n_steps: 250
 minibatch_size: 2500
