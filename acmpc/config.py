@@ -13,7 +13,7 @@ from quadrace import ConfigError, data_dir
 
 AGENTS = ("acmpc", "acmlp")
 COSTS = ("diag", "cholesky", "full")
-KL_STOPS = ("epoch", "minibatch")
+KL_STOPS = ("epoch", "minibatch", "rollback")
 LR_SCHEDULES = ("linear", "adaptive")
 MPC_MODELS = ("rotor", "ctbr", "ctbr_loop")
 #: the checkout's top-level configs/ (user-facing, as assets/), or ``acmpc/configs`` inside an installed wheel
@@ -129,7 +129,9 @@ class TrainConfig:
                                          "paper's PPO; measured without it: late collapses with KL 1-10 on SplitS)")
     kl_stop: str = _opt("epoch", "where target_kl is checked: 'epoch' (after each epoch, its mean KL; CleanRL) or "
                                  "'minibatch' (before each gradient step, that minibatch's KL of the current policy; "
-                                 "SB3, without its 1.5x factor)", choices=KL_STOPS)
+                                 "SB3, without its 1.5x factor) or 'rollback' (as minibatch, and the step that "
+                                 "took the policy past target_kl is undone, so the update returns a policy within "
+                                 "it; the update's last step is checked too)", choices=KL_STOPS)
     smooth_coef: float = _opt(0.0, "temporal action smoothness in the actor loss (CAPS, Mysore et al. 2021): loss "
                                    "+= w * mean |mu(o_t) - mu(o_t+1)|^2 over consecutive steps of one episode, on the "
                                    "deterministic normalized action (0 = off; acmpc/action_smoothness.py)")

@@ -286,8 +286,11 @@ class Trainer:
         logs: dict[str, list[float]] = {k: [] for k in ("pg_loss", "v_loss", "entropy", "kl", "clipfrac", "mpve_loss",
                                                         "smooth_loss")}
         epochs_run = 0.0
-        kl_stop_each_step = cfg.target_kl is not None and cfg.kl_stop == "minibatch"
+        rollback = cfg.target_kl is not None and cfg.kl_stop == "rollback"
+        kl_stop_each_step = cfg.target_kl is not None and cfg.kl_stop in ("minibatch", "rollback")
         stopped = False
+        before_step: tuple[dict, dict] | None = None  # rollback: parameters and Adam state before the last step
+        kl_rejected = res_kl_end = float("nan")
         for epoch in range(cfg.epochs):
             if schedule is None:
                 perm = torch.randperm(n)
@@ -308,6 +311,11 @@ class Trainer:
                     kl_now = distributed.mean_over_ranks(float(kl), self.ctx)
                     if kl_stop_each_step and kl_now > cfg.target_kl:
                         stopped = True
+                        if rollback:  # the last step took the policy out of the trust region: undo it
+                            kl_rejected = kl_now
+                            self._restore(before_step)
+                            epochs_run -= 1.0 / len(batches)
+                            kl_now = logs["kl"][-1]  # the restored policy's KL, measured before that step
                         break
                     if adaptive:  # rsl_rl's rule (PPO.update, schedule "adaptive"), on this step's LR
                         lr = adapt_lr(lr, kl_now, cfg.desired_kl)
@@ -341,6 +349,8 @@ class Trainer:
                 if not torch.isfinite(gnorm):
                     raise TrainingDiverged(f"gradient norm became {float(gnorm)} at iteration {self.iteration}; "
                                            + last_good_message(self.out))
+                if rollback:
+                    before_step = self._snapshot()
                 self.opt.step()
                 for k, v in (("pg_loss", pg), ("v_loss", v_loss), ("entropy", ent), ("kl", kl), ("clipfrac", cf)):
                     logs[k].append(float(v.detach()))
@@ -352,17 +362,51 @@ class Trainer:
                 epoch_kl = distributed.mean_over_ranks(float(np.mean(logs["kl"][-len(batches):])), self.ctx)
                 if epoch_kl > cfg.target_kl:
                     break
+        if rollback and not stopped and before_step is not None:  # the last step too (a fixed minibatch: no RNG)
+            kl_now = distributed.mean_over_ranks(self._minibatch_kl(flat, u_init, batches[0]), self.ctx)
+            if kl_now > cfg.target_kl:
+                stopped, kl_rejected = True, kl_now
+                self._restore(before_step)
+                epochs_run -= 1.0 / len(batches)
+                kl_now = logs["kl"][-1]
+            else:
+                res_kl_end = kl_now
         res = {k: float(np.mean(v)) for k, v in logs.items() if v}
         res["lr"] = lr  # linear: this update's; adaptive: the last step's
         res["epochs_run"] = epochs_run
         if stopped:
             res["kl_at_stop"] = kl_now  # how far the policy had gone when the update ended (not in "kl": no step)
+        if rollback:  # the KL of the policy the update returns, and of the step it refused (NaN: none)
+            res["kl_end"] = kl_now if stopped else res_kl_end
+            res["kl_rollback"] = float(stopped)
+            res["kl_rejected"] = kl_rejected
         if self.ctx.active:
             res = distributed.global_logs(res, ret, buf.values, self.ctx)
         else:
             var = np.var(ret)
             res["explained_variance"] = float(1 - np.var(ret - buf.values) / var) if var > 0 else float("nan")
         return res | diag.summary(self.ctx)  # after global_logs: extremes over ranks, not their mean
+
+    def _snapshot(self) -> tuple[dict, dict]:
+        """Copies of the agent's parameters and the optimizer's state (a few MB; the MPC has no parameters)."""
+        params = {k: v.detach().clone() for k, v in self.agent.state_dict().items()}
+        opt = self.opt.state_dict()
+        opt_state = {i: {k: v.clone() if torch.is_tensor(v) else v for k, v in st.items()}
+                     for i, st in opt["state"].items()}
+        return params, {"state": opt_state, "param_groups": [dict(g) for g in opt["param_groups"]]}
+
+    def _restore(self, snapshot: tuple[dict, dict] | None) -> None:
+        assert snapshot is not None, "a rollback needs a step to undo"
+        params, opt = snapshot
+        self.agent.load_state_dict(params)
+        self.opt.load_state_dict(opt)
+
+    @torch.no_grad()
+    def _minibatch_kl(self, flat: dict[str, torch.Tensor], u_init: torch.Tensor | None, idx: torch.Tensor) -> float:
+        """Approximate KL of the current policy against the rollout's on the samples ``idx``."""
+        out = self.agent.actor(flat["obs"][idx], flat["x0"][idx], None if u_init is None else u_init[:, idx])
+        log_ratio = self.agent.dist(out).log_prob(flat["actions"][idx]) - flat["logp"][idx]
+        return float(((log_ratio.exp() - 1.0) - log_ratio).mean())
 
     def _set_lr(self, lr: float) -> None:
         for g in self.opt.param_groups:

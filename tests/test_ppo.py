@@ -272,6 +272,40 @@ def test_minibatch_kl_stop_ends_the_update_mid_epoch(tmp_path, agent):
         tiny_cfg(kl_stop="iteration").validate()
 
 
+@pytest.mark.parametrize("agent", ["acmlp", "acmpc"])
+@pytest.mark.parametrize("minibatch", [80, 160])  # two steps per epoch (checked before the 2nd) / one (checked after)
+def test_rollback_kl_stop_returns_a_policy_within_target_kl(tmp_path, agent, minibatch):
+    """kl_stop 'rollback': a step that takes the policy past target_kl is undone. A target the first step already
+    exceeds leaves the agent and the optimizer exactly as they were (parameters bit for bit, Adam's step count), logs
+    the refused step's KL and a rollback per iteration; with one step per update the check after the update's last
+    step does it; a target no step reaches equals the run without a target, bit for bit."""
+    import json
+
+    def run(name, target):
+        cfg = tiny_cfg(agent=agent, epochs=2, iterations=2, minibatch_size=minibatch, target_kl=target,
+                       kl_stop="rollback")
+        t = Trainer(cfg, tmp_path / name, quiet=True)
+        start = [p.detach().clone() for p in t.agent.parameters()]
+        t.train(progress=False)
+        return t, start, [json.loads(line) for line in (tmp_path / name / "metrics.jsonl").read_text().splitlines()]
+
+    off = Trainer(tiny_cfg(agent=agent, epochs=2, iterations=2, minibatch_size=minibatch), tmp_path / "off",
+                  quiet=True)
+    off.train(progress=False)
+    loose, _, rows_loose = run("loose", 1e3)
+    tight, start, rows_tight = run("tight", 1e-12)
+    for a, b in zip(start, tight.agent.parameters(), strict=True):
+        assert torch.equal(a, b)  # every step refused: the policy never moved
+    assert all(int(st["step"]) == 0 for st in tight.opt.state_dict()["state"].values())
+    assert [r["kl_rollback"] for r in rows_tight] == [1.0, 1.0]
+    assert [r["epochs_run"] for r in rows_tight] == [0.0, 0.0]
+    assert all(r["kl_rejected"] > 1e-12 and r["kl_end"] < r["kl_rejected"] for r in rows_tight)
+    assert [r["kl_rollback"] for r in rows_loose] == [0.0, 0.0]
+    assert all(r["kl_rejected"] is None and r["kl_end"] >= 0 for r in rows_loose)  # NaN is written as null
+    for a, b in zip(off.agent.parameters(), loose.agent.parameters(), strict=True):
+        assert torch.equal(a, b)
+
+
 @pytest.mark.parametrize(("kl", "expected"), [(0.05, 2e-4), (0.021, 2e-4), (0.02, 3e-4), (0.01, 3e-4),
                                               (0.005, 3e-4), (0.0049, 4.5e-4), (0.0, 4.5e-4)])
 def test_adaptive_lr_follows_the_step_kl(kl, expected):
