@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from hil.flight_config import PHASE_RACE
 from hil.state import VehicleState
 from quadrace.track import Track
 
@@ -106,7 +107,8 @@ def save_result(result: Any, log: FlightLog, out: str | Path, track: Track,
 
         try:
             png = out / "ulog_vs_flight.png"
-            result.ulog_compare = compare_with_flight(ulog, result.files["npz"], png, result.px4_origin_world)
+            result.ulog_compare = compare_with_flight(ulog, result.files["npz"], png, result.px4_origin_world,
+                                                      track=track, race_phase=PHASE_RACE)
             result.files["ulog_png"] = str(png)
         except (ConfigError, KeyError, ValueError) as exc:
             result.notes.append(f"PX4 ULog not compared: {exc}")

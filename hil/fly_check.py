@@ -133,7 +133,8 @@ def summarize(f: CheckFlight, out: Path, rc: int, wall_s: float) -> dict[str, An
             "trigger": r.get("trigger"), "crashed": r.get("crashed"), "landed": r.get("landed"),
             "stopped_at": r.get("stopped_at"), "excursion_m": excursion, "room_m": round(room, 1),
             "px4_failsafes": r.get("px4_failsafes") or [], "params_restored": r.get("params_restored") or [],
-            "ulog_diff_m": (r.get("ulog_compare") or {}).get("pos_diff_mean")}
+            "px4_lap_s": _rounded((r.get("ulog_compare") or {}).get("px4_lap_s")),
+            "ulog_diff_m": _rounded((r.get("ulog_compare") or {}).get("position_diff_mean_m"))}
     safe = not r.get("crashed") and bool(r.get("landed")) and (excursion is None or excursion <= room)
     if f.ending is None:
         ok = safe and r.get("trigger") is None and r.get("gates_passed", 0) >= r.get("gates_total", 1) > 0
@@ -144,6 +145,10 @@ def summarize(f: CheckFlight, out: Path, rc: int, wall_s: float) -> dict[str, An
                             ("trigger " + str(r.get("trigger")), f.ending is None and r.get("trigger"))) if bad]
     row |= {"pass": bool(ok), "why": "; ".join(why)}
     return row
+
+
+def _rounded(v: float | None, digits: int = 3) -> float | None:
+    return None if v is None else round(float(v), digits)
 
 
 def run_flight(f: CheckFlight, px4_build: str, out: Path, timeout: float = FLIGHT_TIMEOUT_S) -> dict[str, Any]:
@@ -168,7 +173,7 @@ def _cell(v: Any) -> str:
     return str(v)
 
 
-TABLE_COLS = ("policy", "state", "ending", "gates", "lap_s", "card_lap_s", "clear_min", "clear_mean", "max_tilt_deg",
+TABLE_COLS = ("policy", "state", "ending", "gates", "lap_s", "px4_lap_s", "card_lap_s", "clear_min", "clear_mean", "max_tilt_deg",
               "trigger", "crashed", "landed", "excursion_m", "px4_failsafes", "pass")
 
 

@@ -123,10 +123,40 @@ def align_to_flight(u: UlogFlight, t_flight: np.ndarray, p_flight: np.ndarray) -
     return float(fine[int(np.argmin([cost(s) for s in fine]))])
 
 
+def gate_times(t: np.ndarray, p: np.ndarray, track, t_start: float) -> list[float]:
+    """Times (s, on ``t``'s clock) at which the path ``p`` (T, 3) world m passes the track's gates in flying order,
+    from ``t_start`` on: each crossing of the next gate's opening, interpolated inside the sample interval (the
+    world's pass test, ``Track.crossed``). Stops at the first gate not passed."""
+    times: list[float] = []
+    k0 = int(np.searchsorted(t, t_start))
+    g = 0
+    for k in range(max(k0, 1), len(t)):
+        if g >= track.total_gates or not (np.isfinite(p[k - 1]).all() and np.isfinite(p[k]).all()):
+            continue
+        if bool(track.crossed(np.array([g]), p[k - 1][None], p[k][None])[0]):
+            c, R = track.gate_pos[g % track.num_gates], track.gate_rot[g % track.num_gates]
+            a, b = float(R[:, 0] @ (p[k - 1] - c)), float(R[:, 0] @ (p[k] - c))  # signed distance to the plane
+            times.append(float(t[k - 1] + (t[k] - t[k - 1]) * (-a / (b - a))))
+            g += 1
+    return times
+
+
+def px4_lap(u: UlogFlight, track, race_start_ulog: float) -> float | None:
+    """PX4's own lap (s): from the race start (on the ULog's clock) to its estimate's pass of the first lap's last
+    gate; None if its estimate did not pass every gate of that lap."""
+    if track.num_gates == 0:
+        return None
+    times = gate_times(u.t, u.p, track, race_start_ulog)
+    return times[track.num_gates - 1] - race_start_ulog if len(times) >= track.num_gates else None
+
+
 def compare_with_flight(ulog_path: str | Path, flight_npz: str | Path, out_png: str | Path,
-                        world_offset: np.ndarray | None = None) -> dict[str, float]:
+                        world_offset: np.ndarray | None = None, track=None,
+                        race_phase: int | None = None) -> dict[str, float]:
     """Plot PX4's log over ours (positions, body rates: our setpoint, PX4's setpoint, PX4's measurement; thrust)
-    after aligning the clocks; returns the alignment and the mean position / rate differences."""
+    after aligning the clocks; returns the alignment and the mean position / rate differences. With ``track`` and
+    ``race_phase`` (the flight log's phase code of the race): ``px4_lap_s``, the lap PX4's own estimate flew from
+    our race start (``px4_lap``), beside our lap on the simulation clock."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -145,6 +175,9 @@ def compare_with_flight(ulog_path: str | Path, flight_npz: str | Path, out_png: 
     ok_sp = ok & ~np.isnan(su[:, 0])
     stats = {"clock_shift_s": shift, "position_diff_mean_m": float(np.mean(np.linalg.norm(pu[ok] - pf[ok], axis=1))),
              "rate_setpoint_diff_mean": float(np.mean(np.abs(su[ok_sp] - ours_sp[ok_sp]))) if ok_sp.any() else None}
+    if track is not None and race_phase is not None and "phase" in col:
+        racing = np.flatnonzero(col["phase"] == race_phase)
+        stats["px4_lap_s"] = px4_lap(u, track, float(tf[racing[0]] + shift)) if racing.size else None
     fig, ax = plt.subplots(3, 3, figsize=(13, 8), sharex=True)
     for k, name in enumerate("xyz"):
         ax[0, k].plot(tf, pf[:, k], label="our state")

@@ -106,3 +106,38 @@ def test_a_saved_flight_with_a_ulog_gets_the_comparison(tmp_path):
     r = save_result(r, log, tmp_path / "out", load_track("circle"))
     assert r.ulog_compare["position_diff_mean_m"] < 0.01 and abs(r.ulog_compare["clock_shift_s"]) < 2e-3
     assert json.loads((tmp_path / "out" / "result.json").read_text())["files"]["ulog_png"].endswith(".png")
+
+
+def _through_gates(track, speed=10.0, dt=0.004, miss_gate=None):
+    """A path from the start through every gate centre of one lap at constant speed (``miss_gate``: that gate's
+    centre moved 2 m sideways, outside its opening); returns t (T,), p (T, 3) and the time each centre is reached."""
+    pts = [track.start_pos] + [c + (2.0 * R[:, 1] if g == miss_gate else 0.0)
+                               for g, (c, R) in enumerate(zip(track.gate_pos, track.gate_rot, strict=True))]
+    pts.append(track.gate_pos[-1] + track.gate_rot[-1][:, 0] * 3.0)  # on past the last gate
+    seg = [np.linalg.norm(b - a) for a, b in zip(pts[:-1], pts[1:], strict=True)]
+    at = np.concatenate([[0.0], np.cumsum(seg)]) / speed
+    t = np.arange(0.0, at[-1], dt)
+    p = np.stack([np.interp(t, at, np.array(pts)[:, k]) for k in range(3)], 1)
+    return t, p, at[1:-1]
+
+
+def test_px4_lap_is_timed_by_its_estimate_passing_the_gates():
+    """PX4's own lap (hil.ulog.px4_lap): the crossings of a known path are found at the times it reaches each gate
+    centre (interpolated inside a 4 ms sample), counted from the race start; a path that misses a gate has none."""
+    from hil.ulog import UlogFlight, gate_times, px4_lap
+    from quadrace.track import load_track
+
+    track = load_track("circle")
+    t, p, centres = _through_gates(track)
+    t = t + 5.0  # PX4's clock: the race starts 5 s into its log
+    nan = np.full((len(t), 3), np.nan)
+    u = UlogFlight(t, p, nan, np.tile([1.0, 0, 0, 0], (len(t), 1)), nan, nan, np.full(len(t), np.nan), 0, "test")
+    # within 1 ms of each centre: the path turns at a centre, inside one 4 ms sample
+    np.testing.assert_allclose(gate_times(t, p, track, 5.0), 5.0 + centres, atol=1e-3)
+    assert px4_lap(u, track, 5.0) == pytest.approx(centres[-1], abs=1e-3)
+    assert px4_lap(u, track, 5.0 + centres[2] + 0.01) is None  # started after gate 2: the lap is not complete
+    t_miss, p_miss, _ = _through_gates(track, miss_gate=3)
+    n = len(t_miss)
+    u_miss = UlogFlight(t_miss, p_miss, nan[:1].repeat(n, 0), u.q[:1].repeat(n, 0), nan[:1].repeat(n, 0),
+                        nan[:1].repeat(n, 0), np.full(n, np.nan), 0, "test")
+    assert len(gate_times(t_miss, p_miss, track, 0.0)) == 3 and px4_lap(u_miss, track, 0.0) is None
