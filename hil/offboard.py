@@ -52,6 +52,8 @@ class UnsafeCommand(OffboardError):
 DISCOVERY_WINDOW_S = 1.2  # connect listens this long after the first autopilot heartbeat (PX4 beats at 1 Hz)
 MAX_RATE_RAD_S = 35.0  # default |rate| bound of a setpoint (PX4's MC_ACRO_*_MAX tops out at 1800 deg/s)
 MAX_HEARD = 16  # autopilots / ignored senders kept for the report
+PARAM_TIMEOUT_S = 3.0  # a parameter read or set that PX4 has not answered in this long fails
+PARAM_RESEND_S = 0.5  # ... re-sent this often until then
 
 
 def parse_peer(text: str) -> tuple[str, int]:
@@ -336,25 +338,37 @@ class Offboard:
         return self.command(MAV.MAV_CMD_NAV_LAND, (0.0, 0.0, 0.0, nan, nan, nan, nan))
 
     # ------------------------------------------------------------------ parameters
-    def read_param(self, name: str, timeout: float = 2.0) -> tuple[float, int]:
-        """PARAM_REQUEST_READ -> (value as PX4 sent it, MAV_PARAM_TYPE)."""
+    def _send_until(self, msg: Any, done: Callable[[], bool], timeout: float) -> bool:
+        """Send ``msg`` and re-send it every PARAM_RESEND_S until ``done()`` or ``timeout`` s: the MAVLink parameter
+        protocol's retry (UDP may lose the request or the answer; measured on PX4 SIH: a read-back after landing
+        went unanswered for 2 s once)."""
+        deadline = self.clock() + timeout
+        while True:
+            self.link.send(msg)
+            left = deadline - self.clock()
+            if left <= 0.0:
+                return done()
+            if self._wait(done, min(PARAM_RESEND_S, left)):
+                return True
+
+    def read_param(self, name: str, timeout: float = PARAM_TIMEOUT_S) -> tuple[float, int]:
+        """PARAM_REQUEST_READ (re-sent until answered) -> (value as PX4 sent it, MAV_PARAM_TYPE)."""
         self._wanted_params.add(name)
         self.tel.params.pop(name, None)
-        self.link.send(MAV.MAVLink_param_request_read_message(self.target_system, self.target_component,
-                                                              name.encode(), -1))
-        if not self._wait(lambda: name in self.tel.params, timeout):
+        msg = MAV.MAVLink_param_request_read_message(self.target_system, self.target_component, name.encode(), -1)
+        if not self._send_until(msg, lambda: name in self.tel.params, timeout):
             raise OffboardError(f"PX4 has no parameter {name} (no PARAM_VALUE within {timeout:.1f} s)")
         return self.tel.params[name]
 
-    def read_param_value(self, name: str, timeout: float = 2.0) -> float:
+    def read_param_value(self, name: str, timeout: float = PARAM_TIMEOUT_S) -> float:
         """The parameter's value (PX4 sends int parameters byte-wise in the float field: decoded here)."""
         wire, ptype = self.read_param(name, timeout)
         if ptype == MAV.MAV_PARAM_TYPE_REAL32:
             return float(wire)
         return float(struct.unpack("<i", struct.pack("<f", wire))[0])
 
-    def set_param(self, name: str, value: float, timeout: float = 2.0) -> None:
-        """PARAM_SET with PX4's byte-wise int encoding; confirmed by the PARAM_VALUE echo."""
+    def set_param(self, name: str, value: float, timeout: float = PARAM_TIMEOUT_S) -> None:
+        """PARAM_SET with PX4's byte-wise int encoding, re-sent until PX4 echoes the new value (PARAM_VALUE)."""
         if not math.isfinite(float(value)):
             raise OffboardError(f"refusing to set PX4 parameter {name} to {value}")
         ptype = self.read_param(name, timeout)[1]
@@ -363,9 +377,10 @@ class Offboard:
         else:
             wire = struct.unpack("<f", struct.pack("<i", int(value)))[0]
         self.tel.params.pop(name, None)
-        self.link.send(MAV.MAVLink_param_set_message(self.target_system, self.target_component, name.encode(),
-                                                     wire, ptype))
-        if not self._wait(lambda: name in self.tel.params, timeout):
+        msg = MAV.MAVLink_param_set_message(self.target_system, self.target_component, name.encode(), wire, ptype)
+        bits = struct.pack("<f", wire)
+        if not self._send_until(msg, lambda: name in self.tel.params
+                                and struct.pack("<f", self.tel.params[name][0]) == bits, timeout):
             raise OffboardError(f"PX4 did not confirm {name} = {value}")
 
     # ------------------------------------------------------------------ setpoints

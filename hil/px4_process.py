@@ -80,6 +80,7 @@ class Px4Process:
         if workdir is None and parent is not None:
             Path(parent).mkdir(parents=True, exist_ok=True)
         self.workdir = Path(workdir or tempfile.mkdtemp(prefix=WORKDIR_PREFIX, dir=parent))
+        self.workdir.mkdir(parents=True, exist_ok=True)  # a caller's folder may not exist yet
         (self.workdir / "owner.pid").write_text(str(os.getpid()))
         self.proc: subprocess.Popen | None = None
 

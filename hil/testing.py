@@ -72,8 +72,12 @@ class ScriptedPx4Offboard(threading.Thread):
     ``loss_s`` while in OFFBOARD -> AUTO_LAND (COM_OBL_RC_ACT = 4)."""
 
     def __init__(self, gcs_port: int, deny_arm: str | None = None, stream_needed: float = 1.0,
-                 land_s: float = 0.5, loss_s: float = 0.5, silent_after: float | None = None):
+                 land_s: float = 0.5, loss_s: float = 0.5, silent_after: float | None = None,
+                 lose_param_msgs: int = 0):
+        """``lose_param_msgs``: this many parameter requests / sets are lost on the way (never answered)."""
         super().__init__(daemon=True)
+        self.lose_param_msgs = lose_param_msgs
+        self.param_msgs = 0  # parameter requests and sets received, lost ones included
         self.link = MavLink(f"udpout://127.0.0.1:{gcs_port}", 1, 1)
         self.deny_arm, self.stream_needed, self.land_s, self.loss_s = deny_arm, stream_needed, land_s, loss_s
         self.silent_after = silent_after
@@ -148,12 +152,16 @@ class ScriptedPx4Offboard(threading.Thread):
             elif m.command == MAV.MAV_CMD_NAV_LAND:
                 self.main, self.sub, self.land_t = 4, 6, now
             self._ack(m.command, result)
+        elif kind in ("PARAM_REQUEST_READ", "PARAM_SET") and self.param_msgs < self.lose_param_msgs:
+            self.param_msgs += 1  # lost
         elif kind == "PARAM_REQUEST_READ":
+            self.param_msgs += 1
             name = m.param_id.rstrip("\x00")
             if name in self.params or name.startswith(("CA_", "MC_", "COM_", "THR_", "NAV_", "MPC_")):
                 v, t = self.params.get(name, (0.0, 9))
                 self._send(MAV.MAVLink_param_value_message(name.encode(), v, t, 100, 0))
         elif kind == "PARAM_SET":
+            self.param_msgs += 1
             name = m.param_id.rstrip("\x00")
             self.params[name] = (m.param_value, m.param_type)
             self._send(MAV.MAVLink_param_value_message(name.encode(), m.param_value, m.param_type, 100, 0))

@@ -58,6 +58,21 @@ def test_px4_rate_gains_match_training_loop():
     assert p["MC_YAW_TQ_CUTOFF"] == 0.0
 
 
+def test_lost_parameter_messages_are_resent(pair):
+    """The MAVLink parameter protocol over UDP: a request or a set that gets no answer is re-sent, so two lost
+    requests and a lost set still read and set the value; a set counts only when PX4 echoes the new value."""
+    off, peer = pair(lose_param_msgs=2)
+    off.connect(3.0)
+    assert off.read_param_value("MPC_THR_HOVER") == pytest.approx(0.5)  # answered on the 3rd request
+    peer.lose_param_msgs = peer.param_msgs + 1  # the next message (set_param's PARAM_SET after its read) is lost
+    off.set_param("MPC_THR_HOVER", 0.3, timeout=3.0)
+    assert peer.params["MPC_THR_HOVER"][0] == pytest.approx(0.3)
+    peer.lose_param_msgs = peer.param_msgs + 10_000  # PX4 gone: a clear error after the timeout, not a hang
+    with pytest.raises(OffboardError, match="no PARAM_VALUE within 1.0 s"):
+        off.read_param_value("MPC_THR_HOVER", timeout=1.0)
+    assert peer.param_msgs >= 2 + 2 + 2  # re-sent every PARAM_RESEND_S
+
+
 def test_full_sequence_stream_arm_offboard_land(pair):
     off, peer = pair()
     mode = off.connect(3.0)

@@ -33,7 +33,9 @@ def test_hover_and_one_lap_through_px4(tmp_path: Path, state_source: str):
     assert r.hover_thrust == pytest.approx(r.hover_thrust_theory, rel=0.05)
     assert r.landed
     assert r.bridge["actuator_msgs"] >= 0.99 * r.bridge["steps"]  # lockstep 1:1 after start-up
-    assert 0.9 < r.bridge["rtf"] < 1.1
+    # the flight runs on the simulation clock (hil.px4_bridge.LockstepClock): a busy machine slows it, never
+    # speeds it up past PX4's real-time lockstep, and it must not stall
+    assert 0.25 < r.bridge["rtf"] < 1.1
     assert (tmp_path / "flight.png").exists() and "ulog" in r.files
 
 
