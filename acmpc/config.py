@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from acmpc.distributions import SQUASHES
 from quadrace import ConfigError, data_dir
+from quadrace.command_support import option_field as _opt  # a field and its `quadrace train` option, in one
 
 AGENTS = ("acmpc", "acmlp")
 COSTS = ("diag", "cholesky", "full")
@@ -55,15 +56,6 @@ def _typed(name: str, value: Any, annotation: str, source: str) -> Any:
         if not isinstance(value, list) or any(isinstance(v, bool) or not isinstance(v, int) for v in value):
             raise bad("a list of integers, e.g. [256, 256]")
     return value
-
-
-def _opt(default: Any, help: str, flag: str | None = None, choices: tuple[str, ...] | None = None) -> Any:
-    """A field with the metadata ``quadrace train`` builds its option from (``quadrace_cli.train``): one source for
-    name, type, default and help."""
-    meta = {"help": help, "flag": flag, "choices": choices}
-    if isinstance(default, list):
-        return field(default_factory=lambda: list(default), metadata=meta)
-    return field(default=default, metadata=meta)
 
 
 @dataclass

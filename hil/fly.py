@@ -1,87 +1,31 @@
-"""``quadrace fly``: wire a target (px4-sitl | px4-sih | real) to the flight loop and return the result."""
+"""``quadrace fly``: wire a target (px4-sitl | px4-sih | real) to the flight loop and return the result. What it is
+asked (``FlyArgs``: its options) lives in ``hil.fly_args``."""
 
 from __future__ import annotations
 
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from hil.flight_log import render_flight_video
+from hil.fly_args import FlyArgs, parse_force_ending
 from hil.frames import tilt_angle
 from hil.mavlink_io import LinkError, MavLink
 from hil.offboard import OffboardError
 from hil.px4_bridge import BridgeConfig, LockstepClock, Px4Bridge, SimWorld
 from hil.px4_process import Px4Process
-from hil.runtime import HIL_TARGETS, Flight, FlightConfig, FlightResult, PolicyRunner, save_result
+from hil.runtime import Flight, FlightConfig, FlightResult, PolicyRunner, save_result
 from hil.safety import DISARM, Envelope, Trigger
 from hil.state import VehicleState
 from quadrace import ConfigError
 from quadrace.drone import load_drone
 from quadrace.rotations import quat_from_yaw
 from quadrace.track import load_track
-
-
-@dataclass
-class FlyArgs:
-    hil: str
-    policy: str = "builtin:gates"
-    track: str = "circle"
-    drone: str = "4s"
-    connect: str = "udpin://127.0.0.1:14540"  # loopback: SITL, or mavlink-router on the companion
-    mocap: str | None = None
-    px4_build: str | None = None  # start PX4 SITL from this build folder (else: user starts it)
-    state_source: str = "px4"
-    model: str = "realistic"
-    dry_run: bool = False
-    laps: int | None = None
-    out: str = "flight"
-    yes: bool = False  # skip the interactive checklist confirmation (SITL default)
-    realtime_factor: float = 1.0
-    seed: int = 0
-    max_tilt_deg: float | None = None  # race tilt limit, deg; None: from the policy's envelope (hil.flight_envelope)
-    max_speed: float | None = None  # race speed limit, m/s; None: from the policy's envelope
-    other_track: bool = False  # fly a policy on a track other than the one it was trained for
-    force_ending: str | None = None  # SITL tests: KIND@SECONDS, KIND in FORCED_ENDINGS (hil.runtime Flight._force)
-    keep_logs: bool = False  # keep PX4's whole work folder in out/ (its console log and ULog are always copied)
-    video: str | None = None  # render the flight log to this .mp4 / .gif after landing
-    operator: str | None = None  # MAVSDK link to PX4 for its own geofence and the ULog (hil.px4_operator)
-    no_px4_fence: bool = False  # real: fly without PX4's own geofence (must be asked for explicitly)
-    fence_speed: float = 25.0  # m/s: PX4's fence leaves room to stop from this speed
-    tracking: Any = None  # --controller mpc|l1mpc: acmpc.baselines.tracking_mpc.TrackingSettings (None: defaults)
-
-    def validate(self) -> None:
-        """Refuse flight arguments that would silently disable a check or never end (ConfigError -> exit 2)."""
-        tilt = self.max_tilt_deg
-        if tilt is not None and not (math.isfinite(tilt) and 0.0 < tilt <= 180.0):
-            raise ConfigError(f"--max-tilt must be a number in (0, 180] degrees, got {self.max_tilt_deg}")
-        if self.max_speed is not None and not (math.isfinite(self.max_speed) and 0.0 < self.max_speed <= 100.0):
-            raise ConfigError(f"--max-speed must be a number in (0, 100] m/s, got {self.max_speed}")
-        if self.force_ending is not None:
-            parse_force_ending(self.force_ending)
-            if self.hil == "real":
-                raise ConfigError("--force-ending is a test of SITL's endings; refused on a real vehicle")
-        if self.laps is not None and not (1 <= self.laps <= 1000):
-            raise ConfigError(f"--laps must be an integer in [1, 1000], got {self.laps}")
-        if not (math.isfinite(self.realtime_factor) and self.realtime_factor > 0):
-            raise ConfigError(f"realtime factor must be a positive number, got {self.realtime_factor}")
-        if self.hil not in HIL_TARGETS:
-            raise ConfigError(f"unknown --hil target {self.hil!r} (choose {', '.join(HIL_TARGETS)})")
-        if self.state_source not in ("px4", "mocap"):
-            raise ConfigError(f"--state must be px4 or mocap, got {self.state_source!r}")
-        if self.hil == "real" and self.operator is None and not self.no_px4_fence:
-            raise ConfigError("a real flight installs PX4's own geofence through --operator URL (a second MAVLink "
-                              "link to PX4, e.g. a mavlink-router endpoint); --no-px4-fence flies without it")
-        if self.operator is not None and self.no_px4_fence:
-            raise ConfigError("--operator and --no-px4-fence contradict each other")
-        if not (math.isfinite(self.fence_speed) and 0.0 <= self.fence_speed <= 60.0):
-            raise ConfigError(f"--fence-speed must be in [0, 60] m/s, got {self.fence_speed}")
-        if self.video is not None and not self.video.lower().endswith((".mp4", ".gif")):
-            raise ConfigError(f"--video must name a .mp4 or .gif file, got {self.video!r}")
 
 
 def fly(args: FlyArgs, echo: Callable[[str], None] = print,
@@ -195,22 +139,6 @@ def fly(args: FlyArgs, echo: Callable[[str], None] = print,
             bridge.stop()
         if px4 is not None:
             px4.stop()
-
-
-FORCED_ENDINGS = ("tilt", "fence", "abort", "link")
-
-
-def parse_force_ending(text: str) -> tuple[str, float]:
-    """``KIND@SECONDS`` (race time) -> (kind, seconds); ConfigError naming the value otherwise."""
-    kind, _, at = text.partition("@")
-    try:
-        t = float(at)
-    except ValueError:
-        t = float("nan")
-    if kind not in FORCED_ENDINGS or not (math.isfinite(t) and 0.0 <= t <= 600.0):
-        raise ConfigError(f"--force-ending must be KIND@SECONDS with KIND one of {', '.join(FORCED_ENDINGS)} and "
-                          f"SECONDS in [0, 600], got {text!r}")
-    return kind, t
 
 
 def check_policy_track(policy: PolicyRunner, track, allow_other: bool) -> None:

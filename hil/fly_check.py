@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.fly import FORCED_ENDINGS
+from hil.fly_args import FORCED_ENDINGS
 
 STATES = ("mocap", "px4")
 FLIGHT_TIMEOUT_S = 300.0  # one SITL flight: PX4 boot + take-off + lap + landing is ~45-90 s
@@ -40,7 +40,7 @@ class CheckFlight:
     policy: str
     track: str
     state: str  # mocap | px4
-    ending: str | None = None  # KIND@SECONDS (hil.fly.parse_force_ending), None: fly the lap
+    ending: str | None = None  # KIND@SECONDS (hil.fly_args.parse_force_ending), None: fly the lap
     repeat: int = 0
 
     @property

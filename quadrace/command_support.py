@@ -1,13 +1,16 @@
-"""What every ``quadrace`` command shares: the bad-input contract (a ``ConfigError`` -> one line, exit 2) and
-small option parsers."""
+"""What every ``quadrace`` command shares: the bad-input contract (a ``ConfigError`` -> one line, exit 2), small
+option parsers, and options written once: a dataclass field declared with ``option_field`` carries its flag, help
+and type, and ``dataclass_options`` builds the click options from the fields (``TrainConfig`` for ``train``,
+``FlyArgs`` for ``fly``), as CleanRL's ``Args`` + tyro do."""
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import os
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
@@ -161,3 +164,88 @@ class OutFile(click.ParamType):
             return check_out_file(value, "", self.example)
         except ConfigError as exc:
             self.fail(str(exc), param, ctx)
+
+
+def option_field(default: Any = dataclasses.MISSING, help: str = "", *, flag: str | None = None,
+                 choices: Iterable[str] | None = None, type: click.ParamType | None = None,
+                 metavar: str | None = None, command_line: bool = True) -> Any:
+    """A dataclass field that is also a command-line option (``dataclass_options``): ``flag`` defaults to the
+    field's name (``--fence-speed`` for ``fence_speed``); the click type comes from the annotation unless ``type``
+    (``OutFolder()``, ...) or ``choices`` is given. ``command_line=False``: a field set by code only (documented by
+    ``help``, no option). No default: a required option. A list default is copied for every instance."""
+    meta = {"help": help, "flag": flag, "choices": tuple(choices) if choices else None, "type": type,
+            "metavar": metavar, "command_line": command_line}
+    if isinstance(default, list):
+        return dataclasses.field(default_factory=lambda: list(default), metadata=meta)
+    return dataclasses.field(default=default, metadata=meta)
+
+
+def field_flag(f: dataclasses.Field) -> str:
+    """The option of a field: its ``flag`` metadata, else ``--`` + its name with dashes."""
+    return f.metadata.get("flag") or "--" + f.name.replace("_", "-")
+
+
+def field_default(f: dataclasses.Field) -> Any:
+    """A field's default (``dataclasses.MISSING``: none, a required option)."""
+    return f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+
+
+_ANNOTATION_TYPES = {"int": int, "float": float, "str": str, "list[int]": IntList()}
+
+
+def _default_text(value: Any) -> str:
+    if value is None:
+        return "unset"
+    return ",".join(map(str, value)) if isinstance(value, list) else str(value)
+
+
+def _field_option(f: dataclasses.Field, unset_defaults: bool) -> Callable:
+    """The ``click.option`` of one field (see ``dataclass_options``); its parameter is named after the field."""
+    meta = f.metadata
+    flag, default, help_text = field_flag(f), field_default(f), meta["help"] or None
+    kind = str(f.type).replace("| None", "").strip()  # the annotation as written (``from __future__ import ...``)
+    if unset_defaults:  # default None = not given; the field's default is shown at the end of the help
+        decl = f"{flag}/--no-{flag[2:]}" if kind == "bool" else flag
+        settings: dict[str, Any] = {"default": None, "help": f"{meta['help']} [{_default_text(default)}]"}
+    elif kind == "bool":  # off by default: a flag; on: --x/--no-x
+        if default is False:
+            decl, settings = flag, {"is_flag": True, "help": help_text}
+        else:
+            decl, settings = f"{flag}/--no-{flag[2:]}", {"default": default, "help": help_text}
+    elif default is dataclasses.MISSING:
+        decl, settings = flag, {"required": True, "help": help_text}
+    else:
+        decl, settings = flag, {"default": default, "help": help_text}
+        if default is not None:
+            settings["show_default"] = True
+    if kind != "bool":
+        if meta.get("type") is not None:
+            settings["type"] = meta["type"]
+        elif meta.get("choices"):
+            settings["type"] = click.Choice(meta["choices"])
+        elif kind in _ANNOTATION_TYPES:
+            settings["type"] = _ANNOTATION_TYPES[kind]
+        else:
+            raise TypeError(f"option {flag}: no click type for the annotation {f.type!r} (give option_field a type)")
+    if meta.get("metavar"):
+        settings["metavar"] = meta["metavar"]
+    return click.option(decl, f.name, **settings)
+
+
+def dataclass_options(cls: type, names: Iterable[str] | None = None, *, unset_defaults: bool = False) -> Callable:
+    """A decorator adding one click option per ``option_field`` of the dataclass ``cls`` (in field order; only
+    ``names`` when given, to interleave hand-written options): flag, type, choices, help and default all come from
+    the field, and the command gets each value as a keyword named after the field. ``unset_defaults``: every option
+    defaults to None ("not given": a config file or a resumed checkpoint is only overridden by what the command line
+    names) and shows the field's default in its help, a bool becomes ``--x/--no-x``."""
+    fields = [f for f in dataclasses.fields(cls) if f.metadata.get("command_line", False)]
+    if names is not None:
+        by_name = {f.name: f for f in fields}
+        fields = [by_name[n] for n in names]
+
+    def decorate(fn: Callable) -> Callable:
+        for f in reversed(fields):
+            fn = _field_option(f, unset_defaults)(fn)
+        return fn
+
+    return decorate

@@ -8,9 +8,16 @@ from pathlib import Path
 
 import click
 
+from hil.fly_args import FlyArgs
 from quadrace import ConfigError
-from quadrace.command_support import FiniteFloatRange, OutFile, OutFolder, friendly_errors
+from quadrace.command_support import FiniteFloatRange, OutFile, OutFolder, dataclass_options, friendly_errors
 from quadrace_cli.evaluate import tracking_mpc_options
+
+
+def fly_options(*names: str):
+    """``FlyArgs``' options (``hil/fly_args.py``: flag, help, type and default of each field), in groups around
+    the options that are the command's own."""
+    return dataclass_options(FlyArgs, names)
 
 
 @click.command("policy")
@@ -46,59 +53,18 @@ def export_cmd(run: str, out: str, card: bool) -> None:
 
 
 @click.command()
-@click.option("--hil", "hil_target", required=True, type=click.Choice(["px4-sitl", "px4-sih", "real"]),
-              help="px4-sitl: our MuJoCo world is PX4's lockstep simulator (TCP 4560); px4-sih: PX4's built-in "
-                   "SIH dynamics, gates flown virtually; real: a vehicle over --connect with --mocap")
-@click.option("--policy", default="builtin:gates", show_default=True,
-              help="export file from `quadrace export`, a shipped policy's name (assets/policies/), or "
-                   "builtin:gates / builtin:hover")
+@fly_options("hil", "policy")
 @click.option("--controller", type=click.Choice(["mpc", "l1mpc"]), default=None,
               help="fly a model-based baseline on --reference instead of --policy (tracking MPC / L1-MPC)")
 @click.option("--reference", default=None, help="with --controller: the reference (quadrace plan TRACK --out F)")
 @tracking_mpc_options
-@click.option("--track", "track_name", default="circle", show_default=True)
-@click.option("--drone", default="4s", show_default=True)
-@click.option("--connect", default="udpin://127.0.0.1:14540", show_default=True,
-              help="offboard MAVLink link: udpin://host:port, serial:///dev/ttyACM0:921600, tcp://host:port "
-                   "(loopback by default; a vehicle on the network needs udpin://0.0.0.0:14540 explicitly)")
-@click.option("--mocap", default=None, help="real only: BACKEND://HOST (vicon, optitrack, qualisys, vrpn, ...)")
-@click.option("--state", "state_source", default="px4", type=click.Choice(["px4", "mocap"]), show_default=True,
-              help="policy state: PX4's estimate (ODOMETRY) or mocap (emulated in px4-sitl: the world's pose)")
-@click.option("--px4-build", default=None, help="start PX4 SITL from this build folder (holds bin/px4, etc/)")
-@click.option("--model", default="realistic", show_default=True, help="px4-sitl aero model: nominal|realistic")
-@click.option("--laps", default=None, type=int,
-              help="laps to fly (default: the track's); hover: hold for N x the track's time_limit")
-@click.option("--max-tilt", "max_tilt", type=float, default=None,
-              help="race tilt limit (deg) above which the flight brakes and lands; default: the policy's envelope "
-                   "(its card) + 25 deg, 80 for built-in controllers")
-@click.option("--max-speed", "max_speed", type=float, default=None,
-              help="race speed limit (m/s); default: the policy's envelope x 1.25 + 2 m/s")
-@click.option("--force-ending", default=None, metavar="KIND@SECONDS",
-              help="SITL test of an ending: tilt|fence|abort|link forced at this race time (s)")
-@click.option("--other-track", is_flag=True, help="fly a policy on a track other than the one it was trained for")
+@fly_options("track", "drone", "connect", "mocap", "state_source", "px4_build", "model", "laps", "max_tilt_deg",
+             "max_speed", "force_ending", "other_track")
 @click.option("--restore", is_flag=True, help="only put back the PX4 parameters a killed flight left changed "
               "(its restore file), then exit")
-@click.option("--dry-run", is_flag=True, help="everything but arming")
-@click.option("--keep-logs", is_flag=True, help="keep PX4's work folder (default: its log and ULog go to --out)")
-@click.option("--video", type=OutFile("flight.mp4"), default=None,
-              help="after landing, render the flight log to this .mp4/.gif (MUJOCO_GL=egl)")
-@click.option("--operator", default=None,
-              help="second MAVLink link to PX4 for MAVSDK: PX4's own geofence is uploaded and read back before "
-                   "arming, the ULog downloaded after landing (SITL: udpin://127.0.0.1:14550); needed on real")
-@click.option("--no-px4-fence", is_flag=True, help="real: fly without PX4's own geofence (no --operator link)")
-@click.option("--fence-speed", type=float, default=25.0, show_default=True,
-              help="m/s: PX4's geofence = our envelope + the stopping distance from this speed + 1 m")
-@click.option("--yes", is_flag=True, help="skip the interactive pre-flight confirmation")
-@click.option("--out", type=OutFolder(), default="flight", show_default=True,
-              help="folder for flight.npz/.csv/.png, result.json")
+@fly_options("dry_run", "keep_logs", "video", "operator", "no_px4_fence", "fence_speed", "yes", "out")
 @friendly_errors
-def fly(hil_target: str, policy: str, controller: str | None, reference: str | None, tracking,
-        track_name: str, drone: str,
-        connect: str, mocap: str | None,
-        state_source: str, px4_build: str | None, model: str, laps: int | None, max_tilt: float | None,
-        max_speed: float | None, force_ending: str | None, other_track: bool, restore: bool, dry_run: bool,
-        keep_logs: bool, video: str | None, operator: str | None, no_px4_fence: bool, fence_speed: float, yes: bool,
-        out: str) -> None:
+def fly(controller: str | None, reference: str | None, tracking, restore: bool, **fields) -> None:
     """Fly a policy through PX4 offboard (body rates + collective thrust). See docs/hil.md.
 
     \b
@@ -107,24 +73,20 @@ def fly(hil_target: str, policy: str, controller: str | None, reference: str | N
     quadrace fly --hil real --connect serial:///dev/ttyACM0:921600 --mocap vicon://192.168.1.10 --state mocap
     Exit code 0: all gates, no crash, no safety trigger; 1: flown but not clean; 2: bad input or refused.
     """
-    from hil.fly import FlyArgs
     from hil.fly import fly as run_flight
     from hil.mavlink_io import LinkError
     from hil.offboard import OffboardError
 
     if (controller is None) != (reference is None):
         raise ConfigError("--controller mpc|l1mpc and --reference go together")
+    policy = fields.pop("policy")
     if controller is not None:
         policy = f"reference:{reference}" + (":l1" if controller == "l1mpc" else "")
     elif tracking is not None:
         raise ConfigError("--mpc-model / --mpc-lead / --mpc-thrust-fraction / --mpc-clock / --mpc-coast need "
                           "--controller mpc|l1mpc")
-
-    args = FlyArgs(hil=hil_target, policy=policy, track=track_name, drone=drone, connect=connect, mocap=mocap,
-                   state_source=state_source, px4_build=px4_build, model=model, laps=laps, dry_run=dry_run,
-                   yes=yes or hil_target != "real", out=out, max_tilt_deg=max_tilt, max_speed=max_speed,
-                   other_track=other_track, force_ending=force_ending, keep_logs=keep_logs, video=video,
-                   operator=operator, no_px4_fence=no_px4_fence, fence_speed=fence_speed, tracking=tracking)
+    fields["yes"] = fields["yes"] or fields["hil"] != "real"  # the checklist is confirmed on a real vehicle only
+    args = FlyArgs(**fields, policy=policy, tracking=tracking)
     if restore:
         from hil.fly import restore_params
 
@@ -159,7 +121,7 @@ def fly(hil_target: str, policy: str, controller: str | None, reference: str | N
     if r.hold_error_m:
         click.echo("hover hold error |p - target|: mean {mean:.3f} m, max {max:.3f} m, final {final:.3f} m, "
                    "second half mean {second_half_mean:.3f} m / max {second_half_max:.3f} m".format(**r.hold_error_m))
-    sys.exit(0 if r.ok or dry_run else 1)
+    sys.exit(0 if r.ok or args.dry_run else 1)
 
 
 

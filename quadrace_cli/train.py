@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -10,34 +9,16 @@ from pathlib import Path
 import click
 
 from quadrace import ConfigError
-from quadrace.command_support import IntList, OutFolder, argv_from_params, friendly_errors, int_list
-
-
-def _default_text(value) -> str:
-    if value is None:
-        return "unset"
-    return ",".join(map(str, value)) if isinstance(value, list) else str(value)
+from quadrace.command_support import OutFolder, argv_from_params, dataclass_options, friendly_errors, int_list
 
 
 def train_config_options(fn):
-    """One click option per ``TrainConfig`` field: flag, type, choices, help and the shown default all come from
-    the dataclass (``acmpc/config.py``). Every option defaults to None = "not given", so a ``--config`` file or
-    a resumed checkpoint is only overridden by what the command line names."""
+    """One click option per ``TrainConfig`` field (``acmpc/config.py``), built by ``dataclass_options``. Every
+    option defaults to None = "not given", so a ``--config`` file or a resumed checkpoint is only overridden by what
+    the command line names."""
     from acmpc.config import TrainConfig
 
-    types = {"int": int, "float": float, "str": str, "list[int]": IntList()}
-    for f in reversed(dataclasses.fields(TrainConfig)):
-        meta = f.metadata
-        flag = meta.get("flag") or "--" + f.name.replace("_", "-")
-        kind = str(f.type).replace("| None", "").strip()
-        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
-        help_text = f"{meta['help']} [{_default_text(default)}]"
-        if kind == "bool":
-            fn = click.option(f"{flag}/--no-{flag[2:]}", f.name, default=None, help=help_text)(fn)
-            continue
-        ptype = click.Choice(meta["choices"]) if meta.get("choices") else types[kind]
-        fn = click.option(flag, f.name, type=ptype, default=None, help=help_text)(fn)
-    return fn
+    return dataclass_options(TrainConfig, unset_defaults=True)(fn)
 
 
 @click.command()
