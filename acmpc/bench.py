@@ -82,7 +82,7 @@ def make_problem(N: int, B: int, seed: int = 0, dtype: torch.dtype = torch.float
     tau_ref[:, :, 3] = 1.0
     tau_ref[:, :, 7:10] = torch.randn(N, B, 3, generator=g, dtype=f64)
     noise = u_ref_std * torch.randn(N, B, nu, generator=g, dtype=f64)
-    if model.kind in ("ctbr", "ctbr_loop", "ctbr_lag"):
+    if model.kind != "rotor":  # u[0] is the collective thrust: four rotors' worth of noise
         noise[..., 0] *= 4.0
     tau_ref[:, :, nx:] = model.hover_u + noise
     zp = logit_std * torch.randn(N, B, nt, generator=g, dtype=f64)

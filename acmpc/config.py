@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from acmpc.distributions import SQUASHES
+from acmpc.mpc_models import ACTOR_MODELS
 from quadrace import ConfigError, data_dir
 from quadrace.command_support import option_field as _opt  # a field and its `quadrace train` option, in one
 
@@ -16,7 +17,7 @@ AGENTS = ("acmpc", "acmlp")
 COSTS = ("diag", "cholesky", "full")
 KL_STOPS = ("epoch", "minibatch", "rollback")
 LR_SCHEDULES = ("linear", "adaptive")
-MPC_MODELS = ("rotor", "ctbr", "ctbr_loop")
+MPC_MODELS = ACTOR_MODELS  # the AC-MPC actor's models (acmpc.mpc_models: the one table)
 #: the checkout's top-level configs/ (user-facing, as assets/), or ``acmpc/configs`` inside an installed wheel
 CONFIGS_DIR = data_dir(Path(__file__).resolve().parent, "configs", "circle_quick.yaml")
 

@@ -33,16 +33,16 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from acmpc.mpc_models import MODELS, model_row  # noqa: F401 - MODELS: the table's names, re-exported
 from quadrace import ConfigError
 from quadrace.drone import DroneParams
 
-MODELS = ("rotor", "ctbr", "ctbr_loop", "ctbr_lag")  # the native core's enum order
 INTEGRATORS = ("rk4", "euler")
 
 
 def rate_is_state(kind: str) -> bool:
     """Whether the model's state holds the body rates (x[10:13]): all but ctbr, whose rates are inputs."""
-    return kind != "ctbr"
+    return model_row(kind).rates_in_state
 
 
 @dataclass(frozen=True)
@@ -112,8 +112,7 @@ class QuadModel:
     """
 
     def __init__(self, kind: str, params: QuadParams, dt: float = 0.02, integrator: str = "rk4"):
-        if kind not in MODELS:
-            raise ConfigError(f"unknown MPC model '{kind}' (known: {', '.join(MODELS)})")
+        row = model_row(kind)  # an unknown name: ConfigError naming the known ones
         if integrator not in INTEGRATORS:
             raise ConfigError(f"unknown integrator '{integrator}' (known: {', '.join(INTEGRATORS)})")
         if not dt > 0:
@@ -124,14 +123,13 @@ class QuadModel:
         self._alloc = torch.tensor(params.allocation, dtype=f64)
         self._K = torch.tensor(params.rate_gain, dtype=f64)  # ctbr_loop's rate-loop gains (1/s)
         m, g = params.mass, params.gravity
+        self.nx, self.nu = row.nx, row.nu
         if kind == "rotor":
-            self.nx, self.nu = 13, 4
             self.u_lower = torch.full((4,), params.thrust_min, dtype=f64)
             self.u_upper = torch.full((4,), params.thrust_max, dtype=f64)
             # hover: the allocation's inverse gives zero torque at T = m g (equal thrusts for a symmetric X)
             self.hover_u = torch.linalg.solve(self._alloc, torch.tensor([m * g, 0.0, 0.0, 0.0], dtype=f64))
         else:
-            self.nx, self.nu = {"ctbr": (10, 4), "ctbr_loop": (13, 4), "ctbr_lag": (17, 4)}[kind]
             rl = torch.tensor(params.rate_limits, dtype=f64)
             self.u_lower = torch.cat([torch.tensor([4 * params.thrust_min], dtype=f64), -rl])
             self.u_upper = torch.cat([torch.tensor([4 * params.thrust_max], dtype=f64), rl])

@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from acmpc.mpc_models import ACTOR_MODELS, model_row, state_sizes
 from hil.exported_policy import KINDS, ExportedPolicy, MPCRuntime, PolicyOutput
 from hil.policy_file import SCHEMA_VERSION, read_manifest, read_policy_file, write_policy_file
 from quadrace import ConfigError
@@ -177,8 +178,10 @@ def _validate(manifest: dict[str, Any], drone: DroneParams, track: Track, source
     if manifest["obs_dim"] != TASKS[task].obs_dim:
         raise ConfigError(f"{source}: obs_dim {manifest['obs_dim']!r} is not the {task} observation's "
                           f"{TASKS[task].obs_dim}")
-    if manifest["nx"] not in (10, 13):
-        raise ConfigError(f"{source}: nx {manifest['nx']!r} must be 13 (rotor, ctbr_loop) or 10 (ctbr)")
+    sizes = state_sizes(ACTOR_MODELS)
+    if manifest["nx"] not in sizes:
+        raise ConfigError(f"{source}: nx {manifest['nx']!r} must be one of the MPC models' state sizes: "
+                          + ", ".join(f"{nx} ({', '.join(names)})" for nx, names in sizes.items()))
     a = manifest["action"]
     try:
         low, high, centre = (np.asarray(a[k], dtype=float) for k in ("low", "high", "centre"))
@@ -296,7 +299,8 @@ def mpc_block(actor: Any) -> dict[str, Any]:
             "hover_u": [float(x) for x in m.hover_u], "tau_ref": [float(x) for x in actor.costmap.tau_ref],
             **({} if getattr(actor, "rate_lead", None) is None
                else {"rate_lead": [float(v) for v in actor.rate_lead]}),
-            **({"rate_gain": [float(v) for v in m.params.rate_gain]} if actor.kind == "ctbr_loop" else {})}
+            **({"rate_gain": [float(v) for v in m.params.rate_gain]} if "rate_gain" in model_row(actor.kind).params
+               else {})}
 
 
 def export_run(run: str | Path, out: str | Path) -> Path:

@@ -49,12 +49,13 @@ class MPCRuntime:
         import torch
 
         from acmpc.dynamics import make_model
+        from acmpc.mpc_models import ACTOR_MODELS, model_row
         from acmpc.solver import DiffMPC, MPCSettings
 
         missing = [k for k in MPC_KEYS if k not in mpc]
         if missing:
             raise ConfigError(f"{source}: AC-MPC manifest lacks mpc.{', mpc.'.join(missing)}")
-        if mpc["model"] not in ("rotor", "ctbr", "ctbr_loop") or mpc["action_map"] not in (
+        if mpc["model"] not in ACTOR_MODELS or mpc["action_map"] not in (
                 mpc["model"], "rotor+rate_loop_inverse" if mpc["model"] == "rotor" else None):
             raise ConfigError(f"{source}: unsupported MPC model / action map {mpc['model']!r} / {mpc['action_map']!r}")
         if mpc["integrator"] not in ("rk4", "euler"):
@@ -94,7 +95,7 @@ class MPCRuntime:
         if self.tau_ref.shape != hover_ref.shape or not np.allclose(self.tau_ref, hover_ref, rtol=1e-5, atol=1e-6):
             raise ConfigError(f"{source}: mpc.tau_ref must be the {mpc['model']} model's hover reference "
                               f"(state, input) for this drone, {np.round(hover_ref, 4).tolist()}")
-        if mpc["model"] == "ctbr_loop":  # its omega' = K (omega_cmd - omega) is the manifest drone's rate loop
+        if "rate_gain" in model_row(mpc["model"]).params:  # omega' = K (omega_cmd - omega): the drone's rate loop
             gain = mpc.get("rate_gain")
             if not _three_numbers_close(gain, drone.rate_gain, rtol=1e-9):
                 raise ConfigError(f"{source}: mpc.rate_gain must be the manifest drone's rate_gain "

@@ -173,8 +173,8 @@ def _cell(v: Any) -> str:
     return str(v)
 
 
-TABLE_COLS = ("policy", "state", "ending", "gates", "lap_s", "px4_lap_s", "card_lap_s", "clear_min", "clear_mean", "max_tilt_deg",
-              "trigger", "crashed", "landed", "excursion_m", "px4_failsafes", "pass")
+TABLE_COLS = ("policy", "state", "ending", "gates", "lap_s", "px4_lap_s", "card_lap_s", "clear_min", "clear_mean",
+              "max_tilt_deg", "trigger", "crashed", "landed", "excursion_m", "px4_failsafes", "pass")
 
 
 def table_md(rows: list[dict[str, Any]]) -> str:

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import click
 
+from acmpc.mpc_models import MODELS
 from quadrace import ConfigError
 from quadrace.command_support import (
     AERO_CHOICE,
@@ -45,7 +46,7 @@ def tracking_mpc_options(f):
     w = click.option("--mpc-thrust-fraction", type=float, default=None,
                      help="mpc/l1mpc: the MPC's collective thrust bound as a fraction of 4 f_max (room for the rate "
                           "loop's differential thrust with the ctbr models) [1]")(w)
-    w = click.option("--mpc-model", type=click.Choice(["rotor", "ctbr", "ctbr_loop", "ctbr_lag"]), default=None,
+    w = click.option("--mpc-model", type=click.Choice(list(MODELS)), default=None,
                      help="mpc/l1mpc: the tracking MPC's model (acmpc.dynamics; ctbr_loop = rate commands through "
                           "the world's rate loop; ctbr_lag = the same and the motors' lag) [rotor]")(w)
     return click.option("--mpc-lead", default=None, help="mpc/l1mpc: 'THRUST,RATES' (s): send the plan's input this "
