@@ -2,12 +2,14 @@
 
     env = QuadRaceDmEnv(track="circle")          # any QuadRaceEnv keyword (model, drone, config)
     ts = env.reset()                              # TimeStep(FIRST, reward None, discount None, observation)
-    ts = env.step(np.array([9.81, 0, 0, 0]))      # MID, or LAST: discount 0 when the task terminated
+    ts = env.step(np.zeros(4))                    # hover; MID, or LAST: discount 0 when the task terminated
                                                   # (crash / finished), 1 when the time limit truncated it
 
 After a LAST step the next ``step`` starts a new episode (dm_env's contract). Observation: float32 (obs_dim,)
-as in ``quadrace.env``; action: [c (m/s^2), wx, wy, wz (rad/s)] bounded by the drone's limits (non-finite or
-out-of-range actions are handled by the env as documented there).
+as in ``quadrace.env``; action (4,) float32: ``action_space="normalized"`` (default) [-1, 1]^4 with 0 = hover and
++-1 = the physical bounds (``quadrace.action_map``), ``"physical"`` [c (m/s^2), wx, wy, wz (rad/s)] bounded by the
+drone's limits. The spec is the wrapped gymnasium env's action space (non-finite or out-of-range actions are
+handled by the env as documented there).
 """
 
 from __future__ import annotations
@@ -20,14 +22,13 @@ from quadrace.env import QuadRaceEnv
 
 
 class QuadRaceDmEnv(dm_env.Environment):
-    def __init__(self, seed: int | None = None, **env_kwargs):
-        self._env = QuadRaceEnv(**env_kwargs)
+    def __init__(self, seed: int | None = None, action_space: str = "normalized", **env_kwargs):
+        self._env = QuadRaceEnv(action_space=action_space, **env_kwargs)
         self._seed = seed
         self._need_reset = True
-        v = self._env.venv
-        self._obs_spec = specs.Array((v.obs_dim,), np.float32, name="observation")
-        self._act_spec = specs.BoundedArray((4,), np.float32, v.action_low.astype(np.float32),
-                                            v.action_high.astype(np.float32), name="action")  # gymnasium's dtype
+        self._obs_spec = specs.Array((self._env.venv.obs_dim,), np.float32, name="observation")
+        box = self._env.action_space  # the spec is what the wrapped env takes: its bounds, gymnasium's float32
+        self._act_spec = specs.BoundedArray(box.shape, box.dtype, box.low.copy(), box.high.copy(), name="action")
 
     @property
     def gym_env(self) -> QuadRaceEnv:

@@ -8,9 +8,13 @@
   terminated) and returns its first observation.
 - ``QuadRaceEnv``: one drone, passes ``gymnasium.utils.env_checker.check_env``.
 
-Action (B, 4) = [c (m/s^2), wx, wy, wz (rad/s)] in physical units (docs/conventions.md). Non-finite actions are
-replaced by the hover command and out-of-range ones are clipped before they reach MuJoCo; both are counted in
-``info["action_nonfinite"]`` / ``info["action_clipped"]`` (B,) and ``env.stats``.
+Action (B, 4), by ``action_space``: ``"physical"`` (these classes' default: what the trainer, evaluation and
+flight code step) = [c (m/s^2), wx, wy, wz (rad/s)] within the drone's bounds (docs/conventions.md);
+``"normalized"`` (the default of the gymnasium ids, ``quadrace.registration``, and of the SB3 / dm_env adapters)
+= [-1, 1]^4 float32 with 0 = hover and +-1 = the physical bounds, mapped per axis as ``quadrace.action_map``
+documents. Non-finite actions are replaced by the hover command and out-of-range ones are clipped before they
+reach MuJoCo; both are counted in ``info["action_nonfinite"]`` / ``info["action_clipped"]`` (B,) and
+``env.stats``. ``hover_action``, ``action_low`` / ``action_high`` and ``prev_action`` stay physical in both.
 
 Info per step (arrays (B,)): ``gate_index`` (absolute, laps included), ``crash_reason`` (0 none, 1 ground,
 2 gate, 3 out of world box), ``lap_time`` (s, 0 unless finished this step), ``success``, ``episode_return``,
@@ -30,6 +34,7 @@ import numpy as np
 from gymnasium.vector import AutoresetMode
 
 from quadrace import ConfigError
+from quadrace.action_map import ActionMap, check_action_space
 from quadrace.drone import DroneParams, load_drone
 from quadrace.rotations import (
     quat_from_axis_angle,
@@ -117,6 +122,7 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         autoreset_mode: AutoresetMode | str = AutoresetMode.SAME_STEP,
         render_mode: str | None = None,
         max_episode_steps: int | None = None,
+        action_space: str = "physical",
     ):
         try:
             mode = AutoresetMode(autoreset_mode) if isinstance(autoreset_mode, str) else autoreset_mode
@@ -154,10 +160,15 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         self.action_low = np.array([0.0, *(-rates)], dtype=np.float64)
         self.action_high = np.array([d.accel_max, *rates], dtype=np.float64)
         self.hover_action = np.array([d.gravity, 0.0, 0.0, 0.0])
+        self.action_map = ActionMap.for_env(self)
+        self.action_mode = check_action_space(action_space)  # "physical" | "normalized": what step() takes
         self.single_observation_space = gym.spaces.Box(-np.inf, np.inf, (self.obs_dim,), np.float32)
-        self.single_action_space = gym.spaces.Box(
-            self.action_low.astype(np.float32), self.action_high.astype(np.float32), dtype=np.float32
-        )
+        if self.action_mode == "normalized":
+            self.single_action_space = ActionMap.space()
+        else:
+            self.single_action_space = gym.spaces.Box(
+                self.action_low.astype(np.float32), self.action_high.astype(np.float32), dtype=np.float32
+            )
         self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, self.num_envs)
         self.action_space = gym.vector.utils.batch_space(self.single_action_space, self.num_envs)
         self.time_limit = self.cfg.time_limit or self.track.time_limit
@@ -326,8 +337,13 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         return self.task.observation(self.gate_idx, p, quat_to_matrix(q) if R is None else R, v, w)
 
     def sanitize_action(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(B, 4) any -> (clean action (B, 4) float64, non-finite mask (B,), clipped mask (B,))."""
+        """(B, 4) any, in this env's action space -> (clean physical action (B, 4) float64, non-finite mask (B,),
+        clipped mask (B,))."""
         a = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, 4)
+        if self.action_mode == "normalized":
+            # unclipped map (out-of-range extrapolates, non-finite stays so): the checks below then flag and clip
+            # exactly the actions outside [-1, 1] (the map is monotone per axis, exact at +-1)
+            a = self.action_map.to_physical(a)
         bad = ~np.all(np.isfinite(a), axis=1)
         a = np.where(bad[:, None], self.hover_action, a)
         clipped = np.any((a < self.action_low) | (a > self.action_high), axis=1)
@@ -400,7 +416,8 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
 
 
 class QuadRaceEnv(gym.Env):
-    """A single drone (a ``QuadRaceVectorEnv`` of one), standard Gymnasium API without autoreset.
+    """A single drone (a ``QuadRaceVectorEnv`` of one), standard Gymnasium API without autoreset; ``action_space``:
+    ``"physical"`` (default) or ``"normalized"`` (the module docstring).
 
     ``render_mode="rgb_array"``: ``render()`` returns a (480, 640, 3) uint8 chase-camera frame of the current state
     (``quadrace.render``; needs MUJOCO_GL=egl or osmesa on a headless machine)."""
@@ -408,10 +425,10 @@ class QuadRaceEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
 
     def __init__(self, track: str | Track = "circle", model: str = "nominal", drone: str | DroneParams = "4s",
-                 config: EnvConfig | None = None, render_mode: str | None = None):
+                 config: EnvConfig | None = None, render_mode: str | None = None, action_space: str = "physical"):
         if render_mode not in (None, "rgb_array"):
             raise ConfigError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        self.venv = QuadRaceVectorEnv(track, 1, model, drone, config)
+        self.venv = QuadRaceVectorEnv(track, 1, model, drone, config, action_space=action_space)
         self.observation_space = self.venv.single_observation_space
         self.action_space = self.venv.single_action_space
         self.render_mode = render_mode

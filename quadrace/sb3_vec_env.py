@@ -7,6 +7,9 @@ convention) runs every drone, and the adapter only translates: ``dones = termina
 ``infos[i]["episode"] = {"r", "l", "t"}`` as ``VecMonitor`` would write it (so SB3's ``ep_rew_mean`` logging
 works without another wrapper), ``infos[i]["is_success"]`` (SB3's success rate), plus our ``success`` (the same
 flag), ``gates_passed`` and ``lap_time``.
+Actions: ``action_space="normalized"`` (default, what SB3's policies expect) is Box [-1, 1]^4 float32, 0 = hover,
++-1 = the physical bounds (``quadrace.action_map``), whatever space the wrapped env was built with (the adapter maps
+when they differ); ``"physical"``: [c (m/s^2), wx, wy, wz (rad/s)].
 SB3's API needs one info dict per drone: building the list is the only per-drone Python work (empty dicts,
 filled for the drones that ended).
 
@@ -19,9 +22,11 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 
 from quadrace import ConfigError
+from quadrace.action_map import ActionMap, check_action_space
 from quadrace.env import QuadRaceVectorEnv
 
 try:
@@ -33,12 +38,23 @@ except ImportError:  # pragma: no cover - exercised by the message test only whe
 class QuadRaceSB3VecEnv(VecEnv):
     """All drones of a :class:`QuadRaceVectorEnv` as one SB3 ``VecEnv`` (observations float32 (B, obs_dim))."""
 
-    def __init__(self, env: QuadRaceVectorEnv):
+    def __init__(self, env: QuadRaceVectorEnv, action_space: str = "normalized"):
         if env.metadata["autoreset_mode"].name != "SAME_STEP":
             raise ConfigError("QuadRaceSB3VecEnv needs the vector env's SAME_STEP autoreset (SB3's convention)")
         self.env = env
         self.render_mode = env.render_mode
-        super().__init__(env.num_envs, env.single_observation_space, env.single_action_space)
+        self.action_mode = check_action_space(action_space)
+        # (B, 4) this adapter's actions -> the wrapped env's; None when both use the same space
+        self._to_env = None
+        if self.action_mode != env.action_mode:
+            m = env.action_map
+            self._to_env = m.to_physical if self.action_mode == "normalized" else m.to_normalized
+        if self.action_mode == "normalized":
+            space = ActionMap.space()
+        else:
+            space = gym.spaces.Box(env.action_low.astype(np.float32), env.action_high.astype(np.float32),
+                                   dtype=np.float32)
+        super().__init__(env.num_envs, env.single_observation_space, space)
         self._actions: np.ndarray | None = None
         self._t0 = time.perf_counter()
 
@@ -51,7 +67,8 @@ class QuadRaceSB3VecEnv(VecEnv):
         return obs.astype(np.float32)
 
     def step_async(self, actions: np.ndarray) -> None:
-        self._actions = np.asarray(actions)
+        a = np.asarray(actions)
+        self._actions = a if self._to_env is None else self._to_env(a)
 
     def step_wait(self):
         if self._actions is None:

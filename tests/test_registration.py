@@ -15,7 +15,7 @@ def test_make_builds_the_single_drone_env_and_it_passes_the_checker():
     assert isinstance(env.unwrapped, QuadRaceEnv) and env.unwrapped.venv.track.name == "circle"
     check_env(env.unwrapped, skip_render_check=True)
     obs, _ = env.reset(seed=0)
-    obs, r, term, trunc, _ = env.step(env.unwrapped.venv.hover_action.astype(np.float32))
+    obs, r, term, trunc, _ = env.step(np.zeros(4, np.float32))  # the normalized space: 0 = hover
     assert obs.shape == (36,) and np.isfinite(r)
 
 
@@ -50,8 +50,8 @@ def test_make_vec_builds_the_batched_world_and_hover_has_its_own_id():
     venv = gym.make_vec("quadrace/Racing-v0", num_envs=8, vectorization_mode="vector_entry_point")
     assert isinstance(venv, QuadRaceVectorEnv) and venv.num_envs == 8
     obs, _ = venv.reset(seed=0)
-    obs, r, *_ = venv.step(np.tile(venv.hover_action, (8, 1)))
-    assert obs.shape == (8, 36) and np.all(np.isfinite(r))
+    obs, r, *_ = venv.step(np.zeros((8, 4), np.float32))
+    assert obs.shape == (8, 36) and np.all(np.isfinite(r)) and not venv.stats["action_clipped"]
     hover = gym.make("quadrace.registration:quadrace/Hover-v0")
     assert hover.unwrapped.venv.task.name == "hover"
 
@@ -152,5 +152,59 @@ def test_sb3_ppo_runs_a_few_updates_on_the_batched_world(tmp_path):
     assert len(model.ep_info_buffer) > 0  # episode infos reached SB3's logger (hover episodes end by crashing)
     assert len(model.ep_success_buffer) > 0  # SB3's success rate: it reads infos[i]["is_success"] at episode ends
     obs = venv.reset()
-    obs, r, dones, infos = venv.step(np.tile(venv.env.hover_action, (8, 1)).astype(np.float32))
+    assert venv.action_space == gym.spaces.Box(-1.0, 1.0, (4,), np.float32)  # normalized over the physical env
+    obs, r, dones, infos = venv.step(np.zeros((8, 4), np.float32))
     assert obs.dtype == np.float32 and obs.shape == (8, venv.env.obs_dim) and len(infos) == 8
+    np.testing.assert_array_equal(venv.env.prev_action, np.tile(venv.env.hover_action, (8, 1)))  # 0 = hover
+    physical = QuadRaceSB3VecEnv(QuadRaceVectorEnv("hover", 2, seed=0), action_space="physical")
+    assert physical.action_space == physical.env.single_action_space
+
+
+# ---------------------------------------------------------------- the normalized action space (outside learners)
+def test_the_ids_default_to_the_normalized_action_space_and_the_physical_one_is_an_option():
+    box = gym.spaces.Box(-1.0, 1.0, (4,), np.float32)
+    for env_id in ("quadrace/Racing-v0", "quadrace/Hover-v0"):
+        assert gym.make(env_id).action_space == box
+        venv = gym.make_vec(env_id, num_envs=3, vectorization_mode="vector_entry_point")
+        assert venv.single_action_space == box and venv.action_space.shape == (3, 4)
+    own = QuadRaceVectorEnv("hover", 1)  # the class default: the world's physical space, as before
+    assert own.action_mode == "physical"
+    physical = gym.make("quadrace/Hover-v0", action_space="physical").action_space
+    assert physical == own.single_action_space and physical.dtype == np.float32
+    np.testing.assert_array_equal(physical.low, np.float32([0.0, -10.0, -10.0, -4.0]))
+    np.testing.assert_array_equal(physical.high, np.float32([own.drone.accel_max, 10.0, 10.0, 4.0]))
+    vec = gym.make_vec("quadrace/Hover-v0", num_envs=2, vectorization_mode="vector_entry_point",
+                       action_space="physical")
+    assert vec.single_action_space == own.single_action_space
+    with pytest.raises(ConfigError, match="action_space"):
+        QuadRaceVectorEnv("hover", 1, action_space="unit")
+
+
+def test_normalized_plus_minus_one_are_the_physical_bounds_and_zero_is_hover():
+    env = QuadRaceVectorEnv("hover", 5, seed=0, action_space="normalized")
+    env.reset(seed=0)
+    a_n = np.float32([[0, 0, 0, 0], [1, 1, 1, 1], [-1, -1, -1, -1], [0.5, -0.5, 0.25, 1], [2, 0, 0, np.nan]])
+    a, bad, clipped = env.sanitize_action(a_n)
+    np.testing.assert_array_equal(a[0], env.hover_action)
+    np.testing.assert_array_equal(a[1], env.action_high)  # exact: +-1 is not a clipped action
+    np.testing.assert_array_equal(a[2], env.action_low)
+    g, c_max = env.drone.gravity, env.drone.accel_max
+    np.testing.assert_allclose(a[3], [0.5 * g + 0.5 * c_max, -5.0, 2.5, 4.0])  # thrust: two slopes around g
+    np.testing.assert_array_equal(a[4], env.hover_action)  # a non-finite action is the hover command
+    assert bad.tolist() == [False] * 4 + [True] and clipped.tolist() == [False] * 5
+    _, _, clipped = env.sanitize_action(np.float32([[2, 0, 0, 0]] * 5))
+    assert clipped.all()  # beyond +-1: clipped to the bound and counted, as a physical action beyond its bound
+    np.testing.assert_allclose(env.action_map.to_normalized(env.action_map.to_physical(a_n[:4])), a_n[:4],
+                               atol=1e-7)
+
+
+def test_zero_normalized_action_hovers_from_a_level_start_at_rest():
+    env = gym.make("quadrace/Hover-v0")
+    env.reset(seed=0)
+    venv = env.unwrapped.venv
+    start = np.array([[0.0, 0.0, 2.0, 1.0, 0, 0, 0, 0, 0, 0, 0, 0, 0]])  # level, at rest, 2 m up
+    venv.place(start)
+    for _ in range(25):  # 0.5 s
+        *_, term, trunc, _ = env.step(np.zeros(4, np.float32))
+        assert not (term or trunc)
+    assert abs(venv.sim.qpos[0, 2] - 2.0) < 0.01 and np.linalg.norm(venv.sim.qvel[0, :3]) < 0.05
