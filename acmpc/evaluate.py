@@ -226,6 +226,9 @@ def evaluate_controller(name: str, *, run: str | Path | None = None, reference: 
     if hasattr(controller, "spec"):  # an exported / shipped policy
         summary["policy"] = controller.spec
         summary["run"] = summary["run"] or f"policy {controller.spec}"
+    if hasattr(controller, "sb3_model"):  # a Stable-Baselines3 model (acmpc.sb3_policy)
+        summary["sb3_model"], summary["sb3_normalize"] = controller.sb3_model, controller.sb3_normalize
+        summary["run"] = summary["run"] or f"sb3 {controller.sb3_model}"
     folder = Path(out) if out is not None else (Path(run) if run is not None else None)
     if plots and folder is not None:
         folder.mkdir(parents=True, exist_ok=True)

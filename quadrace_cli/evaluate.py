@@ -60,6 +60,11 @@ def tracking_mpc_options(f):
 @click.option("--reference", default=None, help="mpc/l1mpc: the reference to track (quadrace plan TRACK --out F)")
 @click.option("--policy", default=None, help="a shipped policy's name or an export (.qpol) instead of a run: the "
               "file a flight loads, flown batched in our world (--model default realistic)")
+@click.option("--sb3", default=None, help="a Stable-Baselines3 model (.zip, model.save) instead of a run, flown on "
+              "--track (required) on the same starts and metrics (--model default nominal); a run argument ending "
+              "in .zip is the same")
+@click.option("--sb3-normalize", default=None, help="--sb3: the VecNormalize statistics it was trained with "
+              "(VecNormalize.save's .pkl), so it sees observations as in training")
 @click.option("--start-cube", type=FiniteFloatRange(0.0, 1000.0), default=None,
               help="side (m) of the start-position cube [the run's / 1]")
 @click.option("--chunk", type=click.IntRange(1, 100_000), default=1024, show_default=True,
@@ -95,15 +100,16 @@ def tracking_mpc_options(f):
 @click.option("--json", "as_json", is_flag=True)
 @friendly_errors
 def eval_cmd(run: str | None, controller: str | None, reference: str | None, policy: str | None,
-             start_cube: float | None, chunk: int,
+             sb3: str | None, sb3_normalize: str | None, start_cube: float | None, chunk: int,
              out_dir: str | None, pos_drift: float | None, gust: str | None, tracking, l1_unmatched_ff: bool,
              track: str | None,
              episodes: int,
              aero: str | None, seed: int, video: str | None, video_episodes: int, camera: str, fps: float,
              matrix: bool, profile: str | None,
              nproc: int, as_json: bool) -> None:
-    """Deterministic evaluation of a run (or of a model-based baseline, --controller mpc|l1mpc --reference F):
-    success rate, lap time, speed, gates, crashes, smoothness, plots."""
+    """Deterministic evaluation of a run (or of a model-based baseline, --controller mpc|l1mpc --reference F, an
+    export --policy, a Stable-Baselines3 model --sb3 M.zip --track T): success rate, lap time, speed, gates,
+    crashes, smoothness, plots."""
     from acmpc.evaluate import evaluate, format_summary
     from acmpc.transfer_matrix import evaluate_matrix, format_matrix
 
@@ -120,14 +126,22 @@ def eval_cmd(run: str | None, controller: str | None, reference: str | None, pol
         sys.exit(launch_ranks(nproc, 0, None, argv_from_params(click.get_current_context(), skip=("nproc",)),
                               command="eval"))
     distributed = "LOCAL_RANK" in os.environ  # a torchrun rank of `eval --nproc N`
+    if sb3 is None and run is not None and run.lower().endswith(".zip"):  # a run folder is never a .zip
+        sb3, run = run, None
+    if sb3_normalize is not None and sb3 is None:
+        raise ConfigError("--sb3-normalize is for --sb3 MODEL.zip")
+    if sb3 is not None:
+        if run is not None or controller is not None or reference is not None or policy is not None:
+            raise ConfigError("--sb3 flies a Stable-Baselines3 model: drop the run folder / --controller / "
+                              "--reference / --policy")
     if policy is not None:
         if run is not None or controller is not None or reference is not None:
             raise ConfigError("--policy flies an export: drop the run folder / --controller / --reference")
     if distributed or controller is not None or reference is not None or start_cube is not None or gust is not None \
             or pos_drift is not None \
-            or policy is not None:
+            or policy is not None or sb3 is not None:
         _eval_controller(run, controller, reference, start_cube, chunk, out_dir, gust, track, episodes, aero, seed,
-                         video, matrix, as_json, policy, tracking, l1_unmatched_ff, pos_drift)
+                         video, matrix, as_json, policy, tracking, l1_unmatched_ff, pos_drift, sb3, sb3_normalize)
         return
     if tracking is not None or l1_unmatched_ff:
         raise ConfigError("--mpc-lead / --mpc-model / --mpc-thrust-fraction / --mpc-clock / --mpc-coast / "
@@ -166,7 +180,7 @@ def parse_gust(text: str):
 
 def _eval_controller(run, controller, reference, start_cube, chunk, out_dir, gust, track, episodes, aero, seed,
                      video, matrix, as_json, policy=None, tracking=None, l1_unmatched_ff=False,
-                     pos_drift=None) -> None:
+                     pos_drift=None, sb3=None, sb3_normalize=None) -> None:
     from acmpc.checkpoint import atomic_write_text
     from acmpc.evaluate import evaluate_controller, format_summary
 
@@ -181,6 +195,10 @@ def _eval_controller(run, controller, reference, start_cube, chunk, out_dir, gus
         from hil.policy_rollout import exported_setup
 
         setup, controller = exported_setup(policy, track, aero, start_cube, overrides), "export"
+    if sb3 is not None:
+        from acmpc.sb3_policy import sb3_setup
+
+        setup, controller = sb3_setup(sb3, track, aero, start_cube, overrides, sb3_normalize), "sb3"
     if controller is None:
         if run is None:
             raise ConfigError("--reference needs --controller mpc or l1mpc")
@@ -216,7 +234,7 @@ def _eval_controller(run, controller, reference, start_cube, chunk, out_dir, gus
     if as_json:
         click.echo(json.dumps(s, default=str))
         return
-    s["run"] = run or reference or policy
+    s["run"] = run or reference or policy or sb3
     click.echo(format_summary(s))
     click.echo(f"  controller     {controller}: {s['controller_ms_per_step']:.2f} ms per control step for "
                f"{s['batch_size']} drones; {s['wall_s']:.1f} s in all (start cube {s['start_cube']} m)")
