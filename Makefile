@@ -36,7 +36,7 @@ wheel-smoke:
 	PY=$(PY) TORCH="$(TORCH)" TORCH_PIP_ARGS="$(TORCH_PIP_ARGS)" .ci/wheel_smoke
 
 lint: $(STAMP)
-	$(BIN)/ruff check quadrace acmpc hil quadrace_cli cli.py tests
+	$(BIN)/ruff check quadrace acmpc hil quadrace_cli cli.py tests examples
 
 bench: $(STAMP)
 	$(BIN)/quadrace bench env --drones 256 --seconds 10 --model realistic
