@@ -17,6 +17,7 @@ from quadrace import ASSETS_DIR, ConfigError
 from quadrace.yaml_files import read_yaml, resolve
 
 AERO_MODELS = ("nominal", "realistic")
+MAX_LATENCY = 0.1  # s, the longest command latency the simulator's delay line holds
 
 
 @dataclass(frozen=True)
@@ -115,10 +116,35 @@ _VECTOR_SHAPES = {
     "drag_linear": (3,),
     "drag_quadratic": (3,),
 }
-_POSITIVE = {"mass", "inertia", "thrust_coeff", "thrust_max", "motor_tau", "rate_limits", "gravity",
-             "rate_gain", "collision_half_size", "prop_diameter", "zero_thrust_advance_ratio",
-             "air_density"}
-_NONNEGATIVE = {"thrust_min", "yaw_torque_coeff", "drag_linear", "drag_quadratic", "h_force_coeff", "latency"}
+# Physical range of each field, (lowest, highest, unit), both ends allowed. Wide enough for any quadrotor this
+# simulator is meant for, from a ~20 g tiny whoop to a heavy-lift frame; a value outside is a typo or a unit slip
+# (g for kg, ms for s) that would otherwise give a world that flies nonsense or blows up. Why each bound:
+_RANGES: dict[str, tuple[float, float, str]] = {
+    "mass": (0.01, 100.0, "kg"),  # a tiny whoop is ~0.02 kg; above 100 kg is no longer a multirotor drone
+    "inertia": (1e-6, 10.0, "kg m^2"),  # tiny whoop ~1e-5; a 100 kg frame ~10; 1e-12 makes every torque a flip
+    "rotor_positions": (-2.0, 2.0, "m"),  # a 4 m wheelbase is the largest multirotor frame
+    "rotor_spin": (-1.0, 1.0, "-"),  # a sign: only -1 or +1 (checked in drone_from_dict)
+    "thrust_coeff": (1e-10, 1e-2, "N/(rad/s)^2"),  # whoop props ~4e-9, 4s 1.6e-6, heavy-lift props ~4e-4
+    "thrust_min": (0.0, 1000.0, "N"),  # per rotor; below thrust_max (checked across fields)
+    "thrust_max": (0.01, 1000.0, "N"),  # per rotor: a whoop motor gives ~0.1 N, a heavy-lift motor ~500 N
+    "yaw_torque_coeff": (0.0, 0.5, "m"),  # N m per N of thrust: props give 0.01-0.05
+    "motor_tau": (1e-3, 1.0, "s"),  # ESCs and motors spin up in 10-100 ms; below 1 ms is a ms/s slip
+    "rate_limits": (0.01, 50.0, "rad/s"),  # racing drones command up to ~35 rad/s (2000 deg/s)
+    "gravity": (1.0, 30.0, "m/s^2"),  # from the Moon (1.6) to Jupiter (24.8)
+    # the body-rate P loop runs at the 2.5 ms physics step: K dt must stay well below the explicit limit of 2
+    "rate_gain": (0.1, 200.0, "1/s"),
+    "collision_half_size": (0.005, 5.0, "m"),  # the hull box: a few mm (whoop frame height) to a 10 m frame
+    "drag_linear": (0.0, 50.0, "N/(m/s)"),  # 4s 0.26-0.42; a large frame a few
+    "drag_quadratic": (0.0, 10.0, "N/(m/s)^2"),  # 1/2 rho Cd A: Cd A of 16 m^2 at the top
+    "prop_diameter": (0.01, 2.0, "m"),  # 31 mm whoop props to 80 inch heavy-lift props
+    "zero_thrust_advance_ratio": (0.05, 3.0, "-"),  # J0 ~ pitch / diameter: 0.3-2 for real props
+    "h_force_coeff": (0.0, 1e-2, "N/(m/s)/(rad/s)"),  # 4s 2e-5
+    "air_density": (0.01, 5.0, "kg/m^3"),  # from Mars' surface (0.02) to 4 x sea level
+    # the simulator's command delay line holds MAX_LATENCY (quadrace.sim.Sim's default max_latency)
+    "latency": (0.0, MAX_LATENCY, "s"),
+}
+# 4 * thrust_max / (mass * gravity): the fastest racing drones reach ~15; 50 leaves room and refuses 1e12 N thrust
+MAX_THRUST_TO_WEIGHT = 50.0
 
 
 def _check_field(src: str, name: str, value: Any, default: Any) -> Any:
@@ -143,10 +169,9 @@ def _check_field(src: str, name: str, value: Any, default: Any) -> Any:
         return str(value)
     if not np.all(np.isfinite(arr)):
         raise ConfigError(f"{where}: must be finite, got {value!r}")
-    if name in _POSITIVE and np.any(arr <= 0):
-        raise ConfigError(f"{where}: must be > 0, got {value!r}")
-    if name in _NONNEGATIVE and np.any(arr < 0):
-        raise ConfigError(f"{where}: must be >= 0, got {value!r}")
+    lo, hi, unit = _RANGES[name]
+    if np.any(arr < lo) or np.any(arr > hi):
+        raise ConfigError(f"{where}: must be in [{lo:g}, {hi:g}] {unit}, got {value!r}")
     return out
 
 
@@ -182,6 +207,10 @@ def drone_from_dict(data: dict[str, Any], source: str = "<dict>") -> DroneParams
     if params.collective_thrust_max <= params.mass * params.gravity:
         raise ConfigError(f"{source}: 4 * thrust_max = {params.collective_thrust_max} N cannot lift "
                           f"mass {params.mass} kg")
+    if params.collective_thrust_max > MAX_THRUST_TO_WEIGHT * params.mass * params.gravity:
+        raise ConfigError(f"{source}: 4 * thrust_max = {params.collective_thrust_max} N is more than "
+                          f"{MAX_THRUST_TO_WEIGHT:g} x the weight of mass {params.mass} kg (no quadrotor has a "
+                          f"thrust-to-weight ratio beyond ~15)")
     if abs(np.linalg.det(params.allocation)) < 1e-12:
         raise ConfigError(f"{source}: rotor_positions/rotor_spin give a singular allocation matrix")
     return params

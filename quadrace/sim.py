@@ -19,7 +19,7 @@ import numpy as np
 
 from quadrace import ConfigError
 from quadrace.aero import AeroTerms, RotorAero
-from quadrace.drone import DroneParams
+from quadrace.drone import MAX_LATENCY, DroneParams
 from quadrace.rate_controller import RateController
 from quadrace.substep import Substeps
 from quadrace.track import Track
@@ -75,7 +75,7 @@ class Simulator:
         model: str = "nominal",
         physics_dt: float = 0.0025,
         control_dt: float = 0.02,
-        max_latency: float = 0.1,
+        max_latency: float = MAX_LATENCY,
     ):
         if num_drones < 1:
             raise ConfigError(f"num_drones must be >= 1, got {num_drones}")

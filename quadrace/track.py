@@ -34,6 +34,16 @@ TRACKS_DIR = ASSETS_DIR / "tracks"
 DEFAULT_GATE_SIZE = 1.5  # m, free opening (square)
 DEFAULT_BAR_WIDTH = 0.2  # m
 GATE_DEPTH = 0.1  # m, thickness of the frame along the pass direction
+MAX_GATES, MAX_LAPS = 1000, 1000
+MAX_COORD = 10_000.0  # m: any coordinate beyond this is a typo (and breaks float32 physics)
+MIN_CLEARANCE = 0.1  # m between the start / hover target and the world box faces
+GROUND_Z = 0.0  # m, the ground plane of the MuJoCo world (quadrace.world): the world box may not reach below it
+# s: below 0.1 s (5 control steps at 50 Hz) an episode ends before a policy can act; above an hour is a typo
+MIN_TIME_LIMIT, MAX_TIME_LIMIT = 0.1, 3600.0
+# m, free opening: below 0.1 m no drone fits through (a tiny whoop spans ~0.1 m); above 100 m is no gate
+MIN_GATE_SIZE, MAX_GATE_SIZE = 0.1, 100.0
+# m, frame bar width: a 1 cm rod to a 10 m wall; a zero or 1e-300 m bar has no collision geometry to hit
+MIN_BAR_WIDTH, MAX_BAR_WIDTH = 0.01, 10.0
 
 
 def _vec(src: str, fieldname: str, value: Any, n: int) -> np.ndarray:
@@ -48,18 +58,17 @@ def _vec(src: str, fieldname: str, value: Any, n: int) -> np.ndarray:
     return arr
 
 
-def _num(src: str, fieldname: str, value: Any, positive: bool = True) -> float:
-    """A finite number (an integer of any size is a number: one too large for a float is refused here, not later
-    as an overflow), > 0 when ``positive``, within +-MAX_COORD."""
+def _num(src: str, fieldname: str, value: Any, lo: float = -MAX_COORD, hi: float = MAX_COORD,
+         unit: str = "") -> float:
+    """A finite number in [lo, hi] (an integer of any size is a number: one too large for a float is refused
+    here, not later as an overflow); the error names the allowed range."""
     try:
         number = float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else math.nan
     except OverflowError:
         number = math.inf
-    if not math.isfinite(number) or abs(number) > MAX_COORD:
-        raise ConfigError(f"{src}: field '{fieldname}' must be a finite number within +-{MAX_COORD:g}, "
-                          f"got {value!r}")
-    if positive and number <= 0:
-        raise ConfigError(f"{src}: field '{fieldname}' must be > 0, got {value!r}")
+    if not math.isfinite(number) or not lo <= number <= hi:
+        raise ConfigError(f"{src}: field '{fieldname}' must be a finite number within [{lo:g}, {hi:g}]"
+                          f"{' ' + unit if unit else ''}, got {value!r}")
     return number
 
 
@@ -72,13 +81,10 @@ def _gate_rotation(src: str, where: str, gate: dict[str, Any]) -> np.ndarray:
         if norm < 1e-9:
             raise ConfigError(f"{src}: {where}.quat has zero norm: {gate['quat']!r}")
         return quat_to_matrix(q / norm)
-    yaw = np.deg2rad(_num(src, f"{where}.yaw_deg", gate.get("yaw_deg", 0.0), positive=False))
+    yaw = np.deg2rad(_num(src, f"{where}.yaw_deg", gate.get("yaw_deg", 0.0), unit="deg"))
     return quat_to_matrix(quat_from_yaw(yaw))
 
 
-MAX_GATES, MAX_LAPS, MAX_TIME_LIMIT = 1000, 1000, 3600.0
-MAX_COORD = 10_000.0  # m: any coordinate beyond this is a typo (and breaks float32 physics)
-MIN_CLEARANCE = 0.1  # m between the start / hover target and the world box faces
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
 
@@ -135,8 +141,9 @@ def track_from_dict(data: Any, source: str = "<dict>") -> Track:
             raise ConfigError(f"{src}: {where}: missing field 'pos'")
         pos.append(_vec(src, f"{where}.pos", gate["pos"], 3))
         rot.append(_gate_rotation(src, where, gate))
-        size.append(_num(src, f"{where}.size", gate.get("size", DEFAULT_GATE_SIZE)))
-        bar.append(_num(src, f"{where}.bar", gate.get("bar", DEFAULT_BAR_WIDTH)))
+        size.append(_num(src, f"{where}.size", gate.get("size", DEFAULT_GATE_SIZE), MIN_GATE_SIZE, MAX_GATE_SIZE,
+                         "m"))
+        bar.append(_num(src, f"{where}.bar", gate.get("bar", DEFAULT_BAR_WIDTH), MIN_BAR_WIDTH, MAX_BAR_WIDTH, "m"))
     gate_pos = np.array(pos).reshape(-1, 3)
     gate_size = np.array(size, dtype=float)
     gate_bar = np.array(bar, dtype=float)
@@ -145,13 +152,17 @@ def track_from_dict(data: Any, source: str = "<dict>") -> Track:
     if not isinstance(start, dict) or "pos" not in start:
         raise ConfigError(f"{src}: field 'start' must be a mapping with 'pos' (and optional 'yaw_deg')")
     start_pos = _vec(src, "start.pos", start["pos"], 3)
-    start_yaw = np.deg2rad(_num(src, "start.yaw_deg", start.get("yaw_deg", 0.0), positive=False))
+    start_yaw = np.deg2rad(_num(src, "start.yaw_deg", start.get("yaw_deg", 0.0), unit="deg"))
     box = data.get("world_box")
     if not isinstance(box, dict) or "min" not in box or "max" not in box:
         raise ConfigError(f"{src}: field 'world_box' must be a mapping with 'min' and 'max'")
     box_min, box_max = _vec(src, "world_box.min", box["min"], 3), _vec(src, "world_box.max", box["max"], 3)
     if np.any(box_min >= box_max):
         raise ConfigError(f"{src}: world_box.min {box_min.tolist()} must be < world_box.max {box_max.tolist()}")
+    if box_min[2] < GROUND_Z:
+        raise ConfigError(f"{src}: field 'world_box.min' z = {box_min[2]:g} lies below the ground: it must be in "
+                          f"[{GROUND_Z:g}, {MAX_COORD:g}] m (z = 0 is the ground plane; a box below it would let a "
+                          f"vehicle fly through the floor)")
     for name, p in [("start.pos", start_pos)] + [(f"gates[{i}].pos", p) for i, p in enumerate(pos)]:
         if np.any(p < box_min) or np.any(p > box_max):
             raise ConfigError(f"{src}: {name} {p.tolist()} lies outside world_box")
@@ -165,9 +176,7 @@ def track_from_dict(data: Any, source: str = "<dict>") -> Track:
         if np.any(p < box_min + MIN_CLEARANCE) or np.any(p > box_max - MIN_CLEARANCE):
             raise ConfigError(f"{src}: {name} {p.tolist()} must lie inside world_box with {MIN_CLEARANCE} m to "
                               f"spare (box {box_min.tolist()} .. {box_max.tolist()}; z = box min is the ground)")
-    time_limit = _num(src, "time_limit", data.get("time_limit", 20.0))
-    if time_limit > MAX_TIME_LIMIT:
-        raise ConfigError(f"{src}: field 'time_limit' must be <= {MAX_TIME_LIMIT} s, got {time_limit!r}")
+    time_limit = _num(src, "time_limit", data.get("time_limit", 20.0), MIN_TIME_LIMIT, MAX_TIME_LIMIT, "s")
     return Track(
         name=_name(src, data.get("name", Path(src).stem)),
         task=task,

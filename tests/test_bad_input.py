@@ -67,7 +67,7 @@ def test_malformed_yaml(tmp_path):
 
 
 def test_negative_mass_and_unknown_drone_field(tmp_path):
-    with pytest.raises(ConfigError, match="'mass': must be > 0, got -0\\.5"):
+    with pytest.raises(ConfigError, match=r"'mass': must be in \[0.01, 100\] kg, got -0\.5"):
         load_drone(write(tmp_path, "d.yaml", {"mass": -0.5}))
     with pytest.raises(ConfigError, match="unknown field 'mas'"):
         load_drone(write(tmp_path, "d2.yaml", {"mas": 1.0}))

@@ -1,6 +1,7 @@
 """One schema per file kind and per CLI value: types, ranges, cross-field checks, size limits; fuzzed loaders."""
 
 import json
+import re
 import time
 
 import pytest
@@ -65,6 +66,71 @@ def test_yaml_12_floats_and_file_kinds(tmp_path):
 def test_track_cross_field_and_range_checks(changes, needle):
     with pytest.raises(ConfigError, match=needle):
         track_from_dict(_track(**changes), "t.yaml")
+
+
+@pytest.mark.parametrize("changes,field,allowed", [
+    ({"world_box": {"min": [-5, -5, -1], "max": [10, 5, 5]}}, "world_box.min", "[0, 10000] m"),
+    ({"time_limit": 1e-9}, "time_limit", "[0.1, 3600] s"),
+    ({"time_limit": 0}, "time_limit", "[0.1, 3600] s"),
+    ({"gates": [{"pos": [2, 0, 2], "size": 1e-300}]}, "gates[0].size", "[0.1, 100] m"),
+    ({"gates": [{"pos": [2, 0, 2], "bar": 1e-300}]}, "gates[0].bar", "[0.01, 10] m"),
+    ({"gates": [{"pos": [2, 0, 2], "size": 1e6}]}, "gates[0].size", "[0.1, 100] m"),
+    ({"laps": 10**6}, "laps", "[1, 1000]"),
+])
+def test_physically_absurd_track_values_are_refused_with_the_range(tmp_path, changes, field, allowed):
+    path = tmp_path / "t.yaml"
+    path.write_text(yaml.safe_dump(_track(**changes)))
+    with pytest.raises(ConfigError, match=re.escape(field)) as exc:
+        load_track(path)
+    assert str(path) in str(exc.value) and allowed in str(exc.value)
+
+
+def test_a_60_digit_integer_in_a_track_file_names_the_field(tmp_path):
+    path = tmp_path / "t.yaml"
+    path.write_text(yaml.safe_dump(_track()).replace("time_limit", "x") + f"time_limit: {10**59}\n")
+    with pytest.raises(ConfigError, match=r"field 'time_limit' is an integer of 60 digits") as exc:
+        load_track(path)
+    assert str(path) in str(exc.value)
+
+
+@pytest.mark.parametrize("changes,field,allowed", [
+    ({"mass": 1e-9}, "mass", "[0.01, 100] kg"),
+    ({"mass": -0.5}, "mass", "[0.01, 100] kg"),
+    ({"inertia": [1e-12, 1e-12, 1e-12]}, "inertia", "[1e-06, 10] kg m^2"),
+    ({"thrust_max": 1e12}, "thrust_max", "[0.01, 1000] N"),
+    ({"motor_tau": 1e-9}, "motor_tau", "[0.001, 1] s"),
+    ({"rate_gain": [1e6, 20, 10]}, "rate_gain", "[0.1, 200] 1/s"),
+    ({"gravity": 1e-9}, "gravity", "[1, 30] m/s^2"),
+    ({"rotor_positions": [[1e3, 0, 0], [0, 1, 0], [1, 0, 0], [0, -1, 0]]}, "rotor_positions", "[-2, 2] m"),
+    ({"aero": {"latency": 5.0}}, "latency", "[0, 0.1] s"),
+    ({"aero": {"air_density": 1e-9}}, "air_density", "[0.01, 5] kg/m^3"),
+    ({"mass": 0.01, "thrust_max": 900.0}, "thrust_max", "50 x the weight"),
+])
+def test_physically_absurd_drones_are_refused_with_the_range(tmp_path, changes, field, allowed):
+    path = tmp_path / "d.yaml"
+    path.write_text(yaml.safe_dump(changes))
+    with pytest.raises(ConfigError, match=re.escape(field)) as exc:
+        load_drone(path)
+    assert str(path) in str(exc.value) and allowed in str(exc.value)
+
+
+def test_every_shipped_track_drone_and_policy_is_within_the_ranges():
+    from hil.export import load_policy  # a manifest's drone and track go through the same loaders
+    from quadrace import ASSETS_DIR
+    from quadrace.track import builtin_tracks
+
+    assert all(load_track(t) for t in builtin_tracks())
+    assert all(load_drone(p) for p in sorted((ASSETS_DIR / "drones").glob("*.yaml")))
+    assert all(load_policy(p) for p in sorted((ASSETS_DIR / "policies").glob("*.qpol")))
+
+
+def test_bad_track_and_drone_exit_2_from_the_cli(tmp_path):
+    (tmp_path / "t.yaml").write_text(yaml.safe_dump(_track(time_limit=1e-9)))
+    (tmp_path / "d.yaml").write_text(yaml.safe_dump({"mass": 1e-9}))
+    for args, needle in ((["track", "show", str(tmp_path / "t.yaml")], "time_limit"),
+                         (["aero", "--drone", str(tmp_path / "d.yaml")], "mass")):
+        r = CliRunner().invoke(main, args)
+        assert r.exit_code == 2 and needle in r.output, r.output
 
 
 def test_many_gates_are_checked_fast_and_capped():
