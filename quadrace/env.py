@@ -326,8 +326,14 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         return self.task.observation(self.gate_idx, p, quat_to_matrix(q) if R is None else R, v, w)
 
     def sanitize_action(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(B, 4) any -> (clean action (B, 4) float64, non-finite mask (B,), clipped mask (B,))."""
-        a = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, 4)
+        """(B, 4) any -> (clean action (B, 4) float64, non-finite mask (B,), clipped mask (B,)).
+
+        The shape must be exactly (B, 4): a reshape would fly (2, 8) or (16,) for 4 drones as some other
+        drones' commands, silently."""
+        a = np.asarray(actions, dtype=np.float64)
+        if a.shape != (self.num_envs, 4):
+            raise ConfigError(f"actions must have shape ({self.num_envs}, 4), one [c, wx, wy, wz] row per drone, "
+                              f"got shape {a.shape}")
         bad = ~np.all(np.isfinite(a), axis=1)
         a = np.where(bad[:, None], self.hover_action, a)
         clipped = np.any((a < self.action_low) | (a > self.action_high), axis=1)
@@ -445,7 +451,10 @@ class QuadRaceEnv(gym.Env):
         v = self.venv
         # Reuse the batched step (it sanitizes the action and flags it in info) but keep the final state (no
         # autoreset): step, then undo the reset if done.
-        obs, r, term, trunc, info = v.step(np.asarray(action)[None])
+        action = np.asarray(action)
+        if action.shape != (4,):
+            raise ConfigError(f"action must have shape (4,), [c, wx, wy, wz], got shape {action.shape}")
+        obs, r, term, trunc, info = v.step(action[None])
         if term[0] or trunc[0]:
             obs = info["final_obs"]
             self._needs_reset = True

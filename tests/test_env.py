@@ -1,9 +1,12 @@
 """Task + env: crashes, gate passing, reward formula, Gymnasium API, batching, determinism, action guards."""
 
+import re
+
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
+from quadrace import ConfigError
 from quadrace.env import CRASH_OUT_OF_BOX, EnvConfig, QuadRaceEnv, QuadRaceVectorEnv
 from quadrace.rotations import quat_from_yaw, quat_to_matrix
 from quadrace.sim import CRASH_GATE, CRASH_GROUND
@@ -172,6 +175,24 @@ def test_nan_and_out_of_range_actions_never_reach_mujoco():
     assert env.stats == {"action_nonfinite": 2, "action_clipped": 1}
     clean, _, _ = env.sanitize_action(a)
     assert np.all(clean <= env.action_high) and np.all(clean >= env.action_low)
+
+
+@pytest.mark.parametrize("shape", [(2, 8), (16,), (4, 4, 1), (1, 4), (4, 3), (5, 4)])
+def test_batched_actions_of_another_shape_than_b_by_4_are_refused(shape):
+    env = QuadRaceVectorEnv("hover", 4, "nominal", seed=0)
+    env.reset(seed=0)
+    with pytest.raises(ConfigError, match=re.escape(f"shape (4, 4), one [c, wx, wy, wz] row per drone, got shape "
+                                                    f"{shape}")):
+        env.step(np.full(shape, G))
+    assert env.stats == {"action_nonfinite": 0, "action_clipped": 0} and env.steps.tolist() == [0, 0, 0, 0]
+
+
+def test_the_single_env_refuses_an_action_of_another_shape_than_4():
+    env = QuadRaceEnv("hover")
+    env.reset(seed=0)
+    for shape in ((1, 4), (8,), ()):
+        with pytest.raises(ConfigError, match=re.escape(f"shape (4,), [c, wx, wy, wz], got shape {shape}")):
+            env.step(np.full(shape, G))
 
 
 def test_the_single_env_flags_a_nan_and_an_out_of_range_action_in_its_info():
