@@ -1,6 +1,5 @@
-"""Atomic checkpoint/config/log writes: write to a temp file in the same folder, fsync, then rename.
-
-A kill at any moment leaves either the old file or the new one, never a torn one.
+"""Atomic checkpoint/config/log writes (``quadrace.atomic``: a temp file in the same folder, fsync, rename): a
+kill at any moment leaves either the old file or the new one, never a torn one.
 
 Checkpoints are data, never code. Schema 2: ``torch.save`` of
 ``{"schema": 2, "sha256": hex, "payload": uint8 tensor}`` where ``payload`` is itself a ``torch.save`` of the
@@ -20,7 +19,6 @@ import json
 import math
 import os
 import pickle
-import tempfile
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -30,31 +28,11 @@ import torch
 import yaml
 
 from quadrace import ConfigError
+from quadrace.atomic import atomic_write_bytes, atomic_write_text  # noqa: F401  (the run folder's writers)
 
 SCHEMA = 2
 CHECKPOINT_NAME = "checkpoint.pt"
 _ND = "__ndarray__"
-
-
-def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600; a run folder is meant to be shared
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def atomic_write_text(path: str | Path, text: str) -> None:
-    atomic_write_bytes(path, text.encode())
 
 
 def _bytes_tensor(data: bytes) -> torch.Tensor:

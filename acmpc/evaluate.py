@@ -18,6 +18,7 @@ from acmpc.config import TrainConfig
 from acmpc.normalizer import RunningMeanStd
 from acmpc.policy import ActorCritic
 from quadrace import ConfigError
+from quadrace.atomic import save_figure
 from quadrace.env import CRASH_NAMES
 from quadrace.smoothness import command_smoothness
 from quadrace.tasks import TASKS
@@ -303,7 +304,7 @@ def _plots(run: Path, env, traj: np.ndarray, actions: np.ndarray, tag: str) -> d
     axes[-1].set_xlabel("t (s)")
     fig.suptitle("commanded collective thrust and body rates (first 8 episodes)")
     cmd = run / f"eval_{tag}_commands.png"
-    fig.savefig(cmd, dpi=90)
+    save_figure(fig, cmd, dpi=90)
     plt.close(fig)
     return {"trajectory_png": str(top), "commands_png": str(cmd)}
 

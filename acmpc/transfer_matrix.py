@@ -12,6 +12,7 @@ import numpy as np
 
 from acmpc.build import load_run
 from acmpc.evaluate import evaluate_agent
+from quadrace.atomic import save_figure
 
 # an estimator's correlated position error of the size EKF2 has on PX4 SITL at race speed (docs/results.md,
 # PX4 SITL), through quadrace.env's pos_drift
@@ -79,7 +80,7 @@ def _matrix_plot(path: Path, rows: list[dict[str, Any]], title: str) -> Path:
         ax.tick_params(axis="x", rotation=20)
     fig.suptitle(f"transfer matrix: {title}")
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
+    save_figure(fig, path, dpi=90)
     plt.close(fig)
     return path
 

@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from hil.state import VehicleState
+from quadrace.atomic import save_figure
 from quadrace.track import Track
 
 if TYPE_CHECKING:
@@ -90,7 +91,7 @@ class FlightLog:
         ax[1, 1].set(xlabel="t (s)", title="collective thrust, gates")
         ax[1, 1].legend()
         fig.tight_layout()
-        fig.savefig(path, dpi=90)
+        save_figure(fig, path, dpi=90)
         plt.close(fig)
         return path
 

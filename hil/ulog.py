@@ -18,6 +18,7 @@ import numpy as np
 
 from hil import frames
 from quadrace import ConfigError
+from quadrace.atomic import save_figure
 from quadrace.extras import import_extra
 
 TOPICS = ("vehicle_local_position", "vehicle_attitude", "vehicle_angular_velocity", "vehicle_rates_setpoint")
@@ -169,6 +170,6 @@ def compare_with_flight(ulog_path: str | Path, flight_npz: str | Path, out_png: 
     fig.suptitle(f"{Path(ulog_path).name} vs {Path(flight_npz).name}: clock shift {shift:.3f} s, "
                  f"mean position difference {stats['position_diff_mean_m']:.3f} m")
     fig.tight_layout()
-    fig.savefig(out_png, dpi=90)
+    save_figure(fig, out_png, dpi=90)
     plt.close(fig)
     return stats

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from quadrace.aero import AeroTerms, RotorAero
+from quadrace.atomic import save_figure
 from quadrace.drone import DroneParams
 
 
@@ -110,6 +111,6 @@ def plot(drone: DroneParams, path: str) -> dict[str, float]:
     ax[1].set(xlabel="level-flight speed (m/s)", title="trimmed level flight (realistic)", ylim=(0, 1.6))
     ax[1].legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
+    save_figure(fig, path, dpi=90)
     plt.close(fig)
     return {"top_level_speed": top}

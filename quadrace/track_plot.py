@@ -10,6 +10,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from quadrace.atomic import save_figure  # noqa: E402
 from quadrace.track import Track  # noqa: E402
 
 
@@ -40,8 +41,6 @@ def plot_track(track: Track, out: str | Path, trajectories: list[np.ndarray] | N
         ax.set_title(title)
         ax.grid(alpha=0.3)
     fig.suptitle(f"track '{track.name}': {track.num_gates} gates, {track.laps} lap(s)")
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=100)
+    out = save_figure(fig, out, dpi=100)
     plt.close(fig)
     return out

@@ -10,6 +10,7 @@ import numpy as np
 from acmpc.baselines.planner import PlanSettings, plan
 from acmpc.baselines.reference import Reference, _digest, drone_hash, track_hash
 from quadrace import ConfigError
+from quadrace.atomic import save_figure
 from quadrace.drone import DroneParams
 from quadrace.track import Track
 
@@ -84,8 +85,6 @@ def plot_reference(ref: Reference, track: Track, out: str | Path) -> Path:
     m = ref.meta
     fig.suptitle(f"time-optimal plan of '{track.name}': {m.get('lap_time', 0):.3f} s, thrust margin "
                  f"{m.get('settings', {}).get('thrust_margin')}, peak {speed.max():.1f} m/s")
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=90)
+    out = save_figure(fig, out, dpi=90)
     plt.close(fig)
     return out

@@ -27,6 +27,7 @@ from acmpc.checkpoint import atomic_write_text
 from acmpc.config import TrainConfig
 from acmpc.seeds import copy_finished_runs, read_metrics, train_seed_groups
 from acmpc.studies.cells import check_no_other_study
+from quadrace.atomic import save_figure
 
 STUDIES: dict[str, dict[str, dict[str, Any]]] = {
     "cost": {c: {"agent": "acmpc", "cost": c} for c in ("diag", "cholesky", "full")},
@@ -281,5 +282,5 @@ def plot(res: dict[str, Any], path: str) -> None:
     axes[2].set(xlabel="samples (M)", ylabel="policy std (pre-squash, mean of 4 axes)", yscale="log")
     axes[0].legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
+    save_figure(fig, path, dpi=90)
     plt.close(fig)

@@ -22,6 +22,7 @@ from typing import Any
 from acmpc.checkpoint import atomic_write_text
 from acmpc.studies.cells import current_runs, open_study, reusable, run_label, save, study_runs
 from quadrace import ConfigError
+from quadrace.atomic import save_figure
 
 SWEEPS: dict[str, list[float]] = {
     "mass": [1.0, 1.09, 1.18, 1.27, 1.36],
@@ -156,6 +157,6 @@ def _plot(out: Path, res: dict[str, Any], param: str) -> Path:
     ax.set_title(f"{param} on '{res['track']}'")
     fig.tight_layout()
     p = out / f"parameters_{param}.png"
-    fig.savefig(p, dpi=90)
+    save_figure(fig, p, dpi=90)
     plt.close(fig)
     return p
