@@ -3,6 +3,8 @@
 import io
 import json
 
+import pytest
+
 from acmpc.train_log import PROGRESS_FIELDS, TrainingLog
 
 
@@ -32,3 +34,29 @@ def test_quiet_log_prints_nothing(tmp_path):
         log.write(_row(it))
     log.close()
     assert out.getvalue() == ""
+
+
+def test_tensorboard_has_each_iteration_once_after_a_kill_and_resume(tmp_path):
+    """Stopped after iteration 3 with the last checkpoint at 2 (as a kill leaves it), then resumed: TensorBoard
+    holds every step once per tag, and at step 3 the resumed run's value (the one in metrics.jsonl)."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    from tiny_configs import tiny_cfg
+
+    from acmpc.ppo import Trainer
+
+    cfg = dict(iterations=4, checkpoint_every=2)
+    Trainer(tiny_cfg(**cfg), tmp_path / "r", quiet=True).train(progress=False, stop_after=3)
+    resumed = Trainer(tiny_cfg(**cfg), tmp_path / "r", resume=True, quiet=True)
+    assert resumed.iteration == 2
+    resumed.train(progress=False)
+    rows = [json.loads(x) for x in (tmp_path / "r" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in rows] == [1, 2, 3, 4]
+    acc = EventAccumulator(str(tmp_path / "r" / "tb"))
+    acc.Reload()
+    assert len(list((tmp_path / "r" / "tb").glob("events.out.tfevents.*"))) == 2  # one file per session
+    tags = acc.Tags()["scalars"]
+    assert "reward_mean" in tags
+    for tag in tags:
+        events = acc.Scalars(tag)
+        assert [e.step for e in events] == [r["samples"] for r in rows if isinstance(r.get(tag), float)], tag
+    assert [e.value for e in acc.Scalars("reward_mean")] == [pytest.approx(r["reward_mean"], rel=1e-6) for r in rows]
