@@ -109,6 +109,7 @@ def test_cli_track_show_and_bench_json(tmp_path, monkeypatch):
     out = tmp_path / "t.png"
     res = CliRunner().invoke(main, ["track", "show", "splits", "--out", str(out)])
     assert res.exit_code == 0 and out.stat().st_size > 10_000
+    assert res.output.startswith(f"wrote {out} (7 gates")  # the path written, printed as given
     res = CliRunner().invoke(main, ["bench", "env", "--drones", "4", "--seconds", "0.2", "--json"])
     assert res.exit_code == 0
     row = json.loads(res.output)
