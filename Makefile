@@ -10,7 +10,7 @@ TORCH_PIP_ARGS ?=
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup train test wheel-smoke lint bench clean
+.PHONY: setup train test fuzz wheel-smoke lint bench clean
 
 # setup.py / the C++ core: a changed core is rebuilt (acmpc._native refuses a stale build)
 $(STAMP): pyproject.toml setup.py acmpc/csrc/diffmpc.cpp quadrace/csrc/substep.cpp
@@ -30,6 +30,13 @@ train: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -x tests
+
+# The fuzz suite at full budget: 100,000 seeded cases per input surface (tracks, drones, configs, policy files,
+# MAVLink bytes, mocap frames); `make test` runs it with a small budget. Another seed: QUADRACE_FUZZ_SEED=1
+FUZZ_CASES ?= 100000
+fuzz: $(STAMP)
+	QUADRACE_FUZZ_CASES=$(FUZZ_CASES) $(BIN)/python -m pytest -q tests/test_fuzz.py \
+		tests/test_hil_link_safety.py::test_mutated_frame_stream_never_raises_and_every_good_frame_after_garbage_decodes
 
 # Build a wheel, install it into a fresh venv (nothing from the checkout), run train / eval / bench from it
 wheel-smoke:

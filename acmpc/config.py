@@ -286,6 +286,8 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any], source: str = "<dict>") -> TrainConfig:
         """Fields checked by type (``epochs: true``, ``hidden: "512"``, ``lr: "3e-4"`` are errors), then by range."""
+        if not isinstance(data, dict):
+            raise ConfigError(f"{source}: expected a mapping of config fields, got {type(data).__name__}")
         fields = {f.name: f.type for f in dataclasses.fields(cls)}
         clean = {}
         for key, value in data.items():

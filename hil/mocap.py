@@ -5,7 +5,9 @@
 - ``MocapFilter``: constant-velocity Kalman filter (filterpy) per axis: mocap gives positions only; velocity comes
   from the filter, and the estimate is predicted forward by the known latency (mocap -> here), so the policy sees
   "now" rather than the camera exposure time. Attitude passes through (mocap attitude is already clean).
-- Trust: a frame with a NaN/inf position or attitude never reaches the filter; a position the vehicle cannot have
+- Trust: a frame with a NaN/inf position or attitude, or with a position or time no flight can have (beyond
+  ``MAX_POSITION_M`` / ``MAX_SAMPLE_TIME_S``, where the filter's arithmetic would overflow), never reaches the
+  filter; a position the vehicle cannot have
   reached (implied speed above ``max_speed``, or an innovation beyond ``gate_sigma`` standard deviations *and*
   ``gate_min_m``) is rejected and counted, so one bad frame leaves the estimate unchanged (its ``t`` does not advance:
   a run of rejections shows up as stale state). ``max_rejects`` consecutive rejections reset the filter (the mocap
@@ -28,7 +30,11 @@ import numpy as np
 from hil.state import VehicleState
 from quadrace import ConfigError
 from quadrace.extras import import_extra
+from quadrace.track import MAX_COORD
 
+# m: the simulator's coordinate bound (a track coordinate beyond it is a typo); a mocap volume is tens of metres
+MAX_POSITION_M = MAX_COORD
+MAX_SAMPLE_TIME_S = 1e9  # s: a sample's clock is the monotonic clock (uptime); 1e9 s is 30 years
 BACKENDS = ("vicon", "optitrack", "qualisys", "vrpn", "optitrack_closed_source", "nokov", "fzmotion", "motionanalysis")
 
 
@@ -68,7 +74,7 @@ class MocapFilter:
         self._p_last = None
         self.q = np.array([1.0, 0.0, 0.0, 0.0])
         self.accepted, self.resets, self.consecutive_rejects = 0, 0, 0
-        self.rejected = {"nonfinite": 0, "speed": 0, "innovation": 0, "out_of_order": 0}
+        self.rejected = {"nonfinite": 0, "implausible": 0, "speed": 0, "innovation": 0, "out_of_order": 0}
 
     @staticmethod
     def _fq(dt: float, sigma_a: float) -> tuple[np.ndarray, np.ndarray]:
@@ -103,6 +109,9 @@ class MocapFilter:
         if p.shape != (3,) or q.shape != (4,) or not (np.all(np.isfinite(p)) and np.all(np.isfinite(q))
                                                        and np.isfinite(t)):
             return self._reject("nonfinite")
+        # checked before any arithmetic on them (a 1e300 component would overflow the norm, the filter)
+        if np.any(np.abs(p) > MAX_POSITION_M) or np.any(np.abs(q) > 2.0) or abs(t) > MAX_SAMPLE_TIME_S:
+            return self._reject("implausible")
         qn = float(np.linalg.norm(q))
         if not 0.5 < qn < 2.0:  # mocap sends unit quaternions: a zero / absurd one is a broken frame
             return self._reject("nonfinite")

@@ -2,7 +2,8 @@
 
 Files are read by ``SafeLoader`` with three changes: anchors/aliases are refused (a ~400-byte "billion laughs"
 alias bomb otherwise expands for minutes), numbers like ``3e-4`` / ``1e0`` are floats as in YAML 1.2 (PyYAML's
-YAML 1.1 reads them as strings), and a file over ``MAX_BYTES`` is refused before parsing. An integer beyond
+YAML 1.1 reads them as strings), and a file over ``MAX_BYTES`` is refused before parsing; nesting deep enough to
+exhaust PyYAML's recursion is a ConfigError, not a RecursionError. An integer beyond
 ``MAX_INT`` is refused naming its field.
 """
 
@@ -62,6 +63,8 @@ def loads(text: str, source: str = "<string>") -> Any:
         data = yaml.load(text, Loader=_Loader)  # noqa: S506 - _Loader is SafeLoader without aliases
     except yaml.YAMLError as exc:
         raise ConfigError(f"{source}: malformed YAML: {exc}") from None
+    except RecursionError:  # PyYAML composes nested collections recursively: '[' * 1000 fits in a small file
+        raise ConfigError(f"{source}: malformed YAML: nested too deeply (a quadrace file nests a few levels)") from None
     return check_integers(data, source)
 
 

@@ -186,9 +186,9 @@ def test_truncated_or_corrupt_frame_never_hides_the_next_good_one():
 
 
 def test_mutated_frame_stream_never_raises_and_every_good_frame_after_garbage_decodes():
-    """Random, truncated, bit-flipped and byte-replaced frames, each followed by a good one (QUADRACE_FUZZ_N
-    messages; 20,000 in CI, run 100,000 locally)."""
-    n = int(os.environ.get("QUADRACE_FUZZ_N", "20000"))
+    """Random, truncated, bit-flipped and byte-replaced frames, each followed by a good one (20,000 messages in
+    CI; the fuzz suite's budget QUADRACE_FUZZ_CASES where larger: ``make fuzz`` runs 100,000)."""
+    n = max(20000, int(os.environ.get("QUADRACE_FUZZ_CASES", "0")))
     rng = np.random.default_rng(7)
     rx, lost = MavCodec(255, 190), 0
     for i in range(n // 2):

@@ -47,6 +47,18 @@ def test_non_finite_frame_is_rejected_and_the_estimate_unchanged(p, q):
     assert s.finite() and abs(s.v[0] - 3.0) < 0.1
 
 
+@pytest.mark.parametrize("t, p", [(1.0, (1e300, 0, 1)), (1.0, (0, 0, -2e4)), (1e300, (0, 0, 1))])
+def test_a_position_or_time_no_flight_has_is_rejected_before_the_filter(t, p):
+    kf = _tracked()
+    before = kf.estimate(1.0)
+    with np.errstate(all="raise"):  # nothing overflows in the filter
+        assert not kf.update(t, np.array(p, float), Q1)
+    _same(kf.estimate(1.0), before)
+    assert kf.rejected["implausible"] == 1
+    fresh = MocapFilter(MocapConfig(url="vicon://x"))
+    assert not fresh.update(t, np.array(p, float), Q1) and fresh.estimate(1.0) is None  # not a first frame either
+
+
 def test_ten_metre_jump_is_rejected_not_176_m_per_s():
     kf = _tracked()
     before = kf.estimate(1.0)

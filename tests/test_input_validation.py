@@ -197,8 +197,13 @@ def test_fuzz_yaml_text_only_raises_config_errors(text):
         loads(text, "fuzz.yaml")
     except ConfigError:
         pass
-    except RecursionError:  # deeply nested flow collections: PyYAML recurses; bounded by the file size limit
-        pass
+
+
+def test_deeply_nested_yaml_is_a_config_error_not_a_recursion_error(tmp_path):
+    path = tmp_path / "t.yaml"
+    path.write_text("gates: " + "[" * 5000 + "]" * 5000 + "\n")
+    with pytest.raises(ConfigError, match="nested too deeply"):
+        load_track(path)
 
 
 def test_yaml_safe_dump_of_a_track_round_trips():
