@@ -147,8 +147,9 @@ _RANGES: dict[str, tuple[float, float, str]] = {
 MAX_THRUST_TO_WEIGHT = 50.0
 
 
-def _check_field(src: str, name: str, value: Any, default: Any) -> Any:
-    where = f"{src}: field '{name}'"
+def _check_field(src: str, name: str, value: Any, default: Any, prefix: str = "") -> Any:
+    """One field checked against its default's type, its shape and its physical range (``_RANGES``)."""
+    where = f"{src}: field '{prefix}{name}'"
     if isinstance(default, np.ndarray):
         try:
             arr = np.asarray(value, dtype=float)
@@ -197,7 +198,7 @@ def drone_from_dict(data: dict[str, Any], source: str = "<dict>") -> DroneParams
     for key, value in aero_data.items():
         if key not in aero_known:
             raise ConfigError(f"{source}: unknown field 'aero.{key}' (known: {', '.join(sorted(aero_known))})")
-        aero_kwargs[key] = _check_field(source, key, value, getattr(aero_base, key))
+        aero_kwargs[key] = _check_field(source, key, value, getattr(aero_base, key), prefix="aero.")
     spin = kwargs.get("rotor_spin")
     if spin is not None and not np.all(np.isin(spin, (-1.0, 1.0))):
         raise ConfigError(f"{source}: field 'rotor_spin' must hold only -1 or +1, got {spin.tolist()}")

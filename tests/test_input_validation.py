@@ -102,8 +102,8 @@ def test_a_60_digit_integer_in_a_track_file_names_the_field(tmp_path):
     ({"rate_gain": [1e6, 20, 10]}, "rate_gain", "[0.1, 200] 1/s"),
     ({"gravity": 1e-9}, "gravity", "[1, 30] m/s^2"),
     ({"rotor_positions": [[1e3, 0, 0], [0, 1, 0], [1, 0, 0], [0, -1, 0]]}, "rotor_positions", "[-2, 2] m"),
-    ({"aero": {"latency": 5.0}}, "latency", "[0, 0.1] s"),
-    ({"aero": {"air_density": 1e-9}}, "air_density", "[0.01, 5] kg/m^3"),
+    ({"aero": {"latency": 5.0}}, "'aero.latency'", "[0, 0.1] s"),
+    ({"aero": {"air_density": 1e-9}}, "'aero.air_density'", "[0.01, 5] kg/m^3"),
     ({"mass": 0.01, "thrust_max": 900.0}, "thrust_max", "50 x the weight"),
 ])
 def test_physically_absurd_drones_are_refused_with_the_range(tmp_path, changes, field, allowed):
