@@ -11,6 +11,7 @@ import numpy as np
 
 from hil.flight_config import PHASE_RACE
 from hil.state import VehicleState
+from quadrace.atomic import save_figure
 from quadrace.track import Track
 
 if TYPE_CHECKING:
@@ -91,7 +92,7 @@ class FlightLog:
         ax[1, 1].set(xlabel="t (s)", title="collective thrust, gates")
         ax[1, 1].legend()
         fig.tight_layout()
-        fig.savefig(path, dpi=90)
+        save_figure(fig, path, dpi=90)
         plt.close(fig)
         return path
 

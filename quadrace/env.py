@@ -338,8 +338,14 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
 
     def sanitize_action(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(B, 4) any, in this env's action space -> (clean physical action (B, 4) float64, non-finite mask (B,),
-        clipped mask (B,))."""
-        a = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, 4)
+        clipped mask (B,)).
+
+        The shape must be exactly (B, 4): a reshape would fly (2, 8) or (16,) for 4 drones as some other
+        drones' commands, silently."""
+        a = np.asarray(actions, dtype=np.float64)
+        if a.shape != (self.num_envs, 4):
+            raise ConfigError(f"actions must have shape ({self.num_envs}, 4), one [c, wx, wy, wz] row per drone, "
+                              f"got shape {a.shape}")
         if self.action_mode == "normalized":
             # unclipped map (out-of-range extrapolates, non-finite stays so): the checks below then flag and clip
             # exactly the actions outside [-1, 1] (the map is monotone per axis, exact at +-1)
@@ -462,7 +468,10 @@ class QuadRaceEnv(gym.Env):
         v = self.venv
         # Reuse the batched step (it sanitizes the action and flags it in info) but keep the final state (no
         # autoreset): step, then undo the reset if done.
-        obs, r, term, trunc, info = v.step(np.asarray(action)[None])
+        action = np.asarray(action)
+        if action.shape != (4,):
+            raise ConfigError(f"action must have shape (4,), [c, wx, wy, wz], got shape {action.shape}")
+        obs, r, term, trunc, info = v.step(action[None])
         if term[0] or trunc[0]:
             obs = info["final_obs"]
             self._needs_reset = True

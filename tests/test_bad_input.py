@@ -67,7 +67,7 @@ def test_malformed_yaml(tmp_path):
 
 
 def test_negative_mass_and_unknown_drone_field(tmp_path):
-    with pytest.raises(ConfigError, match="'mass': must be > 0, got -0\\.5"):
+    with pytest.raises(ConfigError, match=r"'mass': must be in \[0.01, 100\] kg, got -0\.5"):
         load_drone(write(tmp_path, "d.yaml", {"mass": -0.5}))
     with pytest.raises(ConfigError, match="unknown field 'mas'"):
         load_drone(write(tmp_path, "d2.yaml", {"mas": 1.0}))
@@ -109,6 +109,7 @@ def test_cli_track_show_and_bench_json(tmp_path, monkeypatch):
     out = tmp_path / "t.png"
     res = CliRunner().invoke(main, ["track", "show", "splits", "--out", str(out)])
     assert res.exit_code == 0 and out.stat().st_size > 10_000
+    assert res.output.startswith(f"wrote {out} (7 gates")  # the path written, printed as given
     res = CliRunner().invoke(main, ["bench", "env", "--drones", "4", "--seconds", "0.2", "--json"])
     assert res.exit_code == 0
     row = json.loads(res.output)
