@@ -38,6 +38,9 @@ def write_card(policy_file: str | Path, run: str | Path) -> Path:
     matrix = card_matrix(run)
     cfg = TrainConfig.from_yaml(run / "config.yaml")
     rows = read_metrics(run)
+    if not rows and (run / "best.json").exists():  # RUN/best (a selection): its run's rows up to its iteration
+        best = json.loads((run / "best.json").read_text())
+        rows = [r for r in read_metrics(run.parent) if r.get("iteration", 0) <= best["iteration"]]
     profile = load_profile(cfg.randomize, load_drone(cfg.drone)) if cfg.randomize else None
     world = f"{cfg.aero_model} world" + (f" + plant randomization profile '{profile.name}' {profile.ranges}"
                                          if profile else "")

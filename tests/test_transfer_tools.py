@@ -139,6 +139,25 @@ def test_eval_matrix_on_a_tiny_policy(tmp_path):
     assert res.exit_code == 2 and "--matrix' before writing a card" in res.output and not (tmp_path / "q.qpol").exists()
 
 
+def test_a_card_of_a_selected_policy_counts_its_runs_samples(tmp_path):
+    """RUN/best (the policy a selecting run ships) has no metrics of its own: its card takes the run's rows up
+    to the selected iteration (samples, training time)."""
+    from acmpc.config import TrainConfig
+    from acmpc.ppo import Trainer
+    from acmpc.transfer_matrix import evaluate_matrix
+
+    cfg = TrainConfig(track="hover", agent="acmlp", drones=4, n_steps=10, iterations=2, hidden=[16, 16],
+                      minibatch_size=40, epochs=1, select_every=1, select_episodes=2)
+    Trainer(cfg, tmp_path / "r", quiet=True).train(progress=False)
+    best = json.loads((tmp_path / "r" / "best" / "best.json").read_text())
+    evaluate_matrix(tmp_path / "r" / "best", episodes=2)
+    res = CliRunner().invoke(main, ["export", str(tmp_path / "r" / "best"), "--out", str(tmp_path / "p.qpol"),
+                                    "--card"])
+    assert res.exit_code == 0, res.output
+    info = json.loads((tmp_path / "p.json").read_text())
+    assert info["samples"] == best["samples"] > 0 and info["train_wall_min"] >= 0
+
+
 def test_inertia_and_rate_gain_randomization_change_the_plant_as_asked():
     env = QuadRaceVectorEnv("hover", 2, "nominal", config=EnvConfig(inertia_scale_range=(2.0, 2.0),
                                                                      rate_gain_scale_range=(0.5, 0.5)), seed=0)
