@@ -16,7 +16,7 @@ from hil.flight_log import render_flight_video
 from hil.fly_args import FlyArgs, parse_force_ending
 from hil.frames import tilt_angle
 from hil.mavlink_io import LinkError, MavLink
-from hil.offboard import OffboardError
+from hil.offboard import Offboard, OffboardError
 from hil.px4_bridge import BridgeConfig, LockstepClock, Px4Bridge, SimWorld
 from hil.px4_process import Px4Process
 from hil.runtime import Flight, FlightConfig, FlightResult, PolicyRunner, save_result
@@ -114,7 +114,7 @@ def fly(args: FlyArgs, echo: Callable[[str], None] = print,
             flight.origin_offset = np.array([start[0], start[1], 0.0])
         if args.hil == "px4-sih":
             flight.thrust_drone = _sih_airframe(flight, link, drone, echo)
-        result = flight.run(link)
+        result = flight.run(Offboard(link, clock=flight.clock))  # PX4 is the target, on the flight's clock
         if bridge is not None:
             result.gates_passed = gate["idx"]
             result.crashed = bool(bridge.stats.crash)
@@ -204,14 +204,12 @@ def _rtf(bridge: Px4Bridge) -> float:
 
 def _sih_airframe(flight: Flight, link: MavLink, drone, echo):
     """SIH flies PX4's own airframe (SIH_MASS, SIH_T_MAX): map c to thrust with those numbers."""
-    from hil.offboard import Offboard
-
     off = Offboard(link)
     off.connect(flight.cfg.connect_timeout)
     vals = {}
     for name in ("SIH_MASS", "SIH_T_MAX"):
         try:
-            vals[name] = float(off.read_param(name, 3.0)[0])
+            vals[name] = off.read_param_value(name, 3.0)  # REAL32 parameters: the value PX4 sent
         except OffboardError:
             raise LinkError(f"PX4 SIH did not report {name}") from None
         if not (math.isfinite(vals[name]) and vals[name] > 0):
@@ -221,7 +219,6 @@ def _sih_airframe(flight: Flight, link: MavLink, drone, echo):
 
 
 def _fly_real(args: FlyArgs, cfg: FlightConfig, drone, track, policy, echo, confirm) -> FlightResult:
-    from hil import px4_msgs
     from hil.mocap import MocapClient, MocapConfig
 
     mocap = None
@@ -238,16 +235,16 @@ def _fly_real(args: FlyArgs, cfg: FlightConfig, drone, track, policy, echo, conf
         def mocap_state() -> VehicleState | None:
             mocap.poll()
             now = time.monotonic()
-            est = flight.off.tel.estimate if flight.off else None
+            est = flight.target.estimate() if flight.target else None
             s = mocap.filter.estimate(now, omega=None if est is None else est.omega)  # gyro rates from PX4
             if s is not None and now - last_fwd[0] >= 0.02:  # forward to EKF2 at 50 Hz
-                flight.off.link.send(px4_msgs.odometry(int(s.t * 1e6), s))
+                flight.target.send_external_state(s)
                 last_fwd[0] = now
             return s
 
         flight.state_fn = mocap_state if args.state_source == "mocap" else None
     try:
-        result = flight.run(link)
+        result = flight.run(Offboard(link, clock=flight.clock))
         result.gates_passed = policy.gate_idx
         return save_result(result, flight.log, args.out, track)
     finally:
@@ -266,16 +263,15 @@ def _ask(text: str, echo: Callable[[str], None], yes: bool) -> bool:
 def restore_params(args: FlyArgs, echo: Callable[[str], None] = print) -> list[str]:
     """``quadrace fly --restore``: connect, put back the parameters a killed flight journaled for this vehicle
     (hil.param_journal), exit. Returns the names restored."""
-    from hil.offboard import Offboard
     from hil.param_journal import ParamJournal, restore
 
     link = MavLink(args.connect)
     try:
         off = Offboard(link)
         off.connect(30.0)
-        journal = ParamJournal.load(args.hil, off.target_system)
+        journal = ParamJournal.load(args.hil, off.vehicle_id)
         if journal is None:
-            echo(f"nothing to restore for {args.hil} system {off.target_system}")
+            echo(f"nothing to restore for {args.hil} system {off.vehicle_id}")
             return []
         failed = restore(journal, off.set_param, off.read_param_value)
         if failed:

@@ -24,6 +24,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+from hil.flight_target import TargetError
 from hil.mavlink_codec import MAX_FOREIGN, LinkStats, MavCodec, mavlink2
 from quadrace import ConfigError
 from quadrace.extras import import_extra
@@ -33,8 +34,9 @@ GCS_SYSTEM_ID, GCS_COMPONENT_ID = 255, 190  # MAV_COMP_ID_MISSIONPLANNER; PX4 tr
 SIM_SYSTEM_ID, SIM_COMPONENT_ID = 1, 51  # what jMAVSim/Gazebo use on the simulator link
 
 
-class LinkError(RuntimeError):
-    """The link could not be opened or the peer went away."""
+class LinkError(TargetError):
+    """The link could not be opened or the peer went away. A ``TargetError``: to the flight loop a lost link is
+    one more way the vehicle stopped answering (``hil.flight_target``)."""
 
 
 MAX_PENDING = 8  # tcpin: clients waiting to prove they are the expected peer (the oldest is dropped beyond this)

@@ -4,6 +4,8 @@ Why raw MAVLink rather than MAVSDK for this loop: SET_ATTITUDE_TARGET with type_
 + collective-thrust setpoint PX4 takes; every call is a plain socket write (MAVSDK 4.x goes through ctypes in an
 executor, measured 22-35 ms worst periods at 50 Hz); and the same code is tested against a scripted peer.
 
+It is PX4's implementation of the flight-target protocol (``hil.flight_target.FlightTarget``): the flight loop
+calls only those members; the MAVLink below them (message ids, commands, the parameter wire encoding) stays here.
 The thrust mapping and PX4 parameters of our airframe: ``hil.px4_params``.
 """
 
@@ -21,6 +23,8 @@ from typing import Any
 import numpy as np
 
 from hil import frames, px4_msgs
+from hil.flight_log import link_summary
+from hil.flight_target import TargetError, TargetMode
 from hil.mavlink_io import MAV, MavLink
 from hil.px4_msgs import Px4Mode
 from hil.state import VehicleState
@@ -29,7 +33,7 @@ from quadrace import ConfigError
 FORCE_DISARM_MAGIC = 21196.0  # MAV_CMD_COMPONENT_ARM_DISARM param2: disarm even in flight
 
 
-class OffboardError(RuntimeError):
+class OffboardError(TargetError):
     """PX4 refused or did not answer (the message says which command and PX4's reason)."""
 
 
@@ -204,7 +208,7 @@ class Offboard:
             return False
         return self.expected_peer is None or addr == tuple(self.expected_peer)
 
-    def connect(self, timeout: float = 10.0) -> Px4Mode:
+    def connect(self, timeout: float = 10.0) -> TargetMode:
         """Find the autopilot, adopt its system/component id and (UDP) lock the link onto its address, so no
         other sender can take the setpoint stream or the command channel.
 
@@ -251,7 +255,7 @@ class Offboard:
             self.link.lock_peer(addr)
         self._connected = True
         self._handle(msg)
-        return self.tel.mode
+        return self.mode()
 
     def _expectation(self) -> str:
         parts = ([] if self.expected_sysid is None else [f"system {self.expected_sysid}"]) + \
@@ -281,8 +285,60 @@ class Offboard:
             "setpoints_clipped": self.setpoints_clipped,
         }
 
+    @property
+    def vehicle_id(self) -> int:
+        return self.target_system
+
+    def describe_link(self) -> str:
+        peer = self.peer_summary()
+        heard = peer["autopilots_heard"] + peer["ignored_autopilots"]
+        return (f"system {peer['system']} locked to {peer['locked_peer'] or 'its first sender'}; autopilots heard: "
+                f"{', '.join(heard) or 'none'}; foreign datagrams {peer['foreign_datagrams']}")
+
+    def link_report(self) -> tuple[dict[str, Any], str | None]:
+        return link_summary(self.link.stats, self.tel.bad_fields)
+
     def request_interval(self, msg_id: int, rate_hz: float) -> None:
         self.command(MAV.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, 1e6 / rate_hz), wait_ack=False)
+
+    def request_streams(self) -> None:
+        """ODOMETRY at 100 Hz (the estimate, 2x the 50 Hz loop) and EXTENDED_SYS_STATE at 5 Hz (landed state)."""
+        self.request_interval(MAV.MAVLINK_MSG_ID_ODOMETRY, 100.0)
+        self.request_interval(MAV.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 5.0)
+
+    def request_origin(self) -> None:
+        """MAV_CMD_REQUEST_MESSAGE for GPS_GLOBAL_ORIGIN (PX4 sends it once on request, not as a stream)."""
+        self.command(MAV.MAV_CMD_REQUEST_MESSAGE, (MAV.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,), wait_ack=False)
+
+    # ------------------------------------------------------------------ readings (FlightTarget)
+    def mode(self) -> TargetMode | None:
+        """The last HEARTBEAT's mode with EXTENDED_SYS_STATE's landed state."""
+        m = self.tel.mode
+        if m is None:
+            return None
+        landed = self.tel.landed_state
+        return TargetMode(armed=m.armed, offboard=m.offboard,
+                          landing=m.main_mode == px4_msgs.PX4_MAIN_MODE_AUTO
+                          and m.sub_mode == px4_msgs.PX4_SUB_MODE_AUTO_LAND,
+                          on_ground=None if landed == MAV.MAV_LANDED_STATE_UNDEFINED
+                          else landed == MAV.MAV_LANDED_STATE_ON_GROUND,
+                          name=m.name)
+
+    def estimate(self) -> VehicleState | None:
+        return self.tel.estimate
+
+    def origin_lla(self) -> tuple[float, float, float] | None:
+        return self.tel.origin_lla
+
+    def last_heard(self) -> float:
+        return self.tel.last_rx
+
+    def status_texts(self) -> list[str]:
+        return list(self.tel.statustext)
+
+    def send_external_state(self, s: VehicleState) -> None:
+        """ODOMETRY (VISION) for EKF2: mocap forwarded to PX4's estimator."""
+        self.link.send(px4_msgs.odometry(int(s.t * 1e6), s))
 
     # ------------------------------------------------------------------ commands
     def command(self, cmd: int, params: tuple[float, ...] = (), timeout: float = 3.0, wait_ack: bool = True,
@@ -409,13 +465,15 @@ class Offboard:
             self.send_rates(np.zeros(3), thrust)
             self.pump(1.0 / rate_hz)
 
-    def wait_mode(self, pred: Callable[[Px4Mode], bool], timeout: float, keep_streaming: float | None = None) -> bool:
+    def wait_mode(self, pred: Callable[[TargetMode], bool], timeout: float,
+                  keep_streaming: float | None = None) -> bool:
         """Wait until a HEARTBEAT satisfies ``pred``; optionally keep streaming idle setpoints meanwhile."""
         deadline = self.clock() + timeout
         while self.clock() < deadline:
             if keep_streaming is not None:
                 self.send_rates(np.zeros(3), keep_streaming)
             self.pump(0.02)
-            if self.tel.mode is not None and pred(self.tel.mode):
+            mode = self.mode()
+            if mode is not None and pred(mode):
                 return True
         return False

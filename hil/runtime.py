@@ -1,4 +1,7 @@
-"""The flight loop: state source -> observation -> policy -> (c, body rates) -> normalized thrust -> PX4 offboard.
+"""The flight loop: state source -> observation -> policy -> (c, body rates) -> normalized thrust -> the target.
+
+The vehicle is a ``hil.flight_target.FlightTarget`` (PX4 offboard over MAVLink: ``hil.offboard.Offboard``); this
+module uses only the protocol's members, never MAVLink.
 
 Phases (50 Hz, deadline-monitored, safety-checked every tick):
     connect -> parameters -> wait for a state -> stream idle >= 1 s -> arm -> OFFBOARD -> take off to the track
@@ -30,9 +33,8 @@ from hil.flight_config import (
     FlightConfig,
     FlightResult,
 )
-from hil.flight_log import FlightLog, link_summary, race_summary, save_result, stats_ms
-from hil.mavlink_io import MAV, LinkError, MavLink
-from hil.offboard import Offboard, OffboardError
+from hil.flight_log import FlightLog, race_summary, save_result, stats_ms
+from hil.flight_target import FlightTarget, TargetError
 from hil.param_journal import ParamChange, ParamJournal, apply_changes, plan_changes, restore
 from hil.policy_runner import PolicyRunner
 from hil.px4_params import hover_thrust, normalized_thrust, px4_params_for
@@ -75,7 +77,7 @@ class Flight:
         self.log = FlightLog(stream=out / PARTIAL_LOG if out.is_dir() else None)
         self.result = FlightResult(target=cfg.hil, gates_total=track.num_gates * (cfg.laps or track.laps),
                                    hover_thrust_theory=hover_thrust(self.thrust_drone))
-        self.off: Offboard | None = None
+        self.target: FlightTarget | None = None  # the vehicle, from ``run``
         # PX4's estimate lives in its local frame (origin = first GPS fix / vision origin): world = local + offset
         self.origin_offset = np.zeros(3)
         self.origin_from_lla: Callable[[float, float, float], np.ndarray] | None = None
@@ -100,23 +102,24 @@ class Flight:
     # ------------------------------------------------------------------ helpers
     def _state(self) -> VehicleState | None:
         if self.state_fn is not None:
+            origin = self.target.origin_lla()
             if self.result.px4_origin_world is None and self.origin_from_lla is not None \
-                    and self.off.tel.origin_lla is not None:  # PX4's estimate (ULog, fallback) in our world
-                self.origin_offset = self.origin_from_lla(*self.off.tel.origin_lla)
+                    and origin is not None:  # PX4's estimate (ULog, fallback) in our world
+                self.origin_offset = self.origin_from_lla(*origin)
                 self.result.px4_origin_world = [float(x) for x in self.origin_offset]
             return self.state_fn()
-        est = self.off.tel.estimate
-        if est is None or (self.origin_from_lla is not None and self.off.tel.origin_lla is None):
+        est, origin = self.target.estimate(), self.target.origin_lla()
+        if est is None or (self.origin_from_lla is not None and origin is None):
             return None  # no estimate yet, or not yet placed in our world
         if self.origin_from_lla is not None:
-            self.origin_offset = self.origin_from_lla(*self.off.tel.origin_lla)
+            self.origin_offset = self.origin_from_lla(*origin)
         self.result.px4_origin_world = [float(x) for x in self.origin_offset]
         return VehicleState(t=est.t, p=est.p + self.origin_offset, q=est.q, v=est.v, omega=est.omega)
 
     def _send(self, action: np.ndarray) -> float:
         thrust = float(normalized_thrust(action[0], self.thrust_drone))
         rates = np.clip(action[1:], -self.drone.rate_limits, self.drone.rate_limits)
-        self.off.send_rates(rates, thrust)
+        self.target.send_rates(rates, thrust)
         return thrust
 
     def _end(self, trigger: Trigger) -> None:
@@ -130,17 +133,17 @@ class Flight:
             elif trigger.action == DISARM:
                 self._force_disarm()
             elif trigger.action == HOLD:
-                self.off.hold()
+                self.target.hold()
             else:
-                self.off.land()
-        except (OffboardError, LinkError) as exc:
+                self.target.land()
+        except TargetError as exc:
             self.result.notes.append(f"failsafe command failed: {exc}")
 
     def _force_disarm(self) -> None:
         """Motors off through our link; if that link fails, through the operator's (MAVSDK kill)."""
         try:
-            self.off.disarm(force=True)
-        except (OffboardError, LinkError) as exc:
+            self.target.disarm(force=True)
+        except TargetError as exc:
             if self.operator is None:
                 raise
             self.result.notes.append(f"disarm on the offboard link failed ({exc}); killed through the operator link")
@@ -153,13 +156,13 @@ class Flight:
         from hil.sensors import SensorConfig, SensorModel
 
         t0 = time.monotonic()
-        while self.off.tel.origin_lla is None and time.monotonic() - t0 < 3.0:
-            self.off.command(MAV.MAV_CMD_REQUEST_MESSAGE, (MAV.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,), wait_ack=False)
-            self.off.pump(0.2)
-        if self.off.tel.origin_lla is None:
-            raise OffboardError("PX4 has no global origin (GPS_GLOBAL_ORIGIN), so its geofence cannot be placed: "
+        while self.target.origin_lla() is None and time.monotonic() - t0 < 3.0:
+            self.target.request_origin()
+            self.target.pump(0.2)
+        if self.target.origin_lla() is None:
+            raise TargetError("PX4 has no global origin (GPS_GLOBAL_ORIGIN), so its geofence cannot be placed: "
                                 "set one (SET_GPS_GLOBAL_ORIGIN) on a mocap-only vehicle, or fly with --no-px4-fence")
-        lat, lon, alt = self.off.tel.origin_lla
+        lat, lon, alt = self.target.origin_lla()
         plane = SensorModel(SensorConfig(home_lat=lat, home_lon=lon, home_alt=alt))
         return lambda p: plane.geodetic(np.asarray(p, dtype=float) - self.origin_offset)
 
@@ -198,9 +201,12 @@ class Flight:
         self.result.operator = vars(self.operator.report).copy()
 
     # ------------------------------------------------------------------ main
-    def run(self, link: MavLink) -> FlightResult:
+    def run(self, target: FlightTarget) -> FlightResult:
+        """Fly on ``target`` (PX4: ``hil.offboard.Offboard(link, clock=flight.clock)``); the loop ticks on the
+        target's clock, the time base of what it reports."""
+        self.target, self.clock = target, target.clock
         try:
-            return self._run(link)
+            return self._run()
         finally:
             try:
                 self._clear_px4_fence()
@@ -225,21 +231,21 @@ class Flight:
     # ------------------------------------------------------------------ parameters (hil.param_journal)
     def _plan_params(self) -> None:
         """Read what this flight's parameters are now; put back first what a killed flight left changed."""
-        cfg, off = self.cfg, self.off
+        cfg, target = self.cfg, self.target
         if cfg.restore_params:
-            left = ParamJournal.load(cfg.hil, off.target_system)
+            left = ParamJournal.load(cfg.hil, target.vehicle_id)
             if left is not None:
                 self.echo(f"restoring {len(left.params)} PX4 parameters a previous flight left changed "
                           f"({left.path})")
-                failed = restore(left, off.set_param, off.read_param_value)
+                failed = restore(left, target.set_param, target.read_param_value)
                 if failed:
-                    raise OffboardError(f"could not restore {', '.join(failed)} from {left.path}")
+                    raise TargetError(f"could not restore {', '.join(failed)} from {left.path}")
         params = px4_params_for(self.drone, sitl=cfg.hil == "px4-sitl", real=cfg.hil == "real")
         if "MPC_THR_HOVER" in params:
             params["MPC_THR_HOVER"] = round(hover_thrust(self.thrust_drone), 4)  # SIH: its own airframe
-        self.param_changes = plan_changes(params, off.read_param_value)
+        self.param_changes = plan_changes(params, target.read_param_value)
         if cfg.restore_params and not cfg.dry_run:
-            self.journal = ParamJournal(cfg.hil, off.target_system)
+            self.journal = ParamJournal(cfg.hil, target.vehicle_id)
 
     def _journal_fence_params(self) -> None:
         """The operator link sets PX4's geofence parameters: their old values go into the journal first."""
@@ -249,15 +255,15 @@ class Flight:
             return
         for name in GF_PARAM_NAMES:
             if name not in self.journal.params:
-                self.journal.params[name] = self.off.read_param_value(name)
+                self.journal.params[name] = self.target.read_param_value(name)
         self.journal.write()
 
     def _restore_params(self) -> None:
-        if self.journal is None or not self.journal.params or self.off is None:
+        if self.journal is None or not self.journal.params or self.target is None:
             return
         try:
-            failed = restore(self.journal, self.off.set_param, self.off.read_param_value)
-        except (OffboardError, LinkError) as exc:
+            failed = restore(self.journal, self.target.set_param, self.target.read_param_value)
+        except TargetError as exc:
             failed = [str(exc)]
         if failed:
             msg = (f"PX4 parameters not restored: {', '.join(failed)}; the next `quadrace fly` (or `quadrace fly "
@@ -268,50 +274,49 @@ class Flight:
             self.result.params_restored = sorted(self.journal.params)
             self.echo(f"PX4 parameters put back: {', '.join(sorted(self.journal.params))}")
 
-    def _run(self, link: MavLink) -> FlightResult:
-        cfg = self.cfg
-        self.off = off = Offboard(link, clock=self.clock)
+    def _run(self) -> FlightResult:
+        cfg, target = self.cfg, self.target
         self.result.hover_thrust_theory = hover_thrust(self.thrust_drone)  # thrust_drone may be set after init
-        mode = off.connect(cfg.connect_timeout)
-        self.echo(f"autopilot found: system {off.target_system}, mode {mode.name}, armed {mode.armed}")
-        off.request_interval(MAV.MAVLINK_MSG_ID_ODOMETRY, 100.0)
-        off.request_interval(MAV.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 5.0)
+        mode = target.connect(cfg.connect_timeout)
+        self.echo(f"autopilot found: system {target.vehicle_id}, mode {mode.name}, armed {mode.armed}")
+        target.request_streams()
         if cfg.set_params:
             self._plan_params()
             if not cfg.dry_run:  # a dry run changes nothing on the vehicle: the checklist shows what would change
-                apply_changes(self.param_changes, self.journal, off.set_param)
+                apply_changes(self.param_changes, self.journal, target.set_param)
         t_wait = time.monotonic()
         while self._state() is None:
-            if self.origin_from_lla is not None and off.tel.origin_lla is None:
-                off.command(MAV.MAV_CMD_REQUEST_MESSAGE, (MAV.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,), wait_ack=False)
-            off.pump(0.2)
+            if self.origin_from_lla is not None and target.origin_lla() is None:
+                target.request_origin()
+            target.pump(0.2)
             if time.monotonic() - t_wait > cfg.state_timeout:
-                raise OffboardError(f"no state estimate within {cfg.state_timeout:.0f} s "
+                raise TargetError(f"no state estimate within {cfg.state_timeout:.0f} s "
                                     f"({'ODOMETRY from PX4' if self.state_fn is None else 'mocap'})")
         t_origin = time.monotonic()  # with mocap as the state PX4's origin is still needed (fallback, ULog)
-        while self.origin_from_lla is not None and off.tel.origin_lla is None and time.monotonic() - t_origin < 5.0:
-            off.command(MAV.MAV_CMD_REQUEST_MESSAGE, (MAV.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,), wait_ack=False)
-            off.pump(0.2)
+        while self.origin_from_lla is not None and target.origin_lla() is None and time.monotonic() - t_origin < 5.0:
+            target.request_origin()
+            target.pump(0.2)
         self._state()
         if cfg.operator:
             self._plan_px4_fence()
             if not cfg.dry_run:  # a dry run uploads nothing: the checklist shows the fence a flight would install
                 self._journal_fence_params()
                 self._install_px4_fence()
-        if mode.offboard or mode.name == "AUTO_LAND":  # PX4 refuses to arm there without a stream
-            off.stream_idle(1.0)
-            off.hold()
+        if mode.offboard or mode.landing:  # PX4 refuses to arm there without a stream
+            target.stream_idle(1.0)
+            target.hold()
         if self.confirm is not None and not self.confirm(self._checklist()):
             raise ConfigError("pre-flight checklist not confirmed; nothing armed")
-        off.stream_idle(1.2)  # proof of life >= 1 s before arming in / switching to OFFBOARD
+        target.stream_idle(1.2)  # proof of life >= 1 s before arming in / switching to OFFBOARD
         if cfg.dry_run:
             result = self._dry_run()
-            self._link_summary(link)
+            self._link_summary()
             return result
-        off.arm(retry_for=cfg.arm_retry)
-        off.start_offboard()
-        if not off.wait_mode(lambda m: m.offboard and m.armed, 3.0, keep_streaming=0.0):
-            raise OffboardError(f"PX4 did not enter armed OFFBOARD (mode {off.tel.mode.name if off.tel.mode else '?'})")
+        target.arm(retry_for=cfg.arm_retry)
+        target.start_offboard()
+        if not target.wait_mode(lambda m: m.offboard and m.armed, 3.0, keep_streaming=0.0):
+            now = target.mode()
+            raise TargetError(f"PX4 did not enter armed OFFBOARD (mode {now.name if now else '?'})")
         self.echo("armed, OFFBOARD")
         try:
             try:
@@ -331,14 +336,14 @@ class Flight:
         p = np.array(self._periods[1:]) * 1e3 if len(self._periods) > 1 else np.zeros(1)
         self.result.loop_period_ms = stats_ms(p)
         self._policy_summary()
-        self.result.setpoints_sent = off.setpoints_sent
-        self._link_summary(link)
+        self.result.setpoints_sent = target.setpoints_sent
+        self._link_summary()
         if self.operator is not None:
             self._download_ulog()
         return self.result
 
-    def _link_summary(self, link: MavLink) -> None:
-        self.result.link, note = link_summary(link.stats, self.off.tel.bad_fields if self.off else 0)
+    def _link_summary(self) -> None:
+        self.result.link, note = self.target.link_report()
         if note:
             self.result.notes.append(note)
             self.echo(f"WARNING: {note}")
@@ -367,7 +372,7 @@ class Flight:
     def _checklist(self) -> str:
         lines = ["Pre-flight checklist:",
                  f"  target {self.cfg.hil}, link {self.cfg.connect}, state {self.cfg.state_source}",
-                 "  offboard link: " + self._peer_line(),
+                 "  offboard link: " + self.target.describe_link(),
                  f"  geofence {self.env.box_min} .. {self.env.box_max} m, max tilt {self.env.max_tilt_deg} deg",
                  "  PX4's own geofence: " + self._fence_line(),
                  "  PX4 parameters this flight changes (put back when it ends): "
@@ -375,12 +380,6 @@ class Flight:
                  "  offboard loss -> Land (COM_OBL_RC_ACT 4); kill switch in reach; area clear",
                  f"  hover thrust assumed {hover_thrust(self.thrust_drone):.3f} (THR_MDL_FAC matched?)"]
         return "\n".join(lines)
-
-    def _peer_line(self) -> str:
-        peer = self.off.peer_summary()
-        heard = peer["autopilots_heard"] + peer["ignored_autopilots"]
-        return (f"system {peer['system']} locked to {peer['locked_peer'] or 'its first sender'}; autopilots heard: "
-                f"{', '.join(heard) or 'none'}; foreign datagrams {peer['foreign_datagrams']}")
 
     def _fence_line(self) -> str:
         if self.operator is None:
@@ -395,8 +394,8 @@ class Flight:
             s = self._state()
             action = self.policy.act(s)
             self.log.add(s.t, PHASE_IDLE, s, action, 0.0, self.policy.gate_idx)
-            self.off.send_rates(np.zeros(3), 0.0)
-            self.off.pump(self.period)
+            self.target.send_rates(np.zeros(3), 0.0)
+            self.target.pump(self.period)
         self.result.notes.append("dry run: not armed")
         self.result.gates_total = 0
         return self.result
@@ -406,7 +405,7 @@ class Flight:
             remaining = t_next - self.clock()
             if remaining <= 0:
                 return
-            self.off.pump(min(remaining, 0.005))
+            self.target.pump(min(remaining, 0.005))
 
     def _clock(self) -> float:
         """Seconds on the flight's clock: the simulation's in lockstep SITL (``sim_clock``), else wall time."""
@@ -414,7 +413,7 @@ class Flight:
 
     def _fallback_state(self, now: float) -> VehicleState | None:
         """PX4's own estimate, for braking when our state source (mocap) is gone; None if it is stale too."""
-        est = self.off.tel.estimate if self.off is not None else None
+        est = self.target.estimate() if self.target is not None else None
         if est is None or not est.finite() or now - est.t > self.env.max_state_age:
             return None
         return VehicleState(t=est.t, p=est.p + self.origin_offset, q=est.q, v=est.v, omega=est.omega)
@@ -466,7 +465,7 @@ class Flight:
             if phase == PHASE_RACE and cfg.force_ending is not None and trig is None:
                 trig, silent_until = self._force(cfg.force_ending, now - race_t0, s, now, silent_until)
             trig = trig or self.safety.check(now, s, phase == PHASE_RACE, lateness, self.period,
-                                             self.off.tel.last_rx)
+                                             self.target.last_heard())
             if trig is not None and phase != PHASE_TAKEOFF:
                 s_brake = self._recover(trig, s, now)
                 if s_brake is not None and not recovering:
@@ -524,7 +523,7 @@ class Flight:
                 action = hold.act(s, target, v_ref=np.array([0, 0, -0.5]))
                 if s.p[2] < 0.6 or now - t_phase > 15.0:
                     self._hold_world(None)
-                    self.off.land()
+                    self.target.land()
                     self.result.landed = self._wait_disarmed(30.0)
                     return
             thrust = self._send(action) if now >= silent_until else float("nan")
@@ -537,7 +536,7 @@ class Flight:
 
     def _px4_took_over(self) -> Trigger | None:
         """PX4 left OFFBOARD while armed (its failsafe, or the safety pilot's switch): it has the vehicle now."""
-        m = self.off.tel.mode
+        m = self.target.mode()
         if m is not None and m.armed and not m.offboard:
             return Trigger("px4_mode", f"PX4 left OFFBOARD (now {m.name}): PX4 / the pilot has the vehicle", PX4)
         return None
@@ -599,22 +598,23 @@ class Flight:
         if PX4 reports the vehicle on the ground (EXTENDED_SYS_STATE), else it asks for Land again and waits
         (up to ``LAND_PATIENCE_S`` more), then leaves the vehicle to PX4's Land. Returns True once disarmed."""
         self._hold_world(None)
-        if self.off.wait_mode(lambda m: not m.armed, timeout):
+        if self.target.wait_mode(lambda m: not m.armed, timeout):
             return True
         deadline = time.monotonic() + LAND_PATIENCE_S
         while time.monotonic() < deadline:
-            if self.off.tel.landed_state == MAV.MAV_LANDED_STATE_ON_GROUND:
+            m = self.target.mode()
+            if m is not None and m.on_ground:  # the autopilot's land detector, never our guess
                 self.result.notes.append(f"on the ground but still armed {timeout:.0f} s after Land: disarmed")
                 try:
-                    self.off.disarm(force=False)
-                except (OffboardError, LinkError):
+                    self.target.disarm(force=False)
+                except TargetError:
                     pass
-                return self.off.wait_mode(lambda m: not m.armed, 5.0)
+                return self.target.wait_mode(lambda m: not m.armed, 5.0)
             try:
-                self.off.land()
-            except (OffboardError, LinkError):
+                self.target.land()
+            except TargetError:
                 pass
-            if self.off.wait_mode(lambda m: not m.armed, 5.0):
+            if self.target.wait_mode(lambda m: not m.armed, 5.0):
                 return True
         self.result.notes.append(f"still armed and not on the ground {timeout + LAND_PATIENCE_S:.0f} s after Land: "
                                  "left to PX4's Land (never disarmed in the air)")

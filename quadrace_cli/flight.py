@@ -73,9 +73,8 @@ def fly(controller: str | None, reference: str | None, tracking, restore: bool, 
     quadrace fly --hil real --connect serial:///dev/ttyACM0:921600 --mocap vicon://192.168.1.10 --state mocap
     Exit code 0: all gates, no crash, no safety trigger; 1: flown but not clean; 2: bad input or refused.
     """
+    from hil.flight_target import TargetError  # PX4's refusals (OffboardError) and lost links (LinkError) too
     from hil.fly import fly as run_flight
-    from hil.mavlink_io import LinkError
-    from hil.offboard import OffboardError
 
     if (controller is None) != (reference is None):
         raise ConfigError("--controller mpc|l1mpc and --reference go together")
@@ -92,13 +91,13 @@ def fly(controller: str | None, reference: str | None, tracking, restore: bool, 
 
         try:
             restore_params(args, echo=click.echo)
-        except (OffboardError, LinkError) as exc:
+        except TargetError as exc:
             click.echo(f"error: {exc}", err=True)
             sys.exit(2)
         return
     try:
         r = run_flight(args, echo=click.echo)
-    except (OffboardError, LinkError) as exc:
+    except TargetError as exc:
         click.echo(f"error: {exc}", err=True)
         sys.exit(2)
     laps_txt = ", ".join(f"{t:.2f} s" for t in r.lap_times) or "-"

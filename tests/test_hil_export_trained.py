@@ -203,6 +203,7 @@ def test_dry_run_flight_of_an_exported_policy_against_scripted_px4(runs):
     """The whole runtime up to arming with a data-only policy file: connect (link locked to PX4), parameters,
     ODOMETRY state, checklist, 2 s of the policy on the live state, idle setpoints; nothing armed."""
     from hil.mavlink_io import MavLink
+    from hil.offboard import Offboard
     from hil.testing import ScriptedPx4Offboard
 
     link = MavLink("udpin://127.0.0.1:0")
@@ -213,7 +214,7 @@ def test_dry_run_flight_of_an_exported_policy_against_scripted_px4(runs):
         runner = PolicyRunner(str(runs["acmpc"][1]), load_drone("4s"), track)
         flight = Flight(FlightConfig(hil="px4-sitl", dry_run=True, connect_timeout=5.0, state_timeout=5.0),
                         load_drone("4s"), track, runner, echo=lambda _: None)
-        r = flight.run(link)
+        r = flight.run(Offboard(link))
     finally:
         peer.stop_flag.set()
         peer.join(2)

@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 
 from hil.flight_config import FlightConfig
+from hil.flight_target import TargetMode
 from hil.mavlink_io import MavLink
+from hil.offboard import Offboard
 from hil.param_journal import ParamChange, ParamJournal, apply_changes, plan_changes, restore
 from hil.policy_runner import PolicyRunner
 from hil.px4_params import px4_params_for
@@ -99,7 +101,7 @@ def test_dry_run_changes_no_parameter(tmp_path, px4):
     link, peer = px4
     before = dict(peer.params)
     flight = _hover_flight(tmp_path, dry_run=True)
-    flight.run(link)
+    flight.run(Offboard(link))
     assert peer.params == before and all(s.thrust == 0.0 for s in peer.setpoints)
     assert any(c.name == "COM_OBL_RC_ACT" for c in flight.param_changes)  # shown on the checklist, not applied
     assert "COM_OBL_RC_ACT 0 -> 4" in flight._checklist()
@@ -109,13 +111,11 @@ def test_dry_run_changes_no_parameter(tmp_path, px4):
 def test_flight_puts_back_what_it_changed(tmp_path, px4):
     link, peer = px4
     flight = _hover_flight(tmp_path)
-    from hil.offboard import Offboard
-
-    flight.off = Offboard(link)
-    flight.off.connect(5.0)
+    flight.target = Offboard(link)
+    flight.target.connect(5.0)
     flight._plan_params()
-    apply_changes(flight.param_changes, flight.journal, flight.off.set_param)
-    read = flight.off.read_param_value
+    apply_changes(flight.param_changes, flight.journal, flight.target.set_param)
+    read = flight.target.read_param_value
     assert read("COM_OBL_RC_ACT") == 4 and flight.journal.path.exists()
     flight._restore_params()
     assert read("COM_OBL_RC_ACT") == 0 and read("MPC_THR_HOVER") == pytest.approx(0.5)
@@ -127,23 +127,24 @@ def test_a_killed_flights_journal_is_applied_by_the_next_flight(tmp_path, px4):
     peer.params["COM_OBL_RC_ACT"] = (struct.unpack("<f", struct.pack("<i", 4))[0], 6)  # the killed flight's value
     ParamJournal("px4-sitl", 1, {"COM_OBL_RC_ACT": 0.0}).write()
     flight = _hover_flight(tmp_path)
-    from hil.offboard import Offboard
-
-    flight.off = Offboard(link)
-    flight.off.connect(5.0)
+    flight.target = Offboard(link)
+    flight.target.connect(5.0)
     flight._plan_params()
-    assert flight.off.read_param_value("COM_OBL_RC_ACT") == 0  # put back before this flight read anything
+    assert flight.target.read_param_value("COM_OBL_RC_ACT") == 0  # put back before this flight read anything
     assert [c for c in flight.param_changes if c.name == "COM_OBL_RC_ACT"][0].old == 0.0
     assert not ParamJournal("px4-sitl", 1).path.exists()
 
 
 # ---------------------------------------------------------------- no disarm in the air
-class _AirborneOffboard:
-    """PX4 that stays armed: in the air (landed_state 2) or on the ground (1)."""
+class _AirborneTarget:
+    """An autopilot that stays armed: in the air (landed_state 2) or on the ground (1)."""
 
     def __init__(self, landed_state):
-        self.tel = type("T", (), {"landed_state": landed_state})()
+        self.landed_state = landed_state
         self.disarms, self.lands = 0, 0
+
+    def mode(self):
+        return TargetMode(armed=True, offboard=False, landing=True, on_ground=self.landed_state == 1, name="LAND")
 
     def wait_mode(self, pred, timeout, **kw):
         return self.disarms > 0
@@ -164,10 +165,10 @@ def test_never_disarms_in_the_air(tmp_path, monkeypatch, landed_state, disarmed)
 
     monkeypatch.setattr(rt, "LAND_PATIENCE_S", 0.3)
     flight = _hover_flight(tmp_path)
-    flight.off = _AirborneOffboard(landed_state)
+    flight.target = _AirborneTarget(landed_state)
     assert flight._wait_disarmed(0.0) is disarmed
-    assert flight.off.disarms == int(disarmed)  # in the air: Land again, never a disarm
-    assert landed_state == 1 or flight.off.lands >= 1
+    assert flight.target.disarms == int(disarmed)  # in the air: Land again, never a disarm
+    assert landed_state == 1 or flight.target.lands >= 1
 
 
 # ---------------------------------------------------------------- limits, track, clearance, forced endings
