@@ -1,13 +1,22 @@
-"""Scripted MAVLink peers standing in for PX4 in tests and dry runs (loopback only, deterministic)."""
+"""Stand-ins for PX4 in tests and dry runs: scripted MAVLink peers (loopback only, deterministic) and an in-process
+flight target (``InProcessTarget``: no sockets, simulated time)."""
 
 from __future__ import annotations
 
+import math
 import threading
 import time
+from collections import deque
+from typing import Any
 
 import numpy as np
 
+from hil.controllers import PositionController
+from hil.flight_target import TargetError, TargetMode
 from hil.mavlink_io import MAV, LinkError, MavLink
+from hil.state import VehicleState
+from quadrace.drone import DroneParams
+from quadrace.rotations import quat_from_axis_angle, quat_from_yaw, quat_multiply
 
 
 class ScriptedPx4Simulator(threading.Thread):
@@ -317,3 +326,246 @@ def rewrite_policy_file(src, dst, change=None, weights=None, reseal: bool = Fals
             np.save(buf, a)
             zout.writestr(f"weights/{k}.npy", buf.getvalue())
     return dst
+
+
+class InProcessTarget:
+    """A second ``hil.flight_target.FlightTarget``: a vehicle and its autopilot in this process, on simulated time
+    (``clock``; ``pump(dt)`` advances it), so a whole flight runs in a second with no sockets.
+
+    The vehicle: a rigid body whose body rates follow the setpoint with a first-order lag (``rate_tau`` s) and
+    whose collective thrust is ``thrust * 4 T_max / m`` along body z (the inverse of ``hil.px4_params``'s map);
+    the ground at z = 0 stops it. The autopilot follows the rules the scripted PX4 peers follow: OFFBOARD only after
+    >= ``stream_needed`` s of setpoints, setpoints silent for ``loss_s`` in OFFBOARD -> its own Land, Land
+    disarms ``land_s`` after touchdown, Hold holds position (idle on the ground), no disarm in the air unless
+    forced, arming refused while ``deny_arm`` (with that reason as a status text). Its estimate is the true state
+    at 100 Hz in its local frame (= world) and streams only once asked for (``request_streams``), as PX4's."""
+
+    DT = 0.0025  # s: physics step (400 Hz, 8 per 50 Hz tick)
+    ESTIMATE_PERIOD = 0.01  # s: 100 Hz, what the runtime asks PX4 for
+    GROUND_Z = 0.02  # m: the land detector's "on the ground"
+
+    def __init__(self, drone: DroneParams, start: tuple[float, float] = (0.0, 0.0), yaw: float = 0.0,
+                 stream_needed: float = 1.0, loss_s: float = 0.5, land_s: float = 0.5, land_speed: float = 0.7,
+                 rate_tau: float = 0.03, deny_arm: str | None = None,
+                 origin_lla: tuple[float, float, float] = (47.397742, 8.545594, 488.0)):
+        self.drone = drone
+        self.stream_needed, self.loss_s, self.land_s, self.land_speed = stream_needed, loss_s, land_s, land_speed
+        self.rate_tau, self.deny_arm, self._origin = rate_tau, deny_arm, origin_lla
+        self._us = 0  # simulated time in integer microseconds: every pump advances it (no float stall)
+        self.p = np.array([start[0], start[1], 0.0])
+        self.v, self.omega = np.zeros(3), np.zeros(3)
+        self.q = np.asarray(quat_from_yaw(yaw), dtype=float)
+        self.armed, self.main = False, "AUTO_HOLD"
+        self.hold_point = self.p.copy()
+        self.params: dict[str, float] = {"COM_OBL_RC_ACT": 0.0, "MPC_THR_HOVER": 0.5}
+        self.rate_bounds = np.asarray(drone.rate_limits, dtype=float)
+        self._autopilot = PositionController(drone)  # flies Hold and Land
+        self._sp_rates, self._sp_thrust = np.zeros(3), 0.0
+        self._stream_start: float | None = None
+        self._last_sp = -math.inf
+        self._ground_since: float | None = 0.0
+        self._streams = self._origin_sent = False
+        self._estimate: VehicleState | None = None
+        self._next_estimate = 0.0
+        self._texts: deque[str] = deque(maxlen=64)
+        self._setpoints = 0
+        self.external_states = 0  # mocap poses forwarded to the estimator (send_external_state)
+        self.modes: list[str] = []  # every mode change, in order (for tests)
+        self.commands: list[str] = []  # arm / disarm / offboard / hold / land, in order (accepted or not)
+        self.max_altitude = 0.0
+
+    # ------------------------------------------------------------------ time and physics
+    def clock(self) -> float:
+        return self._us * 1e-6
+
+    def pump(self, timeout: float = 0.0) -> None:
+        """Advance simulated time by ``timeout`` s (at least 1 us, so a wait loop always progresses)."""
+        end = self._us + max(1, int(round(timeout * 1e6)))
+        while self._us < end:
+            step = min(end - self._us, int(self.DT * 1e6))
+            self._step(step * 1e-6)
+            self._us += step
+            now = self.clock()
+            if self._streams and now >= self._next_estimate:
+                self._estimate = VehicleState(t=now, p=self.p.copy(), q=self.q.copy(), v=self.v.copy(),
+                                              omega=self.omega.copy())
+                self._next_estimate = now + self.ESTIMATE_PERIOD
+
+    def _on_ground(self) -> bool:
+        return bool(self.p[2] <= self.GROUND_Z and abs(self.v[2]) < 0.3)
+
+    def _set_mode(self, name: str) -> None:
+        if name != self.main:
+            self.main = name
+            self.modes.append(name)
+            if name == "AUTO_HOLD":
+                self.hold_point = self.p.copy()
+
+    def _command(self, now: float) -> tuple[np.ndarray, float]:
+        """(body rates rad/s FLU, collective m/s^2) that the autopilot puts through: ours in OFFBOARD, its own else."""
+        d = self.drone
+        if not self.armed:
+            return np.zeros(3), 0.0
+        if self.main == "OFFBOARD":
+            if now - self._last_sp > self.loss_s:  # offboard loss failsafe (COM_OBL_RC_ACT 4): Land
+                self._set_mode("AUTO_LAND")
+            else:
+                return self._sp_rates, self._sp_thrust * d.collective_thrust_max / d.mass
+        s = VehicleState(t=now, p=self.p, q=self.q, v=self.v, omega=self.omega)
+        if self._on_ground():
+            return np.zeros(3), 0.0  # Hold / Land on the ground: motors at idle
+        if self.main == "AUTO_LAND":
+            a = self._autopilot.act(s, np.array([self.p[0], self.p[1], self.p[2]]),
+                                    v_ref=np.array([0.0, 0.0, -self.land_speed]))
+        else:
+            a = self._autopilot.act(s, self.hold_point)
+        return a[1:], float(a[0])
+
+    def _step(self, dt: float) -> None:
+        now, d = self.clock(), self.drone
+        rates, c = self._command(now)
+        self.omega = self.omega + (np.asarray(rates) - self.omega) * min(1.0, dt / self.rate_tau)
+        rate = float(np.linalg.norm(self.omega))
+        if rate > 0.0:
+            dq = quat_from_axis_angle(self.omega / rate, np.array(rate * dt))
+            self.q = quat_multiply(self.q, dq)  # body rates: the increment multiplies on the right
+            self.q = self.q / np.linalg.norm(self.q)
+        w, x, y, z = self.q
+        body_z = np.array([2.0 * (x * z + w * y), 2.0 * (y * z - w * x), 1.0 - 2.0 * (x * x + y * y)])  # R(q) e_z
+        acc = body_z * c - np.array([0.0, 0.0, d.gravity])
+        self.v = self.v + acc * dt
+        self.p = self.p + self.v * dt
+        if self.p[2] <= 0.0:  # the ground: no sinking, no sliding
+            self.p[2] = 0.0
+            self.v = np.zeros(3) if self.v[2] <= 0.0 else self.v
+        self.max_altitude = max(self.max_altitude, float(self.p[2]))
+        on_ground = self._on_ground()
+        if not on_ground:
+            self._ground_since = None
+        elif self._ground_since is None:
+            self._ground_since = now
+        if self.armed and self.main == "AUTO_LAND" and on_ground and now - self._ground_since >= self.land_s:
+            self.armed = False  # the land detector disarms after touchdown
+            self.commands.append("disarmed by land detector")
+
+    # ------------------------------------------------------------------ connection (FlightTarget)
+    def connect(self, timeout: float = 10.0) -> TargetMode:
+        return self.mode()
+
+    @property
+    def vehicle_id(self) -> int:
+        return 1
+
+    def request_streams(self) -> None:
+        self._streams = True
+
+    def request_origin(self) -> None:
+        self._origin_sent = True
+
+    def describe_link(self) -> str:
+        return "in-process vehicle (no link)"
+
+    def link_report(self) -> tuple[dict[str, Any], str | None]:
+        return {"in_process": True}, None
+
+    # ------------------------------------------------------------------ readings
+    def estimate(self) -> VehicleState | None:
+        return self._estimate
+
+    def origin_lla(self) -> tuple[float, float, float] | None:
+        return self._origin if self._origin_sent else None
+
+    def mode(self) -> TargetMode:
+        return TargetMode(armed=self.armed, offboard=self.main == "OFFBOARD", landing=self.main == "AUTO_LAND",
+                          on_ground=self._on_ground() if self._streams else None, name=self.main)
+
+    def last_heard(self) -> float:
+        return self.clock()  # the vehicle is always heard: it lives in this process
+
+    def status_texts(self) -> list[str]:
+        return list(self._texts)
+
+    @property
+    def setpoints_sent(self) -> int:
+        return self._setpoints
+
+    # ------------------------------------------------------------------ parameters
+    def read_param_value(self, name: str, timeout: float = 3.0) -> float:
+        return float(self.params.get(name, 0.0))  # a permissive table: unknown names read 0, like the scripted peer
+
+    def set_param(self, name: str, value: float, timeout: float = 3.0) -> None:
+        if not math.isfinite(float(value)):
+            raise TargetError(f"refusing to set parameter {name} to {value}")
+        self.params[name] = float(value)
+
+    # ------------------------------------------------------------------ commands
+    def arm(self, timeout: float = 3.0, retry_for: float = 0.0) -> None:
+        deadline = self.clock() + retry_for
+        while True:
+            self.commands.append("arm")
+            reason = self.deny_arm or (None if self._on_ground() else "not on the ground")
+            if reason is None:
+                self.armed = True
+                return
+            self._texts.append(f"Preflight Fail: {reason}")
+            if self.clock() >= deadline:
+                raise TargetError(f"the vehicle refused to arm: {reason}")
+            self.stream_idle(1.0)
+
+    def disarm(self, force: bool = False) -> bool:
+        self.commands.append("disarm (forced)" if force else "disarm")
+        if force or self._on_ground():
+            self.armed = False
+            return True
+        self._texts.append("Disarming denied: not landed")
+        return False
+
+    def start_offboard(self) -> None:
+        self.commands.append("offboard")
+        now = self.clock()
+        streaming = self._stream_start is not None and now - self._last_sp < 0.5 \
+            and now - self._stream_start >= self.stream_needed
+        if not streaming:
+            raise TargetError(f"the vehicle refused OFFBOARD: no setpoint stream for {self.stream_needed:g} s")
+        self._set_mode("OFFBOARD")
+
+    def hold(self) -> None:
+        self.commands.append("hold")
+        self._set_mode("AUTO_HOLD")
+
+    def land(self) -> bool:
+        self.commands.append("land")
+        self._set_mode("AUTO_LAND")
+        return True
+
+    def wait_mode(self, pred, timeout: float, keep_streaming: float | None = None) -> bool:
+        deadline = self.clock() + timeout
+        while self.clock() < deadline:
+            if keep_streaming is not None:
+                self.send_rates(np.zeros(3), keep_streaming)
+            self.pump(0.02)
+            if pred(self.mode()):
+                return True
+        return False
+
+    # ------------------------------------------------------------------ setpoints
+    def send_rates(self, rates_flu: np.ndarray, thrust: float) -> None:
+        rates = np.asarray(rates_flu, dtype=float).reshape(-1)
+        if rates.shape != (3,) or not np.all(np.isfinite(rates)) or not math.isfinite(float(thrust)):
+            raise TargetError(f"refusing setpoint rates {rates.tolist()} rad/s, thrust {thrust}")
+        now = self.clock()
+        if self._stream_start is None or now - self._last_sp > 0.5:
+            self._stream_start = now
+        self._last_sp = now
+        self._sp_rates = np.clip(rates, -self.rate_bounds, self.rate_bounds)
+        self._sp_thrust = min(max(float(thrust), 0.0), 1.0)
+        self._setpoints += 1
+
+    def stream_idle(self, seconds: float, rate_hz: float = 50.0, thrust: float = 0.0) -> None:
+        end = self.clock() + seconds
+        while self.clock() < end:
+            self.send_rates(np.zeros(3), thrust)
+            self.pump(1.0 / rate_hz)
+
+    def send_external_state(self, s: VehicleState) -> None:
+        self.external_states += 1
