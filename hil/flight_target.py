@@ -122,7 +122,8 @@ class FlightTarget(Protocol):
 
     def disarm(self, force: bool = False) -> Any:
         """Motors off. ``force``: even in the air (only for the operator's kill); without it the vehicle may
-        refuse while flying."""
+        refuse while flying. Returns the vehicle's answer (PX4: MAV_RESULT); the flight loop confirms a disarm by
+        ``wait_mode``, not by it."""
         ...
 
     def start_offboard(self) -> None:
@@ -134,7 +135,7 @@ class FlightTarget(Protocol):
         ...
 
     def land(self) -> Any:
-        """The vehicle's own Land (it disarms itself after touchdown)."""
+        """The vehicle's own Land (it disarms itself after touchdown). Returns its answer, as ``disarm``."""
         ...
 
     def wait_mode(self, pred: Callable[[TargetMode], bool], timeout: float,

@@ -90,7 +90,8 @@ class Flight:
         self.journal: ParamJournal | None = None  # old values of what this flight changed (put back at the end)
         self.sim_clock: Callable[[], float] | None = None  # lockstep SITL: the simulation's clock (s)
         # the flight loop's clock (s): its ticks, state ages, link timeouts; lockstep SITL sets
-        # hil.px4_bridge.LockstepClock (simulation time), everything else flies on wall time
+        # hil.px4_bridge.LockstepClock (simulation time), everything else flies on wall time. ``run`` takes the
+        # target's clock (fly builds PX4's Offboard on this one), so what the target reports and the ticks agree
         self.clock: Callable[[], float] = time.monotonic
         # lockstep SITL: hold the world at this flight-clock time until the loop catches up (None: run free)
         self.hold_world_at: Callable[[float | None], None] | None = None
@@ -161,7 +162,7 @@ class Flight:
             self.target.pump(0.2)
         if self.target.origin_lla() is None:
             raise TargetError("PX4 has no global origin (GPS_GLOBAL_ORIGIN), so its geofence cannot be placed: "
-                                "set one (SET_GPS_GLOBAL_ORIGIN) on a mocap-only vehicle, or fly with --no-px4-fence")
+                              "set one (SET_GPS_GLOBAL_ORIGIN) on a mocap-only vehicle, or fly with --no-px4-fence")
         lat, lon, alt = self.target.origin_lla()
         plane = SensorModel(SensorConfig(home_lat=lat, home_lon=lon, home_alt=alt))
         return lambda p: plane.geodetic(np.asarray(p, dtype=float) - self.origin_offset)
@@ -291,7 +292,7 @@ class Flight:
             target.pump(0.2)
             if time.monotonic() - t_wait > cfg.state_timeout:
                 raise TargetError(f"no state estimate within {cfg.state_timeout:.0f} s "
-                                    f"({'ODOMETRY from PX4' if self.state_fn is None else 'mocap'})")
+                                  f"({'ODOMETRY from PX4' if self.state_fn is None else 'mocap'})")
         t_origin = time.monotonic()  # with mocap as the state PX4's origin is still needed (fallback, ULog)
         while self.origin_from_lla is not None and target.origin_lla() is None and time.monotonic() - t_origin < 5.0:
             target.request_origin()

@@ -7,6 +7,7 @@ import math
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -538,7 +539,8 @@ class InProcessTarget:
         self._set_mode("AUTO_LAND")
         return True
 
-    def wait_mode(self, pred, timeout: float, keep_streaming: float | None = None) -> bool:
+    def wait_mode(self, pred: Callable[[TargetMode], bool], timeout: float,
+                  keep_streaming: float | None = None) -> bool:
         deadline = self.clock() + timeout
         while self.clock() < deadline:
             if keep_streaming is not None:
