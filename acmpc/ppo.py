@@ -436,7 +436,8 @@ class Trainer:
         total = cfg.num_iterations
         if stop_after is not None:
             total = min(total, self.iteration + stop_after)
-        log = TrainingLog(self.out, self.samples, total, self.iteration, show=progress and not self.quiet)
+        log = TrainingLog(self.out, self.samples, total, self.iteration, show=progress and not self.quiet,
+                          hparams=dataclasses.asdict(cfg))
         try:
             self._train_loop(total, log)
         except RankLost as exc:

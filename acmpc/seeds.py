@@ -61,6 +61,7 @@ def train_one(cfg: TrainConfig, run: str, progress: bool = False) -> dict[str, A
     from acmpc.checkpoint_selection import shipped_policy
     from acmpc.evaluate import evaluate
     from acmpc.ppo import Trainer
+    from acmpc.train_log import write_final_eval
 
     run_dir = Path(run)
     done = run_dir / EVAL_NAME
@@ -95,6 +96,7 @@ def train_one(cfg: TrainConfig, run: str, progress: bool = False) -> dict[str, A
         row["extended_from_samples"] = earlier
     row |= origin
     atomic_write_text(done, json.dumps(row, indent=1, default=float))
+    write_final_eval(run_dir, trainer.samples, summary)  # after eval.json: a run that has one is not evaluated again
     return row
 
 

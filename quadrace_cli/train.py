@@ -100,10 +100,12 @@ def train(out, resume, config_file, seeds, jobs, nproc, max_restarts, **flags) -
     elif cfg.eval_episodes:
         from acmpc.checkpoint import atomic_write_text
         from acmpc.checkpoint_selection import shipped_policy
+        from acmpc.train_log import write_final_eval
 
         policy = shipped_policy(run_dir, trainer.cfg)  # RUN/best when the run selects: never a late collapse
         summary = evaluate(policy, episodes=cfg.eval_episodes)
         atomic_write_text(f"{run_dir}/eval.json", json.dumps(summary, indent=1))
+        write_final_eval(run_dir, trainer.samples, summary)  # TensorBoard eval/final_*, after eval.json (see there)
         click.echo(format_summary(summary))
 
 

@@ -111,5 +111,11 @@ def test_train_command_names_the_selected_policy_and_refuses_to_resume_it(tmp_pa
     # the run's final eval flies the selected policy, not the last iterate (a late collapse cannot ship)
     assert json.loads((run / "eval.json").read_text())["run"] == str(run / BEST_DIR)
     assert f"eval of {run / BEST_DIR} " in res.output
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run / "tb"))  # the final eval in TensorBoard too, at the run's last step
+    acc.Reload()
+    final = json.loads((run / "eval.json").read_text())["success_rate"]
+    assert [(e.step, e.value) for e in acc.Scalars("eval/final_success")] == [(2 * 4 * 10, pytest.approx(final))]
     res = CliRunner().invoke(main, ["train", "--resume", str(run / BEST_DIR), "--iterations", "3"])
     assert res.exit_code == 2 and "does not resume" in res.output

@@ -164,18 +164,20 @@ def test_trainer_logs_each_terms_mean_to_metrics_and_tensorboard(tmp_path, track
     from tiny_configs import tiny_cfg
 
     from acmpc.ppo import Trainer
+    from acmpc.train_log import tb_tag
 
     tr = Trainer(tiny_cfg(track=track, iterations=2, action_rate_penalty=0.05), tmp_path / "r", quiet=True)
     tr.train(progress=False)
     names = [f"reward_{k}" for k in (*tr.env.task.reward_terms, "action_rate")]
     rows = [json.loads(line) for line in (tmp_path / "r" / "metrics.jsonl").read_text().splitlines()]
     tb = _tb_scalars(tmp_path / "r" / "tb")
+    assert ("reward/progress" in tb) == (track == "circle") and "reward/mean" in tb
     for i, row in enumerate(rows):
         # reward_mean is the float32 buffer's mean
         assert sum(row[k] for k in names) == pytest.approx(row["reward_mean"], rel=1e-6, abs=1e-9)
         assert row["reward_action_rate"] < 0
-        for k in names:
-            assert tb[k][i] == pytest.approx(row[k], rel=1e-6, abs=1e-9), k  # TensorBoard stores float32
+        for k in names:  # reward/<term>
+            assert tb[tb_tag(k)][i] == pytest.approx(row[k], rel=1e-6, abs=1e-9), k  # float32 there
     assert len(rows) == 2
 
 

@@ -38,6 +38,14 @@ def test_a_finished_shorter_run_is_trained_on_and_equals_the_longer_run(tmp_path
         assert a["lr"] == pytest.approx(b["lr"])  # the LR follows the sample count, not the budget
     again = train_seeds(tiny_cfg(iterations=3), [0], tmp_path / "ext", progress=False)["rows"][0]
     assert again["samples"] == 3 * SPI and again["extended_from_samples"] == [SPI]  # finished: reused as is
+    # TensorBoard: the final eval of each budget once (the reuse adds none), at the samples it was taken at
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run / "tb"))
+    acc.Reload()
+    shorter = json.loads((run / f"eval_{SPI}_samples.json").read_text())["eval_success_rate"]
+    assert [(e.step, e.value) for e in acc.Scalars("eval/final_success")] == [
+        (SPI, pytest.approx(shorter)), (3 * SPI, pytest.approx(row["eval_success_rate"]))]
 
 
 def test_a_longer_run_is_refused_and_an_iteration_annealed_one_is_not_extended(tmp_path):

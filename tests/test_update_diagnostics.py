@@ -10,6 +10,7 @@ from tiny_configs import tiny_cfg
 
 from acmpc.distributed import DistContext
 from acmpc.ppo import Trainer
+from acmpc.train_log import tb_tag
 from acmpc.update_diagnostics import UpdateDiagnostics, grad_norm
 
 UPDATE_KEYS = ("kl_max", "ratio_min", "ratio_max", "grad_norm", "grad_norm_max", "grad_norm_actor",
@@ -76,7 +77,7 @@ def test_diagnostics_reach_tensorboard(tmp_path, agent):
     tb = _tb_scalars(tmp_path / "r" / "tb")
     keys = UPDATE_KEYS + (MPC_KEYS if agent == "acmpc" else ())
     for k in keys:
-        assert k in tb and len(tb[k]) == 2, k
+        assert len(tb.get(tb_tag(k), [])) == 2, k  # grouped tags: mpc/..., ppo/...
     for row in rows:
         assert row["kl_max"] >= row["kl"] - 1e-9
         # the first minibatch's ratios are 1 (to round-off), so the extremes bracket 1
