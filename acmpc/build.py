@@ -24,6 +24,8 @@ def make_env(cfg: TrainConfig, num_envs: int | None = None, track: str | None = 
 
     kw: dict[str, Any] = {"start_cube": cfg.start_cube, "action_rate_penalty": cfg.action_rate_penalty,
                           "gate_start_prob": 0.0 if for_eval else cfg.gate_start_prob}
+    if cfg.clearance_penalty > 0:  # else the paper's reward, as every run before the term existed
+        kw["reward_weights"] = {"clearance": -cfg.clearance_penalty, "clearance_margin": cfg.clearance_margin}
     if cfg.rate_loop == "px4":
         from quadrace.rate_controller import PX4RateLoop
 

@@ -71,6 +71,10 @@ class TrainConfig:
     action_rate_penalty: float = _opt(0.0, "reward -= w * |normalized change of the sampled action|^2 per step "
                                            "(0 = the paper's reward; measured: it mostly penalizes the exploration "
                                            "noise, use --smooth-coef for smoother policies, docs/training.md)")
+    clearance_penalty: float = _opt(0.0, "reward -= w * max(0, clearance_margin - c) at each gate pass, c (m) the true "
+                                         "crossing point's distance to the opening's edge (0 = the paper's reward; "
+                                         "quadrace.tasks.racing)")
+    clearance_margin: float = _opt(0.5, "m from the opening's edge a gate pass keeps free of the clearance penalty")
     randomize: str | None = _opt(None, "plant randomization profile (assets/randomization/<name>.yaml or a path), "
                                        "redrawn per drone at every reset; needs the profile's --aero-model")
     rate_loop: str = _opt("quadrace", "body-rate loop of the world: quadrace (ours: P + gyroscopic feed-forward) or "
@@ -246,7 +250,7 @@ class TrainConfig:
                            ("q_max", 1e12), ("p_max", 1e12), ("mpc_tol", 1e6), ("mpc_u_tol", 1e6),
                            ("ent_coef", 1e6), ("vf_coef", 1e6), ("max_grad_norm", 1e12), ("mpve_weight", 1e6),
                            ("action_rate_penalty", 1e6), ("smooth_coef", 1e6), ("desired_kl", 1e3),
-                           ("target_kl", 1e3)):
+                           ("target_kl", 1e3), ("clearance_penalty", 1e6), ("clearance_margin", 10.0)):
             v = getattr(self, name)
             if v is not None and v > most:
                 raise bad(name, v, f"must be <= {most:g}")
@@ -257,7 +261,7 @@ class TrainConfig:
             if not (math.isfinite(v) and v > 0):
                 raise bad(name, v, "must be a finite number > 0")
         for name in ("lr_final", "ent_coef", "vf_coef", "max_grad_norm", "mpve_weight", "start_cube",
-                     "action_rate_penalty", "smooth_coef"):
+                     "action_rate_penalty", "smooth_coef", "clearance_penalty", "clearance_margin"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise bad(name, v, "must be a finite number >= 0")

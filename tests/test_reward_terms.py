@@ -82,8 +82,35 @@ def test_a_weight_scales_its_own_term_only():
     assert np.any(half.terms["gate"] > 0)
 
 
+def test_clearance_term_penalizes_a_pass_near_the_frame_only():
+    """A pass 0.30 m from the edge of the opening costs
+    w x (0.5 - 0.3); a centre pass and a miss cost nothing; the terms still sum to the reward, and the MPVE
+    prediction (trajectory_rewards) carries the same term."""
+    track = load_track("circle")
+    R = track.gate_rot[0]  # columns: pass direction, gate y, gate z
+    g = track.gate_pos[0]
+    half = 0.5 * track.gate_size[0]
+    offsets = np.array([0.0, half - 0.30, half + 0.2])  # centre,, 0.30 m clearance, outside the opening
+    p_prev = g - R[:, 0] * 0.2 + offsets[:, None] * R[:, 1]
+    p = g + R[:, 0] * 0.2 + offsets[:, None] * R[:, 1]
+    stage = np.zeros(3, dtype=np.int64)
+    w = np.zeros((3, 3))
+    task = RacingTask(track, {"clearance": -20.0, "clearance_margin": 0.5})
+    res = task.step(stage, stage, p_prev, p, np.broadcast_to(np.eye(3), (3, 3, 3)), np.zeros((3, 3)), w,
+                    np.zeros(3, dtype=bool))
+    np.testing.assert_allclose(res.terms["clearance"], [0.0, -20.0 * 0.2, 0.0], atol=1e-9)
+    np.testing.assert_allclose(functools.reduce(np.add, res.terms.values()), res.reward)
+    base = RacingTask(track).step(stage, stage, p_prev, p, np.broadcast_to(np.eye(3), (3, 3, 3)), np.zeros((3, 3)),
+                                  w, np.zeros(3, dtype=bool))
+    np.testing.assert_allclose(res.reward - base.reward, [0.0, -4.0, 0.0], atol=1e-9)
+    traj = racing.trajectory_rewards(track, stage, np.stack([p_prev, p]), w[None], task.weights)
+    np.testing.assert_allclose(traj[0], res.reward, atol=1e-9)
+    with pytest.raises(ConfigError, match="clearance_margin"):
+        RacingTask(track, {"clearance_margin": -0.1})
+
+
 @pytest.mark.parametrize("weights,needle", [
-    ({"gates": 5.0}, "unknown weight 'gates' for the racing task (known: progress, rate, gate, finish, crash)"),
+    ({"gates": 5.0}, "unknown weight 'gates' for the racing task (known: progress, rate, gate, clearance, clearance_margin, finish, crash)"),
     ({"gate": float("nan")}, "reward weight 'gate' (RacingReward) must be a finite number"),
     ({"rate": "0.01"}, "reward weight 'rate' (RacingReward) must be a finite number"),
     ({"finish": True}, "reward weight 'finish' (RacingReward) must be a finite number"),

@@ -5,6 +5,8 @@ weights of ``RacingReward`` (defaults: the paper's):
     progress  1.0  x (||g - p_prev|| - ||g - p||), m gained toward g, the centre of the current target gate
     rate     -0.01 x ||omega|| (rad/s)
     gate     10.0  x 1 when the step passes the target gate (the target then switches to the next gate)
+    clearance 0.0  x max(0, clearance_margin - c) on that step, c (m) the true crossing point's distance to the
+                   opening's edge (a penalty for passing near the frame: weight < 0; 0 = the paper's reward)
     finish   10.0  x 1 on the step that passes the last gate
     crash   -10.0  on a crash, the whole step's reward (the other terms are 0 on that step)
 
@@ -21,11 +23,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from quadrace import ConfigError
 from quadrace.tasks.base import RewardWeights, StepResult
 from quadrace.track_geometry import Track
 
 OBS_DIM = 36
-TERMS = ("progress", "rate", "gate", "finish", "crash")  # the reward's terms, in summation order
+TERMS = ("progress", "rate", "gate", "clearance", "finish", "crash")  # the reward's terms, in summation order
 
 
 @dataclass(frozen=True)
@@ -35,8 +38,17 @@ class RacingReward(RewardWeights):
     progress: float = 1.0  # per m gained toward the target gate's centre
     rate: float = -0.01  # per rad/s of body rate norm
     gate: float = 10.0  # per gate passed
+    # per m of clearance_margin not kept at a gate pass; a policy flown on an estimator's error (PX4's EKF2:
+    # 0.1-0.25 m at race speed) needs clearance beyond that error in the world where it trains
+    clearance: float = 0.0
+    clearance_margin: float = 0.5  # m from the opening's edge (the opening's half side is 0.75 m on the shipped tracks)
     finish: float = 10.0  # once, on the step that completes the race
     crash: float = -10.0  # a crash step's reward
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.clearance_margin < 0.0:
+            raise ConfigError(f"reward weight 'clearance_margin' (m) must be >= 0, got {self.clearance_margin}")
 
 
 DEFAULT_REWARD = RacingReward()
@@ -59,25 +71,29 @@ def observation(track: Track, corners: np.ndarray, gate_idx: np.ndarray, p: np.n
 
 def step_terms(track: Track, gate_idx: np.ndarray, p_prev: np.ndarray, p: np.ndarray, omega: np.ndarray,
                weights: RacingReward = DEFAULT_REWARD) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """The progress, rate and gate terms of one step, batched over leading dims.
+    """The progress, rate, gate and clearance terms of one step, batched over leading dims.
 
     gate_idx (...,) absolute target index; p_prev, p (..., 3) m; omega (..., 3) rad/s. Returns ({"progress",
-    "rate", "gate"} -> (...) float64, passed (...) bool). Finishing and crash terms need episode state
+    "rate", "gate", "clearance"} -> (...) float64, passed (...) bool). Finishing and crash terms need episode state
     (``RacingTask.step``).
     """
     g = track.gate_pos[np.asarray(gate_idx) % track.num_gates]
     progress = np.linalg.norm(g - p_prev, axis=-1) - np.linalg.norm(g - p, axis=-1)
     passed = track.crossed(gate_idx, p_prev, p)
     terms = {"progress": weights.progress * progress, "rate": weights.rate * np.linalg.norm(omega, axis=-1),
-             "gate": weights.gate * passed}
+             "gate": weights.gate * passed, "clearance": np.zeros(passed.shape)}
+    if weights.clearance != 0.0:  # the crossing geometry only where the term counts: the default reward is unchanged
+        clear = np.nan_to_num(track.crossing_clearance(gate_idx, p_prev, p), nan=weights.clearance_margin)
+        terms["clearance"] = weights.clearance * passed * np.maximum(0.0, weights.clearance_margin - clear)
     return terms, passed
 
 
 def step_reward(track: Track, gate_idx: np.ndarray, p_prev: np.ndarray, p: np.ndarray, omega: np.ndarray,
                 weights: RacingReward = DEFAULT_REWARD) -> tuple[np.ndarray, np.ndarray]:
-    """Progress + rate + gate terms of one step summed (shapes as ``step_terms``): (reward (...), passed (...))."""
+    """Progress + rate + gate + clearance terms of one step summed (shapes as ``step_terms``): (reward (...),
+    passed (...))."""
     t, passed = step_terms(track, gate_idx, p_prev, p, omega, weights)
-    return t["progress"] + t["rate"] + t["gate"], passed
+    return t["progress"] + t["rate"] + t["gate"] + t["clearance"], passed
 
 
 def trajectory_rewards(track: Track, gate_idx: np.ndarray, p_seq: np.ndarray, omega_seq: np.ndarray,
@@ -154,7 +170,7 @@ class RacingTask:
         finished = stage >= self.track.total_gates
         terms["finish"] = w.finish * finished
         # summed in TERMS order, as step_reward / trajectory_rewards do: MPVE's predicted rewards are these
-        reward = terms["progress"] + terms["rate"] + terms["gate"] + terms["finish"]
+        reward = terms["progress"] + terms["rate"] + terms["gate"] + terms["clearance"] + terms["finish"]
         terms = {k: np.where(crashed, 0.0, t) for k, t in terms.items()}  # a crash replaces the step's reward
         terms["crash"] = np.where(crashed, w.crash, 0.0)
         return StepResult(np.where(crashed, w.crash, reward), stage, finished, terms)
