@@ -38,6 +38,7 @@ class TargetMode:
     landing: bool  # the autopilot's own Land mode flies it down (PX4: AUTO_LAND)
     on_ground: bool | None  # its land detector says on the ground; None: it has not said (yet)
     name: str  # the autopilot's own name for the mode, for messages (PX4: "AUTO_HOLD", "OFFBOARD", ...)
+    holding: bool = False  # the autopilot's own Hold flies it: stop and stay where it is (PX4: AUTO_LOITER)
 
 
 @runtime_checkable

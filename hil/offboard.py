@@ -322,7 +322,8 @@ class Offboard:
                           and m.sub_mode == px4_msgs.PX4_SUB_MODE_AUTO_LAND,
                           on_ground=None if landed == MAV.MAV_LANDED_STATE_UNDEFINED
                           else landed == MAV.MAV_LANDED_STATE_ON_GROUND,
-                          name=m.name)
+                          name=m.name, holding=m.main_mode == px4_msgs.PX4_MAIN_MODE_AUTO
+                          and m.sub_mode == px4_msgs.PX4_SUB_MODE_AUTO_LOITER)
 
     def estimate(self) -> VehicleState | None:
         return self.tel.estimate

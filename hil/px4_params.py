@@ -44,7 +44,9 @@ def px4_params_for(drone: DroneParams, sitl: bool, real: bool = False) -> dict[s
     PX4's 2 Hz yaw-torque low-pass off.
     """
     params: dict[str, float | int] = {
-        "COM_OBL_RC_ACT": 4,  # offboard loss -> Land (PX4's default with no RC falls back to Return = climb)
+        # offboard loss -> Land (PX4's default with no RC falls back to Return = climb); Land still works when
+        # quadrace itself is gone, and the safety pilot's RC can take over
+        "COM_OBL_RC_ACT": 4,
         "COM_OF_LOSS_T": 0.5,
         # PX4's auto modes (Land, Hold) start their jerk-limited trajectory from the vehicle's acceleration: from a
         # racing turn PX4's default jerk and acceleration limits take seconds to cancel it and the vehicle flies
@@ -58,6 +60,10 @@ def px4_params_for(drone: DroneParams, sitl: bool, real: bool = False) -> dict[s
         "COM_RC_IN_MODE": 4,  # no RC in simulation (never on a real vehicle: the safety pilot's RC stays on)
         "NAV_DLL_ACT": 0,
         "COM_OF_LOSS_T": 0.1,
+        # offboard loss -> Hold: PX4 stops at height, then the flight loop lands it (Flight._land_once_held).
+        # Land stops while it descends: from 15 m/s on the circle it touched down at 1.7 m/s and crashed, Hold
+        # landed at 0.7 m/s (docs/results.md, PX4 SITL)
+        "COM_OBL_RC_ACT": 5,
     }
     if not sitl:
         return params

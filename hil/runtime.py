@@ -45,6 +45,8 @@ from quadrace.drone import DroneParams
 from quadrace.track import Track
 
 PARTIAL_LOG = "flight_partial.csv"  # the streamed log; replaced by flight.npz / flight.csv when the flight ends
+HOLD_PATIENCE_S = 20.0  # s to wait for the autopilot's Hold to stop the vehicle before quadrace's own Land wait
+HELD_SPEED = 0.3  # m/s: the autopilot's estimate this slow in Hold = stopped, time to land
 LAND_PATIENCE_S = 60.0  # s more to wait for PX4's Land before handing the vehicle over to it
 HOLD_SLACK = 0.2  # periods the lockstep world may run ahead of the loop (+ one 5 ms step: < half a period late)
 LINK_CUT_S = 2.0  # a forced link cut: longer than COM_OF_LOSS_T (0.5 s) + PX4's detection
@@ -476,6 +478,7 @@ class Flight:
                     trig, s = None, s_brake  # our source dropped out while stopping: go on with PX4's estimate
             if trig is not None:
                 self._end(trig)
+                self._land_once_held()
                 self.result.landed = self._wait_disarmed(30.0)
                 return
             if phase == PHASE_TAKEOFF:
@@ -593,6 +596,27 @@ class Flight:
         self.result.notes.append(f"braking from {speed:.1f} m/s: stopping distance <= {margin:.1f} m, geofence "
                                  f"widened to {np.round(lo, 1).tolist()} .. {np.round(hi, 1).tolist()}")
         return margin
+
+    def _land_once_held(self) -> None:
+        """After the autopilot took over with its Hold (the offboard-loss failsafe ``hil.px4_params`` sets): once
+        its estimate says the vehicle has stopped (< ``HELD_SPEED`` m/s), ask it to Land there. Stopping at height
+        first, then descending, is what lands a vehicle taken over at racing speed without touching down moving.
+        Any other mode (a pilot's, the autopilot's own Land) is left alone."""
+        deadline = self.target.clock() + HOLD_PATIENCE_S
+        while self.target.clock() < deadline:
+            m = self.target.mode()
+            if m is None or not m.armed or not m.holding:
+                return
+            est = self.target.estimate()
+            if est is not None and est.finite() and float(np.linalg.norm(est.v)) < HELD_SPEED:
+                self.result.notes.append(f"{m.name}: stopped at {np.round(est.p + self.origin_offset, 1).tolist()}"
+                                         " -> Land")
+                try:
+                    self.target.land()
+                except TargetError as exc:
+                    self.result.notes.append(f"Land after Hold refused: {exc}")
+                return
+            self.target.wait_mode(lambda m: not m.holding, 0.1)
 
     def _wait_disarmed(self, timeout: float) -> bool:
         """Wait for PX4's land detector to disarm. Never disarms in the air: past ``timeout`` quadrace disarms only

@@ -336,7 +336,7 @@ class InProcessTarget:
     The vehicle: a rigid body whose body rates follow the setpoint with a first-order lag (``rate_tau`` s) and
     whose collective thrust is ``thrust * 4 T_max / m`` along body z (the inverse of ``hil.px4_params``'s map);
     the ground at z = 0 stops it. The autopilot follows the rules the scripted PX4 peers follow: OFFBOARD only after
-    >= ``stream_needed`` s of setpoints, setpoints silent for ``loss_s`` in OFFBOARD -> its own Land, Land
+    >= ``stream_needed`` s of setpoints, setpoints silent for ``loss_s`` in OFFBOARD -> its own Hold (``COM_OBL_RC_ACT`` 5) or Land, Land
     disarms ``land_s`` after touchdown, Hold holds position (idle on the ground), no disarm in the air unless
     forced, arming refused while ``deny_arm`` (with that reason as a status text). Its estimate is the true state
     at 100 Hz in its local frame (= world) and streams only once asked for (``request_streams``), as PX4's."""
@@ -408,8 +408,8 @@ class InProcessTarget:
         if not self.armed:
             return np.zeros(3), 0.0
         if self.main == "OFFBOARD":
-            if now - self._last_sp > self.loss_s:  # offboard loss failsafe (COM_OBL_RC_ACT 4): Land
-                self._set_mode("AUTO_LAND")
+            if now - self._last_sp > self.loss_s:  # offboard loss failsafe: COM_OBL_RC_ACT 5 Hold, else Land
+                self._set_mode("AUTO_HOLD" if self.params.get("COM_OBL_RC_ACT") == 5 else "AUTO_LAND")
             else:
                 return self._sp_rates, self._sp_thrust * d.collective_thrust_max / d.mass
         s = VehicleState(t=now, p=self.p, q=self.q, v=self.v, omega=self.omega)
@@ -478,7 +478,8 @@ class InProcessTarget:
 
     def mode(self) -> TargetMode:
         return TargetMode(armed=self.armed, offboard=self.main == "OFFBOARD", landing=self.main == "AUTO_LAND",
-                          on_ground=self._on_ground() if self._streams else None, name=self.main)
+                          on_ground=self._on_ground() if self._streams else None, name=self.main,
+                          holding=self.main == "AUTO_HOLD")
 
     def last_heard(self) -> float:
         return self.clock()  # the vehicle is always heard: it lives in this process

@@ -104,7 +104,7 @@ def test_dry_run_changes_no_parameter(tmp_path, px4):
     flight.run(Offboard(link))
     assert peer.params == before and all(s.thrust == 0.0 for s in peer.setpoints)
     assert any(c.name == "COM_OBL_RC_ACT" for c in flight.param_changes)  # shown on the checklist, not applied
-    assert "COM_OBL_RC_ACT 0 -> 4" in flight._checklist()
+    assert "COM_OBL_RC_ACT 0 -> 5" in flight._checklist()
     assert not list(tmp_path.glob("state/*.json"))  # no restore file: nothing to restore
 
 
@@ -116,7 +116,7 @@ def test_flight_puts_back_what_it_changed(tmp_path, px4):
     flight._plan_params()
     apply_changes(flight.param_changes, flight.journal, flight.target.set_param)
     read = flight.target.read_param_value
-    assert read("COM_OBL_RC_ACT") == 4 and flight.journal.path.exists()
+    assert read("COM_OBL_RC_ACT") == 5 and flight.journal.path.exists()
     flight._restore_params()
     assert read("COM_OBL_RC_ACT") == 0 and read("MPC_THR_HOVER") == pytest.approx(0.5)
     assert not flight.journal.path.exists() and "COM_OBL_RC_ACT" in flight.result.params_restored

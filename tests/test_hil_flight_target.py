@@ -109,13 +109,28 @@ def test_a_whole_flight_on_the_in_process_target(tmp_path, no_sockets):
     assert {k: target.params[k] for k in before} == before and "COM_OBL_RC_ACT" in r.params_restored
 
 
-def test_a_cut_setpoint_stream_lands_the_in_process_target(tmp_path, no_sockets):
+def test_a_cut_setpoint_stream_holds_then_lands_the_in_process_target(tmp_path, no_sockets):
     """The race-end logic through the protocol: setpoints cut in the race phase -> the target's offboard-loss
-    failsafe lands it -> the flight sees the target took over, commands nothing more and waits for its disarm."""
+    failsafe (the flight's COM_OBL_RC_ACT 5) holds it -> the flight sees the target took over and commands no
+    setpoint; once the target's estimate says it has stopped, Land; disarmed on the ground by its land detector."""
     flight, target = _hover_flight(tmp_path, force_ending=("link", 1.0))
     r = flight.run(target)
     assert r.trigger.startswith("px4_mode") and r.landed and not target.armed and target.p[2] == 0.0
-    assert target.modes == ["OFFBOARD", "AUTO_LAND"]
+    assert target.modes == ["OFFBOARD", "AUTO_HOLD", "AUTO_LAND"]
+    assert target.commands == ["arm", "offboard", "land", "disarmed by land detector"]
+    assert any("AUTO_HOLD: stopped at" in n for n in r.notes)
+
+
+def test_the_autopilot_s_own_land_is_left_alone(tmp_path, no_sockets, monkeypatch):
+    """With Land as the offboard-loss action the flight commands nothing after the takeover: no Land of its own,
+    the autopilot lands and disarms."""
+    import hil.runtime
+
+    real = hil.runtime.px4_params_for
+    monkeypatch.setattr(hil.runtime, "px4_params_for", lambda *a, **k: {**real(*a, **k), "COM_OBL_RC_ACT": 4})
+    flight, target = _hover_flight(tmp_path, force_ending=("link", 1.0))
+    r = flight.run(target)
+    assert r.landed and target.modes == ["OFFBOARD", "AUTO_LAND"]
     assert target.commands == ["arm", "offboard", "disarmed by land detector"]
 
 

@@ -40,7 +40,7 @@ def test_thrust_model():
 
 def test_px4_params_geometry_and_safety():
     p = px4_params_for(DRONE, sitl=True)
-    assert p["COM_OBL_RC_ACT"] == 4 and p["THR_MDL_FAC"] == 0.0
+    assert p["COM_OBL_RC_ACT"] == 5 and p["THR_MDL_FAC"] == 0.0  # Hold on offboard loss, then our Land
     assert p["CA_ROTOR0_PX"] == 0.075 and p["CA_ROTOR0_PY"] == 0.1  # front-right: FRD y = +0.10
     assert p["CA_ROTOR0_KM"] == pytest.approx(0.022) and p["CA_ROTOR2_KM"] == pytest.approx(-0.022)  # CCW +, CW -
     assert "CA_ROTOR0_PX" not in px4_params_for(DRONE, sitl=False)

@@ -120,7 +120,7 @@ def test_parameters_are_put_back_after_a_dry_run_a_flight_and_a_kill(tmp_path, s
     assert not_px4s_own(left), "the killed flight's parameter changes should still be on the vehicle"
     journals = list((tmp_path / "state").glob("px4_params_px4-sih_*.json"))
     assert journals, "no restore file written before the first change"
-    time.sleep(15.0)  # offboard lost -> PX4 lands on its own (COM_OBL_RC_ACT = Land)
+    time.sleep(15.0)  # offboard lost -> PX4 holds (COM_OBL_RC_ACT = Hold; nobody left to land it)
     restore = subprocess.run([sys.executable, "-m", "quadrace", "fly", "--hil", "px4-sih", "--restore"],
                              capture_output=True, text=True, timeout=120)
     assert restore.returncode == 0, restore.stdout[-2000:] + restore.stderr[-2000:]
