@@ -23,6 +23,7 @@ from hil.frames import tilt_angle
 from hil.mavlink_io import MAV, SIM_COMPONENT_ID, SIM_SYSTEM_ID, LinkError, MavLink
 from hil.sensors import SensorConfig, SensorModel
 from hil.state import VehicleState
+from quadrace.rotations import quat_to_matrix
 
 
 def is_px4_heartbeat(msg: Any) -> bool:
@@ -41,6 +42,11 @@ class World(Protocol):
         """Run ``substeps`` physics steps with relative motor thrusts u (4,) in [0, 1]; return crash kind."""
         ...
 
+    def specific_force_body(self) -> np.ndarray | None:
+        """(3,) m/s^2 body FLU: the mean non-gravitational acceleration over the last ``apply_motors`` (an IMU's
+        delta velocity / dt); None before the first."""
+        ...
+
 
 class SimWorld:
     """Adapter: drone 0 of a ``quadrace.sim.Simulator`` (the one place that knows the simulator's API)."""
@@ -49,6 +55,8 @@ class SimWorld:
         self.sim = sim
         self.physics_dt = float(sim.physics_dt)
         self._t_max = float(sim.drone.thrust_max)
+        self._f_body: np.ndarray | None = None
+        self._g = np.array([0.0, 0.0, float(sim.drone.gravity)])
 
     def truth(self) -> VehicleState:
         return VehicleState.from_sim(self.sim.state(), t=float(self.sim.time))
@@ -56,7 +64,21 @@ class SimWorld:
     def apply_motors(self, u: np.ndarray, substeps: int) -> int:
         thrust = np.clip(u, 0.0, 1.0)[None, :] * self._t_max  # (1, 4) N
         omega_cmd = self.sim.aero.speed_for_thrust(thrust)
-        return int(self.sim.step_rotor_commands(omega_cmd, substeps)[0])
+        # one physics step at a time: each step's velocity change resolved in the attitude it was integrated in
+        # (MuJoCo's Euler: v += h a(q at the step's start)) is the IMU's delta velocity. The world acceleration
+        # averaged over the lockstep step and resolved in its end attitude read omega x f dt / 2 across the thrust
+        # of a turning vehicle (0.2-0.4 m/s^2 at 5 rad/s, 35 m/s^2: tests/test_hil_bridge.py)
+        crash, f, h = 0, np.zeros(3), float(self.sim.physics_dt)
+        for _ in range(substeps):
+            R, v0 = quat_to_matrix(self.sim.qpos[0, 3:7]), self.sim.qvel[0, :3].copy()
+            kind = int(self.sim.step_rotor_commands(omega_cmd, 1)[0])
+            crash = crash or kind
+            f += R.T @ ((self.sim.qvel[0, :3] - v0) / h + self._g)
+        self._f_body = f / substeps
+        return crash
+
+    def specific_force_body(self) -> np.ndarray | None:
+        return self._f_body
 
 
 @dataclass
@@ -221,8 +243,8 @@ class Px4Bridge:
         """Send this step's sensors, wait for PX4's motors, advance physics one lockstep step. Returns v."""
         t0 = time.perf_counter()
         s = self.world.truth()
-        accel_world = (s.v - v_prev) / self.dt if self.stats.steps else np.zeros(3)
-        self._send_sensors(s, accel_world)
+        accel_world = (s.v - v_prev) / self.dt if self.stats.steps else np.zeros(3)  # ground truth's (logs)
+        self._send_sensors(s, accel_world, self.world.specific_force_body() if self.stats.steps else None)
         t_sent = time.perf_counter()
         self._receive_motors()
         t_got = time.perf_counter()
@@ -240,12 +262,12 @@ class Px4Bridge:
         self.stats.step_cost_s.append((time.perf_counter() - t0) - (t_got - t_sent))
         return s.v
 
-    def _send_sensors(self, s: VehicleState, accel_world: np.ndarray) -> None:
+    def _send_sensors(self, s: VehicleState, accel_world: np.ndarray, f_body: np.ndarray | None = None) -> None:
         link, t_us = self.link, self.time_usec + 1000  # PX4 wants time_usec > 0 from the first sample
         if t_us >= self._next_hb:
             link.send(MAV.MAVLink_heartbeat_message(MAV.MAV_TYPE_GENERIC, MAV.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3))
             self._next_hb = t_us + 1_000_000
-        link.send(px4_msgs.hil_sensor(t_us, self.sensors.imu(s, accel_world)))
+        link.send(px4_msgs.hil_sensor(t_us, self.sensors.imu(s, accel_world, f_body)))
         if t_us >= self._next_gps:
             link.send(px4_msgs.hil_gps(t_us, self.sensors.gps(s)))
             self._next_gps = t_us + int(1e6 / self.cfg.gps_rate_hz)

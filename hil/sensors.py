@@ -68,12 +68,15 @@ class SensorModel:
         self.gravity = gravity
         self._mag_enu = frames.ned_to_enu(np.array(self.cfg.mag_ned))
 
-    def imu(self, s: VehicleState, accel_world: np.ndarray) -> ImuReading:
+    def imu(self, s: VehicleState, accel_world: np.ndarray, f_body: np.ndarray | None = None) -> ImuReading:
         """``accel_world`` (3,) m/s^2 is the true world acceleration (includes contact forces: on the ground the
-        accelerometer must read +g up, which an aero-only specific force would miss)."""
+        accelerometer must read +g up, which an aero-only specific force would miss). ``f_body`` (3,) m/s^2 body
+        FLU, when given, is the specific force itself (the world's delta velocity over the step: exact for a
+        rotating vehicle) and ``accel_world`` is not used."""
         c = self.cfg
         R = quat_to_matrix(s.q)  # body FLU -> world ENU
-        f_body = R.T @ (np.asarray(accel_world) + np.array([0.0, 0.0, self.gravity]))
+        if f_body is None:
+            f_body = R.T @ (np.asarray(accel_world) + np.array([0.0, 0.0, self.gravity]))
         mag_body = R.T @ self._mag_enu
         alt = c.home_alt + float(s.p[2])
         n = self.rng.normal

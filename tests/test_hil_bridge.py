@@ -56,6 +56,21 @@ def test_lockstep_is_one_to_one_with_strictly_increasing_time():
     assert len(peer.of_type("HEARTBEAT")) == 1
 
 
+def test_accelerometer_of_a_spinning_vehicle_reads_its_thrust_along_body_z():
+    """Equal motors (no torque) on a vehicle rolling at 5 rad/s in the drag-free nominal world: the specific force
+    is the thrust along body z at every attitude. The step's mean world acceleration resolved in its end attitude
+    would read omega x f dt / 2 = 0.2 m/s^2 along body y."""
+    sim = Simulator(DRONE, load_track("circle"), 1, "nominal")
+    sim.set_state(np.array([0]), np.array([[0.0, 0.0, 20.0]]), quat_from_yaw(0.0)[None], omega=np.array([[5.0, 0, 0]]))
+    u = 0.5
+    bridge, peer = _fly(SimWorld(sim), lambda m: (np.full(4, u), True), 120)
+    acc = np.array([[m.xacc, m.yacc, m.zacc] for m in peer.of_type("HIL_SENSOR")[40:]])  # rotors spun up
+    gyro_x = np.array([m.xgyro for m in peer.of_type("HIL_SENSOR")[40:]])
+    assert gyro_x.mean() == pytest.approx(5.0, abs=0.05)
+    f = 4 * u * DRONE.thrust_max / DRONE.mass
+    np.testing.assert_allclose(acc.mean(axis=0), [0.0, 0.0, -f], atol=0.02)  # FRD: thrust along -z
+
+
 def test_sensors_at_rest_on_the_ground_facing_north():
     bridge, peer = _fly(_world(yaw=np.pi / 2), lambda m: (np.zeros(4), False), 300)
     s = peer.of_type("HIL_SENSOR")[20:]
