@@ -1,0 +1,44 @@
+"""The one controller contract (quadrace/controller.py): the states and world the eval harness builds from its env
+are what flight builds from a vehicle estimate, and the task observation of those states is the env's own."""
+
+import numpy as np
+import pytest
+
+from quadrace.controller import ControlStates, ControlWorld
+from quadrace.drone import load_drone
+from quadrace.env import EnvConfig, QuadRaceVectorEnv
+from quadrace.track import load_track
+
+
+@pytest.mark.parametrize("track, noise", [("circle", False), ("hover", False), ("circle", True)])
+def test_the_observation_of_the_env_states_is_the_env_observation(track, noise):
+    cfg = EnvConfig(pos_noise_range=(0.01, 0.02), att_noise_range=(0.01, 0.02)) if noise else EnvConfig()
+    env = QuadRaceVectorEnv(track, 3, "nominal", "4s", cfg, seed=3)
+    world = ControlWorld.of_env(env)
+    obs, _ = env.reset(seed=3)
+    rng = np.random.default_rng(0)
+    for k in range(40):
+        s = ControlStates.of_env(env)
+        assert np.array_equal(world.observation(s), obs)  # bit-identical: the same arithmetic
+        np.testing.assert_array_equal(s.t, k * env.sim.control_dt * np.ones(3))
+        a = env.hover_action + rng.normal(size=(3, 4)) * [1.0, 0.3, 0.3, 0.1]
+        obs, *_ = env.step(a)
+    assert world.obs_dim == env.obs_dim
+
+
+def test_a_vehicle_world_and_one_vehicle_states_match_the_env():
+    drone, track = load_drone("4s"), load_track("circle")
+    env = QuadRaceVectorEnv(track, 1, "nominal", drone, seed=0)
+    env.reset(seed=0)
+    world, ours = ControlWorld.for_vehicle(drone, track, env.sim.control_dt), ControlWorld.of_env(env)
+    for f in ("low", "high", "hover"):
+        np.testing.assert_array_equal(getattr(world.action_map, f), getattr(ours.action_map, f))
+    assert world.control_dt == ours.control_dt and world.task.name == ours.task.name
+    x = env.mpc_state()[0]
+    one = ControlStates.of_vehicle(x[:3], x[3:7], x[7:10], x[10:13], t=0.0, stage=int(env.gate_idx[0]))
+    both = ControlStates.of_env(env)
+    assert np.array_equal(one.x, both.x) and np.array_equal(one.stage, both.stage) and len(one) == 1
+    assert np.array_equal(world.observation(one), ours.observation(both))
+    assert np.array_equal(both.row(0).x, one.x)
+    with pytest.raises(ValueError, match="states need"):
+        ControlStates(np.zeros((2, 13)), np.zeros(1), np.zeros(2, np.int64))
