@@ -1,19 +1,19 @@
-"""Every controller the evaluation harness can fly, behind one small contract.
+"""Every controller the evaluation harness can fly, behind the one contract of ``quadrace.controller``.
 
-``Controller``: ``reset(env)`` once the env's episodes have started; ``act(obs (B, obs_dim), env, active (B,))
--> (B, 4)`` the world action [c (m/s^2), wx, wy, wz (rad/s)] for all B drones; ``failures`` counts solver
-failures on active drones (MPC-based controllers; they fall back to the solver's clamped warm start, and the
-env replaces anything non-finite by hover).
+``reset(world, num)`` once the world's ``num`` episodes have started; ``act(states, active (num,) bool | None) ->
+(num, 4)`` the world action [c (m/s^2), wx, wy, wz (rad/s)] from ``ControlStates`` (state (num, 13), episode
+time, task stage); ``failures`` counts solver failures on active drones (MPC-based controllers; they fall back
+to the solver's clamped warm start, and the env replaces anything non-finite by hover). Eval, studies, replay,
+view and fly call these same objects (``acmpc.evaluate.fly_episodes`` builds the states from its env,
+``hil.policy_runner.PolicyRunner`` from the vehicle estimate).
 
 - ``PolicyController``: a trained AC-MPC / AC-MLP actor, deterministic (the policy mean).
 - ``TrackingController``: the tracking MPC (``acmpc.baselines.tracking_mpc``) on a reference, optionally with
   the L1 element (``acmpc.baselines.l1_adaptive``) on its collective thrust ("l1mpc"). Each drone's reference
-  clock is its own episode time (``env.steps``).
+  clock is its own episode time (``states.t``).
 """
 
 from __future__ import annotations
-
-from typing import Protocol
 
 import numpy as np
 import torch
@@ -24,25 +24,21 @@ from acmpc.baselines.reference import Reference
 from acmpc.baselines.tracking_mpc import TrackingMPC, TrackingSettings
 from acmpc.normalizer import RunningMeanStd
 from acmpc.policy import ActionScale, ActorCritic, shift_warm_start, state_size
+from quadrace.controller import Controller, ControlStates, ControlWorld, all_active
 
 CONTROLLERS = ("acmpc", "acmlp", "mpc", "l1mpc")
 MODEL_BASED = ("mpc", "l1mpc")
-
-
-class Controller(Protocol):
-    name: str
-    failures: int
-
-    def reset(self, env) -> None: ...
-
-    def act(self, obs: np.ndarray, env, active: np.ndarray) -> np.ndarray: ...
+__all__ = ["CONTROLLERS", "MODEL_BASED", "Controller", "PolicyController", "TrackingController", "make_controller"]
 
 
 class PolicyController:
-    """A trained actor (``acmpc.ppo``): normalizes observations as in training, flies the mean action.
+    """A trained actor (``acmpc.ppo``): normalizes the task observation as in training, flies the mean action.
 
     The action map is the one of the training env (a policy's normalized action means what it meant in
-    training), so an evaluation env with other rate limits clips the commands instead of rescaling them."""
+    training), so an evaluation env with other rate limits clips the commands instead of rescaling them.
+    ``control_dt``: the training env's control period (s)."""
+
+    inputs = ("obs", "p", "q", "v", "omega", "stage")
 
     def __init__(self, cfg, agent: ActorCritic, norm: RunningMeanStd):
         from acmpc.build import make_env
@@ -51,31 +47,42 @@ class PolicyController:
         self.name = cfg.agent
         self.failures = 0
         self._u_prev = None
-        self.scale = ActionScale.for_env(make_env(cfg, num_envs=1, for_eval=True))
+        self.world: ControlWorld | None = None
+        train_env = make_env(cfg, num_envs=1, for_eval=True)
+        self.scale = ActionScale.for_env(train_env)
+        self.control_dt = float(train_env.sim.control_dt)
 
-    def reset(self, env) -> None:
+    def reset(self, world: ControlWorld, num: int) -> None:
+        self.world = world
         self.nx = state_size(self.agent.actor)
-        self._u_prev = self.agent.actor.hover_u(env.num_envs) if self.cfg.agent == "acmpc" else None
+        self._u_prev = self.agent.actor.hover_u(num) if self.cfg.agent == "acmpc" else None
         self.failures = 0
 
     @torch.no_grad()
-    def act(self, obs: np.ndarray, env, active: np.ndarray) -> np.ndarray:
+    def act(self, states: ControlStates, active: np.ndarray | None = None) -> np.ndarray:
+        assert self.world is not None, "reset(world, num) first"
+        obs = self.world.observation(states)
         obs_n = self.norm.normalize(obs) if self.cfg.normalize_obs else obs
-        x = torch.as_tensor(env.mpc_state()[:, : self.nx], dtype=torch.float32)
+        x = torch.as_tensor(states.x[:, : self.nx], dtype=torch.float32)
         out = self.agent.actor(torch.as_tensor(obs_n), x, self._u_prev)
         if self._u_prev is not None:
-            self.failures += int(out.failed[torch.as_tensor(active)].sum())
+            self.failures += int(out.failed[torch.as_tensor(all_active(states, active))].sum())
             self._u_prev = shift_warm_start(out.u)
         return self.scale.to_physical(out.mean.numpy())
 
 
 class TrackingController:
     """Tracking MPC (``l1=None``: "mpc") or L1-MPC (``l1``: its settings) on ``reference``
-    (``acmpc.baselines.l1_mpc.L1MPC``, one per evaluation chunk)."""
+    (``acmpc.baselines.l1_mpc.L1MPC``, rebuilt for each ``reset``: num drones at the world's control period).
+    ``source`` names the reference in the refusal of another track or drone."""
+
+    inputs = ("p", "q", "v", "omega", "t")
+    control_dt = None  # the MPC is built for the world's period at reset
 
     def __init__(self, reference: Reference, settings: TrackingSettings | None = None,
-                 l1: L1Settings | None = None):
+                 l1: L1Settings | None = None, source: str = "reference"):
         self.ref, self.settings, self.l1_settings = reference, settings or TrackingSettings(), l1
+        self.source = source
         self.name = "mpc" if l1 is None else "l1mpc"
         self.failures = 0
         self.ctl: L1MPC | None = None
@@ -84,14 +91,19 @@ class TrackingController:
     def mpc(self) -> TrackingMPC | None:
         return None if self.ctl is None else self.ctl.mpc
 
-    def reset(self, env) -> None:
-        self.ref.check_matches(env.track, env.drone)
-        self.ctl = L1MPC(self.ref, env.drone, env.num_envs, env.sim.control_dt, self.settings, self.l1_settings)
+    @property
+    def stats(self) -> dict[str, int]:
+        """The tracking MPC's counters since ``reset`` (``TrackingMPC.stats``)."""
+        return {} if self.ctl is None else dict(self.ctl.mpc.stats)
+
+    def reset(self, world: ControlWorld, num: int) -> None:
+        self.ref.check_matches(world.track, world.drone, source=self.source)
+        self.ctl = L1MPC(self.ref, world.drone, num, world.control_dt, self.settings, self.l1_settings)
         self.failures = 0
 
-    def act(self, obs: np.ndarray, env, active: np.ndarray) -> np.ndarray:
-        assert self.ctl is not None, "reset(env) first"
-        a, failed = self.ctl.act(env.mpc_state(), env.steps * env.sim.control_dt, rows=active)
+    def act(self, states: ControlStates, active: np.ndarray | None = None) -> np.ndarray:
+        assert self.ctl is not None, "reset(world, num) first"
+        a, failed = self.ctl.act(states.x, states.t, rows=active)
         self.failures += failed
         return a
 

@@ -79,21 +79,25 @@ class EpisodeBatch:
 
 def fly_episodes(env, controller, seed: int, record: int = 0, starts: np.ndarray | None = None) -> EpisodeBatch:
     """The one evaluation loop: reset ``env`` (``seed``; ``starts`` (E, 13) overrides the drawn initial states),
-    fly ``controller`` (``acmpc.controllers``) until every drone's episode has ended (no autoreset counted)."""
+    fly ``controller`` (a ``quadrace.controller.Controller``: ``acmpc.controllers``, an export, an SB3 model) on
+    the env's ``ControlStates`` until every drone's episode has ended (no autoreset counted)."""
+    from quadrace.controller import ControlStates, ControlWorld
+
     E = env.num_envs
-    obs, _ = env.reset(seed=seed)
+    env.reset(seed=seed)
     if starts is not None:
-        obs = env.place(starts)
+        env.place(starts)
     x_start = env.mpc_state().copy()
-    controller.reset(env)
+    controller.reset(ControlWorld.of_env(env), E)
     active = np.ones(E, dtype=bool)
     result = {k: np.zeros(E) for k in ("return", "length", "success", "gates", "crash")}
     final_p, final_v = np.zeros((E, 3)), np.zeros((E, 3))
     traj, cmds, rec = [], [], []
     act_s, steps = 0.0, 0
     for _ in range(env.max_steps + 1):
+        states = ControlStates.of_env(env)
         t0 = time.perf_counter()
-        action = controller.act(obs, env, active)
+        action = controller.act(states, active)
         act_s += time.perf_counter() - t0
         steps += 1
         traj.append(np.where(active[:, None], env.sim.qpos[:, :3], np.nan))
@@ -101,7 +105,7 @@ def fly_episodes(env, controller, seed: int, record: int = 0, starts: np.ndarray
         if record:
             rec.append((env.sim.qpos[:record, 3:7].copy(), env.sim.qvel[:record, :3].copy(),
                         env.gate_idx[:record].copy()))
-        obs, _, term, trunc, info = env.step(action)
+        _, _, term, trunc, info = env.step(action)
         done = (term | trunc) & active
         if np.any(done):
             for key, src in (("return", "episode_return"), ("length", "episode_length"), ("success", "success"),

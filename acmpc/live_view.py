@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from quadrace import ConfigError
+from quadrace.controller import ControlStates, ControlWorld
 from quadrace.env import CRASH_NAMES
 
 KEY_SPACE, KEY_BACKSPACE, KEY_R = 32, 259, 82  # GLFW key codes, as mujoco.viewer's key_callback gets them
@@ -25,7 +26,8 @@ SPEEDS = (1 / 16, 1 / 8, 1 / 4, 1 / 2, 1.0, 2.0, 4.0, 8.0)
 
 
 class LiveSession:
-    """One drone of ``env`` (a 1-drone ``QuadRaceVectorEnv``) flown by ``controller`` (``acmpc.controllers``)."""
+    """One drone of ``env`` (a 1-drone ``QuadRaceVectorEnv``) flown by ``controller`` (a
+    ``quadrace.controller.Controller``, as ``acmpc.evaluate.fly_episodes`` flies it)."""
 
     def __init__(self, env: Any, controller: Any, seed: int = 0, echo: Callable[[str], None] = print):
         if env.num_envs != 1:
@@ -42,8 +44,8 @@ class LiveSession:
 
     def reset(self) -> None:
         """A new episode from a fresh start (seed + episode count)."""
-        self.obs, _ = self.env.reset(seed=self.seed + len(self.episodes))
-        self.controller.reset(self.env)
+        self.env.reset(seed=self.seed + len(self.episodes))
+        self.controller.reset(ControlWorld.of_env(self.env), 1)
         self.t = 0.0
 
     def key(self, code: int) -> None:
@@ -70,8 +72,8 @@ class LiveSession:
         """``steps`` control steps; a finished episode is reported and the next one starts."""
         active = np.ones(1, dtype=bool)
         for _ in range(steps):
-            action = self.controller.act(self.obs, self.env, active)
-            self.obs, _, term, trunc, info = self.env.step(action)
+            action = self.controller.act(ControlStates.of_env(self.env), active)
+            _, _, term, trunc, info = self.env.step(action)
             self.t += self.env.sim.control_dt
             if term[0] or trunc[0]:
                 self._report(info)

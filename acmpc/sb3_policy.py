@@ -1,5 +1,5 @@
-"""A Stable-Baselines3 model (``model.save("model.zip")``) behind the evaluation harness's controller contract
-(``acmpc.controllers``), so ``quadrace eval --sb3 model.zip`` scores it with the one episode loop
+"""A Stable-Baselines3 model (``model.save("model.zip")``) behind the one controller contract
+(``quadrace.controller``), so ``quadrace eval --sb3 model.zip`` scores it with the one episode loop
 (``acmpc.evaluate.fly_episodes``), the same starts (chunk k: seed + k), world and metrics as our own policies.
 
     quadrace eval --sb3 model.zip --track hover [--sb3-normalize vecnormalize.pkl] [--model nominal]
@@ -76,10 +76,12 @@ def load_vecnormalize(path: str | Path):
 
 
 class SB3Controller:
-    """An SB3 model's deterministic policy flying B drones at once: (B, obs_dim) observations -> (B, 4) physical
-    commands [c (m/s^2), wx, wy, wz (rad/s)]."""
+    """An SB3 model's deterministic policy flying B drones at once (a ``quadrace.controller.Controller``): the task
+    observation (B, obs_dim) of the states -> (B, 4) physical commands [c (m/s^2), wx, wy, wz (rad/s)]."""
 
     name = "sb3"
+    inputs = ("obs",)
+    control_dt = None  # a zip does not say at which period it was trained
 
     def __init__(self, path: str | Path, vecnormalize: str | Path | None = None):
         self.sb3_model = str(path)
@@ -87,30 +89,34 @@ class SB3Controller:
         self.vecnormalize = None if vecnormalize is None else load_vecnormalize(vecnormalize)
         self.sb3_normalize = None if vecnormalize is None else str(vecnormalize)
         self.failures = 0  # no solver inside: never fails (the harness's contract counts MPC failures)
+        self.world = None
         box = self.policy.action_space
         if getattr(box, "shape", None) != (4,):
             raise ConfigError(f"{path}: its action space is {box}, quadrace's is a Box of 4 ([c, wx, wy, wz])")
         self.normalized = bool(np.all(box.low == -1.0) and np.all(box.high == 1.0))
 
-    def reset(self, env) -> None:
+    def reset(self, world, num: int) -> None:
         shape = self.policy.observation_space.shape
-        if shape != (env.obs_dim,):
-            raise ConfigError(f"{self.sb3_model}: the model observes {shape}, track '{env.track.name}' gives "
-                              f"({env.obs_dim},) (trained on another task?)")
+        if shape != (world.obs_dim,):
+            raise ConfigError(f"{self.sb3_model}: the model observes {shape}, track '{world.track.name}' gives "
+                              f"({world.obs_dim},) (trained on another task?)")
+        amap = world.action_map
         if not self.normalized:
             box = self.policy.action_space
-            if not (np.allclose(box.low, env.action_low) and np.allclose(box.high, env.action_high)):
+            if not (np.allclose(box.low, amap.low) and np.allclose(box.high, amap.high)):
                 raise ConfigError(f"{self.sb3_model}: its action space [{box.low}, {box.high}] is neither the "
-                                  f"normalized [-1, 1] nor this drone's physical bounds [{env.action_low}, "
-                                  f"{env.action_high}]")
+                                  f"normalized [-1, 1] nor this drone's physical bounds [{amap.low}, "
+                                  f"{amap.high}]")
+        self.world = world
         self.failures = 0
 
-    def act(self, obs: np.ndarray, env, active: np.ndarray) -> np.ndarray:
-        x = np.asarray(obs, dtype=np.float32)
+    def act(self, states, active: np.ndarray | None = None) -> np.ndarray:
+        assert self.world is not None, "reset(world, num) first"
+        x = np.asarray(self.world.observation(states), dtype=np.float32)
         if self.vecnormalize is not None:
             x = self.vecnormalize.normalize_obs(x).astype(np.float32)
         a, _ = self.policy.predict(x, deterministic=True)  # clipped to the model's action space
-        return env.action_map.to_physical(a) if self.normalized else np.asarray(a, dtype=np.float64)
+        return self.world.action_map.to_physical(a) if self.normalized else np.asarray(a, dtype=np.float64)
 
 
 def sb3_setup(path: str | Path, track: str | None, aero: str | None = None, start_cube: float | None = None,

@@ -14,22 +14,23 @@ from quadrace.track import load_track
 
 
 class RunnerController:
-    """The flight runtime's ``PolicyRunner`` (one vehicle) behind the evaluation harness's controller contract
-    (``acmpc.controllers``), so ``acmpc.evaluate.fly_episodes`` (the one episode loop) flies it."""
+    """The flight runtime's ``PolicyRunner`` (one vehicle) behind the one controller contract
+    (``quadrace.controller``), so ``acmpc.evaluate.fly_episodes`` (the one episode loop) flies it."""
 
     name = "runner"
+    inputs = ("p", "q", "v", "omega", "t")
+    control_dt = None
 
     def __init__(self, runner: PolicyRunner):
         self.runner, self.failures = runner, 0
 
-    def reset(self, env) -> None:
+    def reset(self, world, num: int) -> None:
         self.runner.reset()
-        self._dt, self._steps, self.failures = env.sim.control_dt, 0, 0
+        self.failures = 0
 
-    def act(self, obs: np.ndarray, env, active: np.ndarray) -> np.ndarray:
-        x = env.mpc_state()[0]
-        a = self.runner.act(VehicleState(t=self._steps * self._dt, p=x[:3], q=x[3:7], v=x[7:10], omega=x[10:13]))
-        self._steps += 1
+    def act(self, states, active: np.ndarray | None = None) -> np.ndarray:
+        x = states.x[0]
+        a = self.runner.act(VehicleState(t=float(states.t[0]), p=x[:3], q=x[3:7], v=x[7:10], omega=x[10:13]))
         self.failures += int(not self.runner.solver_ok)
         return a[None]
 
@@ -59,33 +60,50 @@ def fly_policy_in_world(spec: str, track: str | None = None, model: str = "reali
 
 
 class ExportedController:
-    """An export (shipped name or ``.qpol``) behind the evaluation harness's controller contract
-    (``acmpc.controllers``): the file a flight loads, its network, normalization, action map and MPC warm start,
-    stepped batched over the harness's drones (``ExportedPolicy.step_batch``)."""
+    """An export (shipped name or ``.qpol``) behind the one controller contract (``quadrace.controller``): the file
+    a flight loads, its network, normalization, action map and MPC warm start, stepped batched over the states'
+    drones (``ExportedPolicy.step_batch``; one vehicle in flight). ``drone``: refuse an export for another drone
+    (``hil.export.load_policy``'s ``expect_drone``). ``control_dt``: the AC-MPC's model step (s; None for an MLP).
+    ``last``: (failed, converged, iterations) (B,) of the last step."""
 
     name = "export"
+    inputs = ("obs", "p", "q", "v", "omega", "stage")
 
-    def __init__(self, spec: str):
+    def __init__(self, spec: str, drone=None):
         from hil.export import load_policy
         from hil.shipped import resolve
 
         self.spec = spec
         self.path = resolve(spec)
-        self.policy = load_policy(self.path)
+        self.policy = load_policy(self.path, expect_drone=drone)
+        self.control_dt = None if self.policy.mpc is None else float(self.policy.mpc.dt)
         self.failures = 0
+        self.world = None
+        self.last: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
-    def reset(self, env) -> None:
+    @property
+    def stats(self) -> dict[str, int]:
+        """Steps, MPC failures, unconverged solves and iterations since ``reset`` (``ExportedPolicy.stats``)."""
+        return dict(self.policy.stats)
+
+    def reset(self, world, num: int) -> None:
         from quadrace import ConfigError
 
-        if env.track.task != self.policy.manifest["task"]:
+        if world.track.task != self.policy.manifest["task"]:
             raise ConfigError(f"{self.spec}: a {self.policy.manifest['task']} policy cannot fly track "
-                              f"{env.track.name!r} ({env.track.task})")
+                              f"{world.track.name!r} ({world.track.task})")
         self.policy.reset()
-        self.failures = 0
+        self.policy.reset_stats()
+        self.world, self.failures, self.last = world, 0, None
 
-    def act(self, obs: np.ndarray, env, active: np.ndarray) -> np.ndarray:
-        a, failed, _, _ = self.policy.step_batch(obs, env.mpc_state()[:, : self.policy.nx])
-        self.failures += int(failed[active].sum())
+    def act(self, states, active: np.ndarray | None = None) -> np.ndarray:
+        from quadrace.controller import all_active
+
+        assert self.world is not None, "reset(world, num) first"
+        obs = self.world.observation(states)
+        a, failed, converged, iters = self.policy.step_batch(obs, states.x[:, : self.policy.nx])
+        self.last = (failed, converged, iters)
+        self.failures += int(failed[all_active(states, active)].sum())
         return a
 
 

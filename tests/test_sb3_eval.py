@@ -12,6 +12,7 @@ from click.testing import CliRunner
 
 from acmpc.evaluate import ControllerSetup, evaluate_controller
 from quadrace import ConfigError
+from quadrace.controller import ControlStates, ControlWorld
 from quadrace_cli.main import main
 
 pytest.importorskip("stable_baselines3")
@@ -39,13 +40,13 @@ def ppo_zip(tmp_path_factory):
 class HoverController:
     """The hover command for every drone: a reference controller through the same harness."""
 
-    name, failures = "hover", 0
+    name, failures, control_dt, inputs = "hover", 0, None, ()
 
-    def reset(self, env):
-        pass
+    def reset(self, world, num):
+        self.hover = world.action_map.hover
 
-    def act(self, obs, env, active):
-        return np.tile(env.hover_action, (env.num_envs, 1))
+    def act(self, states, active=None):
+        return np.tile(self.hover, (len(states), 1))
 
 
 def test_an_sb3_model_is_scored_like_our_own_controllers(ppo_zip):
@@ -67,9 +68,10 @@ def test_an_sb3_model_is_scored_like_our_own_controllers(ppo_zip):
     env = setup.env(3, 7)
     obs, _ = env.reset(seed=7)
     ctl = SB3Controller(ppo_zip)
-    ctl.reset(env)
+    ctl.reset(ControlWorld.of_env(env), 3)
     a_n, _ = PPO.load(ppo_zip, device="cpu").predict(obs, deterministic=True)
-    np.testing.assert_array_equal(ctl.act(obs, env, np.ones(3, bool)), env.action_map.to_physical(a_n))
+    np.testing.assert_array_equal(ctl.act(ControlStates.of_env(env), np.ones(3, bool)),
+                                  env.action_map.to_physical(a_n))
 
 
 def test_quadrace_eval_takes_the_zip_by_option_and_by_suffix(ppo_zip):
@@ -94,7 +96,8 @@ def test_a_vecnormalize_file_normalizes_what_the_model_sees(ppo_zip, tmp_path):
     obs, _ = env.reset(seed=0)
     plain, normed = SB3Controller(ppo_zip), SB3Controller(ppo_zip, tmp_path / "vecnormalize.pkl")
     expect, _ = plain.policy.predict(vn.normalize_obs(obs).astype(np.float32), deterministic=True)
-    np.testing.assert_array_equal(normed.act(obs, env, np.ones(2, bool)), env.action_map.to_physical(expect))
+    normed.reset(ControlWorld.of_env(env), 2)
+    np.testing.assert_array_equal(normed.act(ControlStates.of_env(env)), env.action_map.to_physical(expect))
     (tmp_path / "junk.pkl").write_bytes(b"junk")
     with pytest.raises(ConfigError, match="junk.pkl: not a VecNormalize"):
         SB3Controller(ppo_zip, tmp_path / "junk.pkl")

@@ -45,6 +45,7 @@ def collect(run: str | Path, samples: int, drones: int, seed: int) -> dict[str, 
     keep (n,) bool (False within GATE_MARGIN steps of a gate passage or past the end of an episode)."""
     from acmpc.build import load_run, make_env
     from acmpc.controllers import PolicyController
+    from quadrace.controller import ControlStates, ControlWorld
 
     cfg, agent, norm = load_run(run)
     if cfg.agent != "acmpc":
@@ -52,7 +53,7 @@ def collect(run: str | Path, samples: int, drones: int, seed: int) -> dict[str, 
     env = make_env(cfg, num_envs=drones, for_eval=True, seed=seed)
     ctl = PolicyController(cfg, agent, norm)
     obs, _ = env.reset(seed=seed)
-    ctl.reset(env)
+    ctl.reset(ControlWorld.of_env(env), drones)
     T = int(np.ceil(samples / drones))
     B = drones
     rec_obs = np.zeros((T, B, env.obs_dim))
@@ -65,7 +66,7 @@ def collect(run: str | Path, samples: int, drones: int, seed: int) -> dict[str, 
         rec_obs[t] = norm.normalize(obs) if cfg.normalize_obs else obs
         rec_state[t] = env.mpc_state()
         ep[t], gate[t] = ep_now, env.gate_idx
-        obs, _, term, trunc, _ = env.step(ctl.act(obs, env, active))
+        obs, _, term, trunc, _ = env.step(ctl.act(ControlStates.of_env(env), active))
         done = term | trunc
         ep_now = np.where(done, np.arange(next_id, next_id + B), ep_now)
         next_id += B
