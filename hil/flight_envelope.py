@@ -123,8 +123,9 @@ def envelope_of(replays: list, track, drone, model: str, seed: int) -> FlightEnv
 
 
 def measure_envelope(spec: str, model: str = "realistic", episodes: int = 16, seed: int = 12345) -> FlightEnvelope:
-    """Fly ``spec`` (a shipped name or a ``.qpol``) ``episodes`` times in our world through the flight runtime's
-    own ``PolicyRunner`` (hil.policy_rollout) on the track it was trained for, and return its envelope."""
+    """Fly ``spec`` (a shipped name or a ``.qpol``) ``episodes`` times in our world as the controller the flight
+    runtime flies (``ExportedController``, hil.policy_rollout) on the track it was trained for, and return its
+    envelope."""
     from hil.export import load_policy
     from hil.policy_rollout import fly_policy_in_world
     from hil.shipped import resolve

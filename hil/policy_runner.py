@@ -1,127 +1,136 @@
-"""What flies in the race phase: a built-in controller or an exported policy behind one ``act(state)`` call."""
+"""What flies in the race phase: one controller of the one contract (``quadrace.controller``) on one vehicle.
+
+``PolicyRunner`` is the flight's adapter: each ``VehicleState`` becomes one-vehicle ``ControlStates`` (the
+estimate, the time since the race phase started, the racing gate counter) for the same controller objects the
+evaluation harness flies: an export (``hil.exported_controller.ExportedController``, as ``eval --policy``), the
+tracking MPC / L1-MPC (``acmpc.controllers.TrackingController``, as ``eval --controller mpc|l1mpc``), or a built-in
+(``BuiltinController``)."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from hil.controllers import GateFollower, PositionController
+from hil.exported_controller import ExportedController
+from hil.exported_policy import PolicyOutput
 from hil.state import VehicleState
 from quadrace import ConfigError
+from quadrace.controller import Controller, ControlStates, ControlWorld
 from quadrace.drone import DroneParams
-from quadrace.rotations import quat_to_matrix
-from quadrace.tasks import make_task
 from quadrace.track import Track
 
+BUILTINS = ("builtin:gates", "builtin:hover")
 
-class ReferenceTracker:
-    """``reference:PATH`` (tracking MPC) or ``reference:PATH:l1`` (L1-MPC): the model-based baselines of
-    ``acmpc.baselines`` (``L1MPC``) on one vehicle; the reference clock starts at the first state of the policy
-    phase. ``ok`` is False after a failed MPC solve (the safety monitor's ``solver_ok``). ``tracking``: the tracking
-    MPC's ``TrackingSettings`` (None: its defaults)."""
 
-    def __init__(self, spec: str, drone: DroneParams, track: Track, control_dt: float = 0.02, tracking=None):
+class BuiltinController:
+    """``builtin:gates`` (``GateFollower``: the track's gates in order) or ``builtin:hover`` (``PositionController``
+    holding the task's start centre) behind the contract, one vehicle (num = 1)."""
+
+    inputs = ("p", "q", "v", "omega")
+    control_dt = None  # gains in continuous time: any period
+
+    def __init__(self, spec: str, drone: DroneParams, track: Track):
+        if spec not in BUILTINS:
+            raise ConfigError(f"unknown built-in controller {spec!r} ({', '.join(BUILTINS)})")
+        self.name, self.drone, self.track = spec, drone, track
+        self.failures = 0
+        self._gates: GateFollower | None = None
+        self._pos = PositionController(drone)
+        self._target: np.ndarray | None = None
+
+    def reset(self, world: ControlWorld, num: int) -> None:
+        if num != 1:
+            raise ConfigError(f"{self.name} flies one vehicle, not {num}")
+        self._gates = GateFollower(self.drone, world.track) if self.name == "builtin:gates" else None
+        self._target = world.task.start_centre()
+
+    def act(self, states: ControlStates, active: np.ndarray | None = None) -> np.ndarray:
+        x = states.x[0]
+        s = VehicleState(t=float(states.t[0]), p=x[0:3], q=x[3:7], v=x[7:10], omega=x[10:13])
+        if self._gates is not None:
+            return self._gates.act(s)[None]
+        return self._pos.act(s, self._target)[None]
+
+
+def flight_controller(spec: str, drone: DroneParams, track: Track, tracking=None) -> Controller:
+    """The contract object of a ``--policy`` value (resolved: ``hil.shipped.resolve``): ``builtin:gates`` /
+    ``builtin:hover``, ``reference:PATH`` (tracking MPC) / ``reference:PATH:l1`` (L1-MPC; ``tracking``: the
+    tracking MPC's ``TrackingSettings``, None: its defaults), else an export's file."""
+    if tracking is not None and not spec.startswith("reference:"):
+        raise ConfigError(f"{spec}: tracking-MPC settings are for --controller mpc|l1mpc")
+    if spec in BUILTINS:
+        return BuiltinController(spec, drone, track)
+    if spec.startswith("reference:"):
         from acmpc.baselines.l1_adaptive import L1Settings
-        from acmpc.baselines.l1_mpc import L1MPC
         from acmpc.baselines.reference import Reference
+        from acmpc.controllers import TrackingController
 
         rest = spec[len("reference:"):]
         use_l1 = rest.endswith(":l1")
         path = rest[:-3] if use_l1 else rest
-        self.ref = Reference.load(path)
-        self.ref.check_matches(track, drone, source=path)
-        self.ctl = L1MPC(self.ref, drone, 1, control_dt, tracking, l1=L1Settings() if use_l1 else None)
-        self.mpc = self.ctl.mpc
-        self.t0: float | None = None
-        self.ok = True
-
-    def reset(self) -> None:
-        self.ctl.reset()
-        self.t0, self.ok = None, True
-
-    def act(self, s: VehicleState) -> np.ndarray:
-        if self.t0 is None:
-            self.t0 = s.t
-        x = np.concatenate([s.p, s.q, s.v, s.omega])[None]
-        a, failed = self.ctl.act(x, np.array([s.t - self.t0]))
-        self.ok = failed == 0
-        return a[0]
+        return TrackingController(Reference.load(path), tracking, L1Settings() if use_l1 else None, source=path)
+    return ExportedController(spec, drone=drone)
 
 
 class PolicyRunner:
-    """Uniform ``act(state) -> [c, wx, wy, wz]`` over built-in controllers and exported policies.
+    """Uniform ``act(state) -> [c, wx, wy, wz]`` (physical, body FLU rates) over one ``quadrace.controller``
+    object on one vehicle.
 
-    Keeps the racing target-gate counter the observation needs (advanced with ``Track.crossed``). ``last`` is the
-    exported policy's last ``PolicyOutput`` (its MPC failure flag feeds the safety monitor: ``solver_ok``)."""
+    ``spec``: a ``--policy`` value (``flight_controller``) or a controller object (e.g. the one an evaluation
+    scored). Keeps the racing target-gate counter the observation needs (advanced with ``Task.advance``) and the
+    episode clock (``t`` = 0 at the first state after ``reset``). ``solver_ok``: the last step had no solver
+    failure (the safety monitor's); ``last``: an export's last ``PolicyOutput``; ``exported``: its
+    ``ExportedPolicy`` (None for other controllers). ``control_dt`` (s): the flight's control period."""
 
-    def __init__(self, spec: str, drone: DroneParams, track: Track, tracking=None):
+    def __init__(self, spec: str | Controller, drone: DroneParams, track: Track, tracking=None,
+                 control_dt: float = 0.02):
         """``tracking``: TrackingSettings for a ``reference:`` spec (refused with any other spec)."""
-        from hil.shipped import resolve
+        if isinstance(spec, str):
+            from hil.shipped import resolve
 
-        spec = resolve(spec)  # a shipped policy's name -> its file
-        if tracking is not None and not spec.startswith("reference:"):
-            raise ConfigError(f"{spec}: tracking-MPC settings are for --controller mpc|l1mpc")
-        self.spec, self.track, self.drone = spec, track, drone
-        self.task = make_task(track)
-        self.gate_idx = 0
-        self._p_prev: np.ndarray | None = None
-        self.exported = None
-        self.last = None
-        self._tracking = None
-        if spec == "builtin:gates":
-            self._gates = GateFollower(drone, track)
-        elif spec == "builtin:hover":
-            self._pos = PositionController(drone)
-        elif spec.startswith("reference:"):
-            self._tracking = ReferenceTracker(spec, drone, track, tracking=tracking)
+            spec = resolve(spec)  # a shipped policy's name -> its file
+            self.controller = flight_controller(spec, drone, track, tracking)
         else:
-            from hil.export import load_policy
-
-            self.exported = load_policy(spec, expect_drone=drone)
-            if self.exported.manifest["task"] != track.task:
-                raise ConfigError(f"{spec}: policy task {self.exported.manifest['task']!r} does not match track "
-                                  f"{track.name!r} ({track.task})")
+            if tracking is not None:
+                raise ConfigError("tracking-MPC settings are for --controller mpc|l1mpc")
+            self.controller = spec
+            spec = str(getattr(spec, "path", spec.name))
+        self.spec, self.track, self.drone = spec, track, drone
+        self.world = ControlWorld.for_vehicle(drone, track, control_dt)
+        self.task = self.world.task
+        self.exported = self.controller.policy if isinstance(self.controller, ExportedController) else None
+        if self.exported is not None and self.exported.manifest["task"] != track.task:
+            raise ConfigError(f"{spec}: policy task {self.exported.manifest['task']!r} does not match track "
+                              f"{track.name!r} ({track.task})")
+        self.reset()
 
     def act(self, s: VehicleState) -> np.ndarray:
+        """One control step on the estimate ``s`` -> (4,) [c (m/s^2), wx, wy, wz (rad/s)]."""
         if self._p_prev is not None and bool(self.task.advance(np.array([self.gate_idx]), self._p_prev[None],
                                                                s.p[None])[0]):
             self.gate_idx += 1
         self._p_prev = s.p.copy()
-        if self.spec == "builtin:gates":
-            return self._gates.act(s)
-        if self.spec == "builtin:hover":
-            return self._pos.act(s, self.task.start_centre())
-        if self._tracking is not None:
-            return self._tracking.act(s)
-        self.last = self.exported.step(self._observation(s), self._x0(s))
-        return self.last.action
+        if self._t0 is None:
+            self._t0 = s.t
+        before = self.controller.failures
+        a = self.controller.act(ControlStates.of_vehicle(s.p, s.q, s.v, s.omega, s.t - self._t0, self.gate_idx))[0]
+        self._ok = self.controller.failures == before
+        if self.exported is not None:
+            failed, converged, iters = self.controller.last
+            self.last = PolicyOutput(a, failed=bool(failed[0]), converged=bool(converged[0]), iters=int(iters[0]))
+        return a
 
     @property
     def solver_ok(self) -> bool:
-        if self._tracking is not None:
-            return self._tracking.ok
-        return self.last is None or not self.last.failed
+        return self._ok
 
     def reset(self) -> None:
-        """Start of the policy phase: MPC warm start back to hover (as after an env reset), gate progress and
-        counters cleared."""
+        """Start of the policy phase: the controller reset for one vehicle (an MPC warm start back to hover, as after
+        an env reset), gate progress, clock and counters cleared."""
         self.last = None
-        self.gate_idx, self._p_prev = 0, None
-        if self._tracking is not None:
-            self._tracking.reset()
-        if self.exported is not None:
-            self.exported.reset()
-            self.exported.reset_stats()
+        self.gate_idx, self._p_prev, self._t0, self._ok = 0, None, None, True
+        self.controller.reset(self.world, 1)
 
     @property
     def stats(self) -> dict[str, int]:
-        if self._tracking is not None:
-            return dict(self._tracking.mpc.stats)
-        return dict(self.exported.stats) if self.exported is not None else {}
-
-    def _observation(self, s: VehicleState) -> np.ndarray:
-        R = quat_to_matrix(s.q)[None]
-        return self.task.observation(np.array([self.gate_idx]), s.p[None], R, s.v[None], s.omega[None])[0]
-
-    def _x0(self, s: VehicleState) -> np.ndarray:
-        x = np.concatenate([s.p, s.q, s.v, s.omega])
-        return x[: self.exported.nx]
+        return dict(getattr(self.controller, "stats", {}))

@@ -66,9 +66,9 @@ class Flight:
         self.state_fn, self.on_tick, self.echo = state_fn, on_tick, echo
         self.confirm = confirm
         self.period = 1.0 / cfg.rate_hz
-        mpc = policy.exported.mpc if policy.exported is not None else None
-        if mpc is not None and abs(mpc.dt - self.period) > 1e-9:
-            raise ConfigError(f"{policy.spec}: the policy's MPC was trained with a {mpc.dt} s step, this flight's "
+        dt = policy.controller.control_dt  # the period the controller declares (an AC-MPC export: its MPC step)
+        if dt is not None and abs(dt - self.period) > 1e-9:
+            raise ConfigError(f"{policy.spec}: the policy's MPC was trained with a {dt} s step, this flight's "
                               f"control loop runs at {cfg.rate_hz:g} Hz ({self.period} s)")
         self.env = cfg.envelope or Envelope.for_track(track.box_min, track.box_max, rate_limits=drone.rate_limits)
         self.safety = SafetyMonitor(self.env)

@@ -268,7 +268,7 @@ def _render_replays(replays, track_name: str, out: str, camera: str, fps: float,
 def replay(source: str, out: str, camera: str, fps: float, episodes: int, aero: str | None,
            track_name: str | None, size: str, save_states: str | None) -> None:
     """Render a video of a run (rolls out deterministic episodes), a shipped policy or export (flown in our world
-    through the flight runtime's PolicyRunner; --model, default realistic), a replay file (eval --video
+    by the controller fly flies; --model, default realistic), a replay file (eval --video
     --save-states), a flight log (flight.npz) or PX4's ULog of a flight (px4.ulg, its own estimate): recorded
     states only, no physics drift. Needs MUJOCO_GL=egl on a headless machine."""
     from hil.flight_log import load_recorded

@@ -532,7 +532,7 @@ def test_flight_runtime_flies_a_reference_with_the_tracking_controllers(drone, t
     path = Reference.hover(track, drone).save(tmp_path / "h.npz")
     tracking = settings_from_options(None, model, None, clock)
     runner = PolicyRunner(f"reference:{path}{suffix}", drone, track, tracking=tracking)
-    assert runner._tracking.mpc.settings.model == (model or "rotor")
+    assert runner.controller.mpc.settings.model == (model or "rotor")
     runner.reset()
     env = QuadRaceVectorEnv(track, 1, "nominal", drone, EnvConfig(start_cube=0.6, time_limit=10.0), seed=1)
     env.reset(seed=1)
