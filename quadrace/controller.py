@@ -21,7 +21,7 @@ the world's action ``[c (m/s^2, mass-normalized collective), wx, wy, wz (rad/s, 
 from __future__ import annotations
 
 import dataclasses
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -122,6 +122,7 @@ class ControlStates:
         return ControlStates(self.x[i:i + 1].copy(), self.t[i:i + 1].copy(), self.stage[i:i + 1].copy())
 
 
+@runtime_checkable
 class Controller(Protocol):
     """``reset(world, num)`` before an episode batch; ``act(states (num,), active (num,) bool | None) -> (num, 4)``
     physical [c, wx, wy, wz]; ``active`` None = all drones (inactive drones' actions are not flown)."""
