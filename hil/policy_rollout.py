@@ -1,53 +1,29 @@
-"""An exported or shipped policy flown in our world through the flight runtime's own ``PolicyRunner``: the same
-``act(state)`` call, observation and MPC warm start as on PX4, one drone, deterministic. ``quadrace replay NAME``
-renders these episodes; they also check in closed loop that an export flies as its run does."""
+"""An exported or shipped policy flown in our world: ``ExportedController`` (the object ``fly --policy`` flies
+through ``hil.policy_runner.PolicyRunner``) in the one episode loop (``acmpc.evaluate.fly_episodes``), one drone,
+deterministic. ``quadrace replay NAME`` renders these episodes; they also check in closed loop that an export flies
+as its run does."""
 
 from __future__ import annotations
 
-import numpy as np
-
-from hil.policy_runner import PolicyRunner
-from hil.state import VehicleState
+from hil.exported_controller import ExportedController
 from quadrace.drone import load_drone
 from quadrace.env import QuadRaceVectorEnv
 from quadrace.track import load_track
 
-
-class RunnerController:
-    """The flight runtime's ``PolicyRunner`` (one vehicle) behind the evaluation harness's controller contract
-    (``acmpc.controllers``), so ``acmpc.evaluate.fly_episodes`` (the one episode loop) flies it."""
-
-    name = "runner"
-
-    def __init__(self, runner: PolicyRunner):
-        self.runner, self.failures = runner, 0
-
-    def reset(self, env) -> None:
-        self.runner.reset()
-        self._dt, self._steps, self.failures = env.sim.control_dt, 0, 0
-
-    def act(self, obs: np.ndarray, env, active: np.ndarray) -> np.ndarray:
-        x = env.mpc_state()[0]
-        a = self.runner.act(VehicleState(t=self._steps * self._dt, p=x[:3], q=x[3:7], v=x[7:10], omega=x[10:13]))
-        self._steps += 1
-        self.failures += int(not self.runner.solver_ok)
-        return a[None]
+__all__ = ["ExportedController", "exported_setup", "fly_policy_in_world"]
 
 
 def fly_policy_in_world(spec: str, track: str | None = None, model: str = "realistic", episodes: int = 1,
                         seed: int = 12345, drone: str | None = None) -> tuple[list, str]:
     """(``quadrace.render.Replay`` per episode, the track's name) for ``spec`` (a shipped name or a ``.qpol``)
-    flown through ``PolicyRunner``; ``track`` default: the one the policy was trained on (its manifest)."""
+    flown as ``ExportedController``; ``track`` default: the one the policy was trained on (its manifest)."""
     from acmpc.evaluate import _replays, fly_episodes
-    from hil.export import load_policy
-    from hil.shipped import resolve
     from quadrace.track import track_from_dict
 
-    path = resolve(spec)
-    pol = load_policy(path)
+    ctl = ExportedController(spec, drone=load_drone(drone) if drone else None)
+    pol, path = ctl.policy, ctl.path
     trk = load_track(track) if track else track_from_dict(pol.manifest["track"], source=f"{path}:track")
     drn = load_drone(drone or pol.manifest["drone"]["name"])
-    ctl = RunnerController(PolicyRunner(path, drn, trk))
     env = QuadRaceVectorEnv(trk, 1, model, drn, seed=seed)
     out = []
     for k in range(episodes):
@@ -56,37 +32,6 @@ def fly_policy_in_world(spec: str, track: str | None = None, model: str = "reali
         rep.label = f"{spec} on {model}"
         out.append(rep)
     return out, trk.name
-
-
-class ExportedController:
-    """An export (shipped name or ``.qpol``) behind the evaluation harness's controller contract
-    (``acmpc.controllers``): the file a flight loads, its network, normalization, action map and MPC warm start,
-    stepped batched over the harness's drones (``ExportedPolicy.step_batch``)."""
-
-    name = "export"
-
-    def __init__(self, spec: str):
-        from hil.export import load_policy
-        from hil.shipped import resolve
-
-        self.spec = spec
-        self.path = resolve(spec)
-        self.policy = load_policy(self.path)
-        self.failures = 0
-
-    def reset(self, env) -> None:
-        from quadrace import ConfigError
-
-        if env.track.task != self.policy.manifest["task"]:
-            raise ConfigError(f"{self.spec}: a {self.policy.manifest['task']} policy cannot fly track "
-                              f"{env.track.name!r} ({env.track.task})")
-        self.policy.reset()
-        self.failures = 0
-
-    def act(self, obs: np.ndarray, env, active: np.ndarray) -> np.ndarray:
-        a, failed, _, _ = self.policy.step_batch(obs, env.mpc_state()[:, : self.policy.nx])
-        self.failures += int(failed[active].sum())
-        return a
 
 
 def exported_setup(spec: str, track: str | None = None, aero: str | None = None, start_cube: float | None = None,
