@@ -158,3 +158,29 @@ class FlightTarget(Protocol):
     def send_external_state(self, s: VehicleState) -> None:
         """An external pose + velocity (mocap, world = the target's local frame) for the vehicle's estimator."""
         ...
+
+
+class PumpedWaits:
+    """``wait_mode`` and ``stream_idle`` of the protocol, written once on top of a target's ``clock``, ``pump``,
+    ``send_rates`` and ``mode`` (PX4's ``Offboard`` and the in-process target pump their links the same way)."""
+
+    def wait_mode(self, pred: Callable[[TargetMode], bool], timeout: float,
+                  keep_streaming: float | None = None) -> bool:
+        """Pump until ``pred(mode())`` or ``timeout`` s; ``keep_streaming`` = thrust of zero-rate setpoints sent
+        meanwhile (None: send nothing). True if ``pred`` held."""
+        deadline = self.clock() + timeout
+        while self.clock() < deadline:
+            if keep_streaming is not None:
+                self.send_rates(np.zeros(3), keep_streaming)
+            self.pump(0.02)
+            mode = self.mode()
+            if mode is not None and pred(mode):
+                return True
+        return False
+
+    def stream_idle(self, seconds: float, rate_hz: float = 50.0, thrust: float = 0.0) -> None:
+        """Zero-rate setpoints at ``thrust`` for ``seconds`` (proof of life before arming or OFFBOARD)."""
+        end = self.clock() + seconds
+        while self.clock() < end:
+            self.send_rates(np.zeros(3), thrust)
+            self.pump(1.0 / rate_hz)

@@ -24,7 +24,7 @@ import numpy as np
 
 from hil import frames, px4_msgs
 from hil.flight_log import link_summary
-from hil.flight_target import TargetError, TargetMode
+from hil.flight_target import PumpedWaits, TargetError, TargetMode
 from hil.mavlink_io import MAV, MavLink
 from hil.px4_msgs import Px4Mode
 from hil.state import VehicleState
@@ -107,7 +107,7 @@ class Telemetry:
 MAX_STATUSTEXT, MAX_ECHO = 64, 100_000  # the echo holds ~30 min of 50 Hz setpoints
 
 
-class Offboard:
+class Offboard(PumpedWaits):
     """Client side of PX4 offboard. Call ``pump()`` often (the flight loop does, every tick)."""
 
     def __init__(self, link: MavLink, clock: Callable[[], float] = time.monotonic,
@@ -459,22 +459,3 @@ class Offboard:
                                                           self.target_component))
         self.setpoints_sent += 1
 
-    def stream_idle(self, seconds: float, rate_hz: float = 50.0, thrust: float = 0.0) -> None:
-        """Proof of life before arming/switching (PX4 wants >= ~1 s of setpoints first)."""
-        end = self.clock() + seconds
-        while self.clock() < end:
-            self.send_rates(np.zeros(3), thrust)
-            self.pump(1.0 / rate_hz)
-
-    def wait_mode(self, pred: Callable[[TargetMode], bool], timeout: float,
-                  keep_streaming: float | None = None) -> bool:
-        """Wait until a HEARTBEAT satisfies ``pred``; optionally keep streaming idle setpoints meanwhile."""
-        deadline = self.clock() + timeout
-        while self.clock() < deadline:
-            if keep_streaming is not None:
-                self.send_rates(np.zeros(3), keep_streaming)
-            self.pump(0.02)
-            mode = self.mode()
-            if mode is not None and pred(mode):
-                return True
-        return False

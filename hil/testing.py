@@ -7,13 +7,12 @@ import math
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
 from hil.controllers import PositionController
-from hil.flight_target import TargetError, TargetMode
+from hil.flight_target import PumpedWaits, TargetError, TargetMode
 from hil.mavlink_io import MAV, LinkError, MavLink
 from hil.state import VehicleState
 from quadrace.drone import DroneParams
@@ -329,17 +328,18 @@ def rewrite_policy_file(src, dst, change=None, weights=None, reseal: bool = Fals
     return dst
 
 
-class InProcessTarget:
+class InProcessTarget(PumpedWaits):
     """A second ``hil.flight_target.FlightTarget``: a vehicle and its autopilot in this process, on simulated time
     (``clock``; ``pump(dt)`` advances it), so a whole flight runs in a second with no sockets.
 
     The vehicle: a rigid body whose body rates follow the setpoint with a first-order lag (``rate_tau`` s) and
     whose collective thrust is ``thrust * 4 T_max / m`` along body z (the inverse of ``hil.px4_params``'s map);
     the ground at z = 0 stops it. The autopilot follows the rules the scripted PX4 peers follow: OFFBOARD only after
-    >= ``stream_needed`` s of setpoints, setpoints silent for ``loss_s`` in OFFBOARD -> its own Hold (``COM_OBL_RC_ACT`` 5) or Land, Land
-    disarms ``land_s`` after touchdown, Hold holds position (idle on the ground), no disarm in the air unless
-    forced, arming refused while ``deny_arm`` (with that reason as a status text). Its estimate is the true state
-    at 100 Hz in its local frame (= world) and streams only once asked for (``request_streams``), as PX4's."""
+    >= ``stream_needed`` s of setpoints, setpoints silent for ``loss_s`` in OFFBOARD -> its own Hold
+    (``COM_OBL_RC_ACT`` 5) or Land, Land disarms ``land_s`` after touchdown, Hold holds position (idle on the
+    ground), no disarm in the air unless forced, arming refused while ``deny_arm`` (with that reason as a status
+    text). Its estimate is the true state at 100 Hz in its local frame (= world) and streams only once asked for
+    (``request_streams``), as PX4's."""
 
     DT = 0.0025  # s: physics step (400 Hz, 8 per 50 Hz tick)
     ESTIMATE_PERIOD = 0.01  # s: 100 Hz, what the runtime asks PX4 for
@@ -540,16 +540,6 @@ class InProcessTarget:
         self._set_mode("AUTO_LAND")
         return True
 
-    def wait_mode(self, pred: Callable[[TargetMode], bool], timeout: float,
-                  keep_streaming: float | None = None) -> bool:
-        deadline = self.clock() + timeout
-        while self.clock() < deadline:
-            if keep_streaming is not None:
-                self.send_rates(np.zeros(3), keep_streaming)
-            self.pump(0.02)
-            if pred(self.mode()):
-                return True
-        return False
 
     # ------------------------------------------------------------------ setpoints
     def send_rates(self, rates_flu: np.ndarray, thrust: float) -> None:
@@ -563,12 +553,6 @@ class InProcessTarget:
         self._sp_rates = np.clip(rates, -self.rate_bounds, self.rate_bounds)
         self._sp_thrust = min(max(float(thrust), 0.0), 1.0)
         self._setpoints += 1
-
-    def stream_idle(self, seconds: float, rate_hz: float = 50.0, thrust: float = 0.0) -> None:
-        end = self.clock() + seconds
-        while self.clock() < end:
-            self.send_rates(np.zeros(3), thrust)
-            self.pump(1.0 / rate_hz)
 
     def send_external_state(self, s: VehicleState) -> None:
         self.external_states += 1

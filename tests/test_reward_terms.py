@@ -110,7 +110,8 @@ def test_clearance_term_penalizes_a_pass_near_the_frame_only():
 
 
 @pytest.mark.parametrize("weights,needle", [
-    ({"gates": 5.0}, "unknown weight 'gates' for the racing task (known: progress, rate, gate, clearance, clearance_margin, finish, crash)"),
+    ({"gates": 5.0}, "unknown weight 'gates' for the racing task "
+                     "(known: progress, rate, gate, clearance, clearance_margin, finish, crash)"),
     ({"gate": float("nan")}, "reward weight 'gate' (RacingReward) must be a finite number"),
     ({"rate": "0.01"}, "reward weight 'rate' (RacingReward) must be a finite number"),
     ({"finish": True}, "reward weight 'finish' (RacingReward) must be a finite number"),

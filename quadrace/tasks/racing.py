@@ -38,10 +38,10 @@ class RacingReward(RewardWeights):
     progress: float = 1.0  # per m gained toward the target gate's centre
     rate: float = -0.01  # per rad/s of body rate norm
     gate: float = 10.0  # per gate passed
-    # per m of clearance_margin not kept at a gate pass; a policy flown on an estimator's error (PX4's EKF2:
-    # 0.1-0.25 m at race speed) needs clearance beyond that error in the world where it trains
+    # per m of clearance_margin not kept at a gate pass: a policy flown on an estimator's error needs clearance
+    # beyond that error in the world where it trains
     clearance: float = 0.0
-    clearance_margin: float = 0.5  # m from the opening's edge (the opening's half side is 0.75 m on the shipped tracks)
+    clearance_margin: float = 0.5  # m from the opening's edge
     finish: float = 10.0  # once, on the step that completes the race
     crash: float = -10.0  # a crash step's reward
 
@@ -79,12 +79,16 @@ def step_terms(track: Track, gate_idx: np.ndarray, p_prev: np.ndarray, p: np.nda
     """
     g = track.gate_pos[np.asarray(gate_idx) % track.num_gates]
     progress = np.linalg.norm(g - p_prev, axis=-1) - np.linalg.norm(g - p, axis=-1)
-    passed = track.crossed(gate_idx, p_prev, p)
+    if weights.clearance != 0.0:
+        # one plane hit for both: inside the opening = clearance >= 0 (NaN where it does not cross forward)
+        clear = track.crossing_clearance(gate_idx, p_prev, p)
+        passed = clear >= 0.0
+        shortfall = np.maximum(0.0, weights.clearance_margin - np.where(passed, clear, weights.clearance_margin))
+    else:
+        passed = track.crossed(gate_idx, p_prev, p)
+        shortfall = np.zeros(passed.shape)
     terms = {"progress": weights.progress * progress, "rate": weights.rate * np.linalg.norm(omega, axis=-1),
-             "gate": weights.gate * passed, "clearance": np.zeros(passed.shape)}
-    if weights.clearance != 0.0:  # the crossing geometry only where the term counts: the default reward is unchanged
-        clear = np.nan_to_num(track.crossing_clearance(gate_idx, p_prev, p), nan=weights.clearance_margin)
-        terms["clearance"] = weights.clearance * passed * np.maximum(0.0, weights.clearance_margin - clear)
+             "gate": weights.gate * passed, "clearance": weights.clearance * shortfall}
     return terms, passed
 
 
