@@ -1,6 +1,6 @@
 # The AC-MLP circle estimate recipe (configs/circle_transfer_estimate_mlp.yaml) plus the gate-clearance penalty:
 # every gate pass closer than 0.5 m to the opening's edge (true position) costs 20 per m, so that a policy flown
-# on PX4's estimate (0.1-0.25 m of error at race speed) still passes >= 0.3 m from the frame. Selection every 8
+# on PX4's estimate keeps its distance from the frames (docs/results.md, PX4 SITL). Selection every 8
 # iterations keeps the best policy; the final eval flies it.
 track: circle
 agent: acmlp

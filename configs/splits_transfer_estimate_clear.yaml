@@ -1,6 +1,6 @@
 # The SplitS estimate recipe (configs/splits_transfer_estimate.yaml) plus the gate-clearance penalty: every
 # gate pass closer than 0.5 m to the opening's edge (true position) costs 20 per m, so that a policy flown on PX4's
-# estimate (0.1-0.25 m of error at race speed) still passes >= 0.3 m from the frame.
+# estimate keeps its distance from the frames (docs/results.md, PX4 SITL).
 track: splits
 agent: acmpc
 squash: tanh  # the squashed Gaussian of the shipped SplitS recipe (AC-MPC's default: tanh_clip)

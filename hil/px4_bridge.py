@@ -66,8 +66,8 @@ class SimWorld:
         omega_cmd = self.sim.aero.speed_for_thrust(thrust)
         # one physics step at a time: each step's velocity change resolved in the attitude it was integrated in
         # (MuJoCo's Euler: v += h a(q at the step's start)) is the IMU's delta velocity. The world acceleration
-        # averaged over the lockstep step and resolved in its end attitude read omega x f dt / 2 across the thrust
-        # of a turning vehicle (0.2-0.4 m/s^2 at 5 rad/s, 35 m/s^2: tests/test_hil_bridge.py)
+        # averaged over the lockstep step and resolved in its end attitude reads omega x f dt / 2 across the
+        # thrust of a turning vehicle (tests/test_hil_bridge.py)
         crash, f, h = 0, np.zeros(3), float(self.sim.physics_dt)
         for _ in range(substeps):
             R, v0 = quat_to_matrix(self.sim.qpos[0, 3:7]), self.sim.qvel[0, :3].copy()

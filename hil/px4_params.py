@@ -61,8 +61,7 @@ def px4_params_for(drone: DroneParams, sitl: bool, real: bool = False) -> dict[s
         "NAV_DLL_ACT": 0,
         "COM_OF_LOSS_T": 0.1,
         # offboard loss -> Hold: PX4 stops at height, then the flight loop lands it (Flight._land_once_held).
-        # Land stops while it descends: from 15 m/s on the circle it touched down at 1.7 m/s and crashed, Hold
-        # landed at 0.7 m/s (docs/results.md, PX4 SITL)
+        # Land stops while it descends, and from racing speed it touched down moving (docs/results.md, PX4 SITL)
         "COM_OBL_RC_ACT": 5,
     }
     if not sitl:
