@@ -7,6 +7,8 @@ to the solver's clamped warm start, and the env replaces anything non-finite by 
 view and fly call these same objects (``acmpc.evaluate.fly_episodes`` builds the states from its env,
 ``hil.policy_runner.PolicyRunner`` from the vehicle estimate).
 
+Their names and factories: ``acmpc.controller_registry``.
+
 - ``PolicyController``: a trained AC-MPC / AC-MLP actor, deterministic (the policy mean).
 - ``TrackingController``: the tracking MPC (``acmpc.baselines.tracking_mpc``) on a reference, optionally with
   the L1 element (``acmpc.baselines.l1_adaptive``) on its collective thrust ("l1mpc"). Each drone's reference
@@ -14,6 +16,8 @@ view and fly call these same objects (``acmpc.evaluate.fly_episodes`` builds the
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import torch
@@ -26,9 +30,7 @@ from acmpc.normalizer import RunningMeanStd
 from acmpc.policy import ActionScale, ActorCritic, shift_warm_start, state_size
 from quadrace.controller import Controller, ControlStates, ControlWorld, all_active
 
-CONTROLLERS = ("acmpc", "acmlp", "mpc", "l1mpc")
-MODEL_BASED = ("mpc", "l1mpc")
-__all__ = ["CONTROLLERS", "MODEL_BASED", "Controller", "PolicyController", "TrackingController", "make_controller"]
+__all__ = ["Controller", "PolicyController", "TrackingController", "policy_controller", "tracking_controller"]
 
 
 class PolicyController:
@@ -87,6 +89,15 @@ class TrackingController:
         self.failures = 0
         self.ctl: L1MPC | None = None
 
+    def describe(self) -> dict:
+        """The reference's lap time and the tracking settings flown (an evaluation summary's fields)."""
+        s = self.settings
+        d = {"reference_lap_time": self.ref.meta.get("lap_time"), "mpc_lead": [s.thrust_lead, s.rate_lead],
+             "mpc_model": s.model, "mpc_clock": s.clock, "mpc_coast": s.coast}
+        if self.l1_settings is not None:
+            d["l1"] = dataclasses.asdict(self.l1_settings)
+        return d
+
     @property
     def mpc(self) -> TrackingMPC | None:
         return None if self.ctl is None else self.ctl.mpc
@@ -108,24 +119,24 @@ class TrackingController:
         return a
 
 
-def make_controller(name: str, *, run=None, reference: str | Reference | None = None,
-                    settings: TrackingSettings | None = None, l1: L1Settings | None = None):
-    """``name`` in :data:`CONTROLLERS`: learned ones from ``run`` (a run folder), model-based ones from
-    ``reference`` (a reference file or object). Returns (controller, TrainConfig or None)."""
-    from quadrace import ConfigError
-
-    if name not in CONTROLLERS:
-        raise ConfigError(f"unknown controller '{name}' (known: {', '.join(CONTROLLERS)})")
-    if name in MODEL_BASED:
-        if reference is None:
-            raise ConfigError(f"controller '{name}' needs a reference: --reference ref.npz (quadrace plan TRACK)")
-        ref = reference if isinstance(reference, Reference) else Reference.load(reference)
-        return TrackingController(ref, settings, (l1 or L1Settings()) if name == "l1mpc" else None), None
-    if run is None:
-        raise ConfigError(f"controller '{name}' is a trained policy: give its run folder")
+def policy_controller(name: str, run) -> tuple[PolicyController, object]:
+    """The factory of the learned controllers (``acmpc.controller_registry``): the policy of run folder ``run``,
+    refused when the run trained another agent than ``name``. Returns (controller, its TrainConfig)."""
     from acmpc.build import load_run
+    from quadrace import ConfigError
 
     cfg, agent, norm = load_run(run)
     if cfg.agent != name:
         raise ConfigError(f"{run}: the run is an {cfg.agent} policy, not {name}")
     return PolicyController(cfg, agent, norm), cfg
+
+
+def tracking_controller(name: str, reference: Reference, settings: TrackingSettings | None = None,
+                        l1: L1Settings | None = None, source: str = "reference") -> TrackingController:
+    """The factory of "mpc" (``l1`` refused) and "l1mpc" (``l1``, default ``L1Settings()``) for
+    ``acmpc.controller_registry``."""
+    from quadrace import ConfigError
+
+    if name == "mpc" and l1 is not None:
+        raise ConfigError("L1 settings are for controller 'l1mpc', not 'mpc'")
+    return TrackingController(reference, settings, (l1 or L1Settings()) if name == "l1mpc" else None, source)

@@ -152,11 +152,11 @@ def start_cube_overrides(env_overrides: dict[str, Any] | None, start_cube: float
 def controller_setup(name: str, *, run=None, reference=None, track: str | None = None, aero: str | None = None,
                      start_cube: float | None = None, env_overrides: dict[str, Any] | None = None, tracking=None,
                      l1=None) -> ControllerSetup:
-    """Build controller ``name`` (``acmpc.controllers.make_controller``) and say where it flies: a run's own
-    track and model (or ``track`` / ``aero``), a reference's track on the nominal model."""
-    from acmpc.controllers import make_controller
+    """Build controller ``name`` (``acmpc.controller_registry.build_controller``) and say where it flies: a run's
+    own track and model (or ``track`` / ``aero``), a reference's track on the nominal model."""
+    from acmpc.controller_registry import build_controller
 
-    controller, cfg = make_controller(name, run=run, reference=reference, settings=tracking, l1=l1)
+    controller, cfg = build_controller(name, run=run, reference=reference, settings=tracking, l1=l1)
     overrides = start_cube_overrides(env_overrides, start_cube)
     if cfg is None:
         meta = controller.ref.meta
@@ -220,20 +220,9 @@ def evaluate_controller(name: str, *, run: str | Path | None = None, reference: 
                     "reference": str(reference) if reference is not None else None,
                     "start_cube": overrides.get("start_cube", env.cfg.start_cube), "seed": seed,
                     "wall_s": time.perf_counter() - t0, "chunk": chunk, "ranks": ctx.world})
-    if hasattr(controller, "ref"):
-        summary["reference_lap_time"] = controller.ref.meta.get("lap_time")
-        summary["mpc_lead"] = [controller.settings.thrust_lead, controller.settings.rate_lead]
-        summary["mpc_model"] = controller.settings.model
-        summary["mpc_clock"] = controller.settings.clock
-        summary["mpc_coast"] = controller.settings.coast
-        if controller.l1_settings is not None:
-            summary["l1"] = dataclasses.asdict(controller.l1_settings)
-    if hasattr(controller, "spec"):  # an exported / shipped policy
-        summary["policy"] = controller.spec
-        summary["run"] = summary["run"] or f"policy {controller.spec}"
-    if hasattr(controller, "sb3_model"):  # a Stable-Baselines3 model (acmpc.sb3_policy)
-        summary["sb3_model"], summary["sb3_normalize"] = controller.sb3_model, controller.sb3_normalize
-        summary["run"] = summary["run"] or f"sb3 {controller.sb3_model}"
+    described = dict(controller.describe()) if hasattr(controller, "describe") else {}
+    summary["run"] = summary["run"] or described.pop("run", None)
+    summary.update(described)
     folder = Path(out) if out is not None else (Path(run) if run is not None else None)
     if plots and folder is not None:
         folder.mkdir(parents=True, exist_ok=True)

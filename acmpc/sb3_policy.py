@@ -95,6 +95,9 @@ class SB3Controller:
             raise ConfigError(f"{path}: its action space is {box}, quadrace's is a Box of 4 ([c, wx, wy, wz])")
         self.normalized = bool(np.all(box.low == -1.0) and np.all(box.high == 1.0))
 
+    def describe(self) -> dict[str, str | None]:
+        return {"sb3_model": self.sb3_model, "sb3_normalize": self.sb3_normalize, "run": f"sb3 {self.sb3_model}"}
+
     def reset(self, world, num: int) -> None:
         shape = self.policy.observation_space.shape
         if shape != (world.obs_dim,):

@@ -31,6 +31,9 @@ class ExportedController:
         self.world: ControlWorld | None = None
         self.last: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
+    def describe(self) -> dict[str, str]:
+        return {"policy": self.spec, "run": f"policy {self.spec}"}
+
     @property
     def stats(self) -> dict[str, int]:
         """Steps, MPC failures, unconverged solves and iterations since ``reset`` (``ExportedPolicy.stats``)."""

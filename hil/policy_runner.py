@@ -54,21 +54,20 @@ class BuiltinController:
 
 def flight_controller(spec: str, drone: DroneParams, track: Track, tracking=None) -> Controller:
     """The contract object of a ``--policy`` value (resolved: ``hil.shipped.resolve``): ``builtin:gates`` /
-    ``builtin:hover``, ``reference:PATH`` (tracking MPC) / ``reference:PATH:l1`` (L1-MPC; ``tracking``: the
-    tracking MPC's ``TrackingSettings``, None: its defaults), else an export's file."""
+    ``builtin:hover``, ``reference:PATH`` (tracking MPC) / ``reference:PATH:NAME`` (NAME: a controller of
+    ``acmpc.controller_registry`` built from a reference, e.g. l1mpc; ``tracking``: the tracking MPC's
+    ``TrackingSettings``, None: its defaults), else an export's file."""
     if tracking is not None and not spec.startswith("reference:"):
         raise ConfigError(f"{spec}: tracking-MPC settings are for --controller mpc|l1mpc")
     if spec in BUILTINS:
         return BuiltinController(spec, drone, track)
     if spec.startswith("reference:"):
-        from acmpc.baselines.l1_adaptive import L1Settings
-        from acmpc.baselines.reference import Reference
-        from acmpc.controllers import TrackingController
+        from acmpc.controller_registry import build_controller, controller_names
 
-        rest = spec[len("reference:"):]
-        use_l1 = rest.endswith(":l1")
-        path = rest[:-3] if use_l1 else rest
-        return TrackingController(Reference.load(path), tracking, L1Settings() if use_l1 else None, source=path)
+        path, _, name = spec[len("reference:"):].rpartition(":")
+        if name not in controller_names("reference"):  # no NAME: the path's own last part
+            path, name = spec[len("reference:"):], "mpc"
+        return build_controller(name, reference=path, settings=tracking)[0]
     return ExportedController(spec, drone=drone)
 
 

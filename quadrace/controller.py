@@ -125,7 +125,9 @@ class ControlStates:
 @runtime_checkable
 class Controller(Protocol):
     """``reset(world, num)`` before an episode batch; ``act(states (num,), active (num,) bool | None) -> (num, 4)``
-    physical [c, wx, wy, wz]; ``active`` None = all drones (inactive drones' actions are not flown)."""
+    physical [c, wx, wy, wz]; ``active`` None = all drones (inactive drones' actions are not flown).
+    Optional: ``describe() -> dict``, what an evaluation summary records about the controller (its settings, its
+    file; key "run": the name the summary gives the run when no run folder flew)."""
 
     name: str
     failures: int

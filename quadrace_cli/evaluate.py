@@ -10,6 +10,7 @@ from pathlib import Path
 
 import click
 
+from acmpc.controller_registry import controller_help, controller_names
 from acmpc.mpc_models import MODELS
 from quadrace import ConfigError
 from quadrace.command_support import (
@@ -55,9 +56,8 @@ def tracking_mpc_options(f):
 
 @click.command("eval")
 @click.argument("run", required=False)
-@click.option("--controller", type=click.Choice(["acmpc", "acmlp", "mpc", "l1mpc"]), default=None,
-              help="which controller flies: a trained run (acmpc/acmlp, default: the run's) or a model-based "
-              "baseline on --reference (mpc: tracking MPC, l1mpc: tracking MPC + L1 adaptive thrust)")
+@click.option("--controller", type=click.Choice(controller_names()), default=None,
+              help="which controller flies (default: the run's): " + controller_help())
 @click.option("--reference", default=None, help="mpc/l1mpc: the reference to track (quadrace plan TRACK --out F)")
 @click.option("--policy", default=None, help="a shipped policy's name or an export (.qpol) instead of a run: the "
               "file a flight loads, flown batched in our world (--model default realistic)")
@@ -206,7 +206,8 @@ def _eval_controller(run, controller, reference, start_cube, chunk, out_dir, gus
         from acmpc.checkpoint import load_checkpoint
 
         controller = load_checkpoint(run)["config"].get("agent", "acmpc")  # TrainConfig.agent default
-    if tracking is not None and controller not in ("mpc", "l1mpc"):
+    by_reference = controller in controller_names("reference")
+    if tracking is not None and not by_reference:
         raise ConfigError(f"--mpc-lead / --mpc-model / --mpc-thrust-fraction are for --controller mpc|l1mpc, not "
                           f"{controller}")
     l1 = None
@@ -216,7 +217,7 @@ def _eval_controller(run, controller, reference, start_cube, chunk, out_dir, gus
         from acmpc.baselines.l1_adaptive import L1Settings
 
         l1 = L1Settings(unmatched_ff=True)
-    if controller in ("mpc", "l1mpc") and run is not None:
+    if by_reference and run is not None:
         raise ConfigError(f"--controller {controller} flies a reference, not a run: drop '{run}'")
     from acmpc.distributed import init_from_env, shutdown
 
@@ -310,8 +311,8 @@ def replay(source: str, out: str, camera: str, fps: float, episodes: int, aero: 
 @click.option("--track", "track_name", default=None, help="the track [circle; with --policy: the run's]")
 @click.option("--policy", "run", default=None, help="a run folder, a shipped policy's name or an export (.qpol): "
               "it flies live (keys: docs in --help)")
-@click.option("--controller", type=click.Choice(["acmpc", "acmlp", "mpc", "l1mpc"]), default=None,
-              help="which controller flies (default: the run's; mpc/l1mpc need --reference)")
+@click.option("--controller", type=click.Choice(controller_names()), default=None,
+              help="which controller flies (default: the run's): " + controller_help())
 @click.option("--reference", default=None, help="mpc/l1mpc: the reference to track (quadrace plan TRACK --out F)")
 @click.option("--model", "aero", type=AERO_CHOICE, default=None, help="simulator [the run's / nominal]")
 @click.option("--seed", type=click.IntRange(0, 2**32 - 1), default=0, show_default=True,

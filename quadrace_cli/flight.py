@@ -8,6 +8,7 @@ from pathlib import Path
 
 import click
 
+from acmpc.controller_registry import controller_help, controller_names
 from hil.fly_args import FlyArgs
 from quadrace import ConfigError
 from quadrace.command_support import FiniteFloatRange, OutFile, OutFolder, dataclass_options, friendly_errors
@@ -54,8 +55,8 @@ def export_cmd(run: str, out: str, card: bool) -> None:
 
 @click.command()
 @fly_options("hil", "policy")
-@click.option("--controller", type=click.Choice(["mpc", "l1mpc"]), default=None,
-              help="fly a model-based baseline on --reference instead of --policy (tracking MPC / L1-MPC)")
+@click.option("--controller", type=click.Choice(controller_names("reference")), default=None,
+              help="fly a model-based baseline on --reference instead of --policy: " + controller_help("reference"))
 @click.option("--reference", default=None, help="with --controller: the reference (quadrace plan TRACK --out F)")
 @tracking_mpc_options
 @fly_options("track", "drone", "connect", "mocap", "state_source", "px4_build", "model", "laps", "max_tilt_deg",
@@ -80,7 +81,7 @@ def fly(controller: str | None, reference: str | None, tracking, restore: bool, 
         raise ConfigError("--controller mpc|l1mpc and --reference go together")
     policy = fields.pop("policy")
     if controller is not None:
-        policy = f"reference:{reference}" + (":l1" if controller == "l1mpc" else "")
+        policy = f"reference:{reference}:{controller}"
     elif tracking is not None:
         raise ConfigError("--mpc-model / --mpc-lead / --mpc-thrust-fraction / --mpc-clock / --mpc-coast need "
                           "--controller mpc|l1mpc")

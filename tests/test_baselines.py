@@ -518,9 +518,9 @@ def test_tracking_mpc_solves_only_the_active_drones_and_gives_them_the_same_comm
     assert part_mpc.stats["steps"] == 1
 
 
-@pytest.mark.parametrize("suffix, model, clock", [("", None, None), (":l1", None, None), ("", "ctbr_loop", None),
-                                                 (":l1", "ctbr_loop", None), ("", None, "progress"),
-                                                 (":l1", "ctbr_lag", None)])
+@pytest.mark.parametrize("suffix, model, clock", [("", None, None), (":l1mpc", None, None), ("", "ctbr_loop", None),
+                                                 (":l1mpc", "ctbr_loop", None), ("", None, "progress"),
+                                                 (":l1mpc", "ctbr_lag", None)])
 def test_flight_runtime_flies_a_reference_with_the_tracking_controllers(drone, tmp_path, suffix, model, clock):
     """quadrace fly --controller mpc|l1mpc --reference F [--mpc-model M]: the same controllers behind the HIL
     runtime's act(state)."""

@@ -46,14 +46,14 @@ def test_a_vehicle_world_and_one_vehicle_states_match_the_env():
 
 def test_every_flight_and_eval_controller_declares_the_contract(tmp_path):
     from acmpc.baselines.reference import Reference
-    from acmpc.controllers import make_controller
+    from acmpc.controller_registry import build_controller
     from hil.policy_runner import flight_controller
     from hil.shipped import shipped
     from quadrace.controller import INPUTS, Controller
 
     drone, hover = load_drone("4s"), load_track("hover")
     ref = Reference.hover(hover, drone, duration=2.0).save(tmp_path / "h.npz")
-    ctls = [make_controller("mpc", reference=str(ref))[0], make_controller("l1mpc", reference=str(ref))[0],
+    ctls = [build_controller("mpc", reference=str(ref))[0], build_controller("l1mpc", reference=str(ref))[0],
             flight_controller("builtin:gates", drone, load_track("circle")),
             flight_controller("builtin:hover", drone, hover)]
     ctls += [flight_controller(str(path), drone, load_track("circle")) for path in list(shipped().values())[:1]]

@@ -69,11 +69,11 @@ def test_fly_flies_the_export_eval_scored_with_the_same_actions(name):
 @pytest.mark.parametrize("name", ["mpc", "l1mpc"])
 def test_fly_flies_the_tracking_controller_eval_scored_with_the_same_actions(name, tmp_path):
     from acmpc.baselines.reference import Reference
-    from acmpc.controllers import make_controller
+    from acmpc.controller_registry import build_controller
 
     drone, track = load_drone("4s"), load_track("hover")
     ref = Reference.hover(track, drone, duration=2.0)
-    ctl, _ = make_controller(name, reference=ref)
+    ctl, _ = build_controller(name, reference=ref)
     env = QuadRaceVectorEnv(track, 1, "nominal", drone, EnvConfig(start_cube=0.6, time_limit=1.0), seed=5)
     evald, flown, _, _ = _fly_then_replay_in_flight(ctl, env, drone, track)
     assert np.array_equal(evald, flown) and np.all(np.isfinite(flown))

@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from acmpc.checkpoint import atomic_write_text
+from acmpc.controller_registry import controller_spec
 from acmpc.studies.cells import check_runs, open_study, reusable, run_label, run_lists, save
 from quadrace import ConfigError
 
@@ -196,7 +197,7 @@ def _run_nominal(out, runs: dict[tuple[str, str], str], episodes, start_cube, th
                 continue
             track = "vertical" if setting.startswith("vertical") else "horizontal"
             overrides = {"disturbances": [gust_disturbance()]} if setting == "vertical_wind" else None
-            if ctl in ("mpc", "l1mpc"):
+            if controller_spec(ctl).source == "reference":
                 kw = {"reference": refs[track][0], "tracking": tracking, "l1": l1 if ctl == "l1mpc" else None}
             else:
                 run = runs.get((ctl, track))
@@ -287,7 +288,7 @@ def _run_paper(out, lists: dict[tuple[str, str], list[str]], episodes, start_cub
             track = "vertical" if setting.startswith("vertical") else "horizontal"
             direction = setting.removeprefix("vertical_gust") if "gust" in setting else None
             overrides = {"disturbances": [gust_disturbance(direction)]} if direction else None
-            if ctl in ("mpc", "l1mpc"):
+            if controller_spec(ctl).source == "reference":
                 jobs = [(f"{ctl}/{setting}", {"reference": refs[track][0], "tracking": tracking,
                                               "l1": l1 if ctl == "l1mpc" else None}, {})]
             else:
