@@ -19,6 +19,8 @@ import importlib
 from dataclasses import dataclass
 from typing import Any
 
+import click
+
 from quadrace import ConfigError
 
 SOURCES = ("run", "reference")
@@ -61,6 +63,23 @@ def controller_spec(name: str) -> ControllerSpec:
     if name not in CONTROLLERS:
         raise ConfigError(f"unknown controller '{name}' (known: {', '.join(CONTROLLERS)})")
     return CONTROLLERS[name]
+
+
+class ControllerChoice(click.Choice):
+    """A ``--controller`` option's type: the registered names (of ``source``), read when a value is checked, so a
+    controller registered after the CLI was imported is a choice too."""
+
+    def __init__(self, source: str | None = None):
+        self.source = source
+        super().__init__(controller_names(source))
+
+    @property
+    def choices(self) -> tuple[str, ...]:
+        return controller_names(self.source)
+
+    @choices.setter
+    def choices(self, value) -> None:  # click.Choice.__init__ sets it; the registry is the truth
+        pass
 
 
 def controller_help(source: str | None = None) -> str:

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import click
 
-from acmpc.controller_registry import controller_help, controller_names
+from acmpc.controller_registry import ControllerChoice, controller_help
 from quadrace.command_support import FiniteFloatRange, argv_from_params, friendly_errors, int_list
 from quadrace_cli.evaluate import tracking_mpc_options
 
@@ -69,7 +69,7 @@ def bench_mpc_accuracy(model: str, horizons: str, batch: int, max_iter: int | No
 
 @click.command("tracking")
 @click.option("--reference", default=None, help="reference file (quadrace plan) [a hover reference on 'hover']")
-@click.option("--controller", type=click.Choice(controller_names("reference")), default="mpc", show_default=True,
+@click.option("--controller", type=ControllerChoice("reference"), default="mpc", show_default=True,
               help=controller_help("reference"))
 @click.option("--batches", default="1,64,1024", show_default=True, help="drones flown together")
 @click.option("--json", "as_json", is_flag=True)

@@ -5,20 +5,20 @@ from __future__ import annotations
 
 import functools
 import json
-import os
 from pathlib import Path
 
 import click
 
-from acmpc.controller_registry import controller_help, controller_names
+from acmpc.controller_registry import ControllerChoice, controller_help
+from acmpc.eval_args import CAMERAS, EvalArgs
 from acmpc.mpc_models import MODELS
 from quadrace import ConfigError
 from quadrace.command_support import (
     AERO_CHOICE,
     FiniteFloatRange,
     OutFile,
-    OutFolder,
     argv_from_params,
+    dataclass_options,
     friendly_errors,
 )
 
@@ -56,110 +56,41 @@ def tracking_mpc_options(f):
 
 @click.command("eval")
 @click.argument("run", required=False)
-@click.option("--controller", type=click.Choice(controller_names()), default=None,
-              help="which controller flies (default: the run's): " + controller_help())
-@click.option("--reference", default=None, help="mpc/l1mpc: the reference to track (quadrace plan TRACK --out F)")
-@click.option("--policy", default=None, help="a shipped policy's name or an export (.qpol) instead of a run: the "
-              "file a flight loads, flown batched in our world (--model default realistic)")
-@click.option("--sb3", default=None, help="a Stable-Baselines3 model (.zip, model.save) instead of a run, flown on "
-              "--track (required) on the same starts and metrics (--model default nominal); a run argument ending "
-              "in .zip is the same")
-@click.option("--sb3-normalize", default=None, help="--sb3: the VecNormalize statistics it was trained with "
-              "(VecNormalize.save's .pkl), so it sees observations as in training")
-@click.option("--start-cube", type=FiniteFloatRange(0.0, 1000.0), default=None,
-              help="side (m) of the start-position cube [the run's / 1]")
-@click.option("--chunk", type=click.IntRange(1, 100_000), default=1024, show_default=True,
-              help="--controller: drones flown together (10,000 episodes run as ceil(10,000 / chunk) batches)")
-@click.option("--out", "out_dir", type=OutFolder(), default=None,
-              help="--controller: folder for plots and eval.json [the run's]")
-@click.option("--pos-drift", "pos_drift", type=FiniteFloatRange(0.0, 1.0), default=None,
-              help="--controller / --policy: an estimator's correlated position error on what the policy sees (std "
-                   "per axis, m; 0.3 s correlation), e.g. 0.1 for PX4's EKF2 at race speed (docs/hil.md)")
-@click.option("--gust", default=None, help="--controller: a world-frame force region 'FX,FY,FZ@ZMIN:ZMAX' (N, m) on "
-              "every drone, e.g. the paper's vertical-track gust '11.5,0,0@8:10'")
+@dataclass_options(EvalArgs, ("controller", "reference", "policy", "sb3", "sb3_normalize", "start_cube", "chunk",
+                              "out_dir", "pos_drift", "gust"))
 @tracking_mpc_options
-@click.option("--l1-unmatched-ff", is_flag=True, help="l1mpc: mode B, also feed the L1 element's unmatched (sideways) "
-              "disturbance estimate into the MPC's prediction (docs/baselines.md) [mode A: thrust channel only]")
-@click.option("--track", default=None, help="evaluate on another track (same task type)")
-@click.option("--episodes", type=click.IntRange(1, 1_000_000), default=64, show_default=True)
-@click.option("--model", "aero", type=AERO_CHOICE, default=None, help="simulator [the run's]")
-@click.option("--seed", type=click.IntRange(0, 2**32 - 1), default=12345, show_default=True)
-@click.option("--video", type=OutFile("eval.mp4"), default=None,
-              help="also render the first --video-episodes episodes to this .mp4/.gif")
-@click.option("--video-episodes", type=click.IntRange(1, 64), default=2, show_default=True)
-@click.option("--camera", type=click.Choice(["chase", "top", "fpv", "gate"]), default="chase", show_default=True)
-@click.option("--fps", type=float, default=50.0, show_default=True, help="video frame rate")
-@click.option("--matrix", is_flag=True, help="transfer matrix: the same starts on nominal, realistic, realistic + "
-              "40 ms latency, + PX4's rate loop, + PX4's estimator error, and plants drawn from --profile; writes "
-              "eval_matrix.json / .png")
-@click.option("--profile", default=None,
-              help="randomization profile of the matrix (assets/randomization/<name>.yaml or a path) "
-                   "[default: the run's training profile, else transfer]")
-@click.option("--nproc", type=int, default=1, show_default=True,
-              help="ranks flying the --chunk batches in parallel (torchrun, Gloo; same result as one process); "
-                   "implies the chunked controller evaluation")
-@click.option("--json", "as_json", is_flag=True)
+@dataclass_options(EvalArgs, ("l1_unmatched_ff", "track", "episodes", "aero", "seed", "video", "video_episodes",
+                              "camera", "fps", "matrix", "profile", "nproc", "as_json"))
 @friendly_errors
-def eval_cmd(run: str | None, controller: str | None, reference: str | None, policy: str | None,
-             sb3: str | None, sb3_normalize: str | None, start_cube: float | None, chunk: int,
-             out_dir: str | None, pos_drift: float | None, gust: str | None, tracking, l1_unmatched_ff: bool,
-             track: str | None,
-             episodes: int,
-             aero: str | None, seed: int, video: str | None, video_episodes: int, camera: str, fps: float,
-             matrix: bool, profile: str | None,
-             nproc: int, as_json: bool) -> None:
+def eval_cmd(run: str | None, tracking, **fields) -> None:
     """Deterministic evaluation of a run (or of a model-based baseline, --controller mpc|l1mpc --reference F, an
     export --policy, a Stable-Baselines3 model --sb3 M.zip --track T): success rate, lap time, speed, gates,
     crashes, smoothness, plots."""
     from acmpc.evaluate import evaluate, format_summary
     from acmpc.transfer_matrix import evaluate_matrix, format_matrix
 
-    if episodes < 1:
-        raise ConfigError(f"--episodes must be >= 1, got {episodes}")
-    if nproc != 1:
+    args = EvalArgs(**fields, run=run, tracking=tracking)
+    args.validate()
+    if args.nproc != 1:
         import sys
-
-        if video or matrix:
-            raise ConfigError("--nproc flies the chunked evaluation; --video and --matrix run in one process")
 
         from acmpc.launch import launch_ranks
 
-        sys.exit(launch_ranks(nproc, 0, None, argv_from_params(click.get_current_context(), skip=("nproc",)),
+        sys.exit(launch_ranks(args.nproc, 0, None, argv_from_params(click.get_current_context(), skip=("nproc",)),
                               command="eval"))
-    distributed = "LOCAL_RANK" in os.environ  # a torchrun rank of `eval --nproc N`
-    if sb3 is None and run is not None and run.lower().endswith(".zip"):  # a run folder is never a .zip
-        sb3, run = run, None
-    if sb3_normalize is not None and sb3 is None:
-        raise ConfigError("--sb3-normalize is for --sb3 MODEL.zip")
-    if sb3 is not None:
-        if run is not None or controller is not None or reference is not None or policy is not None:
-            raise ConfigError("--sb3 flies a Stable-Baselines3 model: drop the run folder / --controller / "
-                              "--reference / --policy")
-    if policy is not None:
-        if run is not None or controller is not None or reference is not None:
-            raise ConfigError("--policy flies an export: drop the run folder / --controller / --reference")
-    if distributed or controller is not None or reference is not None or start_cube is not None or gust is not None \
-            or pos_drift is not None \
-            or policy is not None or sb3 is not None:
-        _eval_controller(run, controller, reference, start_cube, chunk, out_dir, gust, track, episodes, aero, seed,
-                         video, matrix, as_json, policy, tracking, l1_unmatched_ff, pos_drift, sb3, sb3_normalize)
+    if args.chunked:
+        _eval_controller(args)
         return
-    if tracking is not None or l1_unmatched_ff:
-        raise ConfigError("--mpc-lead / --mpc-model / --mpc-thrust-fraction / --mpc-clock / --mpc-coast / "
-                          "--l1-unmatched-ff are for --controller mpc|l1mpc")
-    if run is None:
-        raise ConfigError("give a run folder, or --controller mpc|l1mpc --reference ref.npz")
-    if matrix:
-        if track or aero:
-            raise ConfigError("--matrix chooses the models itself and uses the run's track; drop --track/--model")
-        r = evaluate_matrix(run, profile, episodes=episodes, seed=seed)
-        click.echo(json.dumps(r, default=str) if as_json else format_matrix(r))
+    if args.matrix:
+        r = evaluate_matrix(args.run, args.profile, episodes=args.episodes, seed=args.seed)
+        click.echo(json.dumps(r, default=str) if args.as_json else format_matrix(r))
         return
-    s = evaluate(run, track=track, episodes=episodes, aero=aero, seed=seed, record=video_episodes if video else 0)
+    s = evaluate(args.run, track=args.track, episodes=args.episodes, aero=args.aero, seed=args.seed,
+                 record=args.video_episodes if args.video else 0)
     replays = s.pop("replays", None)
-    if video:
-        s["video"] = _render_replays(replays, s["track"], video, camera, fps)
-    click.echo(json.dumps(s) if as_json else format_summary(s))
+    if args.video:
+        s["video"] = _render_replays(replays, s["track"], args.video, args.camera, args.fps)
+    click.echo(json.dumps(s) if args.as_json else format_summary(s))
 
 
 def parse_gust(text: str):
@@ -179,64 +110,52 @@ def parse_gust(text: str):
     return RegionForce(force=force, box_min=(-math.inf, -math.inf, zmin), box_max=(math.inf, math.inf, zmax))
 
 
-def _eval_controller(run, controller, reference, start_cube, chunk, out_dir, gust, track, episodes, aero, seed,
-                     video, matrix, as_json, policy=None, tracking=None, l1_unmatched_ff=False,
-                     pos_drift=None, sb3=None, sb3_normalize=None) -> None:
+def _eval_controller(args: EvalArgs) -> None:
+    """The chunked evaluation of any controller (``acmpc.evaluate.evaluate_controller``); ``args`` validated."""
     from acmpc.checkpoint import atomic_write_text
     from acmpc.evaluate import evaluate_controller, format_summary
 
-    if video or matrix:
-        raise ConfigError("--video and --matrix work on a run folder alone (without --controller/--reference/"
-                          "--start-cube)")
-    overrides = {"disturbances": [parse_gust(gust)]} if gust else None
-    if pos_drift is not None:
-        overrides = (overrides or {}) | {"pos_drift_range": (pos_drift, pos_drift)}
-    setup = None
-    if policy is not None:
+    overrides = {"disturbances": [parse_gust(args.gust)]} if args.gust else None
+    if args.pos_drift is not None:
+        overrides = (overrides or {}) | {"pos_drift_range": (args.pos_drift, args.pos_drift)}
+    setup, controller, run = None, args.controller, args.run
+    if args.policy is not None:
         from hil.policy_rollout import exported_setup
 
-        setup, controller = exported_setup(policy, track, aero, start_cube, overrides), "export"
-    if sb3 is not None:
+        setup, controller = exported_setup(args.policy, args.track, args.aero, args.start_cube, overrides), "export"
+    if args.sb3 is not None:
         from acmpc.sb3_policy import sb3_setup
 
-        setup, controller = sb3_setup(sb3, track, aero, start_cube, overrides, sb3_normalize), "sb3"
-    if controller is None:
-        if run is None:
-            raise ConfigError("--reference needs --controller mpc or l1mpc")
+        setup, controller = sb3_setup(args.sb3, args.track, args.aero, args.start_cube, overrides,
+                                      args.sb3_normalize), "sb3"
+    if controller is None:  # a run: its own agent
         from acmpc.checkpoint import load_checkpoint
 
         controller = load_checkpoint(run)["config"].get("agent", "acmpc")  # TrainConfig.agent default
-    by_reference = controller in controller_names("reference")
-    if tracking is not None and not by_reference:
-        raise ConfigError(f"--mpc-lead / --mpc-model / --mpc-thrust-fraction are for --controller mpc|l1mpc, not "
-                          f"{controller}")
     l1 = None
-    if l1_unmatched_ff:
-        if controller != "l1mpc":
-            raise ConfigError(f"--l1-unmatched-ff is for --controller l1mpc, not {controller}")
+    if args.l1_unmatched_ff:
         from acmpc.baselines.l1_adaptive import L1Settings
 
         l1 = L1Settings(unmatched_ff=True)
-    if by_reference and run is not None:
-        raise ConfigError(f"--controller {controller} flies a reference, not a run: drop '{run}'")
     from acmpc.distributed import init_from_env, shutdown
 
     ctx = init_from_env()
-    s = evaluate_controller(controller, run=run, reference=reference, track=track, episodes=episodes, aero=aero,
-                            seed=seed, start_cube=start_cube, chunk=chunk, out=out_dir, progress=not as_json,
-                            env_overrides=overrides, ctx=ctx, setup=setup, tracking=tracking, l1=l1)
+    s = evaluate_controller(controller, run=run, reference=args.reference, track=args.track, episodes=args.episodes,
+                            aero=args.aero, seed=args.seed, start_cube=args.start_cube, chunk=args.chunk,
+                            out=args.out_dir, progress=not args.as_json, env_overrides=overrides, ctx=ctx,
+                            setup=setup, tracking=args.tracking, l1=l1)
     shutdown(ctx)
     if s is None:  # a rank other than 0: its chunks went to rank 0
         return
-    if gust:
-        s["gust"] = gust
-    folder = Path(out_dir) if out_dir else (Path(run) if run else None)
+    if args.gust:
+        s["gust"] = args.gust
+    folder = Path(args.out_dir) if args.out_dir else (Path(run) if run else None)
     if folder is not None:
         atomic_write_text(folder / f"eval_{controller}.json", json.dumps(s, indent=1, default=str))
-    if as_json:
+    if args.as_json:
         click.echo(json.dumps(s, default=str))
         return
-    s["run"] = run or reference or policy or sb3
+    s["run"] = run or args.reference or args.policy or args.sb3
     click.echo(format_summary(s))
     click.echo(f"  controller     {controller}: {s['controller_ms_per_step']:.2f} ms per control step for "
                f"{s['batch_size']} drones; {s['wall_s']:.1f} s in all (start cube {s['start_cube']} m)")
@@ -256,7 +175,7 @@ def _render_replays(replays, track_name: str, out: str, camera: str, fps: float,
 @click.command()
 @click.argument("source")
 @click.option("--out", type=OutFile("replay.mp4"), required=True, help="video file: .mp4 (imageio-ffmpeg) or .gif")
-@click.option("--camera", type=click.Choice(["chase", "top", "fpv", "gate"]), default="chase", show_default=True)
+@click.option("--camera", type=click.Choice(CAMERAS), default="chase", show_default=True)
 @click.option("--fps", type=FiniteFloatRange(0.0, 1000.0, min_open=True), default=50.0, show_default=True)
 @click.option("--episodes", type=click.IntRange(1, 64), default=1, show_default=True,
               help="run folders: deterministic episodes to roll out and show one after another")
@@ -311,7 +230,7 @@ def replay(source: str, out: str, camera: str, fps: float, episodes: int, aero: 
 @click.option("--track", "track_name", default=None, help="the track [circle; with --policy: the run's]")
 @click.option("--policy", "run", default=None, help="a run folder, a shipped policy's name or an export (.qpol): "
               "it flies live (keys: docs in --help)")
-@click.option("--controller", type=click.Choice(controller_names()), default=None,
+@click.option("--controller", type=ControllerChoice(), default=None,
               help="which controller flies (default: the run's): " + controller_help())
 @click.option("--reference", default=None, help="mpc/l1mpc: the reference to track (quadrace plan TRACK --out F)")
 @click.option("--model", "aero", type=AERO_CHOICE, default=None, help="simulator [the run's / nominal]")

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import click
 
-from acmpc.controller_registry import controller_help, controller_names
+from acmpc.controller_registry import ControllerChoice, controller_help
 from hil.fly_args import FlyArgs
 from quadrace import ConfigError
 from quadrace.command_support import FiniteFloatRange, OutFile, OutFolder, dataclass_options, friendly_errors
@@ -55,7 +55,7 @@ def export_cmd(run: str, out: str, card: bool) -> None:
 
 @click.command()
 @fly_options("hil", "policy")
-@click.option("--controller", type=click.Choice(controller_names("reference")), default=None,
+@click.option("--controller", type=ControllerChoice("reference"), default=None,
               help="fly a model-based baseline on --reference instead of --policy: " + controller_help("reference"))
 @click.option("--reference", default=None, help="with --controller: the reference (quadrace plan TRACK --out F)")
 @tracking_mpc_options

@@ -64,25 +64,20 @@ def hover_factory(name, reference, settings=None, l1=None, source="reference"):
 
 
 def test_a_registered_controller_is_a_choice_of_eval_and_flies(monkeypatch, tmp_path):
-    """One register call: `quadrace eval --controller NAME` accepts and flies it (the CLI builds its choices
-    when the command module is imported, so the module is re-imported here)."""
-    import importlib
-
+    """One register call: `quadrace eval --controller NAME` accepts and flies it, even registered after the CLI
+    was imported (the choices are read from the registry when checked)."""
     from acmpc.baselines.reference import Reference
     from quadrace.drone import load_drone
     from quadrace.track import load_track
+    from quadrace_cli.main import main
 
     monkeypatch.setattr(reg, "CONTROLLERS", dict(reg.CONTROLLERS))
     reg.register("hover_test", "reference", f"{__name__}:hover_factory", "hover thrust, no rates")
     ref = Reference.hover(load_track("hover"), load_drone("4s"), duration=1.0).save(tmp_path / "h.npz")
-    import quadrace_cli.evaluate as ev
-
-    ev = importlib.reload(ev)
-    try:
-        r = CliRunner().invoke(ev.eval_cmd, ["--controller", "hover_test", "--reference", str(ref), "--episodes", "2",
-                                             "--out", str(tmp_path / "o"), "--json"])
-        assert r.exit_code == 0, r.output
-        assert '"success_rate"' in r.output and (tmp_path / "o" / "eval_hover_test.json").exists()
-    finally:
-        monkeypatch.undo()
-        importlib.reload(ev)
+    r = CliRunner().invoke(main, ["eval", "--controller", "hover_test", "--reference", str(ref), "--episodes", "2",
+                                  "--out", str(tmp_path / "o"), "--json"])
+    assert r.exit_code == 0, r.output
+    assert '"success_rate"' in r.output and (tmp_path / "o" / "eval_hover_test.json").exists()
+    monkeypatch.undo()
+    r = CliRunner().invoke(main, ["eval", "--controller", "hover_test", "--reference", str(ref)])
+    assert r.exit_code == 2 and "'hover_test' is not one of" in r.output, r.output
