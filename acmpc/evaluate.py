@@ -81,14 +81,16 @@ def fly_episodes(env, controller, seed: int, record: int = 0, starts: np.ndarray
     """The one evaluation loop: reset ``env`` (``seed``; ``starts`` (E, 13) overrides the drawn initial states),
     fly ``controller`` (a ``quadrace.controller.Controller``: ``acmpc.controllers``, an export, an SB3 model) on
     the env's ``ControlStates`` until every drone's episode has ended (no autoreset counted)."""
-    from quadrace.controller import ControlStates, ControlWorld
+    from quadrace.controller import ControlStates, ControlWorld, check_controller
 
     E = env.num_envs
     env.reset(seed=seed)
     if starts is not None:
         env.place(starts)
     x_start = env.mpc_state().copy()
-    controller.reset(ControlWorld.of_env(env), E)
+    world = ControlWorld.of_env(env)
+    check_controller(controller, world)
+    controller.reset(world, E)
     active = np.ones(E, dtype=bool)
     result = {k: np.zeros(E) for k in ("return", "length", "success", "gates", "crash")}
     final_p, final_v = np.zeros((E, 3)), np.zeros((E, 3))

@@ -139,6 +139,27 @@ class Controller(Protocol):
     def act(self, states: ControlStates, active: np.ndarray | None = None) -> np.ndarray: ...
 
 
+def check_controller(controller, world: ControlWorld) -> None:
+    """Refuse, before it flies, a controller that does not keep the contract in ``world`` (ConfigError naming the
+    controller and what is wrong): a missing member, an ``inputs`` entry outside :data:`INPUTS`, or a
+    ``control_dt`` other than the world's period (an AC-MPC's model step is its training env's period)."""
+    from quadrace import ConfigError
+
+    name = getattr(controller, "name", type(controller).__name__)
+    missing = [m for m in ("name", "failures", "control_dt", "inputs", "reset", "act") if not hasattr(controller, m)]
+    if missing:
+        raise ConfigError(f"controller {name!r} lacks {', '.join(missing)} of the controller contract "
+                          "(quadrace.controller.Controller)")
+    unknown = [i for i in controller.inputs if i not in INPUTS]
+    if unknown:
+        raise ConfigError(f"controller {name!r} declares inputs {unknown} the states do not have (known: "
+                          f"{', '.join(INPUTS)})")
+    dt = controller.control_dt
+    if dt is not None and abs(float(dt) - world.control_dt) > 1e-9:
+        raise ConfigError(f"controller {name!r} was built for a {dt} s control period; this world steps every "
+                          f"{world.control_dt} s")
+
+
 def all_active(states: ControlStates, active: np.ndarray | None) -> np.ndarray:
     """(B,) bool: ``active``, or every drone when None."""
     return np.ones(len(states), dtype=bool) if active is None else np.asarray(active, dtype=bool)

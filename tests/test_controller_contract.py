@@ -61,3 +61,44 @@ def test_every_flight_and_eval_controller_declares_the_contract(tmp_path):
         assert isinstance(ctl, Controller), ctl
         assert set(ctl.inputs) <= set(INPUTS) and ctl.inputs, ctl.name
         assert ctl.control_dt is None or ctl.control_dt > 0
+
+
+
+class _Hover:
+    """A minimal controller for the contract checks."""
+
+    name, failures, control_dt, inputs = "hover", 0, None, ("t",)
+
+    def reset(self, world, num):
+        self.g = world.drone.gravity
+
+    def act(self, states, active=None):
+        return np.tile([self.g, 0.0, 0.0, 0.0], (len(states.t), 1))
+
+
+class _UnknownInput(_Hover):
+    inputs = ("t", "wind")
+
+
+class _OtherPeriod(_Hover):
+    control_dt = 0.01
+
+
+class _NoInputs:
+    name, failures, control_dt = "no_inputs", 0, None
+    reset, act = _Hover.reset, _Hover.act
+
+
+@pytest.mark.parametrize("cls, message", [
+    (_UnknownInput, r"declares inputs \['wind'\] the states do not have"),
+    (_OtherPeriod, "built for a 0.01 s control period; this world steps every 0.02 s"),
+    (_NoInputs, "'no_inputs' lacks inputs of the controller contract"),
+])
+def test_the_eval_loop_refuses_a_controller_that_breaks_the_contract(cls, message):
+    from acmpc.evaluate import fly_episodes
+    from quadrace import ConfigError
+
+    env = QuadRaceVectorEnv(load_track("hover"), 2, "nominal", load_drone("4s"), EnvConfig(time_limit=0.2), seed=0)
+    with pytest.raises(ConfigError, match=message):
+        fly_episodes(env, cls(), seed=0)
+    assert fly_episodes(env, _Hover(), seed=0).steps > 1  # the same world flies a controller that keeps it
