@@ -43,7 +43,7 @@ from quadrace.rotations import (
     quat_to_matrix,
     random_small_rotations,
 )
-from quadrace.sim import Randomization, RegionForce, Simulator
+from quadrace.sim import PLANT_PARAMETERS, Randomization, RegionForce, Simulator
 from quadrace.tasks import make_task
 from quadrace.track import Track, load_track
 
@@ -219,16 +219,14 @@ class QuadRaceVectorEnv(gym.vector.VectorEnv):
         def draw(rng_range: tuple[float, float] | None) -> np.ndarray | None:
             return None if rng_range is None else self.rng.uniform(rng_range[0], rng_range[1], size=k)
 
-        inertia = None if cfg.inertia_scale is None else np.tile(np.asarray(cfg.inertia_scale, dtype=float), (k, 1))
-        drawn = draw(cfg.inertia_scale_range)
-        if drawn is not None:
-            inertia = drawn[:, None] * (1.0 if inertia is None else inertia)
-        r = Randomization(mass_scale=draw(cfg.mass_scale_range), inertia_scale=inertia,
-                          thrust_coeff_scale=draw(cfg.thrust_coeff_scale_range),
-                          motor_tau=draw(cfg.motor_tau_range), latency=draw(cfg.latency_range),
-                          drag_scale=draw(cfg.drag_scale_range), inflow_scale=draw(cfg.inflow_scale_range),
-                          rate_gain_scale=draw(cfg.rate_gain_scale_range))
-        self.sim.randomize(idx, r)
+        drawn = {name: draw(getattr(cfg, f"{name}_range")) for name in PLANT_PARAMETERS}  # in field order
+        if cfg.inertia_scale is not None:  # a fixed per-axis scale, times the drawn one
+            fixed = np.tile(np.asarray(cfg.inertia_scale, dtype=float), (k, 1))
+            s = drawn["inertia_scale"]
+            drawn["inertia_scale"] = fixed if s is None else s[:, None] * fixed
+        elif drawn["inertia_scale"] is not None:
+            drawn["inertia_scale"] = drawn["inertia_scale"][:, None]
+        self.sim.randomize(idx, Randomization(**drawn))
         for j, rng_range in enumerate((cfg.pos_noise_range, cfg.vel_noise_range, cfg.att_noise_range,
                                        cfg.rate_noise_range, cfg.pos_drift_range)):
             if rng_range is not None:

@@ -1,36 +1,34 @@
 """Domain-randomization profiles: per-drone plant ranges drawn at every reset (``assets/randomization/*.yaml``).
 
-A profile names the aero ``model`` it applies to and ranges ``[low, high]`` (uniform) for the fields of
-``quadrace.env.EnvConfig`` that randomize the plant: ``mass_scale``, ``thrust_coeff_scale`` (the plant's thrust map;
-the inner loop keeps the nominal one), ``motor_tau`` (s), ``latency`` (s), ``drag_scale`` (linear and quadratic drag)
-and ``inflow_scale`` (the rotor inflow model's departure from the static thrust map, 0 = static map) -- the last
-three on the realistic model only; ``drag_scale`` and ``inflow_scale`` both reaching 0 put the nominal world
-inside the profile; ``inertia_scale`` (all axes), ``rate_gain_scale`` (the body-rate loop's P gain: another
-autopilot's tuning), and observation noise ``pos_noise`` (m), ``vel_noise`` (m/s), ``att_noise`` (rad),
-``rate_noise`` (rad/s): per drone a standard deviation drawn from the range, then white noise on what the policy
-sees every step, and ``pos_drift`` (m): an estimator's correlated position error (quadrace.env.EnvConfig).
-Fields left out stay nominal. Checked: known fields, numbers, low <= high, positive scales, and that the weakest,
-heaviest plant still lifts itself with margin
-(thrust-to-weight >= 1.5).
+A profile names the aero ``model`` it applies to and ranges ``[low, high]`` (uniform) for the plant parameters of
+``quadrace.sim.Randomization`` (their bounds there; ``EnvConfig.<name>_range`` draws them): ``mass_scale``,
+``thrust_coeff_scale`` (the plant's thrust map; the inner loop keeps the nominal one), ``motor_tau`` (s),
+``latency`` (s), ``drag_scale`` (linear and quadratic drag) and ``inflow_scale`` (the rotor inflow model's departure
+from the static thrust map, 0 = static map) -- the last three on the realistic model only; ``drag_scale`` and
+``inflow_scale`` both reaching 0 put the nominal world inside the profile; ``inertia_scale`` (all axes),
+``rate_gain_scale`` (the body-rate loop's P gain: another autopilot's tuning), and observation noise ``pos_noise``
+(m), ``vel_noise`` (m/s), ``att_noise`` (rad), ``rate_noise`` (rad/s): per drone a standard deviation drawn from
+the range, then white noise on what the policy sees every step, and ``pos_drift`` (m): an estimator's correlated
+position error (quadrace.env.EnvConfig). Fields left out stay nominal. Checked: known fields, numbers, low <= high,
+positive scales, and that the weakest, heaviest plant still lifts itself with margin (thrust-to-weight >= 1.5).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
 from quadrace import ASSETS_DIR, ConfigError
 from quadrace.drone import DroneParams
+from quadrace.sim import Randomization
 from quadrace.yaml_files import read_yaml, resolve
 
 PROFILES_DIR = ASSETS_DIR / "randomization"
-FIELDS = {"mass_scale": (0.2, 5.0), "thrust_coeff_scale": (0.2, 5.0), "motor_tau": (0.001, 0.5),
-          "latency": (0.0, 0.2), "drag_scale": (0.0, 3.0), "inflow_scale": (0.0, 2.0),
-          "inertia_scale": (0.2, 5.0), "rate_gain_scale": (0.2, 5.0),
-          "pos_noise": (0.0, 1.0), "vel_noise": (0.0, 2.0), "att_noise": (0.0, 0.3), "rate_noise": (0.0, 2.0),
-          "pos_drift": (0.0, 1.0)}
-REALISTIC_ONLY = ("latency", "drag_scale", "inflow_scale")
+OBSERVATION_FIELDS = {"pos_noise": (0.0, 1.0), "vel_noise": (0.0, 2.0), "att_noise": (0.0, 0.3),
+                      "rate_noise": (0.0, 2.0), "pos_drift": (0.0, 1.0)}  # what the policy sees, not the plant
+FIELDS = {f.name: f.metadata["bounds"] for f in fields(Randomization)} | OBSERVATION_FIELDS  # the widest ranges
+REALISTIC_ONLY = tuple(f.name for f in fields(Randomization) if f.metadata["realistic_only"])
 MIN_THRUST_TO_WEIGHT = 1.5
 
 

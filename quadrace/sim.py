@@ -12,7 +12,7 @@ omega (B,3) body FLU rad/s (= MuJoCo free-joint qvel[3:6]); rotor_speed (B,4) ra
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field, fields
 
 import mujoco
 import numpy as np
@@ -49,19 +49,32 @@ class RegionForce:
     box_max: tuple[float, float, float] = (np.inf, np.inf, np.inf)
 
 
+def _plant(bounds: tuple[float, float], realistic_only: bool = False):
+    """A ``Randomization`` field: ``bounds``, the widest [low, high] a randomization profile may give it
+    (``quadrace.randomization``); ``realistic_only``: simulated on the realistic model only."""
+    return field(default=None, metadata={"bounds": bounds, "realistic_only": realistic_only})
+
+
 @dataclass
 class Randomization:
     """Per-drone parameter changes applied to the *plant* only (the inner loop keeps nominal values, as a real
-    autopilot would). Each field is a scale factor or value; None = nominal."""
+    autopilot would). Each field is a scale factor or value; None = nominal.
 
-    mass_scale: float | None = None
-    inertia_scale: float | np.ndarray | None = None  # scalar / (k,) for all axes, or (k, 3) per body axis
-    thrust_coeff_scale: float | None = None
-    drag_scale: float | None = None  # linear and quadratic drag x this (realistic model)
-    inflow_scale: float | None = None  # rotor inflow effects x this (0 = static thrust map; realistic model)
-    rate_gain_scale: float | None = None  # the body-rate loop's P gain x this (quadrace's loop; not PX4's model)
-    motor_tau: float | None = None
-    latency: float | None = None  # s
+    The one list of randomizable plant parameters: a profile's fields and their bounds (``quadrace.randomization``)
+    and the env's per-reset draws (``EnvConfig.<field>_range``, drawn in this field order) come from it. A new
+    parameter: a field here, its effect in ``Simulator.randomize``, its ``EnvConfig`` range and a test."""
+
+    inertia_scale: float | np.ndarray | None = _plant((0.2, 5.0))  # scalar / (k,) all axes, or (k, 3) per axis
+    mass_scale: float | None = _plant((0.2, 5.0))
+    thrust_coeff_scale: float | None = _plant((0.2, 5.0))  # the plant's thrust map (the inner loop keeps nominal)
+    motor_tau: float | None = _plant((0.001, 0.5))  # s
+    latency: float | None = _plant((0.0, 0.2), realistic_only=True)  # s
+    drag_scale: float | None = _plant((0.0, 3.0), realistic_only=True)  # linear and quadratic drag x this
+    inflow_scale: float | None = _plant((0.0, 2.0), realistic_only=True)  # rotor inflow effects x this (0 = static)
+    rate_gain_scale: float | None = _plant((0.2, 5.0))  # the body-rate loop's P gain x this (not PX4's model)
+
+
+PLANT_PARAMETERS = tuple(f.name for f in fields(Randomization))  # the draw order of EnvConfig's ranges
 
 
 class Simulator:

@@ -244,3 +244,28 @@ def test_eval_pos_drift_reaches_the_world_of_an_exported_policy(monkeypatch):
     assert seen["pos_drift_range"] == (0.1, 0.1)
     bad = CliRunner().invoke(main, ["eval", "--policy", "circle_acmlp_transfer", "--pos-drift", "-1"])
     assert bad.exit_code == 2 and "--pos-drift" in bad.output
+
+
+def test_every_plant_parameter_is_a_profile_field_and_an_env_range():
+    """quadrace.sim.Randomization is the one list: each field has profile bounds, an EnvConfig range, and a
+    profile naming it changes that drone's plant."""
+    import dataclasses
+
+    from quadrace.randomization import FIELDS, REALISTIC_ONLY
+    from quadrace.sim import PLANT_PARAMETERS, Randomization
+    from quadrace.track import load_track
+
+    env_fields = {f.name for f in dataclasses.fields(EnvConfig)}
+    for f in dataclasses.fields(Randomization):
+        lo, hi = f.metadata["bounds"]
+        assert FIELDS[f.name] == (lo, hi) and lo < hi, f.name
+        assert f"{f.name}_range" in env_fields, f"EnvConfig has no {f.name}_range"
+    assert set(REALISTIC_ONLY) == {"latency", "drag_scale", "inflow_scale"}
+    assert PLANT_PARAMETERS[0] == "inertia_scale"  # the draw order that recorded results were drawn in
+    drone = load_drone("4s")
+    p = profile_from_dict({"model": "realistic", "rate_gain_scale": [1.5, 1.5], "inertia_scale": [2.0, 2.0]},
+                          drone, "t")
+    env = QuadRaceVectorEnv(load_track("circle"), 2, "realistic", drone, EnvConfig(**p.env_overrides()), seed=0)
+    env.reset(seed=0)
+    np.testing.assert_allclose(env.sim.ctrl.gain, 1.5 * np.broadcast_to(drone.rate_gain, env.sim.ctrl.gain.shape))
+    np.testing.assert_allclose(env.sim.m.body_inertia[env.sim.world.body_ids], 2.0 * env.sim._nominal_inertia)
