@@ -71,6 +71,11 @@ class FlightTarget(Protocol):
         """Ask once (no wait) for the geodetic origin of the vehicle's local frame (``origin_lla``)."""
         ...
 
+    def set_origin(self, lat: float, lon: float, alt: float) -> None:
+        """Give the vehicle's estimator the geodetic origin of its local frame (deg, deg, m AMSL; no wait), as a
+        mocap-only vehicle needs: its estimate is in the mocap frame and has no GPS fix to take an origin from."""
+        ...
+
     def describe_link(self) -> str:
         """One line for the pre-flight checklist: who holds the link and what foreign traffic was heard."""
         ...

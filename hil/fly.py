@@ -18,6 +18,7 @@ from hil.frames import tilt_angle
 from hil.mavlink_io import LinkError, MavLink
 from hil.offboard import Offboard, OffboardError
 from hil.px4_bridge import BridgeConfig, LockstepClock, Px4Bridge, SimWorld
+from hil.px4_params import SITL_EKF2_AIDING
 from hil.px4_process import Px4Process
 from hil.runtime import Flight, FlightConfig, FlightResult, PolicyRunner, save_result
 from hil.safety import DISARM, Envelope, Trigger
@@ -54,7 +55,7 @@ def fly(args: FlyArgs, echo: Callable[[str], None] = print,
         return _fly_real(args, cfg, drone, track, policy, echo, confirm)
     # PX4's work folder lives in --out: a killed `fly` leaves its ULog there, and no later flight deletes it
     px4 = Px4Process(args.px4_build, args.hil, speed_factor=args.realtime_factor, keep=args.keep_logs,
-                     parent=args.out) if args.px4_build else None
+                     parent=args.out, boot_params=SITL_EKF2_AIDING[args.sitl_ekf2]) if args.px4_build else None
     bridge = truth = None
     state_fn = on_tick = None
     if args.hil == "px4-sitl":
@@ -106,6 +107,8 @@ def fly(args: FlyArgs, echo: Callable[[str], None] = print,
         if bridge is not None:  # PX4's local origin is its first GPS fix; place it in our world through home
             flight.origin_from_lla = lambda lat, lon, alt: bridge.sensors.local(lat, lon, alt)
             flight.lla_from_world = bridge.sensors.geodetic
+            if args.sitl_ekf2 == "mocap":  # no GPS fix: EKF2's origin is the world's (its estimate is in that frame)
+                flight.set_origin_lla = bridge.sensors.geodetic(np.zeros(3))
             flight.sim_clock = lambda: bridge.time_usec * 1e-6  # lockstep: PX4's clock is the world's
             flight.clock = clock  # the loop ticks on the simulation: a loaded machine slows it, not late
             flight.hold_world_at = clock.hold_at

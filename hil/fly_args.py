@@ -35,6 +35,9 @@ class FlyArgs:
                                      "(emulated in px4-sitl: the world's pose)", flag="--state",
                                      choices=("px4", "mocap"))
     px4_build: str | None = option_field(None, "start PX4 SITL from this build folder (holds bin/px4, etc/)")
+    sitl_ekf2: str = option_field("gps", "px4-sitl: what PX4's EKF2 fuses for --state px4: gps (the simulated GPS, "
+                                  "baro and magnetometer: an outdoor vehicle) or mocap (the emulated mocap as vision, "
+                                  "GPS off: the mocap-lab setup of --hil real --mocap)", choices=("gps", "mocap"))
     model: str = option_field("realistic", "px4-sitl aero model: nominal|realistic")
     laps: int | None = option_field(FlightConfig.laps, "laps to fly (default: the track's); hover: hold for N x the "
                                     "track's time_limit")
@@ -83,6 +86,9 @@ class FlyArgs:
             raise ConfigError(f"unknown --hil target {self.hil!r} (choose {', '.join(HIL_TARGETS)})")
         if self.state_source not in ("px4", "mocap"):
             raise ConfigError(f"--state must be px4 or mocap, got {self.state_source!r}")
+        if self.sitl_ekf2 != "gps" and not (self.hil == "px4-sitl" and self.px4_build):
+            raise ConfigError(f"--sitl-ekf2 {self.sitl_ekf2} sets the EKF2 of a PX4 SITL that fly starts "
+                              "(--hil px4-sitl --px4-build DIR); a real vehicle keeps its owner's EKF2 setup")
         if self.hil == "real" and self.operator is None and not self.no_px4_fence:
             raise ConfigError("a real flight installs PX4's own geofence through --operator URL (a second MAVLink "
                               "link to PX4, e.g. a mavlink-router endpoint); --no-px4-fence flies without it")

@@ -71,10 +71,12 @@ def plan_flights(policies: list[str], states: tuple[str, ...] = STATES, repeats:
     return flights
 
 
-def fly_command(f: CheckFlight, px4_build: str, out: Path) -> list[str]:
-    """The ``quadrace fly`` command line of one flight (the README's, plus --out and a forced ending)."""
+def fly_command(f: CheckFlight, px4_build: str, out: Path, sitl_ekf2: str = "gps") -> list[str]:
+    """The ``quadrace fly`` command line of one flight (the README's, plus --out, a forced ending and an EKF2
+    aiding other than the default)."""
     cmd = [sys.executable, "-m", "quadrace", "fly", "--hil", "px4-sitl", "--px4-build",
            str(px4_build), "--policy", f.policy, "--track", f.track, "--state", f.state, "--yes", "--out", str(out)]
+    cmd += ["--sitl-ekf2", sitl_ekf2] if sitl_ekf2 != "gps" else []
     return cmd + (["--force-ending", f.ending] if f.ending else [])
 
 
@@ -151,12 +153,13 @@ def _rounded(v: float | None, digits: int = 3) -> float | None:
     return None if v is None else round(float(v), digits)
 
 
-def run_flight(f: CheckFlight, px4_build: str, out: Path, timeout: float = FLIGHT_TIMEOUT_S) -> dict[str, Any]:
+def run_flight(f: CheckFlight, px4_build: str, out: Path, timeout: float = FLIGHT_TIMEOUT_S,
+               sitl_ekf2: str = "gps") -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
     with open(out / "fly.log", "w") as log:
         try:
-            rc = subprocess.run(fly_command(f, px4_build, out), stdout=log, stderr=subprocess.STDOUT,
+            rc = subprocess.run(fly_command(f, px4_build, out, sitl_ekf2), stdout=log, stderr=subprocess.STDOUT,
                                 timeout=timeout).returncode
         except subprocess.TimeoutExpired:
             rc = 124
@@ -193,9 +196,10 @@ def table_md(rows: list[dict[str, Any]]) -> str:
 
 
 def fly_check(flights: list[CheckFlight], px4_build: str, out: str | Path,
-              echo: Callable[[str], None] = print) -> list[dict[str, Any]]:
+              echo: Callable[[str], None] = print, sitl_ekf2: str = "gps") -> list[dict[str, Any]]:
     """Fly ``flights`` one at a time; rewrite ``table.md`` / ``flights.json`` after each. A flight whose folder
-    already has a ``result.json`` from an earlier (killed) check is not flown again."""
+    already has a ``result.json`` from an earlier (killed) check is not flown again. ``sitl_ekf2``: ``fly
+    --sitl-ekf2``."""
     from acmpc.checkpoint import atomic_write_text
 
     out = Path(out)
@@ -207,7 +211,7 @@ def fly_check(flights: list[CheckFlight], px4_build: str, out: str | Path,
             row = summarize(f, d, 0, 0.0)
         else:
             echo(f"[{i + 1}/{len(flights)}] {f.name}: flying")
-            row = run_flight(f, px4_build, d)
+            row = run_flight(f, px4_build, d, sitl_ekf2=sitl_ekf2)
         rows.append(row)
         echo(f"[{i + 1}/{len(flights)}] {f.name}: gates {row.get('gates')} lap {row.get('lap_s')} s, clearance min "
              f"{row.get('clear_min')} m, trigger {row.get('trigger')}, {'PASS' if row['pass'] else 'FAIL'} "

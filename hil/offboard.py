@@ -310,6 +310,12 @@ class Offboard(PumpedWaits):
         """MAV_CMD_REQUEST_MESSAGE for GPS_GLOBAL_ORIGIN (PX4 sends it once on request, not as a stream)."""
         self.command(MAV.MAV_CMD_REQUEST_MESSAGE, (MAV.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,), wait_ack=False)
 
+    def set_origin(self, lat: float, lon: float, alt: float) -> None:
+        """SET_GPS_GLOBAL_ORIGIN (PX4's EKF2 takes it while it has no GPS origin; it answers GPS_GLOBAL_ORIGIN)."""
+        self.link.send(MAV.MAVLink_set_gps_global_origin_message(self.target_system, int(round(lat * 1e7)),
+                                                                 int(round(lon * 1e7)), int(round(alt * 1000)),
+                                                                 int(self.clock() * 1e6)))
+
     # ------------------------------------------------------------------ readings (FlightTarget)
     def mode(self) -> TargetMode | None:
         """The last HEARTBEAT's mode with EXTENDED_SYS_STATE's landed state."""

@@ -11,6 +11,7 @@ thrust it wants), so rotor i gets the ESC speed command for thrust u_i * T_max. 
 
 from __future__ import annotations
 
+import collections
 import threading
 import time
 from dataclasses import dataclass, field
@@ -88,6 +89,11 @@ class BridgeConfig:
     physics_per_sensor: int = 2  # 2 x 2.5 ms = 5 ms lockstep step (200 Hz IMU)
     gps_rate_hz: float = 10.0
     mocap_rate_hz: float = 50.0  # 0 disables emulated mocap (ODOMETRY VISION to EKF2 on this socket)
+    # the emulated mocap as a lab's: the pose this old when it reaches PX4 (EKF2_EV_DELAY is set to it,
+    # hil.px4_params.SITL_EKF2_AIDING), white noise on position (m) and velocity (m/s); seeded by ``seed``
+    mocap_latency: float = 0.01  # s
+    mocap_pos_noise: float = 0.001
+    mocap_vel_noise: float = 0.02
     realtime_factor: float = 1.0  # 0 = as fast as PX4 answers (offboard clients then run in scaled time!)
     actuator_timeout: float = 2.0  # s wall; PX4 silent this long after lockstep started -> LinkError
     first_reply_timeout: float = 0.0  # s to wait for the very first reply (0: PX4 boots meanwhile, don't block)
@@ -171,6 +177,8 @@ class Px4Bridge:
         self._next_gt = 0
         self._next_gps = 0
         self._next_mocap = 0
+        self._mocap_history: collections.deque[tuple[int, VehicleState]] = collections.deque()  # (t_us, truth)
+        self._mocap_rng = np.random.default_rng([config.seed, 1])  # apart from the sensors' stream
         self._next_hb = 0
         self.error: BaseException | None = None
         self._observers: list[Any] = []
@@ -275,9 +283,24 @@ class Px4Bridge:
             lat, lon, alt = self.sensors.geodetic(s.p)
             link.send(px4_msgs.hil_state_quaternion(t_us, s, accel_world, lat, lon, alt))
             self._next_gt = t_us + self._gt_interval_us
-        if self.cfg.mocap_rate_hz > 0 and t_us >= self._next_mocap:
-            link.send(px4_msgs.odometry(t_us, s))
-            self._next_mocap = t_us + int(1e6 / self.cfg.mocap_rate_hz)
+        if self.cfg.mocap_rate_hz > 0:
+            self._send_mocap(t_us, s)
+
+    def _send_mocap(self, t_us: int, s: VehicleState) -> None:
+        """Emulated mocap: at ``mocap_rate_hz`` the newest true state at least ``mocap_latency`` old, with noise."""
+        hist, cfg = self._mocap_history, self.cfg
+        hist.append((t_us, s))
+        due = t_us - int(round(cfg.mocap_latency * 1e6))
+        while len(hist) > 1 and hist[1][0] <= due:  # keep the newest sample that is old enough
+            hist.popleft()
+        if t_us < self._next_mocap or hist[0][0] > due:
+            return
+        old = hist[0][1]
+        rng = self._mocap_rng
+        seen = VehicleState(t=old.t, p=old.p + rng.normal(0.0, cfg.mocap_pos_noise, 3), q=old.q,
+                            v=old.v + rng.normal(0.0, cfg.mocap_vel_noise, 3), omega=old.omega)
+        self.link.send(px4_msgs.odometry(t_us, seen))
+        self._next_mocap = t_us + int(1e6 / cfg.mocap_rate_hz)
 
     def _receive_motors(self) -> None:
         """Block for PX4's reply once lockstep runs; before that never block (PX4 is still booting)."""

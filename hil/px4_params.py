@@ -78,3 +78,16 @@ def px4_params_for(drone: DroneParams, sitl: bool, real: bool = False) -> dict[s
         params[f"CA_ROTOR{i}_CT"] = round(float(drone.thrust_max), 4)
         params[f"CA_ROTOR{i}_KM"] = round(float(km[i]), 4)
     return params
+
+
+# What PX4's EKF2 fuses in SITL (``fly --sitl-ekf2``): "gps" = PX4's defaults (the bridge's simulated GPS, baro
+# and magnetometer: an outdoor vehicle); "mocap" = the mocap-lab setup of ``fly --hil real --mocap`` (docs/hil.md):
+# the bridge's emulated mocap (ODOMETRY, estimator_type VISION, 50 Hz) for position, velocity and yaw, GPS, baro
+# and magnetometer off. Set at boot (PX4 SITL's PX4_PARAM_<name> environment): EKF2 picks its aiding sources when
+# it starts. EKF2_EV_DELAY = the emulated mocap's latency (hil.px4_bridge.BridgeConfig.mocap_latency, 10 ms), as a
+# lab sets it from its logs; noise from the message's covariance.
+SITL_EKF2_AIDING: dict[str, dict[str, float | int]] = {
+    "gps": {},
+    "mocap": {"EKF2_EV_CTRL": 15, "EKF2_HGT_REF": 3, "EKF2_GPS_CTRL": 0, "EKF2_BARO_CTRL": 0, "EKF2_MAG_TYPE": 5,
+              "EKF2_EV_DELAY": 10.0, "EKF2_EV_NOISE_MD": 0},
+}

@@ -61,10 +61,12 @@ class Px4Process:
     """PX4 SITL as a child process: stdout/stderr to ``<workdir>/px4.log``; ULogs under ``<workdir>/rootfs/log``."""
 
     def __init__(self, build_dir: str | Path, target: str, workdir: str | Path | None = None,
-                 speed_factor: float = 1.0, keep: bool = False, parent: str | Path | None = None):
+                 speed_factor: float = 1.0, keep: bool = False, parent: str | Path | None = None,
+                 boot_params: dict[str, float | int] | None = None):
         """``workdir``: a folder of the caller's (kept); else a new ``quadrace_px4_*`` folder in ``parent`` (a
         flight's --out: never swept, so a killed flight's ULog stays) or in the temp folder (swept when stale);
-        removed by ``stop`` unless ``keep``."""
+        removed by ``stop`` unless ``keep``. ``boot_params``: PX4 parameters set when PX4 starts (its
+        ``PX4_PARAM_<name>`` environment), before any module reads them."""
         self.build = Path(build_dir)
         self.binary = self.build / "bin" / "px4"
         if not self.binary.exists() or not (self.build / "etc").is_dir():
@@ -73,6 +75,7 @@ class Px4Process:
         if target not in AIRFRAMES:
             raise ConfigError(f"no PX4 SITL airframe for target {target!r}")
         self.target, self.speed_factor = target, speed_factor
+        self.boot_params = dict(boot_params or {})
         self.own_workdir = workdir is None
         self.keep = keep or workdir is not None  # a folder the caller named is the caller's
         if self.own_workdir and parent is None:
@@ -88,6 +91,7 @@ class Px4Process:
         rootfs = self.workdir / "rootfs"
         rootfs.mkdir(parents=True, exist_ok=True)
         env = dict(os.environ, PX4_SIM_MODEL=AIRFRAMES[self.target], PX4_SIM_SPEED_FACTOR=str(self.speed_factor))
+        env |= {f"PX4_PARAM_{name}": str(value) for name, value in self.boot_params.items()}
         log = open(self.workdir / "px4.log", "w")  # noqa: SIM115 - owned by the child for its lifetime
         self.proc = subprocess.Popen([str(self.binary), "-d", str(self.build / "etc"), "-w", str(rootfs)],
                                      env=env, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,

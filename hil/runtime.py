@@ -85,6 +85,8 @@ class Flight:
         self.origin_from_lla: Callable[[float, float, float], np.ndarray] | None = None
         # world ENU (3,) -> (lat, lon, alt): the SITL bridge's home; None = PX4's GPS_GLOBAL_ORIGIN (real, SIH)
         self.lla_from_world: Callable[[np.ndarray], tuple[float, float, float]] | None = None
+        # (lat, lon, alt) given to the vehicle as its local origin while it has none (an estimator without GPS)
+        self.set_origin_lla: tuple[float, float, float] | None = None
         self.operator = None  # hil.px4_operator.Px4Operator while cfg.operator is set
         self.fence = None  # hil.px4_operator.FenceSpec planned for this flight (uploaded unless a dry run)
         self.fence_margin = 0.0  # m beyond the envelope's box: stopping distance from cfg.fence_speed + 1 m
@@ -290,6 +292,8 @@ class Flight:
         t_wait = time.monotonic()
         while self._state() is None:
             if self.origin_from_lla is not None and target.origin_lla() is None:
+                if self.set_origin_lla is not None:
+                    target.set_origin(*self.set_origin_lla)
                 target.request_origin()
             target.pump(0.2)
             if time.monotonic() - t_wait > cfg.state_timeout:
@@ -297,6 +301,8 @@ class Flight:
                                   f"({'ODOMETRY from PX4' if self.state_fn is None else 'mocap'})")
         t_origin = time.monotonic()  # with mocap as the state PX4's origin is still needed (fallback, ULog)
         while self.origin_from_lla is not None and target.origin_lla() is None and time.monotonic() - t_origin < 5.0:
+            if self.set_origin_lla is not None:
+                target.set_origin(*self.set_origin_lla)
             target.request_origin()
             target.pump(0.2)
         self._state()

@@ -463,6 +463,9 @@ class InProcessTarget(PumpedWaits):
     def request_origin(self) -> None:
         self._origin_sent = True
 
+    def set_origin(self, lat: float, lon: float, alt: float) -> None:
+        self._origin, self._origin_sent = (lat, lon, alt), True
+
     def describe_link(self) -> str:
         return "in-process vehicle (no link)"
 

@@ -59,8 +59,8 @@ def export_cmd(run: str, out: str, card: bool) -> None:
               help="fly a model-based baseline on --reference instead of --policy: " + controller_help("reference"))
 @click.option("--reference", default=None, help="with --controller: the reference (quadrace plan TRACK --out F)")
 @tracking_mpc_options
-@fly_options("track", "drone", "connect", "mocap", "state_source", "px4_build", "model", "laps", "max_tilt_deg",
-             "max_speed", "force_ending", "other_track")
+@fly_options("track", "drone", "connect", "mocap", "state_source", "px4_build", "sitl_ekf2", "model", "laps",
+             "max_tilt_deg", "max_speed", "force_ending", "other_track")
 @click.option("--restore", is_flag=True, help="only put back the PX4 parameters a killed flight left changed "
               "(its restore file), then exit")
 @fly_options("dry_run", "keep_logs", "video", "operator", "no_px4_fence", "fence_speed", "yes", "out")
@@ -135,11 +135,12 @@ def fly(controller: str | None, reference: str | None, tracking, restore: bool, 
               help="also force these endings (tilt, fence, abort, link) in the race, one flight each per track")
 @click.option("--ending-at", default=2.0, show_default=True, type=FiniteFloatRange(0.0, 60.0),
               help="race time (s) of the forced endings")
+@fly_options("sitl_ekf2")
 @click.option("--out", type=OutFolder(), required=True,
               help="folder: one sub-folder per flight, table.md, flights.json")
 @friendly_errors
 def fly_check_cmd(px4_build: str, policies: tuple[str, ...], states: tuple[str, ...], repeats: int, endings: str,
-                  ending_at: float, out: str) -> None:
+                  ending_at: float, sitl_ekf2: str, out: str) -> None:
     """Fly policies on PX4 SITL with the default `fly` command, one at a time, and tabulate every flight:
     gates, lap (simulation clock) against the card's, gate clearance, tilt, ending, landing, PX4 failsafes."""
     from hil.fly_check import STATES, fly_check, plan_flights
@@ -153,6 +154,6 @@ def fly_check_cmd(px4_build: str, policies: tuple[str, ...], states: tuple[str, 
         flights = plan_flights(names, tuple(states) or STATES, repeats, kinds, ending_at)
     except ValueError as exc:
         raise ConfigError(f"--endings: {exc}") from None
-    rows = fly_check(flights, px4_build, out, echo=click.echo)
+    rows = fly_check(flights, px4_build, out, echo=click.echo, sitl_ekf2=sitl_ekf2)
     click.echo(Path(out, "table.md").read_text())
     sys.exit(0 if all(r["pass"] for r in rows) else 1)

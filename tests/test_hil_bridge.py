@@ -199,3 +199,25 @@ def test_the_world_waits_at_the_flight_loops_gate_and_runs_on_when_released():
         peer.stop_flag.set()
         peer.join(2.0)
         th.join(2.0)
+
+
+def test_emulated_mocap_reaches_px4_as_old_as_its_latency_with_its_noise():
+    """ODOMETRY (EKF2's vision input with --sitl-ekf2 mocap): with mocap_latency L each message carries the true
+    pose of L earlier (EKF2_EV_DELAY is set to L); the noise is white and of the configured size."""
+    def falling():
+        return _world(z=5.0, hover=False)
+
+    def odometry(**kw):
+        _, peer = _fly(falling(), lambda m: (np.zeros(4), True), 120, **kw)
+        return {m.time_usec: np.array([m.x, m.y, m.z, m.vz]) for m in peer.of_type("ODOMETRY")}
+
+    fresh = odometry(mocap_latency=0.0, mocap_pos_noise=0.0, mocap_vel_noise=0.0)
+    late = odometry(mocap_latency=0.01, mocap_pos_noise=0.0, mocap_vel_noise=0.0)
+    both = [t for t in late if t - 10_000 in fresh]
+    assert len(both) >= 20
+    for t in both:
+        np.testing.assert_array_equal(late[t], fresh[t - 10_000])  # the pose of 10 ms earlier, exactly
+    assert np.ptp([v[2] for v in fresh.values()]) > 0.5  # it falls: a pose of another time would differ
+    noisy = odometry(mocap_latency=0.0, mocap_pos_noise=0.01, mocap_vel_noise=0.0)
+    err = np.array([noisy[t][:3] - fresh[t][:3] for t in fresh if t in noisy])
+    assert 0.005 < err.std() < 0.02 and abs(err.mean()) < 0.005

@@ -94,3 +94,24 @@ def test_fly_refuses_arguments_that_disable_checks(flags, message):
     r = CliRunner().invoke(main, ["fly", "--hil", "px4-sitl", "--dry-run", *flags])
     assert r.exit_code == 2, r.output
     assert message in r.output
+
+
+def test_boot_params_reach_px4_as_its_environment_and_mocap_aiding_is_sitl_only(tmp_path):
+    """``--sitl-ekf2 mocap``: EKF2's aiding set when PX4 starts (PX4_PARAM_<name>, read by its rcS before the
+    estimator starts); refused where fly does not start PX4."""
+    from hil.px4_params import SITL_EKF2_AIDING
+
+    build = tmp_path / "build"
+    (build / "bin").mkdir(parents=True)
+    (build / "etc").mkdir()
+    px4 = build / "bin" / "px4"
+    px4.write_text("#!/bin/sh\nenv | grep '^PX4_PARAM_' | sort\n")
+    px4.chmod(0o755)
+    p = Px4Process(build, "px4-sitl", workdir=tmp_path / "w", boot_params=SITL_EKF2_AIDING["mocap"])
+    p.start()
+    p.proc.wait(5)
+    got = p.log_path.read_text().split()
+    assert "PX4_PARAM_EKF2_EV_CTRL=15" in got and "PX4_PARAM_EKF2_GPS_CTRL=0" in got
+    assert len(got) == len(SITL_EKF2_AIDING["mocap"])
+    r = CliRunner().invoke(main, ["fly", "--hil", "px4-sih", "--sitl-ekf2", "mocap", "--dry-run"])
+    assert r.exit_code == 2 and "--sitl-ekf2 mocap sets the EKF2 of a PX4 SITL that fly starts" in r.output
