@@ -77,10 +77,14 @@ class EpisodeBatch:
     steps: int = 0  # control steps flown
 
 
+EVAL_DISCOUNT = 0.99  # the discounted return an evaluation reports: the paper's PPO discount, per control step
+
+
 def fly_episodes(env, controller, seed: int, record: int = 0, starts: np.ndarray | None = None) -> EpisodeBatch:
     """The one evaluation loop: reset ``env`` (``seed``; ``starts`` (E, 13) overrides the drawn initial states),
     fly ``controller`` (a ``quadrace.controller.Controller``: ``acmpc.controllers``, an export, an SB3 model) on
-    the env's ``ControlStates`` until every drone's episode has ended (no autoreset counted)."""
+    the env's ``ControlStates`` until every drone's episode has ended (no autoreset counted). ``result`` also holds
+    each episode's return discounted by ``EVAL_DISCOUNT`` from its start (what PPO maximizes)."""
     from quadrace.controller import ControlStates, ControlWorld, check_controller
 
     E = env.num_envs
@@ -92,7 +96,8 @@ def fly_episodes(env, controller, seed: int, record: int = 0, starts: np.ndarray
     check_controller(controller, world)
     controller.reset(world, E)
     active = np.ones(E, dtype=bool)
-    result = {k: np.zeros(E) for k in ("return", "length", "success", "gates", "crash")}
+    result = {k: np.zeros(E) for k in ("return", "length", "success", "gates", "crash", "discounted_return")}
+    discount = np.ones(E)
     final_p, final_v = np.zeros((E, 3)), np.zeros((E, 3))
     traj, cmds, rec = [], [], []
     act_s, steps = 0.0, 0
@@ -107,7 +112,9 @@ def fly_episodes(env, controller, seed: int, record: int = 0, starts: np.ndarray
         if record:
             rec.append((env.sim.qpos[:record, 3:7].copy(), env.sim.qvel[:record, :3].copy(),
                         env.gate_idx[:record].copy()))
-        _, _, term, trunc, info = env.step(action)
+        _, reward, term, trunc, info = env.step(action)
+        result["discounted_return"] += np.where(active, discount * reward, 0.0)
+        discount *= EVAL_DISCOUNT
         done = (term | trunc) & active
         if np.any(done):
             for key, src in (("return", "episode_return"), ("length", "episode_length"), ("success", "success"),
@@ -259,7 +266,9 @@ def summarize(batches: list[EpisodeBatch], env, agent: str, track_name: str, aer
         "lap_time_mean": float(lap.mean()) if lap.size else None,
         "lap_time_std": float(lap.std()) if lap.size else None,
         "mean_speed": float(speed.mean()), "gates_passed_mean": float(result["gates"].mean()),
-        "return_mean": float(result["return"].mean()), "crashes": crashes,
+        "return_mean": float(result["return"].mean()),
+        "discounted_return_mean": float(result["discounted_return"].mean()), "discount": EVAL_DISCOUNT,
+        "crashes": crashes,
         "mpc_failures": int(sum(b.failures for b in batches)),
         "controller_ms_per_step": 1e3 * sum(b.act_seconds for b in batches) / max(sum(b.steps for b in batches), 1),
         "batch_size": int(batches[0].result["success"].shape[0]),
@@ -315,7 +324,8 @@ def format_summary(s: dict[str, Any]) -> str:
         lines.append(f"  lap time       {s['lap_time_mean']:.2f} +- {s['lap_time_std']:.2f} s")
     lines.append(f"  mean speed     {s['mean_speed']:.2f} m/s")
     lines.append(f"  gates passed   {s['gates_passed_mean']:.2f}")
-    lines.append(f"  return         {s['return_mean']:.2f}")
+    lines.append(f"  return         {s['return_mean']:.2f}" + (
+        f" (discounted, gamma {s['discount']:g}: {s['discounted_return_mean']:.2f})" if "discount" in s else ""))
     lines += task.format_metrics(s)
     if "rate_hf_rms" in s:
         lines.append(f"  smoothness     |d rate| {s['rate_delta_mean']:.3f} rad/s per step, |d c| "

@@ -102,3 +102,27 @@ def test_the_eval_loop_refuses_a_controller_that_breaks_the_contract(cls, messag
     with pytest.raises(ConfigError, match=message):
         fly_episodes(env, cls(), seed=0)
     assert fly_episodes(env, _Hover(), seed=0).steps > 1  # the same world flies a controller that keeps it
+
+
+def test_eval_reports_the_return_discounted_from_each_start():
+    """``result["discounted_return"]`` = sum_k EVAL_DISCOUNT^k r_k over each episode, recomputed here by stepping
+    the same env from the same seed."""
+    from acmpc.evaluate import EVAL_DISCOUNT, fly_episodes
+    from quadrace.controller import ControlStates, ControlWorld
+
+    def env():
+        return QuadRaceVectorEnv(load_track("hover"), 3, "nominal", load_drone("4s"),
+                                 EnvConfig(time_limit=0.3, start_cube=0.6), seed=0)
+
+    batch = fly_episodes(env(), _Hover(), seed=4)
+    e, ctl = env(), _Hover()
+    e.reset(seed=4)
+    ctl.reset(ControlWorld.of_env(e), 3)
+    total, disc, active = np.zeros(3), 1.0, np.ones(3, bool)
+    while active.any():
+        _, r, term, trunc, _ = e.step(ctl.act(ControlStates.of_env(e)))
+        total += np.where(active, disc * r, 0.0)
+        disc *= EVAL_DISCOUNT
+        active &= ~(term | trunc)
+    np.testing.assert_allclose(batch.result["discounted_return"], total, rtol=1e-12)
+    assert not np.allclose(batch.result["discounted_return"], batch.result["return"])  # it is discounted
