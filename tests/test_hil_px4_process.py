@@ -17,15 +17,21 @@ from hil.px4_process import Px4Process, remove_stale_workdirs
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture
-def fake_build(tmp_path, monkeypatch):
-    """A stand-in for PX4-Autopilot/build/px4_sitl_default: bin/px4 just sleeps (and ignores its arguments)."""
+def _build(tmp_path, script: str) -> Path:
+    """A stand-in for PX4-Autopilot/build/px4_sitl_default whose bin/px4 runs ``script`` (ignoring arguments)."""
     build = tmp_path / "build"
     (build / "bin").mkdir(parents=True)
     (build / "etc").mkdir()
     px4 = build / "bin" / "px4"
-    px4.write_text("#!/bin/sh\nexec sleep 30\n")
+    px4.write_text(f"#!/bin/sh\n{script}\n")
     px4.chmod(0o755)
+    return build
+
+
+@pytest.fixture
+def fake_build(tmp_path, monkeypatch):
+    """bin/px4 just sleeps."""
+    build = _build(tmp_path, "exec sleep 30")
     tmp = tmp_path / "tmp"
     tmp.mkdir()
     monkeypatch.setenv("TMPDIR", str(tmp))
@@ -101,12 +107,7 @@ def test_boot_params_reach_px4_as_its_environment_and_mocap_aiding_is_sitl_only(
     estimator starts); refused where fly does not start PX4."""
     from hil.px4_params import SITL_EKF2_AIDING
 
-    build = tmp_path / "build"
-    (build / "bin").mkdir(parents=True)
-    (build / "etc").mkdir()
-    px4 = build / "bin" / "px4"
-    px4.write_text("#!/bin/sh\nenv | grep '^PX4_PARAM_' | sort\n")
-    px4.chmod(0o755)
+    build = _build(tmp_path, "env | grep '^PX4_PARAM_' | sort")
     p = Px4Process(build, "px4-sitl", workdir=tmp_path / "w", boot_params=SITL_EKF2_AIDING["mocap"])
     p.start()
     p.proc.wait(5)
