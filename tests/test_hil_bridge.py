@@ -186,11 +186,12 @@ def test_the_world_waits_at_the_flight_loops_gate_and_runs_on_when_released():
         deadline = time.monotonic() + 5.0
         while bridge.wall_start is None and time.monotonic() < deadline:
             time.sleep(0.01)
-        clock.hold_at(bridge.wall_start + 0.1)  # 100 ms of simulation: 20 lockstep steps
+        t0 = bridge.time_usec  # the world already runs (as fast as PX4 answers): gate it 100 ms ahead of now
+        clock.hold_at(bridge.wall_start + t0 * 1e-6 + 0.1)  # 100 ms of simulation: 20 lockstep steps
         time.sleep(0.5)
         held = bridge.time_usec
         time.sleep(0.3)
-        assert held == bridge.time_usec and 100_000 <= held <= 105_000
+        assert held == bridge.time_usec and t0 + 100_000 <= held <= t0 + 105_000
         clock.hold_at(None)
         time.sleep(0.3)
         assert bridge.time_usec > held + 50_000
