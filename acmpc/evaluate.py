@@ -77,7 +77,7 @@ class EpisodeBatch:
     steps: int = 0  # control steps flown
 
 
-EVAL_DISCOUNT = 0.99  # the discounted return an evaluation reports: the paper's PPO discount, per control step
+EVAL_DISCOUNT = float(TrainConfig.gamma)  # the discounted return an evaluation reports: the trainer's default gamma
 
 
 def fly_episodes(env, controller, seed: int, record: int = 0, starts: np.ndarray | None = None) -> EpisodeBatch:

@@ -121,6 +121,12 @@ class Flight:
         self.result.px4_origin_world = [float(x) for x in self.origin_offset]
         return VehicleState(t=est.t, p=est.p + self.origin_offset, q=est.q, v=est.v, omega=est.omega)
 
+    def _ask_origin(self, target: FlightTarget) -> None:
+        """Ask for the vehicle's local origin, first giving it ours where it has none of its own (no GPS)."""
+        if self.set_origin_lla is not None:
+            target.set_origin(*self.set_origin_lla)
+        target.request_origin()
+
     def _send(self, action: np.ndarray) -> float:
         thrust = float(normalized_thrust(action[0], self.thrust_drone))
         rates = np.clip(action[1:], -self.drone.rate_limits, self.drone.rate_limits)
@@ -292,18 +298,14 @@ class Flight:
         t_wait = time.monotonic()
         while self._state() is None:
             if self.origin_from_lla is not None and target.origin_lla() is None:
-                if self.set_origin_lla is not None:
-                    target.set_origin(*self.set_origin_lla)
-                target.request_origin()
+                self._ask_origin(target)
             target.pump(0.2)
             if time.monotonic() - t_wait > cfg.state_timeout:
                 raise TargetError(f"no state estimate within {cfg.state_timeout:.0f} s "
                                   f"({'ODOMETRY from PX4' if self.state_fn is None else 'mocap'})")
         t_origin = time.monotonic()  # with mocap as the state PX4's origin is still needed (fallback, ULog)
         while self.origin_from_lla is not None and target.origin_lla() is None and time.monotonic() - t_origin < 5.0:
-            if self.set_origin_lla is not None:
-                target.set_origin(*self.set_origin_lla)
-            target.request_origin()
+            self._ask_origin(target)
             target.pump(0.2)
         self._state()
         if cfg.operator:

@@ -543,7 +543,6 @@ class InProcessTarget(PumpedWaits):
         self._set_mode("AUTO_LAND")
         return True
 
-
     # ------------------------------------------------------------------ setpoints
     def send_rates(self, rates_flu: np.ndarray, thrust: float) -> None:
         rates = np.asarray(rates_flu, dtype=float).reshape(-1)
